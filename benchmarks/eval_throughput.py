@@ -1,0 +1,62 @@
+"""Evaluation env steps per second, next to the raw simulator's, on the same machine in the same run.
+
+    python benchmarks/eval_throughput.py [--task assembly-v3] [--envs 25] [--steps 300]
+
+Raw: MetaWorld's env stepped directly with random actions, one env, no TorchRL.
+Evaluation: ``fdtorchrl.evaluation.evaluate`` with the default base policy on a
+batched TorchRL env (one copy per evaluation episode, one policy call per
+chunk for the whole batch).
+"""
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+
+from _common import quiet, write
+from fdtorchrl.envs.metaworld import MetaWorldTask, make_metaworld_env
+from fdtorchrl.evaluation import evaluate
+from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.policies.steered import SteeredPolicy
+from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+
+
+def raw_steps_per_second(task: str, steps: int) -> float:
+    env = MetaWorldTask(task, max_episode_steps=steps, terminate_on_success=False)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-1, 1, (steps, 4)).astype(np.float32)
+    t0 = time.perf_counter()
+    for a in actions:
+        env._env.step(a)
+    return steps / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--task", default="assembly-v3")
+    p.add_argument("--envs", type=int, default=25)
+    p.add_argument("--steps", type=int, default=300)
+    args = p.parse_args()
+    quiet()
+    base = load_or_pretrain(PretrainConfig(task=args.task), progress=False)
+    env = make_metaworld_env(args.task, num_envs=args.envs, max_episode_steps=args.steps)
+    policy = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0)))
+    evaluate(policy, env, seed=0, execute_steps=4, max_steps=20)  # warm-up
+    raw = raw_steps_per_second(args.task, 3000)
+    res = evaluate(policy, env, seed=10_000, execute_steps=4, max_steps=args.steps)
+    lines = [
+        f"`{args.task}`: {args.envs} evaluation episodes of up to {args.steps} steps, default base, 4 actions per chunk.",
+        "",
+        "| what | env steps / s | ratio to raw |",
+        "|---|---|---|",
+        f"| raw MetaWorld step (1 env, no TorchRL, no policy) | {raw:.0f} | 1.00 |",
+        f"| `evaluate` (batched TorchRL env + policy) | {res.steps_per_second:.0f} | {res.steps_per_second / raw:.2f} |",
+    ]
+    write(f"eval_throughput_{args.task}", {"args": vars(args), "raw_steps_per_s": raw, "eval_steps_per_s": res.steps_per_second, "eval_env_steps": res.env_steps}, "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,118 @@
+"""FlowDAgger (paper §4.3): invert corrections, regress a noise policy, steer the frozen base."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from fdtorchrl.algorithms.base import Adapter, register
+from fdtorchrl.data.buffers import DualReplayBuffer
+from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
+from fdtorchrl.inversion.transform import ActionInversion
+from fdtorchrl.modules.noise_policy import StandardNormalNoise, make_noise_policy
+from fdtorchrl.objectives.flowdagger import FlowDAggerLoss
+from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.policies.steered import SteeredPolicy
+
+
+@dataclass
+class FlowDAggerConfig:
+    """FlowDAgger's settings.
+
+    Attributes:
+        inverter: inverter name (see ``fdtorchrl.inversion.solvers.INVERTERS``).
+        inversion_iters: fixed-point iterations M per step.
+        max_recon_error: inverted chunks with a larger action MSE are dropped (counted).
+        max_noise_sq_norm: inverted chunks with a larger ``||w*||^2 / d`` are dropped (counted):
+            corrections the base reaches only from atypical noise.
+        chunk_stride: one correction chunk every this many steps of a takeover.
+        successful_only: the autonomous buffer takes chunks of successful episodes only.
+        batch_size: samples per update, half from each buffer.
+        updates_per_episode: optimiser steps after each adaptation episode.
+        lr: Adam learning rate of the noise policy.
+        hidden: noise-policy MLP width.
+        depth: noise-policy hidden layers.
+        capacity: items per replay buffer.
+        seed: seeds the N(0, I) draws used before the noise policy has been trained.
+    """
+
+    inverter: str = "fixed_point"
+    inversion_iters: int = 5
+    max_recon_error: float = 1e-2
+    max_noise_sq_norm: float | None = 3.0
+    chunk_stride: int = 1
+    successful_only: bool = True
+    batch_size: int = 256
+    updates_per_episode: int = 100
+    lr: float = 1e-3
+    hidden: int = 256
+    depth: int = 2
+    capacity: int = 20_000
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.updates_per_episode < 0:
+            raise ValueError(f"updates_per_episode must be >= 0, got {self.updates_per_episode}")
+        if self.lr <= 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+
+class FlowDAgger(Adapter):
+    """The adapter built by ``build("flowdagger", base, ...)``.
+
+    Attributes:
+        noise_policy: the only trained module.
+        buffers: :class:`DualReplayBuffer` with :class:`ActionInversion` on its intervention write path.
+        loss: :class:`FlowDAggerLoss`.
+    """
+
+    def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int):
+        self.config = config
+        self.base = base
+        inverter_kwargs = {"num_iters": config.inversion_iters} if config.inverter == "fixed_point" else {}
+        self.inversion = ActionInversion(base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm, **inverter_kwargs)
+        self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity)
+        self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
+        norm = getattr(base, "obs_norm", None)
+        if norm is not None:
+            self.noise_policy.module.obs_norm.load_state_dict(norm.state_dict())
+        self.loss = FlowDAggerLoss(self.noise_policy)
+        self.optimizer = torch.optim.Adam(self.noise_policy.parameters(), lr=config.lr)
+        self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
+        self.actor = SteeredPolicy(base, self.gaussian)
+        self.num_updates = 0
+        self._episodes = 0
+
+    def observe(self, rollout: TensorDictBase) -> dict[str, float]:
+        corrections = correction_chunks(rollout, self.base.noise_shape[0], stride=self.config.chunk_stride, episode_offset=self._episodes)
+        self._episodes += rollout.batch_size[0]
+        dropped_before = self.inversion.num_dropped
+        kept = self.buffers.extend_interventions(corrections)
+        auto = self.buffers.extend_autonomous(autonomous_chunks(rollout, successful_only=self.config.successful_only))
+        return {"corrections": corrections.batch_size[0], "kept": kept, "dropped": self.inversion.num_dropped - dropped_before, "autonomous": auto}
+
+    def update(self) -> dict[str, float]:
+        if len(self.buffers) == 0 or self.config.updates_per_episode == 0:
+            return {"updates": 0}
+        losses = []
+        self.noise_policy.train()
+        for _ in range(self.config.updates_per_episode):
+            loss = self.loss(self.buffers.sample())["loss_noise"]
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+        self.noise_policy.eval()
+        self.num_updates += len(losses)
+        self.actor.noise_source = self.noise_policy  # deterministic pi_w(s) from the first update on
+        return {"updates": len(losses), "loss_noise": sum(losses) / len(losses)}
+
+    def checkpoints(self) -> dict[str, dict]:
+        net = self.noise_policy.module
+        return {"noise_policy": {"state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden, "depth": self.config.depth}}
+
+
+@register("flowdagger", FlowDAggerConfig)
+def build_flowdagger(config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int) -> FlowDAgger:
+    return FlowDAgger(config, base, obs_dim=obs_dim)

@@ -1,0 +1,37 @@
+"""The frozen base: no adaptation, the N(0, I) draw at every chunk."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from fdtorchrl.algorithms.base import Adapter, register
+from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.policies.steered import SteeredPolicy
+
+
+@dataclass
+class FrozenConfig:
+    """Attributes: seed: seeds the noise draws."""
+
+    seed: int = 0
+
+
+class FrozenBase(Adapter):
+    uses_operator = False
+
+    def __init__(self, base: GenerativePolicy, *, seed: int):
+        self.actor = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed)))
+
+    def observe(self, rollout: TensorDictBase) -> dict[str, float]:
+        return {}
+
+    def update(self) -> dict[str, float]:
+        return {"updates": 0}
+
+
+@register("frozen", FrozenConfig)
+def build_frozen(config: FrozenConfig, base: GenerativePolicy, *, obs_dim: int) -> FrozenBase:
+    return FrozenBase(base, seed=config.seed)

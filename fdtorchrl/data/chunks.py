@@ -1,0 +1,107 @@
+"""From a collected rollout ``[B, T]`` to training chunks.
+
+Correction chunks are the operator's executed actions: the observation where
+a chunk starts and the H actions that followed, all under the operator's
+control in one episode. Autonomous chunks are the noise the policy used for
+each chunk it executed on its own in an episode that ended in success.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from fdtorchrl import keys
+
+
+def episode_segments(rollout: TensorDictBase) -> list[tuple[int, int, int, bool]]:
+    """``(env, start, stop, success)`` for every episode (or episode part) in a ``[B, T]`` rollout."""
+    done = rollout.get((keys.NEXT, keys.DONE)).reshape(rollout.batch_size)
+    success = rollout.get((keys.NEXT, keys.SUCCESS)).reshape(rollout.batch_size)
+    out = []
+    for b in range(done.shape[0]):
+        ends = (done[b].nonzero().flatten() + 1).tolist()
+        if not ends or ends[-1] != done.shape[1]:
+            ends.append(done.shape[1])
+        start = 0
+        for stop in ends:
+            out.append((b, start, stop, bool(success[b, start:stop].any())))
+            start = stop
+    return out
+
+
+def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1, episode_offset: int = 0) -> TensorDict:
+    """Chunks of ``horizon`` consecutive operator actions, one every ``stride`` steps of a takeover.
+
+    Returns a ``[N]`` TensorDict with ``"observation"`` (at the chunk start),
+    ``"expert_chunk"`` ``[N, H, A]``, ``"proposed_action"`` (the policy's actions
+    over the same steps), ``"episode"`` and ``"step"``.
+    """
+    if horizon < 1 or stride < 1:
+        raise ValueError(f"need horizon >= 1 and stride >= 1, got horizon={horizon}, stride={stride}")
+    rows = []
+    intervened = rollout.get(keys.INTERVENED).reshape(rollout.batch_size)
+    for ep, (b, start, stop, _) in enumerate(episode_segments(rollout)):
+        iv = intervened[b, start:stop]
+        if iv.numel() < horizon:
+            continue
+        full = iv.unfold(0, horizon, 1).all(-1).nonzero().flatten().tolist()
+        next_ok = -1
+        for t in full:
+            if t < next_ok:
+                continue
+            s = start + t
+            rows.append((b, s, ep + episode_offset, t))
+            next_ok = t + stride
+    obs_dim = rollout.get(keys.OBS).shape[-1]
+    act_dim = rollout.get(keys.ACTION).shape[-1]
+    if not rows:
+        return TensorDict(
+            {
+                keys.OBS: torch.zeros(0, obs_dim),
+                keys.EXPERT_CHUNK: torch.zeros(0, horizon, act_dim),
+                keys.PROPOSED_ACTION: torch.zeros(0, horizon, act_dim),
+                keys.EPISODE: torch.zeros(0, dtype=torch.long),
+                keys.STEP: torch.zeros(0, dtype=torch.long),
+            },
+            batch_size=[0],
+        )
+    b_idx = torch.tensor([r[0] for r in rows])
+    s_idx = torch.tensor([r[1] for r in rows])
+    window = s_idx[:, None] + torch.arange(horizon)
+    return TensorDict(
+        {
+            keys.OBS: rollout.get(keys.OBS)[b_idx, s_idx],
+            keys.EXPERT_CHUNK: rollout.get(keys.ACTION)[b_idx[:, None], window],
+            keys.PROPOSED_ACTION: rollout.get(keys.PROPOSED_ACTION)[b_idx[:, None], window],
+            keys.EPISODE: torch.tensor([r[2] for r in rows]),
+            keys.STEP: torch.tensor([r[3] for r in rows]),
+        },
+        batch_size=[len(rows)],
+    )
+
+
+def autonomous_chunks(rollout: TensorDictBase, *, successful_only: bool = True) -> TensorDict:
+    """``(observation, noise)`` of every chunk the policy executed without a takeover.
+
+    A chunk counts if no step from its start to the next chunk start was
+    intervened; with ``successful_only`` only episodes that succeeded
+    contribute. The noise is written as ``"noise_target"`` (what the noise
+    policy regresses) beside ``"observation"``.
+    """
+    start = rollout.get(keys.CHUNK_START).reshape(rollout.batch_size)
+    iv = rollout.get(keys.INTERVENED).reshape(rollout.batch_size) if keys.INTERVENED in rollout.keys() else torch.zeros_like(start)
+    picks = []
+    for b, s0, s1, success in episode_segments(rollout):
+        if successful_only and not success:
+            continue
+        starts = (start[b, s0:s1].nonzero().flatten() + s0).tolist() + [s1]
+        for t, t_next in zip(starts[:-1], starts[1:]):
+            if not iv[b, t:t_next].any():
+                picks.append((b, t))
+    obs = rollout.get(keys.OBS)
+    noise = rollout.get(keys.NOISE)
+    if not picks:
+        return TensorDict({keys.OBS: obs.new_zeros(0, obs.shape[-1]), keys.NOISE_TARGET: noise.new_zeros(0, *noise.shape[-2:])}, batch_size=[0])
+    b_idx = torch.tensor([p[0] for p in picks])
+    t_idx = torch.tensor([p[1] for p in picks])
+    return TensorDict({keys.OBS: obs[b_idx, t_idx], keys.NOISE_TARGET: noise[b_idx, t_idx]}, batch_size=[len(picks)])

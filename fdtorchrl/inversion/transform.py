@@ -1,0 +1,105 @@
+"""``ActionInversion``: the TorchRL transform that turns expert chunks into noise targets."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+from fdtorchrl import keys
+from fdtorchrl.inversion.solvers import get_inverter
+from fdtorchrl.policies.base import GenerativePolicy
+
+
+def validate_chunks(obs: torch.Tensor, chunks: torch.Tensor, noise_shape: tuple[int, int]) -> None:
+    """Raise a ``ValueError`` naming what is wrong with a batch of (observation, expert chunk) pairs."""
+    expected = (chunks.shape[0], *noise_shape) if chunks.ndim else noise_shape
+    if chunks.ndim != 3 or tuple(chunks.shape[1:]) != tuple(noise_shape):
+        raise ValueError(f"expert chunks have shape {tuple(chunks.shape)}, expected [N, H, A] = {list(expected)}")
+    if not chunks.is_floating_point():
+        raise ValueError(f"expert chunks have dtype {chunks.dtype}, expected a floating dtype")
+    for name, value in (("expert chunk", chunks), ("observation", obs)):
+        bad = ~torch.isfinite(value.flatten(1)).all(1)
+        if bad.any():
+            rows = bad.nonzero().flatten().tolist()
+            raise ValueError(f"{name}s contain NaN or inf at rows {rows[:10]} (of {bad.numel()}); expected finite values")
+
+
+class ActionInversion(Transform):
+    """Invert expert chunks ``a*`` at observations ``s`` into noise targets ``w*``.
+
+    Reads ``"observation"`` and ``"expert_chunk"``; writes ``"noise_target"``,
+    ``"recon_error"`` (action MSE of ``sample(s, w*)`` vs ``a*``) and the
+    diagnostics ``"inv_residual"``, ``"inv_contraction"``, ``"noise_sq_norm"``.
+    Chunks whose reconstruction error exceeds ``max_recon_error``, or whose
+    target is atypical under N(0, I) (``||w*||^2 / d > max_noise_sq_norm``: the
+    base only reaches that chunk from noise it never saw in training), are
+    dropped and counted in :attr:`num_dropped`. ``encode(obs)`` runs once per chunk.
+
+    Put it on a replay buffer's write path so every correction is inverted once::
+
+        rb.append_transform(ActionInversion(base), invert=True)
+
+    Args:
+        policy: the frozen base policy.
+
+    Keyword Args:
+        inverter: name in :data:`~fdtorchrl.inversion.solvers.INVERTERS` (default ``"fixed_point"``).
+        max_recon_error: drop threshold on the action MSE (``None``: no threshold).
+        max_noise_sq_norm: drop threshold on ``||w*||^2 / d`` (``None``: no threshold).
+        **inverter_kwargs: passed to the inverter (e.g. ``num_iters=5``).
+    """
+
+    def __init__(
+        self,
+        policy: GenerativePolicy,
+        *,
+        inverter: str = "fixed_point",
+        max_recon_error: float | None = 1e-2,
+        max_noise_sq_norm: float | None = None,
+        **inverter_kwargs,
+    ):
+        super().__init__(in_keys=[keys.OBS, keys.EXPERT_CHUNK], out_keys=[keys.NOISE_TARGET, keys.RECON_ERROR])
+        self.policy = policy
+        self.inverter_name = inverter
+        self.inverter = get_inverter(inverter)
+        self.inverter_kwargs = inverter_kwargs
+        self.max_recon_error = max_recon_error
+        self.max_noise_sq_norm = max_noise_sq_norm
+        self.num_kept = 0
+        self.num_dropped = 0
+
+    @torch.no_grad()
+    def invert(self, td: TensorDictBase) -> TensorDictBase:
+        """Write targets and diagnostics into ``td`` (batch ``[N]``) and return it, nothing dropped."""
+        obs, chunks = td.get(keys.OBS), td.get(keys.EXPERT_CHUNK)
+        validate_chunks(obs, chunks, self.policy.noise_shape)
+        chunks = chunks.float()
+        cond = self.policy.encode(obs)
+        result = self.inverter(self.policy, cond, chunks, **self.inverter_kwargs)
+        recon = self.policy.sample_from_cond(cond, result.noise)
+        d = result.noise[0].numel()
+        td.set(keys.NOISE_TARGET, result.noise)
+        td.set(keys.RECON_ERROR, (recon - chunks).pow(2).flatten(1).mean(1))
+        td.set(keys.INV_RESIDUAL, result.step_residual.amax(1))
+        td.set(keys.INV_CONTRACTION, result.contraction.nan_to_num(0.0).amax(1))
+        td.set(keys.NOISE_SQ_NORM, result.noise.flatten(1).pow(2).sum(1) / d)
+        return td
+
+    def _call(self, td: TensorDictBase) -> TensorDictBase:
+        if td.batch_size[0] == 0:
+            return td
+        td = self.invert(td)
+        keep = torch.ones(td.shape, dtype=torch.bool)
+        if self.max_recon_error is not None:
+            keep &= td.get(keys.RECON_ERROR) <= self.max_recon_error
+        if self.max_noise_sq_norm is not None:
+            keep &= td.get(keys.NOISE_SQ_NORM) <= self.max_noise_sq_norm
+        self.num_kept += int(keep.sum())
+        self.num_dropped += int((~keep).sum())
+        return td[keep]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return self._call(td)
+
+    def _inv_call(self, td: TensorDictBase) -> TensorDictBase:
+        return td

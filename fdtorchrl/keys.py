@@ -1,0 +1,42 @@
+"""Every TensorDict key fdtorchrl reads or writes, spelled once.
+
+Nothing else in the library types a key string: modules import these names.
+Nested keys are tuples, as in TorchRL.
+"""
+
+# Environment.
+OBS = "observation"
+ACTION = "action"
+REWARD = "reward"
+DONE = "done"
+TERMINATED = "terminated"
+TRUNCATED = "truncated"
+SUCCESS = "success"
+STEP_COUNT = "step_count"
+NEXT = "next"
+
+# Steered policy.
+NOISE = "noise"  # the noise w that produced the current action chunk, [*B, H, A]
+ACTION_CHUNK = "action_chunk"  # the chunk the base produced from NOISE, [*B, H, A]
+CHUNK_START = "chunk_start"  # True on the step where a new chunk was sampled
+PROPOSED_ACTION = "proposed_action"  # the policy's action before any operator takeover
+
+# Operator.
+EXPERT_ACTION = "expert_action"  # what the operator would do at this step
+INTERVENED = "intervened"  # True where the operator's action was executed
+
+# Chunked training data.
+EXPERT_CHUNK = "expert_chunk"  # a*: H executed expert actions, [*B, H, A]
+NOISE_TARGET = "noise_target"  # w*: inverted noise, [*B, H, A]
+RECON_ERROR = "recon_error"  # action MSE of sample(s, w*) vs a*
+KEEP = "keep"  # inversion accepted the chunk (recon error under threshold)
+EPISODE = "episode"
+STEP = "step"
+
+# Losses.
+LOSS_NOISE = "loss_noise"
+
+# Inversion diagnostics (per chunk).
+INV_RESIDUAL = "inv_residual"  # max over steps of the last fixed-point update
+INV_CONTRACTION = "inv_contraction"  # max over steps of the residual ratio; >= 1: not contracting
+NOISE_SQ_NORM = "noise_sq_norm"  # ||w*||^2 / d; ~1 for a typical N(0, I) draw

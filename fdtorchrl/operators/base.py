@@ -1,0 +1,40 @@
+"""What an operator is: who acts when the policy is taken over, and when they take over.
+
+An :class:`Operator` proposes an expert action for every env of a batch (a
+scripted expert, a teleop device, a replayed log). A :class:`Gate` decides,
+step by step, whether the operator takes control. A teleop device is both: its
+own takeover signal is its gate.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from tensordict import TensorDictBase
+
+
+class Operator(ABC):
+    """Produces the expert action ``[B, A]`` for a batch of observations ``[B, obs_dim]``."""
+
+    @abstractmethod
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        """The action the operator would execute now, for each env."""
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """Called with the envs that just started an episode (override if the operator has state)."""
+
+
+class Gate(ABC):
+    """Decides where the operator takes over: ``gate(td) -> bool [B]``.
+
+    ``td`` holds ``"observation"``, ``"step_count"``, ``"proposed_action"``
+    (the policy's next action) and ``"expert_action"`` for every env of the
+    batch; the answer is ignored where the operator already has control.
+    """
+
+    @abstractmethod
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        """True where the operator should take control now."""
+
+    def reset(self, mask: torch.Tensor) -> None:
+        """Called with the envs that just started an episode (override if the gate has state)."""

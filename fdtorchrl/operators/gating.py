@@ -1,0 +1,75 @@
+"""Gating rules: when a scripted operator takes over."""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+from fdtorchrl import keys
+from fdtorchrl.operators.base import Gate
+
+
+class DisagreementGate(Gate):
+    """Take over when ``||proposed - expert||_2 > threshold`` (a human's "that is wrong").
+
+    Keyword Args:
+        threshold: L2 distance in action space.
+        min_step: never before this step of the episode.
+    """
+
+    def __init__(self, *, threshold: float, min_step: int = 0):
+        if threshold < 0:
+            raise ValueError(f"threshold must be >= 0, got {threshold}")
+        self.threshold = threshold
+        self.min_step = min_step
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        gap = (td.get(keys.PROPOSED_ACTION) - td.get(keys.EXPERT_ACTION)).norm(dim=-1)
+        step = td.get(keys.STEP_COUNT).reshape(gap.shape)
+        return (gap > self.threshold) & (step >= self.min_step)
+
+
+class RandomStepGate(Gate):
+    """Take over once per episode at a step drawn uniformly from ``[low, high)``.
+
+    Keyword Args:
+        low, high: range of the takeover step.
+        generator: for reproducible draws.
+    """
+
+    def __init__(self, *, low: int, high: int, generator: torch.Generator | None = None):
+        if not 0 <= low < high:
+            raise ValueError(f"need 0 <= low < high, got low={low}, high={high}")
+        self.low, self.high = low, high
+        self.generator = generator
+        self._at: torch.Tensor | None = None
+
+    def reset(self, mask: torch.Tensor) -> None:
+        if self._at is None or self._at.shape != mask.shape:
+            self._at = torch.full(mask.shape, -1, dtype=torch.long)
+        draws = torch.randint(self.low, self.high, mask.shape, generator=self.generator)
+        self._at = torch.where(mask, draws, self._at)
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        step = td.get(keys.STEP_COUNT).reshape(td.batch_size)
+        if self._at is None:
+            raise RuntimeError("RandomStepGate.reset must run before the first call (InterventionPolicy does this)")
+        return step == self._at
+
+
+class AnyGate(Gate):
+    """Take over where any of ``gates`` says so."""
+
+    def __init__(self, *gates: Gate):
+        if not gates:
+            raise ValueError("AnyGate needs at least one gate")
+        self.gates = gates
+
+    def reset(self, mask: torch.Tensor) -> None:
+        for g in self.gates:
+            g.reset(mask)
+
+    def __call__(self, td: TensorDictBase) -> torch.Tensor:
+        out = self.gates[0](td)
+        for g in self.gates[1:]:
+            out = out | g(td)
+        return out

@@ -1,0 +1,72 @@
+"""The base-policy contract every generative family implements.
+
+Time convention (the paper's): ``x(0)`` is the noise ``w``, ``x(1)`` is the
+action chunk. A sampler is the explicit recurrence
+
+    x_{k+1} = x_k + dt_k * velocity(x_k, t_k, cond),   k = 0..K-1,
+
+on the grid ``t_0 = 0 < t_1 < ... < t_K = 1`` returned by :meth:`time_grid`.
+Families whose native sampler runs another way (DDIM from t=1 to 0, EDM over
+sigma) express it in this form, so that every inverter applies unchanged.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import torch
+from torch import nn
+
+
+class NonInvertibleSamplerError(RuntimeError):
+    """Raised when inversion is asked of a sampler that is not deterministic given its noise."""
+
+
+class GenerativePolicy(nn.Module, ABC):
+    """A frozen noise-to-action map ``a = sample(obs, w)``.
+
+    Subclasses define :attr:`noise_shape` ``(H, A)``, :attr:`num_steps` ``K``,
+    :meth:`encode`, and :meth:`velocity`. :meth:`sample` then runs the K-step
+    explicit sampler; :attr:`deterministic` is ``False`` for samplers that
+    draw fresh noise per step (DDPM), which inversion refuses.
+    """
+
+    noise_shape: tuple[int, int]
+    num_steps: int
+    deterministic: bool = True
+
+    @abstractmethod
+    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+        """Conditioning for ``obs`` ``[*B, obs_dim]``, computed once and reused by every velocity call."""
+
+    @abstractmethod
+    def velocity(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor) -> torch.Tensor:
+        """``dx/dt`` at ``x`` ``[*B, H, A]``, time ``t`` (scalar or ``[*B]``), conditioning ``cond``."""
+
+    def time_grid(self) -> torch.Tensor:
+        """``[K + 1]`` increasing times from 0 (noise) to 1 (action); uniform by default."""
+        return torch.linspace(0.0, 1.0, self.num_steps + 1, dtype=torch.float64)
+
+    def sample_from_cond(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Integrate from ``x(0) = noise`` to ``x(1)`` with the explicit sampler."""
+        grid = self.time_grid().to(noise)
+        x = noise
+        for k in range(self.num_steps):
+            x = x + (grid[k + 1] - grid[k]) * self.velocity(x, grid[k], cond)
+        return x
+
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """The action chunk ``[*B, H, A]`` that ``noise`` produces at ``obs``; deterministic."""
+        self.check_noise(noise, obs.shape[:-1])
+        return self.sample_from_cond(self.encode(obs), noise)
+
+    def check_noise(self, noise: torch.Tensor, batch_shape: torch.Size) -> None:
+        expected = (*batch_shape, *self.noise_shape)
+        if tuple(noise.shape) != expected:
+            raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {expected} (batch + noise_shape)")
+
+    def freeze(self) -> "GenerativePolicy":
+        """Set eval mode and ``requires_grad=False`` on every parameter; returns ``self``."""
+        self.eval()
+        for p in self.parameters():
+            p.requires_grad_(False)
+        return self

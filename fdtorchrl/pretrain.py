@@ -1,0 +1,178 @@
+"""Make a frozen base policy here: scripted demonstrations, then flow matching.
+
+No weights are downloaded: a small flow-matching head is trained from
+MetaWorld's scripted expert with execution noise, deterministically for a
+seed, and cached on disk under a name derived from its settings.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tqdm.auto import tqdm
+
+from fdtorchrl import keys
+from fdtorchrl.data.chunks import episode_segments
+from fdtorchrl.envs.metaworld import make_metaworld_env
+from fdtorchrl.operators.base import Operator
+from fdtorchrl.operators.scripted import MetaWorldExpert
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class PretrainConfig:
+    """How the base policy is made.
+
+    Attributes:
+        task: MetaWorld v3 task.
+        num_demos: scripted demonstrations (successful ones are kept).
+        action_noise: std of Gaussian noise added to the executed expert action.
+        labels: ``"executed"`` (the noisy actions that were executed: the base learns an
+            action distribution with spread, whose noise FlowDAgger can steer) or
+            ``"expert"`` (the clean expert actions, DART-style: a near-deterministic base).
+        max_episode_steps: demo horizon.
+        horizon: chunk length H.
+        num_steps: Euler steps K.
+        hidden: MLP width.
+        depth: velocity MLP depth.
+        train_steps: flow-matching gradient steps.
+        batch_size: chunks per step.
+        lr: Adam learning rate.
+        seed: seeds demos and training.
+    """
+
+    task: str = "assembly-v3"
+    num_demos: int = 20
+    action_noise: float = 0.3
+    labels: str = "executed"
+    max_episode_steps: int = 300
+    horizon: int = 8
+    num_steps: int = 10
+    hidden: int = 256
+    depth: int = 3
+    train_steps: int = 3000
+    batch_size: int = 256
+    lr: float = 1e-3
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.num_demos < 1:
+            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        if self.labels not in ("executed", "expert"):
+            raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
+
+    def digest(self) -> str:
+        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+
+
+class NoisyExpertPolicy(TensorDictModuleBase):
+    """Executes the operator's action plus Gaussian noise; records the clean one as ``"expert_action"``."""
+
+    def __init__(self, operator: Operator, *, noise_std: float, generator: torch.Generator | None = None):
+        super().__init__()
+        self.operator = operator
+        self.noise_std = noise_std
+        self.generator = generator
+        self.in_keys = [keys.OBS]
+        self.out_keys = [keys.ACTION, keys.EXPERT_ACTION]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        expert = self.operator.act(td.get(keys.OBS))
+        noise = torch.randn(expert.shape, generator=self.generator) * self.noise_std
+        td.set(keys.EXPERT_ACTION, expert)
+        td.set(keys.ACTION, (expert + noise).clamp(-1.0, 1.0))
+        return td
+
+
+@torch.no_grad()
+def collect_demos(operator: Operator, env, *, max_steps: int, noise_std: float, seed: int) -> TensorDictBase:
+    """One episode per env of a batched env, ``[B, T]``; only each env's first episode is meaningful."""
+    env.set_seed(seed)
+    policy = NoisyExpertPolicy(operator, noise_std=noise_std, generator=torch.Generator().manual_seed(seed))
+    return env.rollout(max_steps, policy, break_when_any_done=False)
+
+
+def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "executed") -> TensorDict:
+    """``(observation, chunk)`` pairs from the first episode of each env, if it succeeded.
+
+    ``labels`` picks the chunk: the ``"executed"`` actions or the clean ``"expert"`` ones.
+    """
+    obs, chunks = [], []
+    seen: set[int] = set()
+    expert = rollout.get(keys.ACTION if labels == "executed" else keys.EXPERT_ACTION)
+    for b, start, stop, success in episode_segments(rollout):
+        if b in seen:
+            continue
+        seen.add(b)
+        if not success or stop - start < horizon:
+            continue
+        t = torch.arange(start, stop - horizon + 1)
+        obs.append(rollout.get(keys.OBS)[b, t])
+        chunks.append(expert[b, t[:, None] + torch.arange(horizon)])
+    if not obs:
+        raise RuntimeError("no successful demonstration: lower action_noise or raise max_episode_steps")
+    obs_t, chunk_t = torch.cat(obs), torch.cat(chunks)
+    return TensorDict({keys.OBS: obs_t, keys.EXPERT_CHUNK: chunk_t}, batch_size=[obs_t.shape[0]])
+
+
+def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, steps: int, batch_size: int, lr: float, seed: int, progress: bool = True) -> list[float]:
+    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``) by flow matching; returns losses."""
+    gen = torch.Generator().manual_seed(seed)
+    opt = torch.optim.Adam(policy.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    obs, acts = data.get(keys.OBS), data.get(keys.EXPERT_CHUNK)
+    losses = []
+    policy.train()
+    for _ in tqdm(range(steps), desc="pretrain base", disable=not progress, leave=False):
+        idx = torch.randint(0, obs.shape[0], (batch_size,), generator=gen)
+        loss = policy.flow_matching_loss(obs[idx], acts[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+    policy.eval()
+    return losses
+
+
+def pretrain_base(cfg: PretrainConfig, *, progress: bool = True) -> FlowMatchingPolicy:
+    """Collect ``cfg.num_demos`` scripted demos and train a flow-matching base on them."""
+    torch.manual_seed(cfg.seed)
+    env = make_metaworld_env(cfg.task, num_envs=cfg.num_demos, max_episode_steps=cfg.max_episode_steps)
+    rollout = collect_demos(MetaWorldExpert(cfg.task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
+    env.close()
+    data = demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
+    policy = FlowMatchingPolicy(
+        FlowMatchingConfig(obs_dim=data.get(keys.OBS).shape[-1], action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
+    )
+    policy.obs_norm.fit(data.get(keys.OBS))
+    train_flow_matching(policy, data, steps=cfg.train_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, progress=progress)
+    return policy.freeze()
+
+
+def default_cache_dir() -> Path:
+    """``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``."""
+    return Path(os.environ.get("FDTORCHRL_CACHE", Path.home() / ".cache" / "fdtorchrl"))
+
+
+def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True) -> FlowMatchingPolicy:
+    """The cached base for ``cfg`` if there is one, else pretrain it and cache it."""
+    path = Path(cache_dir or default_cache_dir()) / f"base-{cfg.task}-{cfg.digest()}.pt"
+    if path.is_file():
+        log.info("loading cached base policy %s", path)
+        return FlowMatchingPolicy.load(path).freeze()
+    policy = pretrain_base(cfg, progress=progress)
+    policy.save(path)
+    log.info("cached base policy at %s", path)
+    return policy

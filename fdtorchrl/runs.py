@@ -1,0 +1,33 @@
+"""Load what a run directory holds back into Python."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from tensordict.nn import TensorDictModule
+
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.modules.noise_policy import make_noise_policy
+from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
+from fdtorchrl.policies.steered import SteeredPolicy
+
+
+def load_noise_policy(path: str | Path) -> TensorDictModule:
+    """A noise policy saved by a FlowDAgger run (``noise_policy.pt``), in eval mode."""
+    ckpt = safe_torch_load(path)
+    policy = make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"])
+    policy.module.load_state_dict(ckpt["state_dict"])
+    return policy.eval()
+
+
+def load_run(run_dir: str | Path) -> tuple[FlowMatchingPolicy, TensorDictModule, SteeredPolicy]:
+    """``(base, noise_policy, steered_policy)`` from a FlowDAgger run directory.
+
+    ``steered_policy(td)`` reads ``"observation"`` and writes ``"noise"`` and
+    ``"action_chunk"``: ``a = base.sample(s, pi_w(s))``.
+    """
+    run_dir = Path(run_dir)
+    base = FlowMatchingPolicy.load(run_dir / "base.pt").freeze()
+    noise_policy = load_noise_policy(run_dir / "noise_policy.pt")
+    if tuple(noise_policy.module.noise_shape) != tuple(base.noise_shape):
+        raise ValueError(f"noise policy outputs {noise_policy.module.noise_shape}, but the base expects noise of shape {base.noise_shape}")
+    return base, noise_policy, SteeredPolicy(base, noise_policy)

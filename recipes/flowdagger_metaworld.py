@@ -1,0 +1,25 @@
+"""FlowDAgger on a MetaWorld task, on CPU, in one command.
+
+    python recipes/flowdagger_metaworld.py                       # assembly-v3, 50 episodes
+    python recipes/flowdagger_metaworld.py --algorithm frozen    # any registered algorithm
+    python recipes/flowdagger_metaworld.py --task hammer-v3 --episodes 20 --algo.lr 3e-4
+
+Pretrains (or loads from cache) the base, evaluates it, adapts with the
+scripted operator in the loop, evaluates, prints a summary and writes a run
+directory (metrics.json, success_rate.png, checkpoints).
+"""
+import logging
+import sys
+
+from fdtorchrl.config import apply_overrides
+from fdtorchrl.experiment import ExperimentConfig, format_summary, run
+
+
+def main(argv: list[str]) -> None:
+    logging.basicConfig(level=logging.WARNING)
+    config = apply_overrides(ExperimentConfig(), argv)
+    print(format_summary(run(config)))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

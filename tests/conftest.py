@@ -1,0 +1,68 @@
+"""Shared fixtures: analytic base policies whose Euler maps invert in closed form."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from fdtorchrl.policies.base import GenerativePolicy
+
+
+class LinearFieldPolicy(GenerativePolicy):
+    """``v(x, t, s) = rate * x + s`` broadcast over the chunk: each Euler step is affine.
+
+    ``x_{k+1} = (1 + dt rate) x_k + dt s``, so ``x_k = (x_{k+1} - dt s) / (1 + dt rate)``
+    exactly, and ``dt * |rate|`` is the Lipschitz factor of the per-step fixed point.
+    """
+
+    def __init__(self, rate: float, *, horizon: int = 4, action_dim: int = 2, num_steps: int = 10):
+        super().__init__()
+        self.rate = rate
+        self.noise_shape = (horizon, action_dim)
+        self.num_steps = num_steps
+        self.dummy = torch.nn.Parameter(torch.zeros(()))  # so .parameters() is not empty
+
+    def encode(self, obs):
+        return obs[..., : self.noise_shape[1]]
+
+    def velocity(self, x, t, cond):
+        return self.rate * x + cond[..., None, :]
+
+    def exact_inverse(self, obs, actions):
+        cond = self.encode(obs)[..., None, :]
+        grid = self.time_grid().to(actions)
+        x = actions
+        for k in reversed(range(self.num_steps)):
+            dt = grid[k + 1] - grid[k]
+            x = (x - dt * cond) / (1 + dt * self.rate)
+        return x
+
+
+class SineFieldPolicy(GenerativePolicy):
+    """A nonlinear field ``v = amp * sin(x + t) + s`` (Lipschitz constant ``amp``)."""
+
+    def __init__(self, amp: float = 2.0, *, horizon: int = 4, action_dim: int = 2, num_steps: int = 10):
+        super().__init__()
+        self.amp = amp
+        self.noise_shape = (horizon, action_dim)
+        self.num_steps = num_steps
+
+    def encode(self, obs):
+        return obs[..., : self.noise_shape[1]]
+
+    def velocity(self, x, t, cond):
+        return self.amp * torch.sin(x + t) + cond[..., None, :]
+
+
+@pytest.fixture
+def linear_policy():
+    return LinearFieldPolicy(rate=-1.5)
+
+
+@pytest.fixture
+def sine_policy():
+    return SineFieldPolicy()
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)

@@ -1,0 +1,73 @@
+"""A short run of the whole pipeline on a real MetaWorld task, with tiny settings."""
+import json
+
+import torch
+
+from fdtorchrl.experiment import ExperimentConfig, run
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.pretrain import PretrainConfig
+
+
+def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path):
+    cfg = ExperimentConfig(
+        task="assembly-v3",
+        episodes=3,
+        eval_every=3,
+        eval_episodes=2,
+        max_episode_steps=40,
+        gate="random",
+        random_takeover=(2, 10),
+        takeover_steps=12,
+        base=PretrainConfig(num_demos=2, train_steps=30, hidden=32, depth=1, batch_size=32),
+        algo={"updates_per_episode": 4, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0},
+        run_dir=str(tmp_path / "run"),
+        cache_dir=str(tmp_path / "cache"),
+        progress=False,
+    )
+    metrics = run(cfg)
+    totals = metrics["totals"]
+    assert totals["updates"] == 12  # 3 episodes x 4 optimiser steps
+    assert totals["intervened_episodes"] == 3 and totals["intervened_steps"] == 36
+    assert totals["kept"] > 0 and totals["autonomous"] > 0  # both buffers filled
+    assert totals["kept"] + totals["dropped"] == totals["corrections"]
+
+    run_dir = tmp_path / "run"
+    on_disk = json.loads((run_dir / "metrics.json").read_text())
+    assert [e["episode"] for e in on_disk["evaluations"]] == [0, 3]
+    assert (run_dir / "success_rate.png").stat().st_size > 0
+
+    # the noise policy moved away from its zero-initialised output layer ...
+    noise_sd = safe_torch_load(run_dir / "noise_policy.pt")["state_dict"]
+    last = [k for k in noise_sd if k.endswith("weight")][-1]
+    assert noise_sd[last].abs().sum() > 0
+    # ... and the base policy is bit-for-bit the cached one
+    cached = safe_torch_load(next((tmp_path / "cache").glob("base-*.pt")))["state_dict"]
+    saved = safe_torch_load(run_dir / "base.pt")["state_dict"]
+    assert all(torch.equal(cached[k], saved[k]) for k in cached)
+
+
+def test_load_run_restores_the_steered_policy(tmp_path):
+    from tensordict import TensorDict
+
+    from fdtorchrl.runs import load_run
+
+    cfg = ExperimentConfig(
+        episodes=1,
+        eval_every=1,
+        eval_episodes=1,
+        max_episode_steps=20,
+        gate="random",
+        random_takeover=(1, 5),
+        takeover_steps=10,
+        base=PretrainConfig(num_demos=2, train_steps=5, hidden=16, depth=1, batch_size=8),
+        algo={"updates_per_episode": 2, "batch_size": 8, "hidden": 16, "max_recon_error": 10.0},
+        run_dir=str(tmp_path / "run"),
+        cache_dir=str(tmp_path / "cache"),
+        progress=False,
+    )
+    run(cfg)
+    base, noise_policy, policy = load_run(tmp_path / "run")
+    td = policy(TensorDict({"observation": torch.randn(3, 39)}, [3]))
+    assert td["action_chunk"].shape == (3, *base.noise_shape)
+    expected = base.sample(td["observation"], noise_policy(td.select("observation"))["noise"])
+    torch.testing.assert_close(td["action_chunk"], expected)

@@ -1,0 +1,62 @@
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from fdtorchrl import keys
+from fdtorchrl.envs.metaworld import make_metaworld_env
+from fdtorchrl.operators.scripted import MetaWorldExpert
+
+GOAL = slice(36, 39)
+
+
+def test_specs_dtype_and_success_key():
+    env = make_metaworld_env("assembly-v3", seed=0, max_episode_steps=10)
+    check_env_specs(env)
+    td = env.rollout(10)
+    assert td[keys.OBS].dtype == torch.float32
+    assert (keys.NEXT, keys.SUCCESS) in td.keys(True)
+    assert td[keys.NEXT, keys.TRUNCATED][-1].item()  # truncates at the configured horizon
+
+
+def test_batched_env_passes_check_env_specs():
+    check_env_specs(make_metaworld_env("hammer-v3", num_envs=3, seed=0, max_episode_steps=10))
+
+
+def test_same_seed_same_state_distinct_seeds_distinct_states():
+    env = make_metaworld_env("assembly-v3", max_episode_steps=10)
+    states = {}
+    for seed in (3, 4, 3, 5):
+        env.set_seed(seed)
+        states.setdefault(seed, []).append(env.reset()[keys.OBS])
+    torch.testing.assert_close(states[3][0], states[3][1], rtol=0, atol=0)
+    goals = [states[s][0][GOAL] for s in (3, 4, 5)]
+    assert all((a - b).abs().max() > 1e-3 for i, a in enumerate(goals) for b in goals[i + 1 :])
+
+
+def test_batched_copies_start_from_distinct_reproducible_states():
+    env = make_metaworld_env("assembly-v3", num_envs=4, max_episode_steps=10)
+    env.set_seed(7)
+    a = env.reset()[keys.OBS]
+    env.set_seed(7)
+    b = env.reset()[keys.OBS]
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert torch.cdist(a[:, GOAL], a[:, GOAL]).add(torch.eye(4)).min() > 1e-3
+
+
+def test_scripted_expert_solves_assembly():
+    env = make_metaworld_env("assembly-v3", seed=1, max_episode_steps=200)
+    expert = MetaWorldExpert("assembly-v3")
+    td = env.reset()
+    for _ in range(200):
+        td["action"] = expert.act(td[keys.OBS][None])[0]
+        td = env.step(td)
+        if td[keys.NEXT, keys.SUCCESS].item():
+            break
+        td = td["next"]
+    assert td[keys.NEXT, keys.SUCCESS].item()
+    assert td[keys.NEXT, keys.TERMINATED].item()  # success ends the episode by default
+
+
+def test_unknown_task_is_named():
+    with pytest.raises(ValueError, match="unknown MetaWorld task 'assembly-v9'"):
+        make_metaworld_env("assembly-v9")
