@@ -19,6 +19,8 @@ def _convert(text: str, annotation: Any, name: str) -> Any:
         if text.lower() in ("0", "false", "no"):
             return False
         raise ValueError(f"--{name} expects true/false, got {text!r}")
+    if origin is tuple:
+        return tuple(_literal(part) for part in text.split(","))
     if annotation in (int, float, str):
         try:
             return annotation(text)

@@ -52,7 +52,7 @@ class PretrainConfig:
 
     task: str = "assembly-v3"
     num_demos: int = 20
-    action_noise: float = 0.3
+    action_noise: float = 0.2
     labels: str = "executed"
     max_episode_steps: int = 300
     horizon: int = 8

@@ -60,3 +60,12 @@ def test_scripted_expert_solves_assembly():
 def test_unknown_task_is_named():
     with pytest.raises(ValueError, match="unknown MetaWorld task 'assembly-v9'"):
         make_metaworld_env("assembly-v9")
+
+
+def test_every_metaworld_task_has_a_scripted_operator():
+    from fdtorchrl.envs.metaworld import metaworld_task_names
+
+    names = metaworld_task_names()
+    assert len(names) == 50
+    for task in names:
+        assert MetaWorldExpert(task).act(torch.zeros(2, 39)).shape == (2, 4)

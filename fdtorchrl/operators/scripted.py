@@ -9,11 +9,6 @@ import torch
 from fdtorchrl.operators.base import Operator
 
 
-def _policy_class_name(task: str) -> str:
-    # "assembly-v3" -> "SawyerAssemblyV3Policy"
-    return "Sawyer" + "".join(part.capitalize() for part in task.split("-")) + "Policy"
-
-
 class MetaWorldExpert(Operator):
     """MetaWorld's scripted policy for ``task`` as an operator (batched over envs).
 
@@ -26,11 +21,10 @@ class MetaWorldExpert(Operator):
             policies = importlib.import_module("metaworld.policies")
         except ImportError as err:  # pragma: no cover - depends on the install
             raise ImportError("MetaWorldExpert needs the package 'metaworld' (`pip install metaworld`)") from err
-        name = _policy_class_name(task)
-        if not hasattr(policies, name):
-            raise ValueError(f"MetaWorld has no scripted policy {name} for task {task!r}")
+        if task not in policies.ENV_POLICY_MAP:
+            raise ValueError(f"MetaWorld has no scripted policy for task {task!r}; known: {sorted(policies.ENV_POLICY_MAP)}")
         self.task = task
-        self._policy = getattr(policies, name)()
+        self._policy = policies.ENV_POLICY_MAP[task]()
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         flat = obs.reshape(-1, obs.shape[-1]).detach().cpu().double().numpy()

@@ -1,0 +1,52 @@
+import pytest
+import torch
+
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+
+
+def _tiny():
+    return FlowMatchingPolicy(FlowMatchingConfig(obs_dim=5, action_dim=2, horizon=3, num_steps=4, cond_dim=16, hidden=32, depth=2))
+
+
+def test_contract_shapes_and_determinism():
+    policy = _tiny().freeze()
+    obs, noise = torch.randn(6, 5), torch.randn(6, 3, 2)
+    a, b = policy.sample(obs, noise), policy.sample(obs, noise)
+    assert a.shape == (6, 3, 2) and torch.equal(a, b)
+    assert policy.noise_shape == (3, 2) and policy.num_steps == 4
+    assert not any(p.requires_grad for p in policy.parameters())
+    with pytest.raises(ValueError, match=r"noise has shape \(6, 2, 2\), expected \(6, 3, 2\)"):
+        policy.sample(obs, torch.randn(6, 2, 2))
+
+
+def test_flow_matching_learns_a_conditional_target():
+    torch.manual_seed(0)
+    policy = _tiny()
+    obs = torch.randn(256, 5)
+    target = obs[:, :2, None].expand(-1, -1, 3).transpose(1, 2).contiguous()  # the chunk repeats obs[:2]
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(400):
+        loss = policy.flow_matching_loss(obs, target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        sample = policy.sample(obs[:32], torch.zeros(32, 3, 2))
+    assert (sample - target[:32]).pow(2).mean() < 0.05 < target.pow(2).mean()
+
+
+def test_checkpoint_round_trip_is_exact_and_safe(tmp_path):
+    policy = _tiny()
+    policy.obs_norm.fit(torch.randn(100, 5) * 3 + 1)
+    policy.save(tmp_path / "p.pt")
+    loaded = FlowMatchingPolicy.load(tmp_path / "p.pt")
+    obs, noise = torch.randn(4, 5), torch.randn(4, 3, 2)
+    assert torch.equal(policy.sample(obs, noise), loaded.sample(obs, noise))  # normalisation travels with it
+    (tmp_path / "bad.pt").write_bytes((tmp_path / "p.pt").read_bytes()[:100])
+    with pytest.raises(ValueError, match="could not be loaded"):
+        FlowMatchingPolicy.load(tmp_path / "bad.pt")
+    ckpt = safe_torch_load(tmp_path / "p.pt")
+    ckpt["family"] = "ddim"
+    with pytest.raises(ValueError, match="holds a 'ddim' policy"):
+        FlowMatchingPolicy.from_checkpoint(ckpt)
