@@ -44,7 +44,8 @@ def main() -> None:
 
     lines = [
         f"FlowDAgger on `{args.task}`, main-job defaults, {args.episodes} adaptation episodes, "
-        f"{results[0]['settings']['eval_episodes']} fixed evaluation episodes (initial-state seeds {results[0]['eval_initial_state_seeds'][0]}..{results[0]['eval_initial_state_seeds'][-1]}).",
+        f"{results[0]['settings']['eval_episodes']} fixed evaluation episodes (initial-state seeds {results[0]['eval_initial_state_seeds'][0]}..{results[0]['eval_initial_state_seeds'][-1]}); "
+        f"each seed pretrains its own base; runs used torch_threads={results[0]['settings']['torch_threads']}, the seeds ran as concurrent processes.",
         "",
         "| seed | base SR | adapted SR | gain | SR at each evaluation | intervened episodes / steps | chunks kept / dropped | wall time (s) |",
         "|---|---|---|---|---|---|---|---|",

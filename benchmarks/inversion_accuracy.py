@@ -67,7 +67,7 @@ def main() -> None:
     ]
     for name, r in rows.items():
         lines.append(
-            f"| {name} | {r['action_mse']:.2e} | {r['action_mse'] / ref['action_mse']:.4f} | {r['nfe_per_chunk']} | {r['ms_per_chunk_batched']:.3f} | {r['ms_per_chunk_single']:.2f} | {r['noise_sq_norm']:.2f} |"
+            f"| {name} | {r['action_mse']:.2e} | {r['action_mse'] / ref['action_mse']:.2e} | {r['nfe_per_chunk']} | {r['ms_per_chunk_batched']:.3f} | {r['ms_per_chunk_single']:.2f} | {r['noise_sq_norm']:.2f} |"
         )
     fp = rows[f"fixed_point_M{args.iters}"]
     lines += ["", f"Euler reverse MSE / fixed point MSE = **{ref['action_mse'] / fp['action_mse']:.0f}x**."]

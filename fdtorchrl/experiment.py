@@ -58,6 +58,7 @@ class ExperimentConfig:
         run_dir: output directory (default ``runs/<task>-<algorithm>-s<seed>-<time>``).
         cache_dir: where pretrained bases are cached (default ``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``).
         progress: show progress bars.
+        torch_threads: intra-op threads of torch (1 is fastest for these small networks on 2 cores).
     """
 
     task: str = "assembly-v3"
@@ -79,6 +80,7 @@ class ExperimentConfig:
     run_dir: str | None = None
     cache_dir: str | None = None
     progress: bool = True
+    torch_threads: int = 1
 
     def __post_init__(self):
         if self.gate not in ("disagreement", "random", "both"):
@@ -101,6 +103,7 @@ def make_gate(cfg: ExperimentConfig) -> Gate:
 def run(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run the experiment; returns (and writes to ``<run_dir>/metrics.json``) its metrics."""
     t_start = time.perf_counter()
+    torch.set_num_threads(cfg.torch_threads)
     torch.manual_seed(cfg.seed)
     run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)

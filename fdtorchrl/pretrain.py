@@ -51,11 +51,11 @@ class PretrainConfig:
     """
 
     task: str = "assembly-v3"
-    num_demos: int = 20
+    num_demos: int = 25
     action_noise: float = 0.2
     labels: str = "executed"
     max_episode_steps: int = 300
-    horizon: int = 8
+    horizon: int = 4
     num_steps: int = 10
     hidden: int = 256
     depth: int = 3

@@ -1,6 +1,7 @@
 """A short run of the whole pipeline on a real MetaWorld task, with tiny settings."""
 import json
 
+import pytest
 import torch
 
 from fdtorchrl.experiment import ExperimentConfig, run
@@ -8,8 +9,9 @@ from fdtorchrl.io import safe_torch_load
 from fdtorchrl.pretrain import PretrainConfig
 
 
-def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path):
-    cfg = ExperimentConfig(
+def tiny_config(tmp_path, **overrides) -> ExperimentConfig:
+    """A real MetaWorld run at toy scale: 2-demo base, 40-step episodes, random-step takeovers."""
+    settings = dict(
         task="assembly-v3",
         episodes=3,
         eval_every=3,
@@ -19,12 +21,16 @@ def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path
         random_takeover=(2, 10),
         takeover_steps=12,
         base=PretrainConfig(num_demos=2, train_steps=30, hidden=32, depth=1, batch_size=32),
-        algo={"updates_per_episode": 4, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0},
+        algo={"updates_per_episode": 4, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0, "max_noise_sq_norm": None},
         run_dir=str(tmp_path / "run"),
         cache_dir=str(tmp_path / "cache"),
         progress=False,
     )
-    metrics = run(cfg)
+    return ExperimentConfig(**{**settings, **overrides})
+
+
+def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path):
+    metrics = run(tiny_config(tmp_path))
     totals = metrics["totals"]
     assert totals["updates"] == 12  # 3 episodes x 4 optimiser steps
     assert totals["intervened_episodes"] == 3 and totals["intervened_steps"] == 36
@@ -51,23 +57,25 @@ def test_load_run_restores_the_steered_policy(tmp_path):
 
     from fdtorchrl.runs import load_run
 
-    cfg = ExperimentConfig(
-        episodes=1,
-        eval_every=1,
-        eval_episodes=1,
-        max_episode_steps=20,
-        gate="random",
-        random_takeover=(1, 5),
-        takeover_steps=10,
-        base=PretrainConfig(num_demos=2, train_steps=5, hidden=16, depth=1, batch_size=8),
-        algo={"updates_per_episode": 2, "batch_size": 8, "hidden": 16, "max_recon_error": 10.0},
-        run_dir=str(tmp_path / "run"),
-        cache_dir=str(tmp_path / "cache"),
-        progress=False,
-    )
-    run(cfg)
+    run(tiny_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1))
     base, noise_policy, policy = load_run(tmp_path / "run")
     td = policy(TensorDict({"observation": torch.randn(3, 39)}, [3]))
     assert td["action_chunk"].shape == (3, *base.noise_shape)
     expected = base.sample(td["observation"], noise_policy(td.select("observation"))["noise"])
     torch.testing.assert_close(td["action_chunk"], expected)
+
+
+def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatch):
+    import fdtorchrl.pretrain as pretrain
+    from fdtorchrl.pretrain import load_or_pretrain, pretrain_base
+
+    cfg = PretrainConfig(num_demos=2, train_steps=20, hidden=16, depth=1, batch_size=16, seed=3)
+    a, b = pretrain_base(cfg, progress=False), pretrain_base(cfg, progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    c = pretrain_base(PretrainConfig(**{**cfg.__dict__, "seed": 4}), progress=False)
+    assert not torch.equal(a.net[0].weight, c.net[0].weight)
+    cached = load_or_pretrain(cfg, cache_dir=tmp_path, progress=False)
+    assert len(list(tmp_path.glob("base-*.pt"))) == 1
+    monkeypatch.setattr(pretrain, "pretrain_base", lambda *a, **k: pytest.fail("retrained instead of loading the cache"))
+    again = load_or_pretrain(cfg, cache_dir=tmp_path, progress=False)
+    assert all(torch.equal(x, y) for x, y in zip(cached.state_dict().values(), again.state_dict().values()))
