@@ -2,6 +2,7 @@
 
     python benchmarks/adaptation_gain.py                 # 3 seeds, main-job defaults (assembly-v3, 50 episodes)
     python benchmarks/adaptation_gain.py --seeds 0 --episodes 10 --tag quick
+    python benchmarks/adaptation_gain.py --tag ema -- --algo.ema_decay 0.99   # main-job overrides after --
 
 Each seed runs the whole pipeline (base pretraining with that seed, base
 evaluation, 50 adaptation episodes, evaluation) and every seed is evaluated on
@@ -18,6 +19,7 @@ import statistics
 from pathlib import Path
 
 from _common import quiet, write
+from fdtorchrl.config import apply_overrides
 from fdtorchrl.experiment import ExperimentConfig, run
 
 
@@ -28,16 +30,18 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--tag", default="")
     p.add_argument("--runs", default="runs/benchmark-adaptation-gain")
+    p.add_argument("overrides", nargs="*", help="main-job overrides, e.g. --algo.lr 3e-4 (after --)")
     args = p.parse_args()
     quiet()
     results = []
     for seed in args.seeds:
-        run_dir = Path(args.runs) / f"{args.task}-e{args.episodes}-s{seed}"
+        run_dir = Path(args.runs) / f"{args.task}-e{args.episodes}-s{seed}{'-' + args.tag if args.tag else ''}"
         done = run_dir / "metrics.json"
         if done.is_file():
             results.append(json.loads(done.read_text()))
             continue
         cfg = ExperimentConfig(task=args.task, seed=seed, episodes=args.episodes, run_dir=str(run_dir), progress=False)
+        cfg = apply_overrides(cfg, args.overrides)
         results.append(run(cfg))
         m = results[-1]
         print(f"seed {seed}: base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)

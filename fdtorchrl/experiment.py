@@ -104,7 +104,6 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run the experiment; returns (and writes to ``<run_dir>/metrics.json``) its metrics."""
     t_start = time.perf_counter()
     torch.set_num_threads(cfg.torch_threads)
-    torch.manual_seed(cfg.seed)
     run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
     run_dir.mkdir(parents=True, exist_ok=True)
 
@@ -122,6 +121,7 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     base_eval = eval_point(base_actor, 0)
 
     # --- the algorithm and the operator ----------------------------------
+    torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
     adapter = build(cfg.algorithm, base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo))
     executor = ChunkExecutor(adapter.actor, execute_steps=cfg.execute_steps)
     behaviour = InterventionPolicy(executor, MetaWorldExpert(cfg.task), make_gate(cfg), takeover_steps=cfg.takeover_steps) if adapter.uses_operator else executor

@@ -91,3 +91,24 @@ def test_rejected_chunk_leaves_stored_data_untouched():
 def test_odd_batch_size_is_refused():
     with pytest.raises(ValueError, match="even"):
         DualReplayBuffer(None, batch_size=7)
+
+
+def test_flowdagger_update_moves_only_the_noise_policy_and_ema_lags_it():
+    from fdtorchrl.algorithms import build, make_config
+
+    base = LinearFieldPolicy(rate=-1.0)
+    config = make_config("flowdagger", updates_per_episode=5, batch_size=8, ema_decay=0.9, max_noise_sq_norm=None)
+    adapter = build("flowdagger", base, obs_dim=3, config=config)
+    data, _ = _corrections(base, 6)
+    adapter.buffers.extend_interventions(data)
+    base_before = [p.clone() for p in base.parameters()]
+    trained_before = [p.clone() for p in adapter.noise_policy.parameters()]
+    metrics = adapter.update()
+    assert metrics["updates"] == 5 and adapter.num_updates == 5
+    assert all(torch.equal(a, b) for a, b in zip(base_before, base.parameters()))  # frozen, bit for bit
+    trained = list(adapter.noise_policy.parameters())
+    deployed = list(adapter.deployed.parameters())
+    moved = lambda ps: sum((p - q).abs().sum().item() for p, q in zip(ps, trained_before))  # noqa: E731
+    assert moved(trained) > 0
+    assert 0 < moved(deployed) < moved(trained)  # the EMA follows, more slowly
+    assert adapter.actor.noise_source is adapter.deployed

@@ -79,3 +79,12 @@ def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatc
     monkeypatch.setattr(pretrain, "pretrain_base", lambda *a, **k: pytest.fail("retrained instead of loading the cache"))
     again = load_or_pretrain(cfg, cache_dir=tmp_path, progress=False)
     assert all(torch.equal(x, y) for x, y in zip(cached.state_dict().values(), again.state_dict().values()))
+
+
+def test_a_run_is_reproducible_whether_or_not_the_base_was_cached(tmp_path):
+    first = run(tiny_config(tmp_path, run_dir=str(tmp_path / "a")))  # pretrains the base
+    second = run(tiny_config(tmp_path, run_dir=str(tmp_path / "b")))  # loads it from the cache
+    assert first["totals"] == second["totals"]
+    a = safe_torch_load(tmp_path / "a" / "noise_policy.pt")["state_dict"]
+    b = safe_torch_load(tmp_path / "b" / "noise_policy.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -1,6 +1,7 @@
 """FlowDAgger (paper §4.3): invert corrections, regress a noise policy, steer the frozen base."""
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +32,8 @@ class FlowDAggerConfig:
         batch_size: samples per update, half from each buffer.
         updates_per_episode: optimiser steps after each adaptation episode.
         lr: Adam learning rate of the noise policy.
+        ema_decay: the deployed noise policy is an exponential moving average of the trained
+            one's weights with this decay per optimiser step (0 deploys the trained weights).
         hidden: noise-policy MLP width.
         depth: noise-policy hidden layers.
         capacity: items per replay buffer.
@@ -46,6 +49,7 @@ class FlowDAggerConfig:
     batch_size: int = 256
     updates_per_episode: int = 100
     lr: float = 1e-3
+    ema_decay: float = 0.0
     hidden: int = 256
     depth: int = 2
     capacity: int = 20_000
@@ -56,6 +60,8 @@ class FlowDAggerConfig:
             raise ValueError(f"updates_per_episode must be >= 0, got {self.updates_per_episode}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
 
 class FlowDAgger(Adapter):
@@ -78,6 +84,7 @@ class FlowDAgger(Adapter):
         if norm is not None:
             self.noise_policy.module.obs_norm.load_state_dict(norm.state_dict())
         self.loss = FlowDAggerLoss(self.noise_policy)
+        self.deployed = copy.deepcopy(self.noise_policy).requires_grad_(False) if config.ema_decay > 0 else self.noise_policy
         self.optimizer = torch.optim.Adam(self.noise_policy.parameters(), lr=config.lr)
         self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
         self.actor = SteeredPolicy(base, self.gaussian)
@@ -102,14 +109,18 @@ class FlowDAgger(Adapter):
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
+            if self.deployed is not self.noise_policy:
+                with torch.no_grad():
+                    for p_ema, p in zip(self.deployed.parameters(), self.noise_policy.parameters()):
+                        p_ema.lerp_(p, 1.0 - self.config.ema_decay)
             losses.append(loss.item())
         self.noise_policy.eval()
         self.num_updates += len(losses)
-        self.actor.noise_source = self.noise_policy  # deterministic pi_w(s) from the first update on
+        self.actor.noise_source = self.deployed  # deterministic pi_w(s) from the first update on
         return {"updates": len(losses), "loss_noise": sum(losses) / len(losses)}
 
     def checkpoints(self) -> dict[str, dict]:
-        net = self.noise_policy.module
+        net = self.deployed.module
         return {"noise_policy": {"state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden, "depth": self.config.depth}}
 
 
