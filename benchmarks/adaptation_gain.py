@@ -8,12 +8,13 @@ Each seed runs the whole pipeline (base pretraining with that seed, base
 evaluation, 50 adaptation episodes, evaluation) and every seed is evaluated on
 the same fixed evaluation initial states. Prints one row per seed and the
 mean, and writes benchmarks/results/adaptation_gain[_<tag>].{md,json}.
-Finished seeds are read back from their run directory, so an interrupted
-benchmark resumes where it stopped.
+A finished seed is read back from its run directory when it ran with the same
+settings, so an interrupted benchmark resumes where it stopped.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 from pathlib import Path
@@ -21,6 +22,12 @@ from pathlib import Path
 from _common import quiet, write
 from fdtorchrl.config import apply_overrides
 from fdtorchrl.experiment import ExperimentConfig, run
+
+
+def _same_settings(saved: dict, cfg: ExperimentConfig) -> bool:
+    """A finished run counts only if it ran with these settings (run_dir and progress aside)."""
+    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    return all(saved.get(k) == v for k, v in current.items() if k not in ("run_dir", "progress"))
 
 
 def main() -> None:
@@ -36,12 +43,12 @@ def main() -> None:
     results = []
     for seed in args.seeds:
         run_dir = Path(args.runs) / f"{args.task}-e{args.episodes}-s{seed}{'-' + args.tag if args.tag else ''}"
-        done = run_dir / "metrics.json"
-        if done.is_file():
-            results.append(json.loads(done.read_text()))
-            continue
         cfg = ExperimentConfig(task=args.task, seed=seed, episodes=args.episodes, run_dir=str(run_dir), progress=False)
         cfg = apply_overrides(cfg, args.overrides)
+        done = run_dir / "metrics.json"
+        if done.is_file() and _same_settings(json.loads(done.read_text())["settings"], cfg):
+            results.append(json.loads(done.read_text()))
+            continue
         results.append(run(cfg))
         m = results[-1]
         print(f"seed {seed}: base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)

@@ -51,7 +51,7 @@ class PretrainConfig:
     """
 
     task: str = "assembly-v3"
-    num_demos: int = 25
+    num_demos: int = 20
     action_noise: float = 0.2
     labels: str = "executed"
     max_episode_steps: int = 300
