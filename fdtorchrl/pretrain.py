@@ -110,7 +110,7 @@ def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "execute
     """
     obs, chunks = [], []
     seen: set[int] = set()
-    expert = rollout.get(keys.ACTION if labels == "executed" else keys.EXPERT_ACTION)
+    source = rollout.get(keys.ACTION if labels == "executed" else keys.EXPERT_ACTION)
     for b, start, stop, success in episode_segments(rollout):
         if b in seen:
             continue
@@ -119,7 +119,7 @@ def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "execute
             continue
         t = torch.arange(start, stop - horizon + 1)
         obs.append(rollout.get(keys.OBS)[b, t])
-        chunks.append(expert[b, t[:, None] + torch.arange(horizon)])
+        chunks.append(source[b, t[:, None] + torch.arange(horizon)])
     if not obs:
         raise RuntimeError("no successful demonstration: lower action_noise or raise max_episode_steps")
     obs_t, chunk_t = torch.cat(obs), torch.cat(chunks)
