@@ -46,8 +46,9 @@ def main() -> None:
         cfg = ExperimentConfig(task=args.task, seed=seed, episodes=args.episodes, run_dir=str(run_dir), progress=False)
         cfg = apply_overrides(cfg, args.overrides)
         done = run_dir / "metrics.json"
-        if done.is_file() and _same_settings(json.loads(done.read_text())["settings"], cfg):
-            results.append(json.loads(done.read_text()))
+        saved = json.loads(done.read_text()) if done.is_file() else None
+        if saved is not None and _same_settings(saved["settings"], cfg):
+            results.append(saved)
             continue
         results.append(run(cfg))
         m = results[-1]
@@ -56,7 +57,7 @@ def main() -> None:
     lines = [
         f"FlowDAgger on `{args.task}`, main-job defaults, {args.episodes} adaptation episodes, "
         f"{results[0]['settings']['eval_episodes']} fixed evaluation episodes (initial-state seeds {results[0]['eval_initial_state_seeds'][0]}..{results[0]['eval_initial_state_seeds'][-1]}); "
-        f"each seed pretrains its own base; runs used torch_threads={results[0]['settings']['torch_threads']}, the seeds ran as concurrent processes.",
+        f"each seed pretrains its own base; runs used torch_threads={results[0]['settings']['torch_threads']}.",
         "",
         "| seed | base SR | adapted SR | gain | SR at each evaluation | intervened episodes / steps | chunks kept / dropped | wall time (s) |",
         "|---|---|---|---|---|---|---|---|",
