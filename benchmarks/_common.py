@@ -34,8 +34,9 @@ def write(name: str, payload: dict, markdown: str) -> None:
 
 
 def quiet() -> None:
-    import logging
     import warnings
 
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore")
+    from fdtorchrl.logs import quiet_logs
+
+    quiet_logs()
+    warnings.filterwarnings("ignore")  # benchmark tables only

@@ -10,16 +10,15 @@ directory (metrics.json, success_rate.png, checkpoints).
 """
 import logging
 import sys
-import warnings
 
 from fdtorchrl.config import apply_overrides
 from fdtorchrl.experiment import ExperimentConfig, format_summary, run
+from fdtorchrl.logs import quiet_logs
 
 
 def main(argv: list[str]) -> None:
     logging.basicConfig(level=logging.WARNING)
-    logging.getLogger("torchrl").setLevel(logging.WARNING)  # per-env INFO lines
-    warnings.filterwarnings("ignore", message=".*(Nested TransformedEnvs|Constant\\(s\\) may be too high).*")
+    quiet_logs()
     config = apply_overrides(ExperimentConfig(), argv)
     print(format_summary(run(config)))
 

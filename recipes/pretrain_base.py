@@ -11,12 +11,13 @@ import logging
 import sys
 
 from fdtorchrl.config import apply_overrides
+from fdtorchrl.logs import quiet_logs
 from fdtorchrl.pretrain import PretrainConfig, default_cache_dir, load_or_pretrain
 
 
 def main(argv: list[str]) -> None:
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    logging.getLogger("torchrl").setLevel(logging.WARNING)
+    quiet_logs()
     cfg = apply_overrides(PretrainConfig(), argv)
     policy = load_or_pretrain(cfg)
     print(f"base for {cfg.task}: noise shape {policy.noise_shape}, K={policy.num_steps}, cache {default_cache_dir()}")
