@@ -40,3 +40,33 @@ def quiet() -> None:
 
     quiet_logs()
     warnings.filterwarnings("ignore")  # benchmark tables only
+
+
+def run_cell(cfg, *, log_line: str = "") -> dict:
+    """``experiment.run(cfg)``, or the metrics of a finished run in ``cfg.run_dir`` with the same settings.
+
+    Lets a benchmark made of many runs resume where it was interrupted.
+    """
+    import dataclasses
+
+    from fdtorchrl.experiment import run
+
+    done = Path(cfg.run_dir) / "metrics.json"
+    if done.is_file():
+        saved = json.loads(done.read_text())
+        current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in ("run_dir", "progress")):
+            return saved
+    m = run(cfg)
+    print(f"{log_line}base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
+    return m
+
+
+def task_base(task: str):
+    """The base every inversion benchmark uses on ``task``: the default, except where it leaves no room.
+
+    The default 20-demo base almost solves hammer (SR 0.96 on seed 0); 5 demos leave room (0.64 / 0.48 on seeds 0 / 1).
+    """
+    from fdtorchrl.pretrain import PretrainConfig
+
+    return PretrainConfig(task=task, num_demos=5) if task == "hammer-v3" else PretrainConfig(task=task)

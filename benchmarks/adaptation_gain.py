@@ -19,15 +19,9 @@ import json
 import statistics
 from pathlib import Path
 
-from _common import quiet, write
+from _common import quiet, run_cell, write
 from fdtorchrl.config import apply_overrides
-from fdtorchrl.experiment import ExperimentConfig, run
-
-
-def _same_settings(saved: dict, cfg: ExperimentConfig) -> bool:
-    """A finished run counts only if it ran with these settings (run_dir and progress aside)."""
-    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    return all(saved.get(k) == v for k, v in current.items() if k not in ("run_dir", "progress"))
+from fdtorchrl.experiment import ExperimentConfig
 
 
 def main() -> None:
@@ -44,15 +38,7 @@ def main() -> None:
     for seed in args.seeds:
         run_dir = Path(args.runs) / f"{args.task}-e{args.episodes}-s{seed}{'-' + args.tag if args.tag else ''}"
         cfg = ExperimentConfig(task=args.task, seed=seed, episodes=args.episodes, run_dir=str(run_dir), progress=False)
-        cfg = apply_overrides(cfg, args.overrides)
-        done = run_dir / "metrics.json"
-        saved = json.loads(done.read_text()) if done.is_file() else None
-        if saved is not None and _same_settings(saved["settings"], cfg):
-            results.append(saved)
-            continue
-        results.append(run(cfg))
-        m = results[-1]
-        print(f"seed {seed}: base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
+        results.append(run_cell(apply_overrides(cfg, args.overrides), log_line=f"seed {seed}: "))
 
     lines = [
         f"FlowDAgger on `{args.task}`, main-job defaults, {args.episodes} adaptation episodes, "

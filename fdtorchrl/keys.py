@@ -37,6 +37,8 @@ STEP = "step"
 LOSS_NOISE = "loss_noise"
 
 # Inversion diagnostics (per chunk).
-INV_RESIDUAL = "inv_residual"  # max over steps of the last fixed-point update
+INV_RESIDUAL = "inv_residual"  # max over steps of the per-step residual |g(x) - x| (NaN: no per-step solve)
 INV_CONTRACTION = "inv_contraction"  # max over steps of the residual ratio; >= 1: not contracting
+INV_CONVERGED = "inv_converged"  # every step met the solver's tolerance (or contracted, without one)
+INV_NFE = "inv_nfe"  # velocity evaluations spent on the chunk
 NOISE_SQ_NORM = "noise_sq_norm"  # ||w*||^2 / d; ~1 for a typical N(0, I) draw

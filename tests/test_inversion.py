@@ -23,7 +23,7 @@ def test_fixed_point_matches_closed_form_inverse():
     exact = policy.exact_inverse(obs, actions)
     torch.testing.assert_close(exact, noise, rtol=0, atol=1e-12)  # the closed form itself is right
     torch.testing.assert_close(result.noise, noise, rtol=0, atol=1e-12)
-    assert result.nfe == 10 * 40
+    assert (result.nfe == 10 * 40).all() and result.converged.all()
 
 
 def test_fixed_point_error_shrinks_geometrically_with_iterations():

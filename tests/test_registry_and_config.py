@@ -22,8 +22,8 @@ def test_unknown_algorithm_lists_known_ones():
 
 
 def test_make_config_applies_overrides_and_refuses_unknown_fields():
-    cfg = make_config("flowdagger", lr=3e-4, inversion_iters=7)
-    assert isinstance(cfg, FlowDAggerConfig) and cfg.lr == 3e-4 and cfg.inversion_iters == 7
+    cfg = make_config("flowdagger", lr=3e-4, inverter_kwargs={"num_iters": 7})
+    assert isinstance(cfg, FlowDAggerConfig) and cfg.lr == 3e-4 and cfg.inverter_kwargs == {"num_iters": 7}
     with pytest.raises(TypeError, match="no field"):
         make_config("flowdagger", learning_rate=1.0)
     with pytest.raises(ValueError, match="lr must be > 0, got -1"):

@@ -2,7 +2,8 @@
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -23,10 +24,13 @@ class FlowDAggerConfig:
 
     Attributes:
         inverter: inverter name (see ``fdtorchrl.inversion.solvers.INVERTERS``).
-        inversion_iters: fixed-point iterations M per step.
+        inverter_kwargs: keyword arguments of the inverter (``{}``: its defaults, e.g.
+            ``num_iters=5`` for ``fixed_point``); ``--algo.inverter_kwargs.tol 1e-5`` on the command line.
         max_recon_error: inverted chunks with a larger action MSE are dropped (counted).
         max_noise_sq_norm: inverted chunks with a larger ``||w*||^2 / d`` are dropped (counted):
             corrections the base reaches only from atypical noise.
+        project_noise_sq_norm: targets with a larger ``||w*||^2 / d`` are scaled back onto that
+            sphere before the filters (``None``: no projection).
         chunk_stride: one correction chunk every this many steps of a takeover.
         successful_only: the autonomous buffer takes chunks of successful episodes only.
         batch_size: samples per update, half from each buffer.
@@ -41,9 +45,10 @@ class FlowDAggerConfig:
     """
 
     inverter: str = "fixed_point"
-    inversion_iters: int = 5
-    max_recon_error: float = 1e-2
+    inverter_kwargs: dict[str, Any] = field(default_factory=dict)
+    max_recon_error: float | None = 1e-2
     max_noise_sq_norm: float | None = 3.0
+    project_noise_sq_norm: float | None = None
     chunk_stride: int = 1
     successful_only: bool = True
     batch_size: int = 256
@@ -76,8 +81,10 @@ class FlowDAgger(Adapter):
     def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int):
         self.config = config
         self.base = base
-        inverter_kwargs = {"num_iters": config.inversion_iters} if config.inverter == "fixed_point" else {}
-        self.inversion = ActionInversion(base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm, **inverter_kwargs)
+        self.inversion = ActionInversion(
+            base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
+            project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
+        )
         self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity)
         self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
         norm = getattr(base, "obs_norm", None)
