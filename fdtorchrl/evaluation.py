@@ -45,7 +45,7 @@ def evaluate(chunk_policy: TensorDictModuleBase, env, *, seed: int, execute_step
     executor = ChunkExecutor(chunk_policy, execute_steps=execute_steps)
     env.set_seed(seed)
     start = time.perf_counter()
-    rollout = env.rollout(max_steps, executor, break_when_any_done=False, break_when_all_done=True)
+    rollout = env.rollout(max_steps, executor, break_when_any_done=False)
     seconds = time.perf_counter() - start
     first: dict[int, bool] = {}
     for b, _, _, success in episode_segments(rollout):

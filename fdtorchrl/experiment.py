@@ -29,7 +29,7 @@ from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import MetaWorldExpert
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig, load_or_pretrain
 
 log = logging.getLogger(__name__)
 
@@ -100,6 +100,15 @@ def make_gate(cfg: ExperimentConfig) -> Gate:
     return {"disagreement": disagreement, "random": random, "both": AnyGate(disagreement, random)}[cfg.gate]
 
 
+def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor):
+    """What runs the adaptation episodes, as the adapter asks (see ``Adapter.collects``)."""
+    if adapter.collects == "intervention":
+        return InterventionPolicy(executor, MetaWorldExpert(cfg.task), make_gate(cfg), takeover_steps=cfg.takeover_steps)
+    if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
+        return NoisyExpertPolicy(MetaWorldExpert(cfg.task), noise_std=cfg.base.action_noise, generator=torch.Generator().manual_seed(cfg.seed + 2))
+    return executor
+
+
 def run(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run the experiment; returns (and writes to ``<run_dir>/metrics.json``) its metrics."""
     t_start = time.perf_counter()
@@ -124,7 +133,7 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
     adapter = build(cfg.algorithm, base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo))
     executor = ChunkExecutor(adapter.actor, execute_steps=cfg.execute_steps)
-    behaviour = InterventionPolicy(executor, MetaWorldExpert(cfg.task), make_gate(cfg), takeover_steps=cfg.takeover_steps) if adapter.uses_operator else executor
+    behaviour = make_behaviour(cfg, adapter, executor)
 
     # --- adaptation: deploy, correct, invert, train ----------------------
     evals = [dict(base_eval)]

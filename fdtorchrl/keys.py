@@ -33,6 +33,10 @@ KEEP = "keep"  # inversion accepted the chunk (recon error under threshold)
 EPISODE = "episode"
 STEP = "step"
 
+# Residual-DAgger.
+BASE_CHUNK = "base_chunk"  # the base's chunk the residual corrects, [*B, H, A]
+RESIDUAL_TARGET = "residual_target"  # expert chunk - base chunk, [*B, H, A]
+
 # Losses.
 LOSS_NOISE = "loss_noise"
 

@@ -87,7 +87,14 @@ class NoisyExpertPolicy(TensorDictModuleBase):
         self.in_keys = [keys.OBS]
         self.out_keys = [keys.ACTION, keys.EXPERT_ACTION]
 
+    def reset_state(self) -> None:
+        """Episode-boundary hook of the adaptation loop; the operator is reset per env on ``step_count == 0``."""
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        if keys.STEP_COUNT in td.keys():
+            started = td.get(keys.STEP_COUNT).reshape(td.batch_size[0]) == 0
+            if started.any():
+                self.operator.reset(started)
         expert = self.operator.act(td.get(keys.OBS))
         noise = torch.randn(expert.shape, generator=self.generator) * self.noise_std
         td.set(keys.EXPERT_ACTION, expert)

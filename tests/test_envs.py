@@ -69,3 +69,23 @@ def test_every_metaworld_task_has_a_scripted_operator():
     assert len(names) == 50
     for task in names:
         assert MetaWorldExpert(task).act(torch.zeros(2, 39)).shape == (2, 4)
+
+
+def test_set_seed_restores_initial_states_after_copies_finished_at_different_times():
+    """Regression: with gymnasium's SAME_STEP autoreset, TorchRL's VecGymEnvTransform returned the
+    cached autoreset observation of copies that were done on the previous rollout's last step,
+    so a later evaluation saw other initial states than the first one."""
+    from tensordict.nn import TensorDictModule
+
+    from fdtorchrl.operators.scripted import MetaWorldExpert
+
+    env = make_metaworld_env("hammer-v3", num_envs=3, max_episode_steps=300)
+    expert = MetaWorldExpert("hammer-v3")
+    policy = TensorDictModule(expert.act, in_keys=[keys.OBS], out_keys=[keys.ACTION])
+    env.set_seed(3)
+    first = env.reset().get(keys.OBS).clone()
+    rollout = env.rollout(130, policy, break_when_any_done=False)
+    done_steps = [rollout.get((keys.NEXT, keys.DONE))[i].flatten().nonzero().flatten().tolist() for i in range(3)]
+    assert len({tuple(s) for s in done_steps}) > 1 and all(done_steps)  # the copies finished at different steps
+    env.set_seed(3)
+    assert torch.equal(env.reset().get(keys.OBS), first)

@@ -23,17 +23,23 @@ from tensordict.nn import TensorDictModuleBase
 from fdtorchrl.policies.base import GenerativePolicy
 
 
+COLLECTS = ("intervention", "autonomous", "demonstration")
+
+
 class Adapter(ABC):
     """What an algorithm builder returns: what acts, what is stored, what is optimised, how it updates.
 
     Attributes:
         actor: chunk policy (writes ``"action_chunk"`` and ``"noise"``) deployed during
             adaptation and evaluation.
-        uses_operator: whether adaptation rollouts run with the operator in the loop.
+        collects: how adaptation rollouts are collected, one of :data:`COLLECTS`:
+            ``"intervention"`` (the actor with the operator gated in, DAgger-style),
+            ``"autonomous"`` (the actor alone, e.g. RL or no adaptation), or
+            ``"demonstration"`` (the operator alone, e.g. offline-demo fine-tuning).
     """
 
     actor: TensorDictModuleBase
-    uses_operator: bool = True
+    collects: str = "intervention"
 
     @abstractmethod
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
@@ -94,4 +100,7 @@ def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None
     config = entry.config_cls() if config is None else config
     if not isinstance(config, entry.config_cls):
         raise TypeError(f"algorithm {name!r} expects a {entry.config_cls.__name__}, got {type(config).__name__}")
-    return entry.builder(config, base, obs_dim=obs_dim)
+    adapter = entry.builder(config, base, obs_dim=obs_dim)
+    if adapter.collects not in COLLECTS:
+        raise ValueError(f"algorithm {name!r} collects {adapter.collects!r}; expected one of {COLLECTS}")
+    return adapter

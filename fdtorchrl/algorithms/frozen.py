@@ -20,7 +20,7 @@ class FrozenConfig:
 
 
 class FrozenBase(Adapter):
-    uses_operator = False
+    collects = "autonomous"
 
     def __init__(self, base: GenerativePolicy, *, seed: int):
         self.actor = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed)))

@@ -115,6 +115,10 @@ def make_metaworld_env(
     is ~8x faster than a :class:`~torchrl.envs.SerialEnv` of wrappers. Copy ``i``
     is seeded ``seed + i``, and ``env.set_seed(s)`` restarts every copy's episode
     generator the same way, so a fixed evaluation set is one ``set_seed`` call.
+    The vector env runs with autoreset disabled and TorchRL resets finished
+    copies itself: under gymnasium's ``SAME_STEP`` autoreset, TorchRL's
+    ``VecGymEnvTransform`` hands a later full reset the cached autoreset
+    observation of copies that were done on the previous rollout's last step.
 
     Args:
         task: MetaWorld v3 task name.
@@ -140,7 +144,7 @@ def make_metaworld_env(
     else:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        gym_env = gym.vector.SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        gym_env = gym.vector.SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
         batch = (num_envs,)
     env = GymWrapper(gym_env, categorical_action_encoding=True)
     success_spec = Composite({keys.SUCCESS: Categorical(2, (*batch, 1), dtype=torch.bool)}, shape=batch)

@@ -59,6 +59,10 @@ class GenerativePolicy(nn.Module, ABC):
         self.check_noise(noise, obs.shape[:-1])
         return self.sample_from_cond(self.encode(obs), noise)
 
+    def training_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The family's own training loss on chunks ``actions`` at ``obs`` (fine-tuning baselines use it)."""
+        raise NotImplementedError(f"{type(self).__name__} defines no training_loss; SFT and LoRA-DAgger need one")
+
     def check_noise(self, noise: torch.Tensor, batch_shape: torch.Size) -> None:
         expected = (*batch_shape, *self.noise_shape)
         if tuple(noise.shape) != expected:

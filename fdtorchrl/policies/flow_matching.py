@@ -99,6 +99,9 @@ class FlowMatchingPolicy(GenerativePolicy):
         pred = self.velocity(x_t, t, self.encode(obs))
         return (pred - (actions - noise)).pow(2).mean()
 
+    def training_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.flow_matching_loss(obs, actions)
+
     # --- persistence --------------------------------------------------------
     def checkpoint(self) -> dict:
         """A dict of plain types and tensors, loadable with ``torch.load(weights_only=True)``."""

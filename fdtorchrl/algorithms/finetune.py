@@ -1,0 +1,143 @@
+"""Fine-tuning baselines on the base's own training loss: SFT (full weights) and LoRA-DAgger.
+
+Both train a copy of the base, so the base itself stays bit-for-bit frozen;
+both deploy the copy with the N(0, I) draw.
+
+* **SFT** fine-tunes every weight of the copy on offline scripted
+  demonstrations, one per adaptation episode (the matched budget is offline
+  demos, as in the paper), collected like the base's own demos.
+* **LoRA-DAgger** trains low-rank adapters on the copy's velocity network
+  (its original weights frozen) on the same human-gated correction chunks
+  FlowDAgger inverts.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from fdtorchrl import keys
+from fdtorchrl.algorithms.base import register
+from fdtorchrl.algorithms.supervised import SupervisedAdapter
+from fdtorchrl.data.chunks import correction_chunks, episode_segments
+from fdtorchrl.modules.lora import add_lora
+from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.policies.steered import SteeredPolicy
+
+
+def demonstration_chunks(rollout: TensorDictBase, horizon: int) -> TensorDict:
+    """``(observation, chunk of executed actions)`` at every step of each successful episode."""
+    obs, chunks = [], []
+    for b, start, stop, success in episode_segments(rollout):
+        if success and stop - start >= horizon:
+            t = torch.arange(start, stop - horizon + 1)
+            obs.append(rollout.get(keys.OBS)[b, t])
+            chunks.append(rollout.get(keys.ACTION)[b, t[:, None] + torch.arange(horizon)])
+    if not obs:
+        obs_dim, act_dim = rollout.get(keys.OBS).shape[-1], rollout.get(keys.ACTION).shape[-1]
+        return TensorDict({keys.OBS: torch.zeros(0, obs_dim), keys.EXPERT_CHUNK: torch.zeros(0, horizon, act_dim)}, [0])
+    o, c = torch.cat(obs), torch.cat(chunks)
+    return TensorDict({keys.OBS: o, keys.EXPERT_CHUNK: c}, [o.shape[0]])
+
+
+@dataclass
+class SFTConfig:
+    """SFT's settings.
+
+    Attributes:
+        lr: Adam learning rate on every weight of the copy.
+        batch_size: chunks per update.
+        updates_per_episode: optimiser steps after each demonstration.
+        capacity: chunks kept.
+        seed: seeds the deployed N(0, I) draws.
+    """
+
+    lr: float = 3e-4
+    batch_size: int = 256
+    updates_per_episode: int = 100
+    capacity: int = 50_000
+    seed: int = 0
+
+
+class SFT(SupervisedAdapter):
+    collects = "demonstration"
+
+    def __init__(self, config: SFTConfig, base: GenerativePolicy):
+        self.policy = copy.deepcopy(base).requires_grad_(True).eval()
+        super().__init__(list(self.policy.parameters()), lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
+        self.horizon = base.noise_shape[0]
+        self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
+
+    def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
+        return demonstration_chunks(rollout, self.horizon)
+
+    def loss(self, batch: TensorDictBase) -> torch.Tensor:
+        return self.policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
+
+    def checkpoints(self) -> dict[str, dict]:
+        return {"sft_policy": self.policy.checkpoint()}
+
+
+@register("sft", SFTConfig)
+def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int) -> SFT:
+    return SFT(config, base)
+
+
+@dataclass
+class LoRADAggerConfig:
+    """LoRA-DAgger's settings.
+
+    Attributes:
+        rank: adapter rank on every linear layer of the velocity network.
+        alpha: adapter scale numerator (update scaled by ``alpha / rank``).
+        lr: Adam learning rate of the adapters.
+        chunk_stride: one correction chunk every this many steps of a takeover.
+        batch_size: chunks per update.
+        updates_per_episode: optimiser steps after each episode.
+        capacity: chunks kept.
+        seed: seeds the deployed N(0, I) draws.
+    """
+
+    rank: int = 8
+    alpha: float = 16.0
+    lr: float = 1e-3
+    chunk_stride: int = 1
+    batch_size: int = 256
+    updates_per_episode: int = 100
+    capacity: int = 20_000
+    seed: int = 0
+
+
+class LoRADAgger(SupervisedAdapter):
+    def __init__(self, config: LoRADAggerConfig, base: GenerativePolicy):
+        self.policy = copy.deepcopy(base).eval()
+        velocity_net = getattr(self.policy, "net", None)
+        if velocity_net is None:
+            raise TypeError(f"LoRA-DAgger adapts the velocity network `net` of the base; {type(base).__name__} has none")
+        params = add_lora(velocity_net, rank=config.rank, alpha=config.alpha)
+        self.policy.requires_grad_(False)
+        for p in params:
+            p.requires_grad_(True)
+        super().__init__(params, lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
+        self.config = config
+        self.horizon = base.noise_shape[0]
+        self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
+
+    def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
+        c = correction_chunks(rollout, self.horizon, stride=self.config.chunk_stride)
+        return c.select(keys.OBS, keys.EXPERT_CHUNK)
+
+    def loss(self, batch: TensorDictBase) -> torch.Tensor:
+        return self.policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
+
+    def checkpoints(self) -> dict[str, dict]:
+        state = {k: v for k, v in self.policy.state_dict().items() if "lora_" in k}
+        return {"lora": {"state_dict": state, "rank": self.config.rank, "alpha": self.config.alpha}}
+
+
+@register("lora_dagger", LoRADAggerConfig)
+def build_lora_dagger(config: LoRADAggerConfig, base: GenerativePolicy, *, obs_dim: int) -> LoRADAgger:
+    return LoRADAgger(config, base)

@@ -1,0 +1,118 @@
+"""Residual-DAgger (residual / CR-DAgger style): an additive action-space correction on the frozen base.
+
+A residual network on (observation, base chunk) outputs ``delta``; the
+deployed chunk is ``base.sample(s, w) + delta(s, base.sample(s, w))`` with
+``w ~ N(0, I)``. It is trained on the correction stream: at each correction's
+observation a base chunk is drawn (as at deployment) and the network regresses
+``expert chunk - base chunk``. The base is never trained.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from fdtorchrl import keys
+from fdtorchrl.algorithms.base import register
+from fdtorchrl.algorithms.supervised import SupervisedAdapter
+from fdtorchrl.data.chunks import correction_chunks
+from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.modules.normalizer import Normalizer, mlp
+from fdtorchrl.policies.base import GenerativePolicy
+
+BASE_CHUNK, RESIDUAL_TARGET = keys.BASE_CHUNK, keys.RESIDUAL_TARGET
+
+
+class ResidualNet(nn.Module):
+    """``delta(s, a_base)``: an MLP on the normalised observation and the flattened base chunk (zero at init)."""
+
+    def __init__(self, obs_dim: int, noise_shape: tuple[int, int], *, hidden: int, depth: int):
+        super().__init__()
+        self.noise_shape = tuple(noise_shape)
+        flat = noise_shape[0] * noise_shape[1]
+        self.obs_norm = Normalizer(obs_dim)
+        self.net = mlp(obs_dim + flat, flat, hidden, depth, zero_last=True)
+
+    def forward(self, obs: torch.Tensor, base_chunk: torch.Tensor) -> torch.Tensor:
+        h = torch.cat([self.obs_norm(obs), base_chunk.flatten(-2)], dim=-1)
+        return self.net(h).view(*base_chunk.shape)
+
+
+class ResidualPolicy(TensorDictModuleBase):
+    """Writes ``"noise"``, ``"base_chunk"`` and ``"action_chunk" = base chunk + delta``."""
+
+    def __init__(self, base: GenerativePolicy, residual: ResidualNet, noise_source: TensorDictModuleBase):
+        super().__init__()
+        self.base, self.residual, self.noise_source = base, residual, noise_source
+        self.in_keys = [keys.OBS]
+        self.out_keys = [keys.NOISE, BASE_CHUNK, keys.ACTION_CHUNK]
+
+    @torch.no_grad()
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td = self.noise_source(td)
+        obs = td.get(keys.OBS)
+        chunk = self.base.sample(obs, td.get(keys.NOISE))
+        td.set(BASE_CHUNK, chunk)
+        td.set(keys.ACTION_CHUNK, chunk + self.residual(obs, chunk))
+        return td
+
+
+@dataclass
+class ResidualDAggerConfig:
+    """Residual-DAgger's settings.
+
+    Attributes:
+        hidden: residual MLP width.
+        depth: residual MLP hidden layers.
+        lr: Adam learning rate.
+        chunk_stride: one correction chunk every this many steps of a takeover.
+        batch_size: chunks per update.
+        updates_per_episode: optimiser steps after each episode.
+        capacity: chunks kept.
+        seed: seeds the N(0, I) draws (deployment and training targets).
+    """
+
+    hidden: int = 256
+    depth: int = 2
+    lr: float = 1e-3
+    chunk_stride: int = 1
+    batch_size: int = 256
+    updates_per_episode: int = 100
+    capacity: int = 20_000
+    seed: int = 0
+
+
+class ResidualDAgger(SupervisedAdapter):
+    def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int):
+        self.base, self.config = base, config
+        self.residual = ResidualNet(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
+        norm = getattr(base, "obs_norm", None)
+        if norm is not None:
+            self.residual.obs_norm.load_state_dict(norm.state_dict())
+        super().__init__(list(self.residual.parameters()), lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
+        self.target_noise = torch.Generator().manual_seed(config.seed + 7919)
+        self.actor = ResidualPolicy(base, self.residual, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
+
+    @torch.no_grad()
+    def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
+        c = correction_chunks(rollout, self.base.noise_shape[0], stride=self.config.chunk_stride).select(keys.OBS, keys.EXPERT_CHUNK)
+        if c.batch_size[0]:
+            noise = torch.randn(c.batch_size[0], *self.base.noise_shape, generator=self.target_noise)
+            base_chunk = self.base.sample(c.get(keys.OBS), noise)
+            c.set(BASE_CHUNK, base_chunk)
+            c.set(RESIDUAL_TARGET, c.get(keys.EXPERT_CHUNK) - base_chunk)
+        return c
+
+    def loss(self, batch: TensorDictBase) -> torch.Tensor:
+        return (self.residual(batch.get(keys.OBS), batch.get(BASE_CHUNK)) - batch.get(RESIDUAL_TARGET)).pow(2).mean()
+
+    def checkpoints(self) -> dict[str, dict]:
+        return {"residual": {"state_dict": self.residual.state_dict(), "hidden": self.config.hidden, "depth": self.config.depth}}
+
+
+@register("residual_dagger", ResidualDAggerConfig)
+def build_residual_dagger(config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int) -> ResidualDAgger:
+    return ResidualDAgger(config, base, obs_dim=obs_dim)

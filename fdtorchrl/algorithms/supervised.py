@@ -1,0 +1,54 @@
+"""What the supervised baselines share: a chunk buffer, an optimiser over some parameters, a loss."""
+from __future__ import annotations
+
+from abc import abstractmethod
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from fdtorchrl.algorithms.base import Adapter
+
+
+class SupervisedAdapter(Adapter):
+    """Stores chunks from each rollout and regresses on them for ``updates_per_episode`` steps.
+
+    Subclasses set :attr:`actor`, pass the trained parameters, and define
+    :meth:`chunks` (what a rollout contributes) and :meth:`loss`.
+    """
+
+    def __init__(self, params: list[torch.nn.Parameter], *, lr: float, batch_size: int, updates_per_episode: int, capacity: int):
+        if lr <= 0 or batch_size < 1 or updates_per_episode < 0 or capacity < 1:
+            raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, capacity >= 1; got {lr}, {batch_size}, {updates_per_episode}, {capacity}")
+        self.params = list(params)
+        self.optimizer = torch.optim.Adam(self.params, lr=lr)
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size)
+        self.updates_per_episode = updates_per_episode
+        self.num_updates = 0
+
+    @abstractmethod
+    def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
+        """The ``[N]`` training items one rollout contributes."""
+
+    @abstractmethod
+    def loss(self, batch: TensorDictBase) -> torch.Tensor:
+        """Scalar loss on a sampled batch."""
+
+    def observe(self, rollout: TensorDictBase) -> dict[str, float]:
+        items = self.chunks(rollout)
+        if items.batch_size[0]:
+            self.buffer.extend(items)
+        return {"corrections": items.batch_size[0], "kept": items.batch_size[0]}
+
+    def update(self) -> dict[str, float]:
+        if len(self.buffer) == 0 or self.updates_per_episode == 0:
+            return {"updates": 0}
+        losses = []
+        for _ in range(self.updates_per_episode):
+            loss = self.loss(self.buffer.sample())
+            self.optimizer.zero_grad()
+            loss.backward()
+            self.optimizer.step()
+            losses.append(loss.item())
+        self.num_updates += len(losses)
+        return {"updates": len(losses), "loss": sum(losses) / len(losses)}
