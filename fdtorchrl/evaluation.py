@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import torch
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import episode_segments
@@ -45,7 +46,8 @@ def evaluate(chunk_policy: TensorDictModuleBase, env, *, seed: int, execute_step
     executor = ChunkExecutor(chunk_policy, execute_steps=execute_steps)
     env.set_seed(seed)
     start = time.perf_counter()
-    rollout = env.rollout(max_steps, executor, break_when_any_done=False)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):  # stochastic TorchRL actors act by their mode
+        rollout = env.rollout(max_steps, executor, break_when_any_done=False)
     seconds = time.perf_counter() - start
     first: dict[int, bool] = {}
     for b, _, _, success in episode_segments(rollout):

@@ -22,10 +22,15 @@ def _base_unchanged(tmp_path) -> bool:
     return set(cached) == set(saved) and all(torch.equal(cached[k], saved[k]) for k in cached)
 
 
-@pytest.mark.parametrize("name", ["sft", "lora_dagger", "residual_dagger"])
+@pytest.mark.parametrize("name", ["sft", "lora_dagger", "residual_dagger", "dsrl"])
 def test_baseline_update_runs_moves_its_parameters_and_leaves_the_base_frozen(tmp_path, name):
     steps = 300 if name == "sft" else 60  # SFT learns from successful demonstrations only
-    cfg = tiny_config(tmp_path, algorithm=name, algo=dict(TINY), max_episode_steps=steps, eval_episodes=1)
+    algo = {**TINY, "learning_starts": 1, "reward": "dense"} if name == "dsrl" else dict(TINY)
+    cfg = tiny_config(tmp_path, algorithm=name, algo=algo, max_episode_steps=steps, eval_episodes=1)
+    if name == "dsrl":  # the actor run() builds: same seed, built right after seeding
+        stand_in = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=32, depth=1))
+        torch.manual_seed(cfg.seed)
+        init_actor = build("dsrl", stand_in, obs_dim=39, config=make_config("dsrl", **algo)).actor_net.state_dict()
     metrics = run(cfg)
     assert metrics["totals"]["updates"] == 3 * 4
     assert _base_unchanged(tmp_path)
@@ -41,6 +46,11 @@ def test_baseline_update_runs_moves_its_parameters_and_leaves_the_base_frozen(tm
         assert any(k.endswith("lora_b") for k in state)
         assert all(state[k].abs().sum() > 0 for k in state if k.endswith("lora_b"))
         assert not any(k.endswith("linear.weight") for k in state)  # only adapters are saved
+    elif name == "dsrl":  # the SAC actor moved from its initialisation (same seed, same shapes)
+        state = safe_torch_load(run_dir / "dsrl_actor.pt")["state_dict"]
+        assert metrics["totals"]["autonomous"] > 0 and metrics["totals"]["intervened_episodes"] == 0
+        weights = [k for k in state if k.endswith("weight")]
+        assert weights and all(not torch.equal(state[k], init_actor[k]) for k in weights)
     else:  # the zero-initialised output layer of the residual moved
         state = safe_torch_load(run_dir / "residual.pt")["state_dict"]
         last = [k for k in state if k.endswith("weight")][-1]

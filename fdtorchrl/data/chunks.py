@@ -105,3 +105,47 @@ def autonomous_chunks(rollout: TensorDictBase, *, successful_only: bool = True) 
     b_idx = torch.tensor([p[0] for p in picks])
     t_idx = torch.tensor([p[1] for p in picks])
     return TensorDict({keys.OBS: obs[b_idx, t_idx], keys.NOISE_TARGET: noise[b_idx, t_idx]}, batch_size=[len(picks)])
+
+
+def chunk_transitions(rollout: TensorDictBase, *, reward: str = "success") -> TensorDict:
+    """Noise-space transitions (DSRL): one per executed chunk of a ``[B, T]`` rollout.
+
+    Each chunk from a ``"chunk_start"`` to the next one (or the episode end)
+    becomes ``("observation", "action" = its flattened noise)`` with ``("next",
+    "observation")`` after its last step, ``("next", "reward")`` (``"success"``:
+    1 if the task succeeded within the chunk, DSRL's sparse reward; ``"dense"``:
+    the sum of the env's rewards) and ``("next", "terminated" / "truncated" /
+    "done")`` of its last step: the transitions
+    :func:`~fdtorchrl.envs.noise_space.make_noise_space_env` produces.
+    """
+    if reward not in ("success", "dense"):
+        raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
+    shape = rollout.batch_size
+    start = rollout.get(keys.CHUNK_START).reshape(shape)
+    nxt = rollout.get(keys.NEXT)
+    spans = []
+    for b, s0, s1, _ in episode_segments(rollout):
+        starts = (start[b, s0:s1].nonzero().flatten() + s0).tolist()
+        spans += [(b, t, t_next) for t, t_next in zip(starts, starts[1:] + [s1])]
+    obs, noise = rollout.get(keys.OBS), rollout.get(keys.NOISE)
+    if not spans:
+        spans_b = spans_t = spans_e = torch.zeros(0, dtype=torch.long)
+    else:
+        spans_b, spans_t, spans_e = (torch.tensor(c) for c in zip(*spans))
+    last = spans_e - 1
+    if reward == "success":
+        hit = nxt.get(keys.SUCCESS).reshape(shape)
+        r = torch.stack([hit[b, t:e].any() for b, t, e in spans]).float() if spans else torch.zeros(0)
+    else:
+        rew = nxt.get(keys.REWARD).reshape(shape)
+        r = torch.stack([rew[b, t:e].sum() for b, t, e in spans]) if spans else torch.zeros(0)
+    flags = {k: nxt.get(k).reshape(shape)[spans_b, last][:, None] for k in (keys.TERMINATED, keys.TRUNCATED, keys.DONE)}
+    n = len(spans)
+    return TensorDict(
+        {
+            keys.OBS: obs[spans_b, spans_t],
+            keys.ACTION: noise[spans_b, spans_t].reshape(n, -1),
+            keys.NEXT: TensorDict({keys.OBS: nxt.get(keys.OBS)[spans_b, last], keys.REWARD: r[:, None].float(), **flags}, [n]),
+        },
+        batch_size=[n],
+    )

@@ -1,0 +1,91 @@
+"""The noise-space view of an env (DSRL): the action is the base policy's noise, bounded by tanh.
+
+``make_noise_space_env(task, base)`` wraps an unbatched MetaWorld env with
+TorchRL transforms, outermost first on the action path:
+
+1. :class:`NoiseToChunk`: the policy's action ``w`` (``[H * A]``, in
+   ``[-bound, bound]``) becomes the chunk ``base.sample(s, w)``, of which the
+   first ``execute_steps`` actions are kept;
+2. TorchRL's ``MultiAction``: plays those actions one env step each, stops at a
+   done, and sums the rewards of the executed steps;
+3. TorchRL's ``SuccessReward`` (``reward="success"``, DSRL's sparse task
+   reward): the per-step reward is 1 on success, 0 otherwise.
+
+One step of this env is one chunk of the action-space env, the same chunk
+:class:`~fdtorchrl.policies.steered.ChunkExecutor` executes there.
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded
+from torchrl.envs import Compose, MultiAction, TransformedEnv
+from torchrl.envs.transforms import SuccessReward, Transform
+
+from fdtorchrl import keys
+from fdtorchrl.envs.metaworld import make_metaworld_env
+from fdtorchrl.policies.base import GenerativePolicy
+
+
+class NoiseToChunk(Transform):
+    """Inverse-path transform: ``"action"`` noise ``[*B, H * A]`` -> ``"action"`` chunk ``[*B, E, A]``.
+
+    Args:
+        base: the frozen base policy.
+        execute_steps: actions ``E`` of each chunk passed on to the env.
+        bound: the noise action spec is ``[-bound, bound]^(H * A)``.
+    """
+
+    def __init__(self, base: GenerativePolicy, *, execute_steps: int, bound: float = 1.5):
+        super().__init__(in_keys_inv=[keys.ACTION], out_keys_inv=[keys.ACTION])
+        h, a = base.noise_shape
+        if not 1 <= execute_steps <= h:
+            raise ValueError(f"execute_steps must be in [1, H={h}], got {execute_steps}")
+        if not bound > 0:
+            raise ValueError(f"bound must be > 0, got {bound}")
+        self.base, self.execute_steps, self.bound = base, execute_steps, bound
+
+    @torch.no_grad()
+    def _inv_call(self, td: TensorDictBase) -> TensorDictBase:
+        noise = td.get(keys.ACTION)
+        shape = (*noise.shape[:-1], *self.base.noise_shape)
+        chunk = self.base.sample(td.get(keys.OBS), noise.reshape(shape))
+        td.set(keys.ACTION, chunk[..., : self.execute_steps, :].clamp(-1.0, 1.0))
+        return td
+
+    def transform_input_spec(self, input_spec):
+        action_spec = input_spec["full_action_spec"]
+        d = self.base.noise_shape[0] * self.base.noise_shape[1]
+        action_spec[keys.ACTION] = Bounded(-self.bound, self.bound, (*input_spec.shape, d), dtype=torch.float32, device=input_spec.device)
+        input_spec["full_action_spec"] = action_spec
+        return input_spec
+
+
+def make_noise_space_env(
+    task: str,
+    base: GenerativePolicy,
+    *,
+    execute_steps: int = 4,
+    bound: float = 1.5,
+    reward: str = "success",
+    seed: int | None = None,
+    max_episode_steps: int = 300,
+) -> TransformedEnv:
+    """The DSRL env over MetaWorld ``task``: action = noise of ``base``, one step = one executed chunk.
+
+    Args:
+        task: MetaWorld v3 task.
+        base: the frozen base policy.
+
+    Keyword Args:
+        execute_steps: actions of each chunk executed per step.
+        bound: noise bound (DSRL's default 1.5).
+        reward: ``"success"`` (sparse, DSRL's default) or ``"dense"`` (MetaWorld's shaped reward).
+        seed: seeds the episode generator.
+        max_episode_steps: horizon in env steps (not chunks).
+    """
+    if reward not in ("success", "dense"):
+        raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
+    env = make_metaworld_env(task, seed=seed, max_episode_steps=max_episode_steps)
+    per_step = [SuccessReward(success_key=keys.SUCCESS)] if reward == "success" else []
+    return TransformedEnv(env, Compose(*per_step, MultiAction(reward_aggregation="sum"), NoiseToChunk(base, execute_steps=execute_steps, bound=bound)))
