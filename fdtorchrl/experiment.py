@@ -137,11 +137,12 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
 
     # --- adaptation: deploy, correct, invert, train ----------------------
     evals = [dict(base_eval)]
-    totals = {"intervened_episodes": 0, "intervened_steps": 0, "successful_episodes": 0, "updates": 0, "kept": 0, "dropped": 0, "corrections": 0, "autonomous": 0}
+    totals = {"intervened_episodes": 0, "intervened_steps": 0, "successful_episodes": 0, "updates": 0, "kept": 0, "dropped": 0, "corrections": 0, "autonomous": 0, "env_steps": 0}
     bar = tqdm(range(1, cfg.episodes + 1), desc=f"{cfg.algorithm} on {cfg.task}", disable=not cfg.progress)
     for episode in bar:
         behaviour.reset_state()
         rollout = train_env.rollout(cfg.max_episode_steps, behaviour, break_when_any_done=True)
+        totals["env_steps"] += rollout.numel()
         if keys.INTERVENED in rollout.keys():
             steps = int(rollout.get(keys.INTERVENED).sum())
             totals["intervened_steps"] += steps

@@ -55,3 +55,21 @@ def test_chunk_transitions_match_the_noise_space_env(reward):
     torch.testing.assert_close(derived.get(keys.OBS), direct.get(keys.OBS))
     for key in (keys.OBS, keys.REWARD, keys.DONE, keys.TRUNCATED):
         torch.testing.assert_close(derived.get((keys.NEXT, key)), direct.get((keys.NEXT, key)))
+
+
+def test_gym_noise_space_env_gives_the_same_transitions():
+    from fdtorchrl.envs.noise_space import NoiseSpaceGym
+
+    base = _base()
+    noise = torch.randn(16, generator=torch.Generator().manual_seed(2)).clamp(-1.5, 1.5)
+    torchrl_env = make_noise_space_env("assembly-v3", base, seed=5, max_episode_steps=16, reward="dense")
+    direct = torchrl_env.rollout(4, TensorDictModule(lambda o: noise.expand(*o.shape[:-1], 16), in_keys=[keys.OBS], out_keys=[keys.ACTION]))
+    gym_env = NoiseSpaceGym("assembly-v3", base, max_episode_steps=16, reward="dense")
+    gym_env.reset(seed=5)  # TorchRL's set_seed resets once; the rollout's reset is the next episode
+    obs, _ = gym_env.reset()
+    torch.testing.assert_close(torch.from_numpy(obs), direct.get(keys.OBS)[0])
+    for t in range(4):
+        obs, reward, terminated, truncated, _ = gym_env.step(noise.numpy())
+        torch.testing.assert_close(torch.from_numpy(obs), direct.get((keys.NEXT, keys.OBS))[t])
+        assert reward == pytest.approx(float(direct.get((keys.NEXT, keys.REWARD))[t]), rel=1e-5)
+    assert truncated and not terminated

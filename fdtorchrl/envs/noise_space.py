@@ -16,6 +16,8 @@ One step of this env is one chunk of the action-space env, the same chunk
 """
 from __future__ import annotations
 
+import gymnasium as gym
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded
@@ -89,3 +91,53 @@ def make_noise_space_env(
     env = make_metaworld_env(task, seed=seed, max_episode_steps=max_episode_steps)
     per_step = [SuccessReward(success_key=keys.SUCCESS)] if reward == "success" else []
     return TransformedEnv(env, Compose(*per_step, MultiAction(reward_aggregation="sum"), NoiseToChunk(base, execute_steps=execute_steps, bound=bound)))
+
+
+class NoiseSpaceGym(gym.Env):
+    """The same noise-space env as a plain gymnasium env, for RL libraries outside TorchRL (e.g. SB3).
+
+    ``step(w)`` runs ``base.sample(s, w)`` and plays its first ``execute_steps``
+    actions on a :class:`~fdtorchrl.envs.metaworld.MetaWorldTask`, stopping at a
+    done, with the reward summed over the executed steps (``"success"``: 1 on
+    success). With ``normalize_obs`` the observations are passed through the
+    base's own normaliser (what our DSRL's networks see first).
+    """
+
+    metadata: dict = {"render_modes": []}
+
+    def __init__(self, task: str, base: GenerativePolicy, *, execute_steps: int = 4, bound: float = 1.5, reward: str = "success", max_episode_steps: int = 300, normalize_obs: bool = False):
+        from fdtorchrl.envs.metaworld import MetaWorldTask
+
+        if reward not in ("success", "dense"):
+            raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
+        self.task = MetaWorldTask(task, max_episode_steps=max_episode_steps)
+        self.base, self.execute_steps, self.reward, self.normalize_obs = base, execute_steps, reward, normalize_obs
+        d = base.noise_shape[0] * base.noise_shape[1]
+        self.observation_space = self.task.observation_space
+        self.action_space = gym.spaces.Box(-bound, bound, (d,), np.float32)
+        self._obs: np.ndarray | None = None
+        self.env_steps = 0  # env steps executed so far
+
+    def _out(self, obs: np.ndarray) -> np.ndarray:
+        if not self.normalize_obs:
+            return obs
+        with torch.no_grad():
+            return self.base.obs_norm(torch.from_numpy(obs)).numpy().astype(np.float32)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self._obs, info = self.task.reset(seed=seed)
+        return self._out(self._obs), info
+
+    @torch.no_grad()
+    def step(self, action):
+        noise = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, *self.base.noise_shape)
+        chunk = self.base.sample(torch.from_numpy(self._obs)[None], noise)[0, : self.execute_steps].clamp(-1.0, 1.0).numpy()
+        total, terminated, truncated, info = 0.0, False, False, {}
+        for a in chunk:
+            self._obs, r, terminated, truncated, info = self.task.step(a)
+            self.env_steps += 1
+            total += float(info["success"][0]) if self.reward == "success" else r
+            if terminated or truncated:
+                break
+        return self._out(self._obs), total, terminated, truncated, info

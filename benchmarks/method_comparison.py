@@ -1,0 +1,127 @@
+"""FlowDAgger against every baseline on the same collectors, envs and budget (paper Table 1, Fig. 3).
+
+    python benchmarks/method_comparison.py --quick      # 2 tasks x 1 seed x 10 episodes, a few minutes per method
+    python benchmarks/method_comparison.py              # 6 tasks x 7 methods x 3 seeds x 50 episodes
+    python benchmarks/method_comparison.py --tasks assembly-v3 --methods flowdagger dsrl --seeds 0
+
+Each (task, method, seed) cell is one main-job run (``dsrl_sb3``: stable-baselines3's
+SAC on the same noise-space env, the cross-check of our DSRL) with the task's
+shared base, the same operator and gate, the same adaptation budget and the
+same fixed evaluation episodes. A finished cell is read back from its run
+directory, so the benchmark resumes where it stopped. Writes
+benchmarks/results/method_comparison[_quick].{md,json} and a learning-curve
+PNG (mean over seeds, min/max shaded).
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+from _common import RESULTS, quiet, run_cell, task_base, write
+from fdtorchrl.experiment import ExperimentConfig
+
+TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger"]
+CURVES = ["flowdagger", "residual_dagger", "dsrl", "dsrl_sb3"]
+
+
+def run_method(cfg: ExperimentConfig, log_line: str) -> dict:
+    if cfg.algorithm == "dsrl_sb3":
+        from sb3_dsrl import run_sb3_cell
+
+        return run_sb3_cell(cfg, log_line=log_line)
+    return run_cell(cfg, log_line=log_line)
+
+
+def plot_curves(cells: dict, tasks: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(tasks), figsize=(3.2 * len(tasks), 3.0), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for method in CURVES:
+            runs = cells.get((task, method))
+            if not runs:
+                continue
+            episodes = [e["episode"] for e in runs[0]["evaluations"]]
+            srs = [[r["evaluations"][i]["success_rate"] for r in runs] for i in range(len(episodes))]
+            line = ax.plot(episodes, [statistics.mean(s) for s in srs], marker="o", ms=3, label=method)[0]
+            ax.fill_between(episodes, [min(s) for s in srs], [max(s) for s in srs], color=line.get_color(), alpha=0.15)
+        ax.set_title(task, fontsize=9)
+        ax.set_xlabel("adaptation episodes")
+        ax.set_ylim(-0.02, 1.02)
+    axes[0][0].set_ylabel("success rate")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--tasks", nargs="+", default=None)
+    p.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
+    p.add_argument("--seeds", type=int, nargs="+", default=None)
+    p.add_argument("--episodes", type=int, default=None)
+    p.add_argument("--eval-every", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, default=25)
+    p.add_argument("--quick", action="store_true", help="2 tasks, 1 seed, 10 episodes, 10 evaluation episodes")
+    p.add_argument("--runs", default="runs/benchmark-method-comparison")
+    args = p.parse_args()
+    quick = args.quick
+    tasks = args.tasks or (TASKS[:2] if quick else TASKS)
+    seeds = args.seeds or ([0] if quick else [0, 1, 2])
+    episodes = args.episodes or (10 if quick else 50)
+    eval_every, eval_episodes = (5, 10) if quick else (args.eval_every, args.eval_episodes)
+    quiet()
+    cells: dict[tuple[str, str], list[dict]] = {}
+    total, n = len(tasks) * len(args.methods) * len(seeds), 0
+    for task in tasks:
+        for seed in seeds:
+            for method in args.methods:
+                n += 1
+                cfg = ExperimentConfig(
+                    task=task, algorithm=method, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
+                    base=task_base(task), progress=False, run_dir=str(Path(args.runs) / f"{task}-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
+                )
+                cells.setdefault((task, method), []).append(run_method(cfg, log_line=f"[{n}/{total}] {task} {method} seed {seed}: "))
+
+    mean = statistics.mean
+    base_sr = {t: mean(m["base_sr"] for m in cells[(t, args.methods[0])]) for t in tasks}
+    lines = [
+        f"Every method adapts the task's frozen base from {episodes} additional episodes (SFT: {episodes} offline scripted demos), "
+        f"seeds {seeds}, {eval_episodes} fixed evaluation episodes; success rate after adaptation, mean over seeds. **Bold**: best per task.",
+        "",
+        "| task | base | " + " | ".join(args.methods) + " |",
+        "|---|---|" + "---|" * len(args.methods),
+    ]
+    means = {}
+    for task in tasks:
+        row = {k: mean(m["adapted_sr"] for m in cells[(task, k)]) for k in args.methods}
+        means[task] = row
+        best = max(row.values())
+        lines.append(f"| {task} | {base_sr[task]:.2f} | " + " | ".join((f"**{v:.2f}**" if v == best else f"{v:.2f}") for v in row.values()) + " |")
+    avg = {k: mean(means[t][k] for t in tasks) for k in args.methods}
+    base_avg = mean(base_sr.values())
+    lines.append("| **mean** | " + f"{base_avg:.2f} | " + " | ".join(f"{v:.2f}" for v in avg.values()) + " |")
+    lines.append("| **Δ vs base** | | " + " | ".join(f"{v - base_avg:+.2f}" for v in avg.values()) + " |")
+    lines += [
+        "",
+        "| method | wall time per run (s, mean) | env steps per run (adaptation) | gradient updates per run |",
+        "|---|---|---|---|",
+    ]
+    for k in args.methods:
+        runs = [m for t in tasks for m in cells[(t, k)]]
+        lines.append(f"| {k} | {mean(m['wall_time_s'] for m in runs):.0f} | {mean(m['totals'].get('env_steps', 0) for m in runs):.0f} | {mean(m['totals'].get('updates', 0) for m in runs):.0f} |")
+    name = "method_comparison" + ("_quick" if quick else "")
+    plot_curves(cells, tasks, RESULTS / f"{name}_curves.png")
+    lines += ["", f"Learning curves: `{name}_curves.png` (mean over seeds, min/max shaded)."]
+    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
+    write(name, payload, "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
