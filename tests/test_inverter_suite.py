@@ -163,3 +163,23 @@ def test_warm_start_saves_evaluations_and_bad_orders_are_refused():
     torch.testing.assert_close(warm.noise, cold.noise, rtol=0, atol=1e-8)
     with pytest.raises(ValueError, match="warm_start is an extrapolation order in 0..3, got 5"):
         anderson(policy, cond, actions, warm_start=5)
+
+
+def test_projection_scales_atypical_targets_onto_the_sphere_and_keeps_typical_ones():
+    policy = LinearFieldPolicy(rate=-1.0)
+    obs, noise, _ = _chunks(policy, n=6, dtype=torch.float32)
+    noise[:3] *= 4.0  # ||w||^2 / d ~ 16
+    actions = policy.sample(obs, noise)
+    t = ActionInversion(policy, max_recon_error=None, project_noise_sq_norm=3.0, num_iters=30)
+    out = t(TensorDict({keys.OBS: obs, keys.EXPERT_CHUNK: actions}, [6]))
+    sq = out.get(keys.NOISE_SQ_NORM)
+    original = noise.flatten(1).pow(2).mean(1)
+    torch.testing.assert_close(sq, original.clamp(max=3.0), rtol=1e-4, atol=1e-5)
+    projected = original > 3.0
+    assert projected[:3].all()
+    w = out.get(keys.NOISE_TARGET)
+    cos = torch.nn.functional.cosine_similarity(w.flatten(1), noise.flatten(1))
+    torch.testing.assert_close(cos, torch.ones(6), rtol=0, atol=1e-4)  # the direction is kept
+    assert (out.get(keys.RECON_ERROR)[projected] > 1e-3).all()  # and the error is the projected target's
+    with pytest.raises(ValueError, match="project_noise_sq_norm must be > 0"):
+        ActionInversion(policy, project_noise_sq_norm=0.0)

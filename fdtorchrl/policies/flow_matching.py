@@ -44,9 +44,15 @@ class FlowMatchingConfig:
             raise ValueError(f"FlowMatchingConfig.time_features must be even and >= 2, got {self.time_features}")
 
 
-def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
-    """Sinusoidal features of ``t`` in [0, 1], ``[*B] -> [*B, dim]``."""
-    freqs = torch.exp(torch.linspace(0.0, math.log(100.0), dim // 2, device=t.device, dtype=t.dtype))
+def time_frequencies(dim: int, *, dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:
+    """The ``dim // 2`` frequencies of :func:`time_embedding`, log-spaced from 1 to 100."""
+    return torch.exp(torch.linspace(0.0, math.log(100.0), dim // 2, device=device, dtype=dtype))
+
+
+def time_embedding(t: torch.Tensor, dim: int, freqs: torch.Tensor | None = None) -> torch.Tensor:
+    """Sinusoidal features of ``t`` in [0, 1], ``[*B] -> [*B, dim]`` (``freqs``: precomputed :func:`time_frequencies`)."""
+    if freqs is None or freqs.dtype != t.dtype:
+        freqs = time_frequencies(dim, dtype=t.dtype, device=t.device)
     angles = t[..., None] * freqs * math.pi
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 
@@ -78,6 +84,7 @@ class FlowMatchingPolicy(GenerativePolicy):
         self.encoder = mlp(config.obs_dim, config.cond_dim, config.hidden, 2)
         flat = config.horizon * config.action_dim
         self.net = mlp(flat + config.time_features + config.cond_dim, flat, config.hidden, config.depth)
+        self.register_buffer("_freqs", time_frequencies(config.time_features), persistent=False)  # once, not per call
 
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
         return self.encoder(self.obs_norm(obs))
@@ -85,7 +92,7 @@ class FlowMatchingPolicy(GenerativePolicy):
     def velocity(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor) -> torch.Tensor:
         batch = x.shape[:-2]
         t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(batch)
-        h = torch.cat([x.flatten(-2), time_embedding(t, self.config.time_features), cond], dim=-1)
+        h = torch.cat([x.flatten(-2), time_embedding(t, self.config.time_features, self._freqs), cond], dim=-1)
         return self.net(h).view(*batch, *self.noise_shape)
 
     def flow_matching_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
