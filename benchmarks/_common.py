@@ -10,6 +10,7 @@ from pathlib import Path
 import torch
 
 RESULTS = Path(__file__).parent / "results"
+NOT_RESULT_SETTINGS = ("run_dir", "progress", "logger")  # settings a finished run may differ in and still count
 
 
 def machine() -> dict:
@@ -55,7 +56,7 @@ def run_cell(cfg, *, log_line: str = "") -> dict:
     if done.is_file():
         saved = json.loads(done.read_text())
         current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in ("run_dir", "progress")):
+        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS):
             return saved
     m = run(cfg)
     print(f"{log_line}base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)

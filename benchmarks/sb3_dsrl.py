@@ -22,6 +22,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from _common import NOT_RESULT_SETTINGS
 from fdtorchrl import keys
 from fdtorchrl.algorithms.dsrl import DSRLConfig
 from fdtorchrl.envs.metaworld import make_metaworld_env
@@ -57,7 +58,7 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
     current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
     if done.is_file():
         saved = json.loads(done.read_text())
-        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in ("run_dir", "progress")):
+        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS):
             return saved
     t_start = time.perf_counter()
     torch.set_num_threads(cfg.torch_threads)

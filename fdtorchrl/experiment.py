@@ -59,6 +59,8 @@ class ExperimentConfig:
         cache_dir: where pretrained bases are cached (default ``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``).
         progress: show progress bars.
         torch_threads: intra-op threads of torch (1 is fastest for these small networks on 2 cores).
+        logger: TorchRL logger for per-episode and evaluation metrics under ``<run_dir>/logs``:
+            ``"csv"``, ``"tensorboard"`` or ``"wandb"`` (when installed), ``""`` for none.
     """
 
     task: str = "assembly-v3"
@@ -81,6 +83,7 @@ class ExperimentConfig:
     cache_dir: str | None = None
     progress: bool = True
     torch_threads: int = 1
+    logger: str = "csv"
 
     def __post_init__(self):
         if self.gate not in ("disagreement", "random", "both"):
@@ -91,6 +94,24 @@ class ExperimentConfig:
     def base_config(self) -> PretrainConfig:
         seed = self.seed if self.base_seed is None else self.base_seed
         return dataclasses.replace(self.base, task=self.task, seed=seed)
+
+
+_LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
+def make_logger(cfg: ExperimentConfig, run_dir: Path):
+    """TorchRL's logger named by ``cfg.logger`` (``None`` for ``""``); a missing package is named."""
+    if not cfg.logger:
+        return None
+    if cfg.logger not in _LOGGER_PACKAGES:
+        raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {cfg.logger!r}")
+    from torchrl.record.loggers import get_logger
+
+    try:
+        return get_logger(cfg.logger, logger_name=str(run_dir / "logs"), experiment_name=f"{cfg.task}-{cfg.algorithm}-s{cfg.seed}")
+    except ImportError as err:
+        pkg = _LOGGER_PACKAGES[cfg.logger]
+        raise ImportError(f"logger {cfg.logger!r} needs the {pkg!r} package (pip install {pkg}), or pick --logger csv") from err
 
 
 def make_gate(cfg: ExperimentConfig) -> Gate:
@@ -136,6 +157,9 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     behaviour = make_behaviour(cfg, adapter, executor)
 
     # --- adaptation: deploy, correct, invert, train ----------------------
+    logger = make_logger(cfg, run_dir)
+    if logger is not None:
+        logger.log_scalar("eval/success_rate", base_eval["success_rate"], step=0)
     evals = [dict(base_eval)]
     totals = {"intervened_episodes": 0, "intervened_steps": 0, "successful_episodes": 0, "updates": 0, "kept": 0, "dropped": 0, "corrections": 0, "autonomous": 0, "env_steps": 0}
     bar = tqdm(range(1, cfg.episodes + 1), desc=f"{cfg.algorithm} on {cfg.task}", disable=not cfg.progress)
@@ -148,11 +172,17 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
             totals["intervened_steps"] += steps
             totals["intervened_episodes"] += int(steps > 0)
         totals["successful_episodes"] += int(rollout.get((keys.NEXT, keys.SUCCESS)).any())
-        for k, v in {**adapter.observe(rollout), **adapter.update()}.items():
+        step_metrics = {**adapter.observe(rollout), **adapter.update()}
+        for k, v in step_metrics.items():
             if k in totals:
                 totals[k] += v
         if episode % cfg.eval_every == 0 or episode == cfg.episodes:
             evals.append(eval_point(adapter.actor, episode))
+            if logger is not None:
+                logger.log_scalar("eval/success_rate", evals[-1]["success_rate"], step=episode)
+        if logger is not None:
+            for k, v in step_metrics.items():
+                logger.log_scalar(f"train/{k}", float(v), step=episode)
         bar.set_postfix(sr=evals[-1]["success_rate"], interventions=totals["intervened_episodes"])
 
     # --- outputs -----------------------------------------------------------

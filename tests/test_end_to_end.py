@@ -88,3 +88,15 @@ def test_a_run_is_reproducible_whether_or_not_the_base_was_cached(tmp_path):
     a = safe_torch_load(tmp_path / "a" / "noise_policy.pt")["state_dict"]
     b = safe_torch_load(tmp_path / "b" / "noise_policy.pt")["state_dict"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_run_logs_metrics_with_torchrl_csv_logger(tmp_path):
+    run(tiny_config(tmp_path, episodes=2, eval_every=1, eval_episodes=1))
+    scalars = tmp_path / "run" / "logs" / "assembly-v3-flowdagger-s0" / "scalars"
+    assert len((scalars / "eval" / "success_rate.csv").read_text().strip().splitlines()) == 3  # base + 2 evaluations
+    assert len((scalars / "train" / "loss_noise.csv").read_text().strip().splitlines()) == 2  # one per episode
+
+
+def test_unknown_or_missing_logger_is_named(tmp_path):
+    with pytest.raises(ValueError, match="logger must be one of \\['csv', 'tensorboard', 'wandb'\\] or '', got 'mlflow'"):
+        run(tiny_config(tmp_path, logger="mlflow", episodes=0))
