@@ -63,11 +63,14 @@ def run_cell(cfg, *, log_line: str = "") -> dict:
     return m
 
 
-def task_base(task: str):
-    """The base every inversion benchmark uses on ``task``: the default, except where it leaves no room.
+# Demos of the shared base per task, chosen so the frozen base leaves room to adapt (issue: SR roughly 30-70%).
+# Seed-0 base SR over the 25 evaluation episodes (20 demos / 5 demos): assembly 0.20 / -, hammer 0.96 / 0.64,
+# dial-turn 0.88 / 0.68, lever-pull 0.92 / 0.56, box-close 0.68 / 0.28, stick-push 0.76 / 0.24.
+TASK_DEMOS = {"hammer-v3": 5, "dial-turn-v3": 5, "lever-pull-v3": 5, "stick-push-v3": 5}
 
-    The default 20-demo base almost solves hammer (SR 0.96 on seed 0); 5 demos leave room (0.64 / 0.48 on seeds 0 / 1).
-    """
+
+def task_base(task: str):
+    """The shared base every benchmark uses on ``task``: the default 20-demo base unless it leaves no room."""
     from fdtorchrl.pretrain import PretrainConfig
 
-    return PretrainConfig(task=task, num_demos=5) if task == "hammer-v3" else PretrainConfig(task=task)
+    return PretrainConfig(task=task, num_demos=TASK_DEMOS.get(task, 20))
