@@ -20,7 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import register
-from fdtorchrl.algorithms.supervised import SupervisedAdapter
+from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter, SupervisedConfig
 from fdtorchrl.data.chunks import correction_chunks, episode_segments
 from fdtorchrl.modules.lora import add_lora
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
@@ -44,22 +44,11 @@ def demonstration_chunks(rollout: TensorDictBase, horizon: int) -> TensorDict:
 
 
 @dataclass
-class SFTConfig:
-    """SFT's settings.
-
-    Attributes:
-        lr: Adam learning rate on every weight of the copy.
-        batch_size: chunks per update.
-        updates_per_episode: optimiser steps after each demonstration.
-        capacity: chunks kept.
-        seed: seeds the deployed N(0, I) draws.
-    """
+class SFTConfig(SupervisedConfig):
+    """SFT's settings (see :class:`SupervisedConfig`); ``lr`` applies to every weight of the copy."""
 
     lr: float = 3e-4
-    batch_size: int = 256
-    updates_per_episode: int = 100
     capacity: int = 50_000
-    seed: int = 0
 
 
 class SFT(SupervisedAdapter):
@@ -87,28 +76,16 @@ def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int) -> SFT
 
 
 @dataclass
-class LoRADAggerConfig:
-    """LoRA-DAgger's settings.
+class LoRADAggerConfig(CorrectionConfig):
+    """LoRA-DAgger's settings (see :class:`CorrectionConfig`).
 
     Attributes:
         rank: adapter rank on every linear layer of the velocity network.
         alpha: adapter scale numerator (update scaled by ``alpha / rank``).
-        lr: Adam learning rate of the adapters.
-        chunk_stride: one correction chunk every this many steps of a takeover.
-        batch_size: chunks per update.
-        updates_per_episode: optimiser steps after each episode.
-        capacity: chunks kept.
-        seed: seeds the deployed N(0, I) draws.
     """
 
     rank: int = 8
     alpha: float = 16.0
-    lr: float = 1e-3
-    chunk_stride: int = 1
-    batch_size: int = 256
-    updates_per_episode: int = 100
-    capacity: int = 20_000
-    seed: int = 0
 
 
 class LoRADAgger(SupervisedAdapter):

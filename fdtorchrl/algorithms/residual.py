@@ -17,7 +17,7 @@ from torch import nn
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import register
-from fdtorchrl.algorithms.supervised import SupervisedAdapter
+from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.modules.normalizer import Normalizer, mlp
@@ -61,28 +61,16 @@ class ResidualPolicy(TensorDictModuleBase):
 
 
 @dataclass
-class ResidualDAggerConfig:
-    """Residual-DAgger's settings.
+class ResidualDAggerConfig(CorrectionConfig):
+    """Residual-DAgger's settings (see :class:`CorrectionConfig`; ``seed`` also seeds the training targets' base chunks).
 
     Attributes:
         hidden: residual MLP width.
         depth: residual MLP hidden layers.
-        lr: Adam learning rate.
-        chunk_stride: one correction chunk every this many steps of a takeover.
-        batch_size: chunks per update.
-        updates_per_episode: optimiser steps after each episode.
-        capacity: chunks kept.
-        seed: seeds the N(0, I) draws (deployment and training targets).
     """
 
     hidden: int = 256
     depth: int = 2
-    lr: float = 1e-3
-    chunk_stride: int = 1
-    batch_size: int = 256
-    updates_per_episode: int = 100
-    capacity: int = 20_000
-    seed: int = 0
 
 
 class ResidualDAgger(SupervisedAdapter):

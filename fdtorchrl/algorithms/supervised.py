@@ -2,12 +2,39 @@
 from __future__ import annotations
 
 from abc import abstractmethod
+from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter
+
+
+@dataclass
+class SupervisedConfig:
+    """Settings every supervised baseline shares.
+
+    Attributes:
+        lr: Adam learning rate of the trained parameters.
+        batch_size: items per update.
+        updates_per_episode: optimiser steps after each episode.
+        capacity: items kept.
+        seed: seeds the deployed N(0, I) draws.
+    """
+
+    lr: float = 1e-3
+    batch_size: int = 256
+    updates_per_episode: int = 100
+    capacity: int = 20_000
+    seed: int = 0
+
+
+@dataclass
+class CorrectionConfig(SupervisedConfig):
+    """Attributes: chunk_stride: one correction chunk every this many steps of a takeover."""
+
+    chunk_stride: int = 1
 
 
 class SupervisedAdapter(Adapter):
