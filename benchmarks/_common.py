@@ -43,21 +43,29 @@ def quiet() -> None:
     warnings.filterwarnings("ignore")  # benchmark tables only
 
 
+def finished_run(cfg) -> dict | None:
+    """The metrics in ``cfg.run_dir`` if that run finished with the same settings (``NOT_RESULT_SETTINGS`` aside)."""
+    import dataclasses
+
+    done = Path(cfg.run_dir) / "metrics.json"
+    if not done.is_file():
+        return None
+    saved = json.loads(done.read_text())
+    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    same = all(saved["settings"].get(k) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
+    return saved if same else None
+
+
 def run_cell(cfg, *, log_line: str = "") -> dict:
-    """``experiment.run(cfg)``, or the metrics of a finished run in ``cfg.run_dir`` with the same settings.
+    """``experiment.run(cfg)``, or the metrics of a finished run with the same settings (see :func:`finished_run`).
 
     Lets a benchmark made of many runs resume where it was interrupted.
     """
-    import dataclasses
-
     from fdtorchrl.experiment import run
 
-    done = Path(cfg.run_dir) / "metrics.json"
-    if done.is_file():
-        saved = json.loads(done.read_text())
-        current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS):
-            return saved
+    saved = finished_run(cfg)
+    if saved is not None:
+        return saved
     m = run(cfg)
     print(f"{log_line}base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
     return m

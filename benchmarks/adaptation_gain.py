@@ -14,8 +14,6 @@ settings, so an interrupted benchmark resumes where it stopped.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import json
 import statistics
 from pathlib import Path
 

@@ -13,7 +13,6 @@ It returns (and writes to ``<run_dir>/metrics.json``) metrics in the format of
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from pathlib import Path
 
@@ -22,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from _common import NOT_RESULT_SETTINGS
+from _common import finished_run
 from fdtorchrl import keys
 from fdtorchrl.algorithms.dsrl import DSRLConfig
 from fdtorchrl.envs.metaworld import make_metaworld_env
@@ -53,13 +52,10 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
     from stable_baselines3 import SAC
     from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
 
+    saved = finished_run(cfg)
+    if saved is not None:
+        return saved
     run_dir = Path(cfg.run_dir)
-    done = run_dir / "metrics.json"
-    current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    if done.is_file():
-        saved = json.loads(done.read_text())
-        if all(saved["settings"].get(k) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS):
-            return saved
     t_start = time.perf_counter()
     torch.set_num_threads(cfg.torch_threads)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -93,7 +89,7 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
         "totals": {"updates": int(model._n_updates), "autonomous": int(model.num_timesteps), "env_steps": env.env_steps},
         "wall_time_s": time.perf_counter() - t_start, "settings": dataclasses.asdict(cfg), "run_dir": str(run_dir),
     }
-    atomic_json_dump(metrics, done)
+    atomic_json_dump(metrics, run_dir / "metrics.json")
     eval_env.close()
     print(f"{log_line}base {metrics['base_sr']:.2f} -> adapted {metrics['adapted_sr']:.2f} ({metrics['gain']:+.2f}) in {metrics['wall_time_s']:.0f} s", flush=True)
     return metrics

@@ -8,7 +8,6 @@ import torch
 from tensordict.nn import TensorDictModuleBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
-from fdtorchrl import keys
 from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.policies.steered import ChunkExecutor
 

@@ -1,7 +1,6 @@
 """DSRL's noise-space env and the transitions DSRL derives from ordinary rollouts."""
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from torchrl.envs.utils import check_env_specs
 

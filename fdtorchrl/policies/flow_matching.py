@@ -6,7 +6,6 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from torch import nn
 
 from fdtorchrl.modules.normalizer import Normalizer, mlp
 from fdtorchrl.policies.base import GenerativePolicy
