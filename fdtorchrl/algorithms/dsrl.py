@@ -94,10 +94,7 @@ class DSRL(Adapter):
         self.action_spec = Bounded(-config.bound, config.bound, (d,), dtype=torch.float32)
 
         def norm() -> Normalizer:
-            n = Normalizer(obs_dim)
-            if getattr(base, "obs_norm", None) is not None:
-                n.load_state_dict(base.obs_norm.state_dict())
-            return n
+            return Normalizer(obs_dim).copy_from(base)
 
         policy_net = nn.Sequential(norm(), mlp(obs_dim, 2 * d, config.hidden, config.depth), NormalParamExtractor())
         self.actor_net = ProbabilisticActor(

@@ -87,9 +87,7 @@ class FlowDAgger(Adapter):
         )
         self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity)
         self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
-        norm = getattr(base, "obs_norm", None)
-        if norm is not None:
-            self.noise_policy.module.obs_norm.load_state_dict(norm.state_dict())
+        self.noise_policy.module.obs_norm.copy_from(base)
         self.loss = FlowDAggerLoss(self.noise_policy)
         self.deployed = copy.deepcopy(self.noise_policy).requires_grad_(False) if config.ema_decay > 0 else self.noise_policy
         self.optimizer = torch.optim.Adam(self.noise_policy.parameters(), lr=config.lr)

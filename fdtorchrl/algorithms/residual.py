@@ -77,9 +77,7 @@ class ResidualDAgger(SupervisedAdapter):
     def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int):
         self.base, self.config = base, config
         self.residual = ResidualNet(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
-        norm = getattr(base, "obs_norm", None)
-        if norm is not None:
-            self.residual.obs_norm.load_state_dict(norm.state_dict())
+        self.residual.obs_norm.copy_from(base)
         super().__init__(list(self.residual.parameters()), lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
         self.target_noise = torch.Generator().manual_seed(config.seed + 7919)
         self.actor = ResidualPolicy(base, self.residual, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))

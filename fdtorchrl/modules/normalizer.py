@@ -29,6 +29,14 @@ class Normalizer(nn.Module):
         self.std.copy_(flat.std(0).clamp_min(self.eps))
         return self
 
+    @torch.no_grad()
+    def copy_from(self, module: nn.Module) -> "Normalizer":
+        """Take the statistics of ``module.obs_norm`` (e.g. a base policy's) when it has one; returns ``self``."""
+        other = getattr(module, "obs_norm", None)
+        if other is not None:
+            self.load_state_dict(other.state_dict())
+        return self
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return (x - self.mean) / self.std
 
