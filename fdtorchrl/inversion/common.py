@@ -14,8 +14,9 @@ class InversionResult:
 
     Attributes:
         noise: ``w*`` ``[N, H, A]``.
-        step_residual: ``[N, K]`` max-abs residual ``|g(x) - x|`` of each step's implicit equation
-            at the returned iterate (per-step solvers). NaN for inverters without a per-step solve.
+        step_residual: ``[N, K]`` last measured max-abs residual ``|g(x) - x|`` of each step's implicit
+            equation (per-step solvers; the step returns ``g(x)``, one contraction further). NaN for
+            inverters without a per-step solve.
         contraction: ``[N, K]`` ratio of the first two fixed-point residuals of each step, an
             estimate of ``dt * L``; ``>= 1`` flags a step whose fixed point does not contract.
             NaN where undefined (explicit steps, or a step already solved by its first iterate).
