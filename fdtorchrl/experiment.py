@@ -34,6 +34,9 @@ from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig, load_or_pretra
 log = logging.getLogger(__name__)
 
 
+_LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
+
+
 @dataclass
 class ExperimentConfig:
     """The main job's settings; every field can be overridden from the command line.
@@ -86,6 +89,8 @@ class ExperimentConfig:
     logger: str = "csv"
 
     def __post_init__(self):
+        if self.logger and self.logger not in _LOGGER_PACKAGES:
+            raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in ("disagreement", "random", "both"):
             raise ValueError(f"gate must be 'disagreement', 'random' or 'both', got {self.gate!r}")
         if self.episodes < 0 or self.eval_every < 1 or self.eval_episodes < 1:
@@ -96,15 +101,10 @@ class ExperimentConfig:
         return dataclasses.replace(self.base, task=self.task, seed=seed)
 
 
-_LOGGER_PACKAGES = {"csv": None, "tensorboard": "tensorboard", "wandb": "wandb"}
-
-
 def make_logger(cfg: ExperimentConfig, run_dir: Path):
     """TorchRL's logger named by ``cfg.logger`` (``None`` for ``""``); a missing package is named."""
     if not cfg.logger:
         return None
-    if cfg.logger not in _LOGGER_PACKAGES:
-        raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {cfg.logger!r}")
     from torchrl.record.loggers import get_logger
 
     try:

@@ -56,7 +56,7 @@ class SFT(SupervisedAdapter):
 
     def __init__(self, config: SFTConfig, base: GenerativePolicy):
         self.policy = copy.deepcopy(base).requires_grad_(True).eval()
-        super().__init__(list(self.policy.parameters()), lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
+        super().__init__(list(self.policy.parameters()), config)
         self.horizon = base.noise_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
 
@@ -98,7 +98,7 @@ class LoRADAgger(SupervisedAdapter):
         self.policy.requires_grad_(False)
         for p in params:
             p.requires_grad_(True)
-        super().__init__(params, lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
+        super().__init__(params, config)
         self.config = config
         self.horizon = base.noise_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))

@@ -78,7 +78,7 @@ class ResidualDAgger(SupervisedAdapter):
         self.base, self.config = base, config
         self.residual = ResidualNet(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
         self.residual.obs_norm.copy_from(base)
-        super().__init__(list(self.residual.parameters()), lr=config.lr, batch_size=config.batch_size, updates_per_episode=config.updates_per_episode, capacity=config.capacity)
+        super().__init__(list(self.residual.parameters()), config)
         self.target_noise = torch.Generator().manual_seed(config.seed + 7919)
         self.actor = ResidualPolicy(base, self.residual, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
 

@@ -44,13 +44,13 @@ class SupervisedAdapter(Adapter):
     :meth:`chunks` (what a rollout contributes) and :meth:`loss`.
     """
 
-    def __init__(self, params: list[torch.nn.Parameter], *, lr: float, batch_size: int, updates_per_episode: int, capacity: int):
-        if lr <= 0 or batch_size < 1 or updates_per_episode < 0 or capacity < 1:
-            raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, capacity >= 1; got {lr}, {batch_size}, {updates_per_episode}, {capacity}")
-        self.params = list(params)
-        self.optimizer = torch.optim.Adam(self.params, lr=lr)
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size)
-        self.updates_per_episode = updates_per_episode
+    def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig):
+        c = config
+        if c.lr <= 0 or c.batch_size < 1 or c.updates_per_episode < 0 or c.capacity < 1:
+            raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, capacity >= 1; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}")
+        self.optimizer = torch.optim.Adam(list(params), lr=c.lr)
+        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.capacity), batch_size=c.batch_size)
+        self.updates_per_episode = c.updates_per_episode
         self.num_updates = 0
 
     @abstractmethod
