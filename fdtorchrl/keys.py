@@ -24,6 +24,7 @@ PROPOSED_ACTION = "proposed_action"  # the policy's action before any operator t
 # Operator.
 EXPERT_ACTION = "expert_action"  # what the operator would do at this step
 INTERVENED = "intervened"  # True where the operator's action was executed
+TIMESTAMP = "timestamp"  # wall-clock time (s since the epoch, float64) when the step's action was chosen
 
 # Chunked training data.
 EXPERT_CHUNK = "expert_chunk"  # a*: H executed expert actions, [*B, H, A]

@@ -8,15 +8,22 @@ on the algorithm's name. Add an algorithm with :func:`register`::
         lr: float = 1e-3
 
     @register("mine", MyConfig)
-    def build_mine(config: MyConfig, base: GenerativePolicy, *, obs_dim: int) -> Adapter:
+    def build_mine(config: MyConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir=None) -> Adapter:
         ...
+
+An adapter is resumable when :meth:`Adapter.stateful` names what it trains
+and draws from, and :attr:`Adapter.counters` its counters: the session saves
+:meth:`Adapter.state_dict` after every episode.
 """
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, fields
+from functools import reduce
+from pathlib import Path
 from typing import Any, Callable
 
+import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
@@ -49,9 +56,59 @@ class Adapter(ABC):
     def update(self) -> dict[str, float]:
         """Run this round's optimiser steps; returns metrics (``"updates"``: steps taken)."""
 
+    #: attribute paths of int counters restored on resume (e.g. ``"num_updates"``, ``"inversion.num_dropped"``).
+    counters: tuple[str, ...] = ()
+
     def checkpoints(self) -> dict[str, dict]:
         """What to save after a run, by file stem: dicts of plain types and tensors."""
         return {}
+
+    def stateful(self) -> dict[str, Any]:
+        """What a resumed session must restore, by name: modules, optimisers, generators, replay buffers.
+
+        Anything with ``state_dict`` / ``load_state_dict`` (modules, optimisers, TorchRL
+        replay buffers, :class:`~fdtorchrl.data.buffers.DualReplayBuffer`) and
+        :class:`torch.Generator` objects. The frozen base is never listed.
+        """
+        return {}
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything :meth:`stateful` and :attr:`counters` name, as plain types and tensors."""
+        from fdtorchrl.data.storage import buffer_state
+        from torchrl.data import ReplayBuffer
+
+        out: dict[str, Any] = {"counters": {c: _getattr(self, c) for c in self.counters}, "objects": {}}
+        for name, obj in self.stateful().items():
+            if isinstance(obj, torch.Generator):
+                out["objects"][name] = obj.get_state()
+            elif isinstance(obj, ReplayBuffer):
+                out["objects"][name] = buffer_state(obj)
+            else:
+                out["objects"][name] = obj.state_dict()
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` into an adapter built with the same config and base."""
+        from fdtorchrl.data.storage import load_buffer_state
+        from torchrl.data import ReplayBuffer
+
+        objects = self.stateful()
+        if set(objects) != set(state["objects"]):
+            raise ValueError(f"the checkpoint holds state for {sorted(state['objects'])}, but this {type(self).__name__} has {sorted(objects)}")
+        for name, obj in objects.items():
+            if isinstance(obj, torch.Generator):
+                obj.set_state(state["objects"][name])
+            elif isinstance(obj, ReplayBuffer):
+                load_buffer_state(obj, state["objects"][name])
+            else:
+                obj.load_state_dict(state["objects"][name])
+        for c, v in state["counters"].items():
+            head, _, leaf = c.rpartition(".")
+            setattr(_getattr(self, head) if head else self, leaf, v)
+
+
+def _getattr(obj: Any, path: str) -> Any:
+    return reduce(getattr, path.split("."), obj)
 
 
 Builder = Callable[..., Adapter]
@@ -67,7 +124,10 @@ ALGORITHMS: dict[str, _Entry] = {}
 
 
 def register(name: str, config_cls: type) -> Callable[[Builder], Builder]:
-    """Decorator: register ``builder(config, base, *, obs_dim) -> Adapter`` under ``name``."""
+    """Decorator: register ``builder(config, base, *, obs_dim, storage_dir) -> Adapter`` under ``name``.
+
+    ``storage_dir`` (``None``: in memory) is where the adapter keeps its replay buffers on disk.
+    """
 
     def deco(builder: Builder) -> Builder:
         if name in ALGORITHMS:
@@ -94,13 +154,16 @@ def make_config(name: str, **overrides) -> Any:
     return cls(**overrides)
 
 
-def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None = None) -> Adapter:
-    """Build algorithm ``name`` around the frozen ``base`` (``config`` defaults to its dataclass defaults)."""
+def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None = None, storage_dir: str | Path | None = None) -> Adapter:
+    """Build algorithm ``name`` around the frozen ``base`` (``config`` defaults to its dataclass defaults).
+
+    With ``storage_dir`` the adapter's replay buffers live on disk under it (memory-mapped).
+    """
     entry = _entry(name)
     config = entry.config_cls() if config is None else config
     if not isinstance(config, entry.config_cls):
         raise TypeError(f"algorithm {name!r} expects a {entry.config_cls.__name__}, got {type(config).__name__}")
-    adapter = entry.builder(config, base, obs_dim=obs_dim)
+    adapter = entry.builder(config, base, obs_dim=obs_dim, storage_dir=None if storage_dir is None else Path(storage_dir))
     if adapter.collects not in COLLECTS:
         raise ValueError(f"algorithm {name!r} collects {adapter.collects!r}; expected one of {COLLECTS}")
     return adapter

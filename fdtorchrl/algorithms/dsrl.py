@@ -12,18 +12,21 @@ Evaluation runs the actor's mode (``ExplorationType.DETERMINISTIC``).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictModuleBase
 from torch import nn
-from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import Bounded, TensorDictReplayBuffer
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, register
 from fdtorchrl.data.chunks import chunk_transitions
+from fdtorchrl.data.storage import make_storage
 from fdtorchrl.modules.normalizer import Normalizer, mlp
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -88,7 +91,9 @@ class SACNoise(TensorDictModuleBase):
 class DSRL(Adapter):
     collects = "autonomous"
 
-    def __init__(self, config: DSRLConfig, base: GenerativePolicy, *, obs_dim: int):
+    counters = ("num_updates",)
+
+    def __init__(self, config: DSRLConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.config, self.base = config, base
         d = base.noise_shape[0] * base.noise_shape[1]
         self.action_spec = Bounded(-config.bound, config.bound, (d,), dtype=torch.float32)
@@ -111,7 +116,7 @@ class DSRL(Adapter):
         self.optim_actor = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=config.lr)
         self.optim_critic = torch.optim.Adam(self.loss.qvalue_network_params.flatten_keys().values(), lr=config.lr)
         self.optim_alpha = torch.optim.Adam([self.loss.log_alpha], lr=config.lr)
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(config.capacity), batch_size=config.batch_size)
+        self.buffer = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "transitions"), batch_size=config.batch_size)
         self.actor = SteeredPolicy(base, SACNoise(self.actor_net, base.noise_shape))
         self.num_updates = 0
 
@@ -139,12 +144,16 @@ class DSRL(Adapter):
         self.num_updates += n
         return {"updates": n, **{k: v / n for k, v in sums.items()}}
 
+    def stateful(self) -> dict[str, Any]:
+        opts = {"optim_actor": self.optim_actor, "optim_critic": self.optim_critic, "optim_alpha": self.optim_alpha}
+        return {"loss": self.loss, "buffer": self.buffer, **opts}
+
     def checkpoints(self) -> dict[str, dict]:
         return {"dsrl_actor": {"state_dict": self.actor_net.state_dict(), "hidden": self.config.hidden, "depth": self.config.depth, "bound": self.config.bound}}
 
 
 @register("dsrl", DSRLConfig)
-def build_dsrl(config: DSRLConfig, base: GenerativePolicy, *, obs_dim: int) -> DSRL:
+def build_dsrl(config: DSRLConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> DSRL:
     if config.reward not in ("success", "dense"):
         raise ValueError(f"reward must be 'success' or 'dense', got {config.reward!r}")
-    return DSRL(config, base, obs_dim=obs_dim)
+    return DSRL(config, base, obs_dim=obs_dim, storage_dir=storage_dir)

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -54,9 +56,9 @@ class SFTConfig(SupervisedConfig):
 class SFT(SupervisedAdapter):
     collects = "demonstration"
 
-    def __init__(self, config: SFTConfig, base: GenerativePolicy):
+    def __init__(self, config: SFTConfig, base: GenerativePolicy, storage_dir: Path | None = None):
         self.policy = copy.deepcopy(base).requires_grad_(True).eval()
-        super().__init__(list(self.policy.parameters()), config)
+        super().__init__(list(self.policy.parameters()), config, storage_dir)
         self.horizon = base.noise_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
 
@@ -66,13 +68,16 @@ class SFT(SupervisedAdapter):
     def loss(self, batch: TensorDictBase) -> torch.Tensor:
         return self.policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
 
+    def stateful(self) -> dict[str, Any]:
+        return {**super().stateful(), "policy": self.policy}
+
     def checkpoints(self) -> dict[str, dict]:
         return {"sft_policy": self.policy.checkpoint()}
 
 
 @register("sft", SFTConfig)
-def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int) -> SFT:
-    return SFT(config, base)
+def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> SFT:
+    return SFT(config, base, storage_dir)
 
 
 @dataclass
@@ -89,7 +94,7 @@ class LoRADAggerConfig(CorrectionConfig):
 
 
 class LoRADAgger(SupervisedAdapter):
-    def __init__(self, config: LoRADAggerConfig, base: GenerativePolicy):
+    def __init__(self, config: LoRADAggerConfig, base: GenerativePolicy, storage_dir: Path | None = None):
         self.policy = copy.deepcopy(base).eval()
         velocity_net = getattr(self.policy, "net", None)
         if velocity_net is None:
@@ -98,7 +103,7 @@ class LoRADAgger(SupervisedAdapter):
         self.policy.requires_grad_(False)
         for p in params:
             p.requires_grad_(True)
-        super().__init__(params, config)
+        super().__init__(params, config, storage_dir)
         self.config = config
         self.horizon = base.noise_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
@@ -110,11 +115,14 @@ class LoRADAgger(SupervisedAdapter):
     def loss(self, batch: TensorDictBase) -> torch.Tensor:
         return self.policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
 
+    def stateful(self) -> dict[str, Any]:
+        return {**super().stateful(), "policy": self.policy}
+
     def checkpoints(self) -> dict[str, dict]:
         state = {k: v for k, v in self.policy.state_dict().items() if "lora_" in k}
         return {"lora": {"state_dict": state, "rank": self.config.rank, "alpha": self.config.alpha}}
 
 
 @register("lora_dagger", LoRADAggerConfig)
-def build_lora_dagger(config: LoRADAggerConfig, base: GenerativePolicy, *, obs_dim: int) -> LoRADAgger:
-    return LoRADAgger(config, base)
+def build_lora_dagger(config: LoRADAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> LoRADAgger:
+    return LoRADAgger(config, base, storage_dir)

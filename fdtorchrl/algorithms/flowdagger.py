@@ -2,15 +2,21 @@
 from __future__ import annotations
 
 import copy
+import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter, register
 from fdtorchrl.data.buffers import DualReplayBuffer
+from fdtorchrl import keys
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
+from fdtorchrl.data.storage import make_storage
+from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
 from fdtorchrl.modules.noise_policy import StandardNormalNoise, make_noise_policy
 from fdtorchrl.objectives.flowdagger import FlowDAggerLoss
@@ -31,6 +37,8 @@ class FlowDAggerConfig:
             corrections the base reaches only from atypical noise.
         project_noise_sq_norm: targets with a larger ``||w*||^2 / d`` are scaled back onto that
             sphere before the filters (``None``: no projection).
+        action_bound: correction chunks with an action outside ``[-action_bound, action_bound]``
+            (or a NaN / inf) are dropped before anything is stored, and counted (``None``: no bound).
         chunk_stride: one correction chunk every this many steps of a takeover.
         successful_only: the autonomous buffer takes chunks of successful episodes only.
         batch_size: samples per update, half from each buffer.
@@ -49,6 +57,7 @@ class FlowDAggerConfig:
     max_recon_error: float | None = 1e-2
     max_noise_sq_norm: float | None = 3.0
     project_noise_sq_norm: float | None = None
+    action_bound: float | None = 1.0
     chunk_stride: int = 1
     successful_only: bool = True
     batch_size: int = 256
@@ -74,18 +83,25 @@ class FlowDAgger(Adapter):
 
     Attributes:
         noise_policy: the only trained module.
+        corrections: every accepted correction as raw data (observation, the policy's proposed
+            actions, the expert chunk, episode, step, timestamp), independent of its inverted
+            target: :meth:`reinvert` recomputes the targets from it.
         buffers: :class:`DualReplayBuffer` with :class:`ActionInversion` on its intervention write path.
         loss: :class:`FlowDAggerLoss`.
     """
 
-    def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int):
+    counters = ("num_updates", "num_rejected", "_episodes", "inversion.num_kept", "inversion.num_dropped", "inversion.num_unconverged")
+
+    def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.config = config
         self.base = base
         self.inversion = ActionInversion(
             base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
             project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
         )
-        self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity)
+        self.obs_dim = obs_dim
+        self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections"))
+        self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity, directory=storage_dir)
         self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
         self.noise_policy.module.obs_norm.copy_from(base)
         self.loss = FlowDAggerLoss(self.noise_policy)
@@ -94,15 +110,53 @@ class FlowDAgger(Adapter):
         self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
         self.actor = SteeredPolicy(base, self.gaussian)
         self.num_updates = 0
+        self.num_rejected = 0  # correction chunks dropped at the boundary (NaN / inf / out of bounds)
         self._episodes = 0
 
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         corrections = correction_chunks(rollout, self.base.noise_shape[0], stride=self.config.chunk_stride, episode_offset=self._episodes)
         self._episodes += rollout.batch_size[0]
+        out = self.observe_corrections(corrections)
+        out["autonomous"] = self.buffers.extend_autonomous(autonomous_chunks(rollout, successful_only=self.config.successful_only))
+        return out
+
+    def observe_corrections(self, corrections: TensorDictBase) -> dict[str, float]:
+        """Record, invert and store correction chunks (``"observation"``, ``"expert_chunk"``, ...).
+
+        A malformed batch raises before anything is stored; rows with bad values are dropped
+        (``"rejected"``); inverted chunks the filters refuse are ``"dropped"``.
+        """
+        n = corrections.batch_size[0] if corrections.batch_dims else 0
+        corrections, rejected = screen_chunks(corrections, self.base.noise_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim)
+        self.num_rejected += rejected
+        if corrections.batch_size[0]:
+            self.corrections.extend(raw_record(corrections))
         dropped_before = self.inversion.num_dropped
         kept = self.buffers.extend_interventions(corrections)
-        auto = self.buffers.extend_autonomous(autonomous_chunks(rollout, successful_only=self.config.successful_only))
-        return {"corrections": corrections.batch_size[0], "kept": kept, "dropped": self.inversion.num_dropped - dropped_before, "autonomous": auto}
+        return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before}
+
+    def reinvert(self) -> dict[str, int]:
+        """Recompute every intervention target from :attr:`corrections` with the current inversion.
+
+        For a new base, inverter or filter: build the adapter with the new settings, load
+        the session's state, call this. Returns the numbers kept and dropped.
+        """
+        self.buffers.interventions.empty()
+        self.inversion.num_kept = self.inversion.num_dropped = self.inversion.num_unconverged = 0
+        raw = self.corrections[:] if len(self.corrections) else None
+        kept = self.buffers.extend_interventions(raw.clone()) if raw is not None else 0
+        return {"kept": kept, "dropped": self.inversion.num_dropped}
+
+    def stateful(self) -> dict[str, Any]:
+        objects = {"noise_policy": self.noise_policy, "optimizer": self.optimizer, "gaussian": self.gaussian.generator, "corrections": self.corrections, "buffers": self.buffers}
+        if self.deployed is not self.noise_policy:
+            objects["deployed"] = self.deployed
+        return objects
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if self.num_updates:
+            self.actor.noise_source = self.deployed
 
     def update(self) -> dict[str, float]:
         if len(self.buffers) == 0 or self.config.updates_per_episode == 0:
@@ -129,6 +183,23 @@ class FlowDAgger(Adapter):
         return {"noise_policy": {"state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden, "depth": self.config.depth}}
 
 
+def raw_record(corrections: TensorDictBase) -> TensorDictBase:
+    """The raw fields of correction chunks, float32, missing ones filled (proposed: NaN, episode / step: -1, timestamp: now)."""
+    n = corrections.batch_size[0]
+    chunks = corrections.get(keys.EXPERT_CHUNK).float()
+    return TensorDict(
+        {
+            keys.OBS: corrections.get(keys.OBS).float(),
+            keys.EXPERT_CHUNK: chunks,
+            keys.PROPOSED_ACTION: corrections.get(keys.PROPOSED_ACTION, torch.full_like(chunks, float("nan"))).float(),
+            keys.EPISODE: corrections.get(keys.EPISODE, torch.full((n,), -1, dtype=torch.long)).long(),
+            keys.STEP: corrections.get(keys.STEP, torch.full((n,), -1, dtype=torch.long)).long(),
+            keys.TIMESTAMP: corrections.get(keys.TIMESTAMP, torch.full((n,), time.time(), dtype=torch.float64)).double(),
+        },
+        batch_size=[n],
+    )
+
+
 @register("flowdagger", FlowDAggerConfig)
-def build_flowdagger(config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int) -> FlowDAgger:
-    return FlowDAgger(config, base, obs_dim=obs_dim)
+def build_flowdagger(config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> FlowDAgger:
+    return FlowDAgger(config, base, obs_dim=obs_dim, storage_dir=storage_dir)

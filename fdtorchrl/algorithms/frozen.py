@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -25,6 +27,9 @@ class FrozenBase(Adapter):
     def __init__(self, base: GenerativePolicy, *, seed: int):
         self.actor = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed)))
 
+    def stateful(self) -> dict[str, Any]:
+        return {"noise": self.actor.noise_source.generator}
+
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         return {}
 
@@ -33,5 +38,5 @@ class FrozenBase(Adapter):
 
 
 @register("frozen", FrozenConfig)
-def build_frozen(config: FrozenConfig, base: GenerativePolicy, *, obs_dim: int) -> FrozenBase:
+def build_frozen(config: FrozenConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> FrozenBase:
     return FrozenBase(base, seed=config.seed)

@@ -9,6 +9,8 @@ observation a base chunk is drawn (as at deployment) and the network regresses
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -74,11 +76,11 @@ class ResidualDAggerConfig(CorrectionConfig):
 
 
 class ResidualDAgger(SupervisedAdapter):
-    def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int):
+    def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.base, self.config = base, config
         self.residual = ResidualNet(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
         self.residual.obs_norm.copy_from(base)
-        super().__init__(list(self.residual.parameters()), config)
+        super().__init__(list(self.residual.parameters()), config, storage_dir)
         self.target_noise = torch.Generator().manual_seed(config.seed + 7919)
         self.actor = ResidualPolicy(base, self.residual, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
 
@@ -95,10 +97,13 @@ class ResidualDAgger(SupervisedAdapter):
     def loss(self, batch: TensorDictBase) -> torch.Tensor:
         return (self.residual(batch.get(keys.OBS), batch.get(BASE_CHUNK)) - batch.get(RESIDUAL_TARGET)).pow(2).mean()
 
+    def stateful(self) -> dict[str, Any]:
+        return {**super().stateful(), "residual": self.residual, "target_noise": self.target_noise}
+
     def checkpoints(self) -> dict[str, dict]:
         return {"residual": {"state_dict": self.residual.state_dict(), "hidden": self.config.hidden, "depth": self.config.depth}}
 
 
 @register("residual_dagger", ResidualDAggerConfig)
-def build_residual_dagger(config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int) -> ResidualDAgger:
-    return ResidualDAgger(config, base, obs_dim=obs_dim)
+def build_residual_dagger(config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> ResidualDAgger:
+    return ResidualDAgger(config, base, obs_dim=obs_dim, storage_dir=storage_dir)

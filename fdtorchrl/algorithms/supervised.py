@@ -3,12 +3,15 @@ from __future__ import annotations
 
 from abc import abstractmethod
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter
+from fdtorchrl.data.storage import make_storage
 
 
 @dataclass
@@ -40,18 +43,24 @@ class CorrectionConfig(SupervisedConfig):
 class SupervisedAdapter(Adapter):
     """Stores chunks from each rollout and regresses on them for ``updates_per_episode`` steps.
 
-    Subclasses set :attr:`actor`, pass the trained parameters, and define
-    :meth:`chunks` (what a rollout contributes) and :meth:`loss`.
+    Subclasses set :attr:`actor` (whose ``noise_source`` draws N(0, I)), pass the trained
+    parameters, define :meth:`chunks` (what a rollout contributes) and :meth:`loss`, and add
+    the trained module to :meth:`stateful`. With ``storage_dir`` the buffer lives on disk.
     """
 
-    def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig):
+    counters = ("num_updates",)
+
+    def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig, storage_dir: Path | None = None):
         c = config
         if c.lr <= 0 or c.batch_size < 1 or c.updates_per_episode < 0 or c.capacity < 1:
             raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, capacity >= 1; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}")
         self.optimizer = torch.optim.Adam(list(params), lr=c.lr)
-        self.buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(c.capacity), batch_size=c.batch_size)
+        self.buffer = TensorDictReplayBuffer(storage=make_storage(c.capacity, None if storage_dir is None else storage_dir / "chunks"), batch_size=c.batch_size)
         self.updates_per_episode = c.updates_per_episode
         self.num_updates = 0
+
+    def stateful(self) -> dict[str, Any]:
+        return {"optimizer": self.optimizer, "buffer": self.buffer, "noise": self.actor.noise_source.generator}
 
     @abstractmethod
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:

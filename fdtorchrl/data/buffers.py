@@ -1,13 +1,14 @@
 """The two replay buffers of FlowDAgger, sampled 50/50."""
 from __future__ import annotations
 
-from typing import Callable
+from pathlib import Path
+from typing import Any
 
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, ReplayBufferEnsemble, TensorDictReplayBuffer
+from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
-from torchrl.data.replay_buffers.storages import Storage
 
+from fdtorchrl.data.storage import buffer_state, load_buffer_state, make_storage
 from fdtorchrl.inversion.transform import ActionInversion
 
 
@@ -26,8 +27,8 @@ class DualReplayBuffer:
     Keyword Args:
         batch_size: samples per batch (even).
         capacity: items per buffer.
-        storage: factory ``capacity -> Storage`` (default :class:`LazyTensorStorage`; pass a
-            ``LazyMemmapStorage`` factory for buffers on disk).
+        directory: keep both buffers on disk, memory-mapped under ``directory/interventions``
+            and ``directory/autonomous`` (``None``: in memory). See :mod:`fdtorchrl.data.storage`.
     """
 
     def __init__(
@@ -36,16 +37,17 @@ class DualReplayBuffer:
         *,
         batch_size: int = 256,
         capacity: int = 20_000,
-        storage: Callable[[int], Storage] = LazyTensorStorage,
+        directory: str | Path | None = None,
     ):
         if batch_size < 2 or batch_size % 2:
             raise ValueError(f"batch_size must be even and >= 2 for a 50/50 split, got {batch_size}")
         self.batch_size = batch_size
         self.inversion = inversion
-        self.interventions = TensorDictReplayBuffer(storage=storage(capacity), sampler=RandomSampler(), batch_size=batch_size // 2)
+        sub = (lambda name: None) if directory is None else (lambda name: Path(directory) / name)
+        self.interventions = TensorDictReplayBuffer(storage=make_storage(capacity, sub("interventions")), sampler=RandomSampler(), batch_size=batch_size // 2)
         if inversion is not None:
             self.interventions.append_transform(inversion, invert=True)
-        self.autonomous = TensorDictReplayBuffer(storage=storage(capacity), sampler=RandomSampler(), batch_size=batch_size // 2)
+        self.autonomous = TensorDictReplayBuffer(storage=make_storage(capacity, sub("autonomous")), sampler=RandomSampler(), batch_size=batch_size // 2)
         self._both = ReplayBufferEnsemble(self.interventions, self.autonomous, sample_from_all=True, batch_size=batch_size)
 
     def extend_interventions(self, chunks: TensorDictBase) -> int:
@@ -70,3 +72,10 @@ class DualReplayBuffer:
         if n_int or n_auto:
             return (self.interventions if n_int else self.autonomous).sample(self.batch_size)
         raise RuntimeError("both replay buffers are empty: nothing to sample")
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"interventions": buffer_state(self.interventions), "autonomous": buffer_state(self.autonomous)}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        load_buffer_state(self.interventions, state["interventions"])
+        load_buffer_state(self.autonomous, state["autonomous"])

@@ -34,7 +34,8 @@ def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1,
 
     Returns a ``[N]`` TensorDict with ``"observation"`` (at the chunk start),
     ``"expert_chunk"`` ``[N, H, A]``, ``"proposed_action"`` (the policy's actions
-    over the same steps), ``"episode"`` and ``"step"``.
+    over the same steps), ``"episode"``, ``"step"`` and, when the rollout has it,
+    ``"timestamp"`` (of the chunk's first step).
     """
     if horizon < 1 or stride < 1:
         raise ValueError(f"need horizon >= 1 and stride >= 1, got horizon={horizon}, stride={stride}")
@@ -62,6 +63,7 @@ def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1,
                 keys.PROPOSED_ACTION: torch.zeros(0, horizon, act_dim),
                 keys.EPISODE: torch.zeros(0, dtype=torch.long),
                 keys.STEP: torch.zeros(0, dtype=torch.long),
+                **({keys.TIMESTAMP: torch.zeros(0, dtype=torch.float64)} if keys.TIMESTAMP in rollout.keys() else {}),
             },
             batch_size=[0],
         )
@@ -75,6 +77,7 @@ def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1,
             keys.PROPOSED_ACTION: rollout.get(keys.PROPOSED_ACTION)[b_idx[:, None], window],
             keys.EPISODE: torch.tensor([r[2] for r in rows]),
             keys.STEP: torch.tensor([r[3] for r in rows]),
+            **({keys.TIMESTAMP: rollout.get(keys.TIMESTAMP).reshape(rollout.batch_size)[b_idx, s_idx]} if keys.TIMESTAMP in rollout.keys() else {}),
         },
         batch_size=[len(rows)],
     )

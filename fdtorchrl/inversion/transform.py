@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import inspect
+import logging
 
 import torch
 from tensordict import TensorDictBase
@@ -10,6 +11,8 @@ from torchrl.envs.transforms import Transform
 from fdtorchrl import keys
 from fdtorchrl.inversion.solvers import get_inverter
 from fdtorchrl.policies.base import GenerativePolicy
+
+log = logging.getLogger(__name__)
 
 
 def validate_chunks(obs: torch.Tensor, chunks: torch.Tensor, noise_shape: tuple[int, int]) -> None:
@@ -120,6 +123,9 @@ class ActionInversion(Transform):
         self.num_unconverged += int((~td.get(keys.INV_CONVERGED)).sum())
         self.num_kept += int(keep.sum())
         self.num_dropped += int((~keep).sum())
+        if not keep.all():
+            noncontracting = int(((td.get(keys.INV_CONTRACTION) >= 1) & ~keep).sum())
+            log.info("inversion dropped %d of %d chunks (%d with a non-contracting step, dt*L >= 1)", int((~keep).sum()), keep.numel(), noncontracting)
         return td[keep]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
