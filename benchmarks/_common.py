@@ -1,6 +1,7 @@
 """Shared by the benchmarks: where a result ran, and how it is written."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -10,7 +11,7 @@ from pathlib import Path
 import torch
 
 RESULTS = Path(__file__).parent / "results"
-NOT_RESULT_SETTINGS = ("run_dir", "progress", "logger")  # settings a finished run may differ in and still count
+NOT_RESULT_SETTINGS = ("run_dir", "progress", "logger", "persist")  # settings a finished run may differ in and still count
 
 
 def machine() -> dict:
@@ -45,28 +46,40 @@ def quiet() -> None:
 
 def finished_run(cfg) -> dict | None:
     """The metrics in ``cfg.run_dir`` if that run finished with the same settings (``NOT_RESULT_SETTINGS`` aside)."""
-    import dataclasses
-
     done = Path(cfg.run_dir) / "metrics.json"
     if not done.is_file():
         return None
+    from fdtorchrl.experiment import ExperimentConfig
+
     saved = json.loads(done.read_text())
     current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
-    same = all(saved["settings"].get(k) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
+    defaults = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig()), default=str))
+    # a setting added after the run was made counts as its default
+    same = all(saved["settings"].get(k, defaults[k]) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
     return saved if same else None
 
 
 def run_cell(cfg, *, log_line: str = "") -> dict:
     """``experiment.run(cfg)``, or the metrics of a finished run with the same settings (see :func:`finished_run`).
 
-    Lets a benchmark made of many runs resume where it was interrupted.
+    Lets a benchmark made of many runs resume where it was interrupted: a finished cell is
+    read back, a cell killed mid-way continues from its last checkpoint, a cell with other
+    settings is run again from scratch.
     """
-    from fdtorchrl.experiment import run
+    import shutil
+
+    from fdtorchrl.session import CHECKPOINT, Session, config_from_dict
 
     saved = finished_run(cfg)
     if saved is not None:
         return saved
-    m = run(cfg)
+    run_dir = Path(cfg.run_dir)
+    started = run_dir / "config.json"
+    if (run_dir / CHECKPOINT).exists() and started.is_file() and config_from_dict(json.loads(started.read_text())) == dataclasses.replace(cfg, run_dir=str(run_dir)):
+        m = Session.open(run_dir).run()
+    else:
+        shutil.rmtree(run_dir, ignore_errors=True)
+        m = Session.create(cfg).run()
     print(f"{log_line}base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
     return m
 

@@ -3,33 +3,25 @@
 ``run(ExperimentConfig())`` is the main job: it pretrains (or loads) the base,
 evaluates it, adapts it with the chosen algorithm for ``episodes`` episodes
 with the operator in the loop, evaluates every ``eval_every`` episodes on the
-same fixed initial states, and writes a run directory.
+same fixed initial states, and writes a run directory. The loop itself is
+:class:`fdtorchrl.session.Session` (checkpointed after every episode; ``resume``).
 """
 from __future__ import annotations
 
 import dataclasses
 import logging
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from tqdm.auto import tqdm
 
-import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
-from fdtorchrl import keys
-from fdtorchrl.algorithms.base import build, make_config
-from fdtorchrl.envs.metaworld import make_metaworld_env
-from fdtorchrl.evaluation import evaluate
-from fdtorchrl.io import atomic_json_dump, atomic_torch_save
-from fdtorchrl.modules.noise_policy import StandardNormalNoise
-from fdtorchrl.operators.base import Gate
+from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import MetaWorldExpert
-from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig, load_or_pretrain
+from fdtorchrl.policies.steered import ChunkExecutor
+from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +56,11 @@ class ExperimentConfig:
         torch_threads: intra-op threads of torch (1 is fastest for these small networks on 2 cores).
         logger: TorchRL logger for per-episode and evaluation metrics under ``<run_dir>/logs``:
             ``"csv"``, ``"tensorboard"`` or ``"wandb"`` (when installed), ``""`` for none.
+        persist: keep the replay buffers on disk under ``<run_dir>/buffers`` and checkpoint
+            after every episode, so the session can be resumed (see :mod:`fdtorchrl.session`).
+        operator: who corrects: ``"scripted"`` (MetaWorld's expert), ``"replay"`` (a recorded
+            session, ``replay_from``) or ``"keyboard"`` (teleoperation; needs ``pynput``).
+        replay_from: session directory or exported corrections played back by ``operator="replay"``.
     """
 
     task: str = "assembly-v3"
@@ -87,8 +84,15 @@ class ExperimentConfig:
     progress: bool = True
     torch_threads: int = 1
     logger: str = "csv"
+    persist: bool = True
+    operator: str = "scripted"
+    replay_from: str | None = None
 
     def __post_init__(self):
+        if self.operator not in ("scripted", "replay", "keyboard"):
+            raise ValueError(f"operator must be 'scripted', 'replay' or 'keyboard', got {self.operator!r}")
+        if (self.operator == "replay") != (self.replay_from is not None):
+            raise ValueError(f"operator='replay' needs replay_from (and only it uses it); got operator={self.operator!r}, replay_from={self.replay_from!r}")
         if self.logger and self.logger not in _LOGGER_PACKAGES:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in ("disagreement", "random", "both"):
@@ -114,101 +118,63 @@ def make_logger(cfg: ExperimentConfig, run_dir: Path):
         raise ImportError(f"logger {cfg.logger!r} needs the {pkg!r} package (pip install {pkg}), or pick --logger csv") from err
 
 
-def make_gate(cfg: ExperimentConfig) -> Gate:
-    gen = torch.Generator().manual_seed(cfg.seed + 1)
+def make_gate(cfg: ExperimentConfig, generator: torch.Generator | None = None) -> Gate:
+    gen = torch.Generator().manual_seed(cfg.seed + 1) if generator is None else generator
     disagreement = DisagreementGate(threshold=cfg.disagreement_threshold)
     random = RandomStepGate(low=cfg.random_takeover[0], high=cfg.random_takeover[1], generator=gen)
     return {"disagreement": disagreement, "random": random, "both": AnyGate(disagreement, random)}[cfg.gate]
 
 
-def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor):
-    """What runs the adaptation episodes, as the adapter asks (see ``Adapter.collects``)."""
+def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = None) -> tuple[Operator, Gate, int | None]:
+    """``(operator, gate, takeover_steps)`` as ``cfg.operator`` names them.
+
+    ``"scripted"``: MetaWorld's expert under ``cfg.gate``; ``"replay"``: the corrections
+    recorded in ``cfg.replay_from`` (a session directory or an exported dataset), taking
+    over and handing back where they did; ``"keyboard"``: a person at the keyboard
+    (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`), holding control while the
+    takeover key is down.
+    """
+    if cfg.operator == "scripted":
+        return MetaWorldExpert(cfg.task), make_gate(cfg, generator), cfg.takeover_steps
+    if cfg.operator == "replay":
+        from fdtorchrl.operators.replay import ReplayOperator
+
+        op = ReplayOperator.from_path(cfg.replay_from)
+        return op, op, None
+    from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator
+
+    op = TeleopOperator(KeyboardDevice().start(), action_dim=4)
+    return op, op, None
+
+
+def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None):
+    """What runs the adaptation episodes, as the adapter asks (see ``Adapter.collects``).
+
+    ``rngs`` (``"gate"``, ``"demos"``) are the generators a resumed session restores.
+    """
+    rngs = rngs or {}
     if adapter.collects == "intervention":
-        return InterventionPolicy(executor, MetaWorldExpert(cfg.task), make_gate(cfg), takeover_steps=cfg.takeover_steps)
+        operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate"))
+        return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
     if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
-        return NoisyExpertPolicy(MetaWorldExpert(cfg.task), noise_std=cfg.base.action_noise, generator=torch.Generator().manual_seed(cfg.seed + 2))
+        gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)
+        return NoisyExpertPolicy(MetaWorldExpert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
     return executor
 
 
 def run(cfg: ExperimentConfig) -> dict[str, Any]:
-    """Run the experiment; returns (and writes to ``<run_dir>/metrics.json``) its metrics."""
-    t_start = time.perf_counter()
-    torch.set_num_threads(cfg.torch_threads)
-    run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    """Run the experiment as a new :class:`~fdtorchrl.session.Session`; returns (and writes to
+    ``<run_dir>/metrics.json``) its metrics. A killed run continues with :func:`resume`."""
+    from fdtorchrl.session import Session
 
-    # --- the frozen base -------------------------------------------------
-    base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
-    eval_env = make_metaworld_env(cfg.task, num_envs=cfg.eval_episodes, max_episode_steps=cfg.max_episode_steps)
-    train_env = make_metaworld_env(cfg.task, num_envs=1, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
-    obs_dim = train_env.observation_spec[keys.OBS].shape[-1]
+    return Session.create(cfg).run()
 
-    def eval_point(actor, episode: int) -> dict[str, Any]:
-        res = evaluate(actor, eval_env, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
-        return {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
 
-    base_actor = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed)))
-    base_eval = eval_point(base_actor, 0)
+def resume(run_dir: str | Path) -> dict[str, Any]:
+    """Continue the session in ``run_dir`` from its last checkpoint."""
+    from fdtorchrl.session import Session
 
-    # --- the algorithm and the operator ----------------------------------
-    torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
-    adapter = build(cfg.algorithm, base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo))
-    executor = ChunkExecutor(adapter.actor, execute_steps=cfg.execute_steps)
-    behaviour = make_behaviour(cfg, adapter, executor)
-
-    # --- adaptation: deploy, correct, invert, train ----------------------
-    logger = make_logger(cfg, run_dir)
-    if logger is not None:
-        logger.log_scalar("eval/success_rate", base_eval["success_rate"], step=0)
-    evals = [dict(base_eval)]
-    totals = {"intervened_episodes": 0, "intervened_steps": 0, "successful_episodes": 0, "updates": 0, "kept": 0, "dropped": 0, "corrections": 0, "autonomous": 0, "env_steps": 0}
-    bar = tqdm(range(1, cfg.episodes + 1), desc=f"{cfg.algorithm} on {cfg.task}", disable=not cfg.progress)
-    for episode in bar:
-        behaviour.reset_state()
-        rollout = train_env.rollout(cfg.max_episode_steps, behaviour, break_when_any_done=True)
-        totals["env_steps"] += rollout.numel()
-        if keys.INTERVENED in rollout.keys():
-            steps = int(rollout.get(keys.INTERVENED).sum())
-            totals["intervened_steps"] += steps
-            totals["intervened_episodes"] += int(steps > 0)
-        totals["successful_episodes"] += int(rollout.get((keys.NEXT, keys.SUCCESS)).any())
-        step_metrics = {**adapter.observe(rollout), **adapter.update()}
-        for k, v in step_metrics.items():
-            if k in totals:
-                totals[k] += v
-        if episode % cfg.eval_every == 0 or episode == cfg.episodes:
-            evals.append(eval_point(adapter.actor, episode))
-            if logger is not None:
-                logger.log_scalar("eval/success_rate", evals[-1]["success_rate"], step=episode)
-        if logger is not None:
-            for k, v in step_metrics.items():
-                logger.log_scalar(f"train/{k}", float(v), step=episode)
-        bar.set_postfix(sr=evals[-1]["success_rate"], interventions=totals["intervened_episodes"])
-
-    # --- outputs -----------------------------------------------------------
-    final = evals[-1]
-    metrics = {
-        "task": cfg.task,
-        "algorithm": cfg.algorithm,
-        "seed": cfg.seed,
-        "base_sr": base_eval["success_rate"],
-        "adapted_sr": final["success_rate"],
-        "gain": final["success_rate"] - base_eval["success_rate"],
-        "evaluations": evals,
-        "eval_initial_state_seeds": [cfg.eval_seed + i for i in range(cfg.eval_episodes)],
-        "totals": totals,
-        "wall_time_s": time.perf_counter() - t_start,
-        "settings": dataclasses.asdict(cfg),
-        "run_dir": str(run_dir),
-    }
-    atomic_json_dump(metrics, run_dir / "metrics.json")
-    atomic_torch_save(base.checkpoint(), run_dir / "base.pt")
-    for name, ckpt in adapter.checkpoints().items():
-        atomic_torch_save(ckpt, run_dir / f"{name}.pt")
-    plot_success(evals, base_eval["success_rate"], run_dir / "success_rate.png", title=f"{cfg.algorithm} on {cfg.task} (seed {cfg.seed})")
-    eval_env.close()
-    train_env.close()
-    return metrics
+    return Session.open(run_dir).run()
 
 
 def plot_success(evals: list[dict], base_sr: float, path: Path, *, title: str) -> None:

@@ -10,7 +10,8 @@ from typing import Any
 import torch
 
 
-def _atomic_write(path: Path, write) -> None:
+def atomic_write(path: Path, write) -> None:
+    """Call ``write(f)`` on a temporary file beside ``path``, fsync it, then rename it onto ``path``."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -26,11 +27,11 @@ def _atomic_write(path: Path, write) -> None:
 
 def atomic_torch_save(obj: Any, path: str | Path) -> None:
     """``torch.save`` to a temporary file, then rename: a crash leaves the old file intact."""
-    _atomic_write(Path(path), lambda f: torch.save(obj, f))
+    atomic_write(Path(path), lambda f: torch.save(obj, f))
 
 
 def atomic_json_dump(obj: Any, path: str | Path) -> None:
-    _atomic_write(Path(path), lambda f: f.write(json.dumps(obj, indent=2, default=str).encode()))
+    atomic_write(Path(path), lambda f: f.write(json.dumps(obj, indent=2, default=str).encode()))
 
 
 def safe_torch_load(path: str | Path) -> Any:

@@ -4,29 +4,10 @@ import json
 import pytest
 import torch
 
-from fdtorchrl.experiment import ExperimentConfig, run
+from fdtorchrl.experiment import run
 from fdtorchrl.io import safe_torch_load
 from fdtorchrl.pretrain import PretrainConfig
-
-
-def tiny_config(tmp_path, **overrides) -> ExperimentConfig:
-    """A real MetaWorld run at toy scale: 2-demo base, 40-step episodes, random-step takeovers."""
-    settings = dict(
-        task="assembly-v3",
-        episodes=3,
-        eval_every=3,
-        eval_episodes=2,
-        max_episode_steps=40,
-        gate="random",
-        random_takeover=(2, 10),
-        takeover_steps=12,
-        base=PretrainConfig(num_demos=2, train_steps=30, hidden=32, depth=1, batch_size=32),
-        algo={"updates_per_episode": 4, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0, "max_noise_sq_norm": None},
-        run_dir=str(tmp_path / "run"),
-        cache_dir=str(tmp_path / "cache"),
-        progress=False,
-    )
-    return ExperimentConfig(**{**settings, **overrides})
+from tiny import tiny_config
 
 
 def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path):

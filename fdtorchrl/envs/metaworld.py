@@ -153,3 +153,22 @@ def make_metaworld_env(
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+def _tasks(env) -> list[MetaWorldTask]:
+    gym_env = env.base_env._env if hasattr(env, "base_env") else env._env
+    return list(gym_env.envs) if hasattr(gym_env, "envs") else [gym_env]
+
+
+def episode_rng_state(env) -> list[dict]:
+    """The episode generators' states of every copy of a :func:`make_metaworld_env` env."""
+    return [task._episodes.bit_generator.state for task in _tasks(env)]
+
+
+def set_episode_rng_state(env, states: list[dict]) -> None:
+    """Restore :func:`episode_rng_state`: the next episodes start where the saved ones would have."""
+    tasks = _tasks(env)
+    if len(states) != len(tasks):
+        raise ValueError(f"{len(states)} saved episode generators for an env with {len(tasks)} copies")
+    for task, state in zip(tasks, states):
+        task._episodes.bit_generator.state = state

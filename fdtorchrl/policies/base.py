@@ -59,6 +59,16 @@ class GenerativePolicy(nn.Module, ABC):
         self.check_noise(noise, obs.shape[:-1])
         return self.sample_from_cond(self.encode(obs), noise)
 
+    def fingerprint(self) -> str:
+        """A hash of the class, noise shape, step count and every weight: which base a checkpoint belongs to."""
+        import hashlib
+
+        h = hashlib.sha256(f"{type(self).__qualname__}|{tuple(self.noise_shape)}|{self.num_steps}".encode())
+        for name, t in sorted(self.state_dict().items()):
+            h.update(name.encode())
+            h.update(t.detach().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()[:16]
+
     def training_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The family's own training loss on chunks ``actions`` at ``obs`` (fine-tuning baselines use it)."""
         raise NotImplementedError(f"{type(self).__name__} defines no training_loss; SFT and LoRA-DAgger need one")
