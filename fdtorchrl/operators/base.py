@@ -36,5 +36,10 @@ class Gate(ABC):
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         """True where the operator should take control now."""
 
+    def release(self, td: TensorDictBase) -> torch.Tensor:
+        """True where the operator hands control back now (default: never; control then lasts
+        ``takeover_steps``). A device's hand-back signal or a deadman rule overrides this."""
+        return torch.zeros(td.batch_size, dtype=torch.bool)
+
     def reset(self, mask: torch.Tensor) -> None:
         """Called with the envs that just started an episode (override if the gate has state)."""

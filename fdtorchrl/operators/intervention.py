@@ -1,6 +1,8 @@
 """The policy that runs during adaptation: the deployed policy with an operator who may take over."""
 from __future__ import annotations
 
+import time
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -14,8 +16,10 @@ class InterventionPolicy(TensorDictModuleBase):
     """Deploy ``executor``; where ``gate`` fires, the operator acts for ``takeover_steps`` steps.
 
     Every step writes ``"proposed_action"`` (the policy's action), ``"expert_action"``
-    (the operator's) and ``"intervened"``; ``"action"`` is the expert's where
-    intervened. When the operator hands back, the executor replans from the
+    (the operator's), ``"intervened"`` and ``"timestamp"``; ``"action"`` is the expert's where
+    intervened. The operator's actions are checked here, where they enter: a wrong
+    shape, a NaN / inf or an action outside ``action_bound`` raises a ``ValueError``
+    naming the env and the value, before the step runs. When the operator hands back, the executor replans from the
     current state.
 
     Args:
@@ -24,10 +28,13 @@ class InterventionPolicy(TensorDictModuleBase):
         gate: when to take over.
 
     Keyword Args:
-        takeover_steps: steps the operator keeps control (``None``: until the episode ends).
+        takeover_steps: steps the operator keeps control (``None``: until the gate's
+            :meth:`~fdtorchrl.operators.base.Gate.release` or the episode's end).
+        action_bound: the operator's actions must lie in ``[-action_bound, action_bound]`` (``None``: no check).
+        clock: wall-clock source of ``"timestamp"``.
     """
 
-    def __init__(self, executor: ChunkExecutor, operator: Operator, gate: Gate, *, takeover_steps: int | None):
+    def __init__(self, executor: ChunkExecutor, operator: Operator, gate: Gate, *, takeover_steps: int | None, action_bound: float | None = 1.0, clock=time.time):
         super().__init__()
         if takeover_steps is not None and takeover_steps < 1:
             raise ValueError(f"takeover_steps must be >= 1 or None, got {takeover_steps}")
@@ -35,8 +42,10 @@ class InterventionPolicy(TensorDictModuleBase):
         self.operator = operator
         self.gate = gate
         self.takeover_steps = takeover_steps
+        self.action_bound = action_bound
+        self.clock = clock
         self.in_keys = [keys.OBS, keys.STEP_COUNT]
-        self.out_keys = [keys.ACTION, keys.NOISE, keys.CHUNK_START, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED]
+        self.out_keys = [keys.ACTION, keys.NOISE, keys.CHUNK_START, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED, keys.TIMESTAMP]
         self._left: torch.Tensor | None = None
 
     def reset_state(self) -> None:
@@ -52,12 +61,17 @@ class InterventionPolicy(TensorDictModuleBase):
         if started.any():
             self._left[started] = 0
             self.operator.reset(started)
-            self.gate.reset(started)
+            if self.gate is not self.operator:  # a device or a replay is both: reset it once
+                self.gate.reset(started)
         td = self.executor(td)
         proposed = td.get(keys.ACTION)
-        expert = self.operator.act(td.get(keys.OBS)).to(proposed)
+        expert = self.operator.act(td.get(keys.OBS))
+        self._check(expert, proposed)
+        expert = expert.to(proposed)
         td.set(keys.PROPOSED_ACTION, proposed)
         td.set(keys.EXPERT_ACTION, expert)
+        td.set(keys.TIMESTAMP, torch.full((n,), self.clock(), dtype=torch.float64))
+        self._left[self.gate.release(td) & (self._left > 0)] = 0
         take = self.gate(td) & (self._left == 0)
         self._left[take] = self.takeover_steps if self.takeover_steps is not None else torch.iinfo(torch.long).max
         intervened = self._left > 0
@@ -66,3 +80,17 @@ class InterventionPolicy(TensorDictModuleBase):
         td.set(keys.ACTION, torch.where(intervened[:, None], expert, proposed))
         td.set(keys.INTERVENED, intervened[:, None])
         return td
+
+    def _check(self, expert: torch.Tensor, proposed: torch.Tensor) -> None:
+        name = type(self.operator).__name__
+        if not isinstance(expert, torch.Tensor) or expert.shape != proposed.shape:
+            shape = list(expert.shape) if isinstance(expert, torch.Tensor) else type(expert).__name__
+            raise ValueError(f"{name}.act returned {shape}, expected a tensor of shape [B, A] = {list(proposed.shape)}")
+        if not expert.is_floating_point():
+            raise ValueError(f"{name}.act returned dtype {expert.dtype}, expected a floating dtype")
+        bad = ~torch.isfinite(expert).all(-1)
+        if self.action_bound is not None:
+            bad |= (expert.abs() > self.action_bound).any(-1)
+        if bad.any():
+            b = int(bad.nonzero()[0, 0])
+            raise ValueError(f"{name}.act returned {expert[b].tolist()} for env {b}, expected finite actions in [-{self.action_bound}, {self.action_bound}]")

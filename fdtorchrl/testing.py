@@ -1,0 +1,111 @@
+"""Fuzz the path corrections take into a session: malformed chunks and observations (needs ``hypothesis``).
+
+``malformed_corrections(obs_dim, noise_shape)`` is a hypothesis strategy of
+``(kind, TensorDict)`` pairs: a well-formed batch of correction chunks with one
+defect applied to every row. :func:`check_rejected` feeds one into an adapter's
+``observe_corrections`` and checks the contract of :mod:`fdtorchrl.data.validation`:
+a layout defect raises a ``ValueError``, a value defect is dropped and counted,
+and in both cases the bytes of every stored buffer are unchanged. Use them to
+test your own operator or adapter::
+
+    from hypothesis import given
+    @given(malformed_corrections(39, (4, 4)))
+    def test_my_adapter(case):
+        check_rejected(my_adapter, *case)
+"""
+from __future__ import annotations
+
+import hashlib
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from fdtorchrl import keys
+
+LAYOUT_DEFECTS = ("chunk_horizon", "chunk_action_dim", "obs_dim", "int_dtype", "half_dtype", "unbatched", "missing_obs")
+VALUE_DEFECTS = ("nan_chunk", "inf_chunk", "nan_obs", "out_of_bounds")
+
+
+def malformed_corrections(obs_dim: int, noise_shape: tuple[int, int], *, action_bound: float = 1.0):
+    """A strategy of ``(defect, corrections)`` with every row of ``corrections`` defective."""
+    from hypothesis import strategies as st
+
+    h, a = noise_shape
+
+    @st.composite
+    def build(draw):
+        n = draw(st.integers(1, 6))
+        seed = draw(st.integers(0, 2**31 - 1))
+        gen = torch.Generator().manual_seed(seed)
+        chunks = torch.rand(n, h, a, generator=gen) * 2 * action_bound - action_bound
+        obs = torch.randn(n, obs_dim, generator=gen)
+        kind = draw(st.sampled_from(LAYOUT_DEFECTS + VALUE_DEFECTS))
+        rows = torch.arange(n)
+        where = (rows, torch.randint(h, (n,), generator=gen), torch.randint(a, (n,), generator=gen))
+        if kind == "nan_chunk":
+            chunks[where] = float("nan")
+        elif kind == "inf_chunk":
+            chunks[where] = draw(st.sampled_from([float("inf"), float("-inf")]))
+        elif kind == "nan_obs":
+            obs[rows, torch.randint(obs_dim, (n,), generator=gen)] = float("nan")
+        elif kind == "out_of_bounds":
+            chunks[where] = draw(st.floats(1.0001, 1e6)) * action_bound * draw(st.sampled_from([1.0, -1.0]))
+        elif kind == "chunk_horizon":
+            chunks = torch.zeros(n, h + draw(st.sampled_from([-1, 1])), a)
+        elif kind == "chunk_action_dim":
+            chunks = torch.zeros(n, h, a + 1)
+        elif kind == "obs_dim":
+            obs = torch.zeros(n, obs_dim - 1)
+        elif kind == "int_dtype":
+            chunks = chunks.round().long()
+        elif kind == "half_dtype":
+            chunks = chunks.half()
+        td = TensorDict({keys.OBS: obs, keys.EXPERT_CHUNK: chunks}, [n])
+        if kind == "unbatched":
+            td = TensorDict({keys.OBS: obs[0], keys.EXPERT_CHUNK: chunks[0]}, [])
+        elif kind == "missing_obs":
+            td = td.exclude(keys.OBS)
+        return kind, td
+
+    return build()
+
+
+def stored_bytes(adapter) -> str:
+    """A digest of every item every replay buffer of ``adapter`` holds (and of their lengths)."""
+    from torchrl.data import ReplayBuffer
+
+    h = hashlib.sha256()
+    buffers = []
+    for obj in adapter.stateful().values():
+        if isinstance(obj, ReplayBuffer):
+            buffers.append(obj)
+        elif hasattr(obj, "interventions") and hasattr(obj, "autonomous"):
+            buffers += [obj.interventions, obj.autonomous]
+    for rb in buffers:
+        h.update(str(len(rb)).encode())
+        if len(rb):
+            for key, value in sorted(rb[:].items(include_nested=True, leaves_only=True), key=lambda kv: str(kv[0])):
+                h.update(str(key).encode())
+                h.update(value.contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def check_rejected(adapter, kind: str, corrections: TensorDictBase) -> str:
+    """Feed defective ``corrections``; assert they raised or were dropped and nothing stored changed.
+
+    Returns ``"raised"`` or ``"dropped"``.
+    """
+    before = stored_bytes(adapter)
+    if kind in LAYOUT_DEFECTS:
+        try:
+            adapter.observe_corrections(corrections)
+        except ValueError:
+            outcome = "raised"
+        else:
+            raise AssertionError(f"a {kind!r} batch was accepted: {corrections}")
+    else:
+        out = adapter.observe_corrections(corrections)
+        assert out["rejected"] == corrections.batch_size[0] and out["kept"] == 0, (kind, out)
+        outcome = "dropped"
+    assert stored_bytes(adapter) == before, f"a rejected {kind!r} batch changed the stored buffers"
+    return outcome
