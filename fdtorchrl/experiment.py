@@ -91,8 +91,6 @@ class ExperimentConfig:
     def __post_init__(self):
         if self.operator not in ("scripted", "replay", "keyboard"):
             raise ValueError(f"operator must be 'scripted', 'replay' or 'keyboard', got {self.operator!r}")
-        if (self.operator == "replay") != (self.replay_from is not None):
-            raise ValueError(f"operator='replay' needs replay_from (and only it uses it); got operator={self.operator!r}, replay_from={self.replay_from!r}")
         if self.logger and self.logger not in _LOGGER_PACKAGES:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in ("disagreement", "random", "both"):
@@ -139,6 +137,8 @@ def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = Non
     if cfg.operator == "replay":
         from fdtorchrl.operators.replay import ReplayOperator
 
+        if cfg.replay_from is None:
+            raise ValueError("operator='replay' needs replay_from: a session directory or exported corrections")
         op = ReplayOperator.from_path(cfg.replay_from)
         return op, op, None
     from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator

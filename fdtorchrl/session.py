@@ -202,6 +202,7 @@ class Session:
         if not hasattr(self.adapter, "reinvert"):
             raise TypeError(f"algorithm {self.cfg.algorithm!r} stores no inverted targets to recompute")
         out = self.adapter.reinvert()
+        atomic_json_dump(dataclasses.asdict(self.cfg), self.run_dir / CONFIG)  # later corrections use the new settings too
         self.save()
         return out
 
