@@ -27,7 +27,15 @@ def load_run(run_dir: str | Path) -> tuple[FlowMatchingPolicy, TensorDictModule,
     """
     run_dir = Path(run_dir)
     base = FlowMatchingPolicy.load(run_dir / "base.pt").freeze()
-    noise_policy = load_noise_policy(run_dir / "noise_policy.pt")
+    return base, *steer(base, run_dir / "noise_policy.pt")
+
+
+def steer(base: FlowMatchingPolicy, noise_policy_path: str | Path) -> tuple[TensorDictModule, SteeredPolicy]:
+    """``(noise_policy, steered_policy)`` for ``base``; a noise policy trained on another base is refused."""
+    noise_policy = load_noise_policy(noise_policy_path)
     if tuple(noise_policy.module.noise_shape) != tuple(base.noise_shape):
         raise ValueError(f"noise policy outputs {noise_policy.module.noise_shape}, but the base expects noise of shape {base.noise_shape}")
-    return base, noise_policy, SteeredPolicy(base, noise_policy)
+    trained_on = safe_torch_load(noise_policy_path).get("base_fingerprint")
+    if trained_on is not None and trained_on != base.fingerprint():
+        raise ValueError(f"{noise_policy_path} was trained on base {trained_on}, not on this base ({base.fingerprint()})")
+    return noise_policy, SteeredPolicy(base, noise_policy)

@@ -92,3 +92,27 @@ def test_an_operator_action_is_checked_where_it_enters(action, match):
     td = TensorDict({keys.OBS: torch.zeros(2, OBS_DIM), keys.STEP_COUNT: torch.zeros(2, 1, dtype=torch.long)}, [2])
     with pytest.raises(ValueError, match=match):
         policy(td)
+
+
+def test_flowdagger_refuses_a_base_whose_sampler_is_not_deterministic():
+    from fdtorchrl.policies.base import NonInvertibleSamplerError
+
+    class Noisy(FlowMatchingPolicy):  # claims to be deterministic, but adds fresh noise per sample
+        def sample(self, obs, noise):
+            return super().sample(obs, noise) + 1e-3 * torch.randn_like(noise)
+
+    base = Noisy(FlowMatchingConfig(obs_dim=OBS_DIM, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
+    with pytest.raises(NonInvertibleSamplerError, match=r"Noisy.sample is not deterministic given its noise \(deterministic=True, two samples from the same noise differ by up to"):
+        build("flowdagger", base, obs_dim=OBS_DIM)
+
+
+def test_a_noise_policy_trained_on_another_base_is_refused(tmp_path):
+    from fdtorchrl.runs import steer
+
+    cfg = FlowMatchingConfig(obs_dim=OBS_DIM, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)
+    base, other = FlowMatchingPolicy(cfg).freeze(), FlowMatchingPolicy(cfg).freeze()
+    fd = build("flowdagger", base, obs_dim=OBS_DIM)
+    torch.save(fd.checkpoints()["noise_policy"], tmp_path / "noise_policy.pt")
+    steer(base, tmp_path / "noise_policy.pt")  # its own base: fine
+    with pytest.raises(ValueError, match=r"was trained on base [0-9a-f]{16}, not on this base \([0-9a-f]{16}\)"):
+        steer(other, tmp_path / "noise_policy.pt")

@@ -95,6 +95,7 @@ class FlowDAgger(Adapter):
     def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.config = config
         self.base = base
+        base.check_deterministic(obs_dim)  # before any correction is collected, not at the first inversion
         self.inversion = ActionInversion(
             base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
             project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
@@ -180,7 +181,7 @@ class FlowDAgger(Adapter):
 
     def checkpoints(self) -> dict[str, dict]:
         net = self.deployed.module
-        return {"noise_policy": {"state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden, "depth": self.config.depth}}
+        return {"noise_policy": {"state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden, "depth": self.config.depth, "base_fingerprint": self.base.fingerprint()}}
 
 
 def raw_record(corrections: TensorDictBase) -> TensorDictBase:

@@ -59,6 +59,23 @@ class GenerativePolicy(nn.Module, ABC):
         self.check_noise(noise, obs.shape[:-1])
         return self.sample_from_cond(self.encode(obs), noise)
 
+    @torch.no_grad()
+    def check_deterministic(self, obs_dim: int, *, batch: int = 4, seed: int = 0) -> None:
+        """Sample twice from the same noise and observations; raise if the chunks differ.
+
+        Catches a sampler that draws fresh noise per step even when :attr:`deterministic`
+        says otherwise (inversion assumes ``a = sample(s, w)`` is a function of ``w``).
+        """
+        gen = torch.Generator().manual_seed(seed)
+        obs = torch.randn(batch, obs_dim, generator=gen)
+        noise = torch.randn(batch, *self.noise_shape, generator=gen)
+        gap = (self.sample(obs, noise) - self.sample(obs, noise)).abs().max().item()
+        if not self.deterministic or gap != 0:
+            raise NonInvertibleSamplerError(
+                f"{type(self).__name__}.sample is not deterministic given its noise (deterministic={self.deterministic}, "
+                f"two samples from the same noise differ by up to {gap:.3g}); inversion needs a deterministic sampler (e.g. DDIM, eta=0)"
+            )
+
     def fingerprint(self) -> str:
         """A hash of the class, noise shape, step count and every weight: which base a checkpoint belongs to."""
         import hashlib
