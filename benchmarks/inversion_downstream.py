@@ -38,6 +38,7 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--runs", default="runs/benchmark-inversion-downstream")
+    p.add_argument("--tag", default="", help="write results/inversion_downstream_<tag>.* (a subset run keeps the main table)")
     args = p.parse_args()
     quiet()
     cells: dict[tuple[str, str], list[dict]] = {}
@@ -67,7 +68,7 @@ def main() -> None:
             f"{mean(m['gain'] for m in ms):+.2f} | {mean(m['totals']['kept'] for m in ms):.0f} / {mean(m['totals']['dropped'] for m in ms):.0f} |"
         )
     payload = {"args": vars(args), "methods": METHODS, "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
-    write("inversion_downstream", payload, "\n".join(lines))
+    write("inversion_downstream" + (f"_{args.tag}" if args.tag else ""), payload, "\n".join(lines))
 
 
 if __name__ == "__main__":
