@@ -134,7 +134,7 @@ def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "execute
 
 
 def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, steps: int, batch_size: int, lr: float, seed: int, progress: bool = True) -> list[float]:
-    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``) by flow matching; returns losses."""
+    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``) with its family's ``training_loss``; returns losses."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
@@ -143,7 +143,7 @@ def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, ste
     policy.train()
     for _ in tqdm(range(steps), desc="pretrain base", disable=not progress, leave=False):
         idx = torch.randint(0, obs.shape[0], (batch_size,), generator=gen)
-        loss = policy.flow_matching_loss(obs[idx], acts[idx])
+        loss = policy.training_loss(obs[idx], acts[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()

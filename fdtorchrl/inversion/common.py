@@ -58,9 +58,15 @@ def undefined(n: int, steps: int, like: torch.Tensor) -> torch.Tensor:
 
 
 def reverse_euler_pass(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """``x_k = x_{k+1} - dt v(x_{k+1}, t_{k+1})`` from ``x_K = actions`` down to ``x_0`` (K evaluations)."""
+    """``x_k = (x_{k+1} - gain_k v(x_{k+1}, t_{k+1})) / scale_k`` from ``x_K = actions`` down to ``x_0`` (K evaluations).
+
+    The velocity is evaluated at the known end of each step: for an Euler sampler
+    ``x_k = x_{k+1} - dt v(x_{k+1}, t_{k+1})``; for DDIM the one-step-lag inverse of
+    diffusers' ``DDIMInverseScheduler``.
+    """
     grid = policy.time_grid().to(actions)
+    scale, gain = policy.step_coefficients(actions.dtype)
     x = actions
     for k in reversed(range(policy.num_steps)):
-        x = x - (grid[k + 1] - grid[k]) * policy.velocity(x, grid[k + 1], cond)
+        x = (x - gain[k] * policy.velocity(x, grid[k + 1], cond)) / scale[k]
     return x

@@ -3,7 +3,10 @@
 The forward sampler's step ``x_{k+1} = x_k + dt v(x_k, t_k)`` is undone by
 finding the fixed point of ``g_k(x) = x_{k+1} - dt v(x, t_k)`` for ``k = K-1 .. 0``
 (paper eq. 3). The map contracts when ``dt * L < 1`` (``L``: Lipschitz
-constant of ``v`` in ``x``). Two solvers of that equation:
+constant of ``v`` in ``x``). For a sampler with step coefficients
+``x_{k+1} = scale_k x_k + gain_k v(x_k, t_k)`` (DDIM) the map is
+``g_k(x) = (x_{k+1} - gain_k v(x, t_k)) / scale_k``, contracting when
+``|gain_k / scale_k| * L < 1``. Two solvers of that equation:
 
 * :func:`fixed_point`: Picard iteration ``x <- g_k(x)`` (the paper's default, M = 5).
 * :func:`anderson`: Anderson acceleration of the same map, started from a
@@ -144,17 +147,18 @@ def _extrapolate(grid: torch.Tensor, k: int, solved: list[torch.Tensor]) -> torc
 def _solve_steps(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor, solve, *, warm_start: int, tol: float | None) -> InversionResult:
     check_invertible(policy, actions)
     grid = policy.time_grid().to(actions)
+    scale, gain = policy.step_coefficients(actions.dtype)
     n, steps = actions.shape[0], policy.num_steps
     residual, contraction = undefined(n, steps, actions), undefined(n, steps, actions)
     nfe = torch.zeros(n, dtype=torch.long)
     solved = [actions]  # x_{k+1}, x_{k+2}, ... newest first
     for k in reversed(range(steps)):
-        dt, t, x_next = grid[k + 1] - grid[k], grid[k], solved[0]
+        a, b, t, x_next = scale[k], gain[k], grid[k], solved[0]
 
-        def g(x: torch.Tensor, rows: torch.Tensor | None, x_next=x_next, dt=dt, t=t) -> torch.Tensor:
+        def g(x: torch.Tensor, rows: torch.Tensor | None, x_next=x_next, a=a, b=b, t=t) -> torch.Tensor:
             if rows is None:
-                return x_next - dt * policy.velocity(x, t, cond)
-            return x_next[rows] - dt * policy.velocity(x, t, cond[rows])
+                return (x_next - b * policy.velocity(x, t, cond)) / a
+            return (x_next[rows] - b * policy.velocity(x, t, cond[rows])) / a
 
         # warm start: extrapolate the solved trajectory (free; order 0 is the paper's x_k = x_{k+1})
         x0 = _extrapolate(grid, k, solved[: warm_start + 1]) if warm_start else x_next

@@ -3,11 +3,14 @@
 Time convention (the paper's): ``x(0)`` is the noise ``w``, ``x(1)`` is the
 action chunk. A sampler is the explicit recurrence
 
-    x_{k+1} = x_k + dt_k * velocity(x_k, t_k, cond),   k = 0..K-1,
+    x_{k+1} = scale_k * x_k + gain_k * velocity(x_k, t_k, cond),   k = 0..K-1,
 
-on the grid ``t_0 = 0 < t_1 < ... < t_K = 1`` returned by :meth:`time_grid`.
-Families whose native sampler runs another way (DDIM from t=1 to 0, EDM over
-sigma) express it in this form, so that every inverter applies unchanged.
+on the grid ``t_0 = 0 < t_1 < ... < t_K = 1`` returned by :meth:`time_grid`,
+with the step coefficients of :meth:`step_coefficients`: ``(1, dt_k)`` for an
+Euler sampler (flow matching). Families whose native sampler runs another way
+(DDIM from t=1 to 0, EDM over sigma) express it in this form, so that every
+inverter applies unchanged: the per-step inverse solves
+``x_k = (x_{k+1} - gain_k * velocity(x_k, t_k)) / scale_k``.
 """
 from __future__ import annotations
 
@@ -46,12 +49,21 @@ class GenerativePolicy(nn.Module, ABC):
         """``[K + 1]`` increasing times from 0 (noise) to 1 (action); uniform by default."""
         return torch.linspace(0.0, 1.0, self.num_steps + 1, dtype=torch.float64)
 
+    def step_coefficients(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(scale, gain)``, each ``[K]`` in ``dtype``, of the steps ``x_{k+1} = scale_k x_k + gain_k v(x_k, t_k)``.
+
+        ``(1, t_{k+1} - t_k)`` by default: the Euler sampler of a velocity field.
+        """
+        grid = self.time_grid().to(dtype)
+        return torch.ones(self.num_steps, dtype=dtype), grid.diff()
+
     def sample_from_cond(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """Integrate from ``x(0) = noise`` to ``x(1)`` with the explicit sampler."""
         grid = self.time_grid().to(noise)
+        scale, gain = self.step_coefficients(noise.dtype)
         x = noise
         for k in range(self.num_steps):
-            x = x + (grid[k + 1] - grid[k]) * self.velocity(x, grid[k], cond)
+            x = scale[k] * x + gain[k] * self.velocity(x, grid[k], cond)
         return x
 
     def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
