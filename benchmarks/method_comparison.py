@@ -22,7 +22,13 @@ from _common import RESULTS, quiet, run_cell, task_base, write
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
-METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger"]
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter"]
+# columns that run a registered algorithm with other settings: name -> (algorithm, overrides)
+VARIANTS = {
+    # added after seed 0 showed the typicality filter dropping >50% of the corrections on the
+    # 5-demo bases (lever-pull, stick-push); a labelled variant, not the default
+    "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
+}
 CURVES = ["flowdagger", "residual_dagger", "dsrl", "dsrl_sb3"]
 
 
@@ -83,8 +89,9 @@ def main() -> None:
         for seed in seeds:
             for method in args.methods:
                 n += 1
+                algorithm, algo = VARIANTS.get(method, (method, {}))
                 cfg = ExperimentConfig(
-                    task=task, algorithm=method, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
+                    task=task, algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
                     base=task_base(task), progress=False, run_dir=str(Path(args.runs) / f"{task}-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
                 )
                 cells.setdefault((task, method), []).append(run_method(cfg, log_line=f"[{n}/{total}] {task} {method} seed {seed}: "))

@@ -71,7 +71,7 @@ def crash_test(kills: int, seed: int) -> dict:
     cmd = [sys.executable, "-m", "fdtorchrl.session", "resume", str(run_dir)]
     rows = []
     while len(rows) < kills:
-        delay = rng.uniform(1.0, 10.0)
+        delay = rng.uniform(2.0, 15.0)
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             proc.wait(timeout=delay)
@@ -97,6 +97,7 @@ def crash_test(kills: int, seed: int) -> dict:
         else:
             row["checkpoint_loads"] = None  # killed before the first checkpoint: nothing to load yet
         row["episodes_lost"] = row["logged_episode"] - row["checkpoint_episode"]
+        row["killed_during"] = "adaptation" if row["checkpoint_episode"] > (rows[-1]["checkpoint_episode"] if rows else 0) else "start-up or first episode"
         rows.append(row)
         print(f"  kill {row['kill']:2d} after {delay:4.1f} s: checkpoint episode {row['checkpoint_episode']}, logged {row['logged_episode']}, loads {row['checkpoint_loads']}", flush=True)
     t0 = time.perf_counter()
@@ -159,11 +160,13 @@ def main() -> None:
     loaded = [r for r in rows if r["checkpoint_loads"] is not None]
     lost = [r.get("corrections_lost_beyond_episode_in_progress", 0) for r in loaded]
     md = [
-        f"## Crash test ({len(rows)} kill -9 at random moments, 1-10 s after each start, of a 40-episode FlowDAgger session on assembly-v3)",
+        f"## Crash test ({len(rows)} kill -9 at random moments, 2-15 s after each start, of a 40-episode FlowDAgger session on assembly-v3)",
         "",
         f"- checkpoints that loaded after a kill: **{sum(bool(r['checkpoint_loads']) for r in loaded)} / {len(loaded)}** ({len(rows) - len(loaded)} kills came before the first checkpoint)",
         f"- corrections lost beyond the episode in progress, per kill: **max {max(lost, default=0)}**, total {sum(lost)}",
         f"- episodes lost per kill (logged by the killed process but not in its checkpoint): {sorted({r['episodes_lost'] for r in rows})}",
+        f"- kills after the process had checkpointed at least once (mid-adaptation): {sum(r['killed_during'] == 'adaptation' for r in rows)}; "
+        f"during start-up or the first episode of a life: {sum(r['killed_during'] != 'adaptation' for r in rows)}",
         "- finished session vs the same session never killed: " + ", ".join(f"{k} {'identical' if v else 'DIFFERENT'}" for k, v in crash["same_as_uninterrupted"].items()),
         f"- SR at each evaluation: uninterrupted {crash['reference']['sr']}, killed and resumed {crash['final']['sr']}",
         "",

@@ -153,14 +153,18 @@ def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, ste
     return losses
 
 
-def pretrain_base(cfg: PretrainConfig, *, progress: bool = True) -> FlowMatchingPolicy:
-    """Collect ``cfg.num_demos`` scripted demos and train a flow-matching base on them."""
+def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type[FlowMatchingPolicy] = FlowMatchingPolicy) -> FlowMatchingPolicy:
+    """Collect ``cfg.num_demos`` scripted demos and train a base of ``family`` on them (its ``training_loss``).
+
+    ``family``: :class:`FlowMatchingPolicy` or a head built on its networks, e.g.
+    :class:`~fdtorchrl.policies.diffusion.DDIMPolicy`.
+    """
     torch.manual_seed(cfg.seed)
     env = make_metaworld_env(cfg.task, num_envs=cfg.num_demos, max_episode_steps=cfg.max_episode_steps)
     rollout = collect_demos(MetaWorldExpert(cfg.task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
     env.close()
     data = demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
-    policy = FlowMatchingPolicy(
+    policy = family(
         FlowMatchingConfig(obs_dim=data.get(keys.OBS).shape[-1], action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
     )
     policy.obs_norm.fit(data.get(keys.OBS))
@@ -173,13 +177,14 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("FDTORCHRL_CACHE", Path.home() / ".cache" / "fdtorchrl"))
 
 
-def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True) -> FlowMatchingPolicy:
-    """The cached base for ``cfg`` if there is one, else pretrain it and cache it."""
-    path = Path(cache_dir or default_cache_dir()) / f"base-{cfg.task}-{cfg.digest()}.pt"
+def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True, family: type[FlowMatchingPolicy] = FlowMatchingPolicy) -> FlowMatchingPolicy:
+    """The cached base of ``family`` for ``cfg`` if there is one, else pretrain it and cache it."""
+    prefix = "base" if family is FlowMatchingPolicy else f"base-{family.family}"
+    path = Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.task}-{cfg.digest()}.pt"
     if path.is_file():
         log.info("loading cached base policy %s", path)
-        return FlowMatchingPolicy.load(path).freeze()
-    policy = pretrain_base(cfg, progress=progress)
+        return family.load(path).freeze()
+    policy = pretrain_base(cfg, progress=progress, family=family)
     policy.save(path)
     log.info("cached base policy at %s", path)
     return policy
