@@ -87,6 +87,8 @@ class Session:
         self.totals = dict.fromkeys(_TOTALS, 0)
         if state is not None:
             self._restore(state)
+        else:  # a process killed before its first checkpoint may have logged an episode
+            (run_dir / EPISODES).unlink(missing_ok=True)
 
     # --- building ------------------------------------------------------------
     @classmethod

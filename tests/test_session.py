@@ -79,6 +79,8 @@ def test_kill_9_at_random_moments_then_resume(tmp_path, reference):
     assert subprocess.run(cmd, env=env, capture_output=True).returncode == 0
     resumed = json.loads((run_dir / "metrics.json").read_text())
     _same_run(expected, resumed, tmp_path / "reference", run_dir)
+    logged = [json.loads(ln)["episode"] for ln in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    assert logged == [1, 2, 3, 4]  # one line per episode, none from a killed process left over
 
 
 def test_resume_refuses_a_checkpoint_of_another_base(tmp_path, reference):
