@@ -95,3 +95,17 @@ def task_base(task: str):
     from fdtorchrl.pretrain import PretrainConfig
 
     return PretrainConfig(task=task, num_demos=TASK_DEMOS.get(task, 20))
+
+
+def expert_chunk_set(task: str, horizon: int, *, chunks: int, seed: int):
+    """``(obs, chunks)``: ``chunks`` scripted-expert chunks of ``horizon`` steps from 8 noiseless demos of ``task``."""
+    from fdtorchrl import keys
+    from fdtorchrl.envs.metaworld import make_metaworld_env
+    from fdtorchrl.operators.scripted import MetaWorldExpert
+    from fdtorchrl.pretrain import collect_demos, demo_chunks
+
+    env = make_metaworld_env(task, num_envs=8)
+    data = demo_chunks(collect_demos(MetaWorldExpert(task), env, max_steps=300, noise_std=0.0, seed=seed), horizon, labels="expert")
+    env.close()
+    idx = torch.randperm(data.batch_size[0], generator=torch.Generator().manual_seed(seed))[:chunks]
+    return data[idx].get(keys.OBS), data[idx].get(keys.EXPERT_CHUNK)

@@ -18,13 +18,10 @@ import time
 
 import torch
 
-from _common import quiet, task_base, write
-from fdtorchrl import keys
-from fdtorchrl.envs.metaworld import make_metaworld_env
+from _common import expert_chunk_set, quiet, task_base, write
 from fdtorchrl.inversion.solvers import anderson, euler_reverse, fixed_point
-from fdtorchrl.operators.scripted import MetaWorldExpert
 from fdtorchrl.policies.diffusion import DDIMPolicy
-from fdtorchrl.pretrain import collect_demos, demo_chunks, load_or_pretrain
+from fdtorchrl.pretrain import load_or_pretrain
 
 METHODS = {
     "one-step-lag inverse (DDIMInverseScheduler form)": lambda p, c, a: euler_reverse(p, c, a),
@@ -45,11 +42,7 @@ def main() -> None:
     payload, lines = {}, []
     for task in args.tasks:
         base = load_or_pretrain(task_base(task), progress=False, family=DDIMPolicy)
-        env = make_metaworld_env(task, num_envs=8)
-        data = demo_chunks(collect_demos(MetaWorldExpert(task), env, max_steps=300, noise_std=0.0, seed=args.seed), base.noise_shape[0], labels="expert")
-        env.close()
-        idx = torch.randperm(data.batch_size[0], generator=torch.Generator().manual_seed(args.seed))[: args.chunks]
-        obs, actions = data[idx].get(keys.OBS), data[idx].get(keys.EXPERT_CHUNK)
+        obs, actions = expert_chunk_set(task, base.noise_shape[0], chunks=args.chunks, seed=args.seed)
         with torch.no_grad():
             cond = base.encode(obs)
             rows = {}

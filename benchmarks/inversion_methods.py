@@ -24,7 +24,7 @@ from typing import Callable
 
 import torch
 
-from _common import quiet, task_base, write
+from _common import expert_chunk_set, quiet, task_base, write
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.envs.metaworld import make_metaworld_env
@@ -34,7 +34,7 @@ from fdtorchrl.operators.gating import DisagreementGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import MetaWorldExpert
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import collect_demos, demo_chunks, load_or_pretrain
+from fdtorchrl.pretrain import load_or_pretrain
 
 TOLERANCES = (3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7)
 
@@ -105,11 +105,7 @@ def main() -> None:
     out, lines = {}, []
     for task in args.tasks:
         base = load_or_pretrain(task_base(task), progress=False)
-        env = make_metaworld_env(task, num_envs=8)
-        data = demo_chunks(collect_demos(MetaWorldExpert(task), env, max_steps=300, noise_std=0.0, seed=args.seed), base.noise_shape[0], labels="expert")
-        env.close()
-        idx = torch.randperm(data.batch_size[0], generator=torch.Generator().manual_seed(args.seed))[: args.chunks]
-        obs, actions = data[idx].get(keys.OBS), data[idx].get(keys.EXPERT_CHUNK)
+        obs, actions = expert_chunk_set(task, base.noise_shape[0], chunks=args.chunks, seed=args.seed)
         with torch.no_grad():
             cond = base.encode(obs)
         kw = {"repeats": args.repeats, "singles": args.singles}

@@ -11,6 +11,7 @@ from fdtorchrl.operators.gating import RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 from fdtorchrl.testing import LAYOUT_DEFECTS, VALUE_DEFECTS, check_rejected, malformed_corrections, stored_bytes
+from tiny import ZeroExecutor
 
 OBS_DIM, NOISE_SHAPE = 39, (4, 4)
 
@@ -64,18 +65,6 @@ class BadOperator(Operator):
 
     def act(self, obs):
         return self.action.expand(obs.shape[0], *self.action.shape[-1:]) if self.action.ndim else self.action
-
-
-class ZeroExecutor(torch.nn.Module):
-    def reset_state(self):
-        pass
-
-    def replan(self, mask):
-        pass
-
-    def forward(self, td):
-        td.set(keys.ACTION, torch.zeros(td.batch_size[0], 4))
-        return td
 
 
 @pytest.mark.parametrize(

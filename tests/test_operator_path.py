@@ -11,7 +11,7 @@ from fdtorchrl.data.corrections import RAW_KEYS, export_corrections, load_correc
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.teleop import DeviceEvent, KeyboardDevice, QueueDevice, TeleopOperator
 from fdtorchrl.session import Session
-from tiny import tiny_config
+from tiny import ZeroExecutor, tiny_config
 
 
 @pytest.fixture
@@ -73,22 +73,6 @@ class FakeClock:
         return self.t
 
 
-class Executor(torch.nn.Module):
-    """A stand-in deployed policy: always proposes zeros."""
-
-    def reset_state(self):
-        pass
-
-    def replan(self, mask):
-        pass
-
-    def forward(self, td):
-        td.set(keys.ACTION, torch.zeros(td.batch_size[0], 4))
-        td.set(keys.NOISE, torch.zeros(td.batch_size[0], 4, 4))
-        td.set(keys.CHUNK_START, torch.ones(td.batch_size[0], 1, dtype=torch.bool))
-        return td
-
-
 def _step(policy, t):
     td = TensorDict({keys.OBS: torch.zeros(1, 39), keys.STEP_COUNT: torch.tensor([[t]])}, [1])
     return policy(td)
@@ -98,7 +82,7 @@ def _step(policy, t):
 def test_teleop_takeover_handback_and_deadman_on_synthetic_events(on_deadman):
     device, clock = QueueDevice(), FakeClock()
     op = TeleopOperator(device, action_dim=4, deadman_s=0.5, on_deadman=on_deadman, clock=clock)
-    policy = InterventionPolicy(Executor(), op, op, takeover_steps=None)
+    policy = InterventionPolicy(ZeroExecutor(), op, op, takeover_steps=None)
     assert not _step(policy, 0)[keys.INTERVENED].item()  # nobody at the device
     device.push(DeviceEvent(action=[0.5, 0.0, 0.0, 1.0], takeover=True))
     td = _step(policy, 1)

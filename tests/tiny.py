@@ -1,6 +1,26 @@
-"""Toy-scale settings shared by the end-to-end and session tests."""
+"""Toy-scale settings and stand-ins shared by the tests."""
+import torch
+
+from fdtorchrl import keys
 from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.pretrain import PretrainConfig
+
+
+class ZeroExecutor(torch.nn.Module):
+    """A stand-in deployed policy for operator tests: always proposes zeros (A = 4, H = 4)."""
+
+    def reset_state(self):
+        pass
+
+    def replan(self, mask):
+        pass
+
+    def forward(self, td):
+        n = td.batch_size[0]
+        td.set(keys.ACTION, torch.zeros(n, 4))
+        td.set(keys.NOISE, torch.zeros(n, 4, 4))
+        td.set(keys.CHUNK_START, torch.ones(n, 1, dtype=torch.bool))
+        return td
 
 
 def tiny_config(tmp_path, **overrides) -> ExperimentConfig:
