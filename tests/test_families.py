@@ -57,7 +57,7 @@ class GaussianDDIM(DDIMPolicy):
         return obs[..., :3]
 
     def velocity(self, x, t, cond):
-        ab = cosine_alpha_bar(torch.as_tensor(t, dtype=x.dtype))
+        ab = cosine_alpha_bar(torch.as_tensor(t, dtype=x.dtype), alpha_min=self.alpha_min)
         m = (1 - ab).sqrt() / (ab * self.s**2 + 1 - ab)
         return m * (x - ab.sqrt() * cond[..., None, :])
 
@@ -65,7 +65,7 @@ class GaussianDDIM(DDIMPolicy):
         grid, (scale, gain) = self.time_grid(), self.step_coefficients()
         x = chunks
         for k in reversed(range(self.num_steps)):
-            ab = cosine_alpha_bar(grid[k])
+            ab = cosine_alpha_bar(grid[k], alpha_min=self.alpha_min)
             m = (1 - ab).sqrt() / (ab * self.s**2 + 1 - ab)
             x = (x + gain[k] * m * ab.sqrt() * cond[..., None, :]) / (scale[k] + gain[k] * m)
         return x
@@ -79,7 +79,7 @@ def test_ddim_inversion_matches_the_closed_form_inverse(solver):
     cond = policy.encode(obs)
     exact = policy.exact_inverse(cond, chunks)
     torch.testing.assert_close(policy.sample(obs, exact), chunks, rtol=0, atol=1e-10)
-    # the first step (alpha_bar 1e-4 -> 0.024) contracts by ~0.94 per Picard iteration: FP needs hundreds
+    # the first step contracts slowly (alpha_bar 5e-3 -> 0.024: ~0.6 per Picard iteration)
     kwargs = {"num_iters": 500} if solver is fixed_point else {"tol": 1e-13, "num_iters": 60}
     result = solver(policy, cond, chunks, **kwargs)
     torch.testing.assert_close(result.noise, exact, rtol=0, atol=1e-9)

@@ -34,7 +34,7 @@ import torch
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
 
-def cosine_alpha_bar(t: torch.Tensor, *, alpha_min: float = 1e-4, offset: float = 0.008) -> torch.Tensor:
+def cosine_alpha_bar(t: torch.Tensor, *, alpha_min: float = 5e-3, offset: float = 0.008) -> torch.Tensor:
     """``alpha_bar`` at fdtorchrl time ``t`` (0: noise, 1: clean), the cosine schedule clipped at ``alpha_min``."""
     u = 1.0 - t  # diffusion time
     f = torch.cos((u + offset) / (1 + offset) * math.pi / 2) ** 2 / math.cos(offset / (1 + offset) * math.pi / 2) ** 2
@@ -51,23 +51,27 @@ class DDIMPolicy(FlowMatchingPolicy):
     Args:
         config: sizes, see :class:`~fdtorchrl.policies.flow_matching.FlowMatchingConfig`.
         eta: DDIM's stochasticity; 0 (the default) is deterministic and invertible.
+        alpha_min: ``alpha_bar`` at the noise end (5e-3, about Stable Diffusion's; at 1e-4 the
+            first step's inverse map stops contracting on our trained bases).
     """
 
     family = "ddim"
 
-    def __init__(self, config: FlowMatchingConfig, *, eta: float = 0.0):
+    def __init__(self, config: FlowMatchingConfig, *, eta: float = 0.0, alpha_min: float = 5e-3):
         super().__init__(config)
         if eta < 0:
             raise ValueError(f"eta must be >= 0, got {eta}")
-        self.eta = eta
+        if not 0 < alpha_min < 1:
+            raise ValueError(f"alpha_min must be in (0, 1), got {alpha_min}")
+        self.eta, self.alpha_min = eta, alpha_min
         self.deterministic = eta == 0
 
     def alpha_bar(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
         """``[K + 1]`` ``alpha_bar`` on the time grid (increasing to 1)."""
-        return cosine_alpha_bar(self.time_grid()).to(dtype)
+        return cosine_alpha_bar(self.time_grid(), alpha_min=self.alpha_min).to(dtype)
 
     def step_coefficients(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
-        ab = cosine_alpha_bar(self.time_grid())  # float64, then cast: the same coefficients at every dtype
+        ab = cosine_alpha_bar(self.time_grid(), alpha_min=self.alpha_min)  # float64, then cast: the same coefficients at every dtype
         scale = (ab[1:] / ab[:-1]).sqrt()
         gain = (1 - ab[1:]).sqrt() - scale * (1 - ab[:-1]).sqrt()
         return scale.to(dtype), gain.to(dtype)
@@ -88,17 +92,17 @@ class DDIMPolicy(FlowMatchingPolicy):
         """Epsilon-prediction loss: ``x_t = sqrt(ab) a + sqrt(1 - ab) eps``, ``t ~ U(0, 1)``."""
         noise = torch.randn_like(actions)
         t = torch.rand(actions.shape[0], device=actions.device, dtype=actions.dtype)
-        ab = cosine_alpha_bar(t)[:, None, None]
+        ab = cosine_alpha_bar(t, alpha_min=self.alpha_min)[:, None, None]
         x_t = ab.sqrt() * actions + (1 - ab).sqrt() * noise
         return (self.velocity(x_t, t, self.encode(obs)) - noise).pow(2).mean()
 
     def checkpoint(self) -> dict:
-        return {**super().checkpoint(), "eta": self.eta}
+        return {**super().checkpoint(), "eta": self.eta, "alpha_min": self.alpha_min}
 
     @classmethod
     def from_checkpoint(cls, ckpt: dict) -> "DDIMPolicy":
         if ckpt.get("family") != cls.family:
             raise ValueError(f"checkpoint holds a {ckpt.get('family')!r} policy, expected {cls.family!r}")
-        policy = cls(FlowMatchingConfig(**ckpt["config"]), eta=ckpt.get("eta", 0.0))
+        policy = cls(FlowMatchingConfig(**ckpt["config"]), eta=ckpt["eta"], alpha_min=ckpt["alpha_min"])
         policy.load_state_dict(ckpt["state_dict"])
         return policy
