@@ -66,6 +66,25 @@ def plot_curves(cells: dict, tasks: list[str], path: Path) -> None:
     plt.close(fig)
 
 
+def verdicts(cells: dict, tasks: list[str], methods: list[str], avg: dict, base_avg: float) -> list[str]:
+    """The issue's questions, answered from the table: FlowDAgger's gain and rank, DSRL against SB3's spread."""
+    out = [""]
+    baselines = [m for m in methods if not m.startswith("flowdagger")]
+    for fd in [m for m in methods if m.startswith("flowdagger")]:
+        above = [b for b in baselines if avg[fd] > avg[b]]
+        below = [f"{b} ({avg[b]:.2f})" for b in baselines if avg[fd] <= avg[b]]
+        out.append(f"- `{fd}`: mean gain over the base **{avg[fd] - base_avg:+.2f}**; above {len(above)} of {len(baselines)} baselines" + (f"; not above {', '.join(below)}" if below else ""))
+    if "dsrl" in methods and "dsrl_sb3" in methods:
+        inside = []
+        for t in tasks:
+            ours = statistics.mean(m["adapted_sr"] for m in cells[(t, "dsrl")])
+            sb3 = [m["adapted_sr"] for m in cells[(t, "dsrl_sb3")]]
+            inside.append(min(sb3) <= ours <= max(sb3))
+            out.append(f"  - {t}: DSRL (ours) mean {ours:.2f}, SB3 SAC per seed {', '.join(f'{v:.2f}' for v in sb3)}: {'inside' if inside[-1] else 'outside'} its spread")
+        out.insert(len(out) - len(tasks), f"- DSRL (ours) mean {avg['dsrl']:.2f} vs SB3 SAC {avg['dsrl_sb3']:.2f}; ours inside SB3's per-seed [min, max] on {sum(inside)} of {len(tasks)} tasks:")
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--tasks", nargs="+", default=None)
@@ -115,6 +134,7 @@ def main() -> None:
     base_avg = mean(base_sr.values())
     lines.append("| **mean** | " + f"{base_avg:.2f} | " + " | ".join(f"{v:.2f}" for v in avg.values()) + " |")
     lines.append("| **Δ vs base** | | " + " | ".join(f"{v - base_avg:+.2f}" for v in avg.values()) + " |")
+    lines += verdicts(cells, tasks, args.methods, avg, base_avg)
     lines += [
         "",
         "| method | wall time per run (s, mean) | env steps per run (adaptation) | gradient updates per run |",
