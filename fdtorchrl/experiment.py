@@ -129,8 +129,8 @@ def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = Non
     ``"scripted"``: MetaWorld's expert under ``cfg.gate``; ``"replay"``: the corrections
     recorded in ``cfg.replay_from`` (a session directory or an exported dataset), taking
     over and handing back where they did; ``"keyboard"``: a person at the keyboard
-    (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`), holding control while the
-    takeover key is down.
+    (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`; ``t`` takes over and hands back,
+    a deadman rule hands back after a second without input).
     """
     if cfg.operator == "scripted":
         return MetaWorldExpert(cfg.task), make_gate(cfg, generator), cfg.takeover_steps
