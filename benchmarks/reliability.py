@@ -71,7 +71,7 @@ def crash_test(kills: int, seed: int) -> dict:
     cmd = [sys.executable, "-m", "fdtorchrl.session", "resume", str(run_dir)]
     rows = []
     while len(rows) < kills:
-        delay = rng.uniform(2.0, 15.0)
+        delay = rng.uniform(2.0, 20.0)
         proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             proc.wait(timeout=delay)
@@ -160,7 +160,7 @@ def main() -> None:
     loaded = [r for r in rows if r["checkpoint_loads"] is not None]
     lost = [r.get("corrections_lost_beyond_episode_in_progress", 0) for r in loaded]
     md = [
-        f"## Crash test ({len(rows)} kill -9 at random moments, 2-15 s after each start, of a 40-episode FlowDAgger session on assembly-v3)",
+        f"## Crash test ({len(rows)} kill -9 at random moments, 2-20 s after each start, of a 40-episode FlowDAgger session on assembly-v3)",
         "",
         f"- checkpoints that loaded after a kill: **{sum(bool(r['checkpoint_loads']) for r in loaded)} / {len(loaded)}** ({len(rows) - len(loaded)} kills came before the first checkpoint)",
         f"- corrections lost beyond the episode in progress, per kill: **max {max(lost, default=0)}**, total {sum(lost)}",
