@@ -28,6 +28,12 @@ from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPol
 log = logging.getLogger(__name__)
 
 
+#: Bumped whenever the code that turns a PretrainConfig into a base changes its result, so a cache
+#: never serves a base the current code would not train. 2: demos collected with the vector env's
+#: autoreset disabled (bases cached before that fix were trained on other demos).
+PIPELINE_VERSION = 2
+
+
 @dataclass
 class PretrainConfig:
     """How the base policy is made.
@@ -73,7 +79,10 @@ class PretrainConfig:
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
 
     def digest(self) -> str:
-        return hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
+        """Names the cached base: these settings and :data:`PIPELINE_VERSION`."""
+        payload = {**asdict(self), "pipeline_version": PIPELINE_VERSION}
+        return hashlib.sha1(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:10]
+
 
 
 class NoisyExpertPolicy(TensorDictModuleBase):
