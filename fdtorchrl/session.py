@@ -66,10 +66,11 @@ class Session:
         self.cfg, self.run_dir = cfg, run_dir
         torch.set_num_threads(cfg.torch_threads)
         self.base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
-        if state is not None and state["base_fingerprint"] != self.base.fingerprint():
+        self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
+        if state is not None and state["base_fingerprint"] != self.base_fingerprint:
             raise ValueError(
                 f"{run_dir / CHECKPOINT} was written for base {state['base_fingerprint']} (noise shape {state['noise_shape']}), "
-                f"but this session's base is {self.base.fingerprint()} (noise shape {list(self.base.noise_shape)}): resume with the settings in {run_dir / CONFIG}"
+                f"but this session's base is {self.base_fingerprint} (noise shape {list(self.base.noise_shape)}): resume with the settings in {run_dir / CONFIG}"
             )
         self.eval_env = make_metaworld_env(cfg.task, num_envs=cfg.eval_episodes, max_episode_steps=cfg.max_episode_steps)
         self.train_env = make_metaworld_env(cfg.task, num_envs=1, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
@@ -175,7 +176,7 @@ class Session:
             "wall_time_s": self.wall_time_s,
             "totals": dict(self.totals),
             "evals": self.evals,
-            "base_fingerprint": self.base.fingerprint(),
+            "base_fingerprint": self.base_fingerprint,
             "noise_shape": list(self.base.noise_shape),
             "algorithm": self.cfg.algorithm,
             "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": episode_rng_state(self.train_env)},
