@@ -29,7 +29,7 @@ VARIANTS = {
     # 5-demo bases (lever-pull, stick-push); a labelled variant, not the default
     "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
 }
-CURVES = ["flowdagger", "residual_dagger", "dsrl", "dsrl_sb3"]
+CURVES = ["flowdagger", "flowdagger_nofilter", "residual_dagger", "dsrl", "dsrl_sb3"]
 
 
 def run_method(cfg: ExperimentConfig, log_line: str) -> dict:
