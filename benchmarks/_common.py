@@ -56,6 +56,11 @@ def finished_run(cfg) -> dict | None:
     defaults = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig()), default=str))
     # a setting added after the run was made counts as its default
     same = all(saved["settings"].get(k, defaults[k]) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
+    if same and "algo_config" in saved:  # runs since 2026-12-15 record the resolved algorithm config: a changed default counts
+        from fdtorchrl.algorithms import make_config
+
+        resolved = json.loads(json.dumps(dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)), default=str))
+        same = saved["algo_config"] == resolved
     return saved if same else None
 
 

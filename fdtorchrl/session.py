@@ -224,6 +224,7 @@ class Session:
             "totals": dict(self.totals),
             "wall_time_s": self.wall_time_s,
             "settings": dataclasses.asdict(cfg),
+            "algo_config": dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)),  # resolved: defaults included
             "run_dir": str(self.run_dir),
         }
         atomic_json_dump(metrics, self.run_dir / "metrics.json")
