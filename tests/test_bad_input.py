@@ -27,17 +27,16 @@ def adapter(tmp_path_factory):
     return fd
 
 
-counts = {"raised": 0, "dropped": 0}
+def test_malformed_corrections_raise_or_are_dropped_and_stored_bytes_do_not_change(adapter):
+    counts = {"raised": 0, "dropped": 0}
 
+    @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(case=malformed_corrections(OBS_DIM, NOISE_SHAPE))
+    def feed(case):
+        counts[check_rejected(adapter, *case)] += 1  # raises if an input got through or changed a stored byte
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(case=malformed_corrections(OBS_DIM, NOISE_SHAPE))
-def test_malformed_corrections_raise_or_are_dropped_and_stored_bytes_do_not_change(adapter, case):
-    counts[check_rejected(adapter, *case)] += 1
-
-
-def test_the_fuzzing_covered_both_outcomes():  # runs after the property above (file order)
-    assert counts["raised"] > 0 and counts["dropped"] > 0, counts
+    feed()
+    assert counts["raised"] > 0 and counts["dropped"] > 0, counts  # both kinds of defect were generated
 
 
 def test_a_mixed_batch_keeps_the_good_rows_only(adapter):
