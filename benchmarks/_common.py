@@ -73,13 +73,13 @@ def run_cell(cfg, *, log_line: str = "") -> dict:
     """
     import shutil
 
-    from fdtorchrl.session import CHECKPOINT, Session, config_from_dict
+    from fdtorchrl.session import CHECKPOINT, CONFIG, Session, config_from_dict
 
     saved = finished_run(cfg)
     if saved is not None:
         return saved
     run_dir = Path(cfg.run_dir)
-    started = run_dir / "config.json"
+    started = run_dir / CONFIG
     if (run_dir / CHECKPOINT).exists() and started.is_file() and config_from_dict(json.loads(started.read_text())) == dataclasses.replace(cfg, run_dir=str(run_dir)):
         m = Session.open(run_dir).run()
     else:

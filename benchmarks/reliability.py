@@ -57,7 +57,7 @@ def _journal(run_dir: Path) -> list[dict]:
 
 def crash_test(kills: int, seed: int) -> dict:
     from fdtorchrl.io import atomic_json_dump, safe_torch_load
-    from fdtorchrl.session import CHECKPOINT, Session
+    from fdtorchrl.session import CHECKPOINT, CONFIG, Session
 
     rng = random.Random(seed)
     work = Path(tempfile.mkdtemp(prefix="fdtorchrl-crash-"))
@@ -66,7 +66,7 @@ def crash_test(kills: int, seed: int) -> dict:
     ref_time = time.perf_counter() - t0
     run_dir = work / "killed"
     run_dir.mkdir()
-    atomic_json_dump(dataclasses.asdict(session_config(run_dir)), run_dir / "config.json")
+    atomic_json_dump(dataclasses.asdict(session_config(run_dir)), run_dir / CONFIG)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "fdtorchrl.session", "resume", str(run_dir)]
     rows = []

@@ -9,6 +9,10 @@ from typing import Any
 
 import torch
 
+# The files of a session's run directory (see :mod:`fdtorchrl.session`).
+CHECKPOINT = "session.pt"
+CONFIG = "config.json"
+
 
 def atomic_write(path: Path, write) -> None:
     """Call ``write(f)`` on a temporary file beside ``path``, fsync it, then rename it onto ``path``."""

@@ -37,15 +37,13 @@ from fdtorchrl.algorithms.base import Adapter, build, make_config
 from fdtorchrl.envs.metaworld import episode_rng_state, make_metaworld_env, set_episode_rng_state
 from fdtorchrl.evaluation import evaluate
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success
-from fdtorchrl.io import atomic_write, atomic_json_dump, atomic_torch_save, safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, atomic_json_dump, atomic_torch_save, atomic_write, safe_torch_load
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT = "session.pt"
-CONFIG = "config.json"
 EPISODES = "episodes.jsonl"
 FORMAT = 1
 _TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "rejected", "corrections", "autonomous", "env_steps")

@@ -11,9 +11,9 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
+from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, register
 from fdtorchrl.data.buffers import DualReplayBuffer
-from fdtorchrl import keys
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.data.validation import screen_chunks

@@ -21,16 +21,20 @@ from typing import Any
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
-from fdtorchrl.io import safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, safe_torch_load
 
 RAW_KEYS = (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP, keys.TIMESTAMP)
 INFO = "info.json"
 
 
-def session_corrections(run_dir: str | Path) -> TensorDict:
-    """The raw corrections of the session in ``run_dir`` as of its last checkpoint (in memory)."""
-    run_dir = Path(run_dir)
-    state = safe_torch_load(run_dir / "session.pt")
+def _session(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``(checkpoint, info)`` of the session in ``run_dir``, each read once."""
+    state = safe_torch_load(run_dir / CHECKPOINT)
+    cfg = json.loads((run_dir / CONFIG).read_text())
+    return state, {"task": cfg["task"], "base_fingerprint": state["base_fingerprint"], "noise_shape": state["noise_shape"]}
+
+
+def _stored_corrections(run_dir: Path, state: dict[str, Any]) -> TensorDict:
     if "corrections" not in state["adapter"]["objects"]:
         raise ValueError(f"the {state['algorithm']!r} session in {run_dir} records no raw corrections (FlowDAgger does)")
     n = state["adapter"]["objects"]["corrections"]["_storage"]["_len"]
@@ -40,15 +44,20 @@ def session_corrections(run_dir: str | Path) -> TensorDict:
     return stored[:n].select(*RAW_KEYS).clone()
 
 
+def session_corrections(run_dir: str | Path) -> TensorDict:
+    """The raw corrections of the session in ``run_dir`` as of its last checkpoint (in memory)."""
+    run_dir = Path(run_dir)
+    return _stored_corrections(run_dir, safe_torch_load(run_dir / CHECKPOINT))
+
+
 def export_corrections(run_dir: str | Path, out: str | Path) -> Path:
     """Write the session's corrections to ``out`` (a new directory, written whole or not at all)."""
     run_dir, out = Path(run_dir), Path(out)
     if out.exists():
         raise FileExistsError(f"{out} exists; export into a new directory")
-    td = session_corrections(run_dir)
-    cfg = json.loads((run_dir / "config.json").read_text())
-    state = safe_torch_load(run_dir / "session.pt")
-    info = {"format": "fdtorchrl-corrections/1", "task": cfg["task"], "base_fingerprint": state["base_fingerprint"], "noise_shape": state["noise_shape"], "rows": td.batch_size[0], "keys": list(RAW_KEYS)}
+    state, info = _session(run_dir)
+    td = _stored_corrections(run_dir, state)
+    info = {"format": "fdtorchrl-corrections/1", **info, "rows": td.batch_size[0], "keys": list(RAW_KEYS)}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
     try:
@@ -64,12 +73,11 @@ def export_corrections(run_dir: str | Path, out: str | Path) -> Path:
 def load_corrections(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
     """``(corrections, info)`` from an exported dataset or a session directory."""
     path = Path(path)
-    if (path / "session.pt").exists():
-        cfg = json.loads((path / "config.json").read_text())
-        state = safe_torch_load(path / "session.pt")
-        return session_corrections(path), {"task": cfg["task"], "base_fingerprint": state["base_fingerprint"], "noise_shape": state["noise_shape"]}
+    if (path / CHECKPOINT).exists():
+        state, info = _session(path)
+        return _stored_corrections(path, state), info
     if not (path / INFO).is_file():
-        raise FileNotFoundError(f"{path} is neither a session directory (session.pt) nor exported corrections ({INFO})")
+        raise FileNotFoundError(f"{path} is neither a session directory ({CHECKPOINT}) nor exported corrections ({INFO})")
     info = json.loads((path / INFO).read_text())
     td = TensorDict.load_memmap(path / "data") if info["rows"] else TensorDict({}, [0])
     return td, info
