@@ -26,7 +26,9 @@ from typing import Any, Callable
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.data import ReplayBuffer
 
+from fdtorchrl.data.storage import buffer_state, load_buffer_state
 from fdtorchrl.policies.base import GenerativePolicy
 
 
@@ -74,9 +76,6 @@ class Adapter(ABC):
 
     def state_dict(self) -> dict[str, Any]:
         """Everything :meth:`stateful` and :attr:`counters` name, as plain types and tensors."""
-        from fdtorchrl.data.storage import buffer_state
-        from torchrl.data import ReplayBuffer
-
         out: dict[str, Any] = {"counters": {c: _getattr(self, c) for c in self.counters}, "objects": {}}
         for name, obj in self.stateful().items():
             if isinstance(obj, torch.Generator):
@@ -89,9 +88,6 @@ class Adapter(ABC):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` into an adapter built with the same config and base."""
-        from fdtorchrl.data.storage import load_buffer_state
-        from torchrl.data import ReplayBuffer
-
         objects = self.stateful()
         if set(objects) != set(state["objects"]):
             raise ValueError(f"the checkpoint holds state for {sorted(state['objects'])}, but this {type(self).__name__} has {sorted(objects)}")
