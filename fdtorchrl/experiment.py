@@ -19,7 +19,7 @@ import torch
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
-from fdtorchrl.operators.scripted import MetaWorldExpert
+from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies.steered import ChunkExecutor
 from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig
 
@@ -34,7 +34,7 @@ class ExperimentConfig:
     """The main job's settings; every field can be overridden from the command line.
 
     Attributes:
-        task: MetaWorld v3 task.
+        task: a MetaWorld v3 task or robosuite's ``"Lift"`` (:func:`fdtorchrl.envs.make_env`).
         algorithm: registered algorithm name (``fdtorchrl.algorithms.ALGORITHMS``).
         seed: seeds the adaptation episodes, the noise policy and (unless ``base_seed``) the base.
         base_seed: seed of the base policy (``None``: ``seed``).
@@ -58,7 +58,7 @@ class ExperimentConfig:
             ``"csv"``, ``"tensorboard"`` or ``"wandb"`` (when installed), ``""`` for none.
         persist: keep the replay buffers on disk under ``<run_dir>/buffers`` and checkpoint
             after every episode, so the session can be resumed (see :mod:`fdtorchrl.session`).
-        operator: who corrects: ``"scripted"`` (MetaWorld's expert), ``"replay"`` (a recorded
+        operator: who corrects: ``"scripted"`` (the task's scripted expert), ``"replay"`` (a recorded
             session, ``replay_from``) or ``"keyboard"`` (teleoperation; needs ``pynput``).
         replay_from: session directory or exported corrections played back by ``operator="replay"``.
     """
@@ -126,14 +126,14 @@ def make_gate(cfg: ExperimentConfig, generator: torch.Generator | None = None) -
 def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = None) -> tuple[Operator, Gate, int | None]:
     """``(operator, gate, takeover_steps)`` as ``cfg.operator`` names them.
 
-    ``"scripted"``: MetaWorld's expert under ``cfg.gate``; ``"replay"``: the corrections
+    ``"scripted"``: the task's scripted expert under ``cfg.gate``; ``"replay"``: the corrections
     recorded in ``cfg.replay_from`` (a session directory or an exported dataset), taking
     over and handing back where they did; ``"keyboard"``: a person at the keyboard
     (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`; ``t`` takes over and hands back,
     a deadman rule hands back after a second without input).
     """
     if cfg.operator == "scripted":
-        return MetaWorldExpert(cfg.task), make_gate(cfg, generator), cfg.takeover_steps
+        return scripted_expert(cfg.task), make_gate(cfg, generator), cfg.takeover_steps
     if cfg.operator == "replay":
         from fdtorchrl.operators.replay import ReplayOperator
 
@@ -158,7 +158,7 @@ def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs
         return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
     if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
         gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)
-        return NoisyExpertPolicy(MetaWorldExpert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
+        return NoisyExpertPolicy(scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
     return executor
 
 

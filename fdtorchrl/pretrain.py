@@ -1,7 +1,7 @@
 """Make a frozen base policy here: scripted demonstrations, then flow matching.
 
 No weights are downloaded: a small flow-matching head is trained from
-MetaWorld's scripted expert with execution noise, deterministically for a
+the task's scripted expert (MetaWorld's, or :class:`~fdtorchrl.operators.scripted.LiftExpert`) with execution noise, deterministically for a
 seed, and cached on disk under a name derived from its settings.
 """
 from __future__ import annotations
@@ -20,9 +20,10 @@ from tqdm.auto import tqdm
 
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import episode_segments
-from fdtorchrl.envs.metaworld import make_metaworld_env
+from fdtorchrl.envs import make_env
 from fdtorchrl.operators.base import Operator
-from fdtorchrl.operators.scripted import MetaWorldExpert
+from fdtorchrl.operators.scripted import scripted_expert
+from fdtorchrl.policies import get_family
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
 log = logging.getLogger(__name__)
@@ -39,7 +40,7 @@ class PretrainConfig:
     """How the base policy is made.
 
     Attributes:
-        task: MetaWorld v3 task.
+        task: a MetaWorld v3 task or robosuite's ``"Lift"`` (:func:`fdtorchrl.envs.make_env`).
         num_demos: scripted demonstrations (successful ones are kept).
         action_noise: std of Gaussian noise added to the executed expert action.
         labels: ``"executed"`` (the noisy actions that were executed: the base learns an
@@ -54,6 +55,8 @@ class PretrainConfig:
         batch_size: chunks per step.
         lr: Adam learning rate.
         seed: seeds demos and training.
+        family: the base's generative family (:data:`fdtorchrl.policies.FAMILIES`):
+            ``"flow_matching"``, ``"ddim"`` or ``"wam"``.
     """
 
     task: str = "assembly-v3"
@@ -69,18 +72,25 @@ class PretrainConfig:
     batch_size: int = 256
     lr: float = 1e-3
     seed: int = 0
+    family: str = "flow_matching"
 
     def __post_init__(self):
         if self.num_demos < 1:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
         if self.action_noise < 0:
             raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        get_family(self.family)  # raises on an unknown name
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
 
     def digest(self) -> str:
-        """Names the cached base: these settings and :data:`PIPELINE_VERSION`."""
+        """Names the cached base: these settings and :data:`PIPELINE_VERSION`.
+
+        ``family`` is left out (the cache file's prefix names it), so flow-matching bases
+        cached before families were selectable keep their names.
+        """
         payload = {**asdict(self), "pipeline_version": PIPELINE_VERSION}
+        payload.pop("family")
         return hashlib.sha1(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:10]
 
 
@@ -162,15 +172,16 @@ def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, ste
     return losses
 
 
-def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type[FlowMatchingPolicy] = FlowMatchingPolicy) -> FlowMatchingPolicy:
-    """Collect ``cfg.num_demos`` scripted demos and train a base of ``family`` on them (its ``training_loss``).
+def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type | None = None) -> FlowMatchingPolicy:
+    """Collect ``cfg.num_demos`` scripted demos and train a base of ``family`` on them (its ``demo_loss``).
 
-    ``family``: :class:`FlowMatchingPolicy` or a head built on its networks, e.g.
-    :class:`~fdtorchrl.policies.diffusion.DDIMPolicy`.
+    ``family``: a policy class (default: the one ``cfg.family`` names), :class:`FlowMatchingPolicy`
+    or a head built on its networks, e.g. :class:`~fdtorchrl.policies.diffusion.DDIMPolicy`.
     """
+    family = family or get_family(cfg.family)
     torch.manual_seed(cfg.seed)
-    env = make_metaworld_env(cfg.task, num_envs=cfg.num_demos, max_episode_steps=cfg.max_episode_steps)
-    rollout = collect_demos(MetaWorldExpert(cfg.task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
+    env = make_env(cfg.task, num_envs=cfg.num_demos, max_episode_steps=cfg.max_episode_steps)
+    rollout = collect_demos(scripted_expert(cfg.task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
     env.close()
     data = demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
     policy = family(
@@ -186,8 +197,9 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("FDTORCHRL_CACHE", Path.home() / ".cache" / "fdtorchrl"))
 
 
-def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True, family: type[FlowMatchingPolicy] = FlowMatchingPolicy) -> FlowMatchingPolicy:
-    """The cached base of ``family`` for ``cfg`` if there is one, else pretrain it and cache it."""
+def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True, family: type | None = None) -> FlowMatchingPolicy:
+    """The cached base of ``family`` (default: ``cfg.family``) for ``cfg`` if there is one, else pretrain it and cache it."""
+    family = family or get_family(cfg.family)
     prefix = "base" if family is FlowMatchingPolicy else f"base-{family.family}"
     path = Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.task}-{cfg.digest()}.pt"
     if path.is_file():

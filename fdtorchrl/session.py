@@ -34,7 +34,8 @@ from tqdm.auto import tqdm
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
-from fdtorchrl.envs.metaworld import episode_rng_state, make_metaworld_env, set_episode_rng_state
+from fdtorchrl.envs import make_env
+from fdtorchrl.envs.common import episode_rng_state, set_episode_rng_state
 from fdtorchrl.evaluation import evaluate
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success
 from fdtorchrl.io import CHECKPOINT, CONFIG, atomic_json_dump, atomic_torch_save, atomic_write, safe_torch_load
@@ -70,8 +71,8 @@ class Session:
                 f"{run_dir / CHECKPOINT} was written for base {state['base_fingerprint']} (noise shape {state['noise_shape']}), "
                 f"but this session's base is {self.base_fingerprint} (noise shape {list(self.base.noise_shape)}): resume with the settings in {run_dir / CONFIG}"
             )
-        self.eval_env = make_metaworld_env(cfg.task, num_envs=cfg.eval_episodes, max_episode_steps=cfg.max_episode_steps)
-        self.train_env = make_metaworld_env(cfg.task, num_envs=1, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
+        self.eval_env = make_env(cfg.task, num_envs=cfg.eval_episodes, max_episode_steps=cfg.max_episode_steps)
+        self.train_env = make_env(cfg.task, num_envs=1, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
         obs_dim = self.train_env.observation_spec[keys.OBS].shape[-1]
         if state is None:
             base_actor = SteeredPolicy(self.base, StandardNormalNoise(self.base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed)))

@@ -15,9 +15,11 @@ from fdtorchrl.inversion.transform import ActionInversion
 class DualReplayBuffer:
     """Inverted interventions and successful autonomous noise, every batch half from each.
 
-    ``interventions`` carries :class:`ActionInversion` on its write path, so an
+    :meth:`extend_interventions` runs :class:`ActionInversion` on the way in, so an
     expert chunk is inverted once, when it is stored; chunks it drops are
-    counted there. Batches come from TorchRL's :class:`ReplayBufferEnsemble`
+    counted there, and a batch it drops whole stores nothing (TorchRL's lazy
+    storages cannot be initialised from an empty batch, so the transform is called
+    here rather than registered with ``append_transform``). Batches come from TorchRL's :class:`ReplayBufferEnsemble`
     with ``sample_from_all=True`` (exactly ``batch_size // 2`` from each). While
     one buffer is empty, the batch comes from the other alone.
 
@@ -45,8 +47,6 @@ class DualReplayBuffer:
         self.inversion = inversion
         sub = (lambda name: None) if directory is None else (lambda name: Path(directory) / name)
         self.interventions = TensorDictReplayBuffer(storage=make_storage(capacity, sub("interventions")), sampler=RandomSampler(), batch_size=batch_size // 2)
-        if inversion is not None:
-            self.interventions.append_transform(inversion, invert=True)
         self.autonomous = TensorDictReplayBuffer(storage=make_storage(capacity, sub("autonomous")), sampler=RandomSampler(), batch_size=batch_size // 2)
         self._both = ReplayBufferEnsemble(self.interventions, self.autonomous, sample_from_all=True, batch_size=batch_size)
 
@@ -54,6 +54,10 @@ class DualReplayBuffer:
         """Invert and store correction chunks; returns how many were stored (the rest were dropped)."""
         if chunks.batch_size[0] == 0:
             return 0
+        if self.inversion is not None:
+            chunks = self.inversion(chunks)
+            if chunks.batch_size[0] == 0:
+                return 0
         return len(self.interventions.extend(chunks))
 
     def extend_autonomous(self, chunks: TensorDictBase) -> int:

@@ -9,35 +9,23 @@ state is a function of its seed alone.
 """
 from __future__ import annotations
 
-import importlib
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-import torch
-from torchrl.data import Categorical, Composite
-from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
-from torchrl.envs.libs.gym import default_info_dict_reader
+from torchrl.envs import TransformedEnv
 
-from fdtorchrl import keys
+from fdtorchrl.envs.common import episode_rng_state, require, set_episode_rng_state, wrap_tasks
+
+__all__ = ["MetaWorldTask", "make_metaworld_env", "metaworld_task_names", "episode_rng_state", "set_episode_rng_state"]
 
 _OBS_DIM = 39
 _ACT_DIM = 4
 
 
-def _require(package: str) -> Any:
-    try:
-        return importlib.import_module(package)
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError(
-            f"fdtorchrl needs the optional package {package!r} for this environment; "
-            f"install it with `pip install {package}`."
-        ) from err
-
-
 def metaworld_task_names() -> list[str]:
     """Names of every MetaWorld v3 task (``"assembly-v3"``, ...)."""
-    env_dict = _require("metaworld.env_dict")
+    env_dict = require("metaworld.env_dict")
     return sorted(env_dict.ALL_V3_ENVIRONMENTS)
 
 
@@ -60,7 +48,7 @@ class MetaWorldTask(gym.Env):
     metadata: dict[str, Any] = {"render_modes": []}
 
     def __init__(self, task: str, *, max_episode_steps: int = 300, terminate_on_success: bool = True):
-        env_dict = _require("metaworld.env_dict")
+        env_dict = require("metaworld.env_dict")
         name = f"{task}-goal-observable"
         if name not in env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE:
             raise ValueError(f"unknown MetaWorld task {task!r}; expected one of {metaworld_task_names()}")
@@ -111,14 +99,10 @@ def make_metaworld_env(
     """A TorchRL env over one MetaWorld task: float32 ``"observation"``, ``"success"``, ``"step_count"``.
 
     With ``num_envs`` the copies run in one gymnasium ``SyncVectorEnv`` under one
-    :class:`~torchrl.envs.GymWrapper` (batch size ``[num_envs]``): on 2 cores this
-    is ~8x faster than a :class:`~torchrl.envs.SerialEnv` of wrappers. Copy ``i``
-    is seeded ``seed + i``, and ``env.set_seed(s)`` restarts every copy's episode
-    generator the same way, so a fixed evaluation set is one ``set_seed`` call.
-    The vector env runs with autoreset disabled and TorchRL resets finished
-    copies itself: under gymnasium's ``SAME_STEP`` autoreset, TorchRL's
-    ``VecGymEnvTransform`` hands a later full reset the cached autoreset
-    observation of copies that were done on the previous rollout's last step.
+    :class:`~torchrl.envs.GymWrapper` (batch size ``[num_envs]``, see
+    :func:`~fdtorchrl.envs.common.wrap_tasks`): on 2 cores this is ~8x faster than
+    a :class:`~torchrl.envs.SerialEnv` of wrappers. ``env.set_seed(s)`` restarts
+    every copy's episode generator, so a fixed evaluation set is one ``set_seed`` call.
 
     Args:
         task: MetaWorld v3 task name.
@@ -138,37 +122,4 @@ def make_metaworld_env(
     def make() -> MetaWorldTask:
         return MetaWorldTask(task, max_episode_steps=max_episode_steps, terminate_on_success=terminate_on_success)
 
-    if num_envs is None:
-        gym_env: gym.Env = make()
-        batch: tuple[int, ...] = ()
-    else:
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        gym_env = gym.vector.SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
-        batch = (num_envs,)
-    env = GymWrapper(gym_env, categorical_action_encoding=True)
-    success_spec = Composite({keys.SUCCESS: Categorical(2, (*batch, 1), dtype=torch.bool)}, shape=batch)
-    env.set_info_dict_reader(default_info_dict_reader([keys.SUCCESS], spec=success_spec))
-    env = TransformedEnv(env, StepCounter())
-    if seed is not None:
-        env.set_seed(seed)
-    return env
-
-
-def _tasks(env) -> list[MetaWorldTask]:
-    gym_env = env.base_env._env if hasattr(env, "base_env") else env._env
-    return list(gym_env.envs) if hasattr(gym_env, "envs") else [gym_env]
-
-
-def episode_rng_state(env) -> list[dict]:
-    """The episode generators' states of every copy of a :func:`make_metaworld_env` env."""
-    return [task._episodes.bit_generator.state for task in _tasks(env)]
-
-
-def set_episode_rng_state(env, states: list[dict]) -> None:
-    """Restore :func:`episode_rng_state`: the next episodes start where the saved ones would have."""
-    tasks = _tasks(env)
-    if len(states) != len(tasks):
-        raise ValueError(f"{len(states)} saved episode generators for an env with {len(tasks)} copies")
-    for task, state in zip(tasks, states):
-        task._episodes.bit_generator.state = state
+    return wrap_tasks(make, num_envs=num_envs, seed=seed)

@@ -1,6 +1,6 @@
 """The noise-space view of an env (DSRL): the action is the base policy's noise, bounded by tanh.
 
-``make_noise_space_env(task, base)`` wraps an unbatched MetaWorld env with
+``make_noise_space_env(task, base)`` wraps the unbatched env of ``task`` (:func:`~fdtorchrl.envs.make_env`) with
 TorchRL transforms, outermost first on the action path:
 
 1. :class:`NoiseToChunk`: the policy's action ``w`` (``[H * A]``, in
@@ -25,7 +25,7 @@ from torchrl.envs import Compose, MultiAction, TransformedEnv
 from torchrl.envs.transforms import SuccessReward, Transform
 
 from fdtorchrl import keys
-from fdtorchrl.envs.metaworld import make_metaworld_env
+from fdtorchrl.envs import make_env
 from fdtorchrl.policies.base import GenerativePolicy
 
 
@@ -82,13 +82,13 @@ def make_noise_space_env(
     Keyword Args:
         execute_steps: actions of each chunk executed per step.
         bound: noise bound (DSRL's default 1.5).
-        reward: ``"success"`` (sparse, DSRL's default) or ``"dense"`` (MetaWorld's shaped reward).
+        reward: ``"success"`` (sparse, DSRL's default) or ``"dense"`` (the env's own reward: MetaWorld's is shaped, Lift's is sparse).
         seed: seeds the episode generator.
         max_episode_steps: horizon in env steps (not chunks).
     """
     if reward not in ("success", "dense"):
         raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
-    env = make_metaworld_env(task, seed=seed, max_episode_steps=max_episode_steps)
+    env = make_env(task, seed=seed, max_episode_steps=max_episode_steps)
     per_step = [SuccessReward(success_key=keys.SUCCESS)] if reward == "success" else []
     return TransformedEnv(env, Compose(*per_step, MultiAction(reward_aggregation="sum"), NoiseToChunk(base, execute_steps=execute_steps, bound=bound)))
 

@@ -47,6 +47,9 @@ class ActionInversion(Transform):
 
         rb.append_transform(ActionInversion(base), invert=True)
 
+    (A batch it drops whole leaves nothing to write; a lazy storage cannot be initialised
+    from it, which is why :class:`~fdtorchrl.data.buffers.DualReplayBuffer` calls it itself.)
+
     Args:
         policy: the frozen base policy.
 

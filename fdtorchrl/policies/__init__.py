@@ -1,0 +1,19 @@
+"""Base-policy families by name: what ``PretrainConfig.family`` (``--base.family``) selects."""
+from __future__ import annotations
+
+import importlib
+
+#: family name -> "module:class" of its :class:`~fdtorchrl.policies.base.GenerativePolicy`.
+FAMILIES = {
+    "flow_matching": "fdtorchrl.policies.flow_matching:FlowMatchingPolicy",
+    "ddim": "fdtorchrl.policies.diffusion:DDIMPolicy",
+    "wam": "fdtorchrl.policies.world_action:WorldActionModel",
+}
+
+
+def get_family(name: str) -> type:
+    """The policy class registered as ``name`` in :data:`FAMILIES`."""
+    if name not in FAMILIES:
+        raise ValueError(f"unknown base-policy family {name!r}; expected one of {sorted(FAMILIES)}")
+    module, cls = FAMILIES[name].split(":")
+    return getattr(importlib.import_module(module), cls)

@@ -1,0 +1,75 @@
+"""What every fdtorchrl env shares: a gymnasium task class with its own episode generator, wrapped for TorchRL.
+
+A task class (:class:`~fdtorchrl.envs.metaworld.MetaWorldTask`,
+:class:`~fdtorchrl.envs.robosuite.RobosuiteLift`) owns ``_episodes``, a numpy
+generator that ``reset(seed=s)`` restarts and every later reset draws from, so
+an episode's initial state is a function of its seed alone. :func:`wrap_tasks`
+puts one or a batch of copies under TorchRL's :class:`~torchrl.envs.GymWrapper`
+with ``"success"`` read from ``info`` and a step counter.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any, Callable
+
+import gymnasium as gym
+import torch
+from torchrl.data import Categorical, Composite
+from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
+from torchrl.envs.libs.gym import default_info_dict_reader
+
+from fdtorchrl import keys
+
+
+def require(package: str, extra: str | None = None) -> Any:
+    """Import ``package`` or raise an ImportError that says how to install it."""
+    try:
+        return importlib.import_module(package)
+    except ImportError as err:  # pragma: no cover - depends on the install
+        how = f'pip install -e ".[{extra}]"' if extra else f"pip install {package.split('.')[0]}"
+        raise ImportError(f"fdtorchrl needs the optional package {package.split('.')[0]!r} for this environment; install it with `{how}`.") from err
+
+
+def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int | None) -> TransformedEnv:
+    """One task (``num_envs=None``) or ``num_envs`` copies in a ``SyncVectorEnv``, as a TorchRL env.
+
+    Copy ``i`` is seeded ``seed + i``. The vector env runs with autoreset disabled and
+    TorchRL resets finished copies itself: under gymnasium's ``SAME_STEP`` autoreset,
+    TorchRL's ``VecGymEnvTransform`` hands a later full reset the cached autoreset
+    observation of copies that were done on the previous rollout's last step.
+    """
+    if num_envs is None:
+        gym_env: gym.Env = make()
+        batch: tuple[int, ...] = ()
+    else:
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        gym_env = gym.vector.SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        batch = (num_envs,)
+    env = GymWrapper(gym_env, categorical_action_encoding=True)
+    success_spec = Composite({keys.SUCCESS: Categorical(2, (*batch, 1), dtype=torch.bool)}, shape=batch)
+    env.set_info_dict_reader(default_info_dict_reader([keys.SUCCESS], spec=success_spec))
+    env = TransformedEnv(env, StepCounter())
+    if seed is not None:
+        env.set_seed(seed)
+    return env
+
+
+def tasks(env) -> list[gym.Env]:
+    """The gymnasium task objects under a :func:`wrap_tasks` env, one per copy."""
+    gym_env = env.base_env._env if hasattr(env, "base_env") else env._env
+    return list(gym_env.envs) if hasattr(gym_env, "envs") else [gym_env]
+
+
+def episode_rng_state(env) -> list[dict]:
+    """The episode generators' states of every copy of a :func:`wrap_tasks` env."""
+    return [task._episodes.bit_generator.state for task in tasks(env)]
+
+
+def set_episode_rng_state(env, states: list[dict]) -> None:
+    """Restore :func:`episode_rng_state`: the next episodes start where the saved ones would have."""
+    copies = tasks(env)
+    if len(states) != len(copies):
+        raise ValueError(f"{len(states)} saved episode generators for an env with {len(copies)} copies")
+    for task, state in zip(copies, states):
+        task._episodes.bit_generator.state = state

@@ -1,0 +1,136 @@
+"""robosuite's Lift (Panda) as a TorchRL environment: low-dimensional state, no rendering.
+
+The arm runs robosuite's operational-space position controller (``OSC_POSITION``:
+end-effector orientation held at its initial value), so an action is
+``(dx, dy, dz, gripper)`` in ``[-1, 1]`` (``gripper`` > 0 closes), the same size
+as MetaWorld's. The observation is 17 float32 numbers, in this order:
+
+====================  =====  =========================================
+slice                 size   robosuite observable
+====================  =====  =========================================
+``0:3``               3      ``robot0_eef_pos``
+``3:5``               2      ``robot0_gripper_qpos`` (finger joints)
+``5:7``               2      ``robot0_gripper_qvel``
+``7:10``              3      ``cube_pos``
+``10:14``             4      ``cube_quat``
+``14:17``             3      ``gripper_to_cube_pos`` (cube minus gripper)
+====================  =====  =========================================
+
+Success is robosuite's own check (the cube more than 4 cm above the table) and,
+by default, ends the episode. robosuite seeds the cube's placement and the
+arm's initial-joint noise from one numpy generator, ``env.rng``;
+:class:`RobosuiteLift` draws a fresh one from its episode generator at every
+reset, so an episode's initial state is a function of its seed alone, as for
+:class:`~fdtorchrl.envs.metaworld.MetaWorldTask`. The sim is reset in place
+(``hard_reset=False``): a reset costs a few milliseconds instead of a model reload.
+"""
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from torchrl.envs import TransformedEnv
+
+from fdtorchrl.envs.common import require, wrap_tasks
+
+OBS_DIM = 17
+ACT_DIM = 4
+#: The observables that make up the observation, in order.
+OBSERVABLES = ("robot0_eef_pos", "robot0_gripper_qpos", "robot0_gripper_qvel", "cube_pos", "cube_quat", "gripper_to_cube_pos")
+ROBOSUITE_TASKS = ("Lift",)
+
+
+def _controller_config() -> dict:
+    controllers = require("robosuite.controllers", extra="robosuite")
+    cfg = controllers.load_composite_controller_config(robot="Panda")
+    arm = cfg["body_parts"]["right"]
+    arm.update(type="OSC_POSITION", output_max=[0.05] * 3, output_min=[-0.05] * 3)
+    for key in ("orientation_limits", "uncouple_pos_ori"):
+        arm.pop(key, None)
+    return cfg
+
+
+class RobosuiteLift(gym.Env):
+    """robosuite's Lift with a Panda arm, as a gymnasium env with reproducible seeding.
+
+    Keyword Args:
+        max_episode_steps: truncation horizon (default 80 control steps at 20 Hz;
+            the scripted expert lifts in about 40).
+        terminate_on_success: end the episode on the first success step.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(self, *, max_episode_steps: int = 80, terminate_on_success: bool = True):
+        suite = require("robosuite", extra="robosuite")
+        if max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
+        logging.getLogger("robosuite_logs").setLevel(logging.ERROR)
+        self.task = "Lift"
+        self.max_episode_steps = max_episode_steps
+        self.terminate_on_success = terminate_on_success
+        self._env = suite.make(
+            "Lift", robots="Panda", controller_configs=_controller_config(), has_renderer=False, has_offscreen_renderer=False,
+            use_camera_obs=False, reward_shaping=False, horizon=max_episode_steps + 1, ignore_done=True, hard_reset=False,
+        )
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
+        self._episodes = np.random.default_rng(0)
+        self._t = 0
+
+    @staticmethod
+    def _flat(obs: dict) -> np.ndarray:
+        return np.concatenate([np.asarray(obs[k], dtype=np.float32).ravel() for k in OBSERVABLES])
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self._episodes = np.random.default_rng(seed)
+        rng = np.random.default_rng(int(self._episodes.integers(2**31 - 1)))
+        self._env.rng = rng  # the arm's initial-joint noise
+        self._env.placement_initializer.rng = rng  # the cube's position and yaw
+        obs = self._env.reset()
+        self._t = 0
+        return self._flat(obs), {"success": np.zeros(1, dtype=bool)}
+
+    def step(self, action):
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        obs, reward, _, _ = self._env.step(action)
+        self._t += 1
+        success = bool(self._env._check_success())
+        terminated = success and self.terminate_on_success
+        truncated = self._t >= self.max_episode_steps and not terminated
+        return self._flat(obs), float(reward), terminated, truncated, {"success": np.array([success])}
+
+    def close(self):
+        self._env.close()
+
+
+def make_robosuite_env(
+    task: str = "Lift",
+    *,
+    num_envs: int | None = None,
+    seed: int | None = None,
+    max_episode_steps: int = 80,
+    terminate_on_success: bool = True,
+) -> TransformedEnv:
+    """A TorchRL env over robosuite's Lift: float32 ``"observation"`` (17), ``"success"``, ``"step_count"``.
+
+    Batched like :func:`~fdtorchrl.envs.metaworld.make_metaworld_env` (one
+    ``SyncVectorEnv`` of ``num_envs`` copies, copy ``i`` seeded ``seed + i``).
+    Building a copy compiles its MuJoCo model (about a second); stepping runs at
+    ~140 steps/s per core here.
+
+    Examples:
+        >>> from torchrl.envs.utils import check_env_specs
+        >>> check_env_specs(make_robosuite_env("Lift", seed=0, max_episode_steps=10))
+    """
+    if task not in ROBOSUITE_TASKS:
+        raise ValueError(f"unknown robosuite task {task!r}; expected one of {list(ROBOSUITE_TASKS)}")
+
+    def make() -> RobosuiteLift:
+        return RobosuiteLift(max_episode_steps=max_episode_steps, terminate_on_success=terminate_on_success)
+
+    return wrap_tasks(make, num_envs=num_envs, seed=seed)
