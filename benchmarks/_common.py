@@ -60,7 +60,9 @@ def finished_run(cfg) -> dict | None:
         from fdtorchrl.algorithms import make_config
 
         resolved = json.loads(json.dumps(dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)), default=str))
-        same = saved["algo_config"] == resolved
+        fresh = json.loads(json.dumps(dataclasses.asdict(make_config(cfg.algorithm)), default=str))
+        # a field added after the run was made counts as its default, as for the settings
+        same = all(saved["algo_config"].get(k, fresh[k]) == v for k, v in resolved.items())
     return saved if same else None
 
 

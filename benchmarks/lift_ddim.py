@@ -27,6 +27,10 @@ HORIZON = 80
 #: corrections dropped); 20 demos at 0.2 lift in 1.00 (no room); 20 demos at 0.4 lift in 0.56 and reach
 #: ~40% of those corrections from typical noise.
 LIFT_BASE = PretrainConfig(task="Lift", family="ddim", num_demos=20, action_noise=0.4, max_episode_steps=HORIZON)
+#: L2 gap between the policy's and the expert's action at which the expert takes over. At the MetaWorld
+#: default (0.5) the expert held Lift 91% of the steps: the base's spread alone (demo noise 0.4 on 4-D
+#: actions) makes a gap of ~0.8, so 0.5 fires on almost every step, not on the ones that go wrong.
+GATE = 1.0
 #: columns: name -> (algorithm, overrides). ``flowdagger_nofilter`` (no typicality filter) is the labelled
 #: variant of the method comparison (issue 4), not the default.
 METHODS = {"flowdagger": ("flowdagger", {}), "dsrl": ("dsrl", {}), "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None})}
@@ -36,7 +40,7 @@ def lift_config(method: str, *, episodes: int, eval_every: int, eval_episodes: i
     algorithm, algo = METHODS[method]
     return ExperimentConfig(
         task="Lift", algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
-        max_episode_steps=HORIZON, base=LIFT_BASE, progress=False, run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
+        max_episode_steps=HORIZON, base=LIFT_BASE, disagreement_threshold=GATE, progress=False, run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
     )
 
 

@@ -31,6 +31,8 @@ EXPERT_CHUNK = "expert_chunk"  # a*: H executed expert actions, [*B, H, A]
 NOISE_TARGET = "noise_target"  # w*: inverted noise, [*B, H, A]
 RECON_ERROR = "recon_error"  # action MSE of sample(s, w*) vs a*
 KEEP = "keep"  # inversion accepted the chunk (recon error under threshold)
+FUTURE_OBS = "future_observation"  # the observation H steps after the chunk's start (world-action models)
+VALUE = "value"  # discounted success-to-go of a demo chunk, gamma ** (steps to the episode's success)
 EPISODE = "episode"
 STEP = "step"
 

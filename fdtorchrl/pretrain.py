@@ -24,7 +24,7 @@ from fdtorchrl.envs import make_env
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import get_family
-from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
 
 log = logging.getLogger(__name__)
 
@@ -129,12 +129,15 @@ def collect_demos(operator: Operator, env, *, max_steps: int, noise_std: float, 
     return env.rollout(max_steps, policy, break_when_any_done=False)
 
 
-def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "executed") -> TensorDict:
+def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "executed", gamma: float = 0.99) -> TensorDict:
     """``(observation, chunk)`` pairs from the first episode of each env, if it succeeded.
 
     ``labels`` picks the chunk: the ``"executed"`` actions or the clean ``"expert"`` ones.
+    Each pair also carries what a world-action model predicts: ``"future_observation"``, the
+    observation ``horizon`` steps later (the episode's last one where it ends sooner), and
+    ``"value"``, ``gamma ** (steps from the chunk's start to the success)``.
     """
-    obs, chunks = [], []
+    obs, chunks, future, value = [], [], [], []
     seen: set[int] = set()
     source = rollout.get(keys.ACTION if labels == "executed" else keys.EXPERT_ACTION)
     for b, start, stop, success in episode_segments(rollout):
@@ -146,23 +149,26 @@ def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "execute
         t = torch.arange(start, stop - horizon + 1)
         obs.append(rollout.get(keys.OBS)[b, t])
         chunks.append(source[b, t[:, None] + torch.arange(horizon)])
+        future.append(rollout.get((keys.NEXT, keys.OBS))[b, (t + horizon - 1).clamp(max=stop - 1)])
+        value.append(gamma ** (stop - t).to(torch.float32))
     if not obs:
         raise RuntimeError("no successful demonstration: lower action_noise or raise max_episode_steps")
-    obs_t, chunk_t = torch.cat(obs), torch.cat(chunks)
-    return TensorDict({keys.OBS: obs_t, keys.EXPERT_CHUNK: chunk_t}, batch_size=[obs_t.shape[0]])
+    obs_t = torch.cat(obs)
+    return TensorDict(
+        {keys.OBS: obs_t, keys.EXPERT_CHUNK: torch.cat(chunks), keys.FUTURE_OBS: torch.cat(future), keys.VALUE: torch.cat(value)}, batch_size=[obs_t.shape[0]]
+    )
 
 
 def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, steps: int, batch_size: int, lr: float, seed: int, progress: bool = True) -> list[float]:
-    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``) with its family's ``training_loss``; returns losses."""
+    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``, ...) with its family's ``demo_loss``; returns losses."""
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
-    obs, acts = data.get(keys.OBS), data.get(keys.EXPERT_CHUNK)
     losses = []
     policy.train()
     for _ in tqdm(range(steps), desc="pretrain base", disable=not progress, leave=False):
-        idx = torch.randint(0, obs.shape[0], (batch_size,), generator=gen)
-        loss = policy.training_loss(obs[idx], acts[idx])
+        idx = torch.randint(0, data.batch_size[0], (batch_size,), generator=gen)
+        loss = policy.demo_loss(data[idx])
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -184,9 +190,7 @@ def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type | 
     rollout = collect_demos(scripted_expert(cfg.task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
     env.close()
     data = demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
-    policy = family(
-        FlowMatchingConfig(obs_dim=data.get(keys.OBS).shape[-1], action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
-    )
+    policy = family.build(obs_dim=data.get(keys.OBS).shape[-1], action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
     policy.obs_norm.fit(data.get(keys.OBS))
     train_flow_matching(policy, data, steps=cfg.train_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, progress=progress)
     return policy.freeze()

@@ -7,30 +7,32 @@ from tensordict.nn import TensorDictModule
 
 from fdtorchrl.io import safe_torch_load
 from fdtorchrl.modules.noise_policy import make_noise_policy
-from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
+from fdtorchrl.policies import load_policy
+from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
 
 
 def load_noise_policy(path: str | Path) -> TensorDictModule:
     """A noise policy saved by a FlowDAgger run (``noise_policy.pt``), in eval mode."""
     ckpt = safe_torch_load(path)
-    policy = make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"])
+    head = {"head": "pca", "k": ckpt["k"]} if ckpt.get("head") == "pca" else {}
+    policy = make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"], **head)
     policy.module.load_state_dict(ckpt["state_dict"])
     return policy.eval()
 
 
-def load_run(run_dir: str | Path) -> tuple[FlowMatchingPolicy, TensorDictModule, SteeredPolicy]:
+def load_run(run_dir: str | Path) -> tuple[GenerativePolicy, TensorDictModule, SteeredPolicy]:
     """``(base, noise_policy, steered_policy)`` from a FlowDAgger run directory.
 
     ``steered_policy(td)`` reads ``"observation"`` and writes ``"noise"`` and
     ``"action_chunk"``: ``a = base.sample(s, pi_w(s))``.
     """
     run_dir = Path(run_dir)
-    base = FlowMatchingPolicy.load(run_dir / "base.pt").freeze()
+    base = load_policy(run_dir / "base.pt").freeze()
     return base, *steer(base, run_dir / "noise_policy.pt")
 
 
-def steer(base: FlowMatchingPolicy, noise_policy_path: str | Path) -> tuple[TensorDictModule, SteeredPolicy]:
+def steer(base: GenerativePolicy, noise_policy_path: str | Path) -> tuple[TensorDictModule, SteeredPolicy]:
     """``(noise_policy, steered_policy)`` for ``base``; a noise policy trained on another base is refused."""
     noise_policy = load_noise_policy(noise_policy_path)
     if tuple(noise_policy.module.noise_shape) != tuple(base.noise_shape):

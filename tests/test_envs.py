@@ -89,3 +89,34 @@ def test_set_seed_restores_initial_states_after_copies_finished_at_different_tim
     assert len({tuple(s) for s in done_steps}) > 1 and all(done_steps)  # the copies finished at different steps
     env.set_seed(3)
     assert torch.equal(env.reset().get(keys.OBS), first)
+
+
+def test_lift_env_specs_seeding_and_scripted_expert():
+    pytest.importorskip("robosuite", reason="robosuite is in the [robosuite] extra, which the README's install includes")
+    from fdtorchrl.envs import make_env
+    from fdtorchrl.envs.robosuite import OBS_DIM
+    from fdtorchrl.operators.scripted import scripted_expert
+
+    env = make_env("Lift", num_envs=3, max_episode_steps=80)
+    check_env_specs(env)
+    other = make_env("Lift", num_envs=3, max_episode_steps=80)  # another instance: the same cube, the same states
+    env.set_seed(5)
+    other.set_seed(5)
+    a, b = env.reset()[keys.OBS], other.reset()[keys.OBS]
+    assert a.shape == (3, OBS_DIM) and a.dtype == torch.float32
+    torch.testing.assert_close(a, b, rtol=0, atol=0)
+    cubes = a[:, 7:9]  # cube x, y: distinct per copy
+    assert torch.cdist(cubes, cubes).add(torch.eye(3)).min() > 1e-3
+    # the scripted expert lifts the cube in every one of these episodes (LiftExpert: 30 / 30 over seeds 0-29)
+    rollout = env.rollout(80, _act_with(scripted_expert("Lift")), break_when_any_done=False)
+    lifted = rollout[keys.NEXT, keys.SUCCESS].reshape(3, -1).any(1)
+    assert lifted.all()
+    assert rollout[keys.NEXT, keys.TERMINATED].reshape(3, -1).any(1).all()  # success ends the episode
+
+
+def _act_with(operator):
+    def policy(td):
+        td[keys.ACTION] = operator.act(td[keys.OBS])
+        return td
+
+    return policy

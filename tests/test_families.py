@@ -5,16 +5,20 @@ import torch
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point
 from fdtorchrl.policies.base import NonInvertibleSamplerError
 from fdtorchrl.policies.diffusion import DDIMPolicy, cosine_alpha_bar
+from fdtorchrl.inversion.solvers import get_inverter
+from fdtorchrl.policies import get_family, load_policy
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+from fdtorchrl.policies.world_action import WorldActionModel
 
-FAMILIES = {"flow_matching": FlowMatchingPolicy, "ddim": DDIMPolicy}
+FAMILIES = {"flow_matching": FlowMatchingPolicy, "ddim": DDIMPolicy, "wam": WorldActionModel}
 CFG = FlowMatchingConfig(obs_dim=6, action_dim=3, horizon=4, num_steps=10, cond_dim=8, hidden=32, depth=2)
+SIZES = dict(obs_dim=6, action_dim=3, horizon=4, num_steps=10, hidden=32, depth=2)
 
 
 @pytest.fixture(params=list(FAMILIES))
 def policy(request):
     torch.manual_seed(0)
-    return FAMILIES[request.param](CFG).double().freeze()
+    return FAMILIES[request.param].build(**SIZES).double().freeze()
 
 
 def _own_chunks(policy, n=16):
@@ -23,9 +27,15 @@ def _own_chunks(policy, n=16):
     return obs, noise, policy.sample(obs, noise)
 
 
+def test_every_family_is_registered_and_loads_by_name(policy, tmp_path):
+    assert get_family(policy.family) is type(policy)
+    policy.float().save(tmp_path / "p.pt")
+    assert type(load_policy(tmp_path / "p.pt")) is type(policy)
+
+
 def test_contract_shapes_determinism_and_checkpoint(policy, tmp_path):
     obs, noise, chunks = _own_chunks(policy)
-    assert chunks.shape == (16, *policy.noise_shape) and torch.isfinite(chunks).all()
+    assert chunks.shape == (16, *policy.action_shape) and torch.isfinite(chunks).all()
     assert torch.equal(chunks, policy.sample(obs, noise))
     policy.check_deterministic(CFG.obs_dim)
     scale, gain = policy.step_coefficients()
@@ -37,15 +47,24 @@ def test_contract_shapes_determinism_and_checkpoint(policy, tmp_path):
     assert torch.equal(again.sample(obs, noise), chunks)
 
 
-def test_per_step_inversion_recovers_the_noise_of_the_family_own_samples(policy):
-    obs, noise, chunks = _own_chunks(policy)
+# each family's own inverter, run to a tight tolerance, and the error it reaches in float64
+OWN_INVERTER = {
+    "fixed_point": (dict(num_iters=30), 1e-16),
+    "joint": (dict(terminal_iters=3000, terminal_lr=0.02, terminal_tol=1e-10, num_iters=30), 1e-12),  # Adam's terminal solve is not exact
+}
+
+
+def test_the_family_inverter_recovers_the_noise_of_its_own_samples(policy):
+    obs, noise, _ = _own_chunks(policy)
     cond = policy.encode(obs)
-    fp = fixed_point(policy, cond, chunks, num_iters=30)
-    lag = euler_reverse(policy, cond, chunks)
-    err_fp, err_lag = (fp.noise - noise).pow(2).mean(), (lag.noise - noise).pow(2).mean()
-    assert err_fp < 1e-16
-    assert err_lag > 5 * err_fp  # the one-step-lag inverse is far less exact
-    assert (fp.contraction.nan_to_num(0) < 1).all()
+    final = policy.sample_from_cond(cond, noise)  # the sampler's final state (the chunk, for an action head)
+    kwargs, tol = OWN_INVERTER[policy.default_inverter]
+    inverted = get_inverter(policy.default_inverter)(policy, cond, final, **kwargs)
+    lag = euler_reverse(policy, cond, final)
+    err, err_lag = (inverted.noise - noise).pow(2).mean(), (lag.noise - noise).pow(2).mean()
+    assert err < tol
+    assert err_lag > 5 * err  # the one-step-lag inverse is far less exact
+    assert (inverted.contraction.nan_to_num(0) < 1).all()
 
 
 class GaussianDDIM(DDIMPolicy):

@@ -59,7 +59,7 @@ class SFT(SupervisedAdapter):
     def __init__(self, config: SFTConfig, base: GenerativePolicy, storage_dir: Path | None = None):
         self.policy = copy.deepcopy(base).requires_grad_(True).eval()
         super().__init__(list(self.policy.parameters()), config, storage_dir)
-        self.horizon = base.noise_shape[0]
+        self.horizon = base.action_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
 
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
@@ -105,7 +105,7 @@ class LoRADAgger(SupervisedAdapter):
             p.requires_grad_(True)
         super().__init__(params, config, storage_dir)
         self.config = config
-        self.horizon = base.noise_shape[0]
+        self.horizon = base.action_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
 
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,8 @@ from fdtorchrl.modules.noise_policy import StandardNormalNoise, make_noise_polic
 from fdtorchrl.objectives.flowdagger import FlowDAggerLoss
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -48,6 +51,11 @@ class FlowDAggerConfig:
             one's weights with this decay per optimiser step (0 deploys the trained weights).
         hidden: noise-policy MLP width.
         depth: noise-policy hidden layers.
+        head: the noise policy's output, ``"full"`` (regress the whole noise) or ``"pca"``
+            (regress ``pca_k`` coefficients of a PCA basis of inverted targets; paper appendix A.3,
+            the default there for world-action models).
+        pca_k: basis size of the ``"pca"`` head.
+        pca_warmup: inverted targets to collect before the basis is fit; no update runs before.
         capacity: items per replay buffer.
         seed: seeds the N(0, I) draws used before the noise policy has been trained.
     """
@@ -66,6 +74,9 @@ class FlowDAggerConfig:
     ema_decay: float = 0.0
     hidden: int = 256
     depth: int = 2
+    head: str = "full"
+    pca_k: int = 64
+    pca_warmup: int = 256
     capacity: int = 20_000
     seed: int = 0
 
@@ -74,6 +85,10 @@ class FlowDAggerConfig:
             raise ValueError(f"updates_per_episode must be >= 0, got {self.updates_per_episode}")
         if self.lr <= 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
+        if self.head not in ("full", "pca"):
+            raise ValueError(f"head must be 'full' or 'pca', got {self.head!r}")
+        if self.pca_warmup < 2:
+            raise ValueError(f"pca_warmup must be >= 2, got {self.pca_warmup}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
 
@@ -96,6 +111,8 @@ class FlowDAgger(Adapter):
         self.config = config
         self.base = base
         base.check_deterministic(obs_dim)  # before any correction is collected, not at the first inversion
+        if config.inverter != base.default_inverter:
+            log.warning("inverting a %s base with %r; its family's inverter is %r (--algo.inverter %s)", base.family, config.inverter, base.default_inverter, base.default_inverter)
         self.inversion = ActionInversion(
             base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
             project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
@@ -103,7 +120,8 @@ class FlowDAgger(Adapter):
         self.obs_dim = obs_dim
         self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections"))
         self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity, directory=storage_dir)
-        self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
+        head = {"head": "pca", "k": min(config.pca_k, base.noise_shape[0] * base.noise_shape[1])} if config.head == "pca" else {}
+        self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth, **head)
         self.noise_policy.module.obs_norm.copy_from(base)
         self.loss = FlowDAggerLoss(self.noise_policy)
         self.deployed = copy.deepcopy(self.noise_policy).requires_grad_(False) if config.ema_decay > 0 else self.noise_policy
@@ -115,7 +133,7 @@ class FlowDAgger(Adapter):
         self._episodes = 0
 
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
-        corrections = correction_chunks(rollout, self.base.noise_shape[0], stride=self.config.chunk_stride, episode_offset=self._episodes)
+        corrections = correction_chunks(rollout, self.base.action_shape[0], stride=self.config.chunk_stride, episode_offset=self._episodes)
         self._episodes += rollout.batch_size[0]
         out = self.observe_corrections(corrections)
         out["autonomous"] = self.buffers.extend_autonomous(autonomous_chunks(rollout, successful_only=self.config.successful_only))
@@ -128,7 +146,7 @@ class FlowDAgger(Adapter):
         (``"rejected"``); inverted chunks the filters refuse are ``"dropped"``.
         """
         n = corrections.batch_size[0] if corrections.batch_dims else 0
-        corrections, rejected = screen_chunks(corrections, self.base.noise_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim)
+        corrections, rejected = screen_chunks(corrections, self.base.action_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim)
         self.num_rejected += rejected
         if corrections.batch_size[0]:
             self.corrections.extend(raw_record(corrections))
@@ -162,6 +180,8 @@ class FlowDAgger(Adapter):
     def update(self) -> dict[str, float]:
         if len(self.buffers) == 0 or self.config.updates_per_episode == 0:
             return {"updates": 0}
+        if self.config.head == "pca" and not self._fit_basis():
+            return {"updates": 0}
         losses = []
         self.noise_policy.train()
         for _ in range(self.config.updates_per_episode):
@@ -179,9 +199,28 @@ class FlowDAgger(Adapter):
         self.actor.noise_source = self.deployed  # deterministic pi_w(s) from the first update on
         return {"updates": len(losses), "loss_noise": sum(losses) / len(losses)}
 
+    def _fit_basis(self) -> bool:
+        """Fit the PCA head's basis once ``pca_warmup`` inverted targets are stored; True once it is fit."""
+        net = self.noise_policy.module
+        if bool(net.fitted):
+            return True
+        n = len(self.buffers.interventions)
+        if n < self.config.pca_warmup:
+            return False
+        net.fit_basis(self.buffers.interventions[:n].get(keys.NOISE_TARGET))
+        if self.deployed is not self.noise_policy:
+            self.deployed.module.load_state_dict(net.state_dict())
+        return True
+
     def checkpoints(self) -> dict[str, dict]:
         net = self.deployed.module
-        return {"noise_policy": {"state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden, "depth": self.config.depth, "base_fingerprint": self.base.fingerprint()}}
+        head = {"head": "pca", "k": net.k} if self.config.head == "pca" else {"head": "full"}
+        return {
+            "noise_policy": {
+                "state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden,
+                "depth": self.config.depth, "base_fingerprint": self.base.fingerprint(), **head,
+            }
+        }
 
 
 def raw_record(corrections: TensorDictBase) -> TensorDictBase:

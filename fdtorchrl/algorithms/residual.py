@@ -31,10 +31,10 @@ BASE_CHUNK, RESIDUAL_TARGET = keys.BASE_CHUNK, keys.RESIDUAL_TARGET
 class ResidualNet(nn.Module):
     """``delta(s, a_base)``: an MLP on the normalised observation and the flattened base chunk (zero at init)."""
 
-    def __init__(self, obs_dim: int, noise_shape: tuple[int, int], *, hidden: int, depth: int):
+    def __init__(self, obs_dim: int, chunk_shape: tuple[int, int], *, hidden: int, depth: int):
         super().__init__()
-        self.noise_shape = tuple(noise_shape)
-        flat = noise_shape[0] * noise_shape[1]
+        self.chunk_shape = tuple(chunk_shape)
+        flat = chunk_shape[0] * chunk_shape[1]
         self.obs_norm = Normalizer(obs_dim)
         self.net = mlp(obs_dim + flat, flat, hidden, depth, zero_last=True)
 
@@ -78,7 +78,7 @@ class ResidualDAggerConfig(CorrectionConfig):
 class ResidualDAgger(SupervisedAdapter):
     def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.base, self.config = base, config
-        self.residual = ResidualNet(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth)
+        self.residual = ResidualNet(obs_dim, base.action_shape, hidden=config.hidden, depth=config.depth)
         self.residual.obs_norm.copy_from(base)
         super().__init__(list(self.residual.parameters()), config, storage_dir)
         self.target_noise = torch.Generator().manual_seed(config.seed + 7919)
@@ -86,7 +86,7 @@ class ResidualDAgger(SupervisedAdapter):
 
     @torch.no_grad()
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
-        c = correction_chunks(rollout, self.base.noise_shape[0], stride=self.config.chunk_stride).select(keys.OBS, keys.EXPERT_CHUNK)
+        c = correction_chunks(rollout, self.base.action_shape[0], stride=self.config.chunk_stride).select(keys.OBS, keys.EXPERT_CHUNK)
         if c.batch_size[0]:
             noise = torch.randn(c.batch_size[0], *self.base.noise_shape, generator=self.target_noise)
             base_chunk = self.base.sample(c.get(keys.OBS), noise)

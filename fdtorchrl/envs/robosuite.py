@@ -23,6 +23,8 @@ arm's initial-joint noise from one numpy generator, ``env.rng``;
 reset, so an episode's initial state is a function of its seed alone, as for
 :class:`~fdtorchrl.envs.metaworld.MetaWorldTask`. The sim is reset in place
 (``hard_reset=False``): a reset costs a few milliseconds instead of a model reload.
+The cube's size is drawn once, when the model is built, from robosuite's seed 0, so
+every copy in every process has the same cube (unseeded, two copies differ by ~1.6 mm).
 """
 from __future__ import annotations
 
@@ -73,7 +75,7 @@ class RobosuiteLift(gym.Env):
         self.terminate_on_success = terminate_on_success
         self._env = suite.make(
             "Lift", robots="Panda", controller_configs=_controller_config(), has_renderer=False, has_offscreen_renderer=False,
-            use_camera_obs=False, reward_shaping=False, horizon=max_episode_steps + 1, ignore_done=True, hard_reset=False,
+            use_camera_obs=False, reward_shaping=False, horizon=max_episode_steps + 1, ignore_done=True, hard_reset=False, seed=0,
         )
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)

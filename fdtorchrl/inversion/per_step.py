@@ -144,15 +144,18 @@ def _extrapolate(grid: torch.Tensor, k: int, solved: list[torch.Tensor]) -> torc
     return x0
 
 
-def _solve_steps(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor, solve, *, warm_start: int, tol: float | None) -> InversionResult:
+def _solve_steps(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor, solve, *, warm_start: int, tol: float | None, upto: int | None = None) -> InversionResult:
     check_invertible(policy, actions)
     grid = policy.time_grid().to(actions)
     scale, gain = policy.step_coefficients(actions.dtype)
     n, steps = actions.shape[0], policy.num_steps
+    upto = steps if upto is None else upto
+    if not 1 <= upto <= steps:
+        raise ValueError(f"upto must be in 1..{steps} (the sampler's steps), got {upto}")
     residual, contraction = undefined(n, steps, actions), undefined(n, steps, actions)
     nfe = torch.zeros(n, dtype=torch.long)
     solved = [actions]  # x_{k+1}, x_{k+2}, ... newest first
-    for k in reversed(range(steps)):
+    for k in reversed(range(upto)):
         a, b, t, x_next = scale[k], gain[k], grid[k], solved[0]
 
         def g(x: torch.Tensor, rows: torch.Tensor | None, x_next=x_next, a=a, b=b, t=t) -> torch.Tensor:
@@ -170,7 +173,7 @@ def _solve_steps(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Te
     if tol is None:
         converged = ~(contraction >= 1).any(1)
     else:
-        converged = (residual <= tol).all(1)
+        converged = (residual[:, :upto] <= tol).all(1)
     return InversionResult(solved[0], residual, contraction, nfe, converged)
 
 
@@ -187,7 +190,9 @@ def _check_iters(num_iters: int, tol: float | None) -> None:
 
 
 @torch.no_grad()
-def fixed_point(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor, *, num_iters: int = 5, tol: float | None = None, warm_start: int = 0) -> InversionResult:
+def fixed_point(
+    policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor, *, num_iters: int = 5, tol: float | None = None, warm_start: int = 0, upto: int | None = None
+) -> InversionResult:
     """Per-step fixed-point inversion (paper eq. 3), the default.
 
     For ``k = K-1 .. 0`` iterate ``x_k <- x_{k+1} - dt v(x_k, t_k)`` from ``x_k = x_{k+1}``.
@@ -197,10 +202,12 @@ def fixed_point(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Ten
         tol: stop a chunk's step once its residual ``max|g(x) - x|`` is at most ``tol``.
         warm_start: start each step from a polynomial extrapolation of this order (1-3) of the
             solved steps instead of ``x_{k+1}`` (0, the paper's start).
+        upto: invert only the first ``upto`` steps; ``actions`` is then the state ``x_upto``
+            (``None``: every step, ``actions = x_K``).
     """
     _check_iters(num_iters, tol)
     _check_warm(warm_start)
-    return _solve_steps(policy, cond, actions, lambda g, x0, s: _picard(g, x0, s, max_iters=num_iters, tol=tol), warm_start=warm_start, tol=tol)
+    return _solve_steps(policy, cond, actions, lambda g, x0, s: _picard(g, x0, s, max_iters=num_iters, tol=tol), warm_start=warm_start, tol=tol, upto=upto)
 
 
 @torch.no_grad()
@@ -214,6 +221,7 @@ def anderson(
     memory: int = 3,
     reg: float = 1e-10,
     warm_start: int = 1,
+    upto: int | None = None,
 ) -> InversionResult:
     """Per-step inversion with Anderson-accelerated fixed point (type II, ``memory`` past residuals).
 
@@ -228,11 +236,12 @@ def anderson(
         memory: past residuals mixed per update.
         reg: ridge on the least squares, relative to its mean diagonal.
         warm_start: order (0-3) of the polynomial extrapolation of the solved steps each step starts from.
+        upto: invert only the first ``upto`` steps (see :func:`fixed_point`).
     """
     _check_iters(num_iters, tol)
     _check_warm(warm_start)
     if memory < 1:
         raise ValueError(f"memory must be >= 1, got {memory}")
     return _solve_steps(
-        policy, cond, actions, lambda g, x0, s: _anderson(g, x0, s, max_iters=num_iters, tol=tol, memory=memory, reg=reg), warm_start=warm_start, tol=tol
+        policy, cond, actions, lambda g, x0, s: _anderson(g, x0, s, max_iters=num_iters, tol=tol, memory=memory, reg=reg), warm_start=warm_start, tol=tol, upto=upto
     )

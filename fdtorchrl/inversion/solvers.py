@@ -16,7 +16,11 @@ name                       what it does                                        b
 ``trajectory_fixed_point`` global residual correction, k = 5                   no
 ``optimize``               Adam on the reconstruction loss, 20 steps           yes
 ``map``                    ``optimize`` from per-step FP with a N(0, I) prior   yes
+``joint``                  Adam on the terminal step, per-step FP before it    one network call per Adam step
 =========================  ==================================================  =============================
+
+``joint`` is the world-action model's inverter (:mod:`fdtorchrl.inversion.joint`): its target
+is the whole joint latent the family's ``inversion_target`` builds.
 """
 from __future__ import annotations
 
@@ -24,6 +28,7 @@ import functools
 from typing import Callable
 
 from fdtorchrl.inversion.common import InversionResult, check_invertible
+from fdtorchrl.inversion.joint import joint_inversion
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point
 from fdtorchrl.inversion.trajectory import optimize, trajectory_fixed_point
 
@@ -36,6 +41,7 @@ INVERTERS: dict[str, Inverter] = {
     "trajectory_fixed_point": trajectory_fixed_point,
     "optimize": optimize,
     "map": functools.partial(optimize, init="fixed_point", prior_weight=1e-3, num_iters=50, lr=2e-2),
+    "joint": joint_inversion,
 }
 
 
@@ -46,4 +52,4 @@ def get_inverter(name: str) -> Inverter:
     return INVERTERS[name]
 
 
-__all__ = ["INVERTERS", "InversionResult", "Inverter", "anderson", "check_invertible", "euler_reverse", "fixed_point", "get_inverter", "optimize", "trajectory_fixed_point"]
+__all__ = ["INVERTERS", "InversionResult", "Inverter", "anderson", "check_invertible", "euler_reverse", "fixed_point", "get_inverter", "joint_inversion", "optimize", "trajectory_fixed_point"]

@@ -95,16 +95,17 @@ class ActionInversion(Transform):
     def invert(self, td: TensorDictBase) -> TensorDictBase:
         """Write targets and diagnostics into ``td`` (batch ``[N]``) and return it, nothing dropped."""
         obs, chunks = td.get(keys.OBS), td.get(keys.EXPERT_CHUNK)
-        validate_chunks(obs, chunks, self.policy.noise_shape)
+        validate_chunks(obs, chunks, self.policy.action_shape)
         chunks = chunks.float()
         cond = self.policy.encode(obs)
-        result = self.inverter(self.policy, cond, chunks, **self.inverter_kwargs)
+        target = self.policy.inversion_target(cond, chunks)  # the chunk itself, for an action head
+        result = self.inverter(self.policy, cond, target, **self.inverter_kwargs)
         noise = result.noise
         d = noise[0].numel()
         if self.project_noise_sq_norm is not None:
             sq = noise.flatten(1).pow(2).sum(1) / d
             noise = noise * (self.project_noise_sq_norm / sq.clamp_min(1e-30)).clamp(max=1.0).sqrt()[:, None, None]
-        recon = self.policy.sample_from_cond(cond, noise)
+        recon = self.policy.decode(self.policy.sample_from_cond(cond, noise), cond)
         td.set(keys.NOISE_TARGET, noise)
         td.set(keys.RECON_ERROR, (recon - chunks).pow(2).flatten(1).mean(1))
         td.set(keys.INV_RESIDUAL, result.step_residual.amax(1))

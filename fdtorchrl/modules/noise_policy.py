@@ -59,6 +59,72 @@ class NoisePolicyNet(nn.Module):
         return self.mlp(self.obs_norm(obs)).view(*obs.shape[:-1], *self.noise_shape)
 
 
-def make_noise_policy(obs_dim: int, noise_shape: tuple[int, int], **kwargs) -> TensorDictModule:
-    """:class:`NoisePolicyNet` as a ``TensorDictModule`` reading ``"observation"``, writing ``"noise"``."""
-    return TensorDictModule(NoisePolicyNet(obs_dim, noise_shape, **kwargs), in_keys=[keys.OBS], out_keys=[keys.NOISE])
+class PCANoisePolicyNet(nn.Module):
+    """A noise policy that regresses ``k`` coefficients of a PCA basis of the noise (paper appendix A.3).
+
+    ``w = mean + coeffs(s) @ basis``, with ``mean`` and the ``[k, d]`` orthonormal
+    ``basis`` fit by :meth:`fit_basis` on inverted targets (a warm-up's), then frozen:
+    the output stays on the span of the noises that reproduce corrections, which for a
+    world-action model's high-dimensional joint noise is far smaller than ``d``. Until
+    the basis is fit the net outputs 0 (and FlowDAgger deploys the N(0, I) draw).
+
+    Args:
+        obs_dim: observation size.
+        noise_shape: the base's noise shape.
+
+    Keyword Args:
+        k: basis size (at most ``d``; fewer targets than ``k`` leave the extra rows 0).
+        hidden: MLP width.
+        depth: hidden layers.
+    """
+
+    def __init__(self, obs_dim: int, noise_shape: tuple[int, int], *, k: int = 64, hidden: int = 256, depth: int = 2):
+        super().__init__()
+        d = noise_shape[0] * noise_shape[1]
+        if not 1 <= k <= d:
+            raise ValueError(f"k must be in 1..{d} (the noise's dimension), got {k}")
+        self.noise_shape, self.k = tuple(noise_shape), k
+        self.obs_norm = Normalizer(obs_dim)
+        self.mlp = mlp(obs_dim, k, hidden, depth, zero_last=True)
+        self.register_buffer("mean", torch.zeros(d))
+        self.register_buffer("basis", torch.zeros(k, d))
+        self.register_buffer("fitted", torch.tensor(False))
+
+    @torch.no_grad()
+    def fit_basis(self, targets: torch.Tensor) -> torch.Tensor:
+        """Fit ``mean`` and ``basis`` to noise targets ``[N, *noise_shape]``; returns the explained variance ratio of each row."""
+        flat = targets.reshape(targets.shape[0], -1).float()
+        if flat.shape[0] < 2 or not torch.isfinite(flat).all():
+            raise ValueError(f"fit_basis needs at least 2 finite targets, got {flat.shape[0]} (finite: {bool(torch.isfinite(flat).all())})")
+        self.mean.copy_(flat.mean(0))
+        _, s, vh = torch.linalg.svd(flat - self.mean, full_matrices=False)
+        rows = min(self.k, vh.shape[0])
+        self.basis.zero_()
+        self.basis[:rows] = vh[:rows]
+        self.fitted.fill_(True)
+        var = s.pow(2)
+        ratio = torch.zeros(self.k)
+        ratio[:rows] = var[:rows] / var.sum().clamp_min(1e-30)
+        return ratio
+
+    def coefficients(self, noise: torch.Tensor) -> torch.Tensor:
+        """``[*B, k]`` coefficients of ``noise`` ``[*B, *noise_shape]`` in the basis."""
+        return (noise.flatten(-2) - self.mean) @ self.basis.T
+
+    def reconstruct(self, coeffs: torch.Tensor) -> torch.Tensor:
+        """The noise ``[*B, *noise_shape]`` of coefficients ``[*B, k]``."""
+        return (self.mean + coeffs @ self.basis).view(*coeffs.shape[:-1], *self.noise_shape)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.reconstruct(self.mlp(self.obs_norm(obs)))
+
+
+NOISE_HEADS = {"full": NoisePolicyNet, "pca": PCANoisePolicyNet}
+
+
+def make_noise_policy(obs_dim: int, noise_shape: tuple[int, int], *, head: str = "full", **kwargs) -> TensorDictModule:
+    """A noise-policy net (``head``: ``"full"`` :class:`NoisePolicyNet`, ``"pca"`` :class:`PCANoisePolicyNet`)
+    as a ``TensorDictModule`` reading ``"observation"``, writing ``"noise"``."""
+    if head not in NOISE_HEADS:
+        raise ValueError(f"noise-policy head must be one of {sorted(NOISE_HEADS)}, got {head!r}")
+    return TensorDictModule(NOISE_HEADS[head](obs_dim, noise_shape, **kwargs), in_keys=[keys.OBS], out_keys=[keys.NOISE])

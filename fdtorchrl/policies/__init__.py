@@ -17,3 +17,11 @@ def get_family(name: str) -> type:
         raise ValueError(f"unknown base-policy family {name!r}; expected one of {sorted(FAMILIES)}")
     module, cls = FAMILIES[name].split(":")
     return getattr(importlib.import_module(module), cls)
+
+
+def load_policy(path):
+    """A saved base policy of any family (the checkpoint names its family)."""
+    from fdtorchrl.io import safe_torch_load
+
+    ckpt = safe_torch_load(path)
+    return get_family(ckpt.get("family", "flow_matching")).from_checkpoint(ckpt)

@@ -11,6 +11,13 @@ Euler sampler (flow matching). Families whose native sampler runs another way
 (DDIM from t=1 to 0, EDM over sigma) express it in this form, so that every
 inverter applies unchanged: the per-step inverse solves
 ``x_k = (x_{k+1} - gain_k * velocity(x_k, t_k)) / scale_k``.
+
+The sampler's final state ``x_K`` is the action chunk for an action head. A
+family whose generative variable is larger than the chunk (a world-action
+model: one joint latent with action, future-state and value slices) declares
+:attr:`action_shape` apart from :attr:`noise_shape`, reads the chunk out of
+``x_K`` in :meth:`decode`, and says in :meth:`inversion_target` which final
+state an expert chunk should be inverted from.
 """
 from __future__ import annotations
 
@@ -36,6 +43,26 @@ class GenerativePolicy(nn.Module, ABC):
     noise_shape: tuple[int, int]
     num_steps: int
     deterministic: bool = True
+    #: the family's name in checkpoints and cache files (``fdtorchrl.policies.FAMILIES``)
+    family: str = "custom"
+    #: the inverter FlowDAgger should use for this family (see ``fdtorchrl.inversion.solvers``)
+    default_inverter: str = "fixed_point"
+
+    @property
+    def action_shape(self) -> tuple[int, int]:
+        """``(H, A)`` of the action chunk :meth:`sample` returns (the noise shape, for an action head)."""
+        return tuple(self.noise_shape)
+
+    def decode(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """The action chunk ``[*B, H, A]`` in the sampler's final state ``x_K`` (itself, for an action head)."""
+        return x
+
+    def inversion_target(self, cond: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
+        """The final state ``x_K`` ``[N, *noise_shape]`` to invert so that the sample decodes to ``chunks``.
+
+        The chunk itself for an action head; a world-action model builds a whole joint latent.
+        """
+        return chunks
 
     @abstractmethod
     def encode(self, obs: torch.Tensor) -> torch.Tensor:
@@ -69,7 +96,8 @@ class GenerativePolicy(nn.Module, ABC):
     def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """The action chunk ``[*B, H, A]`` that ``noise`` produces at ``obs``; deterministic."""
         self.check_noise(noise, obs.shape[:-1])
-        return self.sample_from_cond(self.encode(obs), noise)
+        cond = self.encode(obs)
+        return self.decode(self.sample_from_cond(cond, noise), cond)
 
     @torch.no_grad()
     def check_deterministic(self, obs_dim: int, *, batch: int = 4, seed: int = 0) -> None:
@@ -97,6 +125,13 @@ class GenerativePolicy(nn.Module, ABC):
             h.update(name.encode())
             h.update(t.detach().cpu().contiguous().numpy().tobytes())
         return h.hexdigest()[:16]
+
+    def demo_loss(self, batch) -> torch.Tensor:
+        """The pretraining loss on a batch of demonstration data (a TensorDict with ``"observation"``,
+        ``"expert_chunk"`` and, for families that need them, ``"future_observation"`` and ``"value"``)."""
+        from fdtorchrl import keys
+
+        return self.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
 
     def training_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The family's own training loss on chunks ``actions`` at ``obs`` (fine-tuning baselines use it)."""

@@ -108,6 +108,11 @@ class FlowMatchingPolicy(GenerativePolicy):
     def training_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         return self.flow_matching_loss(obs, actions)
 
+    @classmethod
+    def build(cls, **sizes) -> "FlowMatchingPolicy":
+        """A fresh policy of these sizes (``obs_dim``, ``action_dim``, ``horizon``, ``num_steps``, ``hidden``, ``depth``)."""
+        return cls(FlowMatchingConfig(**sizes))
+
     # --- persistence --------------------------------------------------------
     def checkpoint(self) -> dict:
         """A dict of plain types and tensors, loadable with ``torch.load(weights_only=True)``."""

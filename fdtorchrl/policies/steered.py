@@ -87,7 +87,7 @@ class ChunkExecutor(TensorDictModuleBase):
             sub = self.chunk_policy(td[fresh].select(keys.OBS))
             if self._chunk is None or self._chunk.shape[0] != n:
                 self._chunk = sub.get(keys.ACTION_CHUNK).new_zeros(n, *sub.get(keys.ACTION_CHUNK).shape[1:])
-                self._noise = torch.zeros_like(self._chunk)
+                self._noise = sub.get(keys.NOISE).new_zeros(n, *sub.get(keys.NOISE).shape[1:])  # the noise may be larger than the chunk
             self._chunk[fresh] = sub.get(keys.ACTION_CHUNK)
             self._noise[fresh] = sub.get(keys.NOISE)
             self._offset[fresh] = 0
