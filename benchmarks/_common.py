@@ -98,21 +98,27 @@ TASK_DEMOS = {"hammer-v3": 5, "dial-turn-v3": 5, "lever-pull-v3": 5, "stick-push
 
 
 def task_base(task: str):
-    """The shared base every benchmark uses on ``task``: the default 20-demo base unless it leaves no room."""
+    """The shared base every benchmark uses on ``task``: the default 20-demo base unless it leaves no room
+    (robosuite's Lift: :func:`fdtorchrl.experiment.lift_config`'s DDIM base)."""
     from fdtorchrl.pretrain import PretrainConfig
 
+    if task == "Lift":
+        from fdtorchrl.experiment import lift_config
+
+        return lift_config().base
     return PretrainConfig(task=task, num_demos=TASK_DEMOS.get(task, 20))
 
 
 def expert_chunk_set(task: str, horizon: int, *, chunks: int, seed: int):
     """``(obs, chunks)``: ``chunks`` scripted-expert chunks of ``horizon`` steps from 8 noiseless demos of ``task``."""
     from fdtorchrl import keys
-    from fdtorchrl.envs.metaworld import make_metaworld_env
-    from fdtorchrl.operators.scripted import MetaWorldExpert
+    from fdtorchrl.envs import make_env
+    from fdtorchrl.operators.scripted import scripted_expert
     from fdtorchrl.pretrain import collect_demos, demo_chunks
 
-    env = make_metaworld_env(task, num_envs=8)
-    data = demo_chunks(collect_demos(MetaWorldExpert(task), env, max_steps=300, noise_std=0.0, seed=seed), horizon, labels="expert")
+    steps = task_base(task).max_episode_steps
+    env = make_env(task, num_envs=8, max_episode_steps=steps)
+    data = demo_chunks(collect_demos(scripted_expert(task), env, max_steps=steps, noise_std=0.0, seed=seed), horizon, labels="expert")
     env.close()
     idx = torch.randperm(data.batch_size[0], generator=torch.Generator().manual_seed(seed))[:chunks]
     return data[idx].get(keys.OBS), data[idx].get(keys.EXPERT_CHUNK)

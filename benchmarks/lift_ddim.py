@@ -17,30 +17,18 @@ import argparse
 from pathlib import Path
 
 from _common import RESULTS, quiet, run_cell, write
-from fdtorchrl.experiment import ExperimentConfig
-from fdtorchrl.pretrain import PretrainConfig
+from fdtorchrl.experiment import ExperimentConfig, lift_config
 
-#: Lift's episodes are short: the scripted expert lifts the cube in ~40 control steps.
-HORIZON = 80
-#: Seed-0 DDIM bases, SR over 25 evaluation episodes: 5 demos at action noise 0.2 lift in 0.44, but
-#: the scripted expert's chunks lie far outside their range (median ||w*||^2/d in the thousands, 98% of
-#: corrections dropped); 20 demos at 0.2 lift in 1.00 (no room); 20 demos at 0.4 lift in 0.56 and reach
-#: ~40% of those corrections from typical noise.
-LIFT_BASE = PretrainConfig(task="Lift", family="ddim", num_demos=20, action_noise=0.4, max_episode_steps=HORIZON)
-#: L2 gap between the policy's and the expert's action at which the expert takes over. At the MetaWorld
-#: default (0.5) the expert held Lift 91% of the steps: the base's spread alone (demo noise 0.4 on 4-D
-#: actions) makes a gap of ~0.8, so 0.5 fires on almost every step, not on the ones that go wrong.
-GATE = 1.0
 #: columns: name -> (algorithm, overrides). ``flowdagger_nofilter`` (no typicality filter) is the labelled
 #: variant of the method comparison (issue 4), not the default.
 METHODS = {"flowdagger": ("flowdagger", {}), "dsrl": ("dsrl", {}), "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None})}
 
 
-def lift_config(method: str, *, episodes: int, eval_every: int, eval_episodes: int, seed: int, runs: str) -> ExperimentConfig:
+def cell_config(method: str, *, episodes: int, eval_every: int, eval_episodes: int, seed: int, runs: str) -> ExperimentConfig:
     algorithm, algo = METHODS[method]
-    return ExperimentConfig(
-        task="Lift", algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
-        max_episode_steps=HORIZON, base=LIFT_BASE, disagreement_threshold=GATE, progress=False, run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
+    return lift_config(
+        algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
+        progress=False, run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
     )
 
 
@@ -75,13 +63,14 @@ def main() -> None:
     quiet()
     results = {}
     for method in args.methods:
-        cfg = lift_config(method, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, seed=args.seed, runs=args.runs)
+        cfg = cell_config(method, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, seed=args.seed, runs=args.runs)
         results[method] = run_cell(cfg, log_line=f"Lift {method}: ")
     base_sr = results[args.methods[0]]["base_sr"]
+    lift = lift_config()
     lines = [
-        f"robosuite Lift (Panda, OSC position control, {HORIZON}-step episodes). Both methods adapt the same frozen DDIM base "
-        f"({LIFT_BASE.num_demos} demos, K={LIFT_BASE.num_steps}, eta=0) from {episodes} episodes; seed {args.seed} only; "
-        f"{eval_episodes} fixed evaluation rollouts per point.",
+        f"robosuite Lift (Panda, OSC position control, {lift.max_episode_steps}-step episodes). Both methods adapt the same frozen DDIM base "
+        f"({lift.base.num_demos} demos at action noise {lift.base.action_noise}, K={lift.base.num_steps}, eta=0) from {episodes} episodes; seed {args.seed} only; "
+        f"{eval_episodes} fixed evaluation rollouts per point; FlowDAgger's expert takes over at an action gap of {lift.disagreement_threshold}.",
         "",
         "| method | base SR | SR after " + " | SR after ".join(str(e["episode"]) for e in results[args.methods[0]]["evaluations"][1:]) + " | gain | corrected episodes / steps | env steps | wall time |",
         "|---|---|" + "---|" * (len(results[args.methods[0]]["evaluations"]) - 1) + "---|---|---|---|",

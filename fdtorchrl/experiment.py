@@ -103,6 +103,21 @@ class ExperimentConfig:
         return dataclasses.replace(self.base, task=self.task, seed=seed)
 
 
+def lift_config(**fields) -> ExperimentConfig:
+    """The main job's settings for robosuite's Lift with a DDIM base (``fields`` override them).
+
+    80-step episodes (the scripted expert lifts in ~40); a DDIM base (epsilon-prediction,
+    eta = 0) from 20 demos at action noise 0.4, which lifts in about half the episodes;
+    the expert takes over at an action gap of 1.0 (at MetaWorld's 0.5 the base's own
+    spread made it hold Lift 91% of the steps); 15 evaluation rollouts, as in the paper's
+    Lift figure.
+    """
+    horizon = fields.pop("max_episode_steps", 80)
+    base = fields.pop("base", PretrainConfig(task="Lift", family="ddim", num_demos=20, action_noise=0.4, max_episode_steps=horizon))
+    settings = dict(task="Lift", max_episode_steps=horizon, base=base, disagreement_threshold=1.0, eval_episodes=15, eval_every=5)
+    return ExperimentConfig(**{**settings, **fields})
+
+
 def make_logger(cfg: ExperimentConfig, run_dir: Path):
     """TorchRL's logger named by ``cfg.logger`` (``None`` for ``""``); a missing package is named."""
     if not cfg.logger:
