@@ -21,7 +21,15 @@ from fdtorchrl.experiment import ExperimentConfig, lift_config
 
 #: columns: name -> (algorithm, overrides). ``flowdagger_nofilter`` (no typicality filter) is the labelled
 #: variant of the method comparison (issue 4), not the default.
-METHODS = {"flowdagger": ("flowdagger", {}), "dsrl": ("dsrl", {}), "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None})}
+#: The last two were tried after the first two ended below the base: fewer updates per episode
+#: (overfitting a few hundred targets?) and an EMA-deployed noise policy (a smoother deployment).
+METHODS = {
+    "flowdagger": ("flowdagger", {}),
+    "dsrl": ("dsrl", {}),
+    "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
+    "flowdagger_nofilter_upd20": ("flowdagger", {"max_noise_sq_norm": None, "updates_per_episode": 20}),
+    "flowdagger_nofilter_ema": ("flowdagger", {"max_noise_sq_norm": None, "ema_decay": 0.99}),
+}
 
 
 def cell_config(method: str, *, episodes: int, eval_every: int, eval_episodes: int, seed: int, runs: str) -> ExperimentConfig:
