@@ -1,6 +1,6 @@
-"""DDIM inversion on MetaWorld: per-step fixed point against the one-step-lag inverse (issue 5's first number).
+"""DDIM inversion on MetaWorld and robosuite Lift: per-step fixed point against the one-step-lag inverse (issue 5's first number).
 
-    python benchmarks/ddim_inversion.py                  # assembly, hammer, dial-turn (~3 min)
+    python benchmarks/ddim_inversion.py                  # assembly, hammer, dial-turn, Lift (~4 min)
 
 For each task a DDIM (epsilon-prediction, cosine schedule, K = 10, eta = 0) base
 is pretrained on the same demos as the task's flow-matching base (cached under
@@ -33,7 +33,7 @@ METHODS = {
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--tasks", nargs="+", default=["assembly-v3", "hammer-v3", "dial-turn-v3"])
+    p.add_argument("--tasks", nargs="+", default=["assembly-v3", "hammer-v3", "dial-turn-v3", "Lift"])
     p.add_argument("--chunks", type=int, default=256)
     p.add_argument("--seed", type=int, default=123)
     args = p.parse_args()

@@ -14,6 +14,7 @@ read back, so the benchmark resumes. Writes benchmarks/results/lift_ddim.{md,jso
 from __future__ import annotations
 
 import argparse
+import dataclasses
 from pathlib import Path
 
 from _common import RESULTS, quiet, run_cell, write
@@ -30,14 +31,20 @@ METHODS = {
     "flowdagger_nofilter_upd20": ("flowdagger", {"max_noise_sq_norm": None, "updates_per_episode": 20}),
     "flowdagger_nofilter_ema": ("flowdagger", {"max_noise_sq_norm": None, "ema_decay": 0.99}),
 }
+#: Rows on a second, weaker base (10 demos at action noise 0.2: SR 0.68 over 25 rollouts, 0.53 over these 15),
+#: tried because the default base's 0.80 leaves at most +0.20: name -> (method, base overrides).
+OTHER_BASE = {"flowdagger@10demos": ("flowdagger", {"num_demos": 10, "action_noise": 0.2}),
+              "flowdagger_nofilter@10demos": ("flowdagger_nofilter", {"num_demos": 10, "action_noise": 0.2})}
 
 
 def cell_config(method: str, *, episodes: int, eval_every: int, eval_episodes: int, seed: int, runs: str) -> ExperimentConfig:
-    algorithm, algo = METHODS[method]
-    return lift_config(
+    column, base = OTHER_BASE.get(method, (method, {}))
+    algorithm, algo = METHODS[column]
+    cfg = lift_config(
         algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
         progress=False, run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
     )
+    return dataclasses.replace(cfg, base=dataclasses.replace(cfg.base, **base))
 
 
 def plot(curves: dict[str, list[dict]], base_sr: float, path: Path, eval_episodes: int) -> None:
@@ -49,7 +56,7 @@ def plot(curves: dict[str, list[dict]], base_sr: float, path: Path, eval_episode
     fig, ax = plt.subplots(figsize=(4.6, 3.2))
     for method, evals in curves.items():
         ax.plot([e["episode"] for e in evals], [e["success_rate"] for e in evals], marker="o", ms=3, label=method)
-    ax.axhline(base_sr, ls="--", color="gray", label="frozen DDIM base")
+    ax.axhline(base_sr, ls="--", color="gray", label="frozen DDIM base (20 demos)")
     ax.set_xlabel("adaptation episodes")
     ax.set_ylabel(f"success rate ({eval_episodes} rollouts)")
     ax.set_ylim(-0.02, 1.02)
@@ -63,7 +70,7 @@ def plot(curves: dict[str, list[dict]], base_sr: float, path: Path, eval_episode
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="10 episodes, 10 evaluation rollouts")
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS))
+    p.add_argument("--methods", nargs="+", default=[*METHODS, *OTHER_BASE], choices=[*METHODS, *OTHER_BASE])
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--runs", default="runs/benchmark-lift")
     args = p.parse_args()
@@ -93,6 +100,11 @@ def main() -> None:
     if fd is not None:
         verdict = "met" if fd["gain"] >= 0.2 else "not met"
         lines += ["", f"Issue bar (FlowDAgger improves the DDIM base by >= +0.2 SR within {episodes} episodes): **{verdict}** ({fd['gain']:+.2f})."]
+        lines.append(
+            "Mean SR over the 10 evaluation points after adaptation starts (5-50), against the base: "
+            + ", ".join(f"{k} {sum(e['success_rate'] for e in m['evaluations'][1:]) / (len(m['evaluations']) - 1):.2f} vs {m['base_sr']:.2f}" for k, m in results.items())
+            + "."
+        )
     name = "lift_ddim_quick" if args.quick else "lift_ddim"
     plot({k: v["evaluations"] for k, v in results.items()}, base_sr, RESULTS / f"{name}.png", eval_episodes)
     write(name, {"results": results}, "\n".join(lines))
