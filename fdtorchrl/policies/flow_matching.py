@@ -73,6 +73,7 @@ class FlowMatchingPolicy(GenerativePolicy):
     """
 
     family = "flow_matching"
+    config_class: type = FlowMatchingConfig
 
     def __init__(self, config: FlowMatchingConfig):
         super().__init__()
@@ -111,7 +112,7 @@ class FlowMatchingPolicy(GenerativePolicy):
     @classmethod
     def build(cls, **sizes) -> "FlowMatchingPolicy":
         """A fresh policy of these sizes (``obs_dim``, ``action_dim``, ``horizon``, ``num_steps``, ``hidden``, ``depth``)."""
-        return cls(FlowMatchingConfig(**sizes))
+        return cls(cls.config_class(**sizes))
 
     # --- persistence --------------------------------------------------------
     def checkpoint(self) -> dict:
@@ -122,7 +123,7 @@ class FlowMatchingPolicy(GenerativePolicy):
     def from_checkpoint(cls, ckpt: dict) -> "FlowMatchingPolicy":
         if ckpt.get("family") != cls.family:
             raise ValueError(f"checkpoint holds a {ckpt.get('family')!r} policy, expected {cls.family!r}")
-        policy = cls(FlowMatchingConfig(**ckpt["config"]))
+        policy = cls(cls.config_class(**ckpt["config"]))
         policy.load_state_dict(ckpt["state_dict"])
         return policy
 

@@ -39,7 +39,7 @@ solve instead, anchored at the base's own pre-terminal state (paper appendix A.1
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 
@@ -113,6 +113,7 @@ class WorldActionModel(FlowMatchingPolicy):
 
     family = "wam"
     default_inverter = "joint"
+    config_class = WorldActionConfig  # checkpoints and build() (FlowMatchingPolicy's) use it
 
     def __init__(self, config: WorldActionConfig):
         fa, fs, fv = config.frames()
@@ -245,22 +246,6 @@ class WorldActionModel(FlowMatchingPolicy):
             "a world-action model trains on joint latents (demo_loss: chunks, future observations and values); "
             "action-only fine-tuning (SFT, LoRA-DAgger) has no targets for its state and value frames"
         )
-
-    # --- persistence ---------------------------------------------------------
-    @classmethod
-    def build(cls, **sizes) -> "WorldActionModel":
-        return cls(WorldActionConfig(**sizes))
-
-    def checkpoint(self) -> dict:
-        return {"family": self.family, "config": asdict(self.config), "state_dict": self.state_dict()}
-
-    @classmethod
-    def from_checkpoint(cls, ckpt: dict) -> "WorldActionModel":
-        if ckpt.get("family") != cls.family:
-            raise ValueError(f"checkpoint holds a {ckpt.get('family')!r} policy, expected {cls.family!r}")
-        policy = cls(WorldActionConfig(**ckpt["config"]))
-        policy.load_state_dict(ckpt["state_dict"])
-        return policy
 
 
 def _pad(x: torch.Tensor, size: int) -> torch.Tensor:
