@@ -116,7 +116,7 @@ def crash_test(kills: int, seed: int) -> dict:
         "noise_policy_weights": all(torch.equal(wa[k], wb[k]) for k in wa),
         "raw_corrections (timestamps aside)": ca.batch_size == cb.batch_size and all(torch.equal(ca[k], cb[k]) for k in ca.keys() if k != "timestamp"),
     }
-    return {"kills": rows, "same_as_uninterrupted": same, "reference": {"sr": [e["success_rate"] for e in reference["evaluations"]], "totals": reference["totals"], "wall_s": ref_time}, "final": {"sr": [e["success_rate"] for e in final["evaluations"]], "last_resume_s": time.perf_counter() - t0}, "work_dir": str(work)}
+    return {"kills": rows, "same_as_uninterrupted": same, "reference": {"sr": [e["success_rate"] for e in reference["evaluations"]], "totals": reference["totals"], "wall_s": ref_time}, "final": {"sr": [e["success_rate"] for e in final["evaluations"]], "last_resume_s": time.perf_counter() - t0}}
 
 
 def fuzz_test(examples: int) -> dict:

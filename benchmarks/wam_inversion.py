@@ -47,14 +47,14 @@ def score(base, cond, chunks) -> dict:
         res = fn(base, cond, target)
         ms = (time.perf_counter() - t0) * 1e3 / chunks.shape[0]
         with torch.no_grad():
-            mse = (base.decode(base.sample_from_cond(cond, res.noise), cond) - chunks).pow(2).mean().item()
-        rows[name] = {"action_mse": mse, "nfe_per_chunk": res.mean_nfe, "ms_per_chunk": ms, "noise_sq_norm_mean": res.noise.flatten(1).pow(2).mean(1).mean().item(),
+            per_chunk = (base.decode(base.sample_from_cond(cond, res.noise), cond) - chunks).pow(2).flatten(1).mean(1)
+        rows[name] = {"action_mse": per_chunk.mean().item(), "median_mse": per_chunk.median().item(), "kept_1e-2": (per_chunk <= 1e-2).float().mean().item(), "nfe_per_chunk": res.mean_nfe, "ms_per_chunk": ms, "noise_sq_norm_mean": res.noise.flatten(1).pow(2).mean(1).mean().item(),
                       "terminal_contraction_median": res.contraction[:, -1].nanmedian().item()}
     for name, iters in ACTION_ONLY.items():
         t0 = time.perf_counter()
         w, err = action_slice_optimize(base, cond, chunks, num_iters=iters, lr=0.05)
         ms = (time.perf_counter() - t0) * 1e3 / chunks.shape[0]
-        rows[name] = {"action_mse": err.mean().item(), "nfe_per_chunk": float(iters * base.num_steps), "ms_per_chunk": ms, "noise_sq_norm_mean": w.flatten(1).pow(2).mean(1).mean().item()}
+        rows[name] = {"action_mse": err.mean().item(), "median_mse": err.median().item(), "kept_1e-2": (err <= 1e-2).float().mean().item(), "nfe_per_chunk": float(iters * base.num_steps), "ms_per_chunk": ms, "noise_sq_norm_mean": w.flatten(1).pow(2).mean(1).mean().item()}
     return rows
 
 
@@ -79,12 +79,12 @@ def main() -> None:
             f"{base.noise_shape[0] * base.noise_shape[1]} dims, action slice {base.action_shape[0] * base.action_shape[1]}; K={base.num_steps}: "
             f"{base.num_steps - 1} Euler steps sigma {base.config.sigma_max:g} -> {base.config.sigma_min:g}, terminal denoise)",
             "",
-            "| method | action MSE, base's own actions | action MSE, expert chunks | network evals / chunk | ms / chunk (expert) | mean ‖w*‖²/d (expert) |",
-            "|---|---|---|---|---|---|",
+            "| method | action MSE, base's own actions | action MSE, expert chunks (mean / median) | expert chunks under FlowDAgger's 1e-2 | network evals / chunk | ms / chunk (expert) | mean ‖w*‖²/d (expert) |",
+            "|---|---|---|---|---|---|---|",
         ]
         for name in payload[task]["own"]:
             o, e = payload[task]["own"][name], payload[task]["expert"][name]
-            lines.append(f"| {name} | {o['action_mse']:.2e} | {e['action_mse']:.2e} | {e['nfe_per_chunk']:.0f} | {e['ms_per_chunk']:.2f} | {e['noise_sq_norm_mean']:.2f} |")
+            lines.append(f"| {name} | {o['action_mse']:.2e} | {e['action_mse']:.2e} / {e['median_mse']:.2e} | {e['kept_1e-2']:.0%} | {e['nfe_per_chunk']:.0f} | {e['ms_per_chunk']:.2f} | {e['noise_sq_norm_mean']:.2f} |")
         j, a = payload[task]["expert"]["joint (terminal Adam + FP M5)"]["action_mse"], payload[task]["expert"]["action-slice Adam, 100 steps"]["action_mse"]
         lines += ["", f"Joint vs action-slice (100 steps) on expert chunks: {a / max(j, 1e-30):.0f}x lower error; terminal step's fixed-point contraction (median): "
                   f"{payload[task]['expert']['per-step FP M5, all steps']['terminal_contraction_median']:.2f}.", ""]
