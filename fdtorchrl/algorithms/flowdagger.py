@@ -54,7 +54,7 @@ class FlowDAggerConfig:
         head: the noise policy's output, ``"full"`` (regress the whole noise) or ``"pca"``
             (regress ``pca_k`` coefficients of a PCA basis of inverted targets; paper appendix A.3,
             the default there for world-action models).
-        pca_k: basis size of the ``"pca"`` head.
+        pca_k: basis size of the ``"pca"`` head (at most the noise's dimension: larger values are clamped to it).
         pca_warmup: inverted targets to collect before the basis is fit; no update runs before.
         capacity: items per replay buffer.
         seed: seeds the N(0, I) draws used before the noise policy has been trained.
