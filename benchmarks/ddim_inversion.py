@@ -7,7 +7,8 @@ is pretrained on the same demos as the task's flow-matching base (cached under
 ``base-ddim-*``). 256 scripted-expert chunks are inverted with the one-step-lag
 inverse of diffusers' ``DDIMInverseScheduler`` (epsilon evaluated at the step's
 known end: ``euler_reverse`` in the step form), per-step fixed point (M = 5, 10)
-and Anderson, all in the same run; each is scored by the action MSE of
+with and without the safeguard that keeps each step's lowest-residual update (for
+steps whose map does not contract), and Anderson, all in the same run; each is scored by the action MSE of
 ``sample(s, w*)`` against the expert chunk. Writes
 benchmarks/results/ddim_inversion.{md,json}.
 """
@@ -27,6 +28,8 @@ METHODS = {
     "one-step-lag inverse (DDIMInverseScheduler form)": lambda p, c, a: euler_reverse(p, c, a),
     "per-step FP M5": lambda p, c, a: fixed_point(p, c, a, num_iters=5),
     "per-step FP M10": lambda p, c, a: fixed_point(p, c, a, num_iters=10),
+    "per-step FP M5, safeguarded": lambda p, c, a: fixed_point(p, c, a, num_iters=5, safeguard=True),
+    "per-step FP M10, safeguarded": lambda p, c, a: fixed_point(p, c, a, num_iters=10, safeguard=True),
     "Anderson tol 1e-5": lambda p, c, a: anderson(p, c, a, tol=1e-5, num_iters=20),
 }
 

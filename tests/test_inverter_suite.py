@@ -183,3 +183,22 @@ def test_projection_scales_atypical_targets_onto_the_sphere_and_keeps_typical_on
     assert (out.get(keys.RECON_ERROR)[projected] > 1e-3).all()  # and the error is the projected target's
     with pytest.raises(ValueError, match="project_noise_sq_norm must be > 0"):
         ActionInversion(policy, project_noise_sq_norm=0.0)
+
+
+def test_safeguarded_fixed_point_keeps_the_lowest_residual_update_where_a_step_diverges():
+    from conftest import LinearFieldPolicy
+
+    from fdtorchrl.inversion.per_step import fixed_point as fp
+
+    diverging = LinearFieldPolicy(rate=-15.0)  # dt * |rate| = 1.5: every step's map expands
+    obs = torch.randn(8, 4)
+    actions = torch.randn(8, *diverging.noise_shape)
+    cond = diverging.encode(obs)
+    plain = fp(diverging, cond, actions, num_iters=10)
+    guarded = fp(diverging, cond, actions, num_iters=10, safeguard=True)
+    exact = diverging.exact_inverse(obs, actions)
+    assert (plain.contraction >= 1).all() and (guarded.contraction >= 1).all()  # still flagged
+    assert (guarded.noise - exact).abs().max() < 1e-2 * (plain.noise - exact).abs().max()
+    assert (guarded.step_residual <= plain.step_residual).all()
+    contracting = LinearFieldPolicy(rate=-1.5)  # where the map contracts, the result is the unguarded one
+    torch.testing.assert_close(fp(contracting, cond, actions, safeguard=True).noise, fp(contracting, cond, actions).noise, rtol=0, atol=0)

@@ -77,12 +77,18 @@ def _finish(out: torch.Tensor, rows: torch.Tensor | None, done: torch.Tensor, va
     return False, idx[~done], ~done
 
 
-def _picard(g: StepMap, x0: torch.Tensor, stats: _StepStats, *, max_iters: int, tol: float | None) -> torch.Tensor:
+def _picard(g: StepMap, x0: torch.Tensor, stats: _StepStats, *, max_iters: int, tol: float | None, safeguard: bool = False) -> torch.Tensor:
     out, x, rows = x0.clone(), x0, None
+    if safeguard:  # the lowest-residual update of each chunk, in case its iterates diverge
+        best, best_r = x0.clone(), x0.new_full((x0.shape[0],), float("inf"))
     for i in range(max_iters):
         gx = g(x, rows)
         r = (gx - x).flatten(1).abs().amax(1)
         stats.record(rows, r, i)
+        if safeguard:
+            idx = torch.arange(x0.shape[0]) if rows is None else rows
+            better = r < best_r[idx]
+            best[idx[better]], best_r[idx[better]] = gx[better], r[better]
         x = gx
         if tol is not None:
             finished, rows, keep = _finish(out, rows, r <= tol, gx)
@@ -91,6 +97,9 @@ def _picard(g: StepMap, x0: torch.Tensor, stats: _StepStats, *, max_iters: int, 
             if keep is not None:
                 x = gx[keep]
     out[slice(None) if rows is None else rows] = x
+    if safeguard:
+        stats.residual.copy_(best_r)
+        return best
     return out
 
 
@@ -191,7 +200,15 @@ def _check_iters(num_iters: int, tol: float | None) -> None:
 
 @torch.no_grad()
 def fixed_point(
-    policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Tensor, *, num_iters: int = 5, tol: float | None = None, warm_start: int = 0, upto: int | None = None
+    policy: GenerativePolicy,
+    cond: torch.Tensor,
+    actions: torch.Tensor,
+    *,
+    num_iters: int = 5,
+    tol: float | None = None,
+    warm_start: int = 0,
+    upto: int | None = None,
+    safeguard: bool = False,
 ) -> InversionResult:
     """Per-step fixed-point inversion (paper eq. 3), the default.
 
@@ -204,10 +221,16 @@ def fixed_point(
             solved steps instead of ``x_{k+1}`` (0, the paper's start).
         upto: invert only the first ``upto`` steps; ``actions`` is then the state ``x_upto``
             (``None``: every step, ``actions = x_K``).
+        safeguard: return each step's lowest-residual update instead of the last one, so a
+            step whose map does not contract (``dt * L >= 1``: its iterates grow) is left near
+            its first, one-step-lag-like update instead of diverging. Where the map contracts
+            the residuals fall and the result is the unguarded one.
     """
     _check_iters(num_iters, tol)
     _check_warm(warm_start)
-    return _solve_steps(policy, cond, actions, lambda g, x0, s: _picard(g, x0, s, max_iters=num_iters, tol=tol), warm_start=warm_start, tol=tol, upto=upto)
+    return _solve_steps(
+        policy, cond, actions, lambda g, x0, s: _picard(g, x0, s, max_iters=num_iters, tol=tol, safeguard=safeguard), warm_start=warm_start, tol=tol, upto=upto
+    )
 
 
 @torch.no_grad()
