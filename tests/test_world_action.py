@@ -69,7 +69,7 @@ def test_joint_target_moves_only_the_action_slice_and_keeps_the_base_world_predi
     obs = torch.randn(5, CFG.obs_dim, dtype=torch.float64)
     cond = policy.encode(obs)
     chunks = torch.rand(5, *policy.action_shape, dtype=torch.float64) * 2 - 1
-    _, y_base = policy.reference_trajectory(cond)
+    y_base = policy.sample_from_cond(cond, policy.reference_noise(cond))
     target = policy.inversion_target(cond, chunks)
     torch.testing.assert_close(policy.decode(target, cond), chunks, rtol=0, atol=1e-12)
     mask = policy.action_mask()

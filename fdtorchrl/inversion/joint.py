@@ -22,22 +22,6 @@ from fdtorchrl.policies.base import GenerativePolicy
 _INNER = {"fixed_point": fixed_point, "anderson": anderson}
 
 
-def reference_noise(policy: GenerativePolicy, cond: torch.Tensor) -> torch.Tensor:
-    """The policy's ``reference_noise(cond)`` if it defines one, else 0 (the mean of N(0, I))."""
-    ref = getattr(policy, "reference_noise", None)
-    return ref(cond) if ref is not None else cond.new_zeros(cond.shape[0], *policy.noise_shape)
-
-
-def pre_terminal_state(policy: GenerativePolicy, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-    """``x_{K-1}``: the state before the sampler's last step, from ``x_0 = noise``."""
-    grid = policy.time_grid().to(noise)
-    scale, gain = policy.step_coefficients(noise.dtype)
-    x = noise
-    for k in range(policy.num_steps - 1):
-        x = scale[k] * x + gain[k] * policy.velocity(x, grid[k], cond)
-    return x
-
-
 def solve_terminal(policy: GenerativePolicy, cond: torch.Tensor, target: torch.Tensor, anchor: torch.Tensor, *, num_iters: int, lr: float, tol: float | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Adam on ``||scale x + gain v(x, t_{K-1}) - target||^2`` from ``x = anchor``; per row ``(x, max-abs residual, iterations)``.
 
@@ -45,8 +29,6 @@ def solve_terminal(policy: GenerativePolicy, cond: torch.Tensor, target: torch.T
     so Adam's per-element steps keep rows independent); the best iterate of each row is kept.
     """
     k = policy.num_steps - 1
-    t = policy.time_grid().to(target)[k]
-    scale, gain = (c[k] for c in policy.step_coefficients(target.dtype))
     x = anchor.detach().clone().requires_grad_(True)
     opt = torch.optim.Adam([x], lr=lr)
     best = anchor.detach().clone()
@@ -55,8 +37,7 @@ def solve_terminal(policy: GenerativePolicy, cond: torch.Tensor, target: torch.T
     active = torch.ones(target.shape[0], dtype=torch.bool)
     for _ in range(num_iters):
         with torch.enable_grad():
-            out = scale * x + gain * policy.velocity(x, t, cond)
-            err = out - target
+            err = policy.run_steps(cond, x, start=k) - target
             r = max_abs(err.detach())
             better = r < best_r
             best[better], best_r[better] = x.detach()[better], r[better]
@@ -104,7 +85,7 @@ def joint_inversion(
         raise ValueError(f"inner must be one of {sorted(_INNER)}, got {inner!r}")
     if terminal_iters < 1 or terminal_lr <= 0:
         raise ValueError(f"need terminal_iters >= 1 and terminal_lr > 0, got {terminal_iters}, {terminal_lr}")
-    anchor = pre_terminal_state(policy, cond, reference_noise(policy, cond))
+    anchor = policy.run_steps(cond, policy.reference_noise(cond), stop=policy.num_steps - 1)  # the base's own x_{K-1}
     x_pre, terminal_r, iters = solve_terminal(policy, cond, target, anchor, num_iters=terminal_iters, lr=terminal_lr, tol=terminal_tol)
     result = _INNER[inner](policy, cond, x_pre, upto=policy.num_steps - 1, **inner_kwargs)
     result.step_residual[:, -1] = terminal_r
@@ -122,7 +103,7 @@ def action_slice_optimize(
     model). Returns ``(noise [N, F, C], action MSE per row [N])`` at the best iterate.
     """
     mask = policy.action_mask().to(cond.device)
-    ref = reference_noise(policy, cond).detach()
+    ref = policy.reference_noise(cond).detach()
     w_a = ref.clone().requires_grad_(True)
     opt = torch.optim.Adam([w_a], lr=lr)
     best, best_err = ref.clone(), chunks.new_full((chunks.shape[0],), float("inf"))

@@ -84,14 +84,22 @@ class GenerativePolicy(nn.Module, ABC):
         grid = self.time_grid().to(dtype)
         return torch.ones(self.num_steps, dtype=dtype), grid.diff()
 
-    def sample_from_cond(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        """Integrate from ``x(0) = noise`` to ``x(1)`` with the explicit sampler."""
-        grid = self.time_grid().to(noise)
-        scale, gain = self.step_coefficients(noise.dtype)
-        x = noise
-        for k in range(self.num_steps):
+    def run_steps(self, cond: torch.Tensor, x: torch.Tensor, start: int = 0, stop: int | None = None) -> torch.Tensor:
+        """``x_stop`` from ``x = x_start``: the explicit sampler's steps ``start .. stop - 1`` (``stop``: K by default)."""
+        grid = self.time_grid().to(x)
+        scale, gain = self.step_coefficients(x.dtype)
+        for k in range(start, self.num_steps if stop is None else stop):
             x = scale[k] * x + gain[k] * self.velocity(x, grid[k], cond)
         return x
+
+    def sample_from_cond(self, cond: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        """Integrate from ``x(0) = noise`` to ``x(1)`` with the explicit sampler."""
+        return self.run_steps(cond, noise)
+
+    def reference_noise(self, cond: torch.Tensor) -> torch.Tensor:
+        """The noise whose sample anchors a joint inversion (:mod:`fdtorchrl.inversion.joint`) and a
+        world-action model's target: 0, the mean of N(0, I), one per row of ``cond``."""
+        return cond.new_zeros(cond.shape[0], *self.noise_shape)
 
     def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
         """The action chunk ``[*B, H, A]`` that ``noise`` produces at ``obs``; deterministic."""

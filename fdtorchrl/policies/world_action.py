@@ -190,27 +190,14 @@ class WorldActionModel(FlowMatchingPolicy):
         return self.unpack(self.clean_latent(self.sample_from_cond(self.encode(obs), noise)))
 
     # --- inversion -----------------------------------------------------------
-    def reference_noise(self, cond: torch.Tensor) -> torch.Tensor:
-        """The noise whose sample anchors the inversion target: 0, the mean of N(0, I) (one per row of ``cond``)."""
-        return cond.new_zeros(cond.shape[0], *self.noise_shape)
-
-    def reference_trajectory(self, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``(y_{K-1}, y_K)`` of the base's own sample from :meth:`reference_noise`: its pre-terminal and final states."""
-        grid = self.time_grid().to(cond)
-        scale, gain = self.step_coefficients(cond.dtype)
-        y = self.reference_noise(cond)
-        for k in range(self.num_steps - 1):
-            y = scale[k] * y + gain[k] * self.velocity(y, grid[k], cond)
-        last = self.num_steps - 1
-        return y, scale[last] * y + gain[last] * self.velocity(y, grid[last], cond)
-
     def inversion_target(self, cond: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
         """The base's own clean latent with only the action slice moved by the expert-minus-base delta.
 
         Paper section 4.2: the future-state and value frames stay at the base's outputs,
-        a minimal-delta swap that stays on the base's manifold.
+        a minimal-delta swap that stays on the base's manifold. The base's latent is its
+        sample from :meth:`reference_noise` (0, the mean of N(0, I)).
         """
-        _, y_base = self.reference_trajectory(cond)
+        y_base = self.sample_from_cond(cond, self.reference_noise(cond))
         delta = chunks - self.decode(y_base, cond)
         c = self.config
         fa = self.frame_split[0]
