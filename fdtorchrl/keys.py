@@ -41,7 +41,9 @@ BASE_CHUNK = "base_chunk"  # the base's chunk the residual corrects, [*B, H, A]
 RESIDUAL_TARGET = "residual_target"  # expert chunk - base chunk, [*B, H, A]
 
 # Losses.
-LOSS_NOISE = "loss_noise"
+LOSS_NOISE = "loss_noise"  # FlowDAgger: ||pi_w(s) - w*||^2
+LOSS_RESIDUAL = "loss_residual"  # Residual-DAgger: ||delta(s, a_base) - (a* - a_base)||^2
+LOSS_GENERATIVE = "loss_generative"  # SFT / LoRA-DAgger: the base family's own training loss on a trained copy
 
 # Inversion diagnostics (per chunk).
 INV_RESIDUAL = "inv_residual"  # max over steps of the per-step residual |g(x) - x| (NaN: no per-step solve)
