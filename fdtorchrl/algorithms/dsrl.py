@@ -27,6 +27,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, register
 from fdtorchrl.data.chunks import chunk_transitions
 from fdtorchrl.data.storage import make_storage
+from fdtorchrl.objectives import mean_terms, sum_losses
 from fdtorchrl.modules.normalizer import Normalizer, mlp
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -129,20 +130,18 @@ class DSRL(Adapter):
     def update(self) -> dict[str, float]:
         if len(self.buffer) < max(self.config.learning_starts, 1) or self.config.updates_per_episode == 0:
             return {"updates": 0}
-        sums = {"loss_actor": 0.0, "loss_qvalue": 0.0, "alpha": 0.0}
+        rounds = []
         for _ in range(self.config.updates_per_episode):
-            out = self.loss(self.buffer.sample())
+            total, terms = sum_losses(self.loss(self.buffer.sample()))  # every loss_* term of SACLoss
             for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
                 opt.zero_grad()
-            (out["loss_actor"] + out["loss_qvalue"] + out["loss_alpha"]).backward()
+            total.backward()
             for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
                 opt.step()
             self.target_update.step()
-            for k in sums:
-                sums[k] += float(out[k])
-        n = self.config.updates_per_episode
-        self.num_updates += n
-        return {"updates": n, **{k: v / n for k, v in sums.items()}}
+            rounds.append(terms)
+        self.num_updates += len(rounds)
+        return {"updates": len(rounds), **mean_terms(rounds)}
 
     def stateful(self) -> dict[str, Any]:
         opts = {"optim_actor": self.optim_actor, "optim_critic": self.optim_critic, "optim_alpha": self.optim_alpha}

@@ -45,6 +45,11 @@ def demonstration_chunks(rollout: TensorDictBase, horizon: int) -> TensorDict:
     return TensorDict({keys.OBS: o, keys.EXPERT_CHUNK: c}, [o.shape[0]])
 
 
+def generative_loss(policy: GenerativePolicy, batch: TensorDictBase) -> TensorDict:
+    """The policy's own training loss on ``(observation, expert_chunk)`` pairs, as a ``loss_*`` term."""
+    return TensorDict({keys.LOSS_GENERATIVE: policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))}, batch_size=[])
+
+
 @dataclass
 class SFTConfig(SupervisedConfig):
     """SFT's settings (see :class:`SupervisedConfig`); ``lr`` applies to every weight of the copy."""
@@ -65,8 +70,8 @@ class SFT(SupervisedAdapter):
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
         return demonstration_chunks(rollout, self.horizon)
 
-    def loss(self, batch: TensorDictBase) -> torch.Tensor:
-        return self.policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
+    def loss(self, batch: TensorDictBase) -> TensorDict:
+        return generative_loss(self.policy, batch)
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "policy": self.policy}
@@ -112,8 +117,8 @@ class LoRADAgger(SupervisedAdapter):
         c = correction_chunks(rollout, self.horizon, stride=self.config.chunk_stride)
         return c.select(keys.OBS, keys.EXPERT_CHUNK)
 
-    def loss(self, batch: TensorDictBase) -> torch.Tensor:
-        return self.policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))
+    def loss(self, batch: TensorDictBase) -> TensorDict:
+        return generative_loss(self.policy, batch)
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "policy": self.policy}

@@ -1,7 +1,6 @@
 """FlowDAgger (paper §4.3): invert corrections, regress a noise policy, steer the frozen base."""
 from __future__ import annotations
 
-import copy
 import logging
 import time
 from dataclasses import dataclass, field
@@ -11,6 +10,7 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
+from torchrl.objectives import SoftUpdate
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, register
@@ -20,7 +20,7 @@ from fdtorchrl.data.storage import make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
 from fdtorchrl.modules.noise_policy import StandardNormalNoise, make_noise_policy
-from fdtorchrl.objectives.flowdagger import FlowDAggerLoss
+from fdtorchrl.objectives import LOSSES, check_loss_name, mean_terms, sum_losses
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
 
@@ -46,9 +46,13 @@ class FlowDAggerConfig:
         successful_only: the autonomous buffer takes chunks of successful episodes only.
         batch_size: samples per update, half from each buffer.
         updates_per_episode: optimiser steps after each adaptation episode.
-        lr: Adam learning rate of the noise policy.
+        loss: the noise-policy loss, a name in ``fdtorchrl.objectives.LOSSES`` (``"flowdagger"``:
+            :class:`~fdtorchrl.objectives.FlowDAggerLoss`; add one with ``register_loss``). Every
+            ``loss_*`` term it returns is summed, trained and logged.
+        lr: Adam learning rate of the loss's parameters (the noise policy's).
         ema_decay: the deployed noise policy is an exponential moving average of the trained
-            one's weights with this decay per optimiser step (0 deploys the trained weights).
+            one's weights with this decay per optimiser step, kept as the loss's target parameters
+            and updated by TorchRL's ``SoftUpdate(loss, eps=ema_decay)`` (0 deploys the trained weights).
         hidden: noise-policy MLP width.
         depth: noise-policy hidden layers.
         head: the noise policy's output, ``"full"`` (regress the whole noise) or ``"pca"``
@@ -70,6 +74,7 @@ class FlowDAggerConfig:
     successful_only: bool = True
     batch_size: int = 256
     updates_per_episode: int = 100
+    loss: str = "flowdagger"
     lr: float = 1e-3
     ema_decay: float = 0.0
     hidden: int = 256
@@ -91,6 +96,7 @@ class FlowDAggerConfig:
             raise ValueError(f"pca_warmup must be >= 2, got {self.pca_warmup}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
+        check_loss_name(self.loss)
 
 
 class FlowDAgger(Adapter):
@@ -102,7 +108,10 @@ class FlowDAgger(Adapter):
             actions, the expert chunk, episode, step, timestamp), independent of its inverted
             target: :meth:`reinvert` recomputes the targets from it.
         buffers: :class:`DualReplayBuffer` with :class:`ActionInversion` on its intervention write path.
-        loss: :class:`FlowDAggerLoss`.
+        loss: the configured loss (``LOSSES[config.loss]``, a TorchRL ``LossModule``).
+        target_update: ``SoftUpdate`` of the loss's target parameters (``None`` when ``ema_decay`` is 0).
+        deployed: the noise policy to deploy: the trained one, or with ``ema_decay`` a module whose
+            weights are the loss's target parameters (the moving average).
     """
 
     counters = ("num_updates", "num_rejected", "_episodes", "inversion.num_kept", "inversion.num_dropped", "inversion.num_unconverged")
@@ -123,9 +132,10 @@ class FlowDAgger(Adapter):
         head = {"head": "pca", "k": min(config.pca_k, base.noise_shape[0] * base.noise_shape[1])} if config.head == "pca" else {}
         self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth, **head)
         self.noise_policy.module.obs_norm.copy_from(base)
-        self.loss = FlowDAggerLoss(self.noise_policy)
-        self.deployed = copy.deepcopy(self.noise_policy).requires_grad_(False) if config.ema_decay > 0 else self.noise_policy
-        self.optimizer = torch.optim.Adam(self.noise_policy.parameters(), lr=config.lr)
+        self.loss = LOSSES[config.loss](self.noise_policy, delay_noise_policy=config.ema_decay > 0)
+        self.target_update = SoftUpdate(self.loss, eps=config.ema_decay) if config.ema_decay > 0 else None
+        self.deployed = self.loss.target_policy() if config.ema_decay > 0 else self.noise_policy
+        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
         self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
         self.actor = SteeredPolicy(base, self.gaussian)
         self.num_updates = 0
@@ -182,22 +192,20 @@ class FlowDAgger(Adapter):
             return {"updates": 0}
         if self.config.head == "pca" and not self._fit_basis():
             return {"updates": 0}
-        losses = []
+        rounds = []
         self.noise_policy.train()
         for _ in range(self.config.updates_per_episode):
-            loss = self.loss(self.buffers.sample())["loss_noise"]
+            total, terms = sum_losses(self.loss(self.buffers.sample()))
             self.optimizer.zero_grad()
-            loss.backward()
+            total.backward()
             self.optimizer.step()
-            if self.deployed is not self.noise_policy:
-                with torch.no_grad():
-                    for p_ema, p in zip(self.deployed.parameters(), self.noise_policy.parameters()):
-                        p_ema.lerp_(p, 1.0 - self.config.ema_decay)
-            losses.append(loss.item())
+            if self.target_update is not None:
+                self.target_update.step()  # the deployed module's weights are the target parameters
+            rounds.append(terms)
         self.noise_policy.eval()
-        self.num_updates += len(losses)
+        self.num_updates += len(rounds)
         self.actor.noise_source = self.deployed  # deterministic pi_w(s) from the first update on
-        return {"updates": len(losses), "loss_noise": sum(losses) / len(losses)}
+        return {"updates": len(rounds), **mean_terms(rounds)}
 
     def _fit_basis(self) -> bool:
         """Fit the PCA head's basis once ``pca_warmup`` inverted targets are stored; True once it is fit."""

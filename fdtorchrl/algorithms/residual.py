@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
@@ -94,8 +94,9 @@ class ResidualDAgger(SupervisedAdapter):
             c.set(RESIDUAL_TARGET, c.get(keys.EXPERT_CHUNK) - base_chunk)
         return c
 
-    def loss(self, batch: TensorDictBase) -> torch.Tensor:
-        return (self.residual(batch.get(keys.OBS), batch.get(BASE_CHUNK)) - batch.get(RESIDUAL_TARGET)).pow(2).mean()
+    def loss(self, batch: TensorDictBase) -> TensorDict:
+        err = self.residual(batch.get(keys.OBS), batch.get(BASE_CHUNK)) - batch.get(RESIDUAL_TARGET)
+        return TensorDict({keys.LOSS_RESIDUAL: err.pow(2).mean()}, batch_size=[])
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "residual": self.residual, "target_noise": self.target_noise}

@@ -12,6 +12,7 @@ from torchrl.data import TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter
 from fdtorchrl.data.storage import make_storage
+from fdtorchrl.objectives import mean_terms, sum_losses
 
 
 @dataclass
@@ -67,8 +68,8 @@ class SupervisedAdapter(Adapter):
         """The ``[N]`` training items one rollout contributes."""
 
     @abstractmethod
-    def loss(self, batch: TensorDictBase) -> torch.Tensor:
-        """Scalar loss on a sampled batch."""
+    def loss(self, batch: TensorDictBase) -> TensorDictBase:
+        """The ``loss_*`` terms on a sampled batch (a TensorDict of scalars): all are summed, trained and logged."""
 
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         items = self.chunks(rollout)
@@ -79,12 +80,12 @@ class SupervisedAdapter(Adapter):
     def update(self) -> dict[str, float]:
         if len(self.buffer) == 0 or self.updates_per_episode == 0:
             return {"updates": 0}
-        losses = []
+        rounds = []
         for _ in range(self.updates_per_episode):
-            loss = self.loss(self.buffer.sample())
+            total, terms = sum_losses(self.loss(self.buffer.sample()))
             self.optimizer.zero_grad()
-            loss.backward()
+            total.backward()
             self.optimizer.step()
-            losses.append(loss.item())
-        self.num_updates += len(losses)
-        return {"updates": len(losses), "loss": sum(losses) / len(losses)}
+            rounds.append(terms)
+        self.num_updates += len(rounds)
+        return {"updates": len(rounds), **mean_terms(rounds)}
