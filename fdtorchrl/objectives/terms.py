@@ -31,7 +31,7 @@ def sum_losses(losses: TensorDictBase) -> tuple[torch.Tensor, dict[str, float]]:
     """
     terms, logged = [], {}
     for key, value in losses.items():
-        if not isinstance(key, str) or not isinstance(value, torch.Tensor):
+        if not isinstance(value, torch.Tensor):  # a nested TensorDict
             continue
         if key.startswith(LOSS_PREFIX):
             if value.numel() != 1:
