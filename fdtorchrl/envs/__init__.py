@@ -5,6 +5,8 @@ from torchrl.envs import TransformedEnv
 
 from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
 
+__all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "make_env", "make_noise_space_env"]
+
 
 def make_env(task: str, **kwargs) -> TransformedEnv:
     """The TorchRL env of ``task``: :func:`~fdtorchrl.envs.robosuite.make_robosuite_env` for a
@@ -17,3 +19,7 @@ def make_env(task: str, **kwargs) -> TransformedEnv:
     from fdtorchrl.envs.metaworld import make_metaworld_env
 
     return make_metaworld_env(task, **kwargs)
+
+
+# The noise-space env builds on make_env, so it is imported once make_env exists.
+from fdtorchrl.envs.noise_space import NoiseSpaceGym, NoiseToChunk, make_noise_space_env  # noqa: E402

@@ -1,7 +1,28 @@
-"""Base-policy families by name: what ``PretrainConfig.family`` (``--base.family``) selects."""
+"""Base policies: the contract, the three families by name (``--base.family``), and steering."""
 from __future__ import annotations
 
 import importlib
+
+from fdtorchrl.policies.base import GenerativePolicy, NonInvertibleSamplerError
+from fdtorchrl.policies.diffusion import DDIMPolicy
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
+from fdtorchrl.policies.world_action import WorldActionConfig, WorldActionModel
+
+__all__ = [
+    "FAMILIES",
+    "ChunkExecutor",
+    "DDIMPolicy",
+    "FlowMatchingConfig",
+    "FlowMatchingPolicy",
+    "GenerativePolicy",
+    "NonInvertibleSamplerError",
+    "SteeredPolicy",
+    "WorldActionConfig",
+    "WorldActionModel",
+    "get_family",
+    "load_policy",
+]
 
 #: family name -> "module:class" of its :class:`~fdtorchrl.policies.base.GenerativePolicy`.
 FAMILIES = {
