@@ -18,7 +18,7 @@ import statistics
 from pathlib import Path
 
 from _common import quiet, run_cell, write
-from fdtorchrl.config import apply_overrides
+from fdtorchrl.cli import apply_overrides
 from fdtorchrl.experiment import ExperimentConfig
 
 

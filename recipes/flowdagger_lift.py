@@ -9,15 +9,15 @@ The settings are :func:`fdtorchrl.experiment.lift_config`'s; any field can be ov
 import logging
 import sys
 
-from fdtorchrl.config import apply_overrides
-from fdtorchrl.experiment import format_summary, lift_config, run
+from fdtorchrl import format_summary, from_cli, lift_config, run
 from fdtorchrl.logs import quiet_logs
 
 
 def main(argv: list[str]) -> None:
+    config = from_cli(lift_config(), argv, description=__doc__.split("\n\n")[0])  # --help lists every setting
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
-    print(format_summary(run(apply_overrides(lift_config(), argv))))
+    print(format_summary(run(config)))
 
 
 if __name__ == "__main__":

@@ -11,15 +11,14 @@ directory (metrics.json, success_rate.png, checkpoints).
 import logging
 import sys
 
-from fdtorchrl.config import apply_overrides
-from fdtorchrl.experiment import ExperimentConfig, format_summary, run
+from fdtorchrl import ExperimentConfig, format_summary, from_cli, run
 from fdtorchrl.logs import quiet_logs
 
 
 def main(argv: list[str]) -> None:
+    config = from_cli(ExperimentConfig(), argv, description=__doc__.split("\n\n")[0])  # --help lists every setting
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
-    config = apply_overrides(ExperimentConfig(), argv)
     print(format_summary(run(config)))
 
 

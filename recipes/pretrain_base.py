@@ -10,15 +10,15 @@ by flow matching, and caches it under $FDTORCHRL_CACHE (default
 import logging
 import sys
 
-from fdtorchrl.config import apply_overrides
+from fdtorchrl import PretrainConfig, from_cli, load_or_pretrain
 from fdtorchrl.logs import quiet_logs
-from fdtorchrl.pretrain import PretrainConfig, default_cache_dir, load_or_pretrain
+from fdtorchrl.pretrain import default_cache_dir
 
 
 def main(argv: list[str]) -> None:
+    cfg = from_cli(PretrainConfig(), argv, description=__doc__.split("\n\n")[0])  # --help lists every setting
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     quiet_logs()
-    cfg = apply_overrides(PretrainConfig(), argv)
     policy = load_or_pretrain(cfg)
     print(f"base for {cfg.task}: noise shape {policy.noise_shape}, K={policy.num_steps}, cache {default_cache_dir()}")
 

@@ -7,36 +7,76 @@
 ``reinvert`` recomputes every stored intervention target from the raw
 corrections with the given FlowDAgger settings (inverter, its options, the
 filters) and checkpoints; a later ``resume`` trains on the new targets.
+``python recipes/session.py reinvert --help`` lists those settings.
 """
 import logging
 import sys
+from dataclasses import dataclass
+from typing import Annotated, Union
 
-from fdtorchrl.config import apply_overrides
-from fdtorchrl.data.corrections import export_corrections
-from fdtorchrl.experiment import format_summary
+import tyro
+
+from fdtorchrl import Session, format_summary
+from fdtorchrl.algorithms import FlowDAggerConfig  # reinvert's settings: FlowDAgger stores inverted targets
+from fdtorchrl.cli import exit_on_error, given_settings, parse, pop_dict_items
+from fdtorchrl.data import export_corrections
 from fdtorchrl.logs import quiet_logs
-from fdtorchrl.session import Session
 
-USAGE = __doc__.split("\n\n")[1]
+RunDir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR", help="the session's run directory")]
+
+
+@dataclass
+class Resume:
+    """Continue a killed session from its last checkpoint (at most the episode in progress is lost)."""
+
+    run_dir: RunDir
+
+
+@dataclass
+class Reinvert:
+    """Recompute every stored intervention target with new FlowDAgger settings, then checkpoint.
+
+    Only the settings given are changed; the others stay as the session stored them.
+    """
+
+    run_dir: RunDir
+    settings: Annotated[FlowDAggerConfig, tyro.conf.OmitArgPrefixes, tyro.conf.arg(name="")]
+
+
+@dataclass
+class Export:
+    """Write the session's raw corrections to OUT_DIR (a new directory) as a tensordict dataset."""
+
+    run_dir: RunDir
+    out_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="OUT_DIR", help="a new directory")]
+
+
+Command = Union[
+    Annotated[Resume, tyro.conf.subcommand("resume")],
+    Annotated[Reinvert, tyro.conf.subcommand("reinvert")],
+    Annotated[Export, tyro.conf.subcommand("export")],
+]
 
 
 def main(argv: list[str]) -> None:
+    with exit_on_error():
+        rest, items = pop_dict_items(argv, "", ["inverter_kwargs"])
+        command = parse(Command, rest, description=__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
-    if len(argv) < 2 or argv[0] not in ("resume", "reinvert", "export"):
-        raise SystemExit(f"usage:\n{USAGE}")
-    command, run_dir, rest = argv[0], argv[1], argv[2:]
-    if command == "resume":
-        print(format_summary(Session.open(run_dir).run()))
-    elif command == "reinvert":
-        session = Session.open(run_dir, algo=apply_overrides({}, rest))
+    if isinstance(command, Export):
+        with exit_on_error(OSError):  # no session there, or OUT_DIR exists
+            print(f"wrote {export_corrections(command.run_dir, command.out_dir)}")
+        return
+    algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
+    with exit_on_error(OSError):  # no session there, or one of another format
+        session = Session.open(command.run_dir, algo=algo)
+    if isinstance(command, Resume):
+        print(format_summary(session.run()))
+    else:
         out = session.reinvert()
         session.close()
         print(f"re-inverted {out['kept'] + out['dropped']} corrections: {out['kept']} kept, {out['dropped']} dropped")
-    else:
-        if len(rest) != 1:
-            raise SystemExit(f"usage:\n{USAGE}")
-        print(f"wrote {export_corrections(run_dir, rest[0])}")
 
 
 if __name__ == "__main__":

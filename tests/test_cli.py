@@ -1,0 +1,166 @@
+"""The typed command line: --help lists every setting, every error is one line and exit code 2."""
+import importlib
+import os
+import runpy
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import fdtorchrl
+from fdtorchrl.algorithms import DSRLConfig, FlowDAggerConfig, make_config
+from fdtorchrl.cli import CLIError, apply_overrides, from_cli
+from fdtorchrl.experiment import ExperimentConfig, lift_config
+from fdtorchrl.pretrain import PretrainConfig
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPES = ROOT / "recipes"
+
+
+def run_recipe(name, argv, monkeypatch):
+    """Run ``recipes/<name>`` as ``__main__`` with ``argv``; returns its exit code (0 if it returned)."""
+    monkeypatch.setattr(sys, "argv", [str(RECIPES / name), *argv])
+    try:
+        runpy.run_path(str(RECIPES / name), run_name="__main__")
+    except SystemExit as exit_:
+        return exit_.code
+    return 0
+
+
+def help_text(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        from_cli(ExperimentConfig(), [*argv, "--help"])
+    assert exit_.value.code == 0
+    return capsys.readouterr().out
+
+
+def test_help_lists_settings_with_type_and_default_per_algorithm(capsys):
+    text = help_text([], capsys)
+    assert "--episodes INT" in text and f"(default: {ExperimentConfig().episodes})" in text
+    assert "--base.num_demos INT" in text and "--progress {true,false}" in text
+    assert "--algo.updates_per_episode INT" in text and f"(default: {FlowDAggerConfig().updates_per_episode})" in text
+    assert "--algorithm {dsrl,flowdagger,frozen,lora_dagger,residual_dagger,sft}" in text
+    dsrl = help_text(["--algorithm", "dsrl"], capsys)
+    assert "--algo.gamma FLOAT" in dsrl and f"(default: {DSRLConfig().gamma})" in dsrl
+    assert "--algo.inverter " not in dsrl and "--algo.inverter " in text
+
+
+@pytest.mark.parametrize(
+    "argv, value",
+    [
+        (["--episodes", "abc"], "'abc'"),
+        (["--algo.lr", "abc"], "'abc'"),
+        (["--algorithm", "nope"], "'nope'"),
+        (["--gate", "nope"], "'nope'"),
+        (["--progress", "maybe"], "'maybe'"),
+        (["--takeover_steps", "soon"], "'soon'"),
+        (["--random_takeover", "5,x"], "'5,x'"),
+        (["--episode", "3"], "--episode"),
+        (["--algo.lr", "-1"], "-1"),
+        (["--base.num_demos", "0"], "num_demos"),
+        (["--algorithm", "dsrl", "--algo.inverter", "anderson"], "--algo.inverter"),
+    ],
+)
+def test_a_bad_value_is_one_line_and_exit_code_2(argv, value, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        from_cli(ExperimentConfig(), argv)
+    out = capsys.readouterr()
+    assert exit_.value.code == 2 and out.out == ""
+    lines = out.err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and value in lines[0], out.err
+
+
+def test_readme_overrides_parse_to_the_expected_config():
+    argv = "--task hammer-v3 --episodes 20 --seed 1 --algo.updates_per_episode 200 --base.num_demos 30 --gate both".split()
+    expected = ExperimentConfig(task="hammer-v3", episodes=20, seed=1, algo={"updates_per_episode": 200}, base=PretrainConfig(num_demos=30), gate="both")
+    assert apply_overrides(ExperimentConfig(), argv) == expected
+    assert apply_overrides(ExperimentConfig(), ["--algorithm", "frozen"]) == ExperimentConfig(algorithm="frozen")
+    cfg = apply_overrides(ExperimentConfig(), ["--algo.inverter", "anderson", "--algo.inverter_kwargs.tol", "1e-5", "--algo.inverter-kwargs.safeguard", "true"])
+    assert cfg.algo == {"inverter": "anderson", "inverter_kwargs": {"tol": 1e-5, "safeguard": True}}
+    assert make_config(cfg.algorithm, **cfg.algo).inverter_kwargs == {"tol": 1e-5, "safeguard": True}
+    cfg = apply_overrides(ExperimentConfig(), ["--algo.inverter_kwargs", "num_iters", "3", "tol", "1e-4"])
+    assert cfg.algo == {"inverter_kwargs": {"num_iters": 3, "tol": 1e-4}}
+
+
+def test_plain_value_spellings():
+    argv = ["--logger", "", "--takeover_steps", "None", "--base_seed", "none", "--progress", "false", "--persist", "False", "--random_takeover", "5,50"]
+    cfg = apply_overrides(ExperimentConfig(), argv)
+    assert (cfg.logger, cfg.takeover_steps, cfg.base_seed, cfg.progress, cfg.persist, cfg.random_takeover) == ("", None, None, False, False, (5, 50))
+    assert apply_overrides(ExperimentConfig(), ["--random_takeover", "7", "70"]).random_takeover == (7, 70)
+    assert apply_overrides(ExperimentConfig(), ["--disagreement_threshold", "1"]).disagreement_threshold == 1.0
+
+
+def test_only_given_algorithm_settings_are_stored_over_the_preset():
+    preset = ExperimentConfig(algo={"lr": 3e-4})
+    assert apply_overrides(preset, ["--algo.batch_size", "64"]).algo == {"lr": 3e-4, "batch_size": 64}
+    assert apply_overrides(ExperimentConfig(), ["--algo.lr", "0.001"]).algo == {"lr": 0.001}  # given, though the default
+    assert apply_overrides(ExperimentConfig(), ["--episodes", "3"]).algo == {}
+    switched = apply_overrides(preset, ["--algorithm", "dsrl", "--algo.gamma", "0.9"])  # the preset was flowdagger's
+    assert switched.algorithm == "dsrl" and switched.algo == {"gamma": 0.9}
+
+
+def test_a_preset_keeps_its_defaults_and_other_configs_parse():
+    cfg = apply_overrides(lift_config(), ["--episodes", "3"])
+    assert cfg == lift_config(episodes=3)
+    assert apply_overrides(PretrainConfig(), ["--num_demos", "3", "--family", "ddim"]) == PretrainConfig(num_demos=3, family="ddim")
+    with pytest.raises(CLIError, match="num_demos must be >= 1, got 0"):
+        apply_overrides(PretrainConfig(), ["--num_demos", "0"])
+
+
+def test_recipes_help_and_errors(monkeypatch, capsys):
+    for recipe in ("flowdagger_lift.py", "pretrain_base.py"):
+        assert run_recipe(recipe, ["--help"], monkeypatch) == 0
+        assert "--task STR" in capsys.readouterr().out
+    assert run_recipe("pretrain_base.py", ["--num_demos", "many"], monkeypatch) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 1 and "'many'" in err[0]
+
+
+def test_session_recipe_parses_its_commands(monkeypatch, capsys, tmp_path):
+    from fdtorchrl.session import Session
+
+    assert run_recipe("session.py", ["--help"], monkeypatch) == 0
+    text = capsys.readouterr().out
+    assert all(command in text for command in ("resume", "reinvert", "export"))
+    assert run_recipe("session.py", ["reinvert", "--help"], monkeypatch) == 0
+    assert "--inverter STR" in capsys.readouterr().out
+    for argv, value in ([], "resume"), (["reinvert", "RUN", "--lr", "abc"], "'abc'"), (["resume", str(tmp_path / "none")], "none"):
+        assert run_recipe("session.py", argv, monkeypatch) == 2
+        err = capsys.readouterr().err.splitlines()
+        assert len(err) == 1 and err[0].startswith("error: ") and value in err[0], err
+
+    opened = {}
+
+    class FakeSession:
+        def reinvert(self):
+            return {"kept": 2, "dropped": 1}
+
+        def close(self):
+            opened["closed"] = True
+
+    def fake_open(run_dir, *, algo=None, progress=None):
+        opened.update(run_dir=run_dir, algo=algo)
+        return FakeSession()
+
+    monkeypatch.setattr(Session, "open", staticmethod(fake_open))
+    argv = ["reinvert", "RUN", "--inverter", "anderson", "--inverter_kwargs.tol", "1e-5", "--max_recon_error", "None"]
+    assert run_recipe("session.py", argv, monkeypatch) == 0
+    assert opened == {"run_dir": "RUN", "algo": {"inverter": "anderson", "inverter_kwargs": {"tol": 1e-5}, "max_recon_error": None}, "closed": True}
+    assert "3 corrections: 2 kept, 1 dropped" in capsys.readouterr().out
+
+
+def test_a_recipe_process_exits_2_with_one_line():
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.run([sys.executable, str(RECIPES / "flowdagger_metaworld.py"), "--algo.lr", "abc"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.splitlines() == ["error: Error parsing --algo.lr: expected float, got 'abc'"]
+
+
+def test_public_api_resolves_and_import_stays_light():
+    assert all(getattr(fdtorchrl, name) is not None for name in fdtorchrl.__all__)
+    for package in ("algorithms", "data", "envs", "inversion", "modules", "objectives", "operators", "policies"):
+        module = importlib.import_module(f"fdtorchrl.{package}")
+        assert all(hasattr(module, name) for name in module.__all__), package
+    proc = subprocess.run([sys.executable, "-c", "import sys, fdtorchrl; print(sorted(m for m in ('torch', 'torchrl', 'robosuite') if m in sys.modules))"], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert proc.stdout.strip() == "[]", proc.stderr
