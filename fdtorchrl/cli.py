@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import os
 import re
 import sys
 import typing
@@ -171,20 +172,35 @@ def parse(target: Any, argv: Sequence[str], *, default: Any = None, prog: str | 
         prog: program name shown in the help.
         description: help text shown above the settings (default: the dataclass' docstring).
     """
-    kwargs = {} if default is None else {"default": default}
+    kwargs = dict(args=list(argv), prog=prog, description=description, use_underscores=True,
+                  config=(tyro.conf.FlagConversionOff,), registry=_registry())
+    if default is not None:
+        kwargs["default"] = default
     report = io.StringIO()
     try:
         with contextlib.redirect_stderr(report):
-            out = tyro.cli(
-                target, args=list(argv), prog=prog, description=description, use_underscores=True,
-                config=(tyro.conf.FlagConversionOff,), registry=_registry(), **kwargs,
-            )
+            out = tyro.cli(target, **kwargs)
     except SystemExit as exit_:
         if exit_.code in (0, None):
             raise
-        raise CLIError(one_line(report.getvalue())) from None
+        raise CLIError(one_line(_unwrapped_report(target, kwargs))) from None
     sys.stderr.write(report.getvalue())  # warnings, if any
     return out
+
+
+def _unwrapped_report(target: Any, kwargs: dict[str, Any]) -> str:
+    """tyro's error report for the same call, rendered without line wrapping (a long value stays whole)."""
+    report, columns = io.StringIO(), os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100000"
+    try:
+        with contextlib.redirect_stderr(report), contextlib.suppress(SystemExit):
+            tyro.cli(target, **kwargs)
+    finally:
+        if columns is None:
+            del os.environ["COLUMNS"]
+        else:
+            os.environ["COLUMNS"] = columns
+    return report.getvalue()
 
 
 def with_types(cls: type, **types: Any) -> type:

@@ -50,6 +50,7 @@ def test_help_lists_settings_with_type_and_default_per_algorithm(capsys):
     "argv, value",
     [
         (["--episodes", "abc"], "'abc'"),
+        (["--episodes", "runs/" * 30], repr("runs/" * 30)),  # a long value is not wrapped
         (["--algo.lr", "abc"], "'abc'"),
         (["--algorithm", "nope"], "'nope'"),
         (["--gate", "nope"], "'nope'"),
