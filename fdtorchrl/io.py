@@ -1,9 +1,12 @@
-"""Checkpoint files: atomic writes and loads that execute no code."""
+"""Files of a run directory: atomic writes, loads that execute no code, checked configs, a run lock."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import tempfile
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +15,17 @@ import torch
 # The files of a session's run directory (see :mod:`fdtorchrl.session`).
 CHECKPOINT = "session.pt"
 CONFIG = "config.json"
+
+
+class RunDirError(ValueError):
+    """A run directory or an export that fdtorchrl refuses to read: one line naming the file and what is wrong."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path, self.problem = Path(path), problem
+        super().__init__(f"{path}: {problem}".replace("\n", " "))
+
+    def __reduce__(self):  # picklable across processes despite the two-argument constructor
+        return type(self), (self.path, self.problem)
 
 
 def atomic_write(path: Path, write) -> None:
@@ -46,4 +60,175 @@ def safe_torch_load(path: str | Path) -> Any:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:
-        raise ValueError(f"checkpoint {path} could not be loaded (corrupt, truncated or not a safe checkpoint): {err}") from err
+        raise RunDirError(path, f"checkpoint could not be loaded (corrupt, truncated or not a safe checkpoint): {err}") from err
+
+
+def read_json(path: str | Path) -> Any:
+    """Parse the JSON file at ``path``; a missing, non-UTF-8 or malformed file raises :class:`RunDirError`."""
+    path = Path(path)
+    if not path.is_file() or path.is_symlink():
+        raise RunDirError(path, "missing (or not a regular file)")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise RunDirError(path, f"not UTF-8 text (byte {data[err.start]:#04x} at offset {err.start}); the file is damaged") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        raise RunDirError(path, f"not valid JSON ({err.msg} at line {err.lineno} column {err.colno}); the file is damaged or truncated") from None
+
+
+def load_config_json(path: str | Path) -> dict[str, Any]:
+    """Read a session's ``config.json`` and check it against :class:`~fdtorchrl.experiment.ExperimentConfig`.
+
+    Every field must be present, none may be extra, and each value must have its field's JSON type
+    (nested :class:`~fdtorchrl.pretrain.PretrainConfig` included). The dict is returned as read:
+    building the config (and its ``__post_init__`` checks) is the caller's.
+
+    Args:
+        path: the ``config.json`` file.
+
+    Raises:
+        RunDirError: one line naming the file and the first thing wrong (undecodable bytes,
+            truncated JSON, a missing, extra or mistyped key).
+
+    Examples:
+        >>> import dataclasses, json, tempfile
+        >>> from pathlib import Path
+        >>> from fdtorchrl.experiment import ExperimentConfig
+        >>> p = Path(tempfile.mkdtemp()) / "config.json"
+        >>> _ = p.write_text(json.dumps(dataclasses.asdict(ExperimentConfig())))
+        >>> load_config_json(p)["task"]
+        'assembly-v3'
+    """
+    from fdtorchrl.experiment import ExperimentConfig  # here: experiment imports the modules that import this one
+
+    d = read_json(path)
+    problem = _dataclass_problem(ExperimentConfig, d, "")
+    if problem:
+        raise RunDirError(path, problem)
+    return d
+
+
+def _dataclass_problem(cls: type, value: Any, where: str) -> str | None:
+    if not isinstance(value, dict):
+        return f"{where or 'the file'} should be a JSON object of {cls.__name__}'s fields, got {type(value).__name__}"
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    missing, extra = [n for n in names if n not in value], sorted(set(value) - set(names))
+    if missing:
+        return f"missing key(s) {[where + n for n in missing]} of {cls.__name__}"
+    if extra:
+        return f"unexpected key(s) {[where + n for n in extra]}; {cls.__name__} has no such field"
+    for name in names:
+        problem = _type_problem(hints[name], value[name], f"{where}{name}")
+        if problem:
+            return problem
+    return None
+
+
+def _type_problem(hint: Any, value: Any, where: str) -> str | None:
+    """``None`` when the JSON ``value`` fits the annotation ``hint``, else what is wrong."""
+    if dataclasses.is_dataclass(hint):
+        return _dataclass_problem(hint, value, where + ".")
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if any(_type_problem(a, value, where) is None for a in args):
+            return None
+        return f"key {where!r} is {value!r} ({_json_type(value)}), expected {_hint_name(hint)}"
+    ok = {
+        type(None): value is None,
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        float: isinstance(value, (int, float)) and not isinstance(value, bool),
+        str: isinstance(value, str),
+        typing.Any: True,
+    }.get(hint)
+    if ok is None and origin is tuple:
+        ok = isinstance(value, list) and len(value) == len(args) and all(_type_problem(a, v, where) is None for a, v in zip(args, value))
+    elif ok is None and origin is dict:
+        ok = isinstance(value, dict)
+    elif ok is None and origin is list:
+        ok = isinstance(value, list)
+    if ok is None:
+        raise TypeError(f"load_config_json cannot check the annotation {hint!r} of {where!r}")
+    return None if ok else f"key {where!r} is {value!r} ({_json_type(value)}), expected {_hint_name(hint)}"
+
+
+def _hint_name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) if typing.get_origin(hint) is None else str(hint).replace("typing.", "")
+
+
+def _json_type(value: Any) -> str:
+    return {dict: "object", list: "array", str: "string", bool: "boolean", int: "number", float: "number", type(None): "null"}.get(type(value), type(value).__name__)
+
+
+class RunLock:
+    """An exclusive OS lock on a run directory (``fcntl.flock`` on ``<run_dir>/session.lock``), holding the pid.
+
+    One process at a time holds it; another gets :class:`RunDirError` naming the holder's pid. The kernel
+    drops the lock when its process dies however it dies (``kill -9`` included), so a lock file left by a
+    killed process is simply taken over. The file is never deleted (deleting a lock file races with a
+    process that has just opened it); it is emptied on :meth:`release`.
+
+    Args:
+        run_dir: the directory to lock (created if needed).
+
+    Examples:
+        >>> import tempfile
+        >>> with RunLock(tempfile.mkdtemp()) as lock:
+        ...     lock.held
+        True
+    """
+
+    FILE = "session.lock"
+
+    def __init__(self, run_dir: str | Path):
+        self.path = Path(run_dir) / self.FILE
+        self._fd: int | None = None
+
+    @property
+    def held(self) -> bool:
+        return self._fd is not None
+
+    def acquire(self) -> "RunLock":
+        """Take the lock or raise :class:`RunDirError` naming the process that holds it."""
+        import fcntl
+
+        if self._fd is not None:
+            return self
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0), 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
+            os.close(fd)
+            raise RunDirError(self.path, f"the run directory is in use by process {holder}; wait for it to finish or stop it") from None
+        except BaseException:
+            os.close(fd)
+            raise
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def release(self) -> None:
+        """Empty the file and drop the lock (a no-op when not held)."""
+        import fcntl
+
+        if self._fd is None:
+            return
+        fd, self._fd = self._fd, None
+        try:
+            os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+        finally:
+            os.close(fd)
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
