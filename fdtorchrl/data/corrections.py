@@ -9,6 +9,13 @@ into a ``LazyMemmapStorage``; no extra dependency. A LeRobot dataset stores
 per-step frames in parquet with videos and needs the ``lerobot`` package (and
 its own torch pins); it has no place for chunk-level fields such as the
 proposed chunk, so fdtorchrl keeps TorchRL's format.
+
+Reading runs no code and writes nothing: a session's buffer and an export are
+read tensors-only (:mod:`fdtorchrl.data.storage`), checked against the
+checkpoint's layout and checksum (a session) or ``info.json``'s row count and
+SHA-256 (an export), and refused with :class:`~fdtorchrl.io.RunDirError`, one
+line naming the file, when they do not match. ``info.json`` records the
+SHA-256 of the rows; exports written before it existed are read without it.
 """
 from __future__ import annotations
 
@@ -18,46 +25,87 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
-from fdtorchrl.io import CHECKPOINT, CONFIG, safe_torch_load
+from fdtorchrl.data.storage import Layout, check_buffer_state, read_layout, read_rows, rows_digest
+from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, load_config_json, read_json, safe_torch_load
 
 RAW_KEYS = (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP, keys.TIMESTAMP)
 INFO = "info.json"
+FORMAT = "fdtorchrl-corrections/1"
+BUFFER = Path("buffers") / "corrections"  # where a FlowDAgger session keeps them, under its run directory
+#: dtype and number of dims of each raw field (what :func:`fdtorchrl.algorithms.flowdagger.raw_record` writes)
+RAW_LAYOUT = {
+    keys.OBS: (torch.float32, 2),
+    keys.EXPERT_CHUNK: (torch.float32, 3),
+    keys.PROPOSED_ACTION: (torch.float32, 3),
+    keys.EPISODE: (torch.int64, 1),
+    keys.STEP: (torch.int64, 1),
+    keys.TIMESTAMP: (torch.float64, 1),
+}
+_INFO_FIELDS = {"format": str, "task": str, "base_fingerprint": str, "noise_shape": list, "rows": int, "keys": list}
+
+
+def _check_raw_layout(directory: Path, layout: Layout, *, extra: tuple[str, ...] = ()) -> None:
+    """Raise unless ``layout`` holds exactly the raw fields (plus ``extra``) with their dtypes and shapes."""
+    if set(layout) - set(extra) != set(RAW_KEYS):
+        raise RunDirError(directory / "meta.json", f"holds keys {sorted(layout)}, expected the raw correction fields {list(RAW_KEYS)}")
+    for key, (dtype, ndim) in RAW_LAYOUT.items():
+        got_dtype, shape = layout[key]
+        if got_dtype != dtype or len(shape) != ndim:
+            raise RunDirError(directory / f"{key}.memmap", f"is {got_dtype} {list(shape)}, expected {dtype} with {ndim} dims")
+    if layout[keys.PROPOSED_ACTION][1] != layout[keys.EXPERT_CHUNK][1]:
+        raise RunDirError(directory / f"{keys.PROPOSED_ACTION}.memmap", f"has shape {list(layout[keys.PROPOSED_ACTION][1])}, expected that of {keys.EXPERT_CHUNK!r}, {list(layout[keys.EXPERT_CHUNK][1])}")
 
 
 def _session(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(checkpoint, info)`` of the session in ``run_dir``, each read once."""
     state = safe_torch_load(run_dir / CHECKPOINT)
-    cfg = json.loads((run_dir / CONFIG).read_text())
-    return state, {"task": cfg["task"], "base_fingerprint": state["base_fingerprint"], "noise_shape": state["noise_shape"]}
+    cfg = load_config_json(run_dir / CONFIG)
+    try:
+        info = {"task": cfg["task"], "base_fingerprint": str(state["base_fingerprint"]), "noise_shape": [int(v) for v in state["noise_shape"]]}
+    except (KeyError, TypeError, ValueError) as err:
+        raise RunDirError(run_dir / CHECKPOINT, f"is not a session checkpoint (no valid {err})") from None
+    return state, info
 
 
 def _stored_corrections(run_dir: Path, state: dict[str, Any]) -> TensorDict:
-    if "corrections" not in state["adapter"]["objects"]:
-        raise ValueError(f"the {state['algorithm']!r} session in {run_dir} records no raw corrections (FlowDAgger does)")
-    n = state["adapter"]["objects"]["corrections"]["_storage"]["_len"]
-    if n == 0:
+    try:
+        objects, algorithm = state["adapter"]["objects"], state["algorithm"]
+    except (KeyError, TypeError):
+        raise RunDirError(run_dir / CHECKPOINT, "is not a session checkpoint (no adapter state)") from None
+    if "corrections" not in objects:
+        raise ValueError(f"the {algorithm!r} session in {run_dir} records no raw corrections (FlowDAgger does)")
+    directory = run_dir / BUFFER
+    try:
+        rows = check_buffer_state(directory, objects["corrections"])
+    except (KeyError, TypeError):
+        raise RunDirError(run_dir / CHECKPOINT, "holds no valid state for the corrections buffer") from None
+    if rows is None:
         return TensorDict({}, [0])
-    stored = TensorDict.load_memmap(run_dir / "buffers" / "corrections")
-    return stored[:n].select(*RAW_KEYS).clone()
+    _check_raw_layout(directory, {k: (rows.get(k).dtype, tuple(rows.get(k).shape)) for k in rows.keys()}, extra=("index",))
+    return rows.select(*RAW_KEYS)
 
 
 def session_corrections(run_dir: str | Path) -> TensorDict:
-    """The raw corrections of the session in ``run_dir`` as of its last checkpoint (in memory)."""
+    """The raw corrections of the session in ``run_dir`` as of its last checkpoint (in memory; reads only)."""
     run_dir = Path(run_dir)
     return _stored_corrections(run_dir, safe_torch_load(run_dir / CHECKPOINT))
 
 
 def export_corrections(run_dir: str | Path, out: str | Path) -> Path:
-    """Write the session's corrections to ``out`` (a new directory, written whole or not at all)."""
+    """Write the session's corrections to ``out`` (a new directory, written whole or not at all).
+
+    Nothing under ``run_dir`` is written; its files are checked first (see the module's docstring).
+    """
     run_dir, out = Path(run_dir), Path(out)
     if out.exists():
         raise FileExistsError(f"{out} exists; export into a new directory")
     state, info = _session(run_dir)
     td = _stored_corrections(run_dir, state)
-    info = {"format": "fdtorchrl-corrections/1", **info, "rows": td.batch_size[0], "keys": list(RAW_KEYS)}
+    info = {"format": FORMAT, **info, "rows": td.batch_size[0], "keys": list(RAW_KEYS), "sha256": rows_digest(td)}
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
     try:
@@ -70,16 +118,45 @@ def export_corrections(run_dir: str | Path, out: str | Path) -> Path:
     return out
 
 
+def _read_info(path: Path) -> dict[str, Any]:
+    info = read_json(path)
+    if not isinstance(info, dict):
+        raise RunDirError(path, f"expected a JSON object, got {type(info).__name__}")
+    for name, kind in _INFO_FIELDS.items():
+        if not isinstance(info.get(name), kind) or isinstance(info.get(name), bool):
+            raise RunDirError(path, f"key {name!r} is {info.get(name)!r}, expected a {kind.__name__}")
+    if info["format"] != FORMAT:
+        raise RunDirError(path, f"format {info['format']!r}, expected {FORMAT!r}")
+    if info["keys"] != list(RAW_KEYS) or info["rows"] < 0:
+        raise RunDirError(path, f"describes keys {info['keys']!r} and {info['rows']!r} rows, expected keys {list(RAW_KEYS)} and rows >= 0")
+    if not isinstance(info.get("sha256", ""), str):
+        raise RunDirError(path, f"key 'sha256' is {info['sha256']!r}, expected a hex string")
+    return info
+
+
 def load_corrections(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
-    """``(corrections, info)`` from an exported dataset or a session directory."""
+    """``(corrections, info)`` from an exported dataset or a session directory (in memory; reads only).
+
+    Raises:
+        RunDirError: a file is not what the checkpoint or ``info.json`` says (see the module's docstring).
+    """
     path = Path(path)
     if (path / CHECKPOINT).exists():
         state, info = _session(path)
         return _stored_corrections(path, state), info
     if not (path / INFO).is_file():
         raise FileNotFoundError(f"{path} is neither a session directory ({CHECKPOINT}) nor exported corrections ({INFO})")
-    info = json.loads((path / INFO).read_text())
-    td = TensorDict.load_memmap(path / "data") if info["rows"] else TensorDict({}, [0])
+    info = _read_info(path / INFO)
+    data = path / "data"
+    rows, layout = read_layout(data)
+    if rows != info["rows"]:
+        raise RunDirError(data / "meta.json", f"holds {rows} rows, {INFO} says {info['rows']}")
+    if not rows:
+        return TensorDict({}, [0]), info
+    _check_raw_layout(data, layout)
+    td = read_rows(data, layout, rows)
+    if "sha256" in info and rows_digest(td) != info["sha256"]:
+        raise RunDirError(data, f"the rows do not match the SHA-256 in {INFO}; a file was changed after the export")
     return td, info
 
 

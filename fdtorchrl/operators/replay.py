@@ -41,7 +41,11 @@ class ReplayOperator(Operator, Gate):
 
     @classmethod
     def from_path(cls, path: str | Path) -> "ReplayOperator":
-        """From a session directory or exported corrections (see :mod:`fdtorchrl.data.corrections`)."""
+        """From a session directory or exported corrections (see :mod:`fdtorchrl.data.corrections`).
+
+        They are read tensors-only and checked (a planted pickle, a missing, truncated or changed
+        file raises :class:`~fdtorchrl.io.RunDirError` naming it); nothing under ``path`` is written.
+        """
         return cls(load_corrections(path)[0])
 
     def reset(self, mask: torch.Tensor) -> None:
