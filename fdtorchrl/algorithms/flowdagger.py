@@ -142,16 +142,21 @@ class FlowDAgger(Adapter):
     def observe_corrections(self, corrections: TensorDictBase) -> dict[str, float]:
         """Record, invert and store correction chunks (``"observation"``, ``"expert_chunk"``, ...).
 
-        A malformed batch raises before anything is stored; rows with bad values are dropped
-        (``"rejected"``); inverted chunks the filters refuse are ``"dropped"``.
+        The whole batch is checked first (:func:`~fdtorchrl.data.validation.screen_chunks`): a
+        malformed one (a field of the wrong shape or dtype) raises before any buffer is touched;
+        float64 fields are converted and every field is detached; rows with bad values (NaN / inf,
+        after conversion, or out of bounds) are dropped (``"rejected"``); inverted chunks the
+        filters refuse are ``"dropped"``. Both buffers store the same raw fields (:func:`raw_record`).
         """
         n = corrections.batch_size[0] if corrections.batch_dims else 0
         corrections, rejected = screen_chunks(corrections, self.base.action_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim)
         self.num_rejected += rejected
-        if corrections.batch_size[0]:
-            self.corrections.extend(raw_record(corrections))
+        if corrections.batch_size[0] == 0:
+            return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0}
+        raw = raw_record(corrections)
+        self.corrections.extend(raw.clone())  # extend writes an "index" entry into what it is given
         dropped_before = self.inversion.num_dropped
-        kept = self.buffers.extend_interventions(corrections)
+        kept = self.buffers.extend_interventions(raw)
         return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before}
 
     def reinvert(self) -> dict[str, int]:
@@ -224,17 +229,22 @@ class FlowDAgger(Adapter):
 
 
 def raw_record(corrections: TensorDictBase) -> TensorDictBase:
-    """The raw fields of correction chunks, float32, missing ones filled (proposed: NaN, episode / step: -1, timestamp: now)."""
+    """The raw fields of correction chunks, detached, float32, missing ones filled (proposed: NaN, episode / step: -1, timestamp: now)."""
     n = corrections.batch_size[0]
-    chunks = corrections.get(keys.EXPERT_CHUNK).float()
+    chunks = corrections.get(keys.EXPERT_CHUNK).detach().float()
+
+    def field(key, default, dtype):
+        value = corrections.get(key, None)
+        return default if value is None else value.detach().to(dtype)
+
     return TensorDict(
         {
-            keys.OBS: corrections.get(keys.OBS).float(),
+            keys.OBS: corrections.get(keys.OBS).detach().float(),
             keys.EXPERT_CHUNK: chunks,
-            keys.PROPOSED_ACTION: corrections.get(keys.PROPOSED_ACTION, torch.full_like(chunks, float("nan"))).float(),
-            keys.EPISODE: corrections.get(keys.EPISODE, torch.full((n,), -1, dtype=torch.long)).long(),
-            keys.STEP: corrections.get(keys.STEP, torch.full((n,), -1, dtype=torch.long)).long(),
-            keys.TIMESTAMP: corrections.get(keys.TIMESTAMP, torch.full((n,), time.time(), dtype=torch.float64)).double(),
+            keys.PROPOSED_ACTION: field(keys.PROPOSED_ACTION, torch.full_like(chunks, float("nan")), torch.float32),
+            keys.EPISODE: field(keys.EPISODE, torch.full((n,), -1, dtype=torch.long), torch.long),
+            keys.STEP: field(keys.STEP, torch.full((n,), -1, dtype=torch.long), torch.long),
+            keys.TIMESTAMP: field(keys.TIMESTAMP, torch.full((n,), time.time(), dtype=torch.float64), torch.float64),
         },
         batch_size=[n],
     )

@@ -1,20 +1,39 @@
 """Checks where data enters a session: an operator's chunks and the observations they start from.
 
-Layout errors (wrong shape or dtype) are a bug in the caller and raise before
-anything is stored. Bad values in otherwise well-formed rows (NaN or inf from a
-device, actions outside the bounds) are dropped row by row and counted, so a
-session goes on; nothing already stored changes in either case.
+A batch of correction chunks is checked whole before anything is stored:
+
+- **layout** (a bug in the caller; raises a ``ValueError`` naming the field): a ``[N]``
+  TensorDict, ``"observation"`` ``[N, obs_dim]`` and ``"expert_chunk"`` ``[N, H, A]`` of
+  float32 or float64, and, when present, ``"proposed_action"`` ``[N, H, A]`` (float),
+  ``"episode"`` and ``"step"`` ``[N]`` (integer) and ``"timestamp"`` ``[N]`` (float);
+- **conversion**: every field is detached and cast to what is stored (float32 chunks and
+  observations, int64 counters, float64 timestamps), so a float64 batch is stored, not refused;
+- **values** (a glitch in the data; dropped row by row and counted, so a session goes on):
+  a NaN or inf after conversion (a float64 ``1e300`` becomes inf in float32), an action
+  outside the bounds.
+
+Nothing already stored changes in either case.
 """
 from __future__ import annotations
 
 import logging
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
 
 log = logging.getLogger(__name__)
+
+_FLOATS = (torch.float32, torch.float64)
+_INTS = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+#: optional fields of a correction batch: (per-row shape given H, A; accepted dtypes; stored dtype)
+_OPTIONAL = {
+    keys.PROPOSED_ACTION: (lambda h, a: (h, a), _FLOATS, torch.float32),
+    keys.EPISODE: (lambda h, a: (), _INTS, torch.int64),
+    keys.STEP: (lambda h, a: (), _INTS, torch.int64),
+    keys.TIMESTAMP: (lambda h, a: (), _FLOATS, torch.float64),
+}
 
 
 def check_chunk_layout(td: TensorDictBase, noise_shape: tuple[int, int], obs_dim: int | None = None) -> None:
@@ -23,13 +42,35 @@ def check_chunk_layout(td: TensorDictBase, noise_shape: tuple[int, int], obs_dim
     chunks, obs = td.get(keys.EXPERT_CHUNK, None), td.get(keys.OBS, None)
     if td.batch_dims != 1 or chunks is None or obs is None:
         raise ValueError(f"expected a [N] TensorDict with {keys.OBS!r} and {keys.EXPERT_CHUNK!r}, got batch size {list(td.batch_size)} and keys {sorted(map(str, td.keys()))}")
-    if tuple(chunks.shape) != (n, *noise_shape):
-        raise ValueError(f"{keys.EXPERT_CHUNK!r} has shape {list(chunks.shape)}, expected [N, H, A] = {[n, *noise_shape]}")
-    if obs.ndim != 2 or obs.shape[0] != n or (obs_dim is not None and obs.shape[1] != obs_dim):
-        raise ValueError(f"{keys.OBS!r} has shape {list(obs.shape)}, expected [N, obs_dim] = {[n, obs_dim if obs_dim is not None else 'obs_dim']}")
+    if not isinstance(chunks, torch.Tensor) or tuple(chunks.shape) != (n, *noise_shape):
+        raise ValueError(f"{keys.EXPERT_CHUNK!r} has shape {_shape(chunks)}, expected [N, H, A] = {[n, *noise_shape]}")
+    if not isinstance(obs, torch.Tensor) or obs.ndim != 2 or obs.shape[0] != n or (obs_dim is not None and obs.shape[1] != obs_dim):
+        raise ValueError(f"{keys.OBS!r} has shape {_shape(obs)}, expected [N, obs_dim] = {[n, obs_dim if obs_dim is not None else 'obs_dim']}")
     for name, value in ((keys.EXPERT_CHUNK, chunks), (keys.OBS, obs)):
-        if value.dtype not in (torch.float32, torch.float64):
+        if value.dtype not in _FLOATS:
             raise ValueError(f"{name!r} has dtype {value.dtype}, expected torch.float32 or torch.float64")
+    for name, (row_shape, dtypes, _) in _OPTIONAL.items():
+        value = td.get(name, None)
+        if value is None:
+            continue
+        expected = [n, *row_shape(*noise_shape)]
+        if not isinstance(value, torch.Tensor) or list(value.shape) != expected:
+            raise ValueError(f"{name!r} has shape {_shape(value)}, expected {expected}")
+        if value.dtype not in dtypes:
+            raise ValueError(f"{name!r} has dtype {value.dtype}, expected one of {[str(d) for d in dtypes]}")
+
+
+def _shape(value) -> list[int] | str:
+    return list(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+
+
+def stored_fields(td: TensorDictBase) -> TensorDict:
+    """The checked fields of ``td``, detached and cast to the dtypes a buffer stores (other keys are left out)."""
+    out = {keys.OBS: td.get(keys.OBS).detach().to(torch.float32), keys.EXPERT_CHUNK: td.get(keys.EXPERT_CHUNK).detach().to(torch.float32)}
+    for name, (_, _, dtype) in _OPTIONAL.items():
+        if name in td.keys():
+            out[name] = td.get(name).detach().to(dtype)
+    return TensorDict(out, batch_size=td.batch_size[:1])
 
 
 def valid_rows(td: TensorDictBase, *, action_bound: float | None) -> torch.Tensor:
@@ -42,11 +83,16 @@ def valid_rows(td: TensorDictBase, *, action_bound: float | None) -> torch.Tenso
 
 
 def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, action_bound: float | None, obs_dim: int | None = None) -> tuple[TensorDictBase, int]:
-    """``(rows that pass, number dropped)``; a layout error raises (see :func:`check_chunk_layout`)."""
+    """``(rows that pass, number dropped)``; a layout error raises (see :func:`check_chunk_layout`).
+
+    The rows come back as :func:`stored_fields` makes them: detached, float32 (float64 is
+    converted first, and a value float32 cannot hold is dropped as inf).
+    """
     check_chunk_layout(td, noise_shape, obs_dim)
+    td = stored_fields(td)
     ok = valid_rows(td, action_bound=action_bound)
     dropped = int((~ok).sum())
     if dropped:
         rows = (~ok).nonzero().flatten().tolist()
-        log.warning("dropped %d of %d correction chunks with NaN/inf values or actions outside +-%s (rows %s)", dropped, ok.numel(), action_bound, rows[:10])
+        log.warning("dropped %d of %d correction chunks with NaN/inf values (after conversion to float32) or actions outside +-%s (rows %s)", dropped, ok.numel(), action_bound, rows[:10])
     return td[ok], dropped
