@@ -6,8 +6,10 @@ hand-back signal, or both) into a :class:`DeviceStream`;
 at once: it takes control when the person signals takeover, hands it back when
 they signal hand-back, and applies the deadman rule when no input arrives for
 ``deadman_s`` seconds (hand back, or pause: keep control and command zero
-motion). Events with a NaN, inf, wrong length or out-of-bounds command are
-dropped and counted, and the last good command stays in force.
+motion). Malformed events are dropped whole and counted, and the last good
+command stays in force: anything but a :class:`DeviceEvent`, a command that is
+not a sequence (or tensor / array) of ``action_dim`` finite numbers within the
+bounds (a generator, a string, a NaN), a ``takeover`` that is not a bool or ``None``.
 
 :class:`KeyboardDevice` feeds it from a keyboard through ``pynput``
 (``pip install pynput``); tests drive :class:`QueueDevice` with synthetic events.
@@ -15,13 +17,13 @@ dropped and counted, and the last good command stays in force.
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
@@ -153,27 +155,39 @@ class TeleopOperator(Operator, Gate):
         self._dead = False
         self.num_events = self.num_dropped = self.num_deadman = 0
 
-    def _valid(self, action) -> bool:
+    def _parse(self, ev) -> tuple[torch.Tensor | None, bool | None] | str:
+        """``(command, takeover)`` of a well-formed event, else what is wrong with it."""
+        if not isinstance(ev, DeviceEvent):
+            return f"not a DeviceEvent: {type(ev).__name__}"
+        if ev.takeover is not None and not isinstance(ev.takeover, bool):
+            return f"takeover {ev.takeover!r}: expected True, False or None"
+        if ev.action is None:
+            return None, ev.takeover
+        if not isinstance(ev.action, (Sequence, torch.Tensor, np.ndarray)) or isinstance(ev.action, (str, bytes)):
+            return f"command {type(ev.action).__name__} {ev.action!r}: expected a sequence of {self.action_dim} numbers"
         try:
-            a = [float(x) for x in action]
-        except (TypeError, ValueError):
-            return False
-        ok = len(a) == self.action_dim and all(math.isfinite(x) for x in a)
-        return ok and (self.action_bound is None or all(abs(x) <= self.action_bound for x in a))
+            a = torch.as_tensor(ev.action if not isinstance(ev.action, torch.Tensor) else ev.action.detach(), dtype=torch.float32).clone()
+        except (TypeError, ValueError, RuntimeError):
+            return f"command {ev.action!r}: expected {self.action_dim} numbers"
+        if a.shape != (self.action_dim,) or not torch.isfinite(a).all() or (self.action_bound is not None and (a.abs() > self.action_bound).any()):
+            return f"command {ev.action!r}: expected {self.action_dim} finite values in +-{self.action_bound}"
+        return a, ev.takeover
 
     def _poll(self) -> None:
         for ev in self.device.poll():
-            if ev.action is not None and not self._valid(ev.action):
+            parsed = self._parse(ev)
+            if isinstance(parsed, str):
                 self.num_dropped += 1
-                log.warning("dropped a device event with command %r: expected %d finite values in +-%s", ev.action, self.action_dim, self.action_bound)
+                log.warning("dropped a device event: %s", parsed)
                 continue
+            action, takeover = parsed
             self.num_events += 1
             self._last_input = self.clock()
             self._dead = False
-            if ev.action is not None:
-                self._action = torch.tensor([float(x) for x in ev.action])
-            if ev.takeover is not None:
-                self._held = ev.takeover
+            if action is not None:
+                self._action = action
+            if takeover is not None:
+                self._held = takeover
         if self._held and not self._dead and self.clock() - self._last_input > self.deadman_s:
             self._dead = True
             self.num_deadman += 1
