@@ -23,7 +23,8 @@ from tensordict import TensorDict
 from fdtorchrl import keys
 from fdtorchrl.algorithms import build, make_config
 from fdtorchrl.data.corrections import RAW_KEYS, export_corrections, load_corrections, session_corrections
-from fdtorchrl.data.storage import check_buffers, read_layout
+from fdtorchrl.data.memmap import read_layout
+from fdtorchrl.data.storage import check_buffers
 from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.io import CHECKPOINT, RunDirError, RunLock, load_config_json, safe_torch_load
 from fdtorchrl.operators.replay import ReplayOperator
@@ -198,6 +199,37 @@ def test_a_changed_export_fails_its_checksum(run_dir, tmp_path):
     victim.write_bytes(bytes(data))
     with pytest.raises(RunDirError, match="do not match the SHA-256 in info.json"):
         load_corrections(out)
+
+
+def _transitions(n: int, seed: int) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    nxt = TensorDict({keys.OBS: torch.randn(n, 3, generator=g), keys.DONE: torch.rand(n, 1, generator=g) > 0.5}, [n])
+    return TensorDict({keys.OBS: torch.randn(n, 3, generator=g), keys.ACTION: torch.randn(n, 2, generator=g), keys.NEXT: nxt}, [n])
+
+
+@pytest.mark.parametrize("capacity", [8, 5], ids=["not-wrapped", "wrapped"])
+def test_a_nested_buffer_round_trips_and_a_missing_nested_file_is_refused(tmp_path, capacity):
+    from torchrl.data import TensorDictReplayBuffer
+
+    from fdtorchrl.data.storage import buffer_state, load_buffer_state, make_storage
+
+    def buffer():
+        return TensorDictReplayBuffer(storage=make_storage(capacity, tmp_path / "transitions"), batch_size=2)
+
+    rb = buffer()
+    rb.extend(_transitions(5, 0))
+    state, expected = buffer_state(rb), rb[:].clone()
+    assert (state["fdtorchrl"]["sha256"] is None) == (capacity == 5)  # a full buffer's rows are rewritten in place: no checksum
+    if capacity > 5:
+        rb.extend(_transitions(2, 1))  # written after the checkpoint, as by a killed process
+    legacy = {k: v for k, v in state.items() if k != "fdtorchrl"}  # a checkpoint written before layouts were recorded
+    for s in (state, legacy):
+        again = buffer()
+        load_buffer_state(again, s)
+        assert len(again) == 5 and (again[:] == expected).all()
+    (tmp_path / "transitions" / keys.NEXT / f"{keys.OBS}.memmap").unlink()
+    with pytest.raises(RunDirError, match="next/observation.memmap: missing"):
+        load_buffer_state(buffer(), state)
 
 
 # --- cases 6 and 7, and the detach: a correction batch is validated whole -----------------

@@ -29,7 +29,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
-from fdtorchrl.data.storage import Layout, check_buffer_state, read_layout, read_rows, rows_digest
+from fdtorchrl.data.memmap import Layout, read_layout, read_rows, rows_digest
+from fdtorchrl.data.storage import check_buffer_state
 from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, load_config_json, read_json, safe_torch_load
 
 RAW_KEYS = (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP, keys.TIMESTAMP)
