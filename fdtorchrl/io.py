@@ -83,8 +83,9 @@ def load_config_json(path: str | Path) -> dict[str, Any]:
     """Read a session's ``config.json`` and check it against :class:`~fdtorchrl.experiment.ExperimentConfig`.
 
     Every field must be present, none may be extra, and each value must have its field's JSON type
-    (nested :class:`~fdtorchrl.pretrain.PretrainConfig` included). The dict is returned as read:
-    building the config (and its ``__post_init__`` checks) is the caller's.
+    (nested :class:`~fdtorchrl.pretrain.PretrainConfig` included); the ``algo`` overrides must be
+    fields of the registered algorithm's config dataclass, of their types. The dict is returned
+    as read: building the config (and its ``__post_init__`` checks) is the caller's.
 
     Args:
         path: the ``config.json`` file.
@@ -102,26 +103,31 @@ def load_config_json(path: str | Path) -> dict[str, Any]:
         >>> load_config_json(p)["task"]
         'assembly-v3'
     """
-    from fdtorchrl.experiment import ExperimentConfig  # here: experiment imports the modules that import this one
+    from fdtorchrl.algorithms import ALGORITHMS  # here: these import the modules that import this one
+    from fdtorchrl.experiment import ExperimentConfig
 
     d = read_json(path)
     problem = _dataclass_problem(ExperimentConfig, d, "")
+    entry = None if problem else ALGORITHMS.get(d["algorithm"])  # an algorithm registered elsewhere is left to its builder
+    if entry is not None:
+        problem = _dataclass_problem(entry.config_cls, d["algo"], "algo.", partial=True)
     if problem:
         raise RunDirError(path, problem)
     return d
 
 
-def _dataclass_problem(cls: type, value: Any, where: str) -> str | None:
+def _dataclass_problem(cls: type, value: Any, where: str, *, partial: bool = False) -> str | None:
+    """What is wrong with ``value`` as the JSON of dataclass ``cls`` (``partial``: overrides of some fields), or ``None``."""
     if not isinstance(value, dict):
-        return f"{where or 'the file'} should be a JSON object of {cls.__name__}'s fields, got {type(value).__name__}"
+        return f"{where.rstrip('.') or 'the file'} should be a JSON object of {cls.__name__}'s fields, got {type(value).__name__}"
     hints = typing.get_type_hints(cls)
     names = [f.name for f in dataclasses.fields(cls)]
-    missing, extra = [n for n in names if n not in value], sorted(set(value) - set(names))
+    missing, extra = [n for n in names if n not in value and not partial], sorted(set(value) - set(names))
     if missing:
         return f"missing key(s) {[where + n for n in missing]} of {cls.__name__}"
     if extra:
         return f"unexpected key(s) {[where + n for n in extra]}; {cls.__name__} has no such field"
-    for name in names:
+    for name in (n for n in names if n in value):
         problem = _type_problem(hints[name], value[name], f"{where}{name}")
         if problem:
             return problem

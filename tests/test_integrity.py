@@ -311,10 +311,12 @@ def _config() -> dict:
         (lambda p: p.write_text(json.dumps({**_config(), "episodes": "50"})), "key 'episodes' is '50' \\(string\\), expected int"),
         (lambda p: p.write_text(json.dumps({**_config(), "base": {**_config()["base"], "hidden": 1.5}})), "key 'base.hidden' is 1.5"),
         (lambda p: p.write_text(json.dumps({**_config(), "base": {**_config()["base"], "extra": 1}})), "\\['base.extra'\\]"),
+        (lambda p: p.write_text(json.dumps({**_config(), "algo": {"lr": "fast"}})), "key 'algo.lr' is 'fast' \\(string\\), expected float"),
+        (lambda p: p.write_text(json.dumps({**_config(), "algo": {"lrr": 0.1}})), "\\['algo.lrr'\\]; FlowDAggerConfig has no such field"),
         (lambda p: p.write_text("[1, 2]"), "should be a JSON object"),
         (lambda p: None, "missing"),
     ],
-    ids=["garbage", "truncated", "missing-key", "extra-key", "mistyped-tuple", "mistyped-int", "nested-mistyped", "nested-extra", "not-an-object", "no-file"],
+    ids=["garbage", "truncated", "missing-key", "extra-key", "mistyped-tuple", "mistyped-int", "nested-mistyped", "nested-extra", "algo-mistyped", "algo-extra", "not-an-object", "no-file"],
 )
 def test_a_damaged_config_json_raises_one_line_naming_the_file(tmp_path, damage, match):
     path = tmp_path / "config.json"
@@ -324,8 +326,10 @@ def test_a_damaged_config_json_raises_one_line_naming_the_file(tmp_path, damage,
     _one_line(err, path)
 
 
-def test_a_written_config_json_loads_back(tmp_path):
-    cfg = dataclasses.replace(ExperimentConfig(), base_seed=3, takeover_steps=None, algo={"lr": 1e-4}, run_dir="runs/x")
+@pytest.mark.parametrize("algorithm", ["flowdagger", "frozen", "sft", "lora_dagger", "residual_dagger", "dsrl"])
+def test_a_written_config_json_loads_back(tmp_path, algorithm):
+    algo = dataclasses.asdict(make_config(algorithm))  # every field of the algorithm's config, of its type
+    cfg = dataclasses.replace(ExperimentConfig(), algorithm=algorithm, base_seed=3, takeover_steps=None, algo=algo, run_dir="runs/x")
     path = tmp_path / "config.json"
     path.write_text(json.dumps(dataclasses.asdict(cfg), default=str))
     assert load_config_json(path) == json.loads(path.read_text())
