@@ -159,10 +159,11 @@ class TeleopOperator(Operator, Gate):
         """``(command, takeover)`` of a well-formed event, else what is wrong with it."""
         if not isinstance(ev, DeviceEvent):
             return f"not a DeviceEvent: {type(ev).__name__}"
-        if ev.takeover is not None and not isinstance(ev.takeover, bool):
+        if ev.takeover is not None and not isinstance(ev.takeover, (bool, np.bool_)):
             return f"takeover {ev.takeover!r}: expected True, False or None"
+        takeover = None if ev.takeover is None else bool(ev.takeover)
         if ev.action is None:
-            return None, ev.takeover
+            return None, takeover
         if not isinstance(ev.action, (Sequence, torch.Tensor, np.ndarray)) or isinstance(ev.action, (str, bytes)):
             return f"command {type(ev.action).__name__} {ev.action!r}: expected a sequence of {self.action_dim} numbers"
         try:
@@ -171,7 +172,7 @@ class TeleopOperator(Operator, Gate):
             return f"command {ev.action!r}: expected {self.action_dim} numbers"
         if a.shape != (self.action_dim,) or not torch.isfinite(a).all() or (self.action_bound is not None and (a.abs() > self.action_bound).any()):
             return f"command {ev.action!r}: expected {self.action_dim} finite values in +-{self.action_bound}"
-        return a, ev.takeover
+        return a, takeover
 
     def _poll(self) -> None:
         for ev in self.device.poll():
