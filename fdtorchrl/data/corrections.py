@@ -11,7 +11,7 @@ its own torch pins); it has no place for chunk-level fields such as the
 proposed chunk, so fdtorchrl keeps TorchRL's format.
 
 Reading runs no code and writes nothing: a session's buffer and an export are
-read tensors-only (:mod:`fdtorchrl.data.storage`), checked against the
+read tensors-only (:mod:`fdtorchrl.data.memmap`), checked against the
 checkpoint's layout and checksum (a session) or ``info.json``'s row count and
 SHA-256 (an export), and refused with :class:`~fdtorchrl.io.RunDirError`, one
 line naming the file, when they do not match. ``info.json`` records the
