@@ -161,12 +161,13 @@ def read_rows(directory: str | Path, layout: Layout, rows: int) -> TensorDict:
 def rows_digest(td: TensorDictBase) -> str:
     """SHA-256 over the raw bytes of every tensor of ``td``, keys in sorted order (the checksum the checkpoint keeps)."""
     h = hashlib.sha256()
-    for key in sorted(td.keys(include_nested=True, leaves_only=True), key=_key_name):
+    for key in sorted(td.keys(include_nested=True, leaves_only=True), key=key_name):
         t = td.get(key).detach().contiguous()
-        h.update(_key_name(key).encode() + b"\0" + str(t.dtype).encode() + str(list(t.shape)).encode())
+        h.update(key_name(key).encode() + b"\0" + str(t.dtype).encode() + str(list(t.shape)).encode())
         h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
 
-def _key_name(key: str | tuple[str, ...]) -> str:
+def key_name(key: str | tuple[str, ...]) -> str:
+    """A tensordict key as :data:`Layout` spells it (nested keys joined with ``"/"``)."""
     return key if isinstance(key, str) else "/".join(key)

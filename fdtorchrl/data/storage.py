@@ -24,7 +24,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.storages import Storage
 
-from fdtorchrl.data.memmap import DTYPES, META, NAME, check_layout, read_layout, read_rows, rows_digest
+from fdtorchrl.data.memmap import DTYPES, META, NAME, check_layout, key_name, read_layout, read_rows, rows_digest
 from fdtorchrl.io import RunDirError
 
 _STATE = "fdtorchrl"  # the entry of :func:`buffer_state` that describes the directory
@@ -54,16 +54,15 @@ def buffer_state(rb: ReplayBuffer) -> dict[str, Any]:
     directory = _on_disk(rb)
     if directory is not None:
         state["_storage"] = {**state["_storage"], "_storage": {}}
-        if rb.storage.initialized:
-            n = len(rb.storage)
-            capacity, layout = read_layout(directory)
+        if rb.storage.initialized:  # described from memory: a stray file under ``directory`` cannot fail a save
+            n, capacity = len(rb.storage), rb.storage.max_size
+            leaves = rb.storage.get(slice(0, 0)).items(include_nested=True, leaves_only=True)
             wrapped = n >= capacity  # rows are overwritten in place from here on: no checksum
-            rows = None if wrapped else rb.storage.get(slice(0, n))
             state[_STATE] = {
                 "dir": directory.name,
-                "layout": {k: [str(d), list(s)] for k, (d, s) in layout.items()},
+                "layout": {key_name(k): [str(v.dtype), [capacity, *v.shape[1:]]] for k, v in leaves},
                 "rows": n,
-                "sha256": None if rows is None else rows_digest(rows),
+                "sha256": None if wrapped else rows_digest(rb.storage.get(slice(0, n))),
             }
     return state
 
@@ -98,7 +97,7 @@ def check_buffer_state(directory: str | Path, state: dict[str, Any]) -> TensorDi
         raise RunDirError(directory / META, f"holds {capacity} rows, the checkpoint expects {n}")
     rows = read_rows(directory, layout, n)
     if digest is not None and rows_digest(rows) != digest:
-        raise RunDirError(directory, f"the first {n} rows do not match the checkpoint's SHA-256; a buffer file was changed after the checkpoint was written")
+        raise RunDirError(directory, f"the first {n} rows do not match the checkpoint's SHA-256; a buffer file was changed after the checkpoint was written (by another program, or a killed reinvert)")
     return rows
 
 
