@@ -49,3 +49,7 @@ INV_CONTRACTION = "inv_contraction"  # max over steps of the residual ratio; >= 
 INV_CONVERGED = "inv_converged"  # every step met the solver's tolerance (or contracted, without one)
 INV_NFE = "inv_nfe"  # velocity evaluations spent on the chunk
 NOISE_SQ_NORM = "noise_sq_norm"  # ||w*||^2 / d; ~1 for a typical N(0, I) draw
+
+# Replay buffers (TorchRL's names).
+INDEX = "index"  # row index a TorchRL replay buffer writes into what it stores and samples
+BUFFER_IDS = (INDEX, "buffer_ids")  # which of DualReplayBuffer's buffers a sampled row came from (0: interventions)

@@ -112,3 +112,62 @@ def test_flowdagger_update_moves_only_the_noise_policy_and_ema_lags_it():
     assert moved(trained) > 0
     assert 0 < moved(deployed) < moved(trained)  # the EMA follows, more slowly
     assert adapter.actor.noise_source is adapter.deployed
+
+
+def _filled(tmp_path, n_int, n_auto, batch_size):
+    buffers = DualReplayBuffer(None, batch_size=batch_size, directory=tmp_path / "buffers")
+    g = torch.Generator().manual_seed(1)
+    data = {keys.OBS: torch.randn(n_int, 3, generator=g), keys.NOISE_TARGET: torch.randn(n_int, 4, 2, generator=g), keys.EXPERT_CHUNK: torch.randn(n_int, 4, 2, generator=g)}
+    buffers.extend_interventions(TensorDict(data, [n_int]))
+    buffers.extend_autonomous(TensorDict({keys.OBS: torch.randn(n_auto, 3, generator=g), keys.NOISE_TARGET: torch.randn(n_auto, 4, 2, generator=g)}, [n_auto]))
+    return buffers
+
+
+def _chi_square_bound(df, z=4.0):
+    """Upper ``z``-sigma quantile of a chi-square with ``df`` degrees of freedom (Wilson-Hilferty)."""
+    return df * (1 - 2 / (9 * df) + z * (2 / (9 * df)) ** 0.5) ** 3
+
+
+def test_sampled_rows_exist_in_their_buffers_and_cover_each_uniformly(tmp_path):
+    buffers = _filled(tmp_path, 40, 60, batch_size=64)
+    counts = [torch.zeros(40), torch.zeros(60)]
+    for _ in range(300):
+        batch = buffers.sample()
+        ids, rows = batch.get(keys.BUFFER_IDS), batch.get((keys.INDEX, keys.INDEX))
+        assert ids.tolist() == [0] * 32 + [1] * 32
+        for b, rb in enumerate((buffers.interventions, buffers.autonomous)):
+            stored = rb.storage[rows[ids == b]]
+            assert torch.equal(batch[keys.OBS][ids == b], stored[keys.OBS])
+            assert torch.equal(batch[keys.NOISE_TARGET][ids == b], stored[keys.NOISE_TARGET])
+            counts[b] += torch.bincount(rows[ids == b], minlength=len(counts[b]))
+    for c in counts:
+        expected = c.sum() / len(c)
+        chi2 = float(((c - expected) ** 2 / expected).sum())
+        assert chi2 < _chi_square_bound(len(c) - 1), f"row counts {c.tolist()} are not uniform (chi2 = {chi2:.1f})"
+
+
+def test_sampling_is_the_draws_of_torchrls_ensemble_from_the_global_rng(tmp_path):
+    from torchrl.data import ReplayBufferEnsemble
+
+    buffers = _filled(tmp_path, 40, 60, batch_size=16)
+    ensemble = ReplayBufferEnsemble(buffers.interventions, buffers.autonomous, sample_from_all=True, batch_size=16)
+    torch.manual_seed(7)
+    ours = [buffers.sample() for _ in range(3)]
+    torch.manual_seed(7)
+    theirs = [ensemble.sample().reshape(-1) for _ in range(3)]
+    for a, b in zip(ours, theirs):
+        for key in (keys.OBS, keys.NOISE_TARGET, (keys.INDEX, keys.INDEX), keys.BUFFER_IDS):
+            assert torch.equal(a.get(key), b.get(key)), key
+
+
+def test_rows_rewritten_or_appended_after_a_sample_are_read(tmp_path):
+    buffers = _filled(tmp_path, 4, 4, batch_size=8)
+    buffers.sample()
+    more = TensorDict({keys.OBS: torch.full((4, 3), 7.0), keys.NOISE_TARGET: torch.full((4, 4, 2), 7.0)}, [4])
+    buffers.extend_autonomous(more)  # the buffer grows
+    seen = torch.cat([buffers.sample()[keys.NOISE_TARGET][4:] for _ in range(20)])
+    assert (seen == 7.0).all(1).all(1).any()
+    buffers.interventions.empty()  # as FlowDAgger.reinvert does, then the same number of new rows
+    refill = TensorDict({keys.OBS: torch.zeros(4, 3), keys.NOISE_TARGET: torch.full((4, 4, 2), -3.0), keys.EXPERT_CHUNK: torch.zeros(4, 4, 2)}, [4])
+    buffers.extend_interventions(refill)
+    assert (buffers.sample()[keys.NOISE_TARGET][:4] == -3.0).all()

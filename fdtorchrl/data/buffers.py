@@ -4,10 +4,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import torch
 from tensordict import TensorDictBase
-from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
+from fdtorchrl import keys
 from fdtorchrl.data.storage import buffer_state, load_buffer_state, make_storage
 from fdtorchrl.inversion.transform import ActionInversion
 
@@ -15,13 +17,21 @@ from fdtorchrl.inversion.transform import ActionInversion
 class DualReplayBuffer:
     """Inverted interventions and successful autonomous noise, every batch half from each.
 
-    :meth:`extend_interventions` runs :class:`ActionInversion` on the way in, so an
-    expert chunk is inverted once, when it is stored; chunks it drops are
-    counted there, and a batch it drops whole stores nothing (TorchRL's lazy
-    storages cannot be initialised from an empty batch, so the transform is called
-    here rather than registered with ``append_transform``). Batches come from TorchRL's :class:`ReplayBufferEnsemble`
-    with ``sample_from_all=True`` (exactly ``batch_size // 2`` from each). While
-    one buffer is empty, the batch comes from the other alone.
+    The intervention buffer carries :class:`ActionInversion` on its write path
+    (TorchRL's ``append_transform(inversion, invert=True)``), so an expert chunk is
+    inverted once, when it is stored; chunks the inversion refuses are counted
+    there and not stored, and a batch refused whole stores nothing.
+
+    :meth:`sample` draws ``batch_size // 2`` row indices from each buffer with that
+    buffer's own TorchRL sampler (uniform, from the global torch RNG, in the order
+    interventions then autonomous: the draws TorchRL's ``ReplayBufferEnsemble`` with
+    ``sample_from_all=True`` makes, so a batch is a deterministic function of that RNG and
+    holds the rows an ensemble would return), reads those rows with one index per buffer
+    into a view of its storage (plain tensors over the same memory, memory-mapped files on
+    disk; rebuilt when the buffer's length changes) and concatenates them: exactly half
+    from each buffer, without the per-row tensordict bookkeeping of an ensemble sample
+    (25x faster, ``benchmarks/loop_profile.py``). While one buffer is empty, the whole
+    batch comes from the other.
 
     Args:
         inversion: the write-path transform of the intervention buffer (``None``: targets are given).
@@ -31,6 +41,16 @@ class DualReplayBuffer:
         capacity: items per buffer.
         directory: keep both buffers on disk, memory-mapped under ``directory/interventions``
             and ``directory/autonomous`` (``None``: in memory). See :mod:`fdtorchrl.data.storage`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> buffers = DualReplayBuffer(None, batch_size=8)
+        >>> _ = buffers.extend_interventions(TensorDict({"observation": torch.randn(3, 5), "noise_target": torch.randn(3, 4, 2)}, [3]))
+        >>> _ = buffers.extend_autonomous(TensorDict({"observation": torch.randn(50, 5), "noise_target": torch.randn(50, 4, 2)}, [50]))
+        >>> batch = buffers.sample()
+        >>> batch.batch_size, batch["index", "buffer_ids"].tolist()
+        (torch.Size([8]), [0, 0, 0, 0, 1, 1, 1, 1])
     """
 
     def __init__(
@@ -48,19 +68,18 @@ class DualReplayBuffer:
         sub = (lambda name: None) if directory is None else (lambda name: Path(directory) / name)
         self.interventions = TensorDictReplayBuffer(storage=make_storage(capacity, sub("interventions")), sampler=RandomSampler(), batch_size=batch_size // 2)
         self.autonomous = TensorDictReplayBuffer(storage=make_storage(capacity, sub("autonomous")), sampler=RandomSampler(), batch_size=batch_size // 2)
-        self._both = ReplayBufferEnsemble(self.interventions, self.autonomous, sample_from_all=True, batch_size=batch_size)
+        if inversion is not None:
+            self.interventions.append_transform(inversion, invert=True)
+        self._views: dict[int, tuple[int, TensorDictBase]] = {}
 
     def extend_interventions(self, chunks: TensorDictBase) -> int:
-        """Invert and store correction chunks; returns how many were stored (the rest were dropped)."""
+        """Invert and store correction chunks; returns how many were stored (the rest were refused)."""
         if chunks.batch_size[0] == 0:
             return 0
-        if self.inversion is not None:
-            chunks = self.inversion(chunks)
-            if chunks.batch_size[0] == 0:
-                return 0
         return len(self.interventions.extend(chunks))
 
     def extend_autonomous(self, chunks: TensorDictBase) -> int:
+        """Store autonomous chunks (``"observation"``, ``"noise_target"``); returns how many."""
         if chunks.batch_size[0] == 0:
             return 0
         return len(self.autonomous.extend(chunks))
@@ -69,17 +88,53 @@ class DualReplayBuffer:
         return len(self.interventions) + len(self.autonomous)
 
     def sample(self) -> TensorDictBase:
-        """A ``[batch_size]`` batch: 50/50 when both buffers hold data, else from the non-empty one."""
+        """A ``[batch_size]`` batch: 50/50 when both buffers hold data, else from the non-empty one.
+
+        Each row carries ``("index", "index")`` (its row in its buffer) and ``("index",
+        "buffer_ids")`` (0: interventions, 1: autonomous). A 50/50 batch holds the
+        fields both buffers store (``"observation"``, ``"noise_target"``, ...); a batch
+        from one buffer holds all of that buffer's fields.
+        """
         n_int, n_auto = len(self.interventions), len(self.autonomous)
         if n_int and n_auto:
-            return self._both.sample().reshape(-1)
+            half = self.batch_size // 2
+            views = [self._view(self.interventions), self._view(self.autonomous)]
+            other = set(views[1].keys(True, True))
+            shared = [key for key in views[0].keys(True, True) if key in other]
+            parts = [self._read(rb, view.select(*shared), half, i) for i, (rb, view) in enumerate(zip((self.interventions, self.autonomous), views))]
+            return torch.cat(parts)
         if n_int or n_auto:
-            return (self.interventions if n_int else self.autonomous).sample(self.batch_size)
+            rb = self.interventions if n_int else self.autonomous
+            return self._read(rb, self._view(rb), self.batch_size, 0 if n_int else 1)
         raise RuntimeError("both replay buffers are empty: nothing to sample")
+
+    def _view(self, rb: TensorDictReplayBuffer) -> TensorDictBase:
+        """The stored rows of ``rb`` as plain tensors sharing the storage's memory (memory-mapped files on disk).
+
+        Built once per buffer length: rows written in place (a wrapped buffer, a buffer
+        emptied and refilled) show through it; a longer buffer gets a new view.
+        """
+        n = len(rb.storage)
+        cached = self._views.get(id(rb))
+        if cached is None or cached[0] != n:
+            view = rb.storage.get(slice(None)).exclude(keys.INDEX).apply(lambda x: x.as_subclass(torch.Tensor))
+            self._views[id(rb)] = cached = (n, view)
+        return cached[1]
+
+    @staticmethod
+    def _read(rb: TensorDictReplayBuffer, view: TensorDictBase, n: int, buffer_id: int) -> TensorDictBase:
+        """``n`` rows of ``view`` at indices drawn by ``rb``'s own sampler, through ``rb``'s read-path transforms."""
+        index, _ = rb.sampler.sample(rb.storage, n)
+        rows = view[index]
+        rows.set((keys.INDEX, keys.INDEX), index)
+        rows.set(keys.BUFFER_IDS, torch.full_like(index, buffer_id))
+        return rb.transform(rows) if len(rb.transform) else rows
 
     def state_dict(self) -> dict[str, Any]:
         return {"interventions": buffer_state(self.interventions), "autonomous": buffer_state(self.autonomous)}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._views.clear()  # a restored storage may hold its rows in new memory
         load_buffer_state(self.interventions, state["interventions"])
         load_buffer_state(self.autonomous, state["autonomous"])
+
