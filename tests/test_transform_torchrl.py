@@ -138,11 +138,17 @@ def test_transform_inside_batched_env_workers(batched):
         env.close()
 
 
-def test_transform_on_outer_serial_env():
-    env = TransformedEnv(SerialEnv(2, TeleopEnv), ActionInversion(_base(), num_iters=30, max_recon_error=1e-6))
+@pytest.mark.parametrize(
+    "batched", [lambda: SerialEnv(2, TeleopEnv), lambda: ParallelEnv(2, TeleopEnv, mp_start_method="fork")], ids=["SerialEnv", "ParallelEnv"]
+)
+def test_transform_on_the_outer_batched_env(batched):
+    env = TransformedEnv(batched(), ActionInversion(_base(), num_iters=30, max_recon_error=1e-6))
     try:
         check_env_specs(env)
-        assert env.rollout(2)["next", keys.KEEP].shape == torch.Size([2, 2])
+        before = env.transform.num_kept
+        rollout = env.rollout(2)
+        assert rollout["next", keys.KEEP].shape == torch.Size([2, 2]) and rollout["next", keys.KEEP].all()
+        assert env.transform.num_kept - before == 2 * 3  # counted in this process: two envs, one reset and two steps
     finally:
         env.close()
 
