@@ -2,6 +2,7 @@
 import pytest
 import torch
 
+from fdtorchrl.inversion.newton import newton
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point
 from fdtorchrl.policies.base import NonInvertibleSamplerError
 from fdtorchrl.policies.diffusion import DDIMPolicy, cosine_alpha_bar
@@ -90,7 +91,7 @@ class GaussianDDIM(DDIMPolicy):
         return x
 
 
-@pytest.mark.parametrize("solver", [fixed_point, anderson])
+@pytest.mark.parametrize("solver", [fixed_point, anderson, newton])
 def test_ddim_inversion_matches_the_closed_form_inverse(solver):
     policy = GaussianDDIM(CFG).double()
     obs = torch.randn(8, CFG.obs_dim, dtype=torch.float64)
@@ -103,6 +104,8 @@ def test_ddim_inversion_matches_the_closed_form_inverse(solver):
     result = solver(policy, cond, chunks, **kwargs)
     torch.testing.assert_close(result.noise, exact, rtol=0, atol=1e-9)
     assert (result.contraction.nan_to_num(0) < 1).all()
+    if solver is newton:  # each step is affine: one update, and a Jacobian to confirm it
+        assert (result.jacobian_evals == 2 * policy.num_steps).all()
 
 
 def test_ddim_with_fresh_noise_per_step_refuses_inversion():

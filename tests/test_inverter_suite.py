@@ -4,7 +4,7 @@ import torch
 from tensordict import TensorDict
 
 from fdtorchrl import keys
-from fdtorchrl.inversion.solvers import INVERTERS, anderson, euler_reverse, fixed_point, optimize, trajectory_fixed_point
+from fdtorchrl.inversion.solvers import INVERTERS, anderson, euler_reverse, fixed_point, newton, optimize, trajectory_fixed_point
 from fdtorchrl.inversion.transform import ActionInversion
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
@@ -22,7 +22,7 @@ def _recon_mse(policy, obs, noise, actions):
     return (policy.sample(obs, noise) - actions).pow(2).mean().item()
 
 
-@pytest.mark.parametrize("solver", [fixed_point, anderson])
+@pytest.mark.parametrize("solver", [fixed_point, anderson, newton])
 @pytest.mark.parametrize("policy", [LinearFieldPolicy(rate=-4.0), SineFieldPolicy(amp=4.0)], ids=["linear", "sine"])
 def test_per_step_solvers_recover_exact_noise_when_contracting(solver, policy):  # dt * L = 0.4
     obs, noise, actions = _chunks(policy)
@@ -44,7 +44,7 @@ def test_anderson_needs_fewer_evaluations_than_fixed_point_at_the_same_tolerance
     assert (aa.noise - noise).abs().max() < 1e-9
 
 
-@pytest.mark.parametrize("solver", [fixed_point, anderson])
+@pytest.mark.parametrize("solver", [fixed_point, anderson, newton])
 def test_contraction_diagnostic_flags_non_contracting_step(solver):
     good, bad = LinearFieldPolicy(rate=-2.0), LinearFieldPolicy(rate=-25.0)  # dt * L = 0.2 vs 2.5
     for policy, flagged in ((good, False), (bad, True)):
@@ -56,7 +56,7 @@ def test_contraction_diagnostic_flags_non_contracting_step(solver):
             torch.testing.assert_close(result.contraction, torch.full_like(result.contraction, 0.2), rtol=1e-6, atol=1e-6)
 
 
-@pytest.mark.parametrize("solver", [fixed_point, anderson])
+@pytest.mark.parametrize("solver", [fixed_point, anderson, newton])
 def test_tolerance_stops_early_on_an_easy_field(solver):
     policy = LinearFieldPolicy(rate=-0.1)  # dt * L = 0.01
     obs, noise, actions = _chunks(policy)
@@ -67,18 +67,18 @@ def test_tolerance_stops_early_on_an_easy_field(solver):
     assert (result.noise - noise).abs().max() < 1e-10
 
 
-@pytest.mark.parametrize("solver", [fixed_point, anderson])
-def test_a_missed_tolerance_is_always_flagged(solver):
-    policy = SineFieldPolicy(amp=9.0)  # dt * L = 0.9: too slow for 4 iterations per step
+@pytest.mark.parametrize("solver, num_iters", [(fixed_point, 4), (anderson, 4), (newton, 1)])
+def test_a_missed_tolerance_is_always_flagged(solver, num_iters):
+    policy = SineFieldPolicy(amp=9.0)  # dt * L = 0.9: too slow for 4 iterations per step (1 Newton update)
     obs, _, actions = _chunks(policy, n=32)
     tol = 1e-8
-    result = solver(policy, policy.encode(obs), actions, num_iters=4, tol=tol)
+    result = solver(policy, policy.encode(obs), actions, num_iters=num_iters, tol=tol)
     met = (result.step_residual <= tol).all(1)
     assert torch.equal(result.converged, met)
     assert not result.converged.all()
 
 
-@pytest.mark.parametrize("solver", [fixed_point, anderson])
+@pytest.mark.parametrize("solver", [fixed_point, anderson, newton])
 def test_tolerance_stopping_gives_each_chunk_the_result_it_gets_alone(solver):
     policy = SineFieldPolicy(amp=5.0)
     obs, _, actions = _chunks(policy, n=8)
@@ -87,6 +87,18 @@ def test_tolerance_stopping_gives_each_chunk_the_result_it_gets_alone(solver):
         alone = solver(policy, policy.encode(obs[i : i + 1]), actions[i : i + 1], num_iters=30, tol=1e-9)
         torch.testing.assert_close(alone.noise[0], batched.noise[i], rtol=0, atol=1e-12)
         assert alone.nfe[0] == batched.nfe[i]
+
+
+def test_newton_inverts_exactly_where_fixed_point_diverges():
+    policy = LinearFieldPolicy(rate=-25.0)  # dt * L = 2.5, the field flagged above
+    obs, _, actions = _chunks(policy)
+    cond = policy.encode(obs)
+    exact = policy.exact_inverse(obs, actions)
+    fp = fixed_point(policy, cond, actions, num_iters=10)
+    nt = newton(policy, cond, actions, tol=1e-12)
+    assert (fp.contraction >= 1).all() and (fp.noise - exact).abs().max() > 1.0
+    torch.testing.assert_close(nt.noise, exact, rtol=0, atol=1e-10)
+    assert nt.converged.all() and (nt.contraction >= 1).all()  # converged, and still flagged non-contracting
 
 
 def test_trajectory_fixed_point_corrects_the_euler_reverse_pass():

@@ -24,6 +24,13 @@ class InversionResult:
             inverters spend as many vector-Jacobian products again).
         converged: ``[N]`` True where every step met the solver's residual tolerance; for solvers
             run without a tolerance, True where no step was flagged non-contracting.
+        jacobian_evals: ``[N]`` velocity Jacobians ``[d, d]`` (``d``: the noise's size) spent on each
+            chunk, for solvers that form them (:func:`~fdtorchrl.inversion.newton.newton`); ``None``
+            for the others.
+        atypical: ``[N]`` True where the solve gave ``||w||^2 / d`` above the solver's bound and
+            ``noise`` holds the best typical target instead (:mod:`fdtorchrl.inversion.typical`):
+            the chunk is outside what the base produces from typical noise. ``None`` for solvers
+            without such a bound.
     """
 
     noise: torch.Tensor
@@ -31,6 +38,8 @@ class InversionResult:
     contraction: torch.Tensor
     nfe: torch.Tensor
     converged: torch.Tensor
+    jacobian_evals: torch.Tensor | None = None
+    atypical: torch.Tensor | None = None
 
     @property
     def mean_nfe(self) -> float:

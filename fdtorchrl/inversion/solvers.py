@@ -13,6 +13,9 @@ name                       what it does                                        b
 ``euler_reverse``          one explicit reverse pass                           no
 ``fixed_point``            per-step Picard iteration, M = 5 (paper default)   no
 ``anderson``               per-step Anderson acceleration, tolerance stop      no
+``newton``                 per-step damped Newton (exact per-chunk Jacobians)  a Jacobian per update
+``newton_typical``         ``newton``, atypical targets replaced by the best   K Jacobians per update of
+                           typical one (``||w||^2/d <= 3``)                    the constrained solve
 ``trajectory_fixed_point`` global residual correction, k = 5                   no
 ``optimize``               Adam on the reconstruction loss, 20 steps           yes
 ``map``                    ``optimize`` from per-step FP with a N(0, I) prior   yes
@@ -29,6 +32,7 @@ from typing import Callable
 
 from fdtorchrl.inversion.common import InversionResult, check_invertible
 from fdtorchrl.inversion.joint import joint_inversion
+from fdtorchrl.inversion.newton import newton
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point
 from fdtorchrl.inversion.trajectory import optimize, trajectory_fixed_point
 
@@ -38,6 +42,9 @@ INVERTERS: dict[str, Inverter] = {
     "euler_reverse": euler_reverse,
     "fixed_point": fixed_point,
     "anderson": anderson,
+    "newton": newton,
+    # 3.0: FlowDAgger's default drop threshold, so every typical target is kept
+    "newton_typical": functools.partial(newton, max_noise_sq_norm=3.0),
     "trajectory_fixed_point": trajectory_fixed_point,
     "optimize": optimize,
     "map": functools.partial(optimize, init="fixed_point", prior_weight=1e-3, num_iters=50, lr=2e-2),
@@ -52,4 +59,4 @@ def get_inverter(name: str) -> Inverter:
     return INVERTERS[name]
 
 
-__all__ = ["INVERTERS", "InversionResult", "Inverter", "anderson", "check_invertible", "euler_reverse", "fixed_point", "get_inverter", "joint_inversion", "optimize", "trajectory_fixed_point"]
+__all__ = ["INVERTERS", "InversionResult", "Inverter", "anderson", "check_invertible", "euler_reverse", "fixed_point", "get_inverter", "joint_inversion", "newton", "optimize", "trajectory_fixed_point"]
