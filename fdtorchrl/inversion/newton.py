@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import torch
 
-from fdtorchrl.inversion.common import InversionResult, check_invertible, undefined
+from fdtorchrl.inversion.common import InversionResult, check_invertible, reverse_euler_pass, undefined
 from fdtorchrl.inversion.per_step import _extrapolate
 from fdtorchrl.inversion.reconstruction import refine_reconstruction, typical_target, velocity_jacobian
 from fdtorchrl.policies.base import GenerativePolicy
@@ -115,6 +115,17 @@ def _newton_update(jf: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     return delta
 
 
+def _refine(policy, cond, actions, noise, rows, counts: _Counts, *, num_iters: int) -> torch.Tensor:
+    """LM on the reconstruction of stalled chunks, from the per-step result or the one-step-lag inverse, whichever is closer."""
+    lag = reverse_euler_pass(policy, cond, actions)
+    error = lambda w: (policy.run_steps(cond, w) - actions).flatten(1).norm(dim=1)  # noqa: E731
+    start = torch.where((error(lag) < error(noise)).view(-1, *[1] * (noise.ndim - 1)), lag, noise)
+    ref = refine_reconstruction(policy, cond, actions, start, num_iters=num_iters)
+    counts.nfe[rows] += 3 * policy.num_steps + ref.nfe
+    counts.jac[rows] += ref.jacobian_evals
+    return ref.noise
+
+
 def _check(num_iters: int, tol: float, warm_start: int, max_backtracks: int, refine_iters: int, max_noise_sq_norm: float | None) -> None:
     if num_iters < 1:
         raise ValueError(f"num_iters must be >= 1, got {num_iters}")
@@ -167,7 +178,9 @@ def newton(
         refine_iters: where a chunk's per-step solve stalls (a step with no root near its start:
             the residual no damped update reduces), run this many Levenberg-Marquardt iterations of
             :func:`~fdtorchrl.inversion.reconstruction.refine_reconstruction` on its whole-sampler
-            reconstruction error from the per-step result (0: none). Its ``converged`` stays False.
+            reconstruction error, from the per-step result or the one-step-lag inverse, whichever
+            reconstructs better (3 K evaluations to choose; 0: no refinement). Its ``converged``
+            stays False.
         max_noise_sq_norm: ``c``; where the solve gives ``||w||^2 / d > c`` (the chunk is outside
             what the base produces from typical noise), return instead the typical target of
             :func:`~fdtorchrl.inversion.reconstruction.typical_target`: the least reconstruction error
@@ -205,11 +218,8 @@ def newton(
     noise, converged = solved[0], (residual <= tol).all(1)
     if refine_iters and not converged.all():
         stalled = ~converged
-        ref = refine_reconstruction(policy, cond[stalled], actions[stalled], noise[stalled], num_iters=refine_iters)
         noise = noise.clone()
-        noise[stalled] = ref.noise
-        counts.nfe[stalled] += ref.nfe
-        counts.jac[stalled] += ref.jacobian_evals
+        noise[stalled] = _refine(policy, cond[stalled], actions[stalled], noise[stalled], stalled, counts, num_iters=refine_iters)
     atypical = torch.zeros(n, dtype=torch.bool)
     if max_noise_sq_norm is not None:
         atypical = noise.flatten(1).pow(2).mean(1) > max_noise_sq_norm
