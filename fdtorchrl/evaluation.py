@@ -1,20 +1,25 @@
-"""Success rate of a chunk policy on a fixed set of initial states, all envs in one batch."""
+"""Success rate of a chunk policy on a fixed set of initial states, through a TorchRL collector."""
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
 import torch
 from tensordict.nn import TensorDictModuleBase
-from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.envs.utils import ExplorationType
 
+from fdtorchrl import keys
+from fdtorchrl.collection import make_collector
 from fdtorchrl.data.chunks import episode_segments
+from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn
+from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor
 
 
 @dataclass
 class EvalResult:
-    """Attributes: success_rate, successes (one per episode, in env order), env_steps, seconds."""
+    """Attributes: success_rate, successes (one per episode, in seed order), env_steps, seconds."""
 
     success_rate: float
     successes: list[bool] = field(default_factory=list)
@@ -26,28 +31,82 @@ class EvalResult:
         return self.env_steps / max(self.seconds, 1e-9)
 
 
-@torch.no_grad()
-def evaluate(chunk_policy: TensorDictModuleBase, env, *, seed: int, execute_steps: int, max_steps: int) -> EvalResult:
-    """Run one episode per env of the batched ``env`` from the initial states of ``seed``.
+class Evaluation:
+    """One episode from each of the initial states of seeds ``seed .. seed + episodes - 1``.
 
-    ``env.set_seed(seed)`` fixes the initial states, so every call with the same
-    seed evaluates on the same episodes. Policy calls are batched across envs.
+    Every :meth:`run` evaluates on the same episodes, whatever the backend: the envs are
+    copies of ``env_fn()`` (batched as :class:`~fdtorchrl.envs.deployment.DeploymentEnv`
+    batches them, copy ``j`` seeded ``seed + j``), split over ``workers`` in blocks of
+    ``ceil(episodes / workers)`` copies. A TorchRL collector runs ``max_steps`` steps of
+    every copy with ``ExplorationType.DETERMINISTIC`` (stochastic actors act by their
+    mode); each copy's first episode counts. Policy calls are batched across the copies
+    of a worker. In-process, the batched env is built once and reused.
 
     Args:
-        chunk_policy: writes ``"action_chunk"`` and ``"noise"`` (e.g. a ``SteeredPolicy``).
-        env: a batched env with one copy per evaluation episode.
+        env_fn: the env factory.
+        base: the frozen base (shapes of the per-env state).
 
     Keyword Args:
+        episodes: evaluation episodes.
         seed: evaluation seed.
         execute_steps: actions played per chunk.
         max_steps: episode horizon.
+        backend, workers, ray_address: where the envs run (see :mod:`fdtorchrl.collection`).
+    """
+
+    def __init__(
+        self, env_fn: EnvFn, base: GenerativePolicy, *, episodes: int, seed: int, execute_steps: int, max_steps: int,
+        backend: str = "direct", workers: int = 1, ray_address: str | None = None,
+    ):
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        self.episodes, self.seed, self.execute_steps, self.max_steps = episodes, seed, execute_steps, max_steps
+        self.backend, self.workers, self.ray_address = backend, workers, ray_address
+        self.per_worker = math.ceil(episodes / workers)
+        self.env_fns = [DeploymentEnv(env_fn, base, num_envs=self.per_worker, seed=seed + i * self.per_worker) for i in range(workers)]
+        self.env = self.env_fns[0]() if backend == "direct" else None
+
+    def run(self, chunk_policy: TensorDictModuleBase) -> EvalResult:
+        """Evaluate ``chunk_policy`` (writes ``"action_chunk"`` and ``"noise"``, e.g. a ``SteeredPolicy``)."""
+        envs = self.env if self.env is not None else self.env_fns
+        return evaluate(chunk_policy, envs, seed=self.seed, execute_steps=self.execute_steps, max_steps=self.max_steps, episodes=self.episodes,
+                        backend=self.backend, ray_address=self.ray_address)
+
+    def close(self) -> None:
+        if self.env is not None and not self.env.is_closed:
+            self.env.close()
+
+
+@torch.no_grad()
+def evaluate(
+    chunk_policy: TensorDictModuleBase, env, *, seed: int, execute_steps: int, max_steps: int, episodes: int | None = None,
+    backend: str = "direct", ray_address: str | None = None,
+) -> EvalResult:
+    """Run ``max_steps`` steps of every copy of a batched env through a TorchRL collector; each copy's first episode counts.
+
+    ``env`` is a batched env (in-process: ``env.set_seed(seed)`` fixes its initial states)
+    or, for the ``"process"`` / ``"ray"`` backends, one env factory per worker, each seeded
+    itself (see :class:`Evaluation`). ``episodes`` keeps the first that many copies.
     """
     executor = ChunkExecutor(chunk_policy, execute_steps=execute_steps)
-    env.set_seed(seed)
     start = time.perf_counter()
-    with set_exploration_type(ExplorationType.DETERMINISTIC):  # stochastic TorchRL actors act by their mode
-        rollout = env.rollout(max_steps, executor, break_when_any_done=False)
+    if backend == "direct":
+        if keys.CHUNK_OFFSET not in env.observation_spec.keys():
+            raise ValueError("evaluate needs an env that carries the deployed policy's state: build it with fdtorchrl.envs.deployment.DeploymentEnv")
+        env.set_seed(seed)  # the same initial states at every evaluation
+        frames = env.batch_size.numel() * max_steps
+    else:
+        frames = sum(fn.num_envs for fn in env) * max_steps
+    collector = make_collector(
+        env, executor, backend=backend, frames_per_batch=frames, trajs_per_batch=None, total_frames=frames,
+        exploration_type=ExplorationType.DETERMINISTIC, ray_address=ray_address,
+    )
+    try:
+        rollout = next(iter(collector))
+    finally:
+        collector.shutdown(close_env=backend != "direct")
     seconds = time.perf_counter() - start
+    rollout = rollout.reshape(-1, rollout.shape[-1])[:episodes]
     first: dict[int, bool] = {}
     for b, _, _, success in episode_segments(rollout):
         first.setdefault(b, success)

@@ -61,6 +61,14 @@ class ExperimentConfig:
         operator: who corrects: ``"scripted"`` (the task's scripted expert), ``"replay"`` (a recorded
             session, ``replay_from``) or ``"keyboard"`` (teleoperation; needs ``pynput``).
         replay_from: session directory or exported corrections played back by ``operator="replay"``.
+        base_path: a saved base policy (a run's ``base.pt``, or any checkpoint
+            :func:`fdtorchrl.policies.load_policy` reads) to adapt instead of pretraining one.
+        backend: where rollouts and evaluations run: ``"direct"`` (this process), ``"process"``
+            (``workers`` processes) or ``"ray"`` (``workers`` Ray actors); see :mod:`fdtorchrl.collection`.
+        workers: collector workers of the ``"process"`` and ``"ray"`` backends.
+        ray_address: the Ray cluster to join (``"auto"``, ``"ray://host:10001"``; ``None``: start a local one).
+        frames_per_batch: env steps per collector poll (``None``: 1 in-process, so each episode
+            starts after the previous one's update; 32 per worker otherwise).
     """
 
     task: str = "assembly-v3"
@@ -87,8 +95,20 @@ class ExperimentConfig:
     persist: bool = True
     operator: str = "scripted"
     replay_from: str | None = None
+    base_path: str | None = None
+    backend: str = "direct"
+    workers: int = 1
+    ray_address: str | None = None
+    frames_per_batch: int | None = None
 
     def __post_init__(self):
+        from fdtorchrl.collection import check_backend
+
+        check_backend(self.backend, self.workers)
+        if self.operator == "keyboard" and self.backend != "direct":
+            raise ValueError(f"a person at the keyboard operates in this process: operator='keyboard' needs backend='direct', got {self.backend!r}")
+        if self.frames_per_batch is not None and self.frames_per_batch < 1:
+            raise ValueError(f"frames_per_batch must be >= 1 or None, got {self.frames_per_batch}")
         if self.operator not in ("scripted", "replay", "keyboard"):
             raise ValueError(f"operator must be 'scripted', 'replay' or 'keyboard', got {self.operator!r}")
         if self.logger and self.logger not in _LOGGER_PACKAGES:
@@ -163,18 +183,25 @@ def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = Non
     return op, op, None
 
 
-def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None):
+def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None, operator: Operator | None = None):
     """What runs the adaptation episodes, as the adapter asks (see ``Adapter.collects``).
 
     ``rngs`` (``"gate"``, ``"demos"``) are the generators a resumed session restores.
+    ``operator`` replaces the one ``cfg.operator`` names: a user's :class:`Operator`, under
+    ``cfg.gate``, or one that is also a :class:`Gate` (a device deciding itself when to take over).
     """
     rngs = rngs or {}
     if adapter.collects == "intervention":
-        operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate"))
+        if operator is None:
+            operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate"))
+        elif isinstance(operator, Gate):
+            gate, takeover_steps = operator, None
+        else:
+            gate, takeover_steps = make_gate(cfg, rngs.get("gate")), cfg.takeover_steps
         return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
     if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
         gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)
-        return NoisyExpertPolicy(scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
+        return NoisyExpertPolicy(operator or scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
     return executor
 
 

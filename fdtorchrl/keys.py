@@ -21,6 +21,12 @@ ACTION_CHUNK = "action_chunk"  # the chunk the base produced from NOISE, [*B, H,
 CHUNK_START = "chunk_start"  # True on the step where a new chunk was sampled
 PROPOSED_ACTION = "proposed_action"  # the policy's action before any operator takeover
 
+# Per-env deployment state, carried from step to step in the tensordict (declared by
+# fdtorchrl.envs.deployment.deployment_primer, so it survives any collector or worker).
+CHUNK_OFFSET = "chunk_offset"  # actions of the current chunk already played, [*B, 1]
+TAKEOVER_LEFT = "takeover_left"  # steps the operator still holds control, [*B, 1]
+TAKEOVER_AT = "takeover_at"  # the step a RandomStepGate takes over at in this episode, [*B, 1]
+
 # Operator.
 EXPERT_ACTION = "expert_action"  # what the operator would do at this step
 INTERVENED = "intervened"  # True where the operator's action was executed

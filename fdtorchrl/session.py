@@ -18,6 +18,13 @@ so at most the episode in progress is lost. A resumed session replays that
 episode from the same generator states, so on one CPU thread it reaches the
 same numbers, bit for bit, as a session that was never killed (tested).
 ``config.json`` (written once) holds the settings.
+
+A session adapts any base on any TorchRL env: ``Session.create(cfg, base=..., env_fn=...)``
+takes a user's :class:`~fdtorchrl.policies.base.GenerativePolicy` (or the path of a saved
+one) and env factory; by default the base is pretrained (or loaded from cache) and the env
+is the task's (:class:`~fdtorchrl.envs.TaskEnv`). Rollouts and evaluations run through
+TorchRL collectors on the backend ``cfg.backend`` names (:mod:`fdtorchrl.collection`); the
+bit-for-bit resume above holds on the in-process backend with the built-in envs.
 """
 from __future__ import annotations
 
@@ -26,7 +33,10 @@ import json
 import logging
 import time
 from pathlib import Path
+from contextlib import closing
 from typing import Any
+
+from tensordict import TensorDictBase
 
 import torch
 from tqdm.auto import tqdm
@@ -34,18 +44,26 @@ from tqdm.auto import tqdm
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
-from fdtorchrl.envs import make_env
-from fdtorchrl.envs.common import episode_rng_state, set_episode_rng_state
-from fdtorchrl.evaluation import evaluate
+from fdtorchrl.collection import episodes, make_collector, model_path, sync_weights
+from fdtorchrl.data.storage import check_buffers
+from fdtorchrl.envs import TaskEnv
+from fdtorchrl.envs.common import episode_rng_state
+from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
+from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success
-from fdtorchrl.io import CHECKPOINT, CONFIG, atomic_json_dump, atomic_torch_save, atomic_write, safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, safe_torch_load
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.operators.base import Operator
+from fdtorchrl.operators.scripted import scripted_expert
+from fdtorchrl.policies import FAMILIES, load_policy
+from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
 
 log = logging.getLogger(__name__)
 
 EPISODES = "episodes.jsonl"
+BASE = "base.pt"
 FORMAT = 1
 _TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "rejected", "corrections", "autonomous", "env_steps")
 
@@ -61,19 +79,26 @@ def config_from_dict(d: dict[str, Any]) -> ExperimentConfig:
 class Session:
     """One adaptation session in ``run_dir``: build with :meth:`create` or :meth:`open`, then :meth:`run`."""
 
-    def __init__(self, cfg: ExperimentConfig, run_dir: Path, state: dict[str, Any] | None = None):
+    def __init__(
+        self, cfg: ExperimentConfig, run_dir: Path, state: dict[str, Any] | None = None, *, base: GenerativePolicy | None = None,
+        env_fn: EnvFn | None = None, operator: Operator | None = None,
+    ):
         self.cfg, self.run_dir = cfg, run_dir
         torch.set_num_threads(cfg.torch_threads)
-        self.base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
+        self.base = resolve_base(cfg, base)
         self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
         if state is not None and state["base_fingerprint"] != self.base_fingerprint:
             raise ValueError(
                 f"{run_dir / CHECKPOINT} was written for base {state['base_fingerprint']} (noise shape {state['noise_shape']}), "
                 f"but this session's base is {self.base_fingerprint} (noise shape {list(self.base.noise_shape)}): resume with the settings in {run_dir / CONFIG}"
             )
-        self.eval_env = make_env(cfg.task, num_envs=cfg.eval_episodes, max_episode_steps=cfg.max_episode_steps)
-        self.train_env = make_env(cfg.task, num_envs=1, seed=cfg.seed, max_episode_steps=cfg.max_episode_steps)
-        obs_dim = self.train_env.observation_spec[keys.OBS].shape[-1]
+        self.env_fn = env_fn if env_fn is not None else TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps)
+        with closing(self.env_fn()) as probe:
+            obs_dim = check_env(probe, self.base)
+        self.evaluation = Evaluation(
+            self.env_fn, self.base, episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps,
+            backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address,
+        )
         if state is None:
             base_actor = SteeredPolicy(self.base, StandardNormalNoise(self.base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed)))
             self.evals = [self._evaluate(base_actor, 0)]
@@ -81,10 +106,13 @@ class Session:
         storage = run_dir / "buffers" if cfg.persist else None
         self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo), storage_dir=storage)
         self.rngs = {"gate": torch.Generator().manual_seed(cfg.seed + 1), "demos": torch.Generator().manual_seed(cfg.seed + 2)}
-        self.behaviour = make_behaviour(cfg, self.adapter, ChunkExecutor(self.adapter.actor, execute_steps=cfg.execute_steps), self.rngs)
+        executor = ChunkExecutor(self.adapter.actor, execute_steps=cfg.execute_steps)
+        self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator)
+        self.sync_model_id = model_path(self.behaviour, self.adapter.actor, self.adapter.trained_part)
         self.episode = 0
         self.wall_time_s = 0.0  # summed over every process that ran the session
         self.totals = dict.fromkeys(_TOTALS, 0)
+        self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
         if state is not None:
             self._restore(state)
         else:  # a process killed before its first checkpoint may have logged an episode
@@ -92,32 +120,78 @@ class Session:
 
     # --- building ------------------------------------------------------------
     @classmethod
-    def create(cls, cfg: ExperimentConfig) -> "Session":
-        """A new session; its directory must not hold another session's checkpoint."""
-        run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
-        if (run_dir / CHECKPOINT).exists():
-            raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
-        run_dir.mkdir(parents=True, exist_ok=True)
+    def create(
+        cls, cfg: ExperimentConfig, *, base: GenerativePolicy | str | Path | None = None, env_fn: EnvFn | None = None, operator: Operator | None = None,
+    ) -> "Session":
+        """A new session; its directory must not hold another session's checkpoint.
+
+        Every setting is checked before anything is pretrained, evaluated or written, each
+        failure a one-line error naming the value: the algorithm and its settings, the task
+        or the env's specs (``"observation"``, an ``"action"`` of the base's action size, a
+        ``"success"`` flag), the operator.
+
+        Args:
+            cfg: the settings.
+
+        Keyword Args:
+            base: the policy to adapt, or the path of a saved one (default: ``cfg.base_path``,
+                else the base :attr:`ExperimentConfig.base` describes, pretrained or cached).
+                It is frozen (eval mode, no gradients) and never trained.
+            env_fn: returns one unbatched TorchRL env (a callable or an ``EnvCreator``; picklable
+                for the ``"process"`` and ``"ray"`` backends). Default: the task's env.
+            operator: who corrects (default: the one ``cfg.operator`` names); an
+                :class:`~fdtorchrl.operators.base.Operator` under ``cfg.gate``, or one that is
+                also a :class:`~fdtorchrl.operators.base.Gate`.
+        """
+        if isinstance(base, (str, Path)):
+            cfg, base = dataclasses.replace(cfg, base_path=str(base)), None
+        if base is not None and not isinstance(base, GenerativePolicy):
+            raise TypeError(f"base must be a GenerativePolicy or the path of a saved one, got {type(base).__name__}")
+        if cfg.base_path is not None and not Path(cfg.base_path).is_file():
+            raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
+        make_config(cfg.algorithm, **cfg.algo)  # an unknown algorithm or setting, before any work
+        if operator is None and cfg.operator == "scripted" and env_fn is None:
+            scripted_expert(cfg.task)  # an unknown task names the known ones
+        if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
+            raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
+        with closing((env_fn or TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps))()) as probe:
+            check_env_keys(probe, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
+            run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+            if (run_dir / CHECKPOINT).exists():
+                raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
+            base = resolve_base(cfg, base)  # pretrains (or loads from cache) when no base is given
+            check_env(probe, base, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if cfg.base_path is None and base.family in FAMILIES:  # resume loads the very same base back
+            atomic_torch_save(base.checkpoint(), run_dir / BASE)
+            cfg = dataclasses.replace(cfg, base_path=str(run_dir / BASE))
         atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
-        return cls(cfg, run_dir)
+        return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator)
 
     @classmethod
-    def open(cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None) -> "Session":
+    def open(
+        cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None, base: GenerativePolicy | None = None,
+        env_fn: EnvFn | None = None, operator: Operator | None = None,
+    ) -> "Session":
         """Continue the session in ``run_dir`` from its last checkpoint (from the start if it has none).
 
         ``algo`` overrides algorithm settings that do not change what is stored (e.g. the
-        inverter or its filters, then :meth:`reinvert`).
+        inverter or its filters, then :meth:`reinvert`). A session created with a user's env
+        or operator needs them again (``env_fn``, ``operator``); its base is read back from
+        ``config.json``'s ``base_path`` unless ``base`` is given.
         """
         run_dir = Path(run_dir)
         if not (run_dir / CONFIG).is_file():
             raise FileNotFoundError(f"{run_dir} holds no session: {CONFIG} is missing")
-        cfg = config_from_dict(json.loads((run_dir / CONFIG).read_text()))
+        cfg = config_from_dict(load_config_json(run_dir / CONFIG))
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
         state = safe_torch_load(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
         if state is not None and state.get("format") != FORMAT:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
-        return cls(cfg, run_dir, state)
+        if state is not None and cfg.persist:
+            check_buffers(run_dir / "buffers", state["adapter"])  # reads only: nothing is written for a damaged run
+        return cls(cfg, run_dir, state, base=base, env_fn=env_fn, operator=operator)
 
     # --- the loop ------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -127,28 +201,49 @@ class Session:
         if logger is not None and self.episode == 0:
             logger.log_scalar("eval/success_rate", self.evals[0]["success_rate"], step=0)
         bar = tqdm(range(self.episode + 1, cfg.episodes + 1), desc=f"{cfg.algorithm} on {cfg.task}", disable=not cfg.progress, initial=self.episode, total=cfg.episodes)
-        for episode in bar:
-            step_metrics = self._episode()
-            self.episode = episode
-            if episode % cfg.eval_every == 0 or episode == cfg.episodes:
-                self.evals.append(self._evaluate(self.adapter.actor, episode))
+        collector = self._collector() if self.episode < cfg.episodes else None
+        try:
+            stream = episodes(collector) if collector is not None else iter(())
+            for episode in bar:
+                step_metrics = self._episode(next(stream))
+                sync_weights(collector, self.sync_model_id)
+                self.episode = episode
+                if cfg.backend == "direct":  # where the next episode's initial state was drawn from
+                    self._env_rng = _episode_rng_state(collector.env)
+                if episode % cfg.eval_every == 0 or episode == cfg.episodes:
+                    self.evals.append(self._evaluate(self.adapter.actor, episode))
+                    if logger is not None:
+                        logger.log_scalar("eval/success_rate", self.evals[-1]["success_rate"], step=episode)
                 if logger is not None:
-                    logger.log_scalar("eval/success_rate", self.evals[-1]["success_rate"], step=episode)
-            if logger is not None:
-                for k, v in step_metrics.items():
-                    logger.log_scalar(f"train/{k}", float(v), step=episode)
-            self.wall_time_s = wall_before + time.perf_counter() - t_start
-            if cfg.persist:
-                with open(self.run_dir / EPISODES, "a") as f:
-                    f.write(json.dumps({"episode": episode, **step_metrics, "totals": self.totals}) + "\n")
-                self.save()
-            bar.set_postfix(sr=self.evals[-1]["success_rate"], interventions=self.totals["intervened_episodes"])
+                    for k, v in step_metrics.items():
+                        logger.log_scalar(f"train/{k}", float(v), step=episode)
+                self.wall_time_s = wall_before + time.perf_counter() - t_start
+                if cfg.persist:
+                    with open(self.run_dir / EPISODES, "a") as f:
+                        f.write(json.dumps({"episode": episode, **step_metrics, "totals": self.totals}) + "\n")
+                    self.save()
+                bar.set_postfix(sr=self.evals[-1]["success_rate"], interventions=self.totals["intervened_episodes"])
+        finally:
+            if collector is not None:
+                collector.shutdown()
         self.wall_time_s = wall_before + time.perf_counter() - t_start
         return self._finish()
 
-    def _episode(self) -> dict[str, float]:
-        self.behaviour.reset_state()
-        rollout = self.train_env.rollout(self.cfg.max_episode_steps, self.behaviour, break_when_any_done=True)
+    def _collector(self):
+        """The TorchRL collector of the adaptation episodes on ``cfg.backend``."""
+        cfg = self.cfg
+        workers = cfg.workers if cfg.backend != "direct" else 1
+        fns = [
+            DeploymentEnv(self.env_fn, self.base, num_envs=1, seed=cfg.seed + 1000 * i, episode_rng_state=self._env_rng if i == 0 else None)
+            for i in range(workers)
+        ]
+        frames = cfg.frames_per_batch or (1 if cfg.backend == "direct" else 32 * workers)
+        return make_collector(
+            fns[0] if cfg.backend == "direct" else fns, self.behaviour, backend=cfg.backend, frames_per_batch=frames,
+            sync_model_id=self.sync_model_id, ray_address=cfg.ray_address, worker_seed=cfg.seed,
+        )
+
+    def _episode(self, rollout: TensorDictBase) -> dict[str, float]:
         self.totals["env_steps"] += rollout.numel()
         if keys.INTERVENED in rollout.keys():
             steps = int(rollout.get(keys.INTERVENED).sum())
@@ -162,8 +257,7 @@ class Session:
         return step_metrics
 
     def _evaluate(self, actor, episode: int) -> dict[str, Any]:
-        cfg = self.cfg
-        res = evaluate(actor, self.eval_env, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        res = self.evaluation.run(actor)
         return {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
 
     # --- checkpoints ---------------------------------------------------------
@@ -178,7 +272,7 @@ class Session:
             "base_fingerprint": self.base_fingerprint,
             "noise_shape": list(self.base.noise_shape),
             "algorithm": self.cfg.algorithm,
-            "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": episode_rng_state(self.train_env)},
+            "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng},
             "adapter": self.adapter.state_dict(),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
@@ -192,7 +286,7 @@ class Session:
         torch.set_rng_state(state["rng"]["torch"])
         for k, g in self.rngs.items():
             g.set_state(state["rng"][k])
-        set_episode_rng_state(self.train_env, state["rng"]["train_env"])
+        self._env_rng = state["rng"]["train_env"]
         path = self.run_dir / EPISODES
         if path.exists():  # drop the lines of the episode that was in progress
             lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
@@ -227,7 +321,8 @@ class Session:
             "run_dir": str(self.run_dir),
         }
         atomic_json_dump(metrics, self.run_dir / "metrics.json")
-        atomic_torch_save(self.base.checkpoint(), self.run_dir / "base.pt")
+        if self.base.family in FAMILIES:
+            atomic_torch_save(self.base.checkpoint(), self.run_dir / BASE)
         for name, ckpt in self.adapter.checkpoints().items():
             atomic_torch_save(ckpt, self.run_dir / f"{name}.pt")
         plot_success(self.evals, base_eval["success_rate"], self.run_dir / "success_rate.png", title=f"{cfg.algorithm} on {cfg.task} (seed {cfg.seed})")
@@ -235,8 +330,22 @@ class Session:
         return metrics
 
     def close(self) -> None:
-        self.eval_env.close()
-        self.train_env.close()
+        self.evaluation.close()
+
+
+def resolve_base(cfg: ExperimentConfig, base: GenerativePolicy | None) -> GenerativePolicy:
+    """The session's frozen base: ``base`` itself, else the one at ``cfg.base_path``, else pretrained (or cached)."""
+    if base is None:
+        base = load_policy(cfg.base_path) if cfg.base_path is not None else load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
+    return base.freeze()
+
+
+def _episode_rng_state(env) -> list | None:
+    """Where the built-in task env's episode generators start its next episode (``None`` for other envs)."""
+    try:
+        return episode_rng_state(env, at_last_reset=True)
+    except (AttributeError, TypeError):
+        return None
 
 
 def _episode_of(line: str) -> int | None:

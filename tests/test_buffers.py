@@ -111,7 +111,8 @@ def test_flowdagger_update_moves_only_the_noise_policy_and_ema_lags_it():
     moved = lambda ps: sum((p - q).abs().sum().item() for p, q in zip(ps, trained_before))  # noqa: E731
     assert moved(trained) > 0
     assert 0 < moved(deployed) < moved(trained)  # the EMA follows, more slowly
-    assert adapter.actor.noise_source is adapter.deployed
+    steering = adapter.actor.noise_source  # deployed by a switch that weight sync carries, not by a module swap
+    assert steering.policy is adapter.deployed and bool(steering.use_policy)
 
 
 def _filled(tmp_path, n_int, n_auto, batch_size):

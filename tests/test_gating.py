@@ -25,10 +25,12 @@ def test_disagreement_gate_fires_above_threshold_only():
 
 def test_random_step_gate_fires_once_at_its_drawn_step():
     gate = RandomStepGate(low=3, high=10, generator=torch.Generator().manual_seed(0))
-    gate.reset(torch.ones(4, dtype=torch.bool))
     fired = torch.zeros(4, 20, dtype=torch.bool)
-    for t in range(20):
-        fired[:, t] = gate(_td([t] * 4, [[0.0]] * 4, [[0.0]] * 4))
+    state = {}
+    for t in range(20):  # the drawn step is carried in the tensordict, as an env's primer carries it
+        td = _td([t] * 4, [[0.0]] * 4, [[0.0]] * 4).update(state)
+        fired[:, t] = gate(td)
+        state = {keys.TAKEOVER_AT: td.get(keys.TAKEOVER_AT)}
     assert (fired.sum(1) == 1).all()
     at = fired.float().argmax(1)
     assert ((at >= 3) & (at < 10)).all()
@@ -63,11 +65,18 @@ class MinusOne(Operator):
         return -torch.ones(obs.shape[0], 1)
 
 
+def _carry(prev, t):
+    """The next step's input: a new observation and step count, the per-env state of ``prev`` carried over."""
+    state = prev.select(keys.ACTION_CHUNK, keys.NOISE, keys.CHUNK_OFFSET, keys.TAKEOVER_LEFT, keys.TAKEOVER_AT, strict=False)
+    return TensorDict({keys.OBS: torch.zeros(1, 3), keys.STEP_COUNT: torch.tensor([[t]])}, [1]).update(state)
+
+
 def test_executor_plays_chunk_prefix_then_replans():
     ex = ChunkExecutor(ConstantChunks(horizon=4), execute_steps=2)
     actions, starts = [], []
+    td = TensorDict({}, [1])
     for t in range(5):
-        td = ex(TensorDict({keys.OBS: torch.zeros(1, 3), keys.STEP_COUNT: torch.tensor([[t]])}, [1]))
+        td = ex(_carry(td, t))
         actions.append(td[keys.ACTION].item())
         starts.append(td[keys.CHUNK_START].item())
     assert actions == [0.0, 1.0, 100.0, 101.0, 200.0]
@@ -79,8 +88,9 @@ def test_takeover_lasts_its_span_then_hands_back_with_a_fresh_chunk():
         ChunkExecutor(ConstantChunks(horizon=4), execute_steps=4), MinusOne(), RandomStepGate(low=1, high=2), takeover_steps=3
     )
     out = []
+    td = TensorDict({}, [1])
     for t in range(7):
-        td = policy(TensorDict({keys.OBS: torch.zeros(1, 3), keys.STEP_COUNT: torch.tensor([[t]])}, [1]))
+        td = policy(_carry(td, t))
         out.append((td[keys.ACTION].item(), td[keys.INTERVENED].item()))
     assert [iv for _, iv in out] == [False, True, True, True, False, False, False]
     assert [a for a, iv in out if iv] == [-1.0, -1.0, -1.0]

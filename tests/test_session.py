@@ -86,7 +86,7 @@ def test_kill_9_at_random_moments_then_resume(tmp_path, reference):
 def test_resume_refuses_a_checkpoint_of_another_base(tmp_path, reference):
     cfg, _ = reference
     config = json.loads((tmp_path / "reference" / "config.json").read_text())
-    config["base_seed"] = 7  # another base policy
+    config["base_seed"], config["base_path"] = 7, None  # another base policy, pretrained instead of the run's base.pt
     (tmp_path / "reference" / "config.json").write_text(json.dumps(config))
     with pytest.raises(ValueError, match="was written for base [0-9a-f]{16}.*but this session's base is [0-9a-f]{16}"):
         Session.open(tmp_path / "reference")

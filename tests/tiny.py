@@ -9,10 +9,9 @@ from fdtorchrl.pretrain import PretrainConfig
 class ZeroExecutor(torch.nn.Module):
     """A stand-in deployed policy for operator tests: always proposes zeros (A = 4, H = 4)."""
 
-    def reset_state(self):
-        pass
+    in_keys, out_keys = [keys.OBS], [keys.ACTION, keys.NOISE, keys.CHUNK_START]
 
-    def replan(self, mask):
+    def replan(self, td, mask):
         pass
 
     def forward(self, td):

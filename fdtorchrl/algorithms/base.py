@@ -41,6 +41,7 @@ class Adapter(ABC):
     Attributes:
         actor: chunk policy (writes ``"action_chunk"`` and ``"noise"``) deployed during
             adaptation and evaluation.
+        trained_part: what collector workers must receive after an update (see the class attribute).
         collects: how adaptation rollouts are collected, one of :data:`COLLECTS`:
             ``"intervention"`` (the actor with the operator gated in, DAgger-style),
             ``"autonomous"`` (the actor alone, e.g. RL or no adaptation), or
@@ -49,6 +50,10 @@ class Adapter(ABC):
 
     actor: TensorDictModuleBase
     collects: str = "intervention"
+    #: the submodule of :attr:`actor` that training changes, as a dotted path inside it (``""``:
+    #: the whole actor, ``None``: nothing). Collector workers receive its weights after every
+    #: update (TorchRL weight sync), so a small noise policy travels instead of the whole base.
+    trained_part: str | None = ""
 
     @abstractmethod
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:

@@ -90,6 +90,7 @@ class SACNoise(TensorDictModuleBase):
 
 
 class DSRL(Adapter):
+    trained_part = "noise_source"
     collects = "autonomous"
 
     counters = ("num_updates",)

@@ -19,7 +19,7 @@ from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
-from fdtorchrl.modules.noise_policy import StandardNormalNoise, make_noise_policy
+from fdtorchrl.modules.noise_policy import StandardNormalNoise, SwitchedNoise, make_noise_policy
 from fdtorchrl.objectives import LOSSES, check_loss_name, mean_terms, sum_losses
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -114,6 +114,7 @@ class FlowDAgger(Adapter):
             weights are the loss's target parameters (the moving average).
     """
 
+    trained_part = "noise_source"
     counters = ("num_updates", "num_rejected", "_episodes", "inversion.num_kept", "inversion.num_dropped", "inversion.num_unconverged")
 
     def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
@@ -137,7 +138,8 @@ class FlowDAgger(Adapter):
         self.deployed = self.loss.target_policy() if config.ema_decay > 0 else self.noise_policy
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
         self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
-        self.actor = SteeredPolicy(base, self.gaussian)
+        self.steering = SwitchedNoise(self.gaussian, self.deployed)  # N(0, I) until the first update
+        self.actor = SteeredPolicy(base, self.steering)
         self.num_updates = 0
         self.num_rejected = 0  # correction chunks dropped at the boundary (NaN / inf / out of bounds)
         self._episodes = 0
@@ -189,8 +191,7 @@ class FlowDAgger(Adapter):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
-        if self.num_updates:
-            self.actor.noise_source = self.deployed
+        self.steering.use_policy.fill_(self.num_updates > 0)
 
     def update(self) -> dict[str, float]:
         if len(self.buffers) == 0 or self.config.updates_per_episode == 0:
@@ -209,7 +210,7 @@ class FlowDAgger(Adapter):
             rounds.append(terms)
         self.noise_policy.eval()
         self.num_updates += len(rounds)
-        self.actor.noise_source = self.deployed  # deterministic pi_w(s) from the first update on
+        self.steering.use_policy.fill_(True)  # deterministic pi_w(s) from the first update on
         return {"updates": len(rounds), **mean_terms(rounds)}
 
     def _fit_basis(self) -> bool:

@@ -22,6 +22,7 @@ class FrozenConfig:
 
 
 class FrozenBase(Adapter):
+    trained_part = None
     collects = "autonomous"
 
     def __init__(self, base: GenerativePolicy, *, seed: int):

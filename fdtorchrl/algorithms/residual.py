@@ -76,6 +76,7 @@ class ResidualDAggerConfig(CorrectionConfig):
 
 
 class ResidualDAgger(SupervisedAdapter):
+    trained_part = "residual"
     def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.base, self.config = base, config
         self.residual = ResidualNet(obs_dim, base.action_shape, hidden=config.hidden, depth=config.depth)

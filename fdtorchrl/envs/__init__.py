@@ -5,7 +5,7 @@ from torchrl.envs import TransformedEnv
 
 from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
 
-__all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "make_env", "make_noise_space_env"]
+__all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "TaskEnv", "make_env", "make_noise_space_env"]
 
 
 def make_env(task: str, **kwargs) -> TransformedEnv:
@@ -19,6 +19,26 @@ def make_env(task: str, **kwargs) -> TransformedEnv:
     from fdtorchrl.envs.metaworld import make_metaworld_env
 
     return make_metaworld_env(task, **kwargs)
+
+
+class TaskEnv:
+    """The env factory of a task name, picklable for collector workers: ``TaskEnv("hammer-v3")()``.
+
+    ``batched(n)`` builds ``n`` copies in one vector env (faster than a ``SerialEnv`` of
+    wrappers); :class:`~fdtorchrl.envs.deployment.DeploymentEnv` uses it.
+    """
+
+    def __init__(self, task: str, *, max_episode_steps: int = 300):
+        self.task, self.max_episode_steps = task, max_episode_steps
+
+    def __call__(self) -> TransformedEnv:
+        return make_env(self.task, max_episode_steps=self.max_episode_steps)
+
+    def batched(self, num_envs: int) -> TransformedEnv:
+        return make_env(self.task, num_envs=num_envs, max_episode_steps=self.max_episode_steps)
+
+    def __repr__(self) -> str:
+        return f"TaskEnv({self.task!r}, max_episode_steps={self.max_episode_steps})"
 
 
 # The noise-space env builds on make_env, so it is imported once make_env exists.

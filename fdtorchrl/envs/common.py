@@ -61,9 +61,13 @@ def tasks(env) -> list[gym.Env]:
     return list(gym_env.envs) if hasattr(gym_env, "envs") else [gym_env]
 
 
-def episode_rng_state(env) -> list[dict]:
-    """The episode generators' states of every copy of a :func:`wrap_tasks` env."""
-    return [task._episodes.bit_generator.state for task in tasks(env)]
+def episode_rng_state(env, *, at_last_reset: bool = False) -> list[dict]:
+    """The episode generators' states of every copy of a :func:`wrap_tasks` env.
+
+    With ``at_last_reset``, the states its last reset started from: a collector resets a
+    finished episode's env at once, so that is where the next episode was drawn from.
+    """
+    return [task.reset_rng_state if at_last_reset else task._episodes.bit_generator.state for task in tasks(env)]
 
 
 def set_episode_rng_state(env, states: list[dict]) -> None:

@@ -70,6 +70,7 @@ class MetaWorldTask(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._episodes = np.random.default_rng(seed)
+        self.reset_rng_state = self._episodes.bit_generator.state  # where this episode is drawn from
         self._env.seed(int(self._episodes.integers(2**31 - 1)))
         obs, info = self._env.reset()
         self._t = 0

@@ -90,6 +90,7 @@ class RobosuiteLift(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._episodes = np.random.default_rng(seed)
+        self.reset_rng_state = self._episodes.bit_generator.state  # where this episode is drawn from
         rng = np.random.default_rng(int(self._episodes.integers(2**31 - 1)))
         self._env.rng = rng  # the arm's initial-joint noise
         self._env.placement_initializer.rng = rng  # the cube's position and yaw

@@ -34,6 +34,28 @@ class StandardNormalNoise(TensorDictModuleBase):
         return td
 
 
+class SwitchedNoise(TensorDictModuleBase):
+    """Writes ``"noise"`` from ``fallback`` until :attr:`use_policy` is set, then from ``policy``.
+
+    Deploying a trained noise policy is flipping a buffer, not swapping a module, so it
+    travels with the weights: a collector's weight sync (to processes or Ray actors) carries
+    both the policy's weights and the switch.
+
+    Args:
+        fallback: the noise source before training (e.g. :class:`StandardNormalNoise`).
+        policy: the noise policy deployed once trained.
+    """
+
+    def __init__(self, fallback: TensorDictModuleBase, policy: TensorDictModuleBase):
+        super().__init__()
+        self.fallback, self.policy = fallback, policy
+        self.in_keys, self.out_keys = [keys.OBS], [keys.NOISE]
+        self.register_buffer("use_policy", torch.tensor(False))
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        return self.policy(td) if bool(self.use_policy) else self.fallback(td)
+
+
 class NoisePolicyNet(nn.Module):
     """Observation encoder + MLP, ``obs [*B, obs_dim] -> w [*B, H, A]`` (paper §4.3, eq. 4).
 

@@ -31,6 +31,9 @@ class DisagreementGate(Gate):
 class RandomStepGate(Gate):
     """Take over once per episode at a step drawn uniformly from ``[low, high)``.
 
+    The drawn step is per-env state in the tensordict (``"takeover_at"``), drawn when an
+    episode starts (``"step_count" == 0``), so the gate runs unchanged in any worker.
+
     Keyword Args:
         low, high: range of the takeover step.
         generator: for reproducible draws.
@@ -41,19 +44,18 @@ class RandomStepGate(Gate):
             raise ValueError(f"need 0 <= low < high, got low={low}, high={high}")
         self.low, self.high = low, high
         self.generator = generator
-        self._at: torch.Tensor | None = None
-
-    def reset(self, mask: torch.Tensor) -> None:
-        if self._at is None or self._at.shape != mask.shape:
-            self._at = torch.full(mask.shape, -1, dtype=torch.long)
-        draws = torch.randint(self.low, self.high, mask.shape, generator=self.generator)
-        self._at = torch.where(mask, draws, self._at)
 
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         step = td.get(keys.STEP_COUNT).reshape(td.batch_size)
-        if self._at is None:
-            raise RuntimeError("RandomStepGate.reset must run before the first call (InterventionPolicy does this)")
-        return step == self._at
+        at = td.get(keys.TAKEOVER_AT, None)
+        started = step == 0
+        if at is None:
+            at, started = torch.full(step.shape, -1, dtype=torch.long), torch.ones_like(started)
+        at = at.reshape(step.shape).long()
+        if started.any():
+            at = torch.where(started, torch.randint(self.low, self.high, step.shape, generator=self.generator), at)
+        td.set(keys.TAKEOVER_AT, at.unsqueeze(-1))
+        return step == at
 
 
 class AnyGate(Gate):

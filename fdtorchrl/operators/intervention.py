@@ -17,7 +17,8 @@ class InterventionPolicy(TensorDictModuleBase):
 
     Every step writes ``"proposed_action"`` (the policy's action), ``"expert_action"``
     (the operator's), ``"intervened"`` and ``"timestamp"``; ``"action"`` is the expert's where
-    intervened. The operator's actions are checked here, where they enter: a wrong
+    intervened. The steps the operator still holds control for are per-env state in the
+    tensordict (``"takeover_left"``), like the executor's. The operator's actions are checked here, where they enter: a wrong
     shape, a NaN / inf or an action outside ``action_bound`` raises a ``ValueError``
     naming the env and the value, before the step runs. When the operator hands back, the executor replans from the
     current state.
@@ -44,22 +45,17 @@ class InterventionPolicy(TensorDictModuleBase):
         self.takeover_steps = takeover_steps
         self.action_bound = action_bound
         self.clock = clock
-        self.in_keys = [keys.OBS, keys.STEP_COUNT]
-        self.out_keys = [keys.ACTION, keys.NOISE, keys.CHUNK_START, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED, keys.TIMESTAMP]
-        self._left: torch.Tensor | None = None
-
-    def reset_state(self) -> None:
-        self.executor.reset_state()
-        self._left = None
+        self.in_keys = [*executor.in_keys, keys.TAKEOVER_LEFT]
+        self.out_keys = [*executor.out_keys, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED, keys.TIMESTAMP, keys.TAKEOVER_LEFT]
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]
         started = td.get(keys.STEP_COUNT).reshape(n) == 0
-        if self._left is None or self._left.shape[0] != n:
-            self._left = torch.zeros(n, dtype=torch.long)
-            started = torch.ones(n, dtype=torch.bool)
+        left = td.get(keys.TAKEOVER_LEFT, None)
+        if left is None:  # no state carried yet: every env starts here
+            left, started = torch.zeros(n, dtype=torch.long), torch.ones(n, dtype=torch.bool)
+        left = torch.where(started, 0, left.reshape(n).long())
         if started.any():
-            self._left[started] = 0
             self.operator.reset(started)
             if self.gate is not self.operator:  # a device or a replay is both: reset it once
                 self.gate.reset(started)
@@ -71,14 +67,15 @@ class InterventionPolicy(TensorDictModuleBase):
         td.set(keys.PROPOSED_ACTION, proposed)
         td.set(keys.EXPERT_ACTION, expert)
         td.set(keys.TIMESTAMP, torch.full((n,), self.clock(), dtype=torch.float64))
-        self._left[self.gate.release(td) & (self._left > 0)] = 0
-        take = self.gate(td) & (self._left == 0)
-        self._left[take] = self.takeover_steps if self.takeover_steps is not None else torch.iinfo(torch.long).max
-        intervened = self._left > 0
-        self._left[intervened] -= 1
-        self.executor.replan(intervened)  # hand-back (or takeover) restarts the policy from the current state
+        left = torch.where(self.gate.release(td) & (left > 0), 0, left)
+        take = self.gate(td) & (left == 0)
+        left = torch.where(take, self.takeover_steps if self.takeover_steps is not None else torch.iinfo(torch.long).max, left)
+        intervened = left > 0
+        left = left - intervened.long()
+        self.executor.replan(td, intervened)  # hand-back (or takeover) restarts the policy from the current state
         td.set(keys.ACTION, torch.where(intervened[:, None], expert, proposed))
         td.set(keys.INTERVENED, intervened[:, None])
+        td.set(keys.TAKEOVER_LEFT, left[:, None])
         return td
 
     def _check(self, expert: torch.Tensor, proposed: torch.Tensor) -> None:

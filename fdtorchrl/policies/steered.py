@@ -39,12 +39,20 @@ class SteeredPolicy(TensorDictModuleBase):
 class ChunkExecutor(TensorDictModuleBase):
     """Receding-horizon execution: sample a chunk, play its first ``execute_steps`` actions, resample.
 
-    Called once per env step on a batched env; each env keeps its own queue and
-    replans on its own schedule, on a reset (``"step_count" == 0``), or when
-    :meth:`replan` is called for it (an operator handing back control). Writes
-    ``"action"`` and, per step, the ``"noise"`` of the chunk being executed and
-    ``"chunk_start"``. TorchRL's ``MultiStepActorWrapper`` has no way to cut a
-    chunk short on a takeover, hence this module.
+    Called once per env step on a batched env. Its per-env state lives in the
+    tensordict, not in the module, so one instance serves any number of envs,
+    workers and collectors: ``"action_chunk"`` (the chunk being played),
+    ``"noise"`` (the noise that produced it) and ``"chunk_offset"`` (actions of it
+    already played). An env carries them from step to step when it has
+    :func:`~fdtorchrl.envs.deployment.deployment_primer` among its transforms (the
+    session adds it). An env replans on a reset (``"step_count" == 0``), when its
+    chunk prefix is used up, or when :meth:`replan` marks it (an operator taking
+    over or handing back). Writes ``"action"``, ``"chunk_start"`` and the state.
+
+    TorchRL's ``MultiStepActorWrapper`` keeps a chunk cache in the tensordict too,
+    but it writes back only the chunk keys it indexes along time, so the noise of a
+    world-action model (a latent larger than the chunk) cannot ride along with the
+    chunk it produced; this module is the small replacement.
 
     Args:
         chunk_policy: writes ``"action_chunk"`` and ``"noise"`` (e.g. :class:`SteeredPolicy`).
@@ -59,40 +67,38 @@ class ChunkExecutor(TensorDictModuleBase):
             raise ValueError(f"execute_steps must be >= 1, got {execute_steps}")
         self.chunk_policy = chunk_policy
         self.execute_steps = execute_steps
-        self.in_keys = [keys.OBS, keys.STEP_COUNT]
-        self.out_keys = [keys.ACTION, keys.NOISE, keys.CHUNK_START]
-        self._chunk: torch.Tensor | None = None
-        self._noise: torch.Tensor | None = None
-        self._offset: torch.Tensor | None = None
+        self.in_keys = [keys.OBS, keys.STEP_COUNT, keys.ACTION_CHUNK, keys.NOISE, keys.CHUNK_OFFSET]
+        self.out_keys = [keys.ACTION, keys.NOISE, keys.ACTION_CHUNK, keys.CHUNK_START, keys.CHUNK_OFFSET]
 
-    def reset_state(self) -> None:
-        """Forget every queue (the next call replans every env)."""
-        self._chunk = self._noise = self._offset = None
-
-    def replan(self, mask: torch.Tensor) -> None:
-        """Force envs where ``mask`` is True to sample a new chunk at their next step."""
-        if self._offset is not None:
-            self._offset[mask] = self.execute_steps
+    def replan(self, td: TensorDictBase, mask: torch.Tensor) -> None:
+        """Make the envs where ``mask`` ``[B]`` is True sample a new chunk at their next step."""
+        offset = td.get(keys.CHUNK_OFFSET)
+        td.set(keys.CHUNK_OFFSET, torch.where(mask.reshape(offset.shape), torch.full_like(offset, self.execute_steps), offset))
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if td.batch_dims != 1:
             raise ValueError(f"ChunkExecutor needs a batched env (batch dims 1), got batch size {tuple(td.batch_size)}")
         n = td.batch_size[0]
-        if self._offset is None or self._offset.shape[0] != n:
-            self._offset = torch.full((n,), self.execute_steps, dtype=torch.long)
-        fresh = self._offset >= self.execute_steps
+        offset = td.get(keys.CHUNK_OFFSET, None)
+        offset = torch.full((n,), self.execute_steps, dtype=torch.long) if offset is None else offset.reshape(n).long()
+        fresh = offset >= self.execute_steps
         if keys.STEP_COUNT in td.keys():
-            fresh |= td.get(keys.STEP_COUNT).reshape(n) == 0
+            fresh = fresh | (td.get(keys.STEP_COUNT).reshape(n) == 0)
+        chunk, noise = td.get(keys.ACTION_CHUNK, None), td.get(keys.NOISE, None)
         if fresh.any():
-            sub = self.chunk_policy(td[fresh].select(keys.OBS))
-            if self._chunk is None or self._chunk.shape[0] != n:
-                self._chunk = sub.get(keys.ACTION_CHUNK).new_zeros(n, *sub.get(keys.ACTION_CHUNK).shape[1:])
-                self._noise = sub.get(keys.NOISE).new_zeros(n, *sub.get(keys.NOISE).shape[1:])  # the noise may be larger than the chunk
-            self._chunk[fresh] = sub.get(keys.ACTION_CHUNK)
-            self._noise[fresh] = sub.get(keys.NOISE)
-            self._offset[fresh] = 0
-        td.set(keys.ACTION, self._chunk[torch.arange(n), self._offset])
-        td.set(keys.NOISE, self._noise.clone())
+            sub = self.chunk_policy(td.select(keys.OBS)[fresh])
+            if bool(fresh.all()):
+                chunk, noise = sub.get(keys.ACTION_CHUNK), sub.get(keys.NOISE)
+            elif chunk is None or noise is None:
+                raise RuntimeError("ChunkExecutor: some envs continue a chunk the tensordict does not carry; add deployment_primer to the env")
+            else:  # new tensors: the collected data of earlier steps keeps its own
+                chunk, noise = chunk.clone(), noise.clone()
+                chunk[fresh] = sub.get(keys.ACTION_CHUNK).to(chunk.dtype)
+                noise[fresh] = sub.get(keys.NOISE).to(noise.dtype)
+            offset = torch.where(fresh, torch.zeros_like(offset), offset)
+        td.set(keys.ACTION, chunk[torch.arange(n), offset])
+        td.set(keys.ACTION_CHUNK, chunk)
+        td.set(keys.NOISE, noise)
         td.set(keys.CHUNK_START, fresh.unsqueeze(-1))
-        self._offset += 1
+        td.set(keys.CHUNK_OFFSET, (offset + 1).unsqueeze(-1))
         return td

@@ -1,0 +1,124 @@
+"""What any TorchRL env needs to run a deployed chunk policy: a step counter and the per-env state.
+
+The deployed policy (:class:`~fdtorchrl.policies.steered.ChunkExecutor`, inside an
+:class:`~fdtorchrl.operators.intervention.InterventionPolicy` during adaptation)
+keeps its per-env state in the tensordict: the chunk being played, its noise, how
+far into it the env is, and how long the operator still holds control.
+:func:`deployment_primer` declares that state in the env's specs (TorchRL's
+:class:`~torchrl.envs.TensorDictPrimer`), so the env resets it with each episode and
+carries it from one step to the next in any collector, worker or Ray actor.
+
+A user's env enters through :func:`check_env` (its specs against the base) and
+:class:`DeploymentEnv` (a picklable factory that batches copies of it and adds the
+transforms), which is what the session hands to TorchRL's collectors.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import torch
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, TensorDictPrimer, TransformedEnv
+
+from fdtorchrl import keys
+from fdtorchrl.policies.base import GenerativePolicy
+
+EnvFn = Callable[[], EnvBase]
+
+
+def deployment_primer(action_shape: tuple[int, int], noise_shape: tuple[int, ...]) -> TensorDictPrimer:
+    """A primer for the deployed policy's per-env state, for a base's ``action_shape`` and ``noise_shape``."""
+    long = {"shape": (1,), "dtype": torch.long}
+    return TensorDictPrimer(
+        Composite(
+            {
+                keys.ACTION_CHUNK: Unbounded(shape=tuple(action_shape)),
+                keys.NOISE: Unbounded(shape=tuple(noise_shape)),
+                keys.CHUNK_OFFSET: Unbounded(**long),
+                keys.TAKEOVER_LEFT: Unbounded(**long),
+                keys.TAKEOVER_AT: Unbounded(**long),
+            }
+        ),
+        expand_specs=True,
+    )
+
+
+def _has(spec, key) -> bool:
+    return key in spec.keys(True, True)
+
+
+def check_env_keys(env: EnvBase, *, name: str = "env") -> int:
+    """Check that ``env`` has what a session reads; returns the observation size.
+
+    An ``"observation"`` vector, an ``"action"`` vector and a boolean ``"success"`` (in the
+    observation or done specs). Each failure is one ``ValueError`` naming the spec.
+    """
+    obs_spec = env.full_observation_spec
+    if not _has(obs_spec, keys.OBS):
+        raise ValueError(f"{name} has no {keys.OBS!r} in its observation spec (keys: {sorted(map(str, obs_spec.keys(True, True)))}); rename it, e.g. with torchrl.envs.RenameTransform")
+    obs_shape = tuple(obs_spec[keys.OBS].shape[env.batch_dims :])
+    if len(obs_shape) != 1:
+        raise ValueError(f"{name}'s {keys.OBS!r} has shape {list(obs_shape)} per env, expected a vector [obs_dim]")
+    if not _has(env.full_action_spec, keys.ACTION) or len(env.full_action_spec[keys.ACTION].shape[env.batch_dims :]) != 1:
+        raise ValueError(f"{name} needs an {keys.ACTION!r} vector in its action spec (keys: {sorted(map(str, env.full_action_spec.keys(True, True)))})")
+    if not (_has(obs_spec, keys.SUCCESS) or _has(env.full_done_spec, keys.SUCCESS)):
+        raise ValueError(f"{name} reports no {keys.SUCCESS!r} (a bool per step, in its observation or done spec): success rates and successful chunks need it")
+    return obs_shape[0]
+
+
+def check_env(env: EnvBase, base: GenerativePolicy, *, name: str = "env") -> int:
+    """:func:`check_env_keys`, then the env against ``base``: its action size and observation size; returns the latter."""
+    obs_dim = check_env_keys(env, name=name)
+    act_dim = env.full_action_spec[keys.ACTION].shape[-1]
+    if act_dim != base.action_shape[1]:
+        raise ValueError(f"{name}'s {keys.ACTION!r} has {act_dim} dims, but the base's chunks have {base.action_shape[1]} (action_shape {list(base.action_shape)})")
+    try:
+        with torch.no_grad():
+            base.sample(torch.zeros(1, obs_dim), torch.zeros(1, *base.noise_shape))
+    except Exception as err:  # the base's own error, named
+        raise ValueError(f"the base cannot act on {name}'s observations of size {obs_dim}: {type(err).__name__}: {err}") from None
+    return obs_dim
+
+
+class DeploymentEnv:
+    """A picklable env factory: ``num_envs`` copies of the user's env, ready for a deployed policy.
+
+    Calls ``env_fn.batched(num_envs)`` when the factory has such a method (the built-in
+    task envs batch their copies in one vector env), else batches ``env_fn()`` copies
+    in a :class:`~torchrl.envs.SerialEnv`; then adds a
+    :class:`~torchrl.envs.StepCounter` if the env has none, and :func:`deployment_primer`.
+    The result is what TorchRL's collectors build in each worker.
+
+    Args:
+        env_fn: returns one unbatched TorchRL env (a callable, or an ``EnvCreator``).
+        base: the frozen base (for the state's shapes).
+
+    Keyword Args:
+        num_envs: copies per worker.
+        seed: ``env.set_seed(seed)`` after building (``None``: not seeded).
+        episode_rng_state: then restore the built-in task envs' episode generators to this
+            (:func:`~fdtorchrl.envs.common.episode_rng_state`), so the first episode is the one a
+            checkpointed session would have run next.
+    """
+
+    def __init__(self, env_fn: EnvFn, base: GenerativePolicy, *, num_envs: int = 1, seed: int | None = None, episode_rng_state: list | None = None):
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.env_fn, self.num_envs, self.seed, self.episode_rng_state = env_fn, num_envs, seed, episode_rng_state
+        self.action_shape, self.noise_shape = tuple(base.action_shape), tuple(base.noise_shape)
+
+    def __call__(self) -> TransformedEnv:
+        batched = getattr(self.env_fn, "batched", None)
+        env = batched(self.num_envs) if batched is not None else SerialEnv(self.num_envs, self.env_fn)
+        if env.batch_size != torch.Size([self.num_envs]):
+            raise ValueError(f"the env factory built an env of batch size {list(env.batch_size)}, expected [{self.num_envs}]: env_fn must return one unbatched env")
+        transforms = [] if _has(env.full_observation_spec, keys.STEP_COUNT) else [StepCounter()]
+        env = TransformedEnv(env, Compose(*transforms, deployment_primer(self.action_shape, self.noise_shape)))
+        if self.seed is not None:
+            env.set_seed(self.seed)
+        if self.episode_rng_state is not None:
+            from fdtorchrl.envs.common import set_episode_rng_state
+
+            set_episode_rng_state(env, self.episode_rng_state)
+        return env
+
