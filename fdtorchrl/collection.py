@@ -12,10 +12,11 @@
   running cluster (``None``: a local Ray instance of ``workers`` CPUs).
 
 Workers build their policy from a copy of the caller's (TorchRL's ``policy_factory``),
-with every :class:`torch.Generator` inside it reseeded per worker (:class:`WorkerPolicy`),
-so workers do not draw the same noise. After an update, :func:`sync_weights` sends only
-the part of the policy that training changed (TorchRL weight-sync schemes, by module
-path), e.g. the noise policy's few hundred kilobytes rather than the base. Episodes from
+with every :class:`torch.Generator` inside it reseeded per worker after the first
+(:class:`WorkerPolicy`), so workers do not draw the same noise. After an update,
+:func:`sync_weights` sends worker processes only the part of the policy that training
+changed (a TorchRL weight-sync scheme by module path: the noise policy, not the base);
+Ray actors get the whole policy (see :func:`sync_weights`). Episodes from
 workers arrive in the order they finish; a worker keeps collecting while the caller
 updates, so its next episode may start on weights one update old.
 """
@@ -24,7 +25,7 @@ from __future__ import annotations
 from typing import Any, Callable, Iterator, Sequence
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
@@ -74,14 +75,15 @@ class WorkerPolicy:
 
     Args:
         policy: the collection policy (pickled to the worker with the collector).
-        seed: base seed of this worker's generators.
+        seed: base seed of this worker's generators (``None``: keep the caller's states).
     """
 
-    def __init__(self, policy: nn.Module, seed: int):
+    def __init__(self, policy: nn.Module, seed: int | None):
         self.policy, self.seed = policy, seed
 
     def __call__(self, *args) -> nn.Module:
-        reseed(self.policy, self.seed)
+        if self.seed is not None:
+            reseed(self.policy, self.seed)
         return self.policy
 
 
@@ -113,7 +115,8 @@ def make_collector(
         sync_model_id: the module path (``"policy.<...>"``) whose weights :func:`sync_weights`
             sends to workers (``None``: nothing is synced).
         ray_address: an existing Ray cluster to join (``"ray"`` backend; ``None``: start a local one).
-        worker_seed: workers' generators are reseeded from ``worker_seed + 1000 * (i + 1)``.
+        worker_seed: worker ``i > 0`` reseeds its generators from ``worker_seed + 1000 * i``; worker 0
+            continues the caller's, so one worker replays what the in-process backend draws.
     """
     common = dict(
         frames_per_batch=frames_per_batch, total_frames=total_frames, trajs_per_batch=trajs_per_batch, exploration_type=exploration_type,
@@ -129,32 +132,55 @@ def make_collector(
     env_fns = list(env_fns)
     workers = len(env_fns)
     check_backend(backend, workers)
-    factories = [WorkerPolicy(policy, worker_seed + 1000 * (i + 1)) for i in range(workers)]
-    kwargs: dict[str, Any] = dict(policy=policy, policy_factory=factories, backend=backend, num_collectors=workers, sync=True)
+    factories = [WorkerPolicy(policy, None if i == 0 else worker_seed + 1000 * i) for i in range(workers)]
+    kwargs: dict[str, Any] = dict(policy_factory=factories, backend=backend, num_collectors=workers, sync=True)
     if backend == "process":
         # tensors reach spawned workers through files: the file-descriptor strategy failed to
         # map shared storages in this sandbox ("unable to resize file")
         torch.multiprocessing.set_sharing_strategy("file_system")
-        from torchrl.weight_update import MultiProcessWeightSyncScheme as Scheme
-    else:
-        from torchrl.weight_update import RayWeightSyncScheme as Scheme
+        from torchrl.weight_update import MultiProcessWeightSyncScheme
 
+        if sync_model_id is not None:  # the policy is then the weights' source, beside the workers' factories
+            kwargs.update(policy=policy, weight_sync_schemes={sync_model_id: MultiProcessWeightSyncScheme()})
+    else:
+        if total_frames < 0:  # the Ray collector stops at once on TorchRL's "endless" -1
+            common["total_frames"] = 2**62
         init = {"address": ray_address} if ray_address else {"num_cpus": workers, "include_dashboard": False}
-        kwargs["backend_options"] = {"ray_init_config": init, "remote_configs": {"num_cpus": 1}}
-    if sync_model_id is not None:
-        kwargs["weight_sync_schemes"] = {sync_model_id: Scheme()}
+        inner = {k: common.pop(k) for k in ("auto_register_policy_transforms", "use_buffers")}  # options of each remote collector
+        # an evaluation's actors reserve no CPU: they run while the training actors wait for the
+        # trainer (sync mode), and a reservation would leave them unscheduled beside those
+        cpus = 1 if exploration_type == ExplorationType.RANDOM else 0
+        kwargs["backend_options"] = {"ray_init_config": init, "remote_configs": {"num_cpus": cpus}, "collector_kwargs": inner}
+        # whole episodes differ in length from worker to worker: each batch then comes from one
+        kwargs["sync"] = trajs_per_batch is None
+        if sync_model_id is None:  # no weight sync at all: a second Ray collector's sync group would wait on the first's
+            kwargs["weight_sync_schemes"] = {}
     return Collector(env_fns, **kwargs, **common)
 
 
-def sync_weights(collector: Collector, model_id: str | None) -> None:
-    """Send the weights under ``model_id`` to the collector's workers (in-process: they are shared)."""
-    if model_id is not None and type(collector) is not Collector:
-        collector.update_policy_weights_(model_id=model_id)
+def sync_weights(collector: Collector, policy: nn.Module, model_id: str | None) -> int:
+    """Send the weights under ``model_id`` of ``policy`` to the collector's workers; returns the bytes sent per worker.
+
+    In-process they are shared: nothing is sent. Worker processes receive the submodule
+    ``model_id`` names (a weight-sync scheme by module path). Ray actors receive the whole
+    policy: TorchRL 0.15's Ray weight sync by module path timed out here (its gloo store),
+    and its default updater applies only a whole policy's weights.
+    """
+    if model_id is None or type(collector) is Collector:
+        return 0
+    if type(collector).__name__ == "RayCollector":
+        weights = TensorDict.from_module(policy)
+        collector.update_policy_weights_(weights)
+        return weights.bytes()
+    collector.update_policy_weights_(model_id=model_id)
+    part = policy.get_submodule(model_id.removeprefix("policy").lstrip("."))
+    return TensorDict.from_module(part).bytes()
 
 
 def episodes(collector: Collector) -> Iterator[TensorDictBase]:
     """Complete episodes ``[1, T]`` from a collector built with ``trajs_per_batch``, padding removed."""
     for batch in collector:
+        batch = batch.reshape(-1, batch.shape[-1])  # the Ray collector keeps the env's batch dimension
         mask = batch.get(("collector", "mask"), None)
         for i in range(batch.batch_size[0]):
             ep = batch[i : i + 1]

@@ -104,7 +104,10 @@ def evaluate(
     try:
         rollout = next(iter(collector))
     finally:
-        collector.shutdown(close_env=backend != "direct")
+        if backend == "direct":
+            collector.shutdown(close_env=False)  # the env serves every evaluation
+        else:
+            collector.shutdown()
     seconds = time.perf_counter() - start
     rollout = rollout.reshape(-1, rollout.shape[-1])[:episodes]
     first: dict[int, bool] = {}

@@ -107,8 +107,8 @@ class ExperimentConfig:
         check_backend(self.backend, self.workers)
         if self.operator == "keyboard" and self.backend != "direct":
             raise ValueError(f"a person at the keyboard operates in this process: operator='keyboard' needs backend='direct', got {self.backend!r}")
-        if self.frames_per_batch is not None and self.frames_per_batch < 1:
-            raise ValueError(f"frames_per_batch must be >= 1 or None, got {self.frames_per_batch}")
+        if self.frames_per_batch is not None and (self.frames_per_batch < 1 or self.frames_per_batch % self.workers):
+            raise ValueError(f"frames_per_batch must be a positive multiple of workers={self.workers} or None, got {self.frames_per_batch}")
         if self.operator not in ("scripted", "replay", "keyboard"):
             raise ValueError(f"operator must be 'scripted', 'replay' or 'keyboard', got {self.operator!r}")
         if self.logger and self.logger not in _LOGGER_PACKAGES:

@@ -65,7 +65,7 @@ log = logging.getLogger(__name__)
 EPISODES = "episodes.jsonl"
 BASE = "base.pt"
 FORMAT = 1
-_TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "rejected", "corrections", "autonomous", "env_steps")
+_TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "rejected", "corrections", "autonomous", "env_steps", "sync_bytes")
 
 
 def config_from_dict(d: dict[str, Any]) -> ExperimentConfig:
@@ -206,7 +206,7 @@ class Session:
             stream = episodes(collector) if collector is not None else iter(())
             for episode in bar:
                 step_metrics = self._episode(next(stream))
-                sync_weights(collector, self.sync_model_id)
+                self.totals["sync_bytes"] += sync_weights(collector, self.behaviour, self.sync_model_id)
                 self.episode = episode
                 if cfg.backend == "direct":  # where the next episode's initial state was drawn from
                     self._env_rng = _episode_rng_state(collector.env)

@@ -1,0 +1,116 @@
+"""A user's own base, env and operator through ``Session.create(...).run()``, on TorchRL's collectors."""
+import dataclasses
+import os
+import re
+from pathlib import Path
+
+import pytest
+import torch
+
+from conftest import LinearFieldPolicy
+from fdtorchrl import keys
+from fdtorchrl.algorithms import build, make_config
+from fdtorchrl.collection import make_collector
+from fdtorchrl.envs.deployment import DeploymentEnv
+from fdtorchrl.experiment import ExperimentConfig
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.policies.steered import ChunkExecutor
+from fdtorchrl.session import Session
+from user_env import GoalOperator, PointEnv
+
+
+def point_config(tmp_path, **overrides) -> ExperimentConfig:
+    settings = dict(
+        task="point", episodes=3, eval_every=3, eval_episodes=3, max_episode_steps=30, disagreement_threshold=0.3, takeover_steps=8,
+        algo={"updates_per_episode": 3, "batch_size": 8, "hidden": 16, "successful_only": False, "max_noise_sq_norm": None, "max_recon_error": 1.0},
+        run_dir=str(tmp_path / "run"), progress=False, logger="",
+    )
+    return ExperimentConfig(**{**settings, **overrides})
+
+
+def test_a_users_own_base_env_and_operator_adapt_end_to_end(tmp_path):
+    base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
+    before = [p.clone() for p in base.parameters()]
+    metrics = Session.create(point_config(tmp_path), base=base, env_fn=PointEnv, operator=GoalOperator()).run()
+    t = metrics["totals"]
+    assert t["updates"] == 9 and t["corrections"] > 0 and t["kept"] > 0  # every episode's optimiser steps ran
+    assert t["env_steps"] > 0 and len(metrics["evaluations"]) == 2
+    weights = safe_torch_load(tmp_path / "run" / "noise_policy.pt")["state_dict"]
+    last = [k for k in weights if k.startswith("mlp.") and k.endswith("weight")][-1]
+    assert weights[last].abs().sum() > 0  # the zero-initialised output layer was trained
+    assert all(torch.equal(a, b) for a, b in zip(before, base.parameters()))  # the base is frozen, bit for bit
+
+
+def test_the_session_checks_a_users_env_before_any_work(tmp_path):
+    from torchrl.envs import RenameTransform, TransformedEnv
+
+    base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=3)  # 3 action dims, the env has 2
+    with pytest.raises(ValueError, match="'action' has 2 dims, but the base's chunks have 3"):
+        Session.create(point_config(tmp_path), base=base, env_fn=PointEnv, operator=GoalOperator())
+    renamed = lambda: TransformedEnv(PointEnv(), RenameTransform([keys.OBS], ["obs"]))  # noqa: E731
+    with pytest.raises(ValueError, match="has no 'observation' in its observation spec"):
+        Session.create(point_config(tmp_path), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=renamed)
+    with pytest.raises(KeyError, match="unknown algorithm 'nope'"):
+        Session.create(point_config(tmp_path, algorithm="nope"), base=base, env_fn=PointEnv)
+    with pytest.raises(TypeError, match="has no field"):
+        Session.create(point_config(tmp_path, algo={"lr_typo": 1.0}), base=base, env_fn=PointEnv)
+    assert not (tmp_path / "run").exists()  # nothing written for a refused run
+
+
+def test_dsrl_explores_while_collecting_and_acts_by_its_mode_in_evaluation(tmp_path):
+    """Every observation of a still point is the same: collection must still draw different noise."""
+    base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
+    adapter = build("dsrl", base, obs_dim=4, config=make_config("dsrl", hidden=16))
+    collector = make_collector(DeploymentEnv(lambda: PointEnv(still=True), base, seed=0), ChunkExecutor(adapter.actor, execute_steps=4))
+    try:
+        episode = next(iter(collector))
+    finally:
+        collector.shutdown()
+    obs, noise = episode.get(keys.OBS)[0], episode.get(keys.NOISE)[0]
+    starts = episode.get(keys.CHUNK_START)[0, :, 0]
+    assert torch.equal(obs[0], obs[-1])
+    chunk_noise = noise[starts]
+    assert chunk_noise.shape[0] >= 2 and not torch.equal(chunk_noise[0], chunk_noise[1])  # two actions for one observation differ
+
+    from fdtorchrl.evaluation import Evaluation
+
+    evaluation = Evaluation(lambda: PointEnv(still=True), base, episodes=2, seed=0, execute_steps=4, max_steps=8)
+    results = [evaluation.run(adapter.actor) for _ in range(2)]
+    assert results[0].successes == results[1].successes  # the mode: deterministic
+
+
+def test_readme_recipe_runs_as_written(tmp_path, monkeypatch):
+    readme = (Path(__file__).parents[1] / "README.md").read_text()
+    block = re.search(r"<!-- user-recipe -->\s*```python\n(.*?)```", readme, re.S)
+    assert block is not None, "README.md lost its user-recipe block"
+    lines = block.group(1).strip().splitlines()
+    assert 15 <= len(lines) <= 32
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(block.group(1), "README.md", "exec"), scope)  # noqa: S102  (our own README)
+    assert scope["metrics"]["totals"]["updates"] > 0
+
+
+def test_a_session_on_local_ray_matches_the_in_process_one(tmp_path, monkeypatch):
+    """One Ray worker replays the in-process session exactly; two workers run the same recipe."""
+    pytest.importorskip("ray", reason="the ray extra is part of the README install; CI installs it")
+    import ray
+
+    here = Path(__file__).parent
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(here), str(here.parent), os.environ.get("PYTHONPATH", "")]))  # the workers import user_env
+    runs = {}
+    try:
+        for backend, workers in (("direct", 1), ("ray", 1), ("ray", 2)):
+            cfg = point_config(tmp_path, run_dir=str(tmp_path / f"{backend}-{workers}"), backend=backend, workers=workers, frames_per_batch=workers)
+            base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
+            runs[backend, workers] = Session.create(cfg, base=base, env_fn=PointEnv, operator=GoalOperator()).run()
+    finally:
+        ray.shutdown()
+    direct, one, two = runs["direct", 1], runs["ray", 1], runs["ray", 2]
+    same = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "corrections", "autonomous", "env_steps")
+    assert {k: one["totals"][k] for k in same} == {k: direct["totals"][k] for k in same}  # the same stored chunks
+    assert [e["successes"] for e in one["evaluations"]] == [e["successes"] for e in direct["evaluations"]]  # the same evaluation
+    assert direct["totals"]["sync_bytes"] == 0 < one["totals"]["sync_bytes"]  # in-process nothing is sent; Ray gets the weights
+    # two workers collect other episodes (worker 1's env and generators are seeded apart), with as many updates
+    assert two["totals"]["updates"] == direct["totals"]["updates"] and two["totals"]["env_steps"] > 0
+    assert [len(e["successes"]) for e in two["evaluations"]] == [3, 3]
