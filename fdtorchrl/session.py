@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 from contextlib import closing
@@ -51,7 +52,7 @@ from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
 from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success
-from fdtorchrl.io import CHECKPOINT, CONFIG, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, RunLock, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, safe_torch_load
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
@@ -81,9 +82,9 @@ class Session:
 
     def __init__(
         self, cfg: ExperimentConfig, run_dir: Path, state: dict[str, Any] | None = None, *, base: GenerativePolicy | None = None,
-        env_fn: EnvFn | None = None, operator: Operator | None = None,
+        env_fn: EnvFn | None = None, operator: Operator | None = None, lock: RunLock | None = None,
     ):
-        self.cfg, self.run_dir = cfg, run_dir
+        self.cfg, self.run_dir, self.lock = cfg, run_dir, lock
         torch.set_num_threads(cfg.torch_threads)
         self.base = resolve_base(cfg, base)
         self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
@@ -166,13 +167,18 @@ class Session:
         if cfg.base_path is None and base.family in FAMILIES:  # resume loads the very same base back
             atomic_torch_save(base.checkpoint(), run_dir / BASE)
             cfg = dataclasses.replace(cfg, base_path=str(run_dir / BASE))
-        atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
-        return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator)
+        lock = RunLock(run_dir).acquire()
+        try:
+            atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
+            return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator, lock=lock)
+        except BaseException:
+            lock.release()
+            raise
 
     @classmethod
     def open(
         cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None, base: GenerativePolicy | None = None,
-        env_fn: EnvFn | None = None, operator: Operator | None = None,
+        env_fn: EnvFn | None = None, operator: Operator | None = None, restart: bool = False,
     ) -> "Session":
         """Continue the session in ``run_dir`` from its last checkpoint (from the start if it has none).
 
@@ -180,10 +186,19 @@ class Session:
         inverter or its filters, then :meth:`reinvert`). A session created with a user's env
         or operator needs them again (``env_fn``, ``operator``); its base is read back from
         ``config.json``'s ``base_path`` unless ``base`` is given.
+
+        One process at a time: the run directory is locked (:class:`~fdtorchrl.io.RunLock`)
+        until :meth:`close`, and a second process is refused, naming the holder. Episodes or
+        buffers without a checkpoint are refused (a deleted ``session.pt`` must not silently
+        start over); ``restart=True`` deletes them and starts from episode 0 on purpose.
         """
         run_dir = Path(run_dir)
         if not (run_dir / CONFIG).is_file():
             raise FileNotFoundError(f"{run_dir} holds no session: {CONFIG} is missing")
+        refuse_if_in_use(run_dir)  # reads only: a refused command changes no byte
+        leftovers = [] if (run_dir / CHECKPOINT).exists() else [p for p in (run_dir / EPISODES, run_dir / "buffers") if p.exists()]
+        if leftovers and not restart:
+            raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(p.name for p in leftovers)}: refusing to start over (restart on purpose with --restart)")
         cfg = config_from_dict(load_config_json(run_dir / CONFIG))
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
         state = safe_torch_load(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
@@ -191,7 +206,14 @@ class Session:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
             check_buffers(run_dir / "buffers", state["adapter"])  # reads only: nothing is written for a damaged run
-        return cls(cfg, run_dir, state, base=base, env_fn=env_fn, operator=operator)
+        lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
+        try:
+            for p in leftovers:  # restart=True
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
+            return cls(cfg, run_dir, state, base=base, env_fn=env_fn, operator=operator, lock=lock)
+        except BaseException:
+            lock.release()
+            raise
 
     # --- the loop ------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -223,6 +245,9 @@ class Session:
                         f.write(json.dumps({"episode": episode, **step_metrics, "totals": self.totals}) + "\n")
                     self.save()
                 bar.set_postfix(sr=self.evals[-1]["success_rate"], interventions=self.totals["intervened_episodes"])
+        except BaseException:
+            self.close()  # a crashed session lets the next process in
+            raise
         finally:
             if collector is not None:
                 collector.shutdown()
@@ -330,7 +355,28 @@ class Session:
         return metrics
 
     def close(self) -> None:
+        """Close the evaluation envs and release the run directory's lock."""
         self.evaluation.close()
+        if self.lock is not None:
+            self.lock.release()
+
+
+def refuse_if_in_use(run_dir: Path) -> None:
+    """Raise :class:`~fdtorchrl.io.RunDirError` naming the process that holds ``run_dir``'s lock; writes nothing."""
+    import fcntl
+    import os
+
+    path = run_dir / RunLock.FILE
+    if not path.is_file():
+        return
+    fd = os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        holder = os.pread(fd, 64, 0).decode("ascii", "replace").strip() or "unknown"
+        raise RunDirError(path, f"the run directory is in use by process {holder}; wait for it to finish or stop it") from None
+    finally:
+        os.close(fd)
 
 
 def resolve_base(cfg: ExperimentConfig, base: GenerativePolicy | None) -> GenerativePolicy:

@@ -30,6 +30,8 @@ class Resume:
     """Continue a killed session from its last checkpoint (at most the episode in progress is lost)."""
 
     run_dir: RunDir
+    restart: bool = False
+    """start over from episode 0, deleting the episodes and buffers of a session that has no checkpoint"""
 
 
 @dataclass
@@ -70,7 +72,7 @@ def main(argv: list[str]) -> None:
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
     with exit_on_error(OSError):  # no session there, or one of another format
-        session = Session.open(command.run_dir, algo=algo)
+        session = Session.open(command.run_dir, algo=algo, **({"restart": True} if isinstance(command, Resume) and command.restart else {}))
     if isinstance(command, Resume):
         print(format_summary(session.run()))
     else:

@@ -137,3 +137,27 @@ def _attr(obj, path):
     for part in path.split("."):
         obj = getattr(obj, part)
     return obj
+
+
+def _snapshot(run_dir: Path) -> dict:
+    return {p.relative_to(run_dir): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file() and p.name != "session.lock"}
+
+
+def test_one_process_at_a_time_and_a_missing_checkpoint_is_refused_not_restarted(tmp_path, reference):
+    from fdtorchrl.io import RunDirError
+
+    run_dir = tmp_path / "reference"
+    first = Session.open(run_dir)  # holds the lock until closed
+    try:
+        with pytest.raises(RunDirError, match=f"in use by process {os.getpid()}"):
+            Session.open(run_dir)
+    finally:
+        first.close()
+    (run_dir / CHECKPOINT).unlink()
+    before = _snapshot(run_dir)
+    with pytest.raises(RunDirError, match="session.pt: missing, beside episodes.jsonl, buffers: refusing to start over"):
+        Session.open(run_dir)
+    assert _snapshot(run_dir) == before  # a refused resume changes no byte
+    restarted = Session.open(run_dir, restart=True)
+    assert restarted.episode == 0 and not (run_dir / "episodes.jsonl").exists()
+    restarted.close()
