@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
@@ -148,7 +149,8 @@ class Session:
 
     def _episode(self) -> dict[str, float]:
         self.behaviour.reset_state()
-        rollout = self.train_env.rollout(self.cfg.max_episode_steps, self.behaviour, break_when_any_done=True)
+        with set_exploration_type(ExplorationType.RANDOM):  # training data explores (rollout sets no type); evaluation stays DETERMINISTIC
+            rollout = self.train_env.rollout(self.cfg.max_episode_steps, self.behaviour, break_when_any_done=True)
         self.totals["env_steps"] += rollout.numel()
         if keys.INTERVENED in rollout.keys():
             steps = int(rollout.get(keys.INTERVENED).sum())
