@@ -3,6 +3,7 @@
     python benchmarks/method_comparison.py --quick      # 2 tasks x 1 seed x 10 episodes, a few minutes per method
     python benchmarks/method_comparison.py              # 6 tasks x 7 methods x 3 seeds x 50 episodes
     python benchmarks/method_comparison.py --tasks assembly-v3 --methods flowdagger dsrl --seeds 0
+    python benchmarks/method_comparison.py --methods dsrl dsrl_sb3 --keep-committed   # re-run two columns, keep the rest
 
 Each (task, method, seed) cell is one main-job run (``dsrl_sb3``: stable-baselines3's
 SAC on the same noise-space env, the cross-check of our DSRL) with the task's
@@ -11,14 +12,24 @@ same fixed evaluation episodes. A finished cell is read back from its run
 directory, so the benchmark resumes where it stopped. Writes
 benchmarks/results/method_comparison[_quick].{md,json} and a learning-curve
 PNG (mean over seeds, min/max shaded).
+
+``--keep-committed`` re-runs only ``--methods`` and takes every other column's
+cells from the committed ``results/method_comparison.json`` (a machine without
+their run directories); the table says which columns were re-run when, with
+which library commit, and whether the re-run cells' base SR matches the kept
+ones'. ``--finished-only`` builds the tables from finished runs without running
+any (a partial table while cells still run elsewhere).
 """
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
+import time
 from pathlib import Path
 
-from _common import RESULTS, quiet, run_cell, task_base, write
+from _common import RESULTS, finished_run, quiet, run_cell, task_base, write
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
@@ -32,7 +43,12 @@ VARIANTS = {
 CURVES = ["flowdagger", "flowdagger_nofilter", "residual_dagger", "dsrl", "dsrl_sb3"]
 
 
-def run_method(cfg: ExperimentConfig, log_line: str) -> dict:
+def run_method(cfg: ExperimentConfig, log_line: str, *, finished_only: bool = False) -> dict:
+    if finished_only:
+        saved = finished_run(cfg)
+        if saved is None:
+            raise SystemExit(f"--finished-only: no finished run with these settings in {cfg.run_dir}")
+        return saved
     if cfg.algorithm == "dsrl_sb3":
         from sb3_dsrl import run_sb3_cell
 
@@ -85,6 +101,60 @@ def verdicts(cells: dict, tasks: list[str], methods: list[str], avg: dict, base_
     return out
 
 
+def committed(name: str) -> tuple[dict, dict]:
+    """The committed results' cells, ``(task, method) -> runs``, and where each came from."""
+    path = RESULTS / f"{name}.json"
+    if not path.is_file():
+        raise SystemExit(f"--keep-committed: no committed results at {path}")
+    old = json.loads(path.read_text())
+    cells = {(c["task"], c["method"]): c["runs"] for c in old["cells"]}
+    origin = {(c["task"], c["method"]): c.get("origin", f"run {old['machine']['date']}") for c in old["cells"]}
+    return cells, origin
+
+
+def library_commit() -> str:
+    """The last commit that changed ``fdtorchrl/`` (with ``+dirty`` if it has uncommitted changes)."""
+    root = Path(__file__).parent.parent
+    git = ["git", "-C", str(root)]
+    try:
+        sha = subprocess.run([*git, "log", "-1", "--format=%h", "--", "fdtorchrl"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run([*git, "status", "--porcelain", "--", "fdtorchrl"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("+dirty" if dirty else "")
+
+
+def rerun_notes(cells: dict, kept: dict, tasks: list[str], rerun: list[str], origin: dict, when: list[float]) -> list[str]:
+    """What was re-run, when, with which code; whether the re-run cells adapted the same bases as the kept ones."""
+    days = sorted({time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime(t)) for t in (min(when), max(when))})
+    kept_from = sorted({origin[k] for k in kept if k[0] in tasks})
+    out = [
+        f"Columns {', '.join(f'`{m}`' for m in rerun)} re-run (cells finished {' to '.join(days)}), library code of commit `{library_commit()}`; "
+        f"the other columns are the committed cells ({'; '.join(kept_from)}).",
+    ]
+    ref = next(m for m in METHODS if (tasks[0], m) in kept)
+    diff = []
+    for t in tasks:
+        old_base = {r["seed"]: r["base_sr"] for r in kept[(t, ref)]}
+        for m in rerun:
+            diff += [f"{t} seed {r['seed']} ({m}: {r['base_sr']:.2f} vs {old_base[r['seed']]:.2f})" for r in cells[(t, m)] if r["seed"] in old_base and r["base_sr"] != old_base[r["seed"]]]
+    n = sum(len(cells[(t, m)]) for t in tasks for m in rerun)
+    if diff:
+        out.append(
+            f"The re-run cells' base SR differs from the kept cells' (`{ref}`) on {len(diff)} of {n} runs: {', '.join(diff)}. There the re-run cells adapted "
+            "another base than the kept cells (pretrained on this machine from the same settings; see benchmarks/README.md on `PIPELINE_VERSION`): "
+            "compare them with the kept columns by their gain over their own base (table below), not by SR."
+        )
+    else:
+        out.append(f"The re-run cells' base SR equals the kept cells' (`{ref}`) on all {n} runs (same bases, same evaluation episodes).")
+    mean = statistics.mean
+    out += ["", "| task | base of the re-run cells | " + " | ".join(f"{m} (Δ own base)" for m in rerun) + " |", "|---|---|" + "---|" * len(rerun)]
+    for t in tasks:
+        b = mean(r["base_sr"] for r in cells[(t, rerun[0])])
+        out.append(f"| {t} | {b:.2f} | " + " | ".join(f"{mean(r['adapted_sr'] for r in cells[(t, m)]):.2f} ({mean(r['gain'] for r in cells[(t, m)]):+.2f})" for m in rerun) + " |")
+    return out + [""]
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--tasks", nargs="+", default=None)
@@ -95,14 +165,19 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=25)
     p.add_argument("--quick", action="store_true", help="2 tasks, 1 seed, 10 episodes, 10 evaluation episodes")
     p.add_argument("--runs", default="runs/benchmark-method-comparison")
+    p.add_argument("--keep-committed", action="store_true", help="run only --methods; every other column from the committed results json")
+    p.add_argument("--finished-only", action="store_true", help="read finished runs back, run none (an unfinished cell is an error)")
     args = p.parse_args()
     quick = args.quick
     tasks = args.tasks or (TASKS[:2] if quick else TASKS)
     seeds = args.seeds or ([0] if quick else [0, 1, 2])
     episodes = args.episodes or (10 if quick else 50)
     eval_every, eval_episodes = (5, 10) if quick else (args.eval_every, args.eval_episodes)
+    name = "method_comparison" + ("_quick" if quick else "")
+    kept, origin = committed(name) if args.keep_committed else ({}, {})
     quiet()
     cells: dict[tuple[str, str], list[dict]] = {}
+    when: list[float] = []
     total, n = len(tasks) * len(args.methods) * len(seeds), 0
     for task in tasks:
         for seed in seeds:
@@ -113,40 +188,60 @@ def main() -> None:
                     task=task, algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
                     base=task_base(task), progress=False, run_dir=str(Path(args.runs) / f"{task}-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
                 )
-                cells.setdefault((task, method), []).append(run_method(cfg, log_line=f"[{n}/{total}] {task} {method} seed {seed}: "))
+                cells.setdefault((task, method), []).append(run_method(cfg, log_line=f"[{n}/{total}] {task} {method} seed {seed}: ", finished_only=args.finished_only))
+                when.append((Path(cfg.run_dir) / "metrics.json").stat().st_mtime)
+    methods = list(args.methods)
+    notes: list[str] = []
+    if args.keep_committed:
+        others = {k: [r for r in v if r["seed"] in seeds] for k, v in kept.items() if k[1] not in args.methods}  # the table's seeds
+        methods = [m for m in METHODS if m in args.methods or all((t, m) in others for t in tasks)]
+        notes = rerun_notes(cells, others, tasks, list(args.methods), origin, when)
+        if not quick and set(tasks) != set(TASKS):
+            missing = [t for t in TASKS if t not in tasks]
+            notes.insert(0, f"**Coverage: {len(tasks)} of {len(TASKS)} tasks.** The rows of {', '.join(missing)} are left out until their re-run cells finish "
+                         "(their committed cells stay in the json, each with its `origin`).")
+        stamp = f"re-run, cells finished by {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime(max(when)))}, library commit {library_commit()}"
+        origin = {**origin, **{k: stamp for k in cells}}
+        stored = {**kept, **cells}  # the re-run cells replace their committed ones; every other committed cell stays
+        cells = {**others, **cells}
+    else:
+        stored = cells
 
     mean = statistics.mean
-    base_sr = {t: mean(m["base_sr"] for m in cells[(t, args.methods[0])]) for t in tasks}
+    base_sr = {t: mean(m["base_sr"] for m in cells[(t, methods[0])]) for t in tasks}
     lines = [
         f"Every method adapts the task's frozen base from {episodes} additional episodes (SFT: {episodes} offline scripted demos), "
         f"seeds {seeds}, {eval_episodes} fixed evaluation episodes; success rate after adaptation, mean over seeds. **Bold**: best per task.",
         "",
-        "| task | base | " + " | ".join(args.methods) + " |",
-        "|---|---|" + "---|" * len(args.methods),
+        *notes,
+        "| task | base | " + " | ".join(methods) + " |",
+        "|---|---|" + "---|" * len(methods),
     ]
     means = {}
     for task in tasks:
-        row = {k: mean(m["adapted_sr"] for m in cells[(task, k)]) for k in args.methods}
+        row = {k: mean(m["adapted_sr"] for m in cells[(task, k)]) for k in methods}
         means[task] = row
         best = max(row.values())
         lines.append(f"| {task} | {base_sr[task]:.2f} | " + " | ".join((f"**{v:.2f}**" if v == best else f"{v:.2f}") for v in row.values()) + " |")
-    avg = {k: mean(means[t][k] for t in tasks) for k in args.methods}
+    avg = {k: mean(means[t][k] for t in tasks) for k in methods}
     base_avg = mean(base_sr.values())
     lines.append("| **mean** | " + f"{base_avg:.2f} | " + " | ".join(f"{v:.2f}" for v in avg.values()) + " |")
     lines.append("| **Δ vs base** | | " + " | ".join(f"{v - base_avg:+.2f}" for v in avg.values()) + " |")
-    lines += verdicts(cells, tasks, args.methods, avg, base_avg)
+    lines += verdicts(cells, tasks, methods, avg, base_avg)
     lines += [
         "",
         "| method | wall time per run (s, mean) | env steps per run (adaptation) | gradient updates per run |",
         "|---|---|---|---|",
     ]
-    for k in args.methods:
+    for k in methods:
         runs = [m for t in tasks for m in cells[(t, k)]]
         lines.append(f"| {k} | {mean(m['wall_time_s'] for m in runs):.0f} | {mean(m['totals'].get('env_steps', 0) for m in runs):.0f} | {mean(m['totals'].get('updates', 0) for m in runs):.0f} |")
-    name = "method_comparison" + ("_quick" if quick else "")
     plot_curves(cells, tasks, RESULTS / f"{name}_curves.png")
     lines += ["", f"Learning curves: `{name}_curves.png` (mean over seeds, min/max shaded)."]
-    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
+    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in stored.items()]}
+    if args.keep_committed:  # every committed cell stays in the json (other tasks too), each saying where it came from
+        for c in payload["cells"]:
+            c["origin"] = origin[(c["task"], c["method"])]
     write(name, payload, "\n".join(lines))
 
 
