@@ -16,8 +16,8 @@ PNG (mean over seeds, min/max shaded).
 ``--keep-committed`` re-runs only ``--methods`` and takes every other column's
 cells from the committed ``results/method_comparison.json`` (a machine without
 their run directories); the table says which columns were re-run when, with
-which library commit, and whether the re-run cells' base SR matches the kept
-ones'. ``--finished-only`` builds the tables from finished runs without running
+which library commit, and whether the re-run cells' base evaluation matches
+the kept ones' episode by episode. ``--finished-only`` builds the tables from finished runs without running
 any (a partial table while cells still run elsewhere).
 """
 from __future__ import annotations
@@ -134,19 +134,22 @@ def rerun_notes(cells: dict, kept: dict, tasks: list[str], rerun: list[str], ori
     ]
     ref = next(m for m in METHODS if (tasks[0], m) in kept)
     diff = []
-    for t in tasks:
-        old_base = {r["seed"]: r["base_sr"] for r in kept[(t, ref)]}
+    for t in tasks:  # the base's evaluation, episode by episode: equal SR can hide another base
+        old_base = {r["seed"]: r["evaluations"][0] for r in kept[(t, ref)]}
         for m in rerun:
-            diff += [f"{t} seed {r['seed']} ({m}: {r['base_sr']:.2f} vs {old_base[r['seed']]:.2f})" for r in cells[(t, m)] if r["seed"] in old_base and r["base_sr"] != old_base[r["seed"]]]
+            diff += [
+                f"{t} seed {r['seed']} ({m}: SR {r['base_sr']:.2f} vs {old_base[r['seed']]['success_rate']:.2f})"
+                for r in cells[(t, m)] if r["seed"] in old_base and r["evaluations"][0]["successes"] != old_base[r["seed"]]["successes"]
+            ]
     n = sum(len(cells[(t, m)]) for t in tasks for m in rerun)
     if diff:
         out.append(
-            f"The re-run cells' base SR differs from the kept cells' (`{ref}`) on {len(diff)} of {n} runs: {', '.join(diff)}. There the re-run cells adapted "
+            f"The re-run cells' base evaluation (per-episode successes) differs from the kept cells' (`{ref}`) on {len(diff)} of {n} runs: {', '.join(diff)}. There the re-run cells adapted "
             "another base than the kept cells (pretrained on this machine from the same settings; see benchmarks/README.md on `PIPELINE_VERSION`): "
             "compare them with the kept columns by their gain over their own base (table below), not by SR."
         )
     else:
-        out.append(f"The re-run cells' base SR equals the kept cells' (`{ref}`) on all {n} runs (same bases, same evaluation episodes).")
+        out.append(f"The re-run cells' base evaluation (per-episode successes) equals the kept cells' (`{ref}`) on all {n} runs.")
     mean = statistics.mean
     out += ["", "| task | base of the re-run cells | " + " | ".join(f"{m} (Δ own base)" for m in rerun) + " |", "|---|---|" + "---|" * len(rerun)]
     for t in tasks:
