@@ -3,7 +3,7 @@
     python benchmarks/eval_throughput.py [--task assembly-v3] [--envs 25] [--steps 300]
 
 Raw: MetaWorld's env stepped directly with random actions, one env, no TorchRL.
-Evaluation: ``fdtorchrl.evaluation.evaluate`` with the default base policy on a
+Evaluation: ``fdtorchrl.evaluation.Evaluation`` (a TorchRL collector) with the default base policy on a
 batched TorchRL env (one copy per evaluation episode, one policy call per
 chunk for the whole batch).
 """
@@ -16,8 +16,9 @@ import numpy as np
 import torch
 
 from _common import quiet, write
-from fdtorchrl.envs.metaworld import MetaWorldTask, make_metaworld_env
-from fdtorchrl.evaluation import evaluate
+from fdtorchrl.envs import TaskEnv
+from fdtorchrl.envs.metaworld import MetaWorldTask
+from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.steered import SteeredPolicy
 from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
@@ -42,11 +43,11 @@ def main() -> None:
     args = p.parse_args()
     quiet()
     base = load_or_pretrain(PretrainConfig(task=args.task), progress=False)
-    env = make_metaworld_env(args.task, num_envs=args.envs, max_episode_steps=args.steps)
+    evaluation = Evaluation(TaskEnv(args.task, max_episode_steps=args.steps), base, episodes=args.envs, seed=10_000, execute_steps=4, max_steps=args.steps)
     policy = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0)))
-    evaluate(policy, env, seed=0, execute_steps=4, max_steps=20)  # warm-up
+    evaluation.run(policy)  # warm-up
     raw = raw_steps_per_second(args.task, 3000)
-    res = evaluate(policy, env, seed=10_000, execute_steps=4, max_steps=args.steps)
+    res = evaluation.run(policy)
     lines = [
         f"`{args.task}`: {args.envs} evaluation episodes of up to {args.steps} steps, default base, 4 actions per chunk.",
         "",

@@ -27,12 +27,13 @@ import torch
 from _common import expert_chunk_set, quiet, task_base, write
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import correction_chunks
-from fdtorchrl.envs.metaworld import make_metaworld_env
 from fdtorchrl.inversion.solvers import INVERTERS, anderson, euler_reverse, fixed_point, optimize, trajectory_fixed_point
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.gating import DisagreementGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import MetaWorldExpert
+from fdtorchrl.envs import TaskEnv
+from fdtorchrl.envs.deployment import DeploymentEnv
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import load_or_pretrain
 
@@ -81,8 +82,7 @@ def measure(fn, base, cond, actions, *, repeats: int, singles: int) -> dict:
 
 
 def correction_set(task, base, *, episodes: int, seed: int):
-    env = make_metaworld_env(task, num_envs=episodes)
-    env.set_seed(seed)
+    env = DeploymentEnv(TaskEnv(task), base, num_envs=episodes, seed=seed)()  # carries the deployed policy's per-env state
     actor = ChunkExecutor(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed))), execute_steps=4)
     behaviour = InterventionPolicy(actor, MetaWorldExpert(task), DisagreementGate(threshold=0.5), takeover_steps=16)
     with torch.no_grad():

@@ -24,9 +24,9 @@ from tensordict.nn import TensorDictModuleBase
 from _common import finished_run
 from fdtorchrl import keys
 from fdtorchrl.algorithms.dsrl import DSRLConfig
-from fdtorchrl.envs.metaworld import make_metaworld_env
+from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.noise_space import NoiseSpaceGym
-from fdtorchrl.evaluation import evaluate
+from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.io import atomic_json_dump
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -60,10 +60,11 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
     torch.set_num_threads(cfg.torch_threads)
     run_dir.mkdir(parents=True, exist_ok=True)
     base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=False)
-    eval_env = make_metaworld_env(cfg.task, num_envs=cfg.eval_episodes, max_episode_steps=cfg.max_episode_steps)
+    evaluation = Evaluation(TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps), base, episodes=cfg.eval_episodes, seed=cfg.eval_seed,
+                            execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)  # the session's own evaluation
 
     def eval_point(actor, episode: int) -> dict:
-        res = evaluate(actor, eval_env, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        res = evaluation.run(actor)
         return {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
 
     base_eval = eval_point(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed))), 0)
@@ -90,6 +91,6 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
         "wall_time_s": time.perf_counter() - t_start, "settings": dataclasses.asdict(cfg), "run_dir": str(run_dir),
     }
     atomic_json_dump(metrics, run_dir / "metrics.json")
-    eval_env.close()
+    evaluation.close()
     print(f"{log_line}base {metrics['base_sr']:.2f} -> adapted {metrics['adapted_sr']:.2f} ({metrics['gain']:+.2f}) in {metrics['wall_time_s']:.0f} s", flush=True)
     return metrics

@@ -48,9 +48,9 @@ def test_reinvert_recomputes_targets_from_the_raw_corrections(tmp_path, recorded
     session = Session.open(tmp_path / "recorded", algo={"inverter": "euler_reverse", "max_recon_error": 1e-6})
     out = session.reinvert()
     assert out["dropped"] > 0 and out["kept"] + out["dropped"] == session_corrections(tmp_path / "recorded").batch_size[0]
+    session.close()  # one process, one open session per run directory at a time
     reopened = Session.open(tmp_path / "recorded")
     assert len(reopened.adapter.buffers.interventions) == out["kept"]  # the checkpoint holds the new targets
-    session.close()
     reopened.close()
 
 
