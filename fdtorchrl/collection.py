@@ -125,6 +125,8 @@ def make_collector(
         # would draw from its generators and start an episode of a stateful operator
         use_buffers=False,
     )
+    if trajs_per_batch is not None and backend != "ray":  # the Ray collector takes no layout option
+        common["traj_format"] = "padded"  # one episode per row, as episodes() reads them
     if backend == "direct":
         if not callable(env_fns):
             raise ValueError("the 'direct' backend takes one env factory")
