@@ -50,3 +50,10 @@ def test_autonomous_chunks_only_untouched_chunks_of_successful_episodes():
     assert a[keys.OBS][:, 0].tolist() == [0.0, 4.0]  # chunk at t=2 was taken over at t=3
     assert a[keys.NOISE_TARGET][:, 0, 0].tolist() == [0.0, 4.0]
     assert autonomous_chunks(r, successful_only=False).batch_size[0] == 4
+
+
+def test_a_batch_that_starts_mid_episode_names_each_chunks_step_in_its_episode():
+    r = _rollout([1] * 6, [0] * 6, [0] * 6, [1] * 6)
+    r.set(keys.STEP_COUNT, torch.arange(40, 46)[None, :, None])  # the collector's batch began at step 40 of the episode
+    out = correction_chunks(r, 2, stride=2)
+    assert out.get(keys.STEP).tolist() == [40, 42, 44]

@@ -76,7 +76,9 @@ def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1,
             keys.EXPERT_CHUNK: rollout.get(keys.ACTION)[b_idx[:, None], window],
             keys.PROPOSED_ACTION: rollout.get(keys.PROPOSED_ACTION)[b_idx[:, None], window],
             keys.EPISODE: torch.tensor([r[2] for r in rows]),
-            keys.STEP: torch.tensor([r[3] for r in rows]),
+            # the step within the episode: the env's own count where it has one, so a batch that
+            # starts mid-episode still names the right step
+            keys.STEP: rollout.get(keys.STEP_COUNT).reshape(rollout.batch_size)[b_idx, s_idx].long() if keys.STEP_COUNT in rollout.keys() else torch.tensor([r[3] for r in rows]),
             **({keys.TIMESTAMP: rollout.get(keys.TIMESTAMP).reshape(rollout.batch_size)[b_idx, s_idx]} if keys.TIMESTAMP in rollout.keys() else {}),
         },
         batch_size=[len(rows)],

@@ -10,6 +10,7 @@ with ``"success"`` read from ``info`` and a step counter.
 from __future__ import annotations
 
 import importlib
+import weakref
 from typing import Any, Callable
 
 import gymnasium as gym
@@ -30,6 +31,10 @@ def require(package: str, extra: str | None = None) -> Any:
         raise ImportError(f"fdtorchrl needs the optional package {package.split('.')[0]!r} for this environment; install it with `{how}`.") from err
 
 
+#: the task objects under each env :func:`wrap_tasks` built (TorchRL's wrapper keeps them private)
+_TASKS: "weakref.WeakKeyDictionary[GymWrapper, list[gym.Env]]" = weakref.WeakKeyDictionary()
+
+
 def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int | None) -> TransformedEnv:
     """One task (``num_envs=None``) or ``num_envs`` copies in a ``SyncVectorEnv``, as a TorchRL env.
 
@@ -47,6 +52,7 @@ def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int |
         gym_env = gym.vector.SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
         batch = (num_envs,)
     env = GymWrapper(gym_env, categorical_action_encoding=True)
+    _TASKS[env] = list(gym_env.envs) if num_envs is not None else [gym_env]
     success_spec = Composite({keys.SUCCESS: Categorical(2, (*batch, 1), dtype=torch.bool)}, shape=batch)
     env.set_info_dict_reader(default_info_dict_reader([keys.SUCCESS], spec=success_spec))
     env = TransformedEnv(env, StepCounter())
@@ -56,9 +62,11 @@ def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int |
 
 
 def tasks(env) -> list[gym.Env]:
-    """The gymnasium task objects under a :func:`wrap_tasks` env, one per copy."""
-    gym_env = env.base_env._env if hasattr(env, "base_env") else env._env
-    return list(gym_env.envs) if hasattr(gym_env, "envs") else [gym_env]
+    """The gymnasium task objects under a :func:`wrap_tasks` env, one per copy (a ``TypeError`` for any other env)."""
+    found = _TASKS.get(getattr(env, "base_env", env))
+    if found is None:
+        raise TypeError(f"{type(env).__name__} was not built by fdtorchrl.envs.common.wrap_tasks: it has no task objects")
+    return found
 
 
 def episode_rng_state(env, *, at_last_reset: bool = False) -> list[dict]:
