@@ -9,7 +9,8 @@ The settings are :func:`fdtorchrl.experiment.lift_config`'s; any field can be ov
 import logging
 import sys
 
-from fdtorchrl import format_summary, from_cli, lift_config, run
+from fdtorchrl import format_summary, from_cli, lift_config, Session
+from fdtorchrl.cli import exit_on_error
 from fdtorchrl.logs import quiet_logs
 
 
@@ -17,7 +18,9 @@ def main(argv: list[str]) -> None:
     config = from_cli(lift_config(), argv, description=__doc__.split("\n\n")[0])  # --help lists every setting
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
-    print(format_summary(run(config)))
+    with exit_on_error(OSError, KeyError):  # a setting Session.create refuses: one line, exit code 2
+        session = Session.create(config)
+    print(format_summary(session.run()))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@ directory (metrics.json, success_rate.png, checkpoints).
 import logging
 import sys
 
-from fdtorchrl import ExperimentConfig, format_summary, from_cli, run
+from fdtorchrl import ExperimentConfig, format_summary, from_cli, Session
+from fdtorchrl.cli import exit_on_error
 from fdtorchrl.logs import quiet_logs
 
 
@@ -19,7 +20,9 @@ def main(argv: list[str]) -> None:
     config = from_cli(ExperimentConfig(), argv, description=__doc__.split("\n\n")[0])  # --help lists every setting
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
-    print(format_summary(run(config)))
+    with exit_on_error(OSError, KeyError):  # a setting Session.create refuses: one line, exit code 2
+        session = Session.create(config)
+    print(format_summary(session.run()))
 
 
 if __name__ == "__main__":
