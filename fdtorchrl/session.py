@@ -116,7 +116,7 @@ class Session:
         self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
         if state is not None:
             self._restore(state)
-        else:  # a process killed before its first checkpoint may have logged an episode
+        else:  # a new session's episode log starts empty
             (run_dir / EPISODES).unlink(missing_ok=True)
 
     # --- building ------------------------------------------------------------
