@@ -18,18 +18,33 @@ then measures on one torch thread, each against its baseline in the same run:
 Each figure is the median over ``--repeats`` rounds of ``--calls`` calls, after a
 warm-up; each round times every variant in turn, so a varying load on a shared
 machine falls on the baseline and the new path alike. Writes benchmarks/results/loop_profile_sampling.{md,json}.
+
+    python benchmarks/loop_profile.py --session [--episodes 50] [--session-only]
+
+also breaks one main-job session's wall time down by phase (issue 18): ``ExperimentConfig()``
+(FlowDAgger on assembly-v3, 50 episodes), the base pretrained or loaded from cache first
+(pretraining excluded), one torch thread, no logger, no progress bar, a temporary run dir.
+Every phase's callables are wrapped with accumulating timers for the duration of the run
+(:class:`PhaseClock`); nothing else changes. Writes benchmarks/results/loop_profile.{md,json},
+with ms per sample and per update from the microbenchmark above, same run (``--session-only``
+skips it, and leaves them out).
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import functools
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from contextlib import ExitStack
+from unittest import mock
 
 import torch
 from tensordict import TensorDict
-from torchrl.data import ReplayBufferEnsemble
+from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 
 from _common import machine, quiet, write
 from fdtorchrl import keys
@@ -157,25 +172,273 @@ def report(results: dict[str, float], settings: dict) -> str:
     )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--rows", type=int, default=5000)
-    parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--calls", type=int, default=500)
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
+class PhaseClock:
+    """Accumulating wall-time timers around callables, nested without double counting.
+
+    :meth:`call` runs a callable under a phase name; phases may nest. Each phase gets its
+    *self* time (its calls' wall time minus the time of timed phases called inside them), so
+    the self times of all phases add up to at most the wall time. A call made while an
+    ``"evaluate"`` phase runs is booked under the scope ``"eval"``, every other under
+    ``"train"``: an evaluation's simulator steps and policy calls stay inside the evaluation.
+
+    Examples:
+        >>> clock = PhaseClock()
+        >>> clock.call("outer", lambda: clock.call("inner", time.sleep, 0.01))
+        >>> clock.self_s[("train", "outer")] < clock.self_s[("train", "inner")]
+        True
+    """
+
+    def __init__(self):
+        self.self_s: dict[tuple[str, str], float] = defaultdict(float)
+        self.inclusive_s: dict[tuple[str, str], float] = defaultdict(float)
+        self.calls: dict[tuple[str, str], int] = defaultdict(int)
+        self._stack: list[list] = []  # [phase, time spent in timed phases called inside it]
+
+    def call(self, phase: str, fn: Callable, *args, **kwargs):
+        """``fn(*args, **kwargs)``, its wall time booked under ``phase``."""
+        scope = "eval" if phase == "evaluate" or any(frame[0] == "evaluate" for frame in self._stack) else "train"
+        outermost = all(frame[0] != phase for frame in self._stack)  # a phase calling itself counts once
+        self._stack.append([phase, 0.0])
+        start = time.perf_counter()
+        try:
+            return fn(*args, **kwargs)
+        finally:
+            elapsed = time.perf_counter() - start
+            _, inner = self._stack.pop()
+            key = (scope, phase)
+            self.self_s[key] += elapsed - inner
+            self.calls[key] += 1
+            if outermost:
+                self.inclusive_s[key] += elapsed
+            if self._stack:
+                self._stack[-1][1] += elapsed
+
+    def wrap(self, stack: ExitStack, owner: type, name: str, phase: str) -> None:
+        """Time every call of ``owner.name`` under ``phase`` until ``stack`` closes (the attribute is restored then)."""
+        original = getattr(owner, name)
+
+        @functools.wraps(original)
+        def timed(*args, **kwargs):
+            return self.call(phase, original, *args, **kwargs)
+
+        stack.enter_context(mock.patch.object(owner, name, timed))
+
+    def wrap_iterator(self, stack: ExitStack, module, name: str, phase: str) -> None:
+        """Time each ``next`` of the iterators that ``module.name(...)`` returns under ``phase``."""
+        original = getattr(module, name)
+
+        @functools.wraps(original)
+        def timed(*args, **kwargs) -> Iterator:
+            it = iter(original(*args, **kwargs))
+            while True:
+                try:
+                    item = self.call(phase, next, it)
+                except StopIteration:
+                    return
+                yield item
+
+        stack.enter_context(mock.patch.object(module, name, timed))
+
+    def get(self, phase: str, scope: str = "train", *, inclusive: bool = False) -> float:
+        return (self.inclusive_s if inclusive else self.self_s).get((scope, phase), 0.0)
+
+
+# Issue 18's phases, in its order; "other" is the session's wall time minus their sum.
+PHASES = ("simulate", "policy", "operator", "invert", "buffer_write", "buffer_sample", "train", "evaluate", "checkpoint")
+# Timed only to say what "other" holds; each one's self time excludes every phase above.
+OTHER_PARTS = {
+    "collect": "TorchRL's collector and env stack around the simulator: the training episodes' `next()` minus the phases called inside it",
+    "deploy_wrappers": "`InterventionPolicy.forward` and `ChunkExecutor.forward` minus the policy and the operator: gate, chunk bookkeeping, checks",
+    "observe": "`FlowDAgger.observe` minus buffer writes and inversion: chunking the episode, screening, the raw record",
+    "build_envs": "building envs: `TaskEnv` and `DeploymentEnv` calls (the probe env, the training env, the 25 evaluation envs), wherever they run",
+    "finish": "`Session._finish`: metrics.json, the final checkpoints, the success-rate plot",
+}
+
+
+def instrument(clock: PhaseClock, stack: ExitStack, operator_type: type) -> None:
+    """Wrap every timed callable of a FlowDAgger session on a MetaWorld task (see :data:`PHASES`)."""
+    import fdtorchrl.session as session_module
+    from fdtorchrl.algorithms.flowdagger import FlowDAgger
+    from fdtorchrl.envs import TaskEnv
+    from fdtorchrl.envs.deployment import DeploymentEnv
+    from fdtorchrl.envs.metaworld import MetaWorldTask
+    from fdtorchrl.operators.intervention import InterventionPolicy
+    from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
+    from fdtorchrl.session import Session
+
+    for owner, name, phase in (
+        (MetaWorldTask, "step", "simulate"),
+        (SteeredPolicy, "forward", "policy"),
+        (operator_type, "act", "operator"),
+        (ActionInversion, "invert", "invert"),
+        (DualReplayBuffer, "extend_interventions", "buffer_write"),
+        (DualReplayBuffer, "extend_autonomous", "buffer_write"),
+        (TensorDictReplayBuffer, "extend", "buffer_write"),  # the raw corrections' buffer too
+        (DualReplayBuffer, "sample", "buffer_sample"),
+        (FlowDAgger, "update", "train"),
+        (Session, "_evaluate", "evaluate"),
+        (Session, "save", "checkpoint"),
+        (InterventionPolicy, "forward", "deploy_wrappers"),
+        (ChunkExecutor, "forward", "deploy_wrappers"),
+        (FlowDAgger, "observe", "observe"),
+        (Session, "_finish", "finish"),
+        (TaskEnv, "__call__", "build_envs"),
+        (TaskEnv, "batched", "build_envs"),
+        (DeploymentEnv, "__call__", "build_envs"),
+    ):
+        clock.wrap(stack, owner, name, phase)
+    clock.wrap_iterator(stack, session_module, "episodes", "collect")
+
+
+def profile_session(episodes: int) -> dict:
+    """One main-job session (``episodes`` episodes), its wall time broken down by phase; the base is pretrained (or loaded) first."""
+    from fdtorchrl.experiment import ExperimentConfig
+    from fdtorchrl.operators.scripted import scripted_expert
+    from fdtorchrl.pretrain import load_or_pretrain
+    from fdtorchrl.session import Session
+
+    with tempfile.TemporaryDirectory() as run_dir:
+        cfg = dataclasses.replace(ExperimentConfig(), episodes=episodes, run_dir=run_dir, logger="", progress=False)
+        base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=False)  # excluded from the session's time
+        clock = PhaseClock()
+        with ExitStack() as stack:
+            instrument(clock, stack, type(scripted_expert(cfg.task)))
+            start = time.perf_counter()
+            session = Session.create(cfg, base=base)
+            created = time.perf_counter()
+            metrics = session.run()
+            session_s = time.perf_counter() - start
+    # every phase is its self time in the training scope, but evaluate: everything inside it
+    phases = {p: clock.get("evaluate", "eval", inclusive=True) if p == "evaluate" else clock.get(p) for p in PHASES}
+    other_parts = {p: clock.get(p) for p in OTHER_PARTS}
+    sim_train, sim_eval = phases["simulate"], clock.get("simulate", "eval")
+    train_wall = session_s - phases["evaluate"]
+    return {
+        "session_s": session_s,
+        "simulate_s": sim_train + sim_eval,
+        "phases_s": phases,
+        "other_s": session_s - sum(phases.values()),
+        "other_parts_s": {**other_parts, "rest": session_s - sum(phases.values()) - sum(other_parts.values())},
+        "ratio_session_to_simulate": session_s / (sim_train + sim_eval),
+        "training": {"wall_s": train_wall, "simulate_s": sim_train, "ratio_wall_to_simulate": train_wall / sim_train, "simulate_share": sim_train / train_wall},
+        "evaluation": {
+            "wall_s": phases["evaluate"], "simulate_s": sim_eval, "policy_s": clock.get("policy", "eval"), "evaluations": clock.calls[("eval", "evaluate")],
+            "env_steps": sum(e["env_steps"] for e in metrics["evaluations"]),
+        },
+        "create_s": created - start,
+        "calls": {f"{scope}/{phase}": n for (scope, phase), n in sorted(clock.calls.items())},
+        "updates": metrics["totals"]["updates"],
+        "env_steps_train": metrics["totals"]["env_steps"],
+        "episodes": episodes,
+        "base_sr": metrics["base_sr"],
+        "adapted_sr": metrics["adapted_sr"],
+    }
+
+
+PHASE_DEFINITIONS = {
+    "simulate": "`MetaWorldTask.step` during the training episodes (MetaWorld's own step: `mj_step`, reward, observation)",
+    "policy": "`SteeredPolicy.forward` during the training episodes: the noise source (N(0, I) before the first update, the noise policy after) and the base's sampling",
+    "operator": "`MetaWorldExpert.act`, the scripted operator (asked at every training step: the gate compares its action with the policy's)",
+    "invert": "`ActionInversion.invert`: the inverter, the reconstruction and the diagnostics of every stored correction",
+    "buffer_write": "`DualReplayBuffer.extend_interventions` / `extend_autonomous` and TorchRL's `TensorDictReplayBuffer.extend` (the raw corrections' buffer too), minus `invert`: the filters and the memory-mapped writes",
+    "buffer_sample": "`DualReplayBuffer.sample`, inside the updates",
+    "train": "`FlowDAgger.update` minus `buffer_sample`: the loss, backward and Adam steps",
+    "evaluate": "`Session._evaluate` as a whole (the base's evaluation at episode 0 and every `eval_every` episodes): its simulator steps, policy calls and TorchRL's evaluation collector are inside it and in no other phase",
+    "checkpoint": "`Session.save`: `session.pt` (the adapter's state, every generator), atomically, after every episode",
+}
+
+
+def session_report(r: dict, sampling: dict | None) -> str:
+    session, phases = r["session_s"], r["phases_s"]
+    tr, ev = r["training"], r["evaluation"]
+    rows = [f"| {p} | {phases[p]:.1f} | {phases[p] / session:.1%} | {PHASE_DEFINITIONS[p]} |" for p in PHASES]
+    rows.append(f"| other | {r['other_s']:.1f} | {r['other_s'] / session:.1%} | the session's wall time minus the phases above (split below) |")
+    other = [f"| {p} | {r['other_parts_s'][p]:.1f} | {r['other_parts_s'][p] / session:.1%} | {OTHER_PARTS[p]} |" for p in OTHER_PARTS]
+    other.append(f"| rest | {r['other_parts_s']['rest']:.1f} | {r['other_parts_s']['rest'] / session:.1%} | untimed: building the session (adapter, collector, the base's fingerprint; {r['create_s']:.1f} s for `Session.create` including the base's evaluation), the loop's own bookkeeping, `episodes.jsonl` |")
+    outside_sim = {p: phases[p] for p in PHASES if p not in ("simulate", "evaluate")}
+    outside_sim["evaluate outside the simulator"] = ev["wall_s"] - ev["simulate_s"]
+    outside_sim.update({f"other: {p}": v for p, v in r["other_parts_s"].items()})
+    big = sorted(((v, k) for k, v in outside_sim.items()), reverse=True)[:3]
+    lines = [
+        f"Phase breakdown of one main-job session: `ExperimentConfig()` (FlowDAgger on assembly-v3, {r['episodes']} episodes, evaluation of 25 episodes every 10), "
+        "pretraining excluded (the base cached or pretrained before the clock starts), one torch thread, no logger, no progress bar, a temporary run dir. "
+        "Wall time from `Session.create` to the end of `run()`; each phase's callables are wrapped with accumulating timers (`PhaseClock` in the script), nothing else changes. "
+        "Nested timers do not double count: each phase's time excludes the timed phases called inside it, except `evaluate`, which holds everything it calls.",
+        "",
+        f"**Session {session:.1f} s ÷ simulator {r['simulate_s']:.1f} s = {r['ratio_session_to_simulate']:.2f}** (issue 18's bar: ≤ 2.0). "
+        f"`simulate_s` is every `MetaWorldTask.step` of the run: {tr['simulate_s']:.1f} s in training episodes, {ev['simulate_s']:.1f} s in evaluations.",
+        "",
+        f"Training alone (session minus `evaluate`): {tr['wall_s']:.1f} s, of which {tr['simulate_s']:.1f} s in the simulator "
+        f"({tr['simulate_share']:.0%}; wall ÷ simulator {tr['ratio_wall_to_simulate']:.2f}); {r['env_steps_train']} training env steps, {r['updates']} updates. "
+        f"Evaluation: {ev['evaluations']} evaluations, {ev['wall_s']:.1f} s, {ev['env_steps']} env steps, of which {ev['simulate_s']:.1f} s simulator "
+        f"({ev['simulate_s'] / ev['wall_s']:.0%}), {ev['policy_s']:.1f} s policy (`SteeredPolicy.forward`) and "
+        f"{ev['wall_s'] - ev['simulate_s'] - ev['policy_s']:.1f} s the rest (TorchRL's evaluation collector and env stack, the chunk executor).",
+        "",
+        "| phase | s | share of session | definition |",
+        "|---|---|---|---|",
+        *rows,
+        "",
+        "What `other` holds:",
+        "",
+        "| part | s | share of session | definition |",
+        "|---|---|---|---|",
+        *other,
+        "",
+        "Biggest non-simulator phases: " + ", ".join(f"{k} ({v:.1f} s, {v / session:.0%})" for v, k in big) + ".",
+        "",
+        f"Base SR {r['base_sr']:.2f} → adapted {r['adapted_sr']:.2f} (the run is the main job's, not tuned for this benchmark).",
+    ]
+    if sampling is not None:
+        lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample, {sampling['ms_per_update']:.3f} ms per update."]
+    lines += [
+        "",
+        "The 2 cores were shared with other processes while this ran (other helpers' tests and benchmarks; the script under `nice -n 5`): "
+        "absolute seconds are upper bounds and move with the load; the phase shares and the ratio are what to compare, and they move too. "
+        f"The timers themselves add a few microseconds per timed call ({sum(r['calls'].values())} calls in all, counted in the json), booked to the phase they wrap "
+        "or to the caller's phase.",
+    ]
+    return "\n".join(lines)
+
+
+def run_sampling(args) -> dict[str, float]:
+    """The sampling microbenchmark; writes benchmarks/results/loop_profile_sampling.{md,json}."""
     pre, config = PretrainConfig(), FlowDAggerConfig()
     noise_shape = (pre.horizon, ACTION_DIM)
     settings = {"cores": machine()["cores"], "rows": args.rows, "batch_size": args.batch, "calls": args.calls, "repeats": args.repeats, "noise_shape": list(noise_shape), "hidden": config.hidden, "depth": config.depth}
     with tempfile.TemporaryDirectory() as directory:
         buffers = fill_buffers(directory, rows=args.rows, batch_size=args.batch, noise_shape=noise_shape)
         results = {**profile_sampling(buffers, calls=args.calls, repeats=args.repeats), **profile_update(buffers, noise_shape, calls=args.calls, repeats=args.repeats)}
+    write("loop_profile_sampling", {**results, "machine": _summary(), "machine_details": machine(), "settings": settings}, report(results, settings))
+    return results
+
+
+def _summary() -> str:
     m = machine()
-    summary = f"{m['cores']} cores ({m['cpu']}), torch {m['torch']}, {m['torch_threads']} thread(s), {m['platform']}"
-    write("loop_profile_sampling", {**results, "machine": summary, "machine_details": m, "settings": settings}, report(results, settings))
+    return f"{m['cores']} cores ({m['cpu']}), torch {m['torch']}, {m['torch_threads']} thread(s), {m['platform']}"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--rows", type=int, default=5000)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--calls", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--session", action="store_true", help="also profile one main-job session by phase (loop_profile.{md,json})")
+    parser.add_argument("--session-only", action="store_true", help="the session profile without the sampling microbenchmark")
+    parser.add_argument("--episodes", type=int, default=50, help="adaptation episodes of the profiled session (the main job: 50)")
+    args = parser.parse_args()
+    if args.episodes < 1:
+        parser.error(f"--episodes must be >= 1, got {args.episodes}")
+    quiet()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    sampling = None if args.session_only else run_sampling(args)
+    if not (args.session or args.session_only):
+        return
+    r = profile_session(args.episodes)
+    if sampling is not None:
+        r.update(ms_per_sample=sampling["ms_per_sample"], ms_per_update=sampling["ms_per_update"])
+    write("loop_profile", {**r, "machine": _summary(), "machine_details": machine()}, session_report(r, sampling))
 
 
 if __name__ == "__main__":
