@@ -46,6 +46,7 @@ import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
 from fdtorchrl.collection import episodes, make_collector, model_path, sync_weights
+from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.data.storage import check_buffers
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.common import episode_rng_state
@@ -155,6 +156,8 @@ class Session:
             scripted_expert(cfg.task)  # an unknown task names the known ones
         if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
             raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
+        if operator is None and cfg.operator == "replay":
+            load_corrections(cfg.replay_from)  # a damaged or planted recording is refused before the run directory is made
         with closing((env_fn or TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps))()) as probe:
             check_env_keys(probe, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
@@ -313,8 +316,10 @@ class Session:
             g.set_state(state["rng"][k])
         self._env_rng = state["rng"]["train_env"]
         path = self.run_dir / EPISODES
-        if path.exists():  # drop the lines of the episode that was in progress
-            lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+        if not path.exists() and self.episode > 0:
+            log.warning("%s is missing: the log of episodes 1-%d is lost; continuing from %s", path, self.episode, self.run_dir / CHECKPOINT)
+        if path.exists():  # drop the lines of the episode that was in progress (and any line that does not parse)
+            lines = [ln for ln in path.read_bytes().decode("utf-8", errors="replace").splitlines() if ln.strip()]
             kept = [ln for ln in lines if _episode_of(ln) is not None and _episode_of(ln) <= self.episode]
             atomic_write(path, lambda f: f.write("".join(ln + "\n" for ln in kept).encode()))
 

@@ -71,7 +71,7 @@ def main(argv: list[str]) -> None:
             print(f"wrote {export_corrections(command.run_dir, command.out_dir)}")
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
-    with exit_on_error(OSError):  # no session there, or one of another format
+    with exit_on_error(OSError, KeyError):  # no session there, one of another format, or an unknown algorithm in its config.json
         session = Session.open(command.run_dir, algo=algo, **({"restart": True} if isinstance(command, Resume) and command.restart else {}))
     if isinstance(command, Resume):
         print(format_summary(session.run()))

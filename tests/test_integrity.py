@@ -402,3 +402,48 @@ def test_run_dir_errors_survive_pickling():
     err = RunDirError(Path("runs/x/config.json"), "not valid JSON")
     again = pickle.loads(pickle.dumps(err))
     assert str(again) == str(err) == "runs/x/config.json: not valid JSON" and isinstance(again, ValueError)
+
+
+# --- found by benchmarks/integrity.py ------------------------------------------------------------
+def test_an_export_without_its_checksum_is_refused(run_dir, tmp_path):
+    out = export_corrections(run_dir, tmp_path / "export")
+    info = json.loads((out / "info.json").read_text())
+    del info["sha256"]
+    (out / "info.json").write_text(json.dumps(info))
+    with pytest.raises(RunDirError, match="key 'sha256' is None, expected a str") as err:
+        load_corrections(out)
+    _one_line(err, out / "info.json")
+
+
+def test_observe_corrections_of_a_dict_raises_a_type_error(adapter):
+    with pytest.raises(TypeError, match="corrections should be a TensorDict of correction chunks, got dict"):
+        adapter.observe_corrections({keys.OBS: torch.zeros(4, 39)})
+
+
+def test_resume_of_a_config_naming_an_unknown_algorithm_is_one_line(run_dir):
+    config = json.loads((run_dir / "config.json").read_text())
+    (run_dir / "config.json").write_text(json.dumps({**config, "algorithm": "nope"}))
+    root = Path(__file__).parents[1]
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")])}
+    done = subprocess.run([sys.executable, str(root / "recipes" / "session.py"), "resume", str(run_dir)], env=env, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2 and "Traceback" not in done.stderr, done.stderr
+    assert done.stderr.strip().splitlines()[-1].startswith("error:") and "unknown algorithm 'nope'" in done.stderr
+
+
+def test_a_deleted_episode_log_is_warned_about_and_a_garbled_line_dropped(run_dir, caplog):
+    (run_dir / "episodes.jsonl").unlink()
+    with caplog.at_level("WARNING", logger="fdtorchrl.session"):
+        Session.open(run_dir).close()
+    assert "episodes.jsonl is missing: the log of episodes 1-2 is lost" in caplog.text
+    (run_dir / "episodes.jsonl").write_bytes(b'{"episode": 1}\n\x00\xffnot json\n')
+    Session.open(run_dir).close()
+    assert (run_dir / "episodes.jsonl").read_text() == '{"episode": 1}\n'
+
+
+def test_a_planted_replay_source_is_refused_before_a_run_directory_is_made(run_dir, tmp_path):
+    marker = tmp_path / "code-ran"
+    plant_pickle(run_dir / CORRECTIONS, marker, listed=True)
+    cfg = tiny_config(tmp_path, operator="replay", replay_from=str(run_dir), run_dir=str(tmp_path / "new"))
+    with pytest.raises(RunDirError, match="non-tensor entries are never loaded"):
+        Session.create(cfg)
+    assert not (tmp_path / "new").exists() and not marker.exists()

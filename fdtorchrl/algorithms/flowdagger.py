@@ -160,6 +160,8 @@ class FlowDAgger(Adapter):
         after conversion, or out of bounds) are dropped (``"rejected"``); inverted chunks the
         filters refuse are ``"dropped"``. Both buffers store the same raw fields (:func:`raw_record`).
         """
+        if not isinstance(corrections, TensorDictBase):
+            raise TypeError(f"corrections should be a TensorDict of correction chunks, got {type(corrections).__name__}")
         n = corrections.batch_size[0] if corrections.batch_dims else 0
         corrections, rejected = screen_chunks(corrections, self.base.action_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim)
         self.num_rejected += rejected

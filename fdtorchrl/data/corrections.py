@@ -46,7 +46,7 @@ RAW_LAYOUT = {
     keys.STEP: (torch.int64, 1),
     keys.TIMESTAMP: (torch.float64, 1),
 }
-_INFO_FIELDS = {"format": str, "task": str, "base_fingerprint": str, "noise_shape": list, "rows": int, "keys": list}
+_INFO_FIELDS = {"format": str, "task": str, "base_fingerprint": str, "noise_shape": list, "rows": int, "keys": list, "sha256": str}
 
 
 def _check_raw_layout(directory: Path, layout: Layout, *, extra: tuple[str, ...] = ()) -> None:
@@ -130,8 +130,6 @@ def _read_info(path: Path) -> dict[str, Any]:
         raise RunDirError(path, f"format {info['format']!r}, expected {FORMAT!r}")
     if info["keys"] != list(RAW_KEYS) or info["rows"] < 0:
         raise RunDirError(path, f"describes keys {info['keys']!r} and {info['rows']!r} rows, expected keys {list(RAW_KEYS)} and rows >= 0")
-    if not isinstance(info.get("sha256", ""), str):
-        raise RunDirError(path, f"key 'sha256' is {info['sha256']!r}, expected a hex string")
     return info
 
 
@@ -156,7 +154,7 @@ def load_corrections(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
         return TensorDict({}, [0]), info
     _check_raw_layout(data, layout)
     td = read_rows(data, layout, rows)
-    if "sha256" in info and rows_digest(td) != info["sha256"]:
+    if rows_digest(td) != info["sha256"]:
         raise RunDirError(data, f"the rows do not match the SHA-256 in {INFO}; a file was changed after the export")
     return td, info
 
