@@ -1,0 +1,557 @@
+"""Integrity: tamper with a run directory and an export, then run the user's commands on them (issue 13).
+
+    python benchmarks/integrity.py            # every case (~5 min on 2 cores)
+    python benchmarks/integrity.py --only export   # the cases whose name contains "export"
+
+Makes one small real session (tiny MetaWorld settings, 2 episodes, its own cache dir) and
+one export of it, once. Each case copies both into a fresh scratch directory, damages them
+(a file deleted, truncated, extended, overwritten with garbage, swapped with another
+buffer's or another run's, a pickle or a stray file planted), runs the command a user would
+run as a subprocess (``recipes/session.py resume|export``, ``recipes/flowdagger_metaworld.py
+--operator replay``, a ``python -c`` call of a public entry point), and classifies it:
+
+- ``refused``: exit code 2 and a one-line ``error: ...`` on stderr (a Python-API case prints
+  the intended error it caught: ``RunDirError``, ``ValueError``, ``TypeError``, ``OSError``);
+- ``handled``: a benign or recoverable input treated correctly (the case's own check, e.g. a bad
+  teleop event dropped and counted, float64 corrections stored as float32);
+- ``silent``: exit code 0 with the damage accepted (no check of the case passed);
+- ``traceback``: a Python traceback on stderr, any other exit, or a timeout.
+
+Every file of the scratch run directory and export is hashed before and after the command
+(``bytes_changed``; ``session.lock`` is left out only when it existed and was empty before and
+after, the state a finished session leaves it in). A planted pickle's ``__reduce__`` creates a
+marker file: ``payload_ran`` is whether the marker exists afterwards.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import os
+import pickle
+import random
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _common import quiet, write  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+PY = sys.executable
+SESSION = str(ROOT / "recipes" / "session.py")
+RECIPE = str(ROOT / "recipes" / "flowdagger_metaworld.py")
+TIMEOUT_S = 180
+CORR, INTV = Path("buffers") / "corrections", Path("buffers") / "interventions"
+
+
+# --- the recorded session -------------------------------------------------------------------
+def tiny_settings(root: Path, **overrides):
+    """A real MetaWorld session at toy scale (as ``tests/tiny.py``): 2-demo base, 40-step episodes."""
+    from fdtorchrl.experiment import ExperimentConfig
+    from fdtorchrl.pretrain import PretrainConfig
+
+    settings = dict(
+        task="assembly-v3", episodes=2, eval_every=3, eval_episodes=2, max_episode_steps=40, gate="random", random_takeover=(2, 10), takeover_steps=12,
+        base=PretrainConfig(num_demos=2, train_steps=30, hidden=32, depth=1, batch_size=32),
+        algo={"updates_per_episode": 4, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0, "max_noise_sq_norm": None, "capacity": 256},
+        run_dir=str(root / "run"), cache_dir=str(root / "cache"), progress=False, logger="",
+    )
+    return ExperimentConfig(**{**settings, **overrides})
+
+
+def cli_settings(cache: Path, run_dir: Path) -> list[str]:
+    """The same tiny settings on ``recipes/flowdagger_metaworld.py``'s command line (the base comes from ``cache``)."""
+    return [
+        "--episodes", "1", "--eval_every", "3", "--eval_episodes", "1", "--max_episode_steps", "40", "--takeover_steps", "12",
+        "--base.num_demos", "2", "--base.train_steps", "30", "--base.hidden", "32", "--base.depth", "1", "--base.batch_size", "32",
+        "--algo.updates_per_episode", "2", "--algo.batch_size", "16", "--algo.hidden", "32", "--algo.max_recon_error", "1.0",
+        "--run_dir", str(run_dir), "--cache_dir", str(cache), "--progress", "False", "--logger", "",
+    ]
+
+
+def record(work: Path) -> dict[str, Path]:
+    """The pristine session, a second session (other seed, 1 episode) and an export of the first."""
+    from fdtorchrl.data import export_corrections
+    from fdtorchrl.session import Session
+
+    Session.create(tiny_settings(work)).run()
+    Session.create(tiny_settings(work, seed=1, episodes=1, run_dir=str(work / "other"))).run()
+    export_corrections(work / "run", work / "export")
+    return {"run": work / "run", "other": work / "other", "export": work / "export", "cache": work / "cache"}
+
+
+# --- tampering helpers ----------------------------------------------------------------------
+class _Touch:
+    """Unpickling this creates ``marker``: proof that a load ran code."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+def plant_pickle(memmap_dir: Path, marker: Path, *, listed: bool) -> None:
+    """Plant a pickle the way tensordict stores a non-tensor entry (``listed``), or as a stray file."""
+    payload = pickle.dumps(_Touch(marker))
+    if not listed:
+        (memmap_dir / "other.pickle").write_bytes(payload)
+        return
+    meta = json.loads((memmap_dir / "meta.json").read_text())
+    (memmap_dir / "meta.json").write_text(json.dumps({**meta, "evil": {"type": "NonTensorData"}}))
+    (memmap_dir / "evil").mkdir()
+    (memmap_dir / "evil" / "meta.json").write_text(json.dumps({"_type": "<class 'tensordict.tensorclass.NonTensorData'>", "_metadata": None, "_is_non_tensor": True}))
+    (memmap_dir / "evil" / "other.pickle").write_bytes(payload)
+
+
+def garbage(path: Path, n: int | None = None) -> None:
+    path.write_bytes(random.Random(str(path)).randbytes(path.stat().st_size if n is None else n))
+
+
+def truncate(path: Path, n: int = 64) -> None:
+    os.truncate(path, n)
+
+
+def extend(path: Path, n: int = 4096) -> None:
+    with open(path, "ab") as f:
+        f.write(b"\x00" * n)
+
+
+def swap(a: Path, b: Path) -> None:
+    tmp = a.with_name(a.name + ".swap")
+    a.rename(tmp)
+    b.rename(a)
+    tmp.rename(b)
+
+
+def edit_json(path: Path, change) -> None:
+    d = json.loads(path.read_text())
+    change(d)
+    path.write_text(json.dumps(d))
+
+
+def snapshot(*dirs: Path) -> dict[str, str]:
+    out = {}
+    for d in dirs:
+        for p in sorted(d.rglob("*")) if d.exists() else []:
+            if p.is_file() and not p.is_symlink():
+                out[str(p)] = hashlib.sha256(p.read_bytes()).hexdigest()
+    return out
+
+
+EMPTY = hashlib.sha256(b"").hexdigest()
+
+
+def changed(before: dict[str, str], after: dict[str, str]) -> list[str]:
+    keys = set(before) | set(after)
+    lock_ok = {k for k in keys if k.endswith("session.lock") and before.get(k) == EMPTY and after.get(k) == EMPTY}
+    return sorted(Path(k).name for k in keys - lock_ok if before.get(k) != after.get(k))
+
+
+# --- the commands ---------------------------------------------------------------------------
+def resume(s) -> list[str]:
+    return [PY, SESSION, "resume", str(s.run)]
+
+
+def export(s) -> list[str]:
+    return [PY, SESSION, "export", str(s.run), str(s.out)]
+
+
+def replay(s, source: Path) -> list[str]:
+    return [PY, RECIPE, "--operator", "replay", "--replay_from", str(source), *cli_settings(s.cache, s.new_run)]
+
+
+API_PRELUDE = """
+import sys, torch
+torch.set_num_threads(1)
+from fdtorchrl.logs import quiet_logs
+quiet_logs()
+try:
+{body}
+except (ValueError, TypeError, OSError) as err:  # the errors the library means a user to see
+    print(f"error: {{type(err).__name__}}: {{err}}", file=sys.stderr)
+    sys.exit(2)
+"""
+
+
+def api(body: str, *args) -> list[str]:
+    """``python -c`` of ``body`` (indented into the prelude's try); ``sys.argv[1:]`` are ``args``."""
+    code = API_PRELUDE.format(body="\n".join("    " + line for line in body.strip().splitlines()))
+    return [PY, "-c", code, *map(str, args)]
+
+
+LOAD = "from fdtorchrl.data import load_corrections\ntd, info = load_corrections(sys.argv[1])\nprint('loaded', td.batch_size[0], 'rows')"
+FLOWDAGGER = """
+from pathlib import Path
+from tensordict import TensorDict
+from fdtorchrl import keys
+from fdtorchrl.algorithms import build, make_config
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+torch.manual_seed(0)
+base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
+adapter = build("flowdagger", base, obs_dim=39, config=make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None), storage_dir=Path(sys.argv[1]))
+def batch(n=4, dtype=torch.float32, **fields):
+    g = torch.Generator().manual_seed(0)
+    td = {keys.OBS: torch.randn(n, 39, generator=g).to(dtype), keys.EXPERT_CHUNK: (torch.rand(n, 4, 4, generator=g) * 2 - 1).to(dtype),
+          keys.PROPOSED_ACTION: torch.zeros(n, 4, 4), keys.EPISODE: torch.zeros(n, dtype=torch.long), keys.STEP: torch.arange(n),
+          keys.TIMESTAMP: torch.full((n,), 1.7e9, dtype=torch.float64)}
+    return TensorDict({**td, **fields}, [n])
+adapter.observe_corrections(batch())
+"""
+TELEOP = """
+from tensordict import TensorDict
+from fdtorchrl.operators.teleop import DeviceEvent, QueueDevice, TeleopOperator
+device = QueueDevice()
+op = TeleopOperator(device, action_dim=4)
+device.push({event})
+out = op.act(torch.zeros(1, 39))
+took = op(TensorDict({{}}, [1])).item()
+print("HANDLED" if out.tolist() == [[0.0] * 4] and not took and op.num_dropped == 1 else f"ACCEPTED {{out.tolist()}} {{took}}", "dropped", op.num_dropped)
+"""
+
+
+def stdout_says(word: str):
+    return lambda proc, s: word in proc.stdout
+
+
+def finished(proc, s) -> bool:
+    """A resume/replay that exited 0 on an undamaged input: accepted on purpose."""
+    return True
+
+
+@dataclasses.dataclass
+class Case:
+    name: str
+    tamper: object  # (scratch) -> None
+    command: object  # (scratch) -> argv
+    accept: object = None  # (proc, scratch) -> bool: exit 0 is "handled" when it passes, else "silent"
+    after: object = None  # (scratch) -> extra damage found after the command (e.g. a stray run dir), or ""
+
+
+def none(s) -> None:
+    pass
+
+
+def _cases() -> list[Case]:
+    c: list[Case] = []
+
+    def add(name, tamper, command, accept=None, after=None):
+        c.append(Case(name, tamper, command, accept, after))
+
+    obs, chunk = "observation.memmap", "expert_chunk.memmap"
+    # controls: an undamaged run directory and export are accepted (the suite does not refuse everything)
+    add("control: resume an undamaged finished session", none, resume, finished)
+    add("control: export an undamaged session", none, export, lambda p, s: (s.out / "info.json").is_file())
+    add("control: load_corrections on an undamaged export", none, lambda s: api(LOAD, s.export), stdout_says("loaded"))
+    # buffers: .memmap files
+    add("buffer memmap deleted: resume", lambda s: (s.run / CORR / chunk).unlink(), resume)
+    add("buffer memmap deleted: export", lambda s: (s.run / CORR / chunk).unlink(), export)
+    add("buffer memmap truncated: resume", lambda s: truncate(s.run / CORR / chunk), resume)
+    add("buffer memmap truncated: export (not grown back)", lambda s: truncate(s.run / CORR / chunk), export)
+    add("buffer memmap extended by 4 KiB: resume", lambda s: extend(s.run / CORR / obs), resume)
+    add("buffer memmap overwritten with garbage (same size): resume", lambda s: garbage(s.run / CORR / obs), resume)
+    add("buffer memmap overwritten with garbage: load_corrections on the run dir", lambda s: garbage(s.run / CORR / chunk), lambda s: api(LOAD, s.run))
+    add("interventions buffer memmap garbage: resume", lambda s: garbage(s.run / INTV / "noise_target.memmap"), resume)
+    # corrections and interventions hold the same raw rows (every correction was kept): swap with the autonomous buffer's
+    add("buffer memmaps swapped between corrections and autonomous: resume", lambda s: swap(s.run / CORR / obs, s.run / "buffers" / "autonomous" / obs), resume)
+    add("autonomous buffer memmap garbage: resume", lambda s: garbage(s.run / "buffers" / "autonomous" / obs), resume)
+    add("buffers/ deleted whole: resume", lambda s: shutil.rmtree(s.run / "buffers"), resume)
+    # buffers: meta.json
+    add("buffer meta.json deleted: resume", lambda s: (s.run / CORR / "meta.json").unlink(), resume)
+    add("buffer meta.json garbage: resume", lambda s: garbage(s.run / CORR / "meta.json"), resume)
+    add("buffer meta.json truncated: export", lambda s: truncate(s.run / CORR / "meta.json", 40), export)
+    add("buffer meta.json shape changed: resume", lambda s: edit_json(s.run / CORR / "meta.json", lambda d: d[keys_obs()].update(shape=[256, 38])), resume)
+    add("buffer meta.json swapped between corrections and interventions: resume", lambda s: swap(s.run / CORR / "meta.json", s.run / INTV / "meta.json"), resume)
+    # buffers: planted pickles and files
+    add("pickle planted as a non-tensor entry in buffers/: resume", lambda s: plant_pickle(s.run / CORR, s.marker, listed=True), resume)
+    add("pickle planted as a non-tensor entry in buffers/: export", lambda s: plant_pickle(s.run / CORR, s.marker, listed=True), export)
+    add("pickle planted as a stray file in buffers/: load_corrections", lambda s: plant_pickle(s.run / CORR, s.marker, listed=False), lambda s: api(LOAD, s.run))
+    add("pickle planted in buffers/: replayed by flowdagger_metaworld --operator replay", lambda s: plant_pickle(s.run / CORR, s.marker, listed=True), lambda s: replay(s, s.run),
+        after=stray_run_dir)
+    add("stray extra .memmap planted in buffers/: resume", lambda s: (s.run / CORR / "extra.memmap").write_bytes(b"\x00" * 1024), resume)
+    # session.pt
+    add("session.pt deleted (episodes and buffers left): resume", lambda s: (s.run / "session.pt").unlink(), resume)
+    add("session.pt truncated: resume", lambda s: truncate(s.run / "session.pt", 1000), resume)
+    add("session.pt garbage: resume", lambda s: garbage(s.run / "session.pt"), resume)
+    add("session.pt swapped from another run: resume", lambda s: shutil.copy(s.other / "session.pt", s.run / "session.pt"), resume)
+    add("session.pt swapped from another run: export", lambda s: shutil.copy(s.other / "session.pt", s.run / "session.pt"), export)
+    add("session.pt replaced by a pickle with a payload: resume", lambda s: torch.save({"format": _Touch(s.marker)}, s.run / "session.pt"), resume)
+    # config.json
+    add("config.json garbage bytes: resume", lambda s: (s.run / "config.json").write_bytes(b"\xff\xfe\x00\x01garbage"), resume)
+    add("config.json truncated JSON: resume", lambda s: truncate(s.run / "config.json", 60), resume)
+    add("config.json missing key: resume", lambda s: edit_json(s.run / "config.json", lambda d: d.pop("seed")), resume)
+    add("config.json extra key: resume", lambda s: edit_json(s.run / "config.json", lambda d: d.update(sede=3)), resume)
+    add("config.json wrong type: resume", lambda s: edit_json(s.run / "config.json", lambda d: d.update(episodes="50")), resume)
+    add("config.json unknown algorithm: resume", lambda s: edit_json(s.run / "config.json", lambda d: d.update(algorithm="nope")), resume)
+    add("config.json deleted: resume", lambda s: (s.run / "config.json").unlink(), resume)
+    add("config.json garbage: export", lambda s: (s.run / "config.json").write_bytes(b"\x00\x9c"), export)
+    # episodes.jsonl
+    add("episodes.jsonl garbage line appended: resume", lambda s: open(s.run / "episodes.jsonl", "ab").write(b"\x00\xffnot json\n"), resume, episodes_log_recovered)
+    add("episodes.jsonl deleted: resume", lambda s: (s.run / "episodes.jsonl").unlink(), resume, lambda p, s: "episodes.jsonl is missing" in p.stderr)
+    # the export
+    add("export meta.json garbage: load_corrections", lambda s: garbage(s.export / "data" / "meta.json"), lambda s: api(LOAD, s.export))
+    add("export memmap truncated: load_corrections", lambda s: truncate(s.export / "data" / chunk), lambda s: api(LOAD, s.export))
+    add("export memmap extended: load_corrections", lambda s: extend(s.export / "data" / chunk), lambda s: api(LOAD, s.export))
+    add("export memmap one byte flipped: load_corrections", lambda s: flip(s.export / "data" / chunk), lambda s: api(LOAD, s.export))
+    add("export memmap deleted: load_corrections", lambda s: (s.export / "data" / obs).unlink(), lambda s: api(LOAD, s.export))
+    add("export memmaps swapped (observation <-> expert_chunk): load_corrections", lambda s: swap(s.export / "data" / obs, s.export / "data" / chunk), lambda s: api(LOAD, s.export))
+    add("export info.json deleted: load_corrections", lambda s: (s.export / "info.json").unlink(), lambda s: api(LOAD, s.export))
+    add("export info.json garbage: load_corrections", lambda s: garbage(s.export / "info.json"), lambda s: api(LOAD, s.export))
+    add("export info.json rows changed: load_corrections", lambda s: edit_json(s.export / "info.json", lambda d: d.update(rows=d["rows"] + 1)), lambda s: api(LOAD, s.export))
+    add("export info.json sha256 removed: load_corrections", lambda s: edit_json(s.export / "info.json", lambda d: d.pop("sha256")), lambda s: api(LOAD, s.export))
+    add("pickle planted in an export: load_corrections", lambda s: plant_pickle(s.export / "data", s.marker, listed=True), lambda s: api(LOAD, s.export))
+    add("pickle planted in an export: replayed by flowdagger_metaworld --operator replay", lambda s: plant_pickle(s.export / "data", s.marker, listed=True),
+        lambda s: replay(s, s.export), after=stray_run_dir)
+    add("stray pickle file in an export: ReplayOperator.from_path", lambda s: plant_pickle(s.export / "data", s.marker, listed=False),
+        lambda s: api("from fdtorchrl.operators.replay import ReplayOperator\nReplayOperator.from_path(sys.argv[1])\nprint('loaded')", s.export))
+    add("export into an existing directory", lambda s: s.out.mkdir(), export)
+    # concurrent processes
+    c.append(Case("resume while another process holds the run lock", none, "locked"))
+    c.append(Case("two resumes of one session at once", none, "two"))
+    # wrong-type inputs at the public entries
+    add("observe_corrections: float64 batch", none, lambda s: api(FLOWDAGGER + "out = adapter.observe_corrections(batch(dtype=torch.float64))\n"
+        "print('HANDLED' if adapter.corrections[:][keys.OBS].dtype == torch.float32 and out['kept'] == 4 else out)", s.scratch / "buffers"), stdout_says("HANDLED"))
+    add("observe_corrections: proposed_action of the wrong shape", none, lambda s: api(FLOWDAGGER + "adapter.observe_corrections(batch(**{keys.PROPOSED_ACTION: torch.zeros(4, 5, 4)}))\nprint('ACCEPTED')", s.scratch / "buffers"))
+    add("observe_corrections: episode of the wrong shape", none, lambda s: api(FLOWDAGGER + "adapter.observe_corrections(batch(**{keys.EPISODE: torch.zeros(4, 2, dtype=torch.long)}))\nprint('ACCEPTED')", s.scratch / "buffers"))
+    add("observe_corrections: step as float", none, lambda s: api(FLOWDAGGER + "adapter.observe_corrections(batch(**{keys.STEP: torch.zeros(4)}))\nprint('ACCEPTED')", s.scratch / "buffers"))
+    add("observe_corrections: tensors that require grad", none, lambda s: api(FLOWDAGGER + "b = batch(); b[keys.OBS].requires_grad_(True)\nadapter.observe_corrections(b)\n"
+        "print('HANDLED' if not adapter.corrections[:][keys.OBS].requires_grad else 'ACCEPTED')", s.scratch / "buffers"), stdout_says("HANDLED"))
+    add("observe_corrections: a dict, not a TensorDict", none, lambda s: api(FLOWDAGGER + "adapter.observe_corrections({'observation': [1.0]})\nprint('ACCEPTED')", s.scratch / "buffers"))
+    add("observe_corrections: expert_chunk missing", none, lambda s: api(FLOWDAGGER + "b = batch(); del b[keys.EXPERT_CHUNK]\nadapter.observe_corrections(b)\nprint('ACCEPTED')", s.scratch / "buffers"))
+    for label, event in [("an action given as a string", 'DeviceEvent(action="0.1,0,0,0", takeover=True)'), ("takeover given as a string", 'DeviceEvent(action=[0.1, 0.0, 0.0, 0.0], takeover="yes")'),
+                         ("a None inside the action", "DeviceEvent(action=[0.1, None, 0.0, 0.0], takeover=True)"), ("not an event", '"w"')]:
+        add(f"teleop event with {label}", none, lambda s, e=event: api(TELEOP.format(event=e)), stdout_says("HANDLED"))
+    add("load_corrections(42)", none, lambda s: api("from fdtorchrl.data import load_corrections\nload_corrections(42)\nprint('ACCEPTED')"))
+    add("load_corrections of a missing directory", none, lambda s: api(LOAD, s.scratch / "nowhere"))
+    add("Session.open(None)", none, lambda s: api("from fdtorchrl import Session\nSession.open(None)\nprint('ACCEPTED')"))
+    add("export_corrections with an int OUT", none, lambda s: api("from fdtorchrl.data import export_corrections\nexport_corrections(sys.argv[1], 7)\nprint('ACCEPTED')", s.run))
+    # the command lines
+    add("flowdagger_metaworld --algorithm nope (no stray run dir)", none, lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--algorithm", "nope"], after=stray_run_dir)
+    add("flowdagger_metaworld --task nope-v3 (no stray run dir)", none, lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--task", "nope-v3"], after=stray_run_dir)
+    add("flowdagger_metaworld --gate sometimes (no stray run dir)", none, lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--gate", "sometimes"], after=stray_run_dir)
+    add("flowdagger_metaworld --episodes abc", none, lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--episodes", "abc"], after=stray_run_dir)
+    add("flowdagger_metaworld --no_such_setting 1", none, lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--no_such_setting", "1"], after=stray_run_dir)
+    add("flowdagger_metaworld --operator replay without --replay_from", none, lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--operator", "replay"], after=stray_run_dir)
+    add("flowdagger_metaworld --help", none, lambda s: [PY, RECIPE, "--help"], stdout_says("--episodes"))
+    add("session.py --help", none, lambda s: [PY, SESSION, "--help"], stdout_says("resume"))
+    add("session.py resume --help", none, lambda s: [PY, SESSION, "resume", "--help"], stdout_says("RUN_DIR"))
+    add("session.py with no subcommand", none, lambda s: [PY, SESSION])
+    add("session.py resume of a missing directory", none, lambda s: [PY, SESSION, "resume", str(s.scratch / "nowhere")])
+    add("session.py export without OUT_DIR", none, lambda s: [PY, SESSION, "export", str(s.run)])
+    add("session.py reinvert --inverter nope", none, lambda s: [PY, SESSION, "reinvert", str(s.run), "--inverter", "nope"])
+    return c
+
+
+def keys_obs() -> str:
+    from fdtorchrl import keys
+
+    return keys.OBS
+
+
+def flip(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[0] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def stray_run_dir(s) -> str:
+    return "a run directory was left behind" if s.new_run.exists() else ""
+
+
+def episodes_log_recovered(proc, s) -> bool:
+    """A cut or garbled last line is what a kill leaves: resumed, the log must parse again line by line."""
+    try:
+        [json.loads(line) for line in (s.run / "episodes.jsonl").read_text().splitlines()]
+        return True
+    except (ValueError, UnicodeDecodeError):
+        return False
+
+
+# --- running a case -------------------------------------------------------------------------
+@dataclasses.dataclass
+class Scratch:
+    scratch: Path
+    run: Path
+    export: Path
+    other: Path
+    cache: Path
+    out: Path
+    new_run: Path
+    marker: Path
+
+
+def scratch_for(pristine: dict[str, Path], i: int, work: Path) -> Scratch:
+    d = work / f"case{i:02d}"
+    shutil.copytree(pristine["run"], d / "run")
+    shutil.copytree(pristine["export"], d / "export")
+    return Scratch(d, d / "run", d / "export", pristine["other"], pristine["cache"], d / "out", d / "new_run", d / "code-ran")
+
+
+def env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]), "OMP_NUM_THREADS": "1"}
+
+
+def run_cmd(argv: list[str]) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(argv, env=env(), capture_output=True, text=True, timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired as err:
+        return subprocess.CompletedProcess(argv, 124, err.stdout or "", f"timed out after {TIMEOUT_S} s")
+
+
+def classify(proc, case: Case, s: Scratch) -> tuple[str, str]:
+    err_lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    errors = [line for line in err_lines if line.startswith("error:")]
+    if "Traceback (most recent call last)" in proc.stderr or proc.returncode not in (0, 2):
+        return "traceback", (err_lines[-1] if err_lines else f"exit code {proc.returncode}")
+    if proc.returncode == 2:
+        return ("refused", errors[0]) if errors else ("traceback", err_lines[-1] if err_lines else "exit code 2, nothing on stderr")
+    ok = case.accept is not None and case.accept(proc, s)
+    out_lines = [line for line in proc.stdout.splitlines() if line.strip()]
+    return ("handled" if ok else "silent"), (out_lines[-1] if out_lines else "exit code 0, nothing printed")[:300]
+
+
+def run_locked(s: Scratch) -> tuple[subprocess.CompletedProcess, str]:
+    """Another process holds the lock (as a running session does); ``resume`` must be refused."""
+    holder = "import sys, time; from fdtorchrl.io import RunLock; RunLock(sys.argv[1]).acquire(); print('held', flush=True); time.sleep(120)"
+    proc = subprocess.Popen([PY, "-c", holder, str(s.run)], env=env(), stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "held"
+        before = snapshot(s.run, s.export)
+        done = run_cmd(resume(s))
+        return done, before
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def run_two(s: Scratch) -> tuple[str, str, bool]:
+    """Two ``resume`` processes on a session with 58 episodes to go: one must run, the other be refused."""
+    edit_json(s.run / "config.json", lambda d: d.update(episodes=60))
+    first = subprocess.Popen(resume(s), env=env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lock = s.run / "session.lock"
+    t0 = time.time()
+    while time.time() - t0 < TIMEOUT_S and first.poll() is None and not (lock.exists() and lock.read_text().strip()):
+        time.sleep(0.05)
+    second = run_cmd(resume(s))
+    out, err = first.communicate(timeout=TIMEOUT_S)
+    refused = second.returncode == 2 and "in use by process" in second.stderr and "Traceback" not in second.stderr
+    first_ok = first.returncode == 0 and "Traceback" not in err
+    msg = [line for line in second.stderr.splitlines() if line.startswith("error:")]
+    if first_ok and refused:
+        return "handled", (msg[0] if msg else ""), True
+    if "Traceback" in err or "Traceback" in second.stderr:
+        return "traceback", (err + second.stderr).strip().splitlines()[-1], True
+    return "silent", f"first exit {first.returncode}, second exit {second.returncode}: {second.stderr.strip()[:200]}", True
+
+
+def run_case(i: int, case: Case, pristine: dict[str, Path], work: Path) -> dict:
+    s = scratch_for(pristine, i, work)
+    case.tamper(s)
+    t0 = time.perf_counter()
+    if case.command == "two":
+        before = snapshot(s.run, s.export)
+        outcome, message, bytes_changed = run_two(s)
+        command = "python recipes/session.py resume RUN & python recipes/session.py resume RUN  (config episodes raised from 2 to 60)"
+        row = {"outcome": outcome, "message": message, "bytes_changed": bytes_changed, "files_changed": ["the first resume's own episodes"]}
+    else:
+        if case.command == "locked":
+            proc, before = run_locked(s)
+            command = "python recipes/session.py resume RUN  (another process holds RUN/session.lock)"
+        else:
+            argv = case.command(s)
+            before = snapshot(s.run, s.export)
+            proc = run_cmd(argv)
+            command = display(argv, s)
+        after = snapshot(s.run, s.export)
+        outcome, message = classify(proc, case, s)
+        files = changed(before, after)
+        extra = case.after(s) if case.after is not None else ""
+        if extra:
+            files.append(extra)
+        row = {"outcome": outcome, "message": message, "bytes_changed": bool(files), "files_changed": files}
+        if case.command != "locked" and outcome == "refused" and s.out.exists() and case.name != "export into an existing directory":
+            row["files_changed"].append("OUT_DIR written")
+            row["bytes_changed"] = True
+    row = {"name": case.name, "command": command, **row, "message": shorten(row["message"], s), "payload_ran": s.marker.exists(), "wall_s": round(time.perf_counter() - t0, 1)}
+    shutil.rmtree(s.scratch, ignore_errors=True)
+    return row
+
+
+def shorten(text: str, s: Scratch) -> str:
+    """``text`` with this machine's paths replaced by RUN / EXPORT / OUT / SCRATCH / ... (nothing machine-specific is written)."""
+    text = text.replace(str(ROOT) + os.sep, "")
+    for path, name in [(s.out, "OUT"), (s.new_run, "NEW_RUN"), (s.run, "RUN"), (s.export, "EXPORT"), (s.scratch, "SCRATCH"), (s.cache, "CACHE"), (s.other, "OTHER_RUN"), (s.cache.parent, "PRISTINE")]:
+        text = text.replace(str(path), name)
+    return text
+
+
+def display(argv: list[str], s: Scratch) -> str:
+    """The command as a user would type it, scratch paths shortened to RUN / EXPORT / OUT / SCRATCH."""
+    if argv[:2] == [PY, "-c"]:
+        body = "\n".join(line[4:] for line in argv[2].split("try:\n", 1)[1].split("\nexcept", 1)[0].splitlines())
+        body = body.replace(FLOWDAGGER.strip(), "[a tiny FlowDAgger adapter holding 4 corrections; batch(): 4 more]")
+        body = body.replace(TELEOP.strip().split("device.push")[0].strip(), "[a TeleopOperator on a QueueDevice]")
+        body = body.split("\nout = op.act")[0] + " ; [act, then check nothing was taken over and the event was counted]" if "op.act" in body else body
+        shown = " ; ".join(line.strip() for line in body.splitlines() if line.strip())
+        argv = ["python", "-c", f'"{shown}"', *argv[3:]]
+    text = " ".join(["python" if a == PY else a for a in argv])
+    text = shorten(text, s)
+    cut = text.find(" --eval_every")
+    return text[:cut] + " [tiny settings]" if cut > 0 else text
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--only", default="", help="run only the cases whose name contains this")
+    args = p.parse_args()
+    quiet()
+    torch.set_num_threads(1)
+    work = Path(tempfile.mkdtemp(prefix="fdtorchrl-integrity-"))
+    t0 = time.perf_counter()
+    try:
+        pristine = record(work / "pristine")
+        print(f"recorded the session and its export in {time.perf_counter() - t0:.0f} s", flush=True)
+        rows = []
+        for i, case in enumerate(c for c in _cases() if args.only in c.name):
+            rows.append(run_case(i, case, pristine, work))
+            r = rows[-1]
+            print(f"  {r['outcome']:9s} {r['name']} ({r['wall_s']} s): {r['message'][:140]}", flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    total = time.perf_counter() - t0
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback")}
+    payloads = sum(r["payload_ran"] for r in rows)
+    refused_changed = sum(r["bytes_changed"] for r in rows if r["outcome"] == "refused")
+    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks. "
+            f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks** "
+            f"over {len(rows)} cases ({total / 60:.1f} min).")
+    esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731
+    md = [
+        f"## Integrity attack suite ({len(rows)} cases)",
+        "",
+        goal,
+        "",
+        "Totals: " + ", ".join(f"{k} {v}" for k, v in counts.items()) + ".",
+        "",
+        "Each case copies one tiny recorded session (RUN, 2 episodes of assembly-v3) and its export (EXPORT) to a fresh scratch directory, "
+        "damages them, runs the command as a subprocess and hashes every file of RUN and EXPORT before and after. `session.lock` is left out "
+        "of the comparison only when it existed and was empty both before and after. `OTHER_RUN` is a second session (seed 1, 1 episode).",
+        "",
+        "| # | case | command | outcome | message (first line) | bytes changed | payload ran |",
+        "|---|---|---|---|---|---|---|",
+        *[f"| {i + 1} | {esc(r['name'])} | `{esc(r['command'])}` | **{r['outcome']}** | {esc(r['message'][:220])} | {r['bytes_changed']}{' (' + esc(', '.join(r['files_changed'])) + ')' if r['files_changed'] else ''} | {r['payload_ran']} |"
+          for i, r in enumerate(rows)],
+    ]
+    write("integrity" if not args.only else "integrity_partial", {"settings": vars(args), "totals": counts, "payloads_run": payloads, "refused_with_bytes_changed": refused_changed,
+                                                                  "wall_s": total, "cases": rows}, "\n".join(md))
+
+
+if __name__ == "__main__":
+    main()
