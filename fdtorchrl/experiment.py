@@ -62,7 +62,9 @@ class ExperimentConfig:
             session, ``replay_from``) or ``"keyboard"`` (teleoperation; needs ``pynput``).
         replay_from: session directory or exported corrections played back by ``operator="replay"``.
         base_path: a saved base policy (a run's ``base.pt``, or any checkpoint
-            :func:`fdtorchrl.policies.load_policy` reads) to adapt instead of pretraining one.
+            :func:`fdtorchrl.policies.load_policy` reads) to adapt instead of pretraining one. A
+            session records ``"base.pt"`` here, its own copy: a relative path is read from the
+            run directory when the file is there, else from the working directory.
         backend: where rollouts and evaluations run: ``"direct"`` (this process), ``"process"``
             (``workers`` processes) or ``"ray"`` (``workers`` Ray actors); see :mod:`fdtorchrl.collection`.
         workers: collector workers of the ``"process"`` and ``"ray"`` backends.

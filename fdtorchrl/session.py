@@ -167,9 +167,9 @@ class Session:
             check_env(probe, base, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
-        if cfg.base_path is None and base.family in FAMILIES:  # resume loads the very same base back
+        if cfg.base_path is None and base.family in FAMILIES:  # resume loads the very same base back, wherever the directory moves
             atomic_torch_save(base.checkpoint(), run_dir / BASE)
-            cfg = dataclasses.replace(cfg, base_path=str(run_dir / BASE))
+            cfg = dataclasses.replace(cfg, base_path=BASE)
         lock = RunLock(run_dir).acquire()
         try:
             atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
@@ -385,9 +385,15 @@ def refuse_if_in_use(run_dir: Path) -> None:
 
 
 def resolve_base(cfg: ExperimentConfig, base: GenerativePolicy | None) -> GenerativePolicy:
-    """The session's frozen base: ``base`` itself, else the one at ``cfg.base_path``, else pretrained (or cached)."""
-    if base is None:
-        base = load_policy(cfg.base_path) if cfg.base_path is not None else load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
+    """The session's frozen base: ``base`` itself, else the one at ``cfg.base_path`` (a relative path names a file
+    of the run directory when it has one, e.g. its own ``base.pt``), else pretrained (or cached)."""
+    if base is None and cfg.base_path is not None:
+        path = Path(cfg.base_path)
+        if not path.is_absolute() and cfg.run_dir is not None and (Path(cfg.run_dir) / path).is_file():
+            path = Path(cfg.run_dir) / path  # the run directory's own copy
+        base = load_policy(path)
+    elif base is None:
+        base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
     return base.freeze()
 
 
