@@ -29,7 +29,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import pickle
 import random
 import shutil
 import subprocess
@@ -42,6 +41,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
 from _common import quiet, write  # noqa: E402
+from fdtorchrl.testing import PayloadMarker, plant_pickle  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
@@ -88,29 +88,6 @@ def record(work: Path) -> dict[str, Path]:
 
 
 # --- tampering helpers ----------------------------------------------------------------------
-class _Touch:
-    """Unpickling this creates ``marker``: proof that a load ran code."""
-
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return Path.touch, (self.marker,)
-
-
-def plant_pickle(memmap_dir: Path, marker: Path, *, listed: bool) -> None:
-    """Plant a pickle the way tensordict stores a non-tensor entry (``listed``), or as a stray file."""
-    payload = pickle.dumps(_Touch(marker))
-    if not listed:
-        (memmap_dir / "other.pickle").write_bytes(payload)
-        return
-    meta = json.loads((memmap_dir / "meta.json").read_text())
-    (memmap_dir / "meta.json").write_text(json.dumps({**meta, "evil": {"type": "NonTensorData"}}))
-    (memmap_dir / "evil").mkdir()
-    (memmap_dir / "evil" / "meta.json").write_text(json.dumps({"_type": "<class 'tensordict.tensorclass.NonTensorData'>", "_metadata": None, "_is_non_tensor": True}))
-    (memmap_dir / "evil" / "other.pickle").write_bytes(payload)
-
-
 def garbage(path: Path, n: int | None = None) -> None:
     path.write_bytes(random.Random(str(path)).randbytes(path.stat().st_size if n is None else n))
 
@@ -282,7 +259,7 @@ def _cases() -> list[Case]:
     add("session.pt garbage: resume", lambda s: garbage(s.run / "session.pt"), resume)
     add("session.pt swapped from another run: resume", lambda s: shutil.copy(s.other / "session.pt", s.run / "session.pt"), resume)
     add("session.pt swapped from another run: export", lambda s: shutil.copy(s.other / "session.pt", s.run / "session.pt"), export)
-    add("session.pt replaced by a pickle with a payload: resume", lambda s: torch.save({"format": _Touch(s.marker)}, s.run / "session.pt"), resume)
+    add("session.pt replaced by a pickle with a payload: resume", lambda s: torch.save({"format": PayloadMarker(s.marker)}, s.run / "session.pt"), resume)
     # config.json
     add("config.json garbage bytes: resume", lambda s: (s.run / "config.json").write_bytes(b"\xff\xfe\x00\x01garbage"), resume)
     add("config.json truncated JSON: resume", lambda s: truncate(s.run / "config.json", 60), resume)

@@ -16,6 +16,9 @@ test your own operator or adapter::
 from __future__ import annotations
 
 import hashlib
+import json
+import pickle
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -109,3 +112,26 @@ def check_rejected(adapter, kind: str, corrections: TensorDictBase) -> str:
         outcome = "dropped"
     assert stored_bytes(adapter) == before, f"a rejected {kind!r} batch changed the stored buffers"
     return outcome
+
+
+class PayloadMarker:
+    """A pickled payload: unpickling it creates ``marker``, proof that a load ran code (for attack tests)."""
+
+    def __init__(self, marker: Path):
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
+
+
+def plant_pickle(memmap_dir: Path, marker: Path, *, listed: bool) -> None:
+    """Plant a pickle the way tensordict stores a non-tensor entry (``listed``), or as a stray file."""
+    payload = pickle.dumps(PayloadMarker(marker))
+    if not listed:
+        (memmap_dir / "other.pickle").write_bytes(payload)
+        return
+    meta = json.loads((memmap_dir / "meta.json").read_text())
+    (memmap_dir / "meta.json").write_text(json.dumps({**meta, "evil": {"type": "NonTensorData"}}))
+    (memmap_dir / "evil").mkdir()
+    (memmap_dir / "evil" / "meta.json").write_text(json.dumps({"_type": "<class 'tensordict.tensorclass.NonTensorData'>", "_metadata": None, "_is_non_tensor": True}))
+    (memmap_dir / "evil" / "other.pickle").write_bytes(payload)

@@ -20,6 +20,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from fdtorchrl.testing import plant_pickle
 from fdtorchrl import keys
 from fdtorchrl.algorithms import build, make_config
 from fdtorchrl.data.corrections import RAW_KEYS, export_corrections, load_corrections, session_corrections
@@ -64,29 +65,6 @@ def snapshot(d: Path) -> dict[str, tuple[str, int]]:
 
 def same_bytes(a: dict, b: dict) -> bool:
     return {k: v[0] for k, v in a.items()} == {k: v[0] for k, v in b.items()}
-
-
-class _Touch:
-    """Unpickling this creates ``marker``: proof that a load ran code."""
-
-    def __init__(self, marker: Path):
-        self.marker = marker
-
-    def __reduce__(self):
-        return Path.touch, (self.marker,)
-
-
-def plant_pickle(memmap_dir: Path, marker: Path, *, listed: bool) -> None:
-    """Plant a pickle the way tensordict stores a non-tensor entry (``listed``), or as a stray file."""
-    payload = pickle.dumps(_Touch(marker))
-    if not listed:
-        (memmap_dir / "other.pickle").write_bytes(payload)
-        return
-    meta = json.loads((memmap_dir / "meta.json").read_text())
-    (memmap_dir / "meta.json").write_text(json.dumps({**meta, "evil": {"type": "NonTensorData"}}))
-    (memmap_dir / "evil").mkdir()
-    (memmap_dir / "evil" / "meta.json").write_text(json.dumps({"_type": "<class 'tensordict.tensorclass.NonTensorData'>", "_metadata": None, "_is_non_tensor": True}))
-    (memmap_dir / "evil" / "other.pickle").write_bytes(payload)
 
 
 def _one_line(err: pytest.ExceptionInfo, path: Path) -> str:
