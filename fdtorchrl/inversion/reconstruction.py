@@ -100,6 +100,14 @@ def _ball_least_squares(p: torch.Tensor, y: torch.Tensor, radius: torch.Tensor) 
     return (vh.transpose(1, 2) @ coef(lam)[..., None])[..., 0]
 
 
+def _linearise(policy, cond, target, w, rows, nfe, jac) -> tuple[torch.Tensor, torch.Tensor]:
+    """The whole sampler's Jacobian ``p`` and residual ``r`` (float64, flat) at ``w[rows]``; counts the evaluations."""
+    x_k, p = sampler_jacobian(policy, cond[rows], w[rows])
+    nfe[rows] += policy.num_steps
+    jac[rows] += policy.num_steps
+    return p, (x_k - target[rows]).flatten(1).double()
+
+
 def _check_iters(num_iters: int, max_trials: int) -> None:
     if num_iters < 1:
         raise ValueError(f"num_iters must be >= 1, got {num_iters}")
@@ -148,10 +156,7 @@ def refine_reconstruction(
     converged = torch.zeros(n, dtype=torch.bool)
     rows = torch.arange(n)
     for _ in range(num_iters):
-        x_k, p = sampler_jacobian(policy, cond[rows], w[rows])
-        nfe[rows] += steps
-        jac[rows] += steps
-        r = (x_k - target[rows]).flatten(1).double()
+        p, r = _linearise(policy, cond, target, w, rows, nfe, jac)
         start = r.norm(dim=1)
         err = start.clone()
         u_mat, s, vh = torch.linalg.svd(p)
@@ -231,10 +236,7 @@ def typical_target(
     converged = torch.zeros(n, dtype=torch.bool)
     rows = torch.arange(n)
     for _ in range(num_iters):
-        x_k, p = sampler_jacobian(policy, cond[rows], w[rows])
-        nfe[rows] += steps
-        jac[rows] += steps
-        r = (x_k - target[rows]).flatten(1).double()
+        p, r = _linearise(policy, cond, target, w, rows, nfe, jac)
         start = r.norm(dim=1)
         err = start.clone()
         w_flat = w[rows].flatten(1).double()
