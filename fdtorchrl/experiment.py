@@ -71,6 +71,9 @@ class ExperimentConfig:
         ray_address: the Ray cluster to join (``"auto"``, ``"ray://host:10001"``; ``None``: start a local one).
         frames_per_batch: env steps per collector poll (``None``: 1 in-process, so each episode
             starts after the previous one's update; 32 per worker otherwise).
+        device: where the networks run and train (``"cpu"``, ``"cuda"``, ``"cuda:1"``); envs, replay
+            buffers and files stay on the CPU and every noise draw is made on the CPU
+            (:mod:`fdtorchrl.devices`).
     """
 
     task: str = "assembly-v3"
@@ -102,11 +105,14 @@ class ExperimentConfig:
     workers: int = 1
     ray_address: str | None = None
     frames_per_batch: int | None = None
+    device: str = "cpu"
 
     def __post_init__(self):
         from fdtorchrl.collection import check_backend
+        from fdtorchrl.devices import check_device
 
         check_backend(self.backend, self.workers)
+        check_device(self.device)
         if self.operator == "keyboard" and self.backend != "direct":
             raise ValueError(f"a person at the keyboard operates in this process: operator='keyboard' needs backend='direct', got {self.backend!r}")
         if self.frames_per_batch is not None and (self.frames_per_batch < 1 or self.frames_per_batch % self.workers):

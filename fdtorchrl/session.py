@@ -47,6 +47,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
 from fdtorchrl.collection import episodes, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
+from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.data.storage import check_buffers
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.common import episode_rng_state
@@ -87,7 +88,8 @@ class Session:
     ):
         self.cfg, self.run_dir, self.lock = cfg, run_dir, lock
         torch.set_num_threads(cfg.torch_threads)
-        self.base = resolve_base(cfg, base)
+        self.device = check_device(cfg.device)
+        self.base = resolve_base(cfg, base).to(self.device)
         self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
         if state is not None and state["base_fingerprint"] != self.base_fingerprint:
             raise ValueError(
@@ -107,8 +109,9 @@ class Session:
         torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
         storage = run_dir / "buffers" if cfg.persist else None
         self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo), storage_dir=storage)
+        self.adapter.to(self.device)
         self.rngs = {"gate": torch.Generator().manual_seed(cfg.seed + 1), "demos": torch.Generator().manual_seed(cfg.seed + 2)}
-        executor = ChunkExecutor(self.adapter.actor, execute_steps=cfg.execute_steps)
+        executor = ChunkExecutor(on_device(self.adapter.actor, self.device), execute_steps=cfg.execute_steps)
         self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator)
         self.sync_model_id = model_path(self.behaviour, self.adapter.actor, self.adapter.trained_part)
         self.episode = 0
@@ -181,12 +184,13 @@ class Session:
     @classmethod
     def open(
         cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None, base: GenerativePolicy | None = None,
-        env_fn: EnvFn | None = None, operator: Operator | None = None, restart: bool = False,
+        env_fn: EnvFn | None = None, operator: Operator | None = None, restart: bool = False, device: str | None = None,
     ) -> "Session":
         """Continue the session in ``run_dir`` from its last checkpoint (from the start if it has none).
 
         ``algo`` overrides algorithm settings that do not change what is stored (e.g. the
-        inverter or its filters, then :meth:`reinvert`). A session created with a user's env
+        inverter or its filters, then :meth:`reinvert`); ``device`` moves the networks elsewhere
+        (a session started on a GPU continues on the CPU, or the other way round). A session created with a user's env
         or operator needs them again (``env_fn``, ``operator``); its base is read back from
         ``config.json``'s ``base_path`` unless ``base`` is given.
 
@@ -202,7 +206,8 @@ class Session:
         leftovers = [] if (run_dir / CHECKPOINT).exists() else [p for p in (run_dir / EPISODES, run_dir / "buffers") if p.exists()]
         if leftovers and not restart:
             raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(p.name for p in leftovers)}: refusing to start over (restart on purpose with --restart)")
-        cfg = config_from_dict(load_config_json(run_dir / CONFIG))
+        settings = load_config_json(run_dir / CONFIG)
+        cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
         state = safe_torch_load(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
         if state is not None and state.get("format") != FORMAT:
@@ -285,7 +290,7 @@ class Session:
         return step_metrics
 
     def _evaluate(self, actor, episode: int) -> dict[str, Any]:
-        res = self.evaluation.run(actor)
+        res = self.evaluation.run(on_device(actor, self.device))
         return {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
 
     # --- checkpoints ---------------------------------------------------------
@@ -301,7 +306,7 @@ class Session:
             "noise_shape": list(self.base.noise_shape),
             "algorithm": self.cfg.algorithm,
             "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng},
-            "adapter": self.adapter.state_dict(),
+            "adapter": to_cpu(self.adapter.state_dict()),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
 
@@ -352,9 +357,9 @@ class Session:
         }
         atomic_json_dump(metrics, self.run_dir / "metrics.json")
         if self.base.family in FAMILIES:
-            atomic_torch_save(self.base.checkpoint(), self.run_dir / BASE)
+            atomic_torch_save(to_cpu(self.base.checkpoint()), self.run_dir / BASE)
         for name, ckpt in self.adapter.checkpoints().items():
-            atomic_torch_save(ckpt, self.run_dir / f"{name}.pt")
+            atomic_torch_save(to_cpu(ckpt), self.run_dir / f"{name}.pt")
         plot_success(self.evals, base_eval["success_rate"], self.run_dir / "success_rate.png", title=f"{cfg.algorithm} on {cfg.task} (seed {cfg.seed})")
         self.close()
         return metrics

@@ -32,6 +32,8 @@ class Resume:
     run_dir: RunDir
     restart: bool = False
     """start over from episode 0, deleting the episodes and buffers of a session that has no checkpoint"""
+    device: str | None = None
+    """move the networks to this device ("cpu", "cuda", ...; default: the one the session ran on)"""
 
 
 @dataclass
@@ -72,7 +74,8 @@ def main(argv: list[str]) -> None:
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
     with exit_on_error(OSError, KeyError):  # no session there, one of another format, or an unknown algorithm in its config.json
-        session = Session.open(command.run_dir, algo=algo, **({"restart": True} if isinstance(command, Resume) and command.restart else {}))
+        resume = {"restart": command.restart, "device": command.device} if isinstance(command, Resume) else {}
+        session = Session.open(command.run_dir, algo=algo, **resume)
     if isinstance(command, Resume):
         print(format_summary(session.run()))
     else:

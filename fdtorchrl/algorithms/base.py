@@ -54,6 +54,20 @@ class Adapter(ABC):
     #: the whole actor, ``None``: nothing). Collector workers receive its weights after every
     #: update (TorchRL weight sync), so a small noise policy travels instead of the whole base.
     trained_part: str | None = ""
+    #: where the adapter's networks run and its batches are trained (:meth:`to`); data stays on the CPU.
+    device: torch.device = torch.device("cpu")
+
+    def to(self, device: torch.device | str) -> "Adapter":
+        """Move every network the adapter holds (the actor with its base, the trained modules, the losses) to ``device``.
+
+        Parameters move in place, so optimisers keep their references; replay buffers and
+        generators stay on the CPU (:mod:`fdtorchrl.devices`).
+        """
+        self.device = torch.device(device)
+        for value in vars(self).values():
+            if isinstance(value, torch.nn.Module):
+                value.to(self.device)
+        return self
 
     @abstractmethod
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:

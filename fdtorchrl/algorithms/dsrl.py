@@ -133,7 +133,7 @@ class DSRL(Adapter):
             return {"updates": 0}
         rounds = []
         for _ in range(self.config.updates_per_episode):
-            total, terms = sum_losses(self.loss(self.buffer.sample()))  # every loss_* term of SACLoss
+            total, terms = sum_losses(self.loss(self.buffer.sample().to(self.device)))  # every loss_* term of SACLoss
             for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
                 opt.zero_grad()
             total.backward()

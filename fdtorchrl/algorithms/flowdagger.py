@@ -203,7 +203,7 @@ class FlowDAgger(Adapter):
         rounds = []
         self.noise_policy.train()
         for _ in range(self.config.updates_per_episode):
-            total, terms = sum_losses(self.loss(self.buffers.sample()))
+            total, terms = sum_losses(self.loss(self.buffers.sample().to(self.device)))
             self.optimizer.zero_grad()
             total.backward()
             self.optimizer.step()

@@ -89,8 +89,8 @@ class ResidualDAgger(SupervisedAdapter):
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
         c = correction_chunks(rollout, self.base.action_shape[0], stride=self.config.chunk_stride).select(keys.OBS, keys.EXPERT_CHUNK)
         if c.batch_size[0]:
-            noise = torch.randn(c.batch_size[0], *self.base.noise_shape, generator=self.target_noise)
-            base_chunk = self.base.sample(c.get(keys.OBS), noise)
+            noise = torch.randn(c.batch_size[0], *self.base.noise_shape, generator=self.target_noise)  # drawn on the CPU, any device
+            base_chunk = self.base.sample(c.get(keys.OBS).to(self.device), noise.to(self.device)).cpu()
             c.set(BASE_CHUNK, base_chunk)
             c.set(RESIDUAL_TARGET, c.get(keys.EXPERT_CHUNK) - base_chunk)
         return c

@@ -82,7 +82,7 @@ class SupervisedAdapter(Adapter):
             return {"updates": 0}
         rounds = []
         for _ in range(self.updates_per_episode):
-            total, terms = sum_losses(self.loss(self.buffer.sample()))
+            total, terms = sum_losses(self.loss(self.buffer.sample().to(self.device)))
             self.optimizer.zero_grad()
             total.backward()
             self.optimizer.step()

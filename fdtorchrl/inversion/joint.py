@@ -33,8 +33,8 @@ def solve_terminal(policy: GenerativePolicy, cond: torch.Tensor, target: torch.T
     opt = torch.optim.Adam([x], lr=lr)
     best = anchor.detach().clone()
     best_r = target.new_full((target.shape[0],), float("inf"))
-    iters = torch.zeros(target.shape[0], dtype=torch.long)
-    active = torch.ones(target.shape[0], dtype=torch.bool)
+    iters = torch.zeros(target.shape[0], dtype=torch.long, device=target.device)
+    active = torch.ones(target.shape[0], dtype=torch.bool, device=target.device)
     for _ in range(num_iters):
         with torch.enable_grad():
             err = policy.run_steps(cond, x, start=k) - target

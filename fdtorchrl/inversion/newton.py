@@ -41,16 +41,16 @@ from fdtorchrl.policies.base import GenerativePolicy
 class _Counts:
     """Per-chunk evaluations of one solve: forward velocity calls and Jacobians."""
 
-    def __init__(self, n: int):
-        self.nfe = torch.zeros(n, dtype=torch.long)
-        self.jac = torch.zeros(n, dtype=torch.long)
+    def __init__(self, n: int, device: torch.device | str = "cpu"):
+        self.nfe = torch.zeros(n, dtype=torch.long, device=device)
+        self.jac = torch.zeros(n, dtype=torch.long, device=device)
 
 
 def _newton_step(policy, cond, x_next, x0, a, b, t, counts: _Counts, *, tol: float, max_iters: int, max_backtracks: int):
     """Damped Newton on ``F(x) = a x + b v(x, t) - x_next`` for every chunk; returns ``(x, residual, contraction)``."""
     n, shape = x0.shape[0], x0.shape[1:]
     flat_next = x_next.flatten(1)
-    eye = torch.eye(flat_next.shape[1], dtype=torch.float64)
+    eye = torch.eye(flat_next.shape[1], dtype=torch.float64, device=x_next.device)
 
     def jac_at(x_flat, rows):
         jv, v = velocity_jacobian(policy, x_flat.view(-1, *shape), t, cond[rows])
@@ -69,7 +69,7 @@ def _newton_step(policy, cond, x_next, x0, a, b, t, counts: _Counts, *, tol: flo
     x = x0.flatten(1).clone()
     residual = x.new_full((n,), float("inf"))
     contraction = x.new_full((n,), float("nan"))
-    rows = torch.arange(n)
+    rows = torch.arange(n, device=x.device)
     jv, f = jac_at(x, rows)
     for it in range(max_iters + 1):
         residual[rows] = f.abs().amax(1) / abs(float(a))  # max|g(x) - x|, as the fixed-point solvers report it
@@ -85,7 +85,7 @@ def _newton_step(policy, cond, x_next, x0, a, b, t, counts: _Counts, *, tol: flo
         trial = start + delta
         jv_new, f_new = jac_at(trial, rows)  # the full update's Jacobian is the next iteration's, if accepted
         ok = f_new.norm(dim=1) <= (1 - 1e-4) * merit
-        alpha, halved = torch.ones(rows.numel(), dtype=x.dtype), torch.zeros(rows.numel(), dtype=torch.bool)
+        alpha, halved = torch.ones(rows.numel(), dtype=x.dtype, device=x.device), torch.zeros(rows.numel(), dtype=torch.bool, device=x.device)
         for _ in range(max_backtracks):
             pending = (~ok).nonzero().squeeze(1)
             if pending.numel() == 0:
@@ -207,7 +207,7 @@ def newton(
     scale, gain = policy.step_coefficients(actions.dtype)
     n, steps = actions.shape[0], policy.num_steps
     residual, contraction = undefined(n, steps, actions), undefined(n, steps, actions)
-    counts = _Counts(n)
+    counts = _Counts(n, actions.device)
     solved = [actions]  # x_{k+1}, x_{k+2}, ... newest first
     for k in reversed(range(steps)):
         x0 = _extrapolate(grid, k, solved[: warm_start + 1]) if warm_start else solved[0]
@@ -220,7 +220,7 @@ def newton(
         stalled = ~converged
         noise = noise.clone()
         noise[stalled] = _refine(policy, cond[stalled], actions[stalled], noise[stalled], stalled, counts, num_iters=refine_iters)
-    atypical = torch.zeros(n, dtype=torch.bool)
+    atypical = torch.zeros(n, dtype=torch.bool, device=noise.device)
     if max_noise_sq_norm is not None:
         atypical = noise.flatten(1).pow(2).mean(1) > max_noise_sq_norm
         if atypical.any():

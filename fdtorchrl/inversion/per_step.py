@@ -40,7 +40,7 @@ def euler_reverse(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.T
     check_invertible(policy, actions)
     n, steps = actions.shape[0], policy.num_steps
     nan = undefined(n, steps, actions)
-    return InversionResult(reverse_euler_pass(policy, cond, actions), nan, nan.clone(), torch.full((n,), steps), torch.ones(n, dtype=torch.bool))
+    return InversionResult(reverse_euler_pass(policy, cond, actions), nan, nan.clone(), torch.full((n,), steps, device=actions.device), torch.ones(n, dtype=torch.bool, device=actions.device))
 
 
 class _StepStats:
@@ -50,7 +50,7 @@ class _StepStats:
         self.residual = like.new_full((n,), float("inf"))
         self.first = like.new_full((n,), float("nan"))
         self.contraction = like.new_full((n,), float("nan"))
-        self.nfe = torch.zeros(n, dtype=torch.long)
+        self.nfe = torch.zeros(n, dtype=torch.long, device=like.device)
         self.floor = 1e3 * torch.finfo(like.dtype).eps  # residuals below this are rounding, not contraction
 
     def record(self, rows: torch.Tensor | None, r: torch.Tensor, iteration: int) -> None:
@@ -69,7 +69,7 @@ def _finish(out: torch.Tensor, rows: torch.Tensor | None, done: torch.Tensor, va
     n_done = int(done.sum())
     if n_done == 0:
         return False, rows, None
-    idx = torch.arange(out.shape[0]) if rows is None else rows
+    idx = torch.arange(out.shape[0], device=out.device) if rows is None else rows
     if n_done == done.numel():
         out[idx] = value.view(-1, *out.shape[1:])
         return True, None, None
@@ -86,7 +86,7 @@ def _picard(g: StepMap, x0: torch.Tensor, stats: _StepStats, *, max_iters: int, 
         r = (gx - x).flatten(1).abs().amax(1)
         stats.record(rows, r, i)
         if safeguard:
-            idx = torch.arange(x0.shape[0]) if rows is None else rows
+            idx = torch.arange(x0.shape[0], device=x0.device) if rows is None else rows
             better = r < best_r[idx]
             best[idx[better]], best_r[idx[better]] = gx[better], r[better]
         x = gx
@@ -162,7 +162,7 @@ def _solve_steps(policy: GenerativePolicy, cond: torch.Tensor, actions: torch.Te
     if not 1 <= upto <= steps:
         raise ValueError(f"upto must be in 1..{steps} (the sampler's steps), got {upto}")
     residual, contraction = undefined(n, steps, actions), undefined(n, steps, actions)
-    nfe = torch.zeros(n, dtype=torch.long)
+    nfe = torch.zeros(n, dtype=torch.long, device=actions.device)
     solved = [actions]  # x_{k+1}, x_{k+2}, ... newest first
     for k in reversed(range(upto)):
         a, b, t, x_next = scale[k], gain[k], grid[k], solved[0]

@@ -53,7 +53,7 @@ def sampler_jacobian(policy: GenerativePolicy, cond: torch.Tensor, w: torch.Tens
     grid = policy.time_grid().to(w)
     scale, gain = policy.step_coefficients(w.dtype)
     x, d = w, w[0].numel()
-    eye = torch.eye(d, dtype=torch.float64)
+    eye = torch.eye(d, dtype=torch.float64, device=w.device)
     prod = eye.expand(w.shape[0], d, d)
     for k in range(policy.num_steps):
         jv, v = velocity_jacobian(policy, x, grid[k], cond)
@@ -89,7 +89,7 @@ def _ball_least_squares(p: torch.Tensor, y: torch.Tensor, radius: torch.Tensor) 
     beta = (u_mat.transpose(1, 2) @ y[..., None])[..., 0]
     keep = s > s.amax(1, keepdim=True) * s.shape[1] * torch.finfo(s.dtype).eps  # pseudo-inverse on a singular sampler
     coef = lambda lam: torch.where(keep, s * beta / (s.pow(2) + lam[:, None]).clamp_min(1e-300), 0.0)  # noqa: E731  coordinates in V
-    lo = torch.zeros(p.shape[0], dtype=p.dtype)
+    lo = torch.zeros(p.shape[0], dtype=p.dtype, device=p.device)
     inside = coef(lo).norm(dim=1) <= radius
     hi = (s * beta).norm(dim=1) / radius  # ||coef(hi)|| <= radius
     for _ in range(200):  # bisection on the multiplier: ||coef(lam)|| decreases in lam
@@ -150,18 +150,18 @@ def refine_reconstruction(
     """
     _check_iters(num_iters, max_trials)
     n, steps = noise.shape[0], policy.num_steps
-    w = noise.clone()
-    nfe, jac = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long)
-    lam = torch.full((n,), 1e-2, dtype=torch.float64)
-    converged = torch.zeros(n, dtype=torch.bool)
-    rows = torch.arange(n)
+    w, dev = noise.clone(), noise.device
+    nfe, jac = torch.zeros(n, dtype=torch.long, device=dev), torch.zeros(n, dtype=torch.long, device=dev)
+    lam = torch.full((n,), 1e-2, dtype=torch.float64, device=dev)
+    converged = torch.zeros(n, dtype=torch.bool, device=dev)
+    rows = torch.arange(n, device=dev)
     for _ in range(num_iters):
         p, r = _linearise(policy, cond, target, w, rows, nfe, jac)
         start = r.norm(dim=1)
         err = start.clone()
         u_mat, s, vh = torch.linalg.svd(p)
         beta = (u_mat.transpose(1, 2) @ r[..., None])[..., 0]
-        improved = torch.zeros(rows.numel(), dtype=torch.bool)
+        improved = torch.zeros(rows.numel(), dtype=torch.bool, device=dev)
         for _ in range(max_trials):
             pending = (~improved).nonzero().squeeze(1)
             if pending.numel() == 0:
@@ -230,19 +230,20 @@ def typical_target(
         raise ValueError(f"max_noise_sq_norm must be > 0, got {max_noise_sq_norm}")
     _check_iters(num_iters, max_trials)
     n, steps, d = noise.shape[0], policy.num_steps, noise[0].numel()
-    radius = torch.full((n,), (max_noise_sq_norm * d) ** 0.5, dtype=torch.float64)
+    dev = noise.device
+    radius = torch.full((n,), (max_noise_sq_norm * d) ** 0.5, dtype=torch.float64, device=dev)
     w = into_ball(noise, max_noise_sq_norm)
-    nfe, jac = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long)
-    converged = torch.zeros(n, dtype=torch.bool)
-    rows = torch.arange(n)
+    nfe, jac = torch.zeros(n, dtype=torch.long, device=dev), torch.zeros(n, dtype=torch.long, device=dev)
+    converged = torch.zeros(n, dtype=torch.bool, device=dev)
+    rows = torch.arange(n, device=dev)
     for _ in range(num_iters):
         p, r = _linearise(policy, cond, target, w, rows, nfe, jac)
         start = r.norm(dim=1)
         err = start.clone()
         w_flat = w[rows].flatten(1).double()
         delta = _ball_least_squares(p, (p @ w_flat[..., None])[..., 0] - r, radius[rows]) - w_flat
-        alpha = torch.ones(rows.numel(), dtype=torch.float64)
-        improved = torch.zeros(rows.numel(), dtype=torch.bool)
+        alpha = torch.ones(rows.numel(), dtype=torch.float64, device=dev)
+        improved = torch.zeros(rows.numel(), dtype=torch.bool, device=dev)
         for _ in range(max_trials):
             pending = (~improved).nonzero().squeeze(1)
             if pending.numel() == 0:
@@ -261,4 +262,4 @@ def typical_target(
         if rows.numel() == 0:
             break
     nan = undefined(n, steps, noise)
-    return InversionResult(w, nan, nan.clone(), nfe, converged, jacobian_evals=jac, atypical=torch.ones(n, dtype=torch.bool))
+    return InversionResult(w, nan, nan.clone(), nfe, converged, jacobian_evals=jac, atypical=torch.ones(n, dtype=torch.bool, device=dev))

@@ -22,7 +22,7 @@ from fdtorchrl.policies.base import GenerativePolicy
 def _result(noise: torch.Tensor, steps: int, nfe: int) -> InversionResult:
     n = noise.shape[0]
     nan = undefined(n, steps, noise)
-    return InversionResult(noise, nan, nan.clone(), torch.full((n,), nfe), torch.ones(n, dtype=torch.bool))
+    return InversionResult(noise, nan, nan.clone(), torch.full((n,), nfe, device=noise.device), torch.ones(n, dtype=torch.bool, device=noise.device))
 
 
 @torch.no_grad()

@@ -137,8 +137,9 @@ class ActionInversion(Transform):
         obs, chunks = td.get(keys.OBS), td.get(keys.EXPERT_CHUNK)
         batch, nb = td.batch_size, td.batch_dims
         validate_chunks(obs, chunks, self.policy.action_shape, batch_dims=nb)
-        obs = obs.reshape(-1, *obs.shape[nb:])
-        chunks = chunks.reshape(-1, *chunks.shape[nb:]).float()
+        home, device = chunks.device, self.policy.device  # invert where the base runs, store where td lives
+        obs = obs.reshape(-1, *obs.shape[nb:]).to(device)
+        chunks = chunks.reshape(-1, *chunks.shape[nb:]).float().to(device)
         cond = self.policy.encode(obs)
         target = self.policy.inversion_target(cond, chunks)  # the chunk itself, for an action head
         result = self.inverter(self.policy, cond, target, **self.inverter_kwargs)
@@ -158,7 +159,7 @@ class ActionInversion(Transform):
             keys.NOISE_SQ_NORM: noise.flatten(1).pow(2).sum(1) / d,
         }
         for key, value in out.items():
-            td.set(key, value.reshape((*batch, *value.shape[1:])))
+            td.set(key, value.reshape((*batch, *value.shape[1:])).to(home))
         return td
 
     def _judge(self, td: TensorDictBase) -> torch.Tensor:

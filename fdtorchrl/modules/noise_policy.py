@@ -29,7 +29,8 @@ class StandardNormalNoise(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         obs = td.get(keys.OBS)
-        noise = torch.randn(*obs.shape[:-1], *self.noise_shape, generator=self.generator, dtype=obs.dtype)
+        noise = torch.randn(*obs.shape[:-1], *self.noise_shape, generator=self.generator, dtype=obs.dtype)  # a CPU generator:
+        noise = noise.to(obs.device)  # the same draws on any device
         td.set(keys.NOISE, noise)
         return td
 

@@ -124,6 +124,13 @@ class GenerativePolicy(nn.Module, ABC):
                 f"two samples from the same noise differ by up to {gap:.3g}); inversion needs a deterministic sampler (e.g. DDIM, eta=0)"
             )
 
+    @property
+    def device(self) -> torch.device:
+        """Where the policy's weights are (the CPU for a policy without any)."""
+        from fdtorchrl.devices import module_device
+
+        return module_device(self)
+
     def fingerprint(self) -> str:
         """A hash of the class, noise shape, step count and every weight: which base a checkpoint belongs to."""
         import hashlib

@@ -208,7 +208,7 @@ class WorldActionModel(FlowMatchingPolicy):
 
     def action_mask(self) -> torch.Tensor:
         """``[F, C]`` True on the action frames."""
-        mask = torch.zeros(self.noise_shape, dtype=torch.bool)
+        mask = torch.zeros(self.noise_shape, dtype=torch.bool, device=self.device)
         mask[: self.frame_split[0]] = True
         return mask
 
