@@ -48,6 +48,7 @@ from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 
 from _common import machine, quiet, write
 from fdtorchrl import keys
+from fdtorchrl.algorithms.base import make_adam
 from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.inversion.transform import ActionInversion
@@ -119,7 +120,7 @@ def update_step(sample: Callable[[], TensorDict], noise_shape: tuple[int, int]) 
     config = FlowDAggerConfig()
     policy = make_noise_policy(OBS_DIM, noise_shape, hidden=config.hidden, depth=config.depth)
     loss = FlowDAggerLoss(policy)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    optimizer = make_adam(loss.parameters(), lr=config.lr)  # what FlowDAgger.update steps with
 
     def step() -> None:
         value = loss(sample())[keys.LOSS_NOISE]

@@ -35,6 +35,13 @@ from fdtorchrl.policies.base import GenerativePolicy
 COLLECTS = ("intervention", "autonomous", "demonstration")
 
 
+def make_adam(params, lr: float) -> torch.optim.Adam:
+    """The adapters' optimiser: Adam with its fused kernel (one kernel per step for all parameters
+    instead of a loop over them), 20% off a default noise-policy update on one CPU thread
+    (``benchmarks/results/loop_profile_sampling.md``), the same update rule."""
+    return torch.optim.Adam(params, lr=lr, fused=True)
+
+
 class Adapter(ABC):
     """What an algorithm builder returns: what acts, what is stored, what is optimised, how it updates.
 

@@ -24,7 +24,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, register
+from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.chunks import chunk_transitions
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.objectives import mean_terms, sum_losses
@@ -115,9 +115,9 @@ class DSRL(Adapter):
         self.loss = SACLoss(self.actor_net, qvalue, num_qvalue_nets=2, action_spec=self.action_spec, target_entropy="auto", delay_qvalue=True)
         self.loss.make_value_estimator(gamma=config.gamma)
         self.target_update = SoftUpdate(self.loss, tau=config.tau)
-        self.optim_actor = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(), lr=config.lr)
-        self.optim_critic = torch.optim.Adam(self.loss.qvalue_network_params.flatten_keys().values(), lr=config.lr)
-        self.optim_alpha = torch.optim.Adam([self.loss.log_alpha], lr=config.lr)
+        self.optim_actor = make_adam(self.loss.actor_network_params.flatten_keys().values(), lr=config.lr)
+        self.optim_critic = make_adam(self.loss.qvalue_network_params.flatten_keys().values(), lr=config.lr)
+        self.optim_alpha = make_adam([self.loss.log_alpha], lr=config.lr)
         self.buffer = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "transitions"), batch_size=config.batch_size)
         self.actor = SteeredPolicy(base, SACNoise(self.actor_net, base.noise_shape))
         self.num_updates = 0

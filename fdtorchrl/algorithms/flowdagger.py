@@ -13,7 +13,7 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.objectives import SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, register
+from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import make_storage
@@ -136,7 +136,7 @@ class FlowDAgger(Adapter):
         self.loss = LOSSES[config.loss](self.noise_policy, delay_noise_policy=config.ema_decay > 0)
         self.target_update = SoftUpdate(self.loss, eps=config.ema_decay) if config.ema_decay > 0 else None
         self.deployed = self.loss.target_policy() if config.ema_decay > 0 else self.noise_policy
-        self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
+        self.optimizer = make_adam(self.loss.parameters(), lr=config.lr)
         self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
         self.steering = SwitchedNoise(self.gaussian, self.deployed)  # N(0, I) until the first update
         self.actor = SteeredPolicy(base, self.steering)

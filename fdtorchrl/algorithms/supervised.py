@@ -10,7 +10,7 @@ import torch
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
-from fdtorchrl.algorithms.base import Adapter
+from fdtorchrl.algorithms.base import Adapter, make_adam
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.objectives import mean_terms, sum_losses
 
@@ -55,7 +55,7 @@ class SupervisedAdapter(Adapter):
         c = config
         if c.lr <= 0 or c.batch_size < 1 or c.updates_per_episode < 0 or c.capacity < 1:
             raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, capacity >= 1; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}")
-        self.optimizer = torch.optim.Adam(list(params), lr=c.lr)
+        self.optimizer = make_adam(list(params), lr=c.lr)
         self.buffer = TensorDictReplayBuffer(storage=make_storage(c.capacity, None if storage_dir is None else storage_dir / "chunks"), batch_size=c.batch_size)
         self.updates_per_episode = c.updates_per_episode
         self.num_updates = 0
