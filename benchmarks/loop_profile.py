@@ -34,12 +34,15 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import functools
+import os
 import statistics
+import struct
 import tempfile
 import time
 from collections import defaultdict
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
+from pathlib import Path
 from unittest import mock
 
 import torch
@@ -277,7 +280,8 @@ def instrument(clock: PhaseClock, stack: ExitStack, operator_type: type) -> None
         (TensorDictReplayBuffer, "extend", "buffer_write"),  # the raw corrections' buffer too
         (DualReplayBuffer, "sample", "buffer_sample"),
         (FlowDAgger, "update", "train"),
-        (Session, "_evaluate", "evaluate"),
+        (Session, "_submit_eval", "evaluate"),
+        (Session, "_harvest_evals", "evaluate"),
         (Session, "save", "checkpoint"),
         (InterventionPolicy, "forward", "deploy_wrappers"),
         (ChunkExecutor, "forward", "deploy_wrappers"),
@@ -289,6 +293,52 @@ def instrument(clock: PhaseClock, stack: ExitStack, operator_type: type) -> None
     ):
         clock.wrap(stack, owner, name, phase)
     clock.wrap_iterator(stack, session_module, "episodes", "collect")
+
+
+class TimedTaskEnv:
+    """The main job's env factory (:class:`~fdtorchrl.envs.TaskEnv`), which also times ``MetaWorldTask.step`` in the
+    background evaluation's worker process and keeps the running total in ``sim_file`` (8 bytes, a float).
+
+    In this process the :class:`PhaseClock` times the same method; the worker has no clock of its own.
+    """
+
+    def __init__(self, task: str, max_episode_steps: int, sim_file: str):
+        from fdtorchrl.envs import TaskEnv
+
+        self.env_fn, self.sim_file = TaskEnv(task, max_episode_steps=max_episode_steps), sim_file
+
+    def _install(self) -> None:
+        import multiprocessing
+
+        from fdtorchrl.envs.metaworld import MetaWorldTask
+
+        if multiprocessing.parent_process() is None or getattr(MetaWorldTask.step, "_timed", False):
+            return
+        original, fd, total = MetaWorldTask.step, os.open(self.sim_file, os.O_WRONLY | os.O_CREAT), [0.0]
+
+        def step(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                total[0] += time.perf_counter() - start
+                os.pwrite(fd, struct.pack("d", total[0]), 0)
+
+        step._timed = True
+        MetaWorldTask.step = step
+
+    def __call__(self):
+        self._install()
+        return self.env_fn()
+
+    def batched(self, num_envs: int):
+        self._install()
+        return self.env_fn.batched(num_envs)
+
+
+def worker_simulate_s(sim_file: str) -> float:
+    data = Path(sim_file).read_bytes() if Path(sim_file).exists() else b""
+    return struct.unpack("d", data[:8])[0] if len(data) >= 8 else 0.0
 
 
 def profile_session(episodes: int) -> dict:
@@ -305,15 +355,19 @@ def profile_session(episodes: int) -> dict:
         with ExitStack() as stack:
             instrument(clock, stack, type(scripted_expert(cfg.task)))
             start = time.perf_counter()
-            session = Session.create(cfg, base=base)
+            sim_file = str(Path(run_dir) / "worker_simulate_s.bin")
+            session = Session.create(cfg, base=base, env_fn=TimedTaskEnv(cfg.task, cfg.max_episode_steps, sim_file))
+            background = type(session.evaluation).__name__ == "BackgroundEvaluation"
             created = time.perf_counter()
             metrics = session.run()
             session_s = time.perf_counter() - start
+            sim_worker = worker_simulate_s(sim_file)
     # every phase is its self time in the training scope, but evaluate: everything inside it
     phases = {p: clock.get("evaluate", "eval", inclusive=True) if p == "evaluate" else clock.get(p) for p in PHASES}
     other_parts = {p: clock.get(p) for p in OTHER_PARTS}
-    sim_train, sim_eval = phases["simulate"], clock.get("simulate", "eval")
+    sim_train, sim_eval = phases["simulate"], clock.get("simulate", "eval") + sim_worker
     train_wall = session_s - phases["evaluate"]
+    eval_worker_s = sum(e["env_steps"] / e["steps_per_second"] for e in metrics["evaluations"]) if background else 0.0
     return {
         "session_s": session_s,
         "simulate_s": sim_train + sim_eval,
@@ -323,8 +377,9 @@ def profile_session(episodes: int) -> dict:
         "ratio_session_to_simulate": session_s / (sim_train + sim_eval),
         "training": {"wall_s": train_wall, "simulate_s": sim_train, "ratio_wall_to_simulate": train_wall / sim_train, "simulate_share": sim_train / train_wall},
         "evaluation": {
-            "wall_s": phases["evaluate"], "simulate_s": sim_eval, "policy_s": clock.get("policy", "eval"), "evaluations": clock.calls[("eval", "evaluate")],
+            "wall_s": phases["evaluate"], "simulate_s": sim_eval, "policy_s": clock.get("policy", "eval"), "evaluations": len(metrics["evaluations"]),
             "env_steps": sum(e["env_steps"] for e in metrics["evaluations"]),
+            "background": background, "worker_wall_s": eval_worker_s, "worker_simulate_s": sim_worker,
         },
         "create_s": created - start,
         "calls": {f"{scope}/{phase}": n for (scope, phase), n in sorted(clock.calls.items())},
@@ -344,7 +399,7 @@ PHASE_DEFINITIONS = {
     "buffer_write": "`DualReplayBuffer.extend_interventions` / `extend_autonomous` and TorchRL's `TensorDictReplayBuffer.extend` (the raw corrections' buffer too), minus `invert`: the filters and the memory-mapped writes",
     "buffer_sample": "`DualReplayBuffer.sample`, inside the updates",
     "train": "`FlowDAgger.update` minus `buffer_sample`: the loss, backward and Adam steps",
-    "evaluate": "`Session._evaluate` as a whole (the base's evaluation at episode 0 and every `eval_every` episodes): its simulator steps, policy calls and TorchRL's evaluation collector are inside it and in no other phase",
+    "evaluate": "`Session._submit_eval` and `Session._harvest_evals` in the session's process, with everything they call (the base's evaluation at episode 0 and every `eval_every` episodes). With the evaluation in the background (the default): the policy's snapshot, sending it, taking results, and the wait for the last evaluation at the end; the evaluation itself runs in the worker process (its simulator time is in `simulate_s`). In-process: the whole evaluation",
     "checkpoint": "`Session.save`: `session.pt` (the adapter's state, every generator), atomically, after every episode",
 }
 
@@ -371,9 +426,15 @@ def session_report(r: dict, sampling: dict | None) -> str:
         "",
         f"Training alone (session minus `evaluate`): {tr['wall_s']:.1f} s, of which {tr['simulate_s']:.1f} s in the simulator "
         f"({tr['simulate_share']:.0%}; wall ÷ simulator {tr['ratio_wall_to_simulate']:.2f}); {r['env_steps_train']} training env steps, {r['updates']} updates. "
-        f"Evaluation: {ev['evaluations']} evaluations, {ev['wall_s']:.1f} s, {ev['env_steps']} env steps, of which {ev['simulate_s']:.1f} s simulator "
-        f"({ev['simulate_s'] / ev['wall_s']:.0%}), {ev['policy_s']:.1f} s policy (`SteeredPolicy.forward`) and "
-        f"{ev['wall_s'] - ev['simulate_s'] - ev['policy_s']:.1f} s the rest (TorchRL's evaluation collector and env stack, the chunk executor).",
+        + (
+            f"Evaluation: {ev['evaluations']} evaluations, {ev['wall_s']:.1f} s, {ev['env_steps']} env steps, of which {ev['simulate_s']:.1f} s simulator "
+            f"({ev['simulate_s'] / ev['wall_s']:.0%}), {ev['policy_s']:.1f} s policy (`SteeredPolicy.forward`) and "
+            f"{ev['wall_s'] - ev['simulate_s'] - ev['policy_s']:.1f} s the rest (TorchRL's evaluation collector and env stack, the chunk executor)."
+            if not ev.get("background") else
+            f"Evaluation, in the background worker beside the loop: {ev['evaluations']} evaluations, {ev['worker_wall_s']:.1f} s of the worker's time, "
+            f"{ev['env_steps']} env steps, {ev['worker_simulate_s']:.1f} s simulator; {ev['wall_s']:.1f} s of the session's own time "
+            "(snapshots, results, and the wait for the last evaluation)."
+        ),
         "",
         "| phase | s | share of session | definition |",
         "|---|---|---|---|",

@@ -48,17 +48,16 @@ def check_backend(backend: str, workers: int) -> None:
             raise ValueError('backend "ray" needs the ray package: pip install -e ".[ray]"') from None
 
 
-def reseed(obj: Any, seed: int) -> int:
-    """Reseed every :class:`torch.Generator` held by ``obj`` and the fdtorchrl objects it holds; returns how many."""
-    count, seen, stack = 0, set(), [obj]
+def generators(obj: Any) -> list[torch.Generator]:
+    """Every :class:`torch.Generator` held by ``obj`` and the fdtorchrl objects and modules it holds, in a fixed order."""
+    found, seen, stack = [], set(), [obj]
     while stack:
         o = stack.pop()
         if id(o) in seen:
             continue
         seen.add(id(o))
         if isinstance(o, torch.Generator):
-            o.manual_seed(seed + 7919 * count)
-            count += 1
+            found.append(o)
         elif isinstance(o, (list, tuple)):
             stack.extend(o)
         elif isinstance(o, nn.Module) or type(o).__module__.startswith("fdtorchrl"):
@@ -67,7 +66,15 @@ def reseed(obj: Any, seed: int) -> int:
                 stack.extend(o.children())
         elif isinstance(o, dict):
             stack.extend(o.values())
-    return count
+    return found
+
+
+def reseed(obj: Any, seed: int) -> int:
+    """Reseed every generator :func:`generators` finds in ``obj``; returns how many."""
+    found = generators(obj)
+    for i, g in enumerate(found):
+        g.manual_seed(seed + 7919 * i)
+    return len(found)
 
 
 class WorkerPolicy:

@@ -2,8 +2,13 @@
 from __future__ import annotations
 
 import math
+import os
+import pickle
+import threading
 import time
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -19,10 +24,12 @@ from fdtorchrl.policies.steered import ChunkExecutor
 
 @dataclass
 class EvalResult:
-    """Attributes: success_rate, successes (one per episode, in seed order), env_steps, seconds."""
+    """Attributes: success_rate, successes and returns (one per episode, in seed order; returns: the
+    summed rewards, empty for an env without one), env_steps, seconds."""
 
     success_rate: float
     successes: list[bool] = field(default_factory=list)
+    returns: list[float] = field(default_factory=list)
     env_steps: int = 0
     seconds: float = 0.0
 
@@ -65,12 +72,27 @@ class Evaluation:
         self.per_worker = math.ceil(episodes / workers)
         self.env_fns = [DeploymentEnv(env_fn, base, num_envs=self.per_worker, seed=seed + i * self.per_worker) for i in range(workers)]
         self.env = self.env_fns[0]() if backend == "direct" else None
+        self._done: list[tuple[Any, EvalResult]] = []
 
     def run(self, chunk_policy: TensorDictModuleBase) -> EvalResult:
         """Evaluate ``chunk_policy`` (writes ``"action_chunk"`` and ``"noise"``, e.g. a ``SteeredPolicy``)."""
         envs = self.env if self.env is not None else self.env_fns
         return evaluate(chunk_policy, envs, seed=self.seed, execute_steps=self.execute_steps, max_steps=self.max_steps, episodes=self.episodes,
                         backend=self.backend, ray_address=self.ray_address)
+
+    # the interface :class:`BackgroundEvaluation` shares: here each evaluation runs at submit
+    def submit(self, chunk_policy: TensorDictModuleBase, tag: Any) -> None:
+        """Evaluate ``chunk_policy`` now; :meth:`results` returns it under ``tag``."""
+        self._done.append((tag, self.run(chunk_policy)))
+
+    @property
+    def pending(self) -> list:
+        return []
+
+    def results(self, wait: bool = False) -> list[tuple[Any, EvalResult]]:
+        """The evaluations submitted since the last call, in submission order."""
+        out, self._done = self._done, []
+        return out
 
     def close(self) -> None:
         if self.env is not None and not self.env.is_closed:
@@ -110,8 +132,74 @@ def evaluate(
             collector.shutdown()
     seconds = time.perf_counter() - start
     rollout = rollout.reshape(-1, rollout.shape[-1])[:episodes]
-    first: dict[int, bool] = {}
-    for b, _, _, success in episode_segments(rollout):
-        first.setdefault(b, success)
-    successes = [first[b] for b in range(rollout.batch_size[0])]
-    return EvalResult(sum(successes) / len(successes), successes, rollout.numel(), seconds)
+    first: dict[int, tuple[int, int, bool]] = {}
+    for b, start, stop, success in episode_segments(rollout):
+        first.setdefault(b, (start, stop, success))
+    successes = [first[b][2] for b in range(rollout.batch_size[0])]
+    reward = rollout.get((keys.NEXT, "reward"), None)
+    returns = [] if reward is None else [float(reward[b, first[b][0] : first[b][1]].sum()) for b in range(rollout.batch_size[0])]
+    return EvalResult(sum(successes) / len(successes), successes, returns, rollout.numel(), seconds)
+
+
+class BackgroundEvaluation:
+    """:class:`Evaluation` in one worker process, beside the caller: :meth:`submit` returns at once.
+
+    The session's adaptation loop keeps collecting and training while the worker evaluates
+    the policy as it was when submitted (pickled at :meth:`submit`: later updates do not
+    reach it), so on two cores an evaluation costs the loop almost nothing but the copy.
+    The worker (spawned on the first submit) builds the evaluation envs once and serves
+    every evaluation of the session; its results are the ones :class:`Evaluation` computes
+    in this process from the same policy (tested). It exits with its parent.
+
+    Args:
+        env_fn, base, **settings: as :class:`Evaluation` takes them (``env_fn`` picklable).
+    """
+
+    def __init__(self, env_fn: EnvFn, base: GenerativePolicy, **settings):
+        self._init = pickle.dumps((env_fn, base, settings))
+        self._pool: ProcessPoolExecutor | None = None
+        self._futures: dict[Any, Future] = {}
+
+    def submit(self, chunk_policy: TensorDictModuleBase, tag: Any) -> None:
+        """Start evaluating ``chunk_policy`` as it is now; :meth:`results` returns it under ``tag``."""
+        payload = pickle.dumps(chunk_policy)  # the snapshot is taken here, before training moves on
+        if self._pool is None:
+            ctx = torch.multiprocessing.get_context("spawn")
+            self._pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=_start_worker, initargs=(self._init, torch.get_num_threads(), os.getpid()))
+        self._futures[tag] = self._pool.submit(_evaluate_in_worker, payload)
+
+    @property
+    def pending(self) -> list:
+        return list(self._futures)
+
+    def results(self, wait: bool = False) -> list[tuple[Any, EvalResult]]:
+        """The evaluations finished since the last call (all of them with ``wait``), in submission order."""
+        done = [tag for tag, fut in self._futures.items() if wait or fut.done()]
+        return [(tag, self._futures.pop(tag).result()) for tag in done]
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+        self._futures.clear()
+
+
+_WORKER: Evaluation | None = None
+
+
+def _start_worker(init: bytes, threads: int, parent: int) -> None:
+    global _WORKER
+    torch.set_num_threads(threads)
+    env_fn, base, settings = pickle.loads(init)  # from the parent process, not from a file
+    _WORKER = Evaluation(env_fn, base, **settings)
+
+    def exit_with_parent() -> None:  # a killed session must not leave its evaluator behind
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        os._exit(0)
+
+    threading.Thread(target=exit_with_parent, daemon=True).start()
+
+
+def _evaluate_in_worker(payload: bytes) -> EvalResult:
+    return _WORKER.run(pickle.loads(payload))

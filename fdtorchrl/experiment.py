@@ -74,6 +74,10 @@ class ExperimentConfig:
         device: where the networks run and train (``"cpu"``, ``"cuda"``, ``"cuda:1"``); envs, replay
             buffers and files stay on the CPU and every noise draw is made on the CPU
             (:mod:`fdtorchrl.devices`).
+        eval_in_background: run the evaluations in a worker process beside the adaptation loop
+            (in-process backend, CPU, a picklable env factory and base; otherwise, or with
+            ``False``, in this process between episodes). Each evaluates the policy as it was
+            when its episode ended, and gives the same numbers either way.
     """
 
     task: str = "assembly-v3"
@@ -106,6 +110,7 @@ class ExperimentConfig:
     ray_address: str | None = None
     frames_per_batch: int | None = None
     device: str = "cpu"
+    eval_in_background: bool = True
 
     def __post_init__(self):
         from fdtorchrl.collection import check_backend

@@ -10,7 +10,8 @@ continues a killed one. After every episode the session writes, in this order:
 3. ``session.pt``, atomically (temporary file, fsync, rename): the adapter's
    weights, optimiser and generator states and buffer lengths, the counters,
    every random generator of the loop (torch's, the gate's, the env's episode
-   generator), the evaluations so far and the base's fingerprint.
+   generator), the evaluations so far (and the snapshots of those still running
+   in the background evaluator) and the base's fingerprint.
 
 A kill at any moment leaves the previous ``session.pt`` loadable; data written
 after it lies past the buffer lengths it records and is overwritten on resume,
@@ -28,9 +29,11 @@ bit-for-bit resume above holds on the in-process backend with the built-in envs.
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import logging
+import pickle
 import shutil
 import time
 from pathlib import Path
@@ -45,14 +48,14 @@ from tqdm.auto import tqdm
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
-from fdtorchrl.collection import episodes, make_collector, model_path, sync_weights
+from fdtorchrl.collection import episodes, generators, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.data.storage import check_buffers
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
-from fdtorchrl.evaluation import Evaluation
+from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success
 from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, RunLock, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, safe_torch_load
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
@@ -99,13 +102,11 @@ class Session:
         self.env_fn = env_fn if env_fn is not None else TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps)
         with closing(self.env_fn()) as probe:
             obs_dim = check_env(probe, self.base)
-        self.evaluation = Evaluation(
-            self.env_fn, self.base, episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps,
-            backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address,
-        )
+        self.evaluation = self._evaluation()
+        self.evals: list[dict[str, Any]] = []  # finished evaluations, by episode
+        self.pending_evals: dict[int, dict[str, Any]] = {}  # submitted, not finished: what resume needs to run them again
         if state is None:
-            base_actor = SteeredPolicy(self.base, StandardNormalNoise(self.base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed)))
-            self.evals = [self._evaluate(base_actor, 0)]
+            self._submit_eval(self._base_actor(), 0)
         torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
         storage = run_dir / "buffers" if cfg.persist else None
         self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo), storage_dir=storage)
@@ -120,6 +121,8 @@ class Session:
         self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
         if state is not None:
             self._restore(state)
+            for episode, snapshot in sorted(self.pending_evals.items()):  # evaluations the killed process had not finished
+                self._submit_eval(self._snapshot_actor(episode, snapshot), episode)
         else:  # a new session's episode log starts empty
             (run_dir / EPISODES).unlink(missing_ok=True)
 
@@ -228,8 +231,6 @@ class Session:
         """Adapt until ``cfg.episodes``, checkpointing after every episode; returns the run's metrics."""
         cfg, t_start, wall_before = self.cfg, time.perf_counter(), self.wall_time_s
         logger = make_logger(cfg, self.run_dir)
-        if logger is not None and self.episode == 0:
-            logger.log_scalar("eval/success_rate", self.evals[0]["success_rate"], step=0)
         bar = tqdm(range(self.episode + 1, cfg.episodes + 1), desc=f"{cfg.algorithm} on {cfg.task}", disable=not cfg.progress, initial=self.episode, total=cfg.episodes)
         collector = self._collector() if self.episode < cfg.episodes else None
         try:
@@ -241,9 +242,8 @@ class Session:
                 if cfg.backend == "direct":  # where the next episode's initial state was drawn from
                     self._env_rng = _episode_rng_state(collector.env)
                 if episode % cfg.eval_every == 0 or episode == cfg.episodes:
-                    self.evals.append(self._evaluate(self.adapter.actor, episode))
-                    if logger is not None:
-                        logger.log_scalar("eval/success_rate", self.evals[-1]["success_rate"], step=episode)
+                    self._submit_eval(self.adapter.actor, episode)
+                self._harvest_evals(logger)
                 if logger is not None:
                     for k, v in step_metrics.items():
                         logger.log_scalar(f"train/{k}", float(v), step=episode)
@@ -252,7 +252,8 @@ class Session:
                     with open(self.run_dir / EPISODES, "a") as f:
                         f.write(json.dumps({"episode": episode, **step_metrics, "totals": self.totals}) + "\n")
                     self.save()
-                bar.set_postfix(sr=self.evals[-1]["success_rate"], interventions=self.totals["intervened_episodes"])
+                bar.set_postfix(sr=self.evals[-1]["success_rate"] if self.evals else None, interventions=self.totals["intervened_episodes"])
+            self._harvest_evals(logger, wait=True)
         except BaseException:
             self.close()  # a crashed session lets the next process in
             raise
@@ -289,9 +290,58 @@ class Session:
                 self.totals[k] += v
         return step_metrics
 
-    def _evaluate(self, actor, episode: int) -> dict[str, Any]:
-        res = self.evaluation.run(on_device(actor, self.device))
-        return {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
+    # --- evaluations ---------------------------------------------------------
+    def _evaluation(self) -> Evaluation | BackgroundEvaluation:
+        """In a worker process beside the loop when ``cfg.eval_in_background`` allows it, else in this process."""
+        cfg = self.cfg
+        settings = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        background = cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu"
+        if background:
+            try:
+                pickle.dumps((self.env_fn, self.base))
+            except Exception as err:  # a lambda env factory, a class defined in a notebook, ...
+                log.info("evaluating in this process: the env factory or the base cannot be sent to a worker (%s)", err)
+                background = False
+        if background:
+            return BackgroundEvaluation(self.env_fn, self.base, **settings)
+        return Evaluation(self.env_fn, self.base, **settings, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address)
+
+    def _base_actor(self) -> SteeredPolicy:
+        """The frozen base as evaluated at episode 0: N(0, I) noise from the evaluation seed."""
+        return SteeredPolicy(self.base, StandardNormalNoise(self.base.noise_shape, generator=torch.Generator().manual_seed(self.cfg.eval_seed)))
+
+    def _submit_eval(self, actor, episode: int) -> None:
+        """Evaluate ``actor`` as it is now (in the background when the evaluation runs there).
+
+        Its generators (and torch's global one) are put back afterwards: an evaluation never
+        moves the draws of the adaptation episodes, wherever it runs. Until it finishes, its weights and generator
+        states are part of every checkpoint (:attr:`pending_evals`).
+        """
+        gens = generators(actor)
+        states = [g.get_state() for g in gens]
+        weights = {k: v.detach().to("cpu", copy=True) for k, v in actor.state_dict().items()}  # a copy: training goes on
+        self.pending_evals[episode] = {"state": weights, "generators": states}
+        with torch.random.fork_rng(devices=[]):  # nor torch's global generator
+            self.evaluation.submit(on_device(actor, self.device), episode)
+        for g, st in zip(gens, states):
+            g.set_state(st)
+
+    def _snapshot_actor(self, episode: int, snapshot: dict[str, Any]):
+        """The actor a pending evaluation was submitted with, rebuilt from its checkpointed snapshot."""
+        actor = self._base_actor() if episode == 0 else copy.deepcopy(self.adapter.actor, {id(self.base): self.base})
+        actor.load_state_dict(snapshot["state"])
+        for g, st in zip(generators(actor), snapshot["generators"]):
+            g.set_state(st)
+        return actor
+
+    def _harvest_evals(self, logger=None, *, wait: bool = False) -> None:
+        """Move finished evaluations into :attr:`evals` (all of them with ``wait``) and log them."""
+        for episode, res in self.evaluation.results(wait=wait):
+            self.pending_evals.pop(episode, None)
+            self.evals.append({"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "returns": res.returns, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second})
+            self.evals.sort(key=lambda e: e["episode"])
+            if logger is not None:
+                logger.log_scalar("eval/success_rate", res.success_rate, step=episode)
 
     # --- checkpoints ---------------------------------------------------------
     def save(self) -> None:
@@ -302,6 +352,7 @@ class Session:
             "wall_time_s": self.wall_time_s,
             "totals": dict(self.totals),
             "evals": self.evals,
+            "pending_evals": self.pending_evals,
             "base_fingerprint": self.base_fingerprint,
             "noise_shape": list(self.base.noise_shape),
             "algorithm": self.cfg.algorithm,
@@ -315,6 +366,7 @@ class Session:
             raise ValueError(f"{self.run_dir / CHECKPOINT} holds a {state['algorithm']!r} session, the config says {self.cfg.algorithm!r}")
         self.adapter.load_state_dict(state["adapter"])
         self.episode, self.totals, self.evals = state["episode"], {**self.totals, **state["totals"]}, state["evals"]
+        self.pending_evals = state.get("pending_evals", {})
         self.wall_time_s = state["wall_time_s"]
         torch.set_rng_state(state["rng"]["torch"])
         for k, g in self.rngs.items():
@@ -339,6 +391,7 @@ class Session:
 
     # --- outputs -------------------------------------------------------------
     def _finish(self) -> dict[str, Any]:
+        self._harvest_evals(wait=True)
         cfg, base_eval, final = self.cfg, self.evals[0], self.evals[-1]
         metrics = {
             "task": cfg.task,

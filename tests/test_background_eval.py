@@ -1,0 +1,63 @@
+"""Evaluations in a worker process beside the adaptation loop: the same numbers as in-process, and resumable."""
+import pytest
+
+from conftest import LinearFieldPolicy
+from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.session import CHECKPOINT, Session
+from test_open_library import point_config
+from user_env import GoalOperator, PointEnv
+
+
+def _session(tmp_path, name: str, **overrides) -> Session:
+    cfg = point_config(tmp_path, run_dir=str(tmp_path / name), episodes=4, eval_every=1, eval_episodes=4, **overrides)
+    return Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2), env_fn=PointEnv, operator=GoalOperator())
+
+
+@pytest.mark.parametrize("algorithm", ["flowdagger", "frozen"])  # a trained noise policy; N(0, I) draws from the actor's generator
+def test_background_evaluations_give_the_in_process_numbers(tmp_path, algorithm):
+    settings = {"algorithm": algorithm} | ({"algo": {}} if algorithm == "frozen" else {})
+    inline = _session(tmp_path, "inline", eval_in_background=False, **settings)
+    assert type(inline.evaluation) is Evaluation
+    a = inline.run()  # a session seeds torch's global generator when built: run each before building the next
+    background = _session(tmp_path, "background", **settings)
+    assert type(background.evaluation) is BackgroundEvaluation
+    b = background.run()
+    assert [e["episode"] for e in b["evaluations"]] == [0, 1, 2, 3, 4]
+    assert [e["successes"] for e in b["evaluations"]] == [e["successes"] for e in a["evaluations"]]
+    assert [e["returns"] for e in b["evaluations"]] == [e["returns"] for e in a["evaluations"]]  # bit for bit
+    assert len({tuple(e["returns"]) for e in a["evaluations"]}) == 5  # each evaluation saw another policy (or other draws)
+    assert b["totals"] == a["totals"]  # an evaluation, wherever it runs, moves none of the episodes' draws
+
+
+def test_an_evaluation_pending_at_a_crash_is_run_again_on_resume(tmp_path, monkeypatch):
+    expected = _session(tmp_path, "reference", eval_in_background=False).run()
+    session = _session(tmp_path, "crashed")
+    monkeypatch.setattr(BackgroundEvaluation, "results", lambda self, wait=False: [])  # no evaluation ever comes back
+    update, calls = session.adapter.update, {"n": 0}
+
+    def crash_on_third():
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt("simulated crash")
+        return update()
+
+    monkeypatch.setattr(session.adapter, "update", crash_on_third)
+    with pytest.raises(KeyboardInterrupt):
+        session.run()
+    state = safe_torch_load(tmp_path / "crashed" / CHECKPOINT)
+    assert state["episode"] == 2 and sorted(state["pending_evals"]) == [0, 1, 2] and state["evals"] == []
+    monkeypatch.undo()
+    base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
+    resumed = Session.open(tmp_path / "crashed", base=base, env_fn=PointEnv, operator=GoalOperator()).run()
+    # the three pending evaluations ran again from their snapshots: the numbers of a session never killed
+    # (later episodes differ: a user's env does not checkpoint its episode generator, the built-in ones do)
+    assert [e["returns"] for e in resumed["evaluations"][:3]] == [e["returns"] for e in expected["evaluations"][:3]]
+    assert [e["episode"] for e in resumed["evaluations"]] == [0, 1, 2, 3, 4]
+
+
+def test_an_env_factory_that_cannot_be_sent_to_a_worker_is_evaluated_in_process(tmp_path):
+    cfg = point_config(tmp_path, episodes=1, eval_every=1)
+    session = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2), env_fn=lambda: PointEnv(), operator=GoalOperator())
+    assert type(session.evaluation) is Evaluation
+    assert len(session.run()["evaluations"]) == 2
