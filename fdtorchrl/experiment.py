@@ -59,7 +59,8 @@ class ExperimentConfig:
         persist: keep the replay buffers on disk under ``<run_dir>/buffers`` and checkpoint
             after every episode, so the session can be resumed (see :mod:`fdtorchrl.session`).
         operator: who corrects: ``"scripted"`` (the task's scripted expert), ``"replay"`` (a recorded
-            session, ``replay_from``) or ``"keyboard"`` (teleoperation; needs ``pynput``).
+            session, ``replay_from``), ``"keyboard"`` (teleoperation; needs ``pynput``) or ``"console"``
+            (a person at the browser console, :mod:`fdtorchrl.console`, started by ``recipes/console.py``).
         replay_from: session directory or exported corrections played back by ``operator="replay"``.
         base_path: a saved base policy (a run's ``base.pt``, or any checkpoint
             :func:`fdtorchrl.policies.load_policy` reads) to adapt instead of pretraining one. A
@@ -111,8 +112,10 @@ class ExperimentConfig:
             raise ValueError(f"a person at the keyboard operates in this process: operator='keyboard' needs backend='direct', got {self.backend!r}")
         if self.frames_per_batch is not None and (self.frames_per_batch < 1 or self.frames_per_batch % self.workers):
             raise ValueError(f"frames_per_batch must be a positive multiple of workers={self.workers} or None, got {self.frames_per_batch}")
-        if self.operator not in ("scripted", "replay", "keyboard"):
-            raise ValueError(f"operator must be 'scripted', 'replay' or 'keyboard', got {self.operator!r}")
+        if self.operator not in ("scripted", "replay", "keyboard", "console"):
+            raise ValueError(f"operator must be 'scripted', 'replay', 'keyboard' or 'console', got {self.operator!r}")
+        if self.operator == "console" and self.backend != "direct":
+            raise ValueError(f"a person at the browser console operates in this process: operator='console' needs backend='direct', got {self.backend!r}")
         if self.logger and self.logger not in _LOGGER_PACKAGES:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in ("disagreement", "random", "both"):
@@ -179,6 +182,9 @@ def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = Non
             raise ValueError("operator='replay' needs replay_from: a session directory or exported corrections")
         op = ReplayOperator.from_path(cfg.replay_from)
         return op, op, None
+    if cfg.operator == "console":
+        raise ValueError("operator='console' is a person at the browser console: start or resume it with recipes/console.py "
+                         "(recipes/session.py resume does so for a console session), or pass operator=")
     from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator
 
     op = TeleopOperator(KeyboardDevice().start(), action_dim=4)

@@ -4,6 +4,9 @@
     python recipes/session.py reinvert RUN_DIR --inverter anderson --inverter_kwargs.tol 1e-5
     python recipes/session.py export RUN_DIR OUT_DIR         # the raw corrections as a dataset
 
+A session started by ``recipes/console.py`` resumes with its console served again
+(``--console.NAME VALUE`` sets the console's settings, e.g. ``--console.port 8766``).
+
 ``reinvert`` recomputes every stored intervention target from the raw
 corrections with the given FlowDAgger settings (inverter, its options, the
 filters) and checkpoints; a later ``resume`` trains on the new targets.
@@ -19,6 +22,7 @@ import tyro
 from fdtorchrl import Session, format_summary
 from fdtorchrl.algorithms import FlowDAggerConfig  # reinvert's settings: FlowDAgger stores inverted targets
 from fdtorchrl.cli import exit_on_error, given_settings, parse, pop_dict_items
+from fdtorchrl.console.config import ConsoleConfig, is_console_session, split_console_args
 from fdtorchrl.data import export_corrections
 from fdtorchrl.logs import quiet_logs
 
@@ -61,14 +65,23 @@ Command = Union[
 
 
 def main(argv: list[str]) -> None:
+    argv, console_args = split_console_args(argv)
     with exit_on_error():
         rest, items = pop_dict_items(argv, "", ["inverter_kwargs"])
         command = parse(Command, rest, description=__doc__.split("\n\n")[0])
+        console = parse(ConsoleConfig, console_args, prog="--console.NAME VALUE")
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
     if isinstance(command, Export):
         with exit_on_error(OSError):  # no session there, or OUT_DIR exists
             print(f"wrote {export_corrections(command.run_dir, command.out_dir)}")
+        return
+    if isinstance(command, Resume) and is_console_session(command.run_dir):  # a person at the browser console: serve it again
+        from fdtorchrl.console import app
+
+        with exit_on_error(OSError, KeyError):
+            console_, session = app.open_session(command.run_dir, console, restart=command.restart, announce=lambda url: print(f"console: open {url}", flush=True))
+        print(format_summary(app.run(console_, session)))
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
     with exit_on_error(OSError, KeyError):  # no session there, one of another format, or an unknown algorithm in its config.json

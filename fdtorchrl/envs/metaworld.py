@@ -85,6 +85,10 @@ class MetaWorldTask(gym.Env):
         truncated = self._t >= self.max_episode_steps and not terminated
         return obs.astype(np.float32), float(reward), terminated, truncated, {"success": np.array([success])}
 
+    def mujoco_model_data(self):
+        """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""
+        return self._env.model, self._env.data
+
     def close(self):
         self._env.close()
 

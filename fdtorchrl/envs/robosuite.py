@@ -107,6 +107,10 @@ class RobosuiteLift(gym.Env):
         truncated = self._t >= self.max_episode_steps and not terminated
         return self._flat(obs), float(reward), terminated, truncated, {"success": np.array([success])}
 
+    def mujoco_model_data(self):
+        """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""
+        return self._env.sim.model._model, self._env.sim.data._data
+
     def close(self):
         self._env.close()
 
