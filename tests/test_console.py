@@ -181,6 +181,14 @@ def test_browser_takeover_is_recorded_as_a_correction(tmp_path, browser):
         _wait(page, f"fdConsole.state.counters.refused >= {refused_before + 1} && fdConsole.state.counters.dropped >= 1")
         assert page.evaluate("fetch('/').then(r => r.status)") == 403
         assert not page.evaluate("fdConsole.state.in_control")  # the refused takeover changed nothing
+        # pause from the page: the env stops stepping (at most the step in flight lands), then resumes
+        page.keyboard.press("p")
+        _wait(page, "fdConsole.state.phase === 'paused'")
+        paused_at = page.evaluate("fdConsole.steps.length")
+        time.sleep(1.0)
+        assert page.evaluate("fdConsole.steps.length") <= paused_at + 1
+        page.keyboard.press("p")
+        _wait(page, f"fdConsole.steps.length > {paused_at + 1}")
         # take over with the key, drive with "w", hand back
         page.keyboard.press("t")
         _wait(page, "fdConsole.state.in_control")

@@ -15,6 +15,7 @@ import dataclasses
 import logging
 import threading
 import time
+from collections import deque
 from contextlib import closing
 from pathlib import Path
 from typing import Any
@@ -114,7 +115,11 @@ class Console:
         self._paused = threading.Event()
         self._armed = False
         self._renderer: FrameRenderer | None = None
-        self._last_step: float | None = None
+        self._handles = None  # (MjModel, MjData) of the training env's scene
+        self._last_step: float | None = None  # when the last action reached env.step
+        self._next_tick: float | None = None  # when the next one is due (a fixed grid of control periods)
+        self._woke: float | None = None  # when the sleep before the policy's turn ended
+        self._leads: deque[float] = deque(maxlen=16)  # recent policy turns (poll to env.step), seconds: that sleep ends that early
         self._acked = -1
         self._episode_intervened = 0
         self._state: dict[str, Any] = {}
@@ -160,6 +165,12 @@ class Console:
     def frames_rendered(self) -> int:
         return 0 if self._renderer is None else self._renderer.rendered
 
+    @property
+    def render_ms(self) -> float | None:
+        """Mean milliseconds to render and encode a frame (``None`` before the first)."""
+        r = self._renderer
+        return None if r is None or not r.rendered else 1000 * r.seconds / r.rendered
+
     # --- the page ----------------------------------------------------------------
     def _hello(self) -> dict[str, Any]:
         self.page_seen.set()
@@ -197,7 +208,7 @@ class Console:
             "intervened_episodes": totals.get("intervened_episodes", 0) + int(self._episode_intervened > 0),
             "evals": evals, "ack": self._acked,
             "counters": {"events": self.operator.num_events, "dropped": self.operator.num_dropped, "deadman": self.operator.num_deadman,
-                         "refused": self.server.refused, "frames": self.frames_rendered},
+                         "refused": self.server.refused, "frames": self.frames_rendered, "render_ms": self.render_ms},
         }
 
     def _publish(self) -> None:
@@ -209,15 +220,24 @@ class Console:
         while self._paused.is_set() or not self.page_seen.is_set():
             self.phase = "paused" if self.page_seen.is_set() else "waiting for a page"
             self._publish()
-            self._last_step = None  # a pause is no control period
+            self._last_step = self._next_tick = self._woke = None  # a pause is no control period
             time.sleep(0.1)
 
     def before_step(self, td: TensorDictBase) -> None:
         self._wait_while_held()
         now = time.perf_counter()
+        if self._woke is not None:
+            self._leads.append(min(now - self._woke, self.period / 2))
+        if self._next_tick is not None and now < self._next_tick:  # the policy was quicker than the longest recent turn
+            time.sleep(self._next_tick - now)
+            now = time.perf_counter()
+        period_ms = None
         if self._last_step is not None:
             self.periods.append(now - self._last_step)
-        self._last_step = now
+            period_ms = 1000 * self.periods[-1]
+        on_grid = self._next_tick is not None and now - self._next_tick < self.period / 2
+        self._next_tick = (self._next_tick if on_grid else now) + self.period  # late by half a period: a new grid, no catching up
+        self._last_step, self._woke = now, None
         polled = self.device.polled_seq
         for seq in range(self._acked + 1, polled + 1):  # the events whose action is in force from this step
             t = self.device.received_at.get(seq)
@@ -230,7 +250,7 @@ class Console:
         self._state = {
             "step": int(_first(td, keys.STEP_COUNT, 0)), "intervened": intervened,
             "action": _list(td, keys.ACTION), "proposed": _list(td, keys.PROPOSED_ACTION),
-            "chunk": _list(td, keys.ACTION_CHUNK), "chunk_offset": int(_first(td, keys.CHUNK_OFFSET, 0)),
+            "chunk": _list(td, keys.ACTION_CHUNK), "chunk_offset": int(_first(td, keys.CHUNK_OFFSET, 0)), "period_ms": period_ms,
         }
         self._publish()
 
@@ -238,16 +258,17 @@ class Console:
         if self._renderer is not None:
             self._renderer.submit(self._handles[1])
         if bool(_first(next_td, keys.DONE, False)):
-            self.phase, self._last_step = "training", None  # the session trains (and evaluates) before the next episode
+            self.phase, self._last_step, self._next_tick = "training", None, None  # the session trains (and evaluates) before the next episode
             self._publish()
             return
-        if self._last_step is not None:  # hold the control rate: the next poll of the page's events starts on the tick
-            delay = self._last_step + self.period - time.perf_counter()
+        if self._next_tick is not None:  # hold the control rate: sleep until the policy's turn, which polls the page's events, ends on the tick
+            delay = self._next_tick - max(self._leads, default=0.0) - time.perf_counter()
             if delay > 0:
                 time.sleep(delay)
+            self._woke = time.perf_counter()
 
     def after_reset(self, td: TensorDictBase) -> None:
-        self._episode_intervened, self._last_step = 0, None
+        self._episode_intervened, self._last_step, self._next_tick, self._woke = 0, None, None, None
         if self._renderer is not None:
             self._renderer.submit(self._handles[1])
 

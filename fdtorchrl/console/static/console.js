@@ -64,7 +64,7 @@
     if (record.phases[record.phases.length - 1] !== st.phase) record.phases.push(st.phase);
     const now = performance.now();
     for (const [s, t0] of pending) if (s <= st.ack) { record.latencies.push(now - t0); pending.delete(s); }
-    if (st.phase === "acting" && st.action) record.steps.push({ episode: st.episode, step: st.step, intervened: st.intervened, action: st.action, in_control: st.in_control });
+    if (st.phase === "acting" && st.action) record.steps.push({ episode: st.episode, step: st.step, intervened: st.intervened, action: st.action, in_control: st.in_control, period_ms: st.period_ms, rendered: st.counters.frames, render_ms: st.counters.render_ms, t: now });
     $("phase").textContent = st.phase === "training" ? "training (between episodes)" : st.phase;
     $("phase").className = st.phase.split(" ")[0];
     $("episode").textContent = `${st.episode} of ${st.episodes}`;
