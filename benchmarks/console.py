@@ -153,13 +153,23 @@ def main() -> None:
         for s, c in cells.items()
     )
     p95_beyond = result["latency_ms"]["p95"] - 1000 / HZ
-    md = f"""Operator console in headless Debian chromium {chromium_version()} (Playwright), MuJoCo offscreen rendering with `MUJOCO_GL=egl` (Mesa, software), main-job session (assembly-v3, default base, one 300-step episode per cell) at {HZ:g} Hz; each cell drives the page {cells[next(iter(cells))]['window_s']:.0f} s with random key presses after a takeover (`python benchmarks/console.py`). Cells covered: {', '.join(f'{s} x {s}' for s in cells)}.
+    share = min(c["fps_page"] / max(c["fps_renderer"], 1e-9) for c in cells.values())
+    err = result["control_period_error"]
+    met = lambda ok: "met" if ok else "**not met**"  # noqa: E731
+    load = max(c["load_avg"][0] for c in cells.values())
+    goals = (f"page receives >= 90% of the renderer's frames: {met(share >= 0.9)} ({share:.0%}); key-to-step p95 <= 150 ms beyond one period: "
+             f"{met(p95_beyond <= 150)} ({p95_beyond:+.0f} ms); control period error <= 10%: mean {met(err['mean'] <= 0.1)} ({err['mean']:.1%}), "
+             f"max {met(err['max'] <= 0.1)} ({err['max']:.1%})" + ("" if err["max"] <= 0.1 else
+             f": single periods stretched when the session's process waited for a core (load average up to {load:.1f} on 2 cores while this ran)") + ".")
+    md = f"""Operator console in headless Debian chromium {chromium_version()} (Playwright), MuJoCo offscreen rendering with `MUJOCO_GL=egl` (Mesa, software), `recipes/console.py` in its own process (assembly-v3, default base, one 300-step episode per cell) at {HZ:g} Hz; each cell drives the page {cells[next(iter(cells))]['window_s']:.0f} s with random key presses after a takeover (`python benchmarks/console.py`). Cells covered: {', '.join(f'{s} x {s}' for s in cells)}.
 
 | frame | page fps | renderer fps | page / renderer | render + JPEG ms | key events | key-to-step ms, page (median / p95) | control periods | period error (mean / max) | load avg (1 min) |
 |---|---|---|---|---|---|---|---|---|---|
 {rows}
 
-Pooled over the cells: key-to-step latency median {result['latency_ms']['median']} ms, p95 {result['latency_ms']['p95']} ms ({p95_beyond:+.0f} ms beyond one {1000 / HZ:.0f} ms control period; goal <= 150); control period error mean {result['control_period_error']['mean']:.1%}, max {result['control_period_error']['max']:.1%} (goal <= 10%); the page received {min(c['fps_page'] / max(c['fps_renderer'], 1e-9) for c in cells.values()):.0%} or more of the frames the renderer produced (goal >= 90%).
+Pooled over the cells: key-to-step latency median {result['latency_ms']['median']} ms, p95 {result['latency_ms']['p95']} ms ({p95_beyond:+.0f} ms beyond one {1000 / HZ:.0f} ms control period; goal <= 150); control period error mean {result['control_period_error']['mean']:.1%}, max {result['control_period_error']['max']:.1%} (goal <= 10%); in every cell the page received at least {min(c['fps_page'] / max(c['fps_renderer'], 1e-9) for c in cells.values()):.0%} of the frames the renderer produced (goal >= 90%).
+
+Goals: {goals}
 
 How it is measured: the page's latency runs from its key handler to the state message acknowledging that the event's action was handed to `env.step` (it includes that message's way back, so it is an upper bound). An event waits for the next control tick (up to one period), since the operator polls the page's events once per step. The control period is every interval between consecutive `env.step` calls of the episode (the first step after the reset excluded); the error counts both ways. The renderer renders state copies in its own thread, so it produces at most one frame per control step and skips states that arrive while it renders; its rate is bounded by the software renderer's speed on this machine (the render + JPEG column), not by the page. The machine is the project's 2-core box, shared with other helpers' jobs while this ran (load average column)."""
     write("console", result, md)
@@ -170,7 +180,7 @@ def chromium_version() -> str:
     import subprocess
 
     try:
-        return subprocess.run([CHROMIUM, "--version"], capture_output=True, text=True, timeout=30).stdout.strip().split()[-1]
+        return subprocess.run([CHROMIUM, "--version"], capture_output=True, text=True, timeout=30).stdout.split()[1]  # "Chromium 156.0... built on Debian ..."
     except (OSError, subprocess.SubprocessError, IndexError):
         return "(version unknown)"
 

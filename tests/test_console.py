@@ -111,6 +111,29 @@ def test_console_settings_are_checked():
         ConsoleConfig(on_deadman="stop")
 
 
+@pytest.mark.parametrize("argv, message", [
+    (["--console.port", "70000"], "console port must be in 0..65535, got 70000"),
+    (["--console.on_deadman", "stop"], "on_deadman must be 'hand_back' or 'pause'"),
+    (["--backend", "process", "--workers", "2"], "operator='console' needs backend='direct'"),
+    (["resume"], "got no RUN_DIR"),
+])
+def test_console_recipe_refuses_bad_settings_in_one_line(argv, message, monkeypatch, capsys):
+    import runpy
+
+    monkeypatch.setattr(sys, "argv", ["recipes/console.py", *argv])
+    with pytest.raises(SystemExit) as exit_:
+        runpy.run_path(str(ROOT / "recipes" / "console.py"), run_name="__main__")
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exit_.value.code == 2 and len(err) == 1 and err[0].startswith("error: ") and message in err[0]
+
+
+def test_a_console_session_needs_the_console():
+    from fdtorchrl.experiment import ExperimentConfig, make_operator
+
+    with pytest.raises(ValueError, match="recipes/console.py"):
+        make_operator(ExperimentConfig(operator="console"))
+
+
 # --- a real session in a real browser --------------------------------------------------
 needs_browser = pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (apt-get install -y chromium)")
 
