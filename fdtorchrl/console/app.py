@@ -115,7 +115,7 @@ class Console:
         self._paused = threading.Event()
         self._armed = False
         self._renderer: FrameRenderer | None = None
-        self._handles = None  # (MjModel, MjData) of the training env's scene
+        self._handles = None  # (MjModel, MjData, upside-down cameras) of the training env's scene
         self._last_step: float | None = None  # when the last action reached env.step
         self._next_tick: float | None = None  # when the next one is due (a fixed grid of control periods)
         self._woke: float | None = None  # when the sleep before the policy's turn ended
@@ -150,7 +150,8 @@ class Console:
         if self._renderer is not None:
             self._renderer.close()
         self._renderer = None if handles is None else FrameRenderer(
-            handles[0], self._send_frame, size=self.config.render_size, camera=self.config.camera, quality=self.config.jpeg_quality)
+            handles[0], self._send_frame, size=self.config.render_size, camera=self.config.camera, quality=self.config.jpeg_quality,
+            upside_down=handles[2])
         self._handles = handles
 
     def close(self, phase: str = "done") -> None:

@@ -89,11 +89,11 @@ class ConsoleTransform(Transform):
         return tensordict_reset
 
 
-def mujoco_handles(task) -> tuple[Any, Any] | None:
-    """``(MjModel, MjData)`` of a built-in task object (MetaWorld, robosuite), ``None`` for others."""
+def mujoco_handles(task) -> tuple[Any, Any, tuple[str, ...]] | None:
+    """``(MjModel, MjData, upside-down camera names)`` of a built-in task object (MetaWorld, robosuite), ``None`` for others."""
     inner = getattr(task, "unwrapped", task)
     sim = getattr(inner, "mujoco_model_data", None)
-    return sim() if callable(sim) else None
+    return (*sim(), tuple(getattr(inner, "upside_down_cameras", ()))) if callable(sim) else None
 
 
 PREFERRED_CAMERAS = ("corner2", "frontview")  # MetaWorld's, robosuite's
@@ -109,7 +109,8 @@ class FrameRenderer:
         rendered: frames rendered. seconds: time spent rendering and encoding.
     """
 
-    def __init__(self, model, send: Callable[[bytes], None], *, size: int, camera: str | None = None, quality: int = 80):
+    def __init__(self, model, send: Callable[[bytes], None], *, size: int, camera: str | None = None, quality: int = 80,
+                 upside_down: tuple[str, ...] = ()):
         import mujoco
 
         names = [model.camera(i).name for i in range(model.ncam)]
@@ -118,6 +119,7 @@ class FrameRenderer:
         elif camera not in names:
             raise ValueError(f"console camera {camera!r} is not in the scene; expected one of {names}")
         self.model, self.send, self.size, self.camera, self.quality = model, send, size, camera, quality
+        self.flip = camera in upside_down
         self.rendered, self.seconds = 0, 0.0
         self._state: tuple | None = None
         self._cond = threading.Condition()
@@ -161,7 +163,9 @@ class FrameRenderer:
             data.qpos[:], data.qvel[:], data.mocap_pos[:], data.mocap_quat[:], data.act[:] = state
             mujoco.mj_forward(self.model, data)
             renderer.update_scene(data, camera=self.camera)
-            pixels = np.flipud(renderer.render())  # OpenGL's rows run bottom-up
+            pixels = renderer.render()
+            if self.flip:
+                pixels = np.flipud(pixels)
             buf = io.BytesIO()
             Image.fromarray(np.ascontiguousarray(pixels)).save(buf, format="JPEG", quality=self.quality)
             self.seconds += time.perf_counter() - t0

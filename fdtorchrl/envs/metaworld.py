@@ -46,6 +46,8 @@ class MetaWorldTask(gym.Env):
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
+    #: cameras of MetaWorld's scene that look through a flipped frame: their images are rendered upside down
+    upside_down_cameras = ("corner", "corner2", "corner3")
 
     def __init__(self, task: str, *, max_episode_steps: int = 300, terminate_on_success: bool = True):
         env_dict = require("metaworld.env_dict")
