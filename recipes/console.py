@@ -9,6 +9,10 @@ as ``--console.NAME VALUE`` (``--console.help`` lists them). Prints the page's U
 session's token; the first episode starts once a page has connected. Reach the page from
 another machine over an SSH tunnel: ``ssh -L 8765:127.0.0.1:8765 HOST``, then open the URL.
 """
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # the console renders offscreen, display or not (before mujoco is imported)
+
 import logging
 import sys
 

@@ -12,6 +12,10 @@ corrections with the given FlowDAgger settings (inverter, its options, the
 filters) and checkpoints; a later ``resume`` trains on the new targets.
 ``python recipes/session.py reinvert --help`` lists those settings.
 """
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # the console renders offscreen, display or not (before mujoco is imported)
+
 import logging
 import sys
 from dataclasses import dataclass

@@ -149,7 +149,7 @@ def _tiny_args(tmp_path: Path, episodes: int) -> list[str]:
 
 
 def _start(cmd: list[str]) -> tuple[subprocess.Popen, str]:
-    env = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # the recipes choose MUJOCO_GL=egl themselves
     proc = subprocess.Popen([sys.executable, *cmd], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     deadline = time.monotonic() + 300
     lines = []

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import io
 import logging
-import os
 import threading
 import time
 from dataclasses import dataclass
@@ -141,14 +140,13 @@ class FrameRenderer:
         self._thread.join(timeout=5)
 
     def _run(self) -> None:
-        os.environ.setdefault("MUJOCO_GL", "egl")
         import mujoco
         from PIL import Image
 
         try:
             renderer = mujoco.Renderer(self.model, self.size, self.size)
         except Exception as err:  # noqa: BLE001 - no GL here: the page shows no frames, the session goes on
-            log.warning("the console cannot render (%s: %s); set MUJOCO_GL=egl", type(err).__name__, err)
+            log.warning("the console cannot render (%s: %s); start it with MUJOCO_GL=egl (Mesa's EGL)", type(err).__name__, err)
             self._error = err
             return
         data = mujoco.MjData(self.model)
