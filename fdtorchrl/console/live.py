@@ -124,8 +124,10 @@ class FrameRenderer:
         self._cond = threading.Condition()
         self._closed = False
         self._error: BaseException | None = None
+        self._ready = threading.Event()
         self._thread = threading.Thread(target=self._run, name="fdtorchrl-render", daemon=True)
         self._thread.start()
+        self._ready.wait(timeout=120)  # the GL context and a first draw cost up to a second: not inside a control period
 
     def submit(self, data) -> None:
         state = (data.qpos.copy(), data.qvel.copy(), data.mocap_pos.copy(), data.mocap_quat.copy(), data.act.copy())
@@ -148,8 +150,13 @@ class FrameRenderer:
         except Exception as err:  # noqa: BLE001 - no GL here: the page shows no frames, the session goes on
             log.warning("the console cannot render (%s: %s); start it with MUJOCO_GL=egl (Mesa's EGL)", type(err).__name__, err)
             self._error = err
+            self._ready.set()
             return
         data = mujoco.MjData(self.model)
+        mujoco.mj_forward(self.model, data)
+        renderer.update_scene(data, camera=self.camera)
+        renderer.render()  # warm-up: the first draw compiles the renderer's shaders
+        self._ready.set()
         while True:
             with self._cond:
                 while self._state is None and not self._closed:
