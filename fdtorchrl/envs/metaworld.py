@@ -46,6 +46,8 @@ class MetaWorldTask(gym.Env):
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
+    #: cameras of MetaWorld's scene that look through a flipped frame: their images are rendered upside down
+    upside_down_cameras = ("corner", "corner2", "corner3")
 
     def __init__(self, task: str, *, max_episode_steps: int = 300, terminate_on_success: bool = True):
         env_dict = require("metaworld.env_dict")
@@ -84,6 +86,10 @@ class MetaWorldTask(gym.Env):
         terminated = success and self.terminate_on_success
         truncated = self._t >= self.max_episode_steps and not terminated
         return obs.astype(np.float32), float(reward), terminated, truncated, {"success": np.array([success])}
+
+    def mujoco_model_data(self):
+        """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""
+        return self._env.model, self._env.data
 
     def close(self):
         self._env.close()
