@@ -6,6 +6,7 @@ from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.io import safe_torch_load
 from fdtorchrl.session import CHECKPOINT, Session
 from test_open_library import point_config
+from tiny import crash_on_update
 from user_env import GoalOperator, PointEnv
 
 
@@ -34,15 +35,7 @@ def test_an_evaluation_pending_at_a_crash_is_run_again_on_resume(tmp_path, monke
     expected = _session(tmp_path, "reference", eval_in_background=False).run()
     session = _session(tmp_path, "crashed")
     monkeypatch.setattr(BackgroundEvaluation, "results", lambda self, wait=False: [])  # no evaluation ever comes back
-    update, calls = session.adapter.update, {"n": 0}
-
-    def crash_on_third():
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("simulated crash")
-        return update()
-
-    monkeypatch.setattr(session.adapter, "update", crash_on_third)
+    crash_on_update(session, 3)
     with pytest.raises(KeyboardInterrupt):
         session.run()
     state = safe_torch_load(tmp_path / "crashed" / CHECKPOINT)

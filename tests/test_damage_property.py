@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from fdtorchrl.session import Session
-from tiny import tiny_config
+from tiny import crash_on_update, tiny_config
 
 
 @pytest.fixture(scope="module")
@@ -18,15 +18,7 @@ def runs(tmp_path_factory):
     cfg = tiny_config(tmp, episodes=3, eval_every=3, logger="", run_dir=str(tmp / "reference"))
     reference = Session.create(cfg).run()
     stopped = Session.create(dataclasses.replace(cfg, run_dir=str(tmp / "stopped")))
-    update, calls = stopped.adapter.update, {"n": 0}
-
-    def stop_at_third():
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("stopped")
-        return update()
-
-    stopped.adapter.update = stop_at_third
+    crash_on_update(stopped, 3)
     with pytest.raises(KeyboardInterrupt):
         stopped.run()
     files = sorted(p.relative_to(tmp / "stopped") for p in (tmp / "stopped").rglob("*") if p.is_file() and p.name != "session.lock")

@@ -13,7 +13,7 @@ import torch
 
 from fdtorchrl.io import atomic_json_dump, safe_torch_load
 from fdtorchrl.session import CHECKPOINT, Session
-from tiny import tiny_config
+from tiny import crash_on_update, tiny_config
 
 
 def _weights(run_dir: Path) -> dict:
@@ -33,20 +33,11 @@ def reference(tmp_path):
     return cfg, Session.create(cfg).run()
 
 
-def test_a_session_that_crashed_mid_episode_resumes_to_the_same_numbers(tmp_path, reference, monkeypatch):
+def test_a_session_that_crashed_mid_episode_resumes_to_the_same_numbers(tmp_path, reference):
     cfg, expected = reference
     cfg = dataclasses.replace(cfg, run_dir=str(tmp_path / "crashed"))
     session = Session.create(cfg)
-    calls = {"n": 0}
-    update = session.adapter.update
-
-    def crash_on_third():  # episode 3's corrections are already written to the on-disk buffers
-        calls["n"] += 1
-        if calls["n"] == 3:
-            raise KeyboardInterrupt("simulated crash")
-        return update()
-
-    monkeypatch.setattr(session.adapter, "update", crash_on_third)
+    crash_on_update(session, 3)  # episode 3's corrections are already written to the on-disk buffers
     with pytest.raises(KeyboardInterrupt):
         session.run()
     assert safe_torch_load(tmp_path / "crashed" / CHECKPOINT)["episode"] == 2

@@ -40,3 +40,16 @@ def tiny_config(tmp_path, **overrides) -> ExperimentConfig:
         progress=False,
     )
     return ExperimentConfig(**{**settings, **overrides})
+
+
+def crash_on_update(session, n: int) -> None:
+    """Make ``session``'s ``n``-th update raise ``KeyboardInterrupt`` (after that episode's data is written, before its checkpoint)."""
+    update, calls = session.adapter.update, {"n": 0}
+
+    def crashing():
+        calls["n"] += 1
+        if calls["n"] == n:
+            raise KeyboardInterrupt("simulated crash")
+        return update()
+
+    session.adapter.update = crashing
