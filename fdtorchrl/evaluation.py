@@ -97,8 +97,10 @@ def evaluate(
         frames = env.batch_size.numel() * max_steps
     else:
         frames = sum(fn.num_envs for fn in env) * max_steps
+    # in-process, no frame budget: a collector that reaches its total_frames closes its env, and a
+    # closed robosuite env has no sim left for the next evaluation; one batch is taken either way
     collector = make_collector(
-        env, executor, backend=backend, frames_per_batch=frames, trajs_per_batch=None, total_frames=frames,
+        env, executor, backend=backend, frames_per_batch=frames, trajs_per_batch=None, total_frames=-1 if backend == "direct" else frames,
         exploration_type=ExplorationType.DETERMINISTIC, ray_address=ray_address,
     )
     try:

@@ -120,3 +120,23 @@ def _act_with(operator):
         return td
 
     return policy
+
+
+def test_an_in_process_evaluation_of_lift_runs_again_on_the_same_envs():
+    # TorchRL's collector closes its env once it reaches total_frames, and a closed robosuite env has no sim:
+    # the second evaluation of a session used to fail with "'NoneType' object has no attribute 'reset'"
+    pytest.importorskip("robosuite", reason="robosuite is in the [robosuite] extra, which the README's install includes")
+    from fdtorchrl.envs import TaskEnv
+    from fdtorchrl.evaluation import Evaluation
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.diffusion import DDIMPolicy
+    from fdtorchrl.policies.flow_matching import FlowMatchingConfig
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    base = DDIMPolicy(FlowMatchingConfig(obs_dim=17, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1))
+    evaluation = Evaluation(TaskEnv("Lift", max_episode_steps=6), base, episodes=2, seed=0, execute_steps=2, max_steps=6)
+    try:
+        runs = [evaluation.run(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0)))) for _ in range(3)]
+    finally:
+        evaluation.close()
+    assert [r.env_steps for r in runs] == [12, 12, 12]
