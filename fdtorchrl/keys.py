@@ -57,6 +57,7 @@ INV_CONTRACTION = "inv_contraction"  # max over steps of the residual ratio; >= 
 INV_CONVERGED = "inv_converged"  # every step met the solver's tolerance (or contracted, without one)
 INV_NFE = "inv_nfe"  # velocity evaluations spent on the chunk
 NOISE_SQ_NORM = "noise_sq_norm"  # ||w*||^2 / d; ~1 for a typical N(0, I) draw
+INV_ATYPICAL = "inv_atypical"  # the chunk needed atypical noise: its target is the best typical one instead
 
 # Replay buffers (TorchRL's names).
 INDEX = "index"  # row index a TorchRL replay buffer writes into what it stores and samples

@@ -51,6 +51,7 @@ def test_contract_shapes_determinism_and_checkpoint(policy, tmp_path):
 # each family's own inverter, run to a tight tolerance, and the error it reaches in float64
 OWN_INVERTER = {
     "fixed_point": (dict(num_iters=30), 1e-16),
+    "newton_typical": (dict(tol=1e-13, num_iters=30), 1e-16),  # DDIM's: typical noise, so no typical-target replacement
     "joint": (dict(terminal_iters=3000, terminal_lr=0.02, terminal_tol=1e-10, num_iters=30), 1e-12),  # Adam's terminal solve is not exact
 }
 

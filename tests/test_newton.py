@@ -205,3 +205,36 @@ def test_newton_refuses_bad_settings(kwargs, message):
     obs, _, actions = _chunks(policy, n=2)
     with pytest.raises(ValueError, match=message):
         newton(policy, policy.encode(obs), actions, **kwargs)
+
+
+def test_the_transform_keeps_typical_targets_whatever_their_reconstruction_error_and_drops_failed_solves():
+    from tensordict import TensorDict
+
+    from fdtorchrl import keys
+    from fdtorchrl.inversion.transform import ActionInversion
+
+    policy = MonotoneField(0.5)
+    obs, noise, actions = _chunks(policy, n=32, scale=2.0)  # ||w||^2/d ~ 4: most chunks need atypical noise
+    atypical = noise.flatten(1).pow(2).mean(1) > 3.0
+    assert 0 < int(atypical.sum()) < 32
+    td = lambda: TensorDict({keys.OBS: obs.float(), keys.EXPERT_CHUNK: actions.float()}, [32])  # noqa: E731
+    typical = ActionInversion(policy.float(), inverter="newton_typical", max_recon_error=1e-6, max_noise_sq_norm=3.0)
+    kept = typical(td())
+    assert kept.batch_size[0] == 32 and typical.num_dropped == 0  # every chunk gets a target
+    assert torch.equal(kept.get(keys.INV_ATYPICAL), atypical)
+    assert (kept.get(keys.NOISE_SQ_NORM) <= 3.0).all()
+    assert (kept.get(keys.RECON_ERROR)[atypical] > 1e-6).all()  # kept by the flag, not by the error filter
+    plain = ActionInversion(policy, inverter="newton", max_recon_error=1e-6, max_noise_sq_norm=3.0)
+    assert plain(td()).batch_size[0] == 32 - int(atypical.sum()) and not plain(td()).get(keys.INV_ATYPICAL).any()
+
+
+def test_flowdagger_inverts_with_the_base_family_inverter_unless_told_otherwise():
+    from fdtorchrl.algorithms import build, make_config
+    from fdtorchrl.policies.diffusion import DDIMPolicy
+    from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+
+    cfg = FlowMatchingConfig(obs_dim=3, action_dim=2, horizon=4, hidden=16, cond_dim=8, depth=1)
+    for family, expected in ((FlowMatchingPolicy, "fixed_point"), (DDIMPolicy, "newton_typical")):
+        assert build("flowdagger", family(cfg).freeze(), obs_dim=3).inversion.inverter_name == expected
+    told = build("flowdagger", DDIMPolicy(cfg).freeze(), obs_dim=3, config=make_config("flowdagger", inverter="anderson"))
+    assert told.inversion.inverter_name == "anderson"

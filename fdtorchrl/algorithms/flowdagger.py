@@ -32,7 +32,9 @@ class FlowDAggerConfig:
     """FlowDAgger's settings.
 
     Attributes:
-        inverter: inverter name (see ``fdtorchrl.inversion.solvers.INVERTERS``).
+        inverter: inverter name (see ``fdtorchrl.inversion.solvers.INVERTERS``); ``None`` (the default):
+            the base family's ``default_inverter`` (``"fixed_point"`` for flow matching, ``"newton_typical"``
+            for DDIM, ``"joint"`` for world-action models).
         inverter_kwargs: keyword arguments of the inverter (``{}``: its defaults, e.g.
             ``num_iters=5`` for ``fixed_point``); ``--algo.inverter_kwargs.tol 1e-5`` on the command line.
         max_recon_error: inverted chunks with a larger action MSE are dropped (counted).
@@ -64,7 +66,7 @@ class FlowDAggerConfig:
         seed: seeds the N(0, I) draws used before the noise policy has been trained.
     """
 
-    inverter: str = "fixed_point"
+    inverter: str | None = None
     inverter_kwargs: dict[str, Any] = field(default_factory=dict)
     max_recon_error: float | None = 1e-2
     max_noise_sq_norm: float | None = 3.0
@@ -121,10 +123,11 @@ class FlowDAgger(Adapter):
         self.config = config
         self.base = base
         base.check_deterministic(obs_dim)  # before any correction is collected, not at the first inversion
-        if config.inverter != base.default_inverter:
-            log.warning("inverting a %s base with %r; its family's inverter is %r (--algo.inverter %s)", base.family, config.inverter, base.default_inverter, base.default_inverter)
+        inverter = base.default_inverter if config.inverter is None else config.inverter
+        if inverter != base.default_inverter:
+            log.warning("inverting a %s base with %r; its family's inverter is %r (--algo.inverter %s)", base.family, inverter, base.default_inverter, base.default_inverter)
         self.inversion = ActionInversion(
-            base, inverter=config.inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
+            base, inverter=inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
             project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
         )
         self.obs_dim = obs_dim

@@ -43,7 +43,11 @@ class ActionInversion(Transform):
     ``"inv_nfe"`` and ``"noise_sq_norm"`` (see :class:`~fdtorchrl.inversion.common.InversionResult`).
     A chunk passes the filter unless its reconstruction error exceeds ``max_recon_error``
     or its target is atypical under N(0, I) (``||w*||^2 / d > max_noise_sq_norm``: the
-    base only reaches that chunk from noise it never saw in training). Chunks the
+    base only reaches that chunk from noise it never saw in training). A chunk whose
+    target the inverter replaced by the best typical one (its ``atypical`` flag, e.g.
+    ``newton_typical``; written as ``"inv_atypical"``) is not judged by its reconstruction
+    error: that error is the base's distance from the chunk under the typicality bound,
+    not a failed solve. Chunks the
     filter refuses are counted in :attr:`num_dropped`, the others in :attr:`num_kept`;
     chunks whose solver missed its tolerance are counted in :attr:`num_unconverged`
     (and refused only if their reconstruction is too poor). ``encode(obs)`` runs once per chunk.
@@ -101,7 +105,7 @@ class ActionInversion(Transform):
     """
 
     #: every key written beside the inputs; ``"keep"`` only on an env (elsewhere refused rows are dropped)
-    written_keys = (keys.NOISE_TARGET, keys.RECON_ERROR, keys.INV_RESIDUAL, keys.INV_CONTRACTION, keys.INV_CONVERGED, keys.INV_NFE, keys.NOISE_SQ_NORM, keys.KEEP)
+    written_keys = (keys.NOISE_TARGET, keys.RECON_ERROR, keys.INV_RESIDUAL, keys.INV_CONTRACTION, keys.INV_CONVERGED, keys.INV_NFE, keys.NOISE_SQ_NORM, keys.INV_ATYPICAL, keys.KEEP)
 
     def __init__(
         self,
@@ -156,6 +160,7 @@ class ActionInversion(Transform):
             keys.INV_CONVERGED: result.converged,
             keys.INV_NFE: result.nfe,
             keys.NOISE_SQ_NORM: noise.flatten(1).pow(2).sum(1) / d,
+            keys.INV_ATYPICAL: torch.zeros(noise.shape[0], dtype=torch.bool) if result.atypical is None else result.atypical,
         }
         for key, value in out.items():
             td.set(key, value.reshape((*batch, *value.shape[1:])))
@@ -166,7 +171,7 @@ class ActionInversion(Transform):
         td = self.invert(td)
         keep = torch.ones(td.shape, dtype=torch.bool, device=td.device)
         if self.max_recon_error is not None:
-            keep &= td.get(keys.RECON_ERROR) <= self.max_recon_error
+            keep &= (td.get(keys.RECON_ERROR) <= self.max_recon_error) | td.get(keys.INV_ATYPICAL)
         if self.max_noise_sq_norm is not None:
             keep &= td.get(keys.NOISE_SQ_NORM) <= self.max_noise_sq_norm
         self.num_unconverged += int((~td.get(keys.INV_CONVERGED)).sum())
@@ -227,6 +232,7 @@ class ActionInversion(Transform):
             keys.INV_CONVERGED: Binary(shape=batch, dtype=torch.bool, device=device),
             keys.INV_NFE: scalar(torch.long),
             keys.NOISE_SQ_NORM: scalar(),
+            keys.INV_ATYPICAL: Binary(shape=batch, dtype=torch.bool, device=device),
             keys.KEEP: Binary(shape=batch, dtype=torch.bool, device=device),
         }
         observation_spec = observation_spec.clone()

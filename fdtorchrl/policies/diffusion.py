@@ -56,6 +56,9 @@ class DDIMPolicy(FlowMatchingPolicy):
     """
 
     family = "ddim"
+    #: Newton per step (its first steps need not contract), and where the chunk needs atypical noise the
+    #: best typical target instead (on the Lift base 79% of scripted-expert corrections do: benchmarks/README.md)
+    default_inverter = "newton_typical"
 
     def __init__(self, config: FlowMatchingConfig, *, eta: float = 0.0, alpha_min: float = 5e-3):
         super().__init__(config)
