@@ -1,66 +1,59 @@
 """FlowDAgger vs DSRL on robosuite Lift, both adapting the same frozen DDIM base (paper appendix B.4, Fig. 6).
 
-    python benchmarks/lift_ddim.py             # 50 episodes per method, 15 evaluation rollouts every 5 episodes
-    python benchmarks/lift_ddim.py --quick     # 10 episodes, to check the pipeline (~3 min)
+    python benchmarks/lift_ddim.py                          # seeds 0-2, flowdagger and dsrl, 50 episodes, 15 rollouts every 5
+    python benchmarks/lift_ddim.py --seeds 0 --methods flowdagger_drop3
+    python benchmarks/lift_ddim.py --quick                  # 10 episodes, seed 0, to check the pipeline
 
-One seed (seed 0), as the issue allows. The base is a DDIM (epsilon-prediction,
-eta = 0) head pretrained from 20 noisy scripted-expert demos of Lift
-(:class:`~fdtorchrl.operators.scripted.LiftExpert`); both methods get the same
-base, the same 50-episode budget, the same fixed evaluation episodes. FlowDAgger
-is corrected by the scripted lift expert under the disagreement gate; DSRL runs
-SAC in the base's noise space on Lift's sparse success reward. Finished runs are
-read back, so the benchmark resumes. Writes benchmarks/results/lift_ddim.{md,json,png}.
+Each seed has its own DDIM base (epsilon-prediction, eta = 0, the base of
+:func:`fdtorchrl.experiment.lift_config`, pretrained from noisy scripted-expert demos
+of Lift), shared by every method of that seed, with the same 50-episode budget and
+the same fixed evaluation episodes. ``flowdagger`` is the Lift recipe's default
+(``lift_config(algorithm="flowdagger")``: the typical target, see benchmarks/README.md);
+``flowdagger_drop3`` is the library's flow-matching default it replaced (per-step FP
+M = 5, atypical targets dropped); DSRL runs SAC in the base's noise space on Lift's
+sparse success reward. Every (method, seed) cell is resumable. Writes
+benchmarks/results/lift_ddim.{md,json,png}.
 """
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
+from statistics import mean
 
 from _common import RESULTS, quiet, run_cell, write
 from fdtorchrl.experiment import ExperimentConfig, lift_config
 
-#: columns: name -> (algorithm, overrides). ``flowdagger_nofilter`` (no typicality filter) is the labelled
-#: variant of the method comparison (issue 4), not the default.
-#: The last two were tried after the first two ended below the base: fewer updates per episode
-#: (overfitting a few hundred targets?) and an EMA-deployed noise policy (a smoother deployment).
+#: columns: name -> (algorithm, overrides of lift_config's algo settings)
 METHODS = {
-    "flowdagger": ("flowdagger", {}),
-    "dsrl": ("dsrl", {}),
-    "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
-    "flowdagger_nofilter_upd20": ("flowdagger", {"max_noise_sq_norm": None, "updates_per_episode": 20}),
-    "flowdagger_nofilter_ema": ("flowdagger", {"max_noise_sq_norm": None, "ema_decay": 0.99}),
+    "flowdagger": ("flowdagger", None),  # the recipe's default
+    "dsrl": ("dsrl", None),
+    "flowdagger_drop3": ("flowdagger", {"inverter": "fixed_point", "max_recon_error": 1e-2, "max_noise_sq_norm": 3.0}),
 }
-#: Rows on a second, weaker base (10 demos at action noise 0.2: SR 0.68 over 25 rollouts, 0.53 over these 15),
-#: tried because the default base's 0.80 leaves at most +0.20: name -> (method, base overrides).
-OTHER_BASE = {"flowdagger@10demos": ("flowdagger", {"num_demos": 10, "action_noise": 0.2}),
-              "flowdagger_nofilter@10demos": ("flowdagger_nofilter", {"num_demos": 10, "action_noise": 0.2})}
 
 
 def cell_config(method: str, *, episodes: int, eval_every: int, eval_episodes: int, seed: int, runs: str) -> ExperimentConfig:
-    column, base = OTHER_BASE.get(method, (method, {}))
-    algorithm, algo = METHODS[column]
-    cfg = lift_config(
-        algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
-        progress=False, run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
+    algorithm, algo = METHODS[method]
+    extra = {} if algo is None else {"algo": algo}
+    return lift_config(
+        algorithm=algorithm, seed=seed, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes,
+        progress=False, logger="", run_dir=str(Path(runs) / f"Lift-ddim-{method}-e{episodes}-n{eval_episodes}-s{seed}"), **extra,
     )
-    return dataclasses.replace(cfg, base=dataclasses.replace(cfg.base, **base))
 
 
-def plot(curves: dict[str, list[dict]], base_sr: float, path: Path, eval_episodes: int) -> None:
+def plot(curves: dict[str, list[list[dict]]], path: Path, eval_episodes: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.6, 3.2))
-    for method, evals in curves.items():
-        ax.plot([e["episode"] for e in evals], [e["success_rate"] for e in evals], marker="o", ms=3, label=method)
-    ax.axhline(base_sr, ls="--", color="gray", label="frozen DDIM base (20 demos)")
-    ax.set_xlabel("adaptation episodes")
-    ax.set_ylabel(f"success rate ({eval_episodes} rollouts)")
+    for method, runs in curves.items():
+        xs = [e["episode"] for e in runs[0]]
+        ax.plot(xs, [mean(r[i]["success_rate"] for r in runs) for i in range(len(xs))], marker="o", ms=3, label=f"{method} ({len(runs)} seeds)")
+    ax.set_xlabel("adaptation episodes (0: frozen DDIM base)")
+    ax.set_ylabel(f"success rate ({eval_episodes} rollouts), mean over seeds")
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title("robosuite Lift, DDIM base, seed 0", fontsize=9)
+    ax.set_title("robosuite Lift, DDIM base", fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -69,44 +62,55 @@ def plot(curves: dict[str, list[dict]], base_sr: float, path: Path, eval_episode
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("--quick", action="store_true", help="10 episodes, 10 evaluation rollouts")
-    p.add_argument("--methods", nargs="+", default=[*METHODS, *OTHER_BASE], choices=[*METHODS, *OTHER_BASE])
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quick", action="store_true", help="10 episodes, 10 evaluation rollouts, seed 0")
+    p.add_argument("--methods", nargs="+", default=["flowdagger", "dsrl"], choices=list(METHODS))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--runs", default="runs/benchmark-lift")
     args = p.parse_args()
     episodes, eval_every, eval_episodes = (10, 5, 10) if args.quick else (50, 5, 15)
+    seeds = [0] if args.quick else args.seeds
     quiet()
-    results = {}
-    for method in args.methods:
-        cfg = cell_config(method, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, seed=args.seed, runs=args.runs)
-        results[method] = run_cell(cfg, log_line=f"Lift {method}: ")
-    base_sr = results[args.methods[0]]["base_sr"]
+    results: dict[str, dict] = {}
+    for seed in seeds:
+        for method in args.methods:
+            cfg = cell_config(method, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed, runs=args.runs)
+            m = run_cell(cfg, log_line=f"Lift {method} seed {seed}: ")
+            results.setdefault(method, {"runs": []})["runs"].append(
+                {k: m[k] for k in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s", "algo_config")}
+            )
+    for r in results.values():
+        r["gain_mean"] = mean(x["gain"] for x in r["runs"])
+        r["curve_mean"] = mean(mean(e["success_rate"] for e in x["evaluations"][1:]) for x in r["runs"])
     lift = lift_config()
+    points = [e["episode"] for e in next(iter(results.values()))["runs"][0]["evaluations"][1:]]
     lines = [
-        f"robosuite Lift (Panda, OSC position control, {lift.max_episode_steps}-step episodes). Both methods adapt the same frozen DDIM base "
-        f"({lift.base.num_demos} demos at action noise {lift.base.action_noise}, K={lift.base.num_steps}, eta=0) from {episodes} episodes; seed {args.seed} only; "
-        f"{eval_episodes} fixed evaluation rollouts per point; FlowDAgger's expert takes over at an action gap of {lift.disagreement_threshold}.",
+        f"robosuite Lift (Panda, OSC position control, {lift.max_episode_steps}-step episodes). Every method adapts the same frozen DDIM base per seed "
+        f"({lift.base.num_demos} demos at action noise {lift.base.action_noise}, K={lift.base.num_steps}, eta=0, base seed = seed) from {episodes} episodes; "
+        f"seeds {seeds}; {eval_episodes} fixed evaluation rollouts per point; FlowDAgger's expert takes over at an action gap of {lift.disagreement_threshold}. "
+        "`flowdagger` is `lift_config(algorithm=\"flowdagger\")`'s default (the typical target); `flowdagger_drop3` the settings it replaced.",
         "",
-        "| method | base SR | SR after " + " | SR after ".join(str(e["episode"]) for e in results[args.methods[0]]["evaluations"][1:]) + " | gain | corrected episodes / steps | env steps | wall time |",
-        "|---|---|" + "---|" * (len(results[args.methods[0]]["evaluations"]) - 1) + "---|---|---|---|",
+        "| method | seed | base SR | " + " | ".join(f"SR after {e}" for e in points) + " | gain | corrected episodes / steps | kept / dropped | wall time |",
+        "|---|---|---|" + "---|" * len(points) + "---|---|---|---|",
     ]
-    for method, m in results.items():
-        t = m["totals"]
+    for method, r in results.items():
+        for x in r["runs"]:
+            t = x["totals"]
+            lines.append(
+                f"| {method} | {x['seed']} | {x['base_sr']:.2f} | " + " | ".join(f"{e['success_rate']:.2f}" for e in x["evaluations"][1:])
+                + f" | **{x['gain']:+.2f}** | {t['intervened_episodes']} / {t['intervened_steps']} | {t['kept']} / {t['dropped']} | {x['wall_time_s']:.0f} s |"
+            )
+    lines += ["", "| method | seeds | mean base SR | mean adapted SR | mean gain | mean SR over the points 5-50 |", "|---|---|---|---|---|---|"]
+    for method, r in results.items():
         lines.append(
-            f"| {method} | {m['base_sr']:.2f} | " + " | ".join(f"{e['success_rate']:.2f}" for e in m["evaluations"][1:])
-            + f" | **{m['gain']:+.2f}** | {t['intervened_episodes']} / {t['intervened_steps']} | {t['env_steps']} | {m['wall_time_s']:.0f} s |"
+            f"| {method} | {len(r['runs'])} | {mean(x['base_sr'] for x in r['runs']):.2f} | {mean(x['adapted_sr'] for x in r['runs']):.2f} | "
+            f"**{r['gain_mean']:+.2f}** | {r['curve_mean']:.2f} |"
         )
     fd = results.get("flowdagger")
     if fd is not None:
-        verdict = "met" if fd["gain"] >= 0.2 else "not met"
-        lines += ["", f"Issue bar (FlowDAgger improves the DDIM base by >= +0.2 SR within {episodes} episodes): **{verdict}** ({fd['gain']:+.2f})."]
-        lines.append(
-            "Mean SR over the 10 evaluation points after adaptation starts (5-50), against the base: "
-            + ", ".join(f"{k} {sum(e['success_rate'] for e in m['evaluations'][1:]) / (len(m['evaluations']) - 1):.2f} vs {m['base_sr']:.2f}" for k, m in results.items())
-            + "."
-        )
+        verdict = "met" if fd["gain_mean"] >= 0.2 else "not met"
+        lines += ["", f"Issue bar (FlowDAgger's mean gain over the frozen DDIM base >= +0.20 within {episodes} episodes, {len(fd['runs'])} seeds): **{verdict}** ({fd['gain_mean']:+.2f})."]
     name = "lift_ddim_quick" if args.quick else "lift_ddim"
-    plot({k: v["evaluations"] for k, v in results.items()}, base_sr, RESULTS / f"{name}.png", eval_episodes)
+    plot({k: [x["evaluations"] for x in r["runs"]] for k, r in results.items()}, RESULTS / f"{name}.png", eval_episodes)
     write(name, {"results": results}, "\n".join(lines))
 
 

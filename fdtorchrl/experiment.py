@@ -129,14 +129,17 @@ def lift_config(**fields) -> ExperimentConfig:
     """The main job's settings for robosuite's Lift with a DDIM base (``fields`` override them).
 
     80-step episodes (the scripted expert lifts in ~40); a DDIM base (epsilon-prediction,
-    eta = 0) from 20 demos at action noise 0.4, which lifts in about half the episodes;
-    the expert takes over at an action gap of 1.5 (a gripper command of the wrong sign
+    eta = 0) from 60 demos at action noise 0.4. Demo diversity matters more than the success
+    rate it buys: from 20 demos the base memorises its noisy chunks, 62-79% of the expert's
+    clean chunks are reachable only from atypical noise (median ``||w*||^2 / d`` 15-90) and
+    FlowDAgger lost SR; from 60 the clean chunk sits at typical noise (median 0.25, 98% kept)
+    while the base, as noisy as its demos, still fails often (benchmarks/README.md, "Lift DDIM").
+    The expert takes over at an action gap of 1.5 (a gripper command of the wrong sign
     alone is a gap of 2; at MetaWorld's 0.5 the expert held 91% of the steps of a 5-demo
-    base's episodes, and on this base 64% at 1.0, 44% at 1.5); 15 evaluation rollouts, as
-    in the paper's Lift figure.
+    base's episodes); 15 evaluation rollouts, as in the paper's Lift figure.
     """
     horizon = fields.pop("max_episode_steps", 80)
-    base = fields.pop("base", PretrainConfig(task="Lift", family="ddim", num_demos=20, action_noise=0.4, max_episode_steps=horizon))
+    base = fields.pop("base", PretrainConfig(task="Lift", family="ddim", num_demos=60, action_noise=0.4, max_episode_steps=horizon))
     settings = dict(task="Lift", max_episode_steps=horizon, base=base, disagreement_threshold=1.5, eval_episodes=15, eval_every=5)
     return ExperimentConfig(**{**settings, **fields})
 
