@@ -83,7 +83,7 @@ def _corrections(n, seed=0):
 def test_spec_declares_every_key_the_transform_writes():
     env = make_env()
     inversion = env.transform
-    assert set(inversion.out_keys) == {keys.NOISE_TARGET, keys.RECON_ERROR, keys.INV_RESIDUAL, keys.INV_CONTRACTION, keys.INV_CONVERGED, keys.INV_NFE, keys.NOISE_SQ_NORM, keys.KEEP}
+    assert set(inversion.out_keys) == {keys.NOISE_TARGET, keys.RECON_ERROR, keys.INV_RESIDUAL, keys.INV_CONTRACTION, keys.INV_CONVERGED, keys.INV_NFE, keys.NOISE_SQ_NORM, keys.INV_ATYPICAL, keys.KEEP}
     spec = env.observation_spec
     for key in inversion.out_keys:
         assert key in spec.keys()
