@@ -20,7 +20,7 @@ import argparse
 from pathlib import Path
 from statistics import mean
 
-from _common import RESULTS, quiet, run_cell, write
+from _common import RESULTS, finished_run, quiet, run_cell, write
 from fdtorchrl.experiment import ExperimentConfig, lift_config
 
 #: columns: name -> (algorithm, overrides of lift_config's algo settings)
@@ -66,15 +66,20 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", default=["flowdagger", "dsrl"], choices=list(METHODS))
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--runs", default="runs/benchmark-lift")
+    p.add_argument("--finished-only", action="store_true", help="tabulate the finished cells, run none (a partial table)")
     args = p.parse_args()
     episodes, eval_every, eval_episodes = (10, 5, 10) if args.quick else (50, 5, 15)
     seeds = [0] if args.quick else args.seeds
     quiet()
     results: dict[str, dict] = {}
+    missing: list[str] = []
     for seed in seeds:
         for method in args.methods:
             cfg = cell_config(method, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed, runs=args.runs)
-            m = run_cell(cfg, log_line=f"Lift {method} seed {seed}: ")
+            m = finished_run(cfg) if args.finished_only else run_cell(cfg, log_line=f"Lift {method} seed {seed}: ")
+            if m is None:
+                missing.append(f"{method} seed {seed}")
+                continue
             results.setdefault(method, {"runs": []})["runs"].append(
                 {k: m[k] for k in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s", "algo_config")}
             )
@@ -86,7 +91,7 @@ def main() -> None:
     lines = [
         f"robosuite Lift (Panda, OSC position control, {lift.max_episode_steps}-step episodes). Every method adapts the same frozen DDIM base per seed "
         f"({lift.base.num_demos} demos at action noise {lift.base.action_noise}, K={lift.base.num_steps}, eta=0, base seed = seed) from {episodes} episodes; "
-        f"seeds {seeds}; {eval_episodes} fixed evaluation rollouts per point; FlowDAgger's expert takes over at an action gap of {lift.disagreement_threshold}. "
+        f"seeds {sorted({x['seed'] for r in results.values() for x in r['runs']})}; {eval_episodes} fixed evaluation rollouts per point; FlowDAgger's expert takes over at an action gap of {lift.disagreement_threshold}. "
         "`flowdagger` is `lift_config(algorithm=\"flowdagger\")`'s default (the typical target); `flowdagger_drop3` the settings it replaced.",
         "",
         "| method | seed | base SR | " + " | ".join(f"SR after {e}" for e in points) + " | gain | corrected episodes / steps | kept / dropped | wall time |",
@@ -109,6 +114,8 @@ def main() -> None:
     if fd is not None:
         verdict = "met" if fd["gain_mean"] >= 0.2 else "not met"
         lines += ["", f"Issue bar (FlowDAgger's mean gain over the frozen DDIM base >= +0.20 within {episodes} episodes, {len(fd['runs'])} seeds): **{verdict}** ({fd['gain_mean']:+.2f})."]
+    if missing:
+        lines += ["", f"**Partial table**: not finished when it was written: {', '.join(missing)}."]
     name = "lift_ddim_quick" if args.quick else "lift_ddim"
     plot({k: [x["evaluations"] for x in r["runs"]] for k, r in results.items()}, RESULTS / f"{name}.png", eval_episodes)
     write(name, {"results": results}, "\n".join(lines))
