@@ -55,7 +55,10 @@ def finished_run(cfg) -> dict | None:
     current = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
     defaults = json.loads(json.dumps(dataclasses.asdict(ExperimentConfig()), default=str))
     # a setting added after the run was made counts as its default
-    same = all(saved["settings"].get(k, defaults[k]) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
+    settings = dict(saved["settings"])
+    if settings.get("base_path") == "base.pt" and current.get("base_path") is None:
+        settings["base_path"] = None  # a session records its own copy of the base it pretrained or loaded
+    same = all(settings.get(k, defaults[k]) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
     if same and "algo_config" in saved:  # runs since 2026-12-15 record the resolved algorithm config: a changed default counts
         from fdtorchrl.algorithms import make_config
 
