@@ -125,7 +125,7 @@ def test_session_recipe_parses_its_commands(monkeypatch, capsys, tmp_path):
     text = capsys.readouterr().out
     assert all(command in text for command in ("resume", "reinvert", "export"))
     assert run_recipe("session.py", ["reinvert", "--help"], monkeypatch) == 0
-    assert "--inverter STR" in capsys.readouterr().out
+    assert "--inverter {None}|STR" in capsys.readouterr().out
     for argv, value in ([], "resume"), (["reinvert", "RUN", "--lr", "abc"], "'abc'"), (["resume", str(tmp_path / "none")], "none"):
         assert run_recipe("session.py", argv, monkeypatch) == 2
         err = capsys.readouterr().err.splitlines()
