@@ -73,11 +73,12 @@ def main() -> None:
         row["gain"] = mean(m["gain"] for m in ms)
         row["base_sr"] = mean(m["base_sr"] for m in ms)
         summary.setdefault(target, {})[task] = row
+        per_seed = " ".join(f"{m['gain']:+.2f}" for m in ms)
         kept = mean(m["totals"]["kept"] for m in ms)
         dropped = mean(m["totals"]["dropped"] for m in ms)
         lines.append(
             f"| {task} | {target} | {row['base_sr']:.2f} | {row['sr_10']:.2f} | {row['sr_25']:.2f} | {row['sr_50']:.2f} | {row['curve']:.2f} | "
-            f"**{row['gain']:+.2f}** ({' '.join(f'{m['gain']:+.2f}' for m in ms)}) | {kept:.0f} / {dropped:.0f} |"
+            f"**{row['gain']:+.2f}** ({per_seed}) | {kept:.0f} / {dropped:.0f} |"
         )
     lines += ["", "| target | mean SR@10 | mean SR@25 | mean SR@50 | mean curve | mean gain |", "|---|---|---|---|---|---|"]
     for target, per_task in summary.items():
