@@ -117,3 +117,175 @@ def test_ddim_with_fresh_noise_per_step_refuses_inversion():
         fixed_point(policy, policy.encode(obs), policy.sample(obs, noise))
     with pytest.raises(NonInvertibleSamplerError, match="not deterministic given its noise"):
         policy.check_deterministic(CFG.obs_dim)
+
+
+# --- LeRobot bases (the [lerobot] extra, Python >= 3.12): the same contract on tiny random instances ---------
+LEROBOT = ["pi0", "pi05", "smolvla", "diffusion"]
+_LEROBOT_CACHE: dict = {}
+
+
+def _lerobot_base(name: str, *, stats: bool = False):
+    """The adapter of a tiny random LeRobot policy (built once per session); ``stats``: with LeRobot's processors."""
+    pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+    from fdtorchrl.policies import lerobot_tiny as tiny
+    from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy, LeRobotFlowPolicy
+
+    if name not in _LEROBOT_CACHE:
+        _LEROBOT_CACHE[name] = getattr(tiny, f"tiny_{name}")()
+    policy = _LEROBOT_CACHE[name]
+    kwargs = {}
+    if stats:
+        kwargs["preprocessor"], kwargs["postprocessor"] = tiny.tiny_processors(policy)
+    if name == "diffusion":
+        return LeRobotDiffusionPolicy(policy, **kwargs).freeze()
+    return LeRobotFlowPolicy(policy, language_tokens=torch.arange(3, 9), **kwargs).freeze()
+
+
+@pytest.fixture(params=LEROBOT)
+def lerobot_base(request):
+    return _lerobot_base(request.param)
+
+
+def _lerobot_chunks(base, n=4, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    obs = torch.rand(n, base.obs_dim, generator=gen)
+    return obs, torch.randn(n, *base.noise_shape, generator=gen)
+
+
+def test_lerobot_contract_shapes_and_determinism(lerobot_base):
+    base = lerobot_base
+    obs, noise = _lerobot_chunks(base)
+    chunks = base.sample(obs, noise)
+    assert chunks.shape == (4, *base.action_shape) and torch.isfinite(chunks).all()
+    assert torch.equal(chunks, base.sample(obs, noise))
+    base.check_deterministic(base.obs_dim)
+    scale, gain = base.step_coefficients()
+    assert scale.shape == gain.shape == (base.num_steps,) and (scale > 0).all()
+    assert base.family.startswith("lerobot_") and base.fingerprint() == base.fingerprint()
+    with pytest.raises(ValueError, match=r"noise has shape \(4, 3\)"):
+        base.sample(obs, torch.zeros(4, 3))
+    with pytest.raises(ValueError, match=f"expected \\[B, {base.obs_dim}\\]"):
+        base.sample(obs[:, :-1], noise)
+
+
+@pytest.mark.parametrize("name", LEROBOT)
+def test_lerobot_sample_equals_lerobots_own_sampling_with_the_same_noise(name):
+    base = _lerobot_base(name, stats=True)  # normalisation inside the adapter: raw in, raw out
+    obs, noise = _lerobot_chunks(base, seed=1)
+    obs = obs * 3 - 1.5
+    ours, theirs = base.sample(obs, noise), base.reference_sample(obs, noise)
+    assert (ours - theirs).abs().max() <= 1e-5
+    assert ours.abs().max() > 1.0  # unnormalised (the stats' ranges exceed [-1, 1])
+
+
+def test_lerobot_fixed_point_recovers_the_noise_of_its_own_chunks(lerobot_base):
+    base = lerobot_base
+    obs, noise = _lerobot_chunks(base, seed=2)
+    cond = base.encode(obs)
+    final = base.sample_from_cond(cond, noise)
+    inverted = fixed_point(base, cond, final, num_iters=5)
+    lag = euler_reverse(base, cond, final)
+    err, err_lag = (inverted.noise - noise).pow(2).mean(), (lag.noise - noise).pow(2).mean()
+    assert err < 1e-8 and err_lag > 100 * err
+    assert torch.allclose(base.decode(base.sample_from_cond(cond, inverted.noise), cond), base.decode(final, cond), atol=1e-5)
+
+
+def test_lerobot_prefix_runs_once_per_encode_and_every_velocity_call_reuses_it(lerobot_base):
+    from unittest import mock
+
+    base = lerobot_base
+    model = base.policy.diffusion if base.family == "lerobot_diffusion" else base.policy.model
+    prefix = "_prepare_global_conditioning" if base.family == "lerobot_diffusion" else "embed_prefix"
+    obs, noise = _lerobot_chunks(base, seed=3)
+    with mock.patch.object(model, prefix, wraps=getattr(model, prefix)) as prefix_calls, mock.patch.object(base, "velocity", wraps=base.velocity) as vel:
+        before = base.prefix_passes
+        cond = base.encode(obs)
+        final = base.sample_from_cond(cond, noise)
+        fixed_point(base, cond, final, num_iters=5)
+        assert prefix_calls.call_count == 1 and base.prefix_passes == before + 1  # LeRobot's own prefix, once
+        assert vel.call_count == base.num_steps * (1 + 5)  # sampling and 5 Picard iterations per step
+
+
+def test_lerobot_padded_action_dims_and_executed_window_are_sliced(lerobot_base):
+    base = lerobot_base
+    obs, noise = _lerobot_chunks(base, seed=4)
+    cond = base.encode(obs)
+    final = base.sample_from_cond(cond, noise)
+    chunk = base.decode(final, cond)
+    live = torch.zeros(base.noise_shape, dtype=torch.bool)
+    if base.family == "lerobot_diffusion":
+        lo, hi = base.window
+        assert base.action_shape == (hi - lo, base.noise_shape[1]) and hi - lo < base.noise_shape[0]
+        live[lo:hi] = True
+    else:
+        assert base.noise_shape[1] == base.policy.config.max_action_dim > base.action_shape[1]
+        live = base.noise_mask()
+        assert live.sum() == base.action_shape[0] * base.action_shape[1]
+    moved = torch.where(live, final, final + 5.0)  # everything that never reaches the env
+    assert torch.equal(base.decode(moved, cond), chunk)
+    target = base.inversion_target(cond, chunk + 0.1)
+    assert torch.allclose(base.decode(target, cond), chunk + 0.1, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["smolvla", "diffusion"])
+def test_lerobot_inversion_target_round_trips_through_the_normalisation(name):
+    base = _lerobot_base(name, stats=True)
+    obs, _ = _lerobot_chunks(base, seed=5)
+    cond = base.encode(obs)
+    expert = torch.rand(4, *base.action_shape) * 2 - 1
+    target = base.inversion_target(cond, expert)
+    assert torch.allclose(base.decode(target, cond), expert, atol=1e-5)
+    w = fixed_point(base, cond, target, num_iters=5).noise
+    assert torch.isfinite(w).all() and w.shape == (4, *base.noise_shape)
+
+
+def test_lerobot_diffusion_refuses_ddpm_and_clipping_and_turns_clipping_off_when_asked():
+    pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+    from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy
+    from fdtorchrl.policies.lerobot_tiny import tiny_diffusion
+
+    with pytest.raises(ValueError, match="noise_scheduler_type='DDPM' draws fresh noise at every step"):
+        LeRobotDiffusionPolicy(tiny_diffusion(noise_scheduler_type="DDPM"))
+    clipping = tiny_diffusion(clip_sample=True, clip_sample_range=0.5)
+    with pytest.raises(ValueError, match="clip_sample=True clamps the predicted clean chunk"):
+        LeRobotDiffusionPolicy(clipping)
+    with pytest.raises(ValueError, match="clip_sample must be 'refuse' or 'off', got 'maybe'"):
+        LeRobotDiffusionPolicy(clipping, clip_sample="maybe")
+    base = LeRobotDiffusionPolicy(clipping, clip_sample="off").freeze()
+    assert base.clipping_removed
+    obs, noise = _lerobot_chunks(base, seed=6)
+    gap = (base.sample(obs, noise) - base.reference_sample(obs, noise)).abs().max()
+    assert gap > 1e-3  # LeRobot's own sampler clips, the adapter's does not: they differ
+    cond = base.encode(obs)
+    final = base.sample_from_cond(cond, noise)
+    assert (fixed_point(base, cond, final, num_iters=5).noise - noise).pow(2).mean() < 1e-8  # and the adapter's inverts
+
+
+def test_lerobot_from_pretrained_loads_a_saved_checkpoint_directory(tmp_path):
+    # the diffusion policy: the VLAs' checkpoints rebuild their backbones from hub configs (the tiny ones are patched)
+    from fdtorchrl.policies.lerobot import from_pretrained
+
+    base = _lerobot_base("diffusion", stats=True)
+    base.policy.save_pretrained(tmp_path)
+    base.preprocessor.save_pretrained(tmp_path)
+    base.postprocessor.save_pretrained(tmp_path)
+    again = from_pretrained(tmp_path).freeze()
+    assert type(again) is type(base) and again.fingerprint() == base.fingerprint()
+    obs, noise = _lerobot_chunks(base, seed=7)
+    assert torch.allclose(again.sample(obs, noise), base.sample(obs, noise), atol=1e-6)
+    with pytest.raises(FileNotFoundError, match="not a LeRobot checkpoint directory"):
+        from_pretrained(tmp_path / "missing")
+
+
+def test_a_session_adapts_a_tiny_lerobot_diffusion_base_and_its_optimiser_steps_ran(tmp_path):
+    pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+    from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy
+    from fdtorchrl.policies.lerobot_tiny import tiny_diffusion
+    from fdtorchrl.session import Session
+    from tiny import tiny_config
+
+    base = LeRobotDiffusionPolicy(tiny_diffusion(n_obs_steps=1))  # MetaWorld's 39-d observation: 4 state + 35 env-state
+    cfg = tiny_config(tmp_path, task="reach-v3")
+    m = Session.create(cfg, base=base).run()
+    assert m["totals"]["updates"] == 12  # 3 episodes x 4 optimiser steps
+    assert m["totals"]["kept"] > 0 and m["totals"]["intervened_steps"] > 0

@@ -1,0 +1,138 @@
+"""Tiny random LeRobot policies built offline (no hub), for tests and benchmarks of the LeRobot adapters.
+
+Each builder makes a real LeRobot policy class with shrunken backbones: π0 / π0.5 with
+2-layer Gemmas of width 64 and a 1-layer SigLIP (the PaliGemma config factory and the
+Gemma sizes are patched while the model is built; the vision projector, whose width
+LeRobot hard-codes to 2048, is replaced by one of the tiny width), SmolVLA with a tiny
+``SmolVLMConfig`` in place of the hub download, the diffusion policy with a small U-Net.
+Random weights; same code paths as a pretrained checkpoint. Needs the ``[lerobot]`` extra.
+"""
+from __future__ import annotations
+
+import os
+from types import SimpleNamespace
+from unittest import mock
+
+import torch
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # offline builds: never wait on hub retries
+
+#: observation layout of the tiny VLAs: a 6-d state and one 3 x 28 x 28 camera
+STATE_DIM, ACTION_DIM, IMAGE = 6, 4, (3, 28, 28)
+WIDTH = 64
+
+
+def _features(*, state: int, action: int, image: tuple[int, ...] | None = IMAGE, env_state: int | None = None):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    inputs = {"observation.state": PolicyFeature(FeatureType.STATE, (state,))}
+    if env_state is not None:
+        inputs["observation.environment_state"] = PolicyFeature(FeatureType.ENV, (env_state,))
+    if image is not None:
+        inputs["observation.images.cam"] = PolicyFeature(FeatureType.VISUAL, image)
+    return inputs, {"action": PolicyFeature(FeatureType.ACTION, (action,))}
+
+
+def _tiny_pi(module, policy_cls, config_cls, *, chunk_size: int, seed: int, **overrides):
+    from transformers.models.auto import CONFIG_MAPPING
+
+    def gemma(variant):
+        return module.GemmaConfig(width=WIDTH, depth=2, mlp_dim=2 * WIDTH, num_heads=2, num_kv_heads=1, head_dim=32)
+
+    def paligemma():
+        cfg = CONFIG_MAPPING["paligemma"]()
+        v = cfg.vision_config
+        v.hidden_size, v.num_hidden_layers, v.num_attention_heads, v.patch_size = 32, 1, 2, 14
+        return cfg
+
+    inputs, outputs = _features(state=STATE_DIM, action=ACTION_DIM)
+    cfg = config_cls(
+        input_features=inputs, output_features=outputs, image_resolution=IMAGE[1:], chunk_size=chunk_size,
+        n_action_steps=chunk_size, device="cpu", **overrides,
+    )
+    torch.manual_seed(seed)
+    with mock.patch.object(module, "get_gemma_config", gemma), mock.patch.object(module, "CONFIG_MAPPING", {"paligemma": paligemma, "gemma": CONFIG_MAPPING["gemma"]}):
+        policy = policy_cls(cfg)
+    pg = policy.model.paligemma_with_expert.paligemma.model
+    pg.multi_modal_projector.linear = torch.nn.Linear(pg.multi_modal_projector.linear.in_features, WIDTH)
+    return policy.eval()
+
+
+def tiny_pi0(*, chunk_size: int = 8, seed: int = 0):
+    """A random π0 (``PI0Policy``) of about 50M parameters (most of them the 257k-token vocabulary)."""
+    from lerobot.policies.pi0 import modeling_pi0
+    from lerobot.policies.pi0.configuration_pi0 import PI0Config
+
+    return _tiny_pi(modeling_pi0, modeling_pi0.PI0Policy, PI0Config, chunk_size=chunk_size, seed=seed)
+
+
+def tiny_pi05(*, chunk_size: int = 8, seed: int = 0):
+    """A random π0.5 (``PI05Policy``), same sizes as :func:`tiny_pi0`."""
+    from lerobot.policies.pi05 import modeling_pi05
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+    return _tiny_pi(modeling_pi05, modeling_pi05.PI05Policy, PI05Config, chunk_size=chunk_size, seed=seed)
+
+
+def tiny_smolvla(*, chunk_size: int = 8, seed: int = 0):
+    """A random SmolVLA (``SmolVLAPolicy``) on a tiny ``SmolVLMConfig`` (about 0.5M parameters besides the vocabulary)."""
+    from transformers import SmolVLMConfig
+
+    from lerobot.policies.smolvla import smolvlm_with_expert
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    vlm = SmolVLMConfig(
+        text_config=dict(hidden_size=WIDTH, intermediate_size=2 * WIDTH, num_hidden_layers=4, num_attention_heads=2, num_key_value_heads=1, vocab_size=1024, head_dim=32),
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=IMAGE[1], patch_size=14),
+        scale_factor=1,
+    )
+    processor = SimpleNamespace(tokenizer=SimpleNamespace(fake_image_token_id=1000, global_image_token_id=1001))
+    inputs, outputs = _features(state=STATE_DIM, action=ACTION_DIM)
+    cfg = SmolVLAConfig(
+        input_features=inputs, output_features=outputs, chunk_size=chunk_size, n_action_steps=chunk_size, resize_imgs_with_padding=IMAGE[1:],
+        load_vlm_weights=False, num_vlm_layers=4, device="cpu",
+    )
+    torch.manual_seed(seed)
+    with mock.patch.object(smolvlm_with_expert.AutoConfig, "from_pretrained", lambda *a, **k: vlm), mock.patch.object(
+        smolvlm_with_expert.AutoProcessor, "from_pretrained", lambda *a, **k: processor
+    ):
+        policy = SmolVLAPolicy(cfg)
+    return policy.eval()
+
+
+def tiny_diffusion(*, state: int = 4, env_state: int = 35, action: int = 4, n_obs_steps: int = 2, horizon: int = 8, n_action_steps: int = 4, seed: int = 0, **overrides):
+    """A random state-only LeRobot ``DiffusionPolicy`` (DDIM, clipping off unless overridden), MetaWorld-shaped by default."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    inputs, outputs = _features(state=state, action=action, image=None, env_state=env_state)
+    settings = dict(
+        n_obs_steps=n_obs_steps, horizon=horizon, n_action_steps=n_action_steps, drop_n_last_frames=horizon - n_action_steps - n_obs_steps + 1,
+        down_dims=(32, 64), diffusion_step_embed_dim=16, noise_scheduler_type="DDIM", num_inference_steps=10, clip_sample=False,
+        pretrained_backbone_weights=None, device="cpu",
+    )
+    cfg = DiffusionConfig(input_features=inputs, output_features=outputs, **{**settings, **overrides})
+    torch.manual_seed(seed)
+    return DiffusionPolicy(cfg).eval()
+
+
+def random_stats(policy, *, seed: int = 0) -> dict:
+    """MIN_MAX / MEAN_STD statistics of random scale for every state and action feature of ``policy.config``."""
+    gen = torch.Generator().manual_seed(seed)
+    feats = {**policy.config.input_features, **policy.config.output_features}
+    stats = {}
+    for key, f in feats.items():
+        if len(f.shape) != 1:
+            continue
+        lo = -1 - torch.rand(f.shape, generator=gen)
+        hi = 1 + torch.rand(f.shape, generator=gen)
+        stats[key] = {"min": lo, "max": hi, "mean": (lo + hi) / 2, "std": (hi - lo) / 4, "q01": lo, "q99": hi, "q10": lo / 2, "q90": hi / 2}
+    return stats
+
+
+def tiny_processors(policy, *, seed: int = 0):
+    """LeRobot's default pre/post-processor pair (normalise / unnormalise, no tokenizer) with :func:`random_stats`."""
+    from lerobot.processor.factory import make_default_pre_post_processors
+
+    return make_default_pre_post_processors(policy.config, random_stats(policy, seed=seed))
