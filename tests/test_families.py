@@ -124,9 +124,19 @@ LEROBOT = ["pi0", "pi05", "smolvla", "diffusion"]
 _LEROBOT_CACHE: dict = {}
 
 
+def _require_lerobot() -> None:
+    """Skip without the [lerobot] extra, except where CI's LeRobot environment asks for them (FDTORCHRL_REQUIRE_LEROBOT=1)."""
+    import os
+
+    if os.environ.get("FDTORCHRL_REQUIRE_LEROBOT") == "1":
+        import lerobot  # noqa: F401  (an ImportError fails the test)
+    else:
+        pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+
+
 def _lerobot_base(name: str, *, stats: bool = False):
     """The adapter of a tiny random LeRobot policy (built once per session); ``stats``: with LeRobot's processors."""
-    pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+    _require_lerobot()
     from fdtorchrl.policies import lerobot_tiny as tiny
     from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy, LeRobotFlowPolicy
 
@@ -225,6 +235,9 @@ def test_lerobot_padded_action_dims_and_executed_window_are_sliced(lerobot_base)
     assert torch.equal(base.decode(moved, cond), chunk)
     target = base.inversion_target(cond, chunk + 0.1)
     assert torch.allclose(base.decode(target, cond), chunk + 0.1, atol=1e-6)
+    # the dims that never reach the env are steered at the base's own values: the reference sample's
+    own = base.sample_from_cond(cond, base.reference_noise(cond))
+    assert torch.equal(target[:, ~live], own[:, ~live])
 
 
 @pytest.mark.parametrize("name", ["smolvla", "diffusion"])
@@ -240,7 +253,7 @@ def test_lerobot_inversion_target_round_trips_through_the_normalisation(name):
 
 
 def test_lerobot_diffusion_refuses_ddpm_and_clipping_and_turns_clipping_off_when_asked():
-    pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+    _require_lerobot()
     from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy
     from fdtorchrl.policies.lerobot_tiny import tiny_diffusion
 
@@ -278,7 +291,7 @@ def test_lerobot_from_pretrained_loads_a_saved_checkpoint_directory(tmp_path):
 
 
 def test_a_session_adapts_a_tiny_lerobot_diffusion_base_and_its_optimiser_steps_ran(tmp_path):
-    pytest.importorskip("lerobot", reason="LeRobot adapters need the [lerobot] extra (Python >= 3.12)")
+    _require_lerobot()
     from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy
     from fdtorchrl.policies.lerobot_tiny import tiny_diffusion
     from fdtorchrl.session import Session

@@ -36,8 +36,9 @@ def _features(*, state: int, action: int, image: tuple[int, ...] | None = IMAGE,
 def _tiny_pi(module, policy_cls, config_cls, *, chunk_size: int, seed: int, **overrides):
     from transformers.models.auto import CONFIG_MAPPING
 
-    def gemma(variant):
-        return module.GemmaConfig(width=WIDTH, depth=2, mlp_dim=2 * WIDTH, num_heads=2, num_kv_heads=1, head_dim=32)
+    def gemma(variant):  # the VLM twice as wide as the action expert, as gemma_2b is to gemma_300m
+        width = 2 * WIDTH if variant == "gemma_2b" else WIDTH
+        return module.GemmaConfig(width=width, depth=2, mlp_dim=2 * width, num_heads=2, num_kv_heads=1, head_dim=32)
 
     def paligemma():
         cfg = CONFIG_MAPPING["paligemma"]()
@@ -54,12 +55,12 @@ def _tiny_pi(module, policy_cls, config_cls, *, chunk_size: int, seed: int, **ov
     with mock.patch.object(module, "get_gemma_config", gemma), mock.patch.object(module, "CONFIG_MAPPING", {"paligemma": paligemma, "gemma": CONFIG_MAPPING["gemma"]}):
         policy = policy_cls(cfg)
     pg = policy.model.paligemma_with_expert.paligemma.model
-    pg.multi_modal_projector.linear = torch.nn.Linear(pg.multi_modal_projector.linear.in_features, WIDTH)
+    pg.multi_modal_projector.linear = torch.nn.Linear(pg.multi_modal_projector.linear.in_features, gemma(cfg.paligemma_variant).width)
     return policy.eval()
 
 
 def tiny_pi0(*, chunk_size: int = 8, seed: int = 0):
-    """A random π0 (``PI0Policy``) of about 50M parameters (most of them the 257k-token vocabulary)."""
+    """A random π0 (``PI0Policy``) of about 70M parameters (most of them the 257k-token vocabulary)."""
     from lerobot.policies.pi0 import modeling_pi0
     from lerobot.policies.pi0.configuration_pi0 import PI0Config
 

@@ -1,0 +1,334 @@
+"""(Not named lerobot.py: a script of that name would shadow the lerobot package on sys.path.)
+
+LeRobot bases (issue 15): the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
+FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
+
+    python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
+    python benchmarks/lerobot_bench.py e2e            # per task: train the base (~3 min), then 3 seeds x (FlowDAgger, DSRL)
+    python benchmarks/lerobot_bench.py e2e --tasks hammer-v3 --seeds 0
+
+Runs in the ``[lerobot]`` environment (Python 3.12). Every cell is resumable: a trained base is a
+LeRobot checkpoint directory under ``--runs`` (reloaded with ``from_pretrained``), a session's
+``metrics.json`` is read back, a killed session continues from its checkpoint. Writes
+benchmarks/results/lerobot.{md,json} from every finished cell (coverage stated in the .md).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from _common import quiet, write
+
+RESULTS = Path(__file__).parent / "results"
+TASKS = ["hammer-v3", "dial-turn-v3"]
+SEEDS = [0, 1, 2]
+ALGOS = {"flowdagger": {}, "dsrl": {}}
+#: the LeRobot DiffusionPolicy trained from scripted demos (state-only MetaWorld observation, DDIM)
+BASE = dict(
+    n_obs_steps=1, horizon=8, n_action_steps=4, drop_n_last_frames=3, down_dims=(64, 128), diffusion_step_embed_dim=32,
+    noise_scheduler_type="DDIM", num_inference_steps=10, pretrained_backbone_weights=None, optimizer_lr=1e-3, scheduler_warmup_steps=100,
+)
+DEMOS, DEMO_NOISE, TRAIN_STEPS, BATCH = 100, 0.3, 2000, 128
+LANG_TOKENS = 48  # the VLAs' tokenizer_max_length: a prefix of realistic length (48 tokens + 4 image patches vs 8 suffix tokens)
+
+
+# --- adapters on tiny random instances ---------------------------------------------------------------
+def adapters_part(out: dict, runs: Path) -> None:
+    from fdtorchrl.inversion.per_step import euler_reverse, fixed_point
+    from fdtorchrl.policies import lerobot_tiny as tiny
+    from fdtorchrl.policies.base import GenerativePolicy
+    from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy, LeRobotFlowPolicy
+
+    class Uncached(GenerativePolicy):
+        """The same base with the prefix recomputed at every velocity call (cond = the observations)."""
+
+        def __init__(self, base):
+            super().__init__()
+            self.base, self.noise_shape, self.num_steps = base, base.noise_shape, base.num_steps
+
+        def encode(self, obs):
+            return obs
+
+        def velocity(self, x, t, obs):
+            return self.base.velocity(x, t, self.base.encode(obs))
+
+        def step_coefficients(self, dtype=torch.float64):
+            return self.base.step_coefficients(dtype)
+
+    def timed(fn, reps=3):
+        fn()
+        best = float("inf")
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            best = min(best, time.perf_counter() - t0)
+        return best
+
+    n = 8
+    for name in ["pi0", "pi05", "smolvla", "diffusion"]:
+        cell = runs / "adapters" / f"{name}.json"
+        if cell.is_file():
+            out["adapters"][name] = json.loads(cell.read_text())
+            continue
+        policy = getattr(tiny, f"tiny_{name}")()
+        if name == "diffusion":
+            base = LeRobotDiffusionPolicy(policy)
+        else:
+            base = LeRobotFlowPolicy(policy, language_tokens=torch.arange(3, 3 + LANG_TOKENS))
+        base.freeze()
+        gen = torch.Generator().manual_seed(0)
+        obs = torch.rand(n, base.obs_dim, generator=gen)
+        noise = torch.randn(n, *base.noise_shape, generator=gen)
+        with torch.no_grad():
+            diff = (base.sample(obs, noise) - base.reference_sample(obs, noise)).abs().max().item()
+            cond = base.encode(obs)
+            final = base.sample_from_cond(cond, noise)
+            fp = fixed_point(base, cond, final, num_iters=5)
+            lag = euler_reverse(base, cond, final)
+            slow = Uncached(base)
+            row = {
+                "max_abs_diff": diff,
+                "fp_mse": (fp.noise - noise).pow(2).mean().item(),
+                "reverse_mse": (lag.noise - noise).pow(2).mean().item(),
+                "ms_sample": 1e3 * timed(lambda: base.sample(obs, noise)) / n,
+                "ms_invert_cached": 1e3 * timed(lambda: fixed_point(base, base.encode(obs), final, num_iters=5)) / n,
+                "ms_invert_uncached": 1e3 * timed(lambda: fixed_point(slow, obs, final, num_iters=5), reps=1) / n,
+                "params_M": sum(p.numel() for p in base.parameters()) / 1e6,
+                "noise_shape": list(base.noise_shape),
+                "action_shape": list(base.action_shape),
+            }
+            if name != "diffusion":  # which noise dims steer: the executed chunk's response to resampling each part
+                live = base.noise_mask()
+                other = torch.randn(n, *base.noise_shape, generator=gen)
+                chunk = base.sample(obs, noise)
+                row["chunk_change_live_resampled"] = (base.sample(obs, torch.where(live, other, noise)) - chunk).pow(2).mean().item()
+                row["chunk_change_padded_resampled"] = (base.sample(obs, torch.where(live, noise, other)) - chunk).pow(2).mean().item()
+        out["adapters"][name] = row
+        cell.parent.mkdir(parents=True, exist_ok=True)
+        cell.write_text(json.dumps(row, indent=2))
+        print(name, {k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+
+
+# --- end to end: a LeRobot DiffusionPolicy trained on MetaWorld demos ---------------------------------
+def _stats(obs: torch.Tensor, min_range: float = 0.05) -> dict:
+    lo, hi = obs.amin(0), obs.amax(0)
+    pad = (min_range - (hi - lo)).clamp_min(0) / 2  # near-constant dims get a minimum range
+    return {"min": lo - pad, "max": hi + pad}
+
+
+def train_base(task: str, path: Path, *, seed: int = 0) -> dict:
+    """Scripted noisy demos of ``task`` -> a LeRobot DiffusionPolicy trained with its own loss; saved with ``save_pretrained``."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
+
+    from fdtorchrl import keys
+    from fdtorchrl.envs import make_env
+    from fdtorchrl.operators.scripted import scripted_expert
+    from fdtorchrl.pretrain import collect_demos, demo_chunks
+
+    info_file = path / "fdtorchrl_train.json"
+    if info_file.is_file():
+        return json.loads(info_file.read_text())
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    env = make_env(task, num_envs=DEMOS, max_episode_steps=300)
+    rollout = collect_demos(scripted_expert(task), env, max_steps=300, noise_std=DEMO_NOISE, seed=seed)
+    env.close()
+    data = demo_chunks(rollout, BASE["horizon"], labels="executed")
+    obs, chunks = data.get(keys.OBS), data.get(keys.EXPERT_CHUNK)
+    state, env_state = obs[:, :4], obs[:, 4:]
+    cfg = DiffusionConfig(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (4,)), "observation.environment_state": PolicyFeature(FeatureType.ENV, (obs.shape[1] - 4,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (chunks.shape[-1],))}, device="cpu", **BASE,
+    )
+    stats = {"observation.state": _stats(state), "observation.environment_state": _stats(env_state),
+             "action": {"min": -torch.ones(chunks.shape[-1]), "max": torch.ones(chunks.shape[-1])}}
+    policy = DiffusionPolicy(cfg)
+    pre, post = make_diffusion_pre_post_processors(cfg, dataset_stats=stats)
+    norm = pre({"observation.state": state, "observation.environment_state": env_state, "action": chunks})
+    s_n, e_n, a_n = norm["observation.state"][:, None], norm["observation.environment_state"][:, None], norm["action"]
+    opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
+    sched = cfg.get_scheduler_preset().build(opt, num_training_steps=TRAIN_STEPS)
+    gen = torch.Generator().manual_seed(seed)
+    policy.train()
+    losses = []
+    for _ in range(TRAIN_STEPS):
+        idx = torch.randint(0, obs.shape[0], (BATCH,), generator=gen)
+        batch = {"observation.state": s_n[idx], "observation.environment_state": e_n[idx], "action": a_n[idx],
+                 "action_is_pad": torch.zeros(BATCH, BASE["horizon"], dtype=torch.bool)}
+        loss, _ = policy.forward(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+    policy.eval()
+    path.mkdir(parents=True, exist_ok=True)
+    policy.save_pretrained(path)
+    pre.save_pretrained(path)
+    post.save_pretrained(path)
+    info = {"task": task, "demo_chunks": int(obs.shape[0]), "train_steps": TRAIN_STEPS, "final_loss": statistics.mean(losses[-100:]),
+            "train_s": time.perf_counter() - t0, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6, "clip_sample": cfg.clip_sample}
+    info_file.write_text(json.dumps(info, indent=2))
+    return info
+
+
+def clip_effect(task: str, path: Path) -> dict:
+    """SR of the base over the 25 evaluation episodes with LeRobot's own (clipping) sampler and with the adapter's (no clipping)."""
+    from fdtorchrl.envs import TaskEnv
+    from fdtorchrl.evaluation import Evaluation
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.base import GenerativePolicy
+    from fdtorchrl.policies.lerobot import from_pretrained
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    done = path / "fdtorchrl_clip.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    base = from_pretrained(path, clip_sample="off").freeze()
+
+    class LeRobotSampler(GenerativePolicy):
+        noise_shape, num_steps = base.noise_shape, base.num_steps
+        action_shape = base.action_shape
+
+        def encode(self, obs):
+            return obs
+
+        def velocity(self, x, t, cond):
+            raise NotImplementedError
+
+        def sample(self, obs, noise):
+            return base.reference_sample(obs, noise)
+
+    res = {}
+    for name, policy in (("adapter_no_clip", base), ("lerobot_clip", LeRobotSampler())):
+        ev = Evaluation(TaskEnv(task), policy, episodes=25, seed=10_000, execute_steps=4, max_steps=300)
+        res[name] = ev.run(SteeredPolicy(policy, StandardNormalNoise(policy.noise_shape, generator=torch.Generator().manual_seed(10_000)))).success_rate
+        ev.close()
+    done.write_text(json.dumps(res, indent=2))
+    return res
+
+
+def session_cell(task: str, algo: str, seed: int, base_path: Path, runs: Path, *, episodes: int) -> dict:
+    from fdtorchrl.experiment import ExperimentConfig
+    from fdtorchrl.policies.lerobot import from_pretrained
+    from fdtorchrl.session import CHECKPOINT, Session
+
+    run_dir = runs / f"{task}-{algo}-e{episodes}-s{seed}"
+    if (run_dir / "metrics.json").is_file():
+        return json.loads((run_dir / "metrics.json").read_text())
+    base = from_pretrained(base_path, clip_sample="off")
+    if (run_dir / CHECKPOINT).exists():
+        session = Session.open(run_dir, base=base)
+    else:
+        import shutil
+
+        shutil.rmtree(run_dir, ignore_errors=True)
+        cfg = ExperimentConfig(task=task, algorithm=algo, algo=ALGOS[algo], seed=seed, episodes=episodes, eval_every=episodes, eval_episodes=25,
+                               execute_steps=4, progress=False, run_dir=str(run_dir))
+        session = Session.create(cfg, base=base)
+    m = session.run()
+    print(f"{task} {algo} seed {seed}: base {m['base_sr']:.2f} -> {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
+    return m
+
+
+def e2e_part(out: dict, tasks: list[str], seeds: list[int], runs: Path, episodes: int) -> None:
+    for task in tasks:
+        base_path = runs / f"base-{task}"
+        info = train_base(task, base_path)
+        print(f"{task}: base trained ({info['demo_chunks']} chunks, loss {info['final_loss']:.3f}, {info['train_s']:.0f} s)", flush=True)
+        out["bases"][task] = {**info, "sr": clip_effect(task, base_path)}
+        print(f"{task}: SR with LeRobot's clipping sampler / the adapter's: {out['bases'][task]['sr']}", flush=True)
+        for seed in seeds:
+            for algo in ALGOS:
+                m = session_cell(task, algo, seed, base_path, runs, episodes=episodes)
+                out["cells"][f"{task}|{algo}|{seed}"] = {"task": task, "seed": seed, "algorithm": algo, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"],
+                                                        "gain": m["gain"], "wall_time_s": m["wall_time_s"], "updates": m["totals"].get("updates")}
+                save(load_cells(runs), episodes)
+
+
+def save(out: dict, episodes: int) -> None:
+    """Merge with the committed json (cells of the other part are kept) and rewrite both files."""
+    lines = ["LeRobot bases (issue 15). Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
+             f"expert width 64, one 28x28 camera, {LANG_TOKENS} language tokens), batch 8, one thread; inversion = per-step FP, M = 5, on the model's own chunks; "
+             "'prefix per step' recomputes `encode` inside every velocity call. Timings shared the 2 cores with other processes (best of 3).", ""]
+    if out["adapters"]:
+        lines += ["| adapter | params (M) | noise → chunk | max abs diff vs LeRobot | FP (M=5) MSE | Euler reverse MSE | ms/chunk sample | ms/chunk invert, cached prefix | ms/chunk invert, prefix per step | cache speed-up |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, r in out["adapters"].items():
+            lines.append(f"| {name} | {r['params_M']:.1f} | {r['noise_shape']} → {r['action_shape']} | {r['max_abs_diff']:.1e} | {r['fp_mse']:.1e} | {r['reverse_mse']:.1e} | "
+                         f"{r['ms_sample']:.2f} | {r['ms_invert_cached']:.2f} | {r['ms_invert_uncached']:.2f} | {r['ms_invert_uncached'] / r['ms_invert_cached']:.1f}x |")
+        lines += ["", "Which noise dims steer (flow VLAs): mean squared change of the executed chunk when the live dims / only the padded dims of the noise are resampled:", "",
+                  "| adapter | live resampled | padded resampled |", "|---|---|---|"]
+        for name, r in out["adapters"].items():
+            if "chunk_change_live_resampled" in r:
+                lines.append(f"| {name} | {r['chunk_change_live_resampled']:.2e} | {r['chunk_change_padded_resampled']:.2e} |")
+    cells = list(out["cells"].values())
+    if cells or out["bases"]:
+        lines += ["", f"End to end: a LeRobot `DiffusionPolicy` (state-only MetaWorld observation, DDIM, 10 steps, horizon 8, 4 executed) trained with LeRobot's own model, "
+                  f"loss, optimiser and LR schedule on {DEMOS} scripted demos (σ = {DEMO_NOISE}, executed actions as labels), {TRAIN_STEPS} steps at batch {BATCH}; "
+                  f"loaded back with `from_pretrained(path, clip_sample='off')`. Then {episodes} adaptation episodes of FlowDAgger (scripted operator, disagreement gate) "
+                  "or DSRL through the normal `Session`, 25 fixed evaluation episodes before and after.", "",
+                  "| task | demo chunks | train s | SR, LeRobot's sampler (clip_sample=True) | SR, adapter (no clipping) |", "|---|---|---|---|---|"]
+        for task, b in out["bases"].items():
+            lines.append(f"| {task} | {b['demo_chunks']} | {b['train_s']:.0f} | {b['sr']['lerobot_clip']:.2f} | {b['sr']['adapter_no_clip']:.2f} |")
+        lines += ["", "| task | seed | algorithm | base SR | adapted SR | gain | wall s |", "|---|---|---|---|---|---|---|"]
+        for c in cells:
+            lines.append(f"| {c['task']} | {c['seed']} | {c['algorithm']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['wall_time_s']:.0f} |")
+        for algo in ALGOS:
+            g = [c["gain"] for c in cells if c["algorithm"] == algo]
+            if g:
+                lines.append(f"| **mean** | | {algo} | | | **{statistics.mean(g):+.2f}** ({len(g)} cells) | |")
+        expected = len(TASKS) * len(SEEDS) * len(ALGOS)
+        lines += ["", f"Coverage: {len(cells)} of {expected} cells ({len(TASKS)} tasks x {len(SEEDS)} seeds x {len(ALGOS)} algorithms)."]
+    payload = {"adapters": out["adapters"], "end_to_end": cells, "bases": out["bases"]}
+    write("lerobot", payload, "\n".join(lines))
+
+
+def load_cells(runs: Path) -> dict:
+    """Every finished cell under ``runs``: adapter rows, trained bases, sessions (the tables are rebuilt from them)."""
+    out = {"adapters": {}, "cells": {}, "bases": {}}
+    for f in sorted((runs / "adapters").glob("*.json")):
+        out["adapters"][f.stem] = json.loads(f.read_text())
+    for task in TASKS:
+        base = runs / f"base-{task}"
+        if (base / "fdtorchrl_train.json").is_file() and (base / "fdtorchrl_clip.json").is_file():
+            out["bases"][task] = {**json.loads((base / "fdtorchrl_train.json").read_text()), "sr": json.loads((base / "fdtorchrl_clip.json").read_text())}
+    for f in sorted(runs.glob("*-e*-s*/metrics.json")):
+        m = json.loads(f.read_text())
+        s = m["settings"]
+        out["cells"][f"{s['task']}|{s['algorithm']}|{s['seed']}"] = {
+            "task": s["task"], "seed": s["seed"], "algorithm": s["algorithm"], "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"],
+            "gain": m["gain"], "wall_time_s": m["wall_time_s"], "updates": m["totals"].get("updates"),
+        }
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("part", choices=["adapters", "e2e", "report"])
+    p.add_argument("--tasks", nargs="+", default=TASKS)
+    p.add_argument("--seeds", type=int, nargs="+", default=SEEDS)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--runs", default="runs/benchmark-lerobot")
+    args = p.parse_args()
+    quiet()
+    torch.set_num_threads(1)
+    runs = Path(args.runs)
+    out = load_cells(runs)
+    if args.part == "adapters":
+        adapters_part(out, runs)
+    elif args.part == "e2e":
+        e2e_part(out, args.tasks, args.seeds, runs, args.episodes)
+    save(load_cells(runs), args.episodes)
+
+
+if __name__ == "__main__":
+    main()
