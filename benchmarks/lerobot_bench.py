@@ -287,7 +287,15 @@ def save(out: dict, episodes: int) -> None:
             if g:
                 lines.append(f"| **mean** | | {algo} | | | **{statistics.mean(g):+.2f}** ({len(g)} cells) | |")
         expected = len(TASKS) * len(SEEDS) * len(ALGOS)
-        lines += ["", f"Coverage: {len(cells)} of {expected} cells ({len(TASKS)} tasks x {len(SEEDS)} seeds x {len(ALGOS)} algorithms)."]
+        lines += ["", f"Coverage: {len(cells)} of {expected} cells ({len(TASKS)} tasks x {len(SEEDS)} seeds x {len(ALGOS)} algorithms). "
+                  "The issue's bar (FlowDAgger gain >= +0.20 over 2 tasks x 3 seeds) is judged only on a full table; the cells run (and the base training) "
+                  "shared the 2 cores with other helpers' processes (load 5-11), so a cell took 11-25 min and the base 34 min of wall time; "
+                  "`python benchmarks/lerobot_bench.py e2e` continues where this stopped."]
+    lines += ["", "Cost of a SmolVLA or π0 trained from scratch here (not run): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "
+              "took 0.91 s on one shared thread, the same order as the diffusion policy's (~1 s with demo collection), so a tiny SmolVLA would cost about the "
+              "diffusion base's 35 min per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
+              "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
+              "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
     payload = {"adapters": out["adapters"], "end_to_end": cells, "bases": out["bases"]}
     write("lerobot", payload, "\n".join(lines))
 
