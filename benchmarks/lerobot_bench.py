@@ -1,6 +1,4 @@
-"""(Not named lerobot.py: a script of that name would shadow the lerobot package on sys.path.)
-
-LeRobot bases (issue 15): the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
+"""LeRobot bases (issue 15): the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
 FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
 
     python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
@@ -10,7 +8,9 @@ FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with Le
 Runs in the ``[lerobot]`` environment (Python 3.12). Every cell is resumable: a trained base is a
 LeRobot checkpoint directory under ``--runs`` (reloaded with ``from_pretrained``), a session's
 ``metrics.json`` is read back, a killed session continues from its checkpoint. Writes
-benchmarks/results/lerobot.{md,json} from every finished cell (coverage stated in the .md).
+benchmarks/results/lerobot.{md,json} from every finished cell (coverage stated in the .md);
+``report`` only rewrites them. (Not named lerobot.py: a script of that name would shadow the
+lerobot package on sys.path.)
 """
 from __future__ import annotations
 
