@@ -2,7 +2,7 @@
 FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
 
     python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
-    python benchmarks/lerobot_bench.py e2e            # per task: train the base (~3 min), then 3 seeds x (FlowDAgger, DSRL)
+    python benchmarks/lerobot_bench.py e2e            # per task: train the base (~3 min on an idle core, 34 min on the shared ones), then 3 seeds x (FlowDAgger, DSRL)
     python benchmarks/lerobot_bench.py e2e --tasks hammer-v3 --seeds 0
 
 Runs in the ``[lerobot]`` environment (Python 3.12). Every cell is resumable: a trained base is a
