@@ -16,6 +16,7 @@ from typing import Any
 
 import torch
 
+from fdtorchrl.envs import TaskEnv
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -48,7 +49,8 @@ class ExperimentConfig:
         disagreement_threshold: L2 action gap above which the operator takes over.
         random_takeover: ``(low, high)`` step range of the random gate.
         takeover_steps: steps the operator keeps control (``None``: rest of the episode).
-        base: how the base policy is made (see :class:`PretrainConfig`).
+        base: how the base policy is made (see :class:`PretrainConfig`); ``base.tasks`` (e.g.
+            ``"mt17"``) makes it a generalist, and ``task`` then picks the adapted task and its conditioning.
         algo: overrides of the algorithm's config dataclass.
         run_dir: output directory (default ``runs/<task>-<algorithm>-s<seed>-<time>``).
         cache_dir: where pretrained bases are cached (default ``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``).
@@ -117,8 +119,14 @@ class ExperimentConfig:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in ("disagreement", "random", "both"):
             raise ValueError(f"gate must be 'disagreement', 'random' or 'both', got {self.gate!r}")
+        if isinstance(self.base, PretrainConfig) and self.base.tasks:
+            self.base_conditioning()  # the adapted task must be one of the generalist's
         if self.episodes < 0 or self.eval_every < 1 or self.eval_episodes < 1:
             raise ValueError(f"need episodes >= 0, eval_every >= 1, eval_episodes >= 1; got {self.episodes}, {self.eval_every}, {self.eval_episodes}")
+
+    def base_conditioning(self) -> torch.Tensor | None:
+        """What the env appends to the observation for the base: ``task``'s one-hot for a generalist base, else ``None``."""
+        return self.base.task_set.one_hot(self.task) if self.base.tasks else None
 
     def base_config(self) -> PretrainConfig:
         seed = self.seed if self.base_seed is None else self.base_seed
@@ -139,6 +147,13 @@ def lift_config(**fields) -> ExperimentConfig:
     base = fields.pop("base", PretrainConfig(task="Lift", family="ddim", num_demos=20, action_noise=0.4, max_episode_steps=horizon))
     settings = dict(task="Lift", max_episode_steps=horizon, base=base, disagreement_threshold=1.5, eval_episodes=15, eval_every=5)
     return ExperimentConfig(**{**settings, **fields})
+
+
+def task_env(cfg: ExperimentConfig, task: str | None = None) -> TaskEnv:
+    """The env factory of ``task`` (default ``cfg.task``), conditioned as ``cfg``'s base expects
+    (a generalist base: the task's one-hot appended to ``"observation"``)."""
+    cfg = cfg if task is None else dataclasses.replace(cfg, task=task)
+    return TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps, conditioning=cfg.base_conditioning())
 
 
 def make_logger(cfg: ExperimentConfig, run_dir: Path):

@@ -3,6 +3,10 @@
 No weights are downloaded: a small flow-matching head is trained from
 the task's scripted expert (MetaWorld's, or :class:`~fdtorchrl.operators.scripted.LiftExpert`) with execution noise, deterministically for a
 seed, and cached on disk under a name derived from its settings.
+
+With ``tasks`` (a :class:`~fdtorchrl.envs.conditioning.TaskSet`'s name, e.g. ``"mt17"``) it is a
+generalist base: scripted demos of every task of the set (each task's own count), each
+observation with the task's one-hot appended, tasks sampled equally in training.
 """
 from __future__ import annotations
 
@@ -21,6 +25,7 @@ from tqdm.auto import tqdm
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.envs import make_env
+from fdtorchrl.envs.conditioning import TaskSet, task_set
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import get_family
@@ -57,6 +62,11 @@ class PretrainConfig:
         seed: seeds demos and training.
         family: the base's generative family (:data:`fdtorchrl.policies.FAMILIES`):
             ``"flow_matching"``, ``"ddim"`` or ``"wam"``.
+        tasks: ``""`` (a base for ``task`` alone) or a generalist's task set
+            (:func:`~fdtorchrl.envs.conditioning.task_set`: ``"mt17"`` or ``"task:demos,..."``);
+            its per-task demo counts replace ``num_demos`` and ``task`` plays no part.
+
+    ``train_steps=None`` is 3000 for one task, the task set's own count for a generalist.
     """
 
     task: str = "assembly-v3"
@@ -68,11 +78,12 @@ class PretrainConfig:
     num_steps: int = 10
     hidden: int = 256
     depth: int = 3
-    train_steps: int = 3000
+    train_steps: int | None = None
     batch_size: int = 256
     lr: float = 1e-3
     seed: int = 0
     family: str = "flow_matching"
+    tasks: str = ""
 
     def __post_init__(self):
         if self.num_demos < 1:
@@ -82,15 +93,41 @@ class PretrainConfig:
         get_family(self.family)  # raises on an unknown name
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
+        if self.train_steps is not None and self.train_steps < 1:
+            raise ValueError(f"train_steps must be >= 1 or None, got {self.train_steps}")
+        if self.tasks:
+            task_set(self.tasks)  # raises on an unknown set
+
+    @property
+    def task_set(self) -> TaskSet | None:
+        """The generalist's task set, ``None`` for a single-task base."""
+        return task_set(self.tasks) if self.tasks else None
+
+    @property
+    def steps(self) -> int:
+        """The gradient steps ``train_steps`` resolves to."""
+        if self.train_steps is not None:
+            return self.train_steps
+        return self.task_set.train_steps if self.tasks else 3000
+
+    @property
+    def name(self) -> str:
+        """What the cache file is named after: the task, or the generalist's task set."""
+        return self.task_set.name if self.tasks else self.task
 
     def digest(self) -> str:
         """Names the cached base: these settings and :data:`PIPELINE_VERSION`.
 
         ``family`` is left out (the cache file's prefix names it), so flow-matching bases
-        cached before families were selectable keep their names.
+        cached before families were selectable keep their names; so is ``tasks`` for a
+        single-task base, and ``train_steps`` enters resolved. A generalist's digest holds its
+        per-task demo counts instead of ``task`` and ``num_demos``.
         """
-        payload = {**asdict(self), "pipeline_version": PIPELINE_VERSION}
+        payload = {**asdict(self), "pipeline_version": PIPELINE_VERSION, "train_steps": self.steps}
         payload.pop("family")
+        if payload.pop("tasks"):
+            del payload["task"], payload["num_demos"]
+            payload["demos"] = self.task_set.demos
         return hashlib.sha1(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:10]
 
 
@@ -159,15 +196,24 @@ def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "execute
     )
 
 
-def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, steps: int, batch_size: int, lr: float, seed: int, progress: bool = True) -> list[float]:
-    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``, ...) with its family's ``demo_loss``; returns losses."""
+def train_flow_matching(
+    policy: FlowMatchingPolicy, data: TensorDictBase, *, steps: int, batch_size: int, lr: float, seed: int, progress: bool = True,
+    weights: torch.Tensor | None = None,
+) -> list[float]:
+    """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``, ...) with its family's ``demo_loss``; returns losses.
+
+    ``weights`` (one per item of ``data``): batches are drawn with these probabilities instead of uniformly.
+    """
     gen = torch.Generator().manual_seed(seed)
     opt = torch.optim.Adam(policy.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     losses = []
     policy.train()
     for _ in tqdm(range(steps), desc="pretrain base", disable=not progress, leave=False):
-        idx = torch.randint(0, data.batch_size[0], (batch_size,), generator=gen)
+        if weights is None:
+            idx = torch.randint(0, data.batch_size[0], (batch_size,), generator=gen)
+        else:
+            idx = torch.multinomial(weights, batch_size, replacement=True, generator=gen)
         loss = policy.demo_loss(data[idx])
         opt.zero_grad()
         loss.backward()
@@ -178,21 +224,48 @@ def train_flow_matching(policy: FlowMatchingPolicy, data: TensorDictBase, *, ste
     return losses
 
 
+def task_demo_chunks(cfg: PretrainConfig, task: str, num_demos: int) -> TensorDict:
+    """:func:`demo_chunks` of ``num_demos`` noisy scripted demos of ``task`` under ``cfg``'s settings."""
+    env = make_env(task, num_envs=num_demos, max_episode_steps=cfg.max_episode_steps)
+    rollout = collect_demos(scripted_expert(task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
+    env.close()
+    return demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
+
+
+def generalist_demo_chunks(cfg: PretrainConfig) -> tuple[TensorDict, torch.Tensor]:
+    """Every task's demo chunks, the task's one-hot appended to ``"observation"`` (and
+    ``"future_observation"``); with per-chunk sampling weights that draw every task equally."""
+    ts = cfg.task_set
+    parts, weights = [], []
+    for task, n in ts.demos.items():
+        try:
+            data = task_demo_chunks(cfg, task, n)
+        except RuntimeError as err:
+            raise RuntimeError(f"task {task!r} of task set {ts.name!r}: {err}") from None
+        vec = ts.one_hot(task).expand(data.batch_size[0], -1)
+        for key in (keys.OBS, keys.FUTURE_OBS):
+            data.set(key, torch.cat([data.get(key), vec], dim=-1))
+        parts.append(data)
+        weights.append(torch.full((data.batch_size[0],), 1.0 / data.batch_size[0]))
+    return torch.cat(parts), torch.cat(weights)
+
+
 def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type | None = None) -> FlowMatchingPolicy:
-    """Collect ``cfg.num_demos`` scripted demos and train a base of ``family`` on them (its ``demo_loss``).
+    """Collect ``cfg.num_demos`` scripted demos and train a base of ``family`` on them (its ``demo_loss``);
+    for a generalist (``cfg.tasks``), every task's demos (:func:`generalist_demo_chunks`).
 
     ``family``: a policy class (default: the one ``cfg.family`` names), :class:`FlowMatchingPolicy`
     or a head built on its networks, e.g. :class:`~fdtorchrl.policies.diffusion.DDIMPolicy`.
     """
     family = family or get_family(cfg.family)
     torch.manual_seed(cfg.seed)
-    env = make_env(cfg.task, num_envs=cfg.num_demos, max_episode_steps=cfg.max_episode_steps)
-    rollout = collect_demos(scripted_expert(cfg.task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
-    env.close()
-    data = demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
+    if cfg.tasks:
+        data, weights = generalist_demo_chunks(cfg)
+    else:
+        data, weights = task_demo_chunks(cfg, cfg.task, cfg.num_demos), None
     policy = family.build(obs_dim=data.get(keys.OBS).shape[-1], action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
     policy.obs_norm.fit(data.get(keys.OBS))
-    train_flow_matching(policy, data, steps=cfg.train_steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, progress=progress)
+    train_flow_matching(policy, data, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, progress=progress, weights=weights)
     return policy.freeze()
 
 
@@ -205,7 +278,7 @@ def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None
     """The cached base of ``family`` (default: ``cfg.family``) for ``cfg`` if there is one, else pretrain it and cache it."""
     family = family or get_family(cfg.family)
     prefix = "base" if family is FlowMatchingPolicy else f"base-{family.family}"
-    path = Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.task}-{cfg.digest()}.pt"
+    path = Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.name}-{cfg.digest()}.pt"
     if path.is_file():
         log.info("loading cached base policy %s", path)
         return family.load(path).freeze()

@@ -22,7 +22,7 @@ same numbers, bit for bit, as a session that was never killed (tested).
 A session adapts any base on any TorchRL env: ``Session.create(cfg, base=..., env_fn=...)``
 takes a user's :class:`~fdtorchrl.policies.base.GenerativePolicy` (or the path of a saved
 one) and env factory; by default the base is pretrained (or loaded from cache) and the env
-is the task's (:class:`~fdtorchrl.envs.TaskEnv`). Rollouts and evaluations run through
+is the task's (:func:`~fdtorchrl.experiment.task_env`: for a generalist base, with the task's one-hot). Rollouts and evaluations run through
 TorchRL collectors on the backend ``cfg.backend`` names (:mod:`fdtorchrl.collection`); the
 bit-for-bit resume above holds on the in-process backend with the built-in envs.
 """
@@ -48,11 +48,10 @@ from fdtorchrl.algorithms.base import Adapter, build, make_config
 from fdtorchrl.collection import episodes, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.data.storage import check_buffers
-from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
 from fdtorchrl.evaluation import Evaluation
-from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success
+from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, RunLock, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, safe_torch_load
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
@@ -94,7 +93,7 @@ class Session:
                 f"{run_dir / CHECKPOINT} was written for base {state['base_fingerprint']} (noise shape {state['noise_shape']}), "
                 f"but this session's base is {self.base_fingerprint} (noise shape {list(self.base.noise_shape)}): resume with the settings in {run_dir / CONFIG}"
             )
-        self.env_fn = env_fn if env_fn is not None else TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps)
+        self.env_fn = env_fn if env_fn is not None else task_env(cfg)
         with closing(self.env_fn()) as probe:
             obs_dim = check_env(probe, self.base)
         self.evaluation = Evaluation(
@@ -158,7 +157,7 @@ class Session:
             raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
         if operator is None and cfg.operator == "replay":
             load_corrections(cfg.replay_from)  # a damaged or planted recording is refused before the run directory is made
-        with closing((env_fn or TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps))()) as probe:
+        with closing((env_fn or task_env(cfg))()) as probe:
             check_env_keys(probe, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             if (run_dir / CHECKPOINT).exists():

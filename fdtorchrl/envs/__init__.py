@@ -25,20 +25,32 @@ class TaskEnv:
     """The env factory of a task name, picklable for collector workers: ``TaskEnv("hammer-v3")()``.
 
     ``batched(n)`` builds ``n`` copies in one vector env (faster than a ``SerialEnv`` of
-    wrappers); :class:`~fdtorchrl.envs.deployment.DeploymentEnv` uses it.
+    wrappers); :class:`~fdtorchrl.envs.deployment.DeploymentEnv` uses it. ``conditioning``
+    (a vector, e.g. the task's one-hot of a generalist base's
+    :class:`~fdtorchrl.envs.conditioning.TaskSet`) is appended to ``"observation"``
+    (:class:`~fdtorchrl.envs.conditioning.AppendConditioning`).
     """
 
-    def __init__(self, task: str, *, max_episode_steps: int = 300):
+    def __init__(self, task: str, *, max_episode_steps: int = 300, conditioning=None):
         self.task, self.max_episode_steps = task, max_episode_steps
+        self.conditioning = None if conditioning is None else tuple(float(x) for x in conditioning)
 
     def __call__(self) -> TransformedEnv:
-        return make_env(self.task, max_episode_steps=self.max_episode_steps)
+        return self._conditioned(make_env(self.task, max_episode_steps=self.max_episode_steps))
 
     def batched(self, num_envs: int) -> TransformedEnv:
-        return make_env(self.task, num_envs=num_envs, max_episode_steps=self.max_episode_steps)
+        return self._conditioned(make_env(self.task, num_envs=num_envs, max_episode_steps=self.max_episode_steps))
+
+    def _conditioned(self, env: TransformedEnv) -> TransformedEnv:
+        if self.conditioning is not None:
+            from fdtorchrl.envs.conditioning import AppendConditioning
+
+            env.append_transform(AppendConditioning(self.conditioning))
+        return env
 
     def __repr__(self) -> str:
-        return f"TaskEnv({self.task!r}, max_episode_steps={self.max_episode_steps})"
+        cond = "" if self.conditioning is None else f", conditioning=[{len(self.conditioning)} values]"
+        return f"TaskEnv({self.task!r}, max_episode_steps={self.max_episode_steps}{cond})"
 
 
 # The noise-space env builds on make_env, so it is imported once make_env exists.

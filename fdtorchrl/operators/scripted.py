@@ -26,8 +26,11 @@ class MetaWorldExpert(Operator):
         self.task = task
         self._policy = policies.ENV_POLICY_MAP[task]()
 
+    #: MetaWorld's observation size; what follows it (a generalist's task conditioning) is not the expert's
+    obs_dim = 39
+
     def act(self, obs: torch.Tensor) -> torch.Tensor:
-        flat = obs.reshape(-1, obs.shape[-1]).detach().cpu().double().numpy()
+        flat = obs.reshape(-1, obs.shape[-1])[:, : self.obs_dim].detach().cpu().double().numpy()
         actions = np.stack([self._policy.get_action(o) for o in flat]).astype(np.float32)
         return torch.from_numpy(actions).reshape(*obs.shape[:-1], -1).clamp(-1.0, 1.0)
 

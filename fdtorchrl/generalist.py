@@ -1,0 +1,50 @@
+"""A generalist base on many tasks: evaluate any deployed policy on each task of its task set.
+
+The base and its adapted policies see the task through the conditioning the task's env
+appends (:func:`fdtorchrl.experiment.task_env`); evaluating on a held-out task is the same
+:class:`~fdtorchrl.evaluation.Evaluation` on that task's env, so what adapting on one task
+does to the others is measured on the same fixed initial states as the adapted task.
+"""
+from __future__ import annotations
+
+import torch
+
+from fdtorchrl.evaluation import Evaluation
+from fdtorchrl.experiment import ExperimentConfig, task_env
+from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.policies.steered import SteeredPolicy
+
+__all__ = ["base_actor", "evaluate_tasks", "task_evaluation"]
+
+
+def base_actor(base: GenerativePolicy, seed: int) -> SteeredPolicy:
+    """The frozen base deployed as a session deploys it: N(0, I) noise from a generator seeded ``seed``."""
+    return SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed)))
+
+
+def task_evaluation(cfg: ExperimentConfig, base: GenerativePolicy, task: str, *, episodes: int | None = None, seed: int | None = None) -> Evaluation:
+    """The :class:`Evaluation` of ``task``'s env (conditioned for ``cfg``'s base), ``cfg``'s episodes and seed unless given."""
+    return Evaluation(
+        task_env(cfg, task), base, episodes=episodes or cfg.eval_episodes, seed=cfg.eval_seed if seed is None else seed,
+        execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps,
+    )
+
+
+def evaluate_tasks(
+    cfg: ExperimentConfig, base: GenerativePolicy, tasks, actor=None, *, episodes: int | None = None, seed: int | None = None,
+) -> dict[str, list[bool]]:
+    """Each task's evaluation successes of ``actor`` (default: the frozen base, :func:`base_actor`), one env at a time.
+
+    The frozen base draws its noise from a fresh generator per task (seeded as the session
+    seeds it), so a task's result does not depend on which tasks were evaluated before it.
+    """
+    out = {}
+    for task in tasks:
+        evaluation = task_evaluation(cfg, base, task, episodes=episodes, seed=seed)
+        try:
+            policy = actor if actor is not None else base_actor(base, evaluation.seed)
+            out[task] = list(evaluation.run(policy).successes)
+        finally:
+            evaluation.close()
+    return out
