@@ -19,7 +19,7 @@ from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
-from fdtorchrl.modules.noise_policy import StandardNormalNoise, SwitchedNoise, make_noise_policy
+from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, make_noise_policy
 from fdtorchrl.objectives import LOSSES, check_loss_name, mean_terms, sum_losses
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -62,6 +62,17 @@ class FlowDAggerConfig:
         pca_warmup: inverted targets to collect before the basis is fit; no update runs before.
         capacity: items per replay buffer.
         seed: seeds the N(0, I) draws used before the noise policy has been trained.
+        steer_gate: where the trained noise policy steers (prior-preserving steering):
+            ``"always"`` (everywhere it is deployed, the paper's method), ``"task"``
+            (:class:`~fdtorchrl.modules.noise_policy.ConditioningGate`: only where the observation's
+            last ``gate_cond_dim`` entries, its task conditioning, equal a correction's) or
+            ``"density"`` (:class:`~fdtorchrl.modules.noise_policy.DensityGate`: within
+            ``gate_radius`` of a correction's state, blending to N(0, I) by twice that). Where the
+            gate is closed the noise is exactly the N(0, I) draw. The gates are refit from the
+            stored corrections, not synced as weights: use them with the ``"direct"`` backend.
+        gate_cond_dim: size of the task conditioning at the end of the observation (``"task"`` gate).
+        gate_radius: the density gate's fully-open radius, in RMS standard deviations of the base's
+            observation statistics.
     """
 
     inverter: str = "fixed_point"
@@ -84,6 +95,9 @@ class FlowDAggerConfig:
     pca_warmup: int = 256
     capacity: int = 20_000
     seed: int = 0
+    steer_gate: str = "always"
+    gate_cond_dim: int = 0
+    gate_radius: float = 0.5
 
     def __post_init__(self):
         if self.updates_per_episode < 0:
@@ -97,6 +111,12 @@ class FlowDAggerConfig:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         check_loss_name(self.loss)
+        if self.steer_gate not in ("always", "task", "density"):
+            raise ValueError(f"steer_gate must be 'always', 'task' or 'density', got {self.steer_gate!r}")
+        if self.steer_gate == "task" and self.gate_cond_dim < 1:
+            raise ValueError(f"steer_gate='task' needs gate_cond_dim >= 1 (the task conditioning's size), got {self.gate_cond_dim}")
+        if self.gate_radius <= 0:
+            raise ValueError(f"gate_radius must be > 0, got {self.gate_radius}")
 
 
 class FlowDAgger(Adapter):
@@ -138,7 +158,9 @@ class FlowDAgger(Adapter):
         self.deployed = self.loss.target_policy() if config.ema_decay > 0 else self.noise_policy
         self.optimizer = torch.optim.Adam(self.loss.parameters(), lr=config.lr)
         self.gaussian = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed))
-        self.steering = SwitchedNoise(self.gaussian, self.deployed)  # N(0, I) until the first update
+        self.gate = make_gate(config, self.noise_policy.module.obs_norm)
+        steered = self.deployed if self.gate is None else GatedNoise(self.gaussian, self.deployed, self.gate)
+        self.steering = SwitchedNoise(self.gaussian, steered)  # N(0, I) until the first update
         self.actor = SteeredPolicy(base, self.steering)
         self.num_updates = 0
         self.num_rejected = 0  # correction chunks dropped at the boundary (NaN / inf / out of bounds)
@@ -169,6 +191,7 @@ class FlowDAgger(Adapter):
             return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0}
         raw = raw_record(corrections)
         self.corrections.extend(raw.clone())  # extend writes an "index" entry into what it is given
+        self._fit_gate()
         dropped_before = self.inversion.num_dropped
         kept = self.buffers.extend_interventions(raw)
         return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before}
@@ -194,6 +217,12 @@ class FlowDAgger(Adapter):
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
         self.steering.use_policy.fill_(self.num_updates > 0)
+        self._fit_gate()
+
+    def _fit_gate(self) -> None:
+        """Refit the steering gate (if any) to the observations of every stored correction."""
+        if self.gate is not None and len(self.corrections):
+            self.gate.fit(self.corrections[:].get(keys.OBS))
 
     def update(self) -> dict[str, float]:
         if len(self.buffers) == 0 or self.config.updates_per_episode == 0:
@@ -237,6 +266,15 @@ class FlowDAgger(Adapter):
                 "depth": self.config.depth, "base_fingerprint": self.base.fingerprint(), **head,
             }
         }
+
+
+def make_gate(config: FlowDAggerConfig, obs_norm: torch.nn.Module) -> torch.nn.Module | None:
+    """The steering gate ``config.steer_gate`` names (``None`` for ``"always"``)."""
+    if config.steer_gate == "task":
+        return ConditioningGate(config.gate_cond_dim)
+    if config.steer_gate == "density":
+        return DensityGate(obs_norm, radius=config.gate_radius)
+    return None
 
 
 def raw_record(corrections: TensorDictBase) -> TensorDictBase:

@@ -150,3 +150,107 @@ def make_noise_policy(obs_dim: int, noise_shape: tuple[int, int], *, head: str =
     if head not in NOISE_HEADS:
         raise ValueError(f"noise-policy head must be one of {sorted(NOISE_HEADS)}, got {head!r}")
     return TensorDictModule(NOISE_HEADS[head](obs_dim, noise_shape, **kwargs), in_keys=[keys.OBS], out_keys=[keys.NOISE])
+
+
+# --- prior-preserving steering: where the noise policy has no business, the base's own N(0, I) -------
+class ConditioningGate(nn.Module):
+    """Open (1) where an observation's conditioning equals one seen in the corrections, closed (0) elsewhere.
+
+    The conditioning is the last ``cond_dim`` entries of ``"observation"`` (what
+    :class:`~fdtorchrl.envs.conditioning.AppendConditioning` appends: a task one-hot or a
+    user's vector). :meth:`fit` takes the observations of the stored corrections: a noise
+    policy trained on one task's corrections steers on that task alone.
+
+    Args:
+        cond_dim: size of the conditioning at the end of the observation.
+
+    Keyword Args:
+        atol: largest entry-wise gap at which two conditionings are equal.
+    """
+
+    def __init__(self, cond_dim: int, *, atol: float = 1e-6):
+        super().__init__()
+        if cond_dim < 1:
+            raise ValueError(f"cond_dim must be >= 1 (the conditioning's size at the end of the observation), got {cond_dim}")
+        self.cond_dim, self.atol = cond_dim, atol
+        self.known = torch.zeros(0, cond_dim)  # refit from the corrections, not part of the weights
+
+    @torch.no_grad()
+    def fit(self, obs: torch.Tensor) -> "ConditioningGate":
+        self.known = torch.unique(obs.reshape(-1, obs.shape[-1])[:, -self.cond_dim :].float(), dim=0)
+        return self
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.known.shape[0] == 0:
+            return torch.zeros(obs.shape[:-1], dtype=obs.dtype)
+        gap = (obs[..., None, -self.cond_dim :] - self.known.to(obs)).abs().amax(-1)  # [*B, known]
+        return (gap <= self.atol).any(-1).to(obs.dtype)
+
+
+class DensityGate(nn.Module):
+    """``1`` within ``radius`` of a correction's state, ``0`` beyond ``2 * radius``, linear between.
+
+    Distance: to the nearest stored correction observation, after the normaliser
+    ``obs_norm`` (the base's statistics), as an RMS over the observation's entries
+    (``||a - b|| / sqrt(D)``, in standard deviations). "Is this state like my corrections?":
+    far from every correction, the base keeps its own N(0, I) behaviour.
+
+    Args:
+        obs_norm: the normaliser the distance is measured after (shared, not trained).
+
+    Keyword Args:
+        radius: the fully-open radius (RMS standard deviations).
+    """
+
+    def __init__(self, obs_norm: nn.Module, *, radius: float = 0.5):
+        super().__init__()
+        if not radius > 0:
+            raise ValueError(f"the density gate's radius must be > 0, got {radius}")
+        self.obs_norm, self.radius = obs_norm, radius
+        self.states = torch.zeros(0, 0)  # refit from the corrections, not part of the weights
+
+    @torch.no_grad()
+    def fit(self, obs: torch.Tensor) -> "DensityGate":
+        self.states = self.obs_norm(obs.reshape(-1, obs.shape[-1]).float())
+        return self
+
+    def distance(self, obs: torch.Tensor) -> torch.Tensor:
+        """RMS normalised distance ``[*B]`` of each observation to its nearest correction state (inf with none)."""
+        if self.states.shape[0] == 0:
+            return torch.full(obs.shape[:-1], float("inf"), dtype=obs.dtype)
+        flat = self.obs_norm(obs.reshape(-1, obs.shape[-1]).float())
+        d = torch.cdist(flat, self.states).amin(-1) / flat.shape[-1] ** 0.5
+        return d.reshape(obs.shape[:-1]).to(obs.dtype)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return ((2 * self.radius - self.distance(obs)) / self.radius).clamp(0.0, 1.0)
+
+
+class GatedNoise(TensorDictModuleBase):
+    """``w = g * policy(s) + (1 - g) * w0`` with ``w0`` the fallback's N(0, I) draw and ``g = gate(s)`` in [0, 1].
+
+    The fallback draws for the whole batch on every call, as it would deploying the
+    frozen base alone, so where the gate is closed (``g == 0``) the noise is exactly that
+    draw: with the frozen base's generator, bit for bit the base's own behaviour.
+
+    Args:
+        fallback: the N(0, I) source (:class:`StandardNormalNoise`).
+        policy: the trained noise policy.
+        gate: ``obs [*B, D] -> [*B]`` in [0, 1] (:class:`ConditioningGate`, :class:`DensityGate`).
+    """
+
+    def __init__(self, fallback: TensorDictModuleBase, policy: TensorDictModuleBase, gate: nn.Module):
+        super().__init__()
+        self.fallback, self.policy, self.gate = fallback, policy, gate
+        self.in_keys, self.out_keys = [keys.OBS], [keys.NOISE]
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        draw = self.fallback(td.select(keys.OBS)).get(keys.NOISE)
+        g = self.gate(td.get(keys.OBS))
+        if not bool((g > 0).any()):
+            td.set(keys.NOISE, draw)
+            return td
+        steered = self.policy(td.select(keys.OBS)).get(keys.NOISE)
+        g = g[..., None, None].to(draw)
+        td.set(keys.NOISE, torch.where(g > 0, g * steered + (1 - g) * draw, draw))
+        return td
