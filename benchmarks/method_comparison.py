@@ -19,6 +19,12 @@ their run directories); the table says which columns were re-run when, with
 which library commit, and whether the re-run cells' base evaluation matches
 the kept ones' episode by episode. ``--finished-only`` builds the tables from finished runs without running
 any (a partial table while cells still run elsewhere).
+
+``--base mt17`` is the paper's regime (issue 14): every method adapts the *same* frozen
+generalist base (``PretrainConfig(tasks="mt17")``, base seed = the run's seed) on each of
+the twelve adaptation tasks, the task chosen by its one-hot; results go to
+``method_comparison_generalist.{md,json}``. With ``--available`` the table is built from the
+cells that finished (missing ones shown as ``-``, coverage stated) and no cell is run.
 """
 from __future__ import annotations
 
@@ -170,7 +176,11 @@ def main() -> None:
     p.add_argument("--runs", default="runs/benchmark-method-comparison")
     p.add_argument("--keep-committed", action="store_true", help="run only --methods; every other column from the committed results json")
     p.add_argument("--finished-only", action="store_true", help="read finished runs back, run none (an unfinished cell is an error)")
+    p.add_argument("--base", default="", help="a generalist task set (mt17): every task adapts that one base (issue 14)")
+    p.add_argument("--available", action="store_true", help="with --base: a partial table from the finished cells, running none")
     args = p.parse_args()
+    if args.base:
+        return generalist(args)
     quick = args.quick
     tasks = args.tasks or (TASKS[:2] if quick else TASKS)
     seeds = args.seeds or ([0] if quick else [0, 1, 2])
@@ -246,6 +256,60 @@ def main() -> None:
         for c in payload["cells"]:
             c["origin"] = origin[(c["task"], c["method"])]
     write(name, payload, "\n".join(lines))
+
+
+def generalist(args) -> None:
+    """The comparison on one shared generalist base (``--base``): cells run seed by seed, a partial table allowed."""
+    from fdtorchrl.envs.conditioning import task_set
+    from fdtorchrl.pretrain import PretrainConfig
+
+    ts = task_set(args.base)
+    tasks = args.tasks or [t for t in ts.tasks if ts.role(t) == "adapt"]
+    seeds, episodes, eval_episodes = args.seeds or [0, 1, 2], args.episodes or 50, args.eval_episodes
+    quiet()
+    cells: dict[tuple[str, str], list[dict]] = {}
+    order = [(seed, task, method) for seed in seeds for task in tasks for method in args.methods]  # seed 0 across tasks first
+    for n, (seed, task, method) in enumerate(order, 1):
+        algorithm, algo = VARIANTS.get(method, (method, {}))
+        cfg = ExperimentConfig(
+            task=task, algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=args.eval_every, eval_episodes=eval_episodes,
+            base=PretrainConfig(tasks=args.base), progress=False, run_dir=str(Path(args.runs) / f"{ts.name}-{task}-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
+        )
+        m = finished_run(cfg) if args.available else run_method(cfg, log_line=f"[{n}/{len(order)}] {task} {method} seed {seed}: ")
+        if m is not None:
+            cells.setdefault((task, method), []).append(m)
+    mean = statistics.mean
+    methods = [m for m in args.methods if any((t, m) in cells for t in tasks)]
+    covered = [t for t in tasks if any((t, m) in cells for m in methods)]
+    base_sr = {t: mean(r["base_sr"] for m in methods for r in cells.get((t, m), [])) for t in covered}
+    n_cells, n_all = sum(len(v) for v in cells.values()), len(tasks) * len(args.methods) * len(seeds)
+    lines = [
+        f"Every method adapts the same frozen `{args.base}` generalist base (base seed = run seed) on each task from {episodes} episodes "
+        f"(SFT: {episodes} scripted demos), {eval_episodes} fixed evaluation episodes; success rate after adaptation, mean over the seeds that finished "
+        f"(in brackets when fewer than {len(seeds)}).",
+        "",
+        f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {len(args.methods)} methods x seeds {seeds}); `-`: not run.",
+        "",
+        "| task | base | " + " | ".join(methods) + " |",
+        "|---|---|" + "---|" * len(methods),
+    ]
+    for t in covered:
+        row = []
+        for m in methods:
+            runs = cells.get((t, m), [])
+            v = f"{mean(r['adapted_sr'] for r in runs):.2f}" if runs else "-"
+            row.append(v if len(runs) in (0, len(seeds)) else f"{v} ({len(runs)})")
+        lines.append(f"| {t} | {base_sr[t]:.2f} | " + " | ".join(row) + " |")
+    gain = {m: [r["gain"] for t in covered for r in cells.get((t, m), [])] for m in methods}
+    lines.append("| **mean gain over own base** | | " + " | ".join(f"{mean(g):+.2f} ({len(g)} runs)" if g else "-" for g in gain.values()) + " |")
+    shared = [t for t in covered if all((t, m) in cells for m in methods)]
+    if shared:
+        lines += ["", f"On the {len(shared)} task(s) every shown method covers ({', '.join(shared)}), mean SR: "
+                  + ", ".join(f"{m} {mean(r['adapted_sr'] for t in shared for r in cells[(t, m)]):.2f}" for m in methods)
+                  + f" (base {mean(base_sr[t] for t in shared):.2f})."]
+    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "coverage": {"cells": n_cells, "of": n_all},
+               "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
+    write("method_comparison_generalist", payload, "\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -106,7 +106,7 @@ class TaskSet:
 # Demo counts chosen on the base's own SR (benchmarks/generalist_base.py) so that most adaptation
 # tasks leave room to adapt and the held-out tasks are nearly saturated: sharing data lifts every task.
 _MT17_DEMOS = {
-    "assembly-v3": 5, "bin-picking-v3": 5, "box-close-v3": 5, "coffee-pull-v3": 5, "dial-turn-v3": 5, "door-lock-v3": 2,
+    "assembly-v3": 5, "bin-picking-v3": 3, "box-close-v3": 5, "coffee-pull-v3": 2, "dial-turn-v3": 5, "door-lock-v3": 2,
     "hammer-v3": 2, "hand-insert-v3": 5, "lever-pull-v3": 5, "pick-place-v3": 5, "soccer-v3": 5, "stick-push-v3": 2,
     **dict.fromkeys(HELD_OUT_TASKS, 20),
 }

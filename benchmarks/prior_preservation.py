@@ -1,0 +1,138 @@
+"""Prior preservation on the generalist base (paper Table 5; issue 14, items 3-4).
+
+    python benchmarks/prior_preservation.py                                  # every method x 3 seeds, then the table
+    python benchmarks/prior_preservation.py --methods flowdagger sft --seeds 0   # some cells (run two of these at once)
+    python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
+
+Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
+episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
+other benchmark), then the adapted policy is evaluated in-distribution (hammer, 25 fixed
+episodes) and on the five held-out tasks (25 fixed episodes each, the same initial states
+as the frozen base's row). FlowDAgger's noise policy is deployed on the held-out tasks too;
+its ``_task`` and ``_density`` variants gate it (``steer_gate``) so it steers only on the
+corrected task's conditioning or near the corrected states. Δ is the held-out mean minus
+the frozen base's, per seed, then averaged. A finished (method, seed) cell is one json file
+under ``--runs``/cells and is read back on a rerun.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from pathlib import Path
+
+import torch
+
+from _common import quiet, run_cell, write
+from fdtorchrl.envs.conditioning import HELD_OUT_TASKS
+from fdtorchrl.experiment import ExperimentConfig
+from fdtorchrl.generalist import evaluate_tasks
+from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+
+TASK = "hammer-v3"
+GENERALIST_RUNS = "runs/benchmark-generalist-base"  # generalist_base.py's cells
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "flowdagger", "flowdagger_task", "flowdagger_density"]
+VARIANTS = {
+    "flowdagger_task": ("flowdagger", {"steer_gate": "task", "gate_cond_dim": 17}),
+    "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),
+}
+
+
+def cell_config(method: str, seed: int, runs: Path, episodes: int) -> ExperimentConfig:
+    algorithm, algo = VARIANTS.get(method, (method, {}))
+    return ExperimentConfig(
+        task=TASK, algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=episodes, eval_episodes=25,
+        base=PretrainConfig(tasks="mt17"), progress=False, run_dir=str(runs / f"{TASK}-{method}-e{episodes}-s{seed}"),
+    )
+
+
+def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
+    from fdtorchrl.session import Session
+
+    cell = runs / "cells" / f"{method}-s{seed}.json"
+    if cell.is_file():
+        return json.loads(cell.read_text())
+    cfg = cell_config(method, seed, runs, episodes)
+    if method == "frozen":  # the generalist_base benchmark's cells where they exist: the very same evaluations
+        base_cfg = cfg.base_config()
+        base = load_or_pretrain(base_cfg, progress=False)
+        shared = Path(GENERALIST_RUNS) / f"{base_cfg.name}-{base_cfg.digest()}-e{cfg.eval_episodes}-es{cfg.eval_seed}"
+        res = {}
+        for t in [TASK, *HELD_OUT_TASKS]:
+            f = shared / f"{t}.json"
+            res[t] = json.loads(f.read_text())["successes"] if f.is_file() else evaluate_tasks(cfg, base, [t])[t]
+        in_dist, held, extra = res.pop(TASK), res, {}
+    else:
+        metrics = run_cell(cfg, log_line=f"{method} seed {seed}: ")
+        session = Session.open(cfg.run_dir)  # the adapted policy as the run left it
+        try:
+            held = evaluate_tasks(session.cfg, session.base, HELD_OUT_TASKS, actor=session.adapter.actor)
+        finally:
+            session.close()
+        in_dist = metrics["evaluations"][-1]["successes"]
+        extra = {"base_sr": metrics["base_sr"], "wall_time_s": metrics["wall_time_s"], "totals": metrics["totals"]}
+    out = {
+        "method": method, "seed": seed, "in_dist_sr": sum(in_dist) / len(in_dist), "in_dist_successes": in_dist,
+        "held_out": {t: sum(v) / len(v) for t, v in held.items()}, "held_out_successes": held, **extra,
+    }
+    cell.parent.mkdir(parents=True, exist_ok=True)
+    cell.write_text(json.dumps(out))
+    print(f"{method} seed {seed}: in-dist {out['in_dist_sr']:.2f}, held-out {statistics.mean(out['held_out'].values()):.2f}", flush=True)
+    return out
+
+
+def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
+    mean = statistics.mean
+    cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := runs / "cells" / f"{m}-s{s}.json").is_file()}
+    frozen = {s: cells[("frozen", s)] for s in seeds if ("frozen", s) in cells}
+    rows, lines = [], [
+        f"Each method adapts the mt17 generalist base (its seed = the run's seed) on `{TASK}` for {episodes} episodes "
+        f"(SFT: {episodes} scripted demos), then is evaluated on {TASK} and on the 5 held-out tasks, 25 fixed episodes each "
+        "(the frozen base's initial states); means over the seeds that finished. Δ: held-out mean minus the frozen base's, same seed. "
+        "FlowDAgger's noise policy is deployed on the held-out tasks too; `_task` and `_density` gate it (prior-preserving steering).",
+        "",
+        "| method | seeds | in-dist SR (Δ) | " + " | ".join(t.removesuffix("-v3") for t in HELD_OUT_TASKS) + " | held-out mean | Δ vs base |",
+        "|---|---|---|" + "---|" * len(HELD_OUT_TASKS) + "---|---|",
+    ]
+    for m in methods:
+        done = [s for s in seeds if (m, s) in cells and s in frozen]
+        if not done:
+            lines.append(f"| {m} | 0 of {len(seeds)} | not run |" + " |" * (len(HELD_OUT_TASKS) + 2))
+            continue
+        c = [cells[(m, s)] for s in done]
+        held = {t: mean(x["held_out"][t] for x in c) for t in HELD_OUT_TASKS}
+        held_mean = mean(mean(x["held_out"].values()) for x in c)
+        delta = mean(mean(cells[(m, s)]["held_out"].values()) - mean(frozen[s]["held_out"].values()) for s in done)
+        in_dist = mean(x["in_dist_sr"] for x in c)
+        in_gain = mean(cells[(m, s)]["in_dist_sr"] - frozen[s]["in_dist_sr"] for s in done)
+        rows.append({"method": m, "seeds": done, "in_dist_sr": in_dist, "in_dist_gain": in_gain, "held_out": held, "held_out_mean": held_mean, "delta_vs_base": delta})
+        lines.append(f"| {m} | {len(done)} of {len(seeds)} | {in_dist:.2f} ({in_gain:+.2f}) | " + " | ".join(f"{v:.2f}" for v in held.values()) + f" | {held_mean:.2f} | {delta:+.2f} |")
+    both = [r["method"] for r in rows if r["method"] != "frozen" and r["in_dist_gain"] >= 0.20 and r["delta_vs_base"] >= -0.10]
+    lines += ["", f"Methods with both an in-distribution gain >= +0.20 and a held-out Δ >= -0.10: {', '.join(both) or 'none'}."]
+    n_done, n_all = len(cells), len(methods) * len(seeds)
+    if n_done < n_all:
+        lines.append(f"**Coverage: {n_done} of {n_all} (method, seed) cells finished**; the rest did not run before the deadline.")
+    write("prior_preservation", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "episodes": episodes, "seeds": seeds, "rows": rows,
+                                 "cells": list(cells.values())}, "\n".join(lines))
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--runs", default="runs/benchmark-prior-preservation")
+    p.add_argument("--table-only", action="store_true")
+    args = p.parse_args()
+    quiet()
+    torch.set_num_threads(1)
+    runs = Path(args.runs)
+    if not args.table_only:
+        for seed in args.seeds:
+            for method in args.methods:
+                run_one(method, seed, runs, args.episodes)
+    table(runs, METHODS, [0, 1, 2], args.episodes)
+
+
+if __name__ == "__main__":
+    main()
