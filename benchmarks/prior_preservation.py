@@ -17,6 +17,7 @@ under ``--runs``/cells and is read back on a rerun.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import statistics
 from pathlib import Path
@@ -69,6 +70,8 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
             held = evaluate_tasks(session.cfg, session.base, HELD_OUT_TASKS, actor=session.adapter.actor)
         finally:
             session.close()
+            del session
+            gc.collect()  # the session's evaluation envs (see fdtorchrl.generalist.evaluate_tasks)
         in_dist = metrics["evaluations"][-1]["successes"]
         extra = {"base_sr": metrics["base_sr"], "wall_time_s": metrics["wall_time_s"], "totals": metrics["totals"]}
     out = {

@@ -7,6 +7,8 @@ does to the others is measured on the same fixed initial states as the adapted t
 """
 from __future__ import annotations
 
+import gc
+
 import torch
 
 from fdtorchrl.evaluation import Evaluation
@@ -47,4 +49,6 @@ def evaluate_tasks(
             out[task] = list(evaluation.run(policy).successes)
         finally:
             evaluation.close()
+            del evaluation
+            gc.collect()  # a closed batch of MetaWorld envs sits in reference cycles: ~30 MB per env until collected
     return out

@@ -10,6 +10,7 @@ observation with the task's one-hot appended, tasks sampled equally in training.
 """
 from __future__ import annotations
 
+import gc
 import hashlib
 import json
 import logging
@@ -229,6 +230,8 @@ def task_demo_chunks(cfg: PretrainConfig, task: str, num_demos: int) -> TensorDi
     env = make_env(task, num_envs=num_demos, max_episode_steps=cfg.max_episode_steps)
     rollout = collect_demos(scripted_expert(task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
     env.close()
+    del env
+    gc.collect()  # a closed batch of MetaWorld envs sits in reference cycles until collected (one per task of a generalist)
     return demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
 
 
