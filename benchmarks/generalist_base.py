@@ -84,6 +84,8 @@ def main() -> None:
         f"{outside or 'none'}). "
         f"Hammer {hammer:.2f} ({ok(0.2 <= hammer <= 0.6)}). Held-out mean {held_mean:.2f} ({ok(held_mean >= 0.85)}). {BARS}.",
     ]
+    if len(args.seeds) < 3 and not args.tag:
+        lines.append(f"\n**Coverage: {len(args.seeds)} of 3 base seeds** ({args.seeds}); the others did not finish before the deadline (their cells resume).")
     name = "generalist_base" + (f"_{args.tag}" if args.tag else "")
     write(name, {"args": vars(args), "base": {**base_cfg.__dict__, "train_steps": base_cfg.steps}, "summary": summary, "tasks": rows}, "\n".join(lines))
 
