@@ -341,15 +341,16 @@ def worker_simulate_s(sim_file: str) -> float:
     return struct.unpack("d", data[:8])[0] if len(data) >= 8 else 0.0
 
 
-def profile_session(episodes: int) -> dict:
+def profile_session(episodes: int, *, eval_in_background: bool = True) -> dict:
     """One main-job session (``episodes`` episodes), its wall time broken down by phase; the base is pretrained (or loaded) first."""
     from fdtorchrl.experiment import ExperimentConfig
     from fdtorchrl.operators.scripted import scripted_expert
     from fdtorchrl.pretrain import load_or_pretrain
     from fdtorchrl.session import Session
 
+    load_avg_start = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as run_dir:
-        cfg = dataclasses.replace(ExperimentConfig(), episodes=episodes, run_dir=run_dir, logger="", progress=False)
+        cfg = dataclasses.replace(ExperimentConfig(), episodes=episodes, run_dir=run_dir, logger="", progress=False, eval_in_background=eval_in_background)
         base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=False)  # excluded from the session's time
         clock = PhaseClock()
         with ExitStack() as stack:
@@ -386,6 +387,7 @@ def profile_session(episodes: int) -> dict:
         "updates": metrics["totals"]["updates"],
         "env_steps_train": metrics["totals"]["env_steps"],
         "episodes": episodes,
+        "load_avg_start": load_avg_start,
         "base_sr": metrics["base_sr"],
         "adapted_sr": metrics["adapted_sr"],
     }
@@ -450,12 +452,22 @@ def session_report(r: dict, sampling: dict | None) -> str:
         "",
         f"Base SR {r['base_sr']:.2f} → adapted {r['adapted_sr']:.2f} (the run is the main job's, not tuned for this benchmark).",
     ]
+    if "inline_eval_baseline" in r:
+        b = r["inline_eval_baseline"]
+        lines += [
+            "",
+            f"Same run, the same session with its evaluations in-process (`--eval_in_background false`, the behaviour before): session {b['session_s']:.1f} s "
+            f"(training alone {b['training_wall_s']:.1f} s, evaluation {b['evaluate_s']:.1f} s) ÷ simulator {b['simulate_s']:.1f} s = {b['ratio_session_to_simulate']:.2f}; "
+            f"base SR {b['base_sr']:.2f} → adapted {b['adapted_sr']:.2f}. The background evaluation's session is **{b['session_s'] / session:.2f}x** faster in wall time; "
+            f"the simulator's own time is {b['simulate_s']:.1f} s in-process and {r['simulate_s']:.1f} s with the worker stepping beside the loop (the ratio counts both processes' steps).",
+        ]
     if sampling is not None:
         lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample, {sampling['ms_per_update']:.3f} ms per update."]
     lines += [
         "",
-        "The 2 cores were shared with other processes while this ran (other helpers' tests and benchmarks; the script under `nice -n 5`): "
-        "absolute seconds are upper bounds and move with the load; the phase shares and the ratio are what to compare, and they move too. "
+        f"One-minute load average when the run started: {r.get('load_avg_start', float('nan')):.1f} on {machine()['cores']} cores. "
+        "Absolute seconds move with the machine and its load; "
+        "the ratios within one run are what to compare. "
         f"The timers themselves add a few microseconds per timed call ({sum(r['calls'].values())} calls in all, counted in the json), booked to the phase they wrap "
         "or to the caller's phase.",
     ]
@@ -488,6 +500,7 @@ def main() -> None:
     parser.add_argument("--session", action="store_true", help="also profile one main-job session by phase (loop_profile.{md,json})")
     parser.add_argument("--session-only", action="store_true", help="the session profile without the sampling microbenchmark")
     parser.add_argument("--episodes", type=int, default=50, help="adaptation episodes of the profiled session (the main job: 50)")
+    parser.add_argument("--baseline", action="store_true", help="then the same session with in-process evaluation, in the same run, for comparison")
     args = parser.parse_args()
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
@@ -498,6 +511,11 @@ def main() -> None:
     if not (args.session or args.session_only):
         return
     r = profile_session(args.episodes)
+    if args.baseline:  # the same session with its evaluations in this process (before they ran in the background)
+        b = profile_session(args.episodes, eval_in_background=False)
+        r["inline_eval_baseline"] = {k: b[k] for k in ("session_s", "simulate_s", "ratio_session_to_simulate", "base_sr", "adapted_sr")}
+        r["inline_eval_baseline"]["training_wall_s"] = b["training"]["wall_s"]
+        r["inline_eval_baseline"]["evaluate_s"] = b["phases_s"]["evaluate"]
     if sampling is not None:
         r.update(ms_per_sample=sampling["ms_per_sample"], ms_per_update=sampling["ms_per_update"])
     write("loop_profile", {**r, "machine": _summary(), "machine_details": machine()}, session_report(r, sampling))
