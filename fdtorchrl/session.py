@@ -33,7 +33,6 @@ import copy
 import dataclasses
 import json
 import logging
-import pickle
 import shutil
 import time
 from pathlib import Path
@@ -294,15 +293,11 @@ class Session:
         """In a worker process beside the loop when ``cfg.eval_in_background`` allows it, else in this process."""
         cfg = self.cfg
         settings = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
-        background = cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu"
-        if background:
+        if cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
             try:
-                pickle.dumps((self.env_fn, self.base))
+                return BackgroundEvaluation(self.env_fn, self.base, **settings)  # pickles what the worker will build from
             except Exception as err:  # a lambda env factory, a class defined in a notebook, ...
                 log.info("evaluating in this process: the env factory or the base cannot be sent to a worker (%s)", err)
-                background = False
-        if background:
-            return BackgroundEvaluation(self.env_fn, self.base, **settings)
         return Evaluation(self.env_fn, self.base, **settings, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address)
 
     def _base_actor(self) -> SteeredPolicy:
@@ -318,12 +313,13 @@ class Session:
         """
         gens = generators(actor)
         states = [g.get_state() for g in gens]
-        weights = {k: v.detach().to("cpu", copy=True) for k, v in actor.state_dict().items()}  # a copy: training goes on
-        self.pending_evals[episode] = {"state": weights, "generators": states}
         with torch.random.fork_rng(devices=[]):  # nor torch's global generator
             self.evaluation.submit(on_device(actor, self.device), episode)
         for g, st in zip(gens, states):
             g.set_state(st)
+        if episode in self.evaluation.pending:  # in-process it is already done: nothing to keep
+            weights = {k: v.detach().to("cpu", copy=True) for k, v in actor.state_dict().items()}  # a copy: training goes on
+            self.pending_evals[episode] = {"state": weights, "generators": states}
 
     def _snapshot_actor(self, episode: int, snapshot: dict[str, Any]):
         """The actor a pending evaluation was submitted with, rebuilt from its checkpointed snapshot."""
