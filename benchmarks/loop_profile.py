@@ -11,11 +11,14 @@ then measures on one torch thread, each against its baseline in the same run:
 * ms per sample: ``DualReplayBuffer.sample()`` (one storage read per buffer) against
   TorchRL's ``ReplayBufferEnsemble(..., sample_from_all=True).sample()`` over the
   same two buffers (the sampler before 2026-12-15);
-* ms per update: sample, :class:`~fdtorchrl.objectives.flowdagger.FlowDAggerLoss`
-  forward, backward and an Adam step of the default noise policy
-  (``FlowDAggerConfig`` width and depth), with either sampler.
+* ms per sample also as ``DualReplayBuffer.batches`` reads an update's batches (in blocks,
+  one storage read per buffer per block);
+* ms per update: ``FlowDAgger.update`` of the default configuration on those buffers
+  (batches in blocks, :class:`~fdtorchrl.objectives.flowdagger.FlowDAggerLoss` forward,
+  backward and an Adam step of the default noise policy), per update; beside it the same
+  step with one ``sample()`` per update, with the ensemble, and on a batch in memory.
 
-Each figure is the median over ``--repeats`` rounds of ``--calls`` calls, after a
+Each figure is the median over ``--repeats`` rounds of ``--calls`` calls (updates), after a
 warm-up; each round times every variant in turn, so a varying load on a shared
 machine falls on the baseline and the new path alike. Writes benchmarks/results/loop_profile_sampling.{md,json}.
 
@@ -52,7 +55,7 @@ from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 from _common import machine, quiet, write
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import make_adam
-from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
+from fdtorchrl.algorithms.flowdagger import FlowDAgger, FlowDAggerConfig
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.inversion.transform import ActionInversion
 from fdtorchrl.modules.noise_policy import make_noise_policy
@@ -134,19 +137,47 @@ def update_step(sample: Callable[[], TensorDict], noise_shape: tuple[int, int]) 
     return step
 
 
+def adapter_update(buffers: DualReplayBuffer, noise_shape: tuple[int, int]) -> tuple[Callable[[], None], int]:
+    """``FlowDAgger.update`` itself (the default configuration) on these buffers: its
+    ``updates_per_episode`` updates, batches read in blocks (``DualReplayBuffer.batches``)."""
+    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=OBS_DIM, action_dim=noise_shape[1], horizon=noise_shape[0])).requires_grad_(False)
+    adapter = FlowDAgger(FlowDAggerConfig(), base, obs_dim=OBS_DIM)
+    adapter.buffers = buffers
+    return adapter.update, adapter.config.updates_per_episode
+
+
+def _repeated(fn: Callable[[], object], n: int) -> Callable[[], None]:
+    def run() -> None:
+        for _ in range(n):
+            fn()
+
+    return run
+
+
 def profile_sampling(buffers: DualReplayBuffer, *, calls: int, repeats: int) -> dict[str, float]:
-    """ms per batch of the new sampler and of the ensemble baseline, interleaved in one run."""
-    return ms_per_call({"ms_per_sample_baseline": ensemble_sampler(buffers), "ms_per_sample": buffers.sample}, calls=calls, repeats=repeats)
+    """ms per batch: one ``sample()`` call, the batches of one update read in blocks (``batches``), and the
+    ensemble baseline, interleaved in one run (each variant timed on an update's worth of batches)."""
+    n = FlowDAggerConfig().updates_per_episode
+    fns = {
+        "ms_per_sample_baseline": _repeated(ensemble_sampler(buffers), n),
+        "ms_per_sample": _repeated(buffers.sample, n),
+        "ms_per_sample_in_blocks": lambda: list(buffers.batches(n)),
+    }
+    return {name: ms / n for name, ms in ms_per_call(fns, calls=max(1, calls // n), repeats=repeats).items()}
 
 
 def profile_update(buffers: DualReplayBuffer, noise_shape: tuple[int, int], *, calls: int, repeats: int) -> dict[str, float]:
-    """ms per full update with the new sampler, with the ensemble baseline, and on a batch already in memory."""
-    steps = {
-        "ms_per_update_baseline": update_step(ensemble_sampler(buffers), noise_shape),
-        "ms_per_update": update_step(buffers.sample, noise_shape),
-        "ms_per_update_no_sampling": update_step(_fixed_batch(buffers), noise_shape),
+    """ms per full update: ``FlowDAgger.update`` (batches in blocks), the same step with one
+    ``sample()`` per update, with the ensemble baseline, and on a batch already in memory;
+    interleaved, each variant timed on ``updates_per_episode`` updates."""
+    update, n = adapter_update(buffers, noise_shape)
+    fns = {
+        "ms_per_update_baseline": _repeated(update_step(ensemble_sampler(buffers), noise_shape), n),
+        "ms_per_update_sample_per_step": _repeated(update_step(buffers.sample, noise_shape), n),
+        "ms_per_update_no_sampling": _repeated(update_step(_fixed_batch(buffers), noise_shape), n),
+        "ms_per_update": update,
     }
-    return ms_per_call(steps, calls=calls, repeats=repeats)
+    return {name: ms / n for name, ms in ms_per_call(fns, calls=max(1, calls // n), repeats=repeats).items()}
 
 
 def _fixed_batch(buffers: DualReplayBuffer) -> Callable[[], TensorDict]:
@@ -160,18 +191,20 @@ def report(results: dict[str, float], settings: dict) -> str:
         [
             f"Loop profile: two memory-mapped buffers of {settings['rows']} rows each, batch {settings['batch_size']} (half from each), "
             f"noise {settings['noise_shape'][0]} x {settings['noise_shape'][1]}, noise policy {settings['hidden']} x {settings['depth']}, "
-            f"median of {settings['repeats']} interleaved rounds of {settings['calls']} calls.",
+            f"median of {settings['repeats']} rounds of {settings['calls']} calls (or {settings['calls']} updates).",
             "",
-            "| step | ms, this sampler | ms, ReplayBufferEnsemble | ratio |",
+            "| step | ms | ms, ReplayBufferEnsemble | ratio |",
             "|---|---|---|---|",
-            f"| sample one batch | {r['ms_per_sample']:.3f} | {r['ms_per_sample_baseline']:.3f} | {r['ms_per_sample_baseline'] / r['ms_per_sample']:.1f}x faster |",
-            f"| full update (sample, loss, backward, Adam) | {r['ms_per_update']:.3f} | {r['ms_per_update_baseline']:.3f} | {r['ms_per_update_baseline'] / r['ms_per_update']:.1f}x faster |",
+            f"| sample one batch: one `sample()` call | {r['ms_per_sample']:.3f} | {r['ms_per_sample_baseline']:.3f} | {r['ms_per_sample_baseline'] / r['ms_per_sample']:.1f}x faster |",
+            f"| sample one batch: an update's batches read in blocks (`batches`) | {r['ms_per_sample_in_blocks']:.3f} | {r['ms_per_sample_baseline']:.3f} | {r['ms_per_sample_baseline'] / r['ms_per_sample_in_blocks']:.1f}x faster |",
+            f"| full update: `FlowDAgger.update` (batches in blocks, loss, backward, Adam), per update | {r['ms_per_update']:.3f} | {r['ms_per_update_baseline']:.3f} | {r['ms_per_update_baseline'] / r['ms_per_update']:.1f}x faster |",
+            f"| full update, one `sample()` per update | {r['ms_per_update_sample_per_step']:.3f} | {r['ms_per_update_baseline']:.3f} | {r['ms_per_update_baseline'] / r['ms_per_update_sample_per_step']:.1f}x faster |",
             "",
             f"The same update on a batch already in memory (no sampling): {r['ms_per_update_no_sampling']:.3f} ms; "
-            f"sampling is {r['ms_per_sample'] / r['ms_per_update']:.0%} of an update.",
+            f"`FlowDAgger.update` costs {r['ms_per_update'] / r['ms_per_update_no_sampling']:.2f}x that.",
             "",
-            f"Absolute times move with the machine's load (cores: {settings['cores']}, shared with other jobs when run here); "
-            "the ratios compare variants timed in the same interleaved rounds.",
+            f"Absolute times move with the machine's load (cores: {settings['cores']}, shared with other jobs when run here; one-minute load average "
+            f"{settings['load_average']:.1f} at the start); the ratios compare variants timed in the same rounds.",
         ]
     )
 
@@ -462,7 +495,7 @@ def session_report(r: dict, sampling: dict | None) -> str:
             f"the simulator's own time is {b['simulate_s']:.1f} s in-process and {r['simulate_s']:.1f} s with the worker stepping beside the loop (the ratio counts both processes' steps).",
         ]
     if sampling is not None:
-        lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample, {sampling['ms_per_update']:.3f} ms per update."]
+        lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample ({sampling['ms_per_sample_in_blocks']:.3f} ms a batch in blocks, as updates read them), {sampling['ms_per_update']:.3f} ms per update (`FlowDAgger.update`)."]
     lines += [
         "",
         f"One-minute load average when the run started: {r.get('load_avg_start', float('nan')):.1f} on {machine()['cores']} cores. "
@@ -478,7 +511,7 @@ def run_sampling(args) -> dict[str, float]:
     """The sampling microbenchmark; writes benchmarks/results/loop_profile_sampling.{md,json}."""
     pre, config = PretrainConfig(), FlowDAggerConfig()
     noise_shape = (pre.horizon, ACTION_DIM)
-    settings = {"cores": machine()["cores"], "rows": args.rows, "batch_size": args.batch, "calls": args.calls, "repeats": args.repeats, "noise_shape": list(noise_shape), "hidden": config.hidden, "depth": config.depth}
+    settings = {"cores": machine()["cores"], "load_average": os.getloadavg()[0], "rows": args.rows, "batch_size": args.batch, "calls": args.calls, "repeats": args.repeats, "noise_shape": list(noise_shape), "hidden": config.hidden, "depth": config.depth}
     with tempfile.TemporaryDirectory() as directory:
         buffers = fill_buffers(directory, rows=args.rows, batch_size=args.batch, noise_shape=noise_shape)
         results = {**profile_sampling(buffers, calls=args.calls, repeats=args.repeats), **profile_update(buffers, noise_shape, calls=args.calls, repeats=args.repeats)}

@@ -129,11 +129,21 @@ def _chi_square_bound(df, z=4.0):
     return df * (1 - 2 / (9 * df) + z * (2 / (9 * df)) ** 0.5) ** 3
 
 
-def test_sampled_rows_exist_in_their_buffers_and_cover_each_uniformly(tmp_path):
+def _one_at_a_time(buffers, n):
+    return [buffers.sample() for _ in range(n)]
+
+
+def _in_blocks(buffers, n):
+    return list(buffers.batches(n, max_bytes=64 * 64 * 20))  # a small byte budget: blocks of a few batches (76-byte rows here), a shorter last one
+
+
+@pytest.mark.parametrize("draw", [_one_at_a_time, _in_blocks], ids=["sample", "batches"])
+def test_sampled_rows_exist_in_their_buffers_and_cover_each_uniformly(tmp_path, draw):
     buffers = _filled(tmp_path, 40, 60, batch_size=64)
     counts = [torch.zeros(40), torch.zeros(60)]
-    for _ in range(300):
-        batch = buffers.sample()
+    batches = draw(buffers, 300)
+    assert len(batches) == 300
+    for batch in batches:
         ids, rows = batch.get(keys.BUFFER_IDS), batch.get((keys.INDEX, keys.INDEX))
         assert ids.tolist() == [0] * 32 + [1] * 32
         for b, rb in enumerate((buffers.interventions, buffers.autonomous)):
@@ -159,6 +169,29 @@ def test_sampling_is_the_draws_of_torchrls_ensemble_from_the_global_rng(tmp_path
     for a, b in zip(ours, theirs):
         for key in (keys.OBS, keys.NOISE_TARGET, (keys.INDEX, keys.INDEX), keys.BUFFER_IDS):
             assert torch.equal(a.get(key), b.get(key)), key
+
+
+def test_a_block_of_batches_is_one_ensemble_sample_dealt_out_in_order(tmp_path):
+    from torchrl.data import ReplayBufferEnsemble
+
+    buffers = _filled(tmp_path, 40, 60, batch_size=16)
+    ensemble = ReplayBufferEnsemble(buffers.interventions, buffers.autonomous, sample_from_all=True, batch_size=5 * 16)
+    torch.manual_seed(3)
+    block = buffers.sample(num_batches=5)
+    torch.manual_seed(3)
+    theirs = ensemble.sample()  # [2, 40]: 40 intervention rows, then 40 autonomous rows
+    assert block.batch_size == torch.Size([5, 16])
+    for i in range(5):
+        for key in (keys.OBS, keys.NOISE_TARGET, (keys.INDEX, keys.INDEX), keys.BUFFER_IDS):
+            expected = torch.cat([theirs[b].get(key)[8 * i : 8 * (i + 1)] for b in (0, 1)])
+            assert torch.equal(block[i].get(key), expected), (i, key)
+
+
+@pytest.mark.parametrize("bad", [0, -2, 1.5, True])
+def test_a_bad_number_of_batches_is_refused(tmp_path, bad):
+    buffers = _filled(tmp_path, 4, 4, batch_size=8)
+    with pytest.raises(ValueError, match="num_batches must be a positive int"):
+        buffers.sample(num_batches=bad)
 
 
 def test_rows_rewritten_or_appended_after_a_sample_are_read(tmp_path):

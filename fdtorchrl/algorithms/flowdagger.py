@@ -234,8 +234,8 @@ class FlowDAgger(Adapter):
             return {"updates": 0}
         rounds = []
         self.noise_policy.train()
-        for _ in range(self.config.updates_per_episode):
-            total, terms = sum_losses(self.loss(self.buffers.sample().to(self.device)))
+        for batch in self.buffers.batches(self.config.updates_per_episode):  # one read per block of batches: nothing is stored in between
+            total, terms = sum_losses(self.loss(batch.to(self.device)))
             self.optimizer.zero_grad()
             total.backward()
             self.optimizer.step()

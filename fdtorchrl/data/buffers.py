@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import torch
 from tensordict import TensorDictBase
@@ -87,26 +87,55 @@ class DualReplayBuffer:
     def __len__(self) -> int:
         return len(self.interventions) + len(self.autonomous)
 
-    def sample(self) -> TensorDictBase:
+    def sample(self, num_batches: int | None = None) -> TensorDictBase:
         """A ``[batch_size]`` batch: 50/50 when both buffers hold data, else from the non-empty one.
 
         Each row carries ``("index", "index")`` (its row in its buffer) and ``("index",
         "buffer_ids")`` (0: interventions, 1: autonomous). A 50/50 batch holds the
         fields both buffers store (``"observation"``, ``"noise_target"``, ...); a batch
         from one buffer holds all of that buffer's fields.
+
+        With ``num_batches=n`` it returns ``[n, batch_size]``: ``n`` batches, each exactly
+        50/50, read with one index per buffer (``n * batch_size // 2`` draws from each
+        sampler, interventions first: the draws of one ensemble sample of ``n * batch_size``
+        rows, dealt out to the batches in order). For the same buffer contents the ``n``
+        batches are distributed as ``n`` calls of ``sample()``; what a call costs beyond
+        reading its rows is paid once (:meth:`FlowDAgger.update` reads its updates' batches
+        this way, since nothing is written between them).
         """
+        if num_batches is not None and (isinstance(num_batches, bool) or not isinstance(num_batches, int) or num_batches < 1):
+            raise ValueError(f"num_batches must be a positive int or None, got {num_batches!r}")
+        n = 1 if num_batches is None else num_batches
         n_int, n_auto = len(self.interventions), len(self.autonomous)
         if n_int and n_auto:
             half = self.batch_size // 2
             views = [self._view(self.interventions), self._view(self.autonomous)]
             other = set(views[1].keys(True, True))
             shared = [key for key in views[0].keys(True, True) if key in other]
-            parts = [self._read(rb, view.select(*shared), half, i) for i, (rb, view) in enumerate(zip((self.interventions, self.autonomous), views))]
-            return torch.cat(parts)
-        if n_int or n_auto:
+            parts = [self._read(rb, view.select(*shared), n * half, i) for i, (rb, view) in enumerate(zip((self.interventions, self.autonomous), views))]
+            batch = torch.cat([part.reshape(n, half) for part in parts], dim=1)
+        elif n_int or n_auto:
             rb = self.interventions if n_int else self.autonomous
-            return self._read(rb, self._view(rb), self.batch_size, 0 if n_int else 1)
-        raise RuntimeError("both replay buffers are empty: nothing to sample")
+            batch = self._read(rb, self._view(rb), n * self.batch_size, 0 if n_int else 1).reshape(n, self.batch_size)
+        else:
+            raise RuntimeError("both replay buffers are empty: nothing to sample")
+        return batch[0] if num_batches is None else batch
+
+    def batches(self, n: int, *, max_bytes: int = 1 << 26) -> Iterator[TensorDictBase]:
+        """``n`` batches of :meth:`sample`, read in blocks of ``sample(num_batches=k)`` of at most
+        ``max_bytes`` each (at least one batch a block), for ``n`` updates with no write between them."""
+        row_bytes = max(self._row_bytes(rb) for rb in (self.interventions, self.autonomous))
+        per_block = max(1, max_bytes // max(1, row_bytes * self.batch_size))
+        done = 0
+        while done < n:
+            k = min(per_block, n - done)
+            yield from self.sample(num_batches=k).unbind(0)
+            done += k
+
+    def _row_bytes(self, rb: TensorDictReplayBuffer) -> int:
+        if len(rb) == 0:
+            return 0
+        return sum(t[0].numel() * t.element_size() for t in self._view(rb).values(True, True))
 
     def _view(self, rb: TensorDictReplayBuffer) -> TensorDictBase:
         """The stored rows of ``rb`` as plain tensors sharing the storage's memory (memory-mapped files on disk).
