@@ -2,7 +2,7 @@
 FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
 
     python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
-    python benchmarks/lerobot_bench.py e2e            # per task: train the base (~3 min on an idle core, 34 min on the shared ones), then 3 seeds x (FlowDAgger, DSRL)
+    python benchmarks/lerobot_bench.py e2e            # per task: train the base (6-7 min beside two other processes on the 2 cores, 34 min at load 5-11), then 3 seeds x (FlowDAgger, DSRL)
     python benchmarks/lerobot_bench.py e2e --tasks hammer-v3 --seeds 0
 
 Runs in the ``[lerobot]`` environment (Python 3.12). Every cell is resumable: a trained base is a
@@ -287,13 +287,21 @@ def save(out: dict, episodes: int) -> None:
             if g:
                 lines.append(f"| **mean** | | {algo} | | | **{statistics.mean(g):+.2f}** ({len(g)} cells) | |")
         expected = len(TASKS) * len(SEEDS) * len(ALGOS)
+        fd = [c["gain"] for c in cells if c["algorithm"] == "flowdagger"]
+        full = len(cells) == expected
+        mean_fd = statistics.mean(fd) if fd else float("nan")
+        verdict = (f"**met**: FlowDAgger's mean gain {mean_fd:+.2f} over {len(fd)} cells" if full and mean_fd >= 0.20
+                   else f"**not met**: FlowDAgger's mean gain {mean_fd:+.2f} over {len(fd)} cells" if full
+                   else "judged only on a full table")
+        walls = [c["wall_time_s"] for c in cells] or [0.0]
+        trains = [b["train_s"] for b in out["bases"].values()] or [0.0]
         lines += ["", f"Coverage: {len(cells)} of {expected} cells ({len(TASKS)} tasks x {len(SEEDS)} seeds x {len(ALGOS)} algorithms). "
-                  "The issue's bar (FlowDAgger gain >= +0.20 over 2 tasks x 3 seeds) is judged only on a full table; the cells run (and the base training) "
-                  "shared the 2 cores with other helpers' processes (load 5-11), so a cell took 11-25 min and the base 34 min of wall time; "
-                  "`python benchmarks/lerobot_bench.py e2e` continues where this stopped."]
+                  f"The issue's bar (FlowDAgger gain >= +0.20, mean over 2 tasks x 3 seeds): {verdict}. "
+                  f"A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time, a base {min(trains) / 60:.0f}-{max(trains) / 60:.0f} min to train, two cells or bases at a time on the 2 cores beside other benchmarks "
+                  "(not a speed claim); `python benchmarks/lerobot_bench.py e2e` continues where a run stopped."]
     lines += ["", "Cost of a SmolVLA or π0 trained from scratch here (not run): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "
-              "took 0.91 s on one shared thread, the same order as the diffusion policy's (~1 s with demo collection), so a tiny SmolVLA would cost about the "
-              "diffusion base's 35 min per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
+              "took 0.91 s on one thread of the 2 cores at load 5-11 (2026-12-16), the same order as the diffusion policy's at that load (~1 s with demo collection), "
+              "so a tiny SmolVLA would cost about what a diffusion base above costs per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
               "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
               "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
     payload = {"adapters": out["adapters"], "end_to_end": cells, "bases": out["bases"]}

@@ -17,6 +17,7 @@ benchmarks/results/lift_ddim.{md,json,png}.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 from statistics import mean
 
@@ -60,6 +61,20 @@ def plot(curves: dict[str, list[list[dict]]], path: Path, eval_episodes: int) ->
     plt.close(fig)
 
 
+def keep_committed(results: dict[str, dict], methods: list[str], seeds: list[int]) -> list[int]:
+    """Add the committed ``lift_ddim.json`` runs of ``methods`` whose seed is not in ``seeds``; returns those seeds."""
+    path = RESULTS / "lift_ddim.json"
+    committed = json.loads(path.read_text())["results"] if path.is_file() else {}
+    kept = set()
+    for method in methods:
+        old = [x for x in committed.get(method, {}).get("runs", []) if x["seed"] not in seeds]
+        if old:
+            runs = results.setdefault(method, {"runs": []})["runs"]
+            runs[:] = sorted(old + runs, key=lambda x: x["seed"])
+            kept.update(x["seed"] for x in old)
+    return sorted(kept)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--quick", action="store_true", help="10 episodes, 10 evaluation rollouts, seed 0")
@@ -67,6 +82,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--runs", default="runs/benchmark-lift")
     p.add_argument("--finished-only", action="store_true", help="tabulate the finished cells, run none (a partial table)")
+    p.add_argument("--keep-committed", action="store_true", help="also tabulate the committed json's runs of the seeds not run here (a machine without their run dirs)")
     args = p.parse_args()
     episodes, eval_every, eval_episodes = (10, 5, 10) if args.quick else (50, 5, 15)
     seeds = [0] if args.quick else args.seeds
@@ -83,6 +99,7 @@ def main() -> None:
             results.setdefault(method, {"runs": []})["runs"].append(
                 {k: m[k] for k in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s", "algo_config")}
             )
+    kept_seeds = keep_committed(results, args.methods, seeds) if args.keep_committed and not args.quick else []
     for r in results.values():
         r["gain_mean"] = mean(x["gain"] for x in r["runs"])
         r["curve_mean"] = mean(mean(e["success_rate"] for e in x["evaluations"][1:]) for x in r["runs"])
@@ -114,6 +131,9 @@ def main() -> None:
     if fd is not None:
         verdict = "met" if fd["gain_mean"] >= 0.2 else "not met"
         lines += ["", f"Issue bar (FlowDAgger's mean gain over the frozen DDIM base >= +0.20 within {episodes} episodes, {len(fd['runs'])} seeds): **{verdict}** ({fd['gain_mean']:+.2f})."]
+    if kept_seeds:
+        lines += ["", f"Seeds {kept_seeds}: the committed cells, kept as they were (run before this table's other cells, with the library of their date; "
+                  "their run directories were not on the machine that ran the rest)."]
     if missing:
         lines += ["", f"**Partial table**: not finished when it was written: {', '.join(missing)}."]
     name = "lift_ddim_quick" if args.quick else "lift_ddim"
