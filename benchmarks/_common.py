@@ -58,8 +58,11 @@ def finished_run(cfg) -> dict | None:
     settings = dict(saved["settings"])
     if settings.get("base_path") == "base.pt" and current.get("base_path") is None:
         settings["base_path"] = None  # a session records its own copy of the base it pretrained or loaded
-    same = all(settings.get(k, defaults[k]) == v for k, v in current.items() if k not in NOT_RESULT_SETTINGS)
-    if same and "algo_config" in saved:  # runs since 2026-12-15 record the resolved algorithm config: a changed default counts
+    # runs since 2026-12-15 record the resolved algorithm config: it is compared instead of the raw
+    # overrides (``algo``), so a changed default counts and overrides that resolve alike are the same run
+    skip = NOT_RESULT_SETTINGS + (("algo",) if "algo_config" in saved else ())
+    same = all(settings.get(k, defaults[k]) == v for k, v in current.items() if k not in skip)
+    if same and "algo_config" in saved:
         from fdtorchrl.algorithms import make_config
 
         resolved = json.loads(json.dumps(dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)), default=str))

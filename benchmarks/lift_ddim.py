@@ -99,7 +99,7 @@ def main() -> None:
             results.setdefault(method, {"runs": []})["runs"].append(
                 {k: m[k] for k in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s", "algo_config")}
             )
-    kept_seeds = keep_committed(results, args.methods, seeds) if args.keep_committed and not args.quick else []
+    kept_seeds = keep_committed(results, list(METHODS), seeds) if args.keep_committed and not args.quick else []
     for r in results.values():
         r["gain_mean"] = mean(x["gain"] for x in r["runs"])
         r["curve_mean"] = mean(mean(e["success_rate"] for e in x["evaluations"][1:]) for x in r["runs"])

@@ -39,14 +39,18 @@ from _common import RESULTS, finished_run, quiet, run_cell, task_base, write
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
-METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter"]
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter", "flowdagger_drop3"]
 # columns that run a registered algorithm with other settings: name -> (algorithm, overrides)
 VARIANTS = {
     # added after seed 0 showed the typicality filter dropping >50% of the corrections on the
     # 5-demo bases (lever-pull, stick-push); a labelled variant, not the default
     "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
+    # the default before 2026-12-17 (drop ||w*||^2/d > 3): since then `flowdagger` keeps every target,
+    # so `flowdagger_nofilter` is the default's settings and this column is the filter's
+    "flowdagger_drop3": ("flowdagger", {"max_noise_sq_norm": 3.0}),
 }
-CURVES = ["flowdagger", "flowdagger_nofilter", "residual_dagger", "dsrl", "dsrl_sb3"]
+DEFAULT_METHODS = METHODS[:7]  # the filter's columns (`_nofilter`, `_drop3`) run when named
+CURVES = ["flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "residual_dagger", "dsrl", "dsrl_sb3"]
 
 
 def run_method(cfg: ExperimentConfig, log_line: str, *, finished_only: bool = False) -> dict:
@@ -167,7 +171,7 @@ def rerun_notes(cells: dict, kept: dict, tasks: list[str], rerun: list[str], ori
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--tasks", nargs="+", default=None)
-    p.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
+    p.add_argument("--methods", nargs="+", default=DEFAULT_METHODS, choices=METHODS)
     p.add_argument("--seeds", type=int, nargs="+", default=None)
     p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--eval-every", type=int, default=10)

@@ -39,7 +39,11 @@ class FlowDAggerConfig:
             ``num_iters=5`` for ``fixed_point``); ``--algo.inverter_kwargs.tol 1e-5`` on the command line.
         max_recon_error: inverted chunks with a larger action MSE are dropped (counted).
         max_noise_sq_norm: inverted chunks with a larger ``||w*||^2 / d`` are dropped (counted):
-            corrections the base reaches only from atypical noise.
+            corrections the base reaches only from atypical noise (``None``, the default: none is
+            dropped for it). The default was 3 until 2026-12-17; on tasks it was not chosen on,
+            keeping every target learned faster (``benchmarks/results/method_comparison_generalist.md``,
+            ``method_comparison.md``'s ``flowdagger_nofilter``), and DDIM's ``newton_typical``
+            inverter keeps its own bound of 3 (the best typical target, every chunk kept).
         project_noise_sq_norm: targets with a larger ``||w*||^2 / d`` are scaled back onto that
             sphere before the filters (``None``: no projection).
         action_bound: correction chunks with an action outside ``[-action_bound, action_bound]``
@@ -80,7 +84,7 @@ class FlowDAggerConfig:
     inverter: str | None = None
     inverter_kwargs: dict[str, Any] = field(default_factory=dict)
     max_recon_error: float | None = 1e-2
-    max_noise_sq_norm: float | None = 3.0
+    max_noise_sq_norm: float | None = None
     project_noise_sq_norm: float | None = None
     action_bound: float | None = 1.0
     chunk_stride: int = 1
