@@ -39,7 +39,7 @@ def main() -> None:
         results.append(run_cell(apply_overrides(cfg, args.overrides), log_line=f"seed {seed}: "))
 
     lines = [
-        f"FlowDAgger on `{args.task}`, main-job defaults, {args.episodes} adaptation episodes, "
+        f"FlowDAgger on `{args.task}`, main-job defaults" + (f" with `{' '.join(args.overrides)}`" if args.overrides else "") + f", {args.episodes} adaptation episodes, "
         f"{results[0]['settings']['eval_episodes']} fixed evaluation episodes (initial-state seeds {results[0]['eval_initial_state_seeds'][0]}..{results[0]['eval_initial_state_seeds'][-1]}); "
         f"each seed pretrains its own base; runs used torch_threads={results[0]['settings']['torch_threads']}.",
         "",
