@@ -73,6 +73,7 @@ class FlowDAggerLoss(LossModule):
         super().__init__()
         self.convert_to_functional(noise_policy, "noise_policy", create_target_params=delay_noise_policy)
         self.delay_noise_policy = delay_noise_policy
+        self._tensor_names = [name for name, _ in noise_policy.named_parameters()], [name for name, _ in noise_policy.named_buffers()]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -91,8 +92,25 @@ class FlowDAggerLoss(LossModule):
         policy = self.noise_policy
         inputs = tensordict.select(*policy.in_keys[1:])
         inputs.set(policy.in_keys[0], tensordict.get(self.tensor_keys.observation))
+        if self._holds_own_params():  # the usual case: swapping the same tensors in and out would cost ~12% of an update
+            return policy(inputs).get(self.tensor_keys.noise)
         with self.noise_policy_params.to_module(policy):
             return policy(inputs).get(self.tensor_keys.noise)
+
+    def _holds_own_params(self) -> bool:
+        """True when the noise policy's parameters *are* ``noise_policy_params``' (the same objects) and its
+        buffers share their memory, as :meth:`convert_to_functional` leaves them; False after e.g. ``loss.to(device)``
+        moved the parameters but not the module, where :meth:`predict` swaps them in."""
+        policy, params = self.noise_policy, self.noise_policy_params
+        names, buffers = self._tensor_names
+        for name in names:
+            if policy.get_parameter(name) is not params.get(tuple(name.split(".")), None):
+                return False
+        for name in buffers:
+            mine, theirs = policy.get_buffer(name), params.get(tuple(name.split(".")), None)
+            if theirs is None or mine.data_ptr() != theirs.data_ptr() or mine.shape != theirs.shape or mine.device != theirs.device:
+                return False
+        return True
 
     def loss_terms(self, tensordict: TensorDictBase, prediction: torch.Tensor) -> TensorDict:
         """The ``loss_*`` terms of a batch given its prediction; override to add terms."""
