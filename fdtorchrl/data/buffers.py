@@ -30,7 +30,7 @@ class DualReplayBuffer:
     into a view of its storage (plain tensors over the same memory, memory-mapped files on
     disk; rebuilt when the buffer's length changes) and concatenates them: exactly half
     from each buffer, without the per-row tensordict bookkeeping of an ensemble sample
-    (25x faster, ``benchmarks/loop_profile.py``). While one buffer is empty, the whole
+    (about 15x faster a batch at a time, 50x in blocks: ``benchmarks/results/loop_profile_sampling.md``). While one buffer is empty, the whole
     batch comes from the other.
 
     Args:
