@@ -164,3 +164,23 @@ def test_dsrl_trains_and_logs_every_sac_loss_term():
     metrics = adapter.update()
     assert {"loss_actor", "loss_qvalue", "loss_alpha", "alpha"} <= set(metrics)
     assert not torch.equal(alpha_before, adapter.loss.log_alpha.detach())  # loss_alpha was in the summed total
+
+
+def test_the_prediction_uses_the_loss_parameters_whether_or_not_the_module_holds_them():
+    import copy
+
+    torch.manual_seed(0)
+    policy = make_noise_policy(3, (2, 2))
+    loss = FlowDAggerLoss(policy)
+    with torch.no_grad():
+        for p in policy.parameters():  # in place: the module's parameters are the loss's
+            p.normal_()
+    batch = TensorDict({"observation": torch.randn(5, 3), "noise_target": torch.randn(5, 2, 2)}, [5])
+    direct = loss.predict(batch)
+    assert torch.equal(direct, policy(TensorDict({"observation": batch["observation"]}, [5]))["noise"])
+    assert direct.abs().sum() > 0
+    twin = copy.deepcopy(loss)  # the copy's module no longer holds its loss's tensors
+    with torch.no_grad():
+        for p in twin.noise_policy.parameters():  # the module's own weights, not the loss's
+            p.add_(1.0)
+    torch.testing.assert_close(twin.predict(batch), direct)
