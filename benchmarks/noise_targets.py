@@ -5,13 +5,13 @@
 
 Every (task, target, seed) cell is one main-job run (50 episodes, 25 evaluation episodes, an
 evaluation every 5 episodes for the learning curve) with only the target settings changed, on
-MetaWorld tasks the current default (drop at ``||w*||^2/d > 3``) was *not* chosen on:
+MetaWorld tasks the old default (drop at ``||w*||^2/d > 3``) was *not* chosen on:
 ``inversion_downstream`` used assembly and hammer, ``method_comparison`` assembly, hammer,
 dial-turn, lever-pull, box-close and stick-push. Each task's flow-matching base is the main
 job's (20 demos). The targets:
 
-* ``drop3``: per-step FP M = 5, drop ``||w*||^2/d > 3`` and action MSE > 1e-2 (today's default);
-* ``no_filter``: the same, no typicality filter (the recon-error filter stays);
+* ``drop3``: per-step FP M = 5, drop ``||w*||^2/d > 3`` and action MSE > 1e-2 (the default until 2026-12-17);
+* ``no_filter``: the same, no typicality filter (the recon-error filter stays; the default since);
 * ``project3``: targets above 3 scaled back onto ``||w||^2/d = 3``, every one kept;
 * ``typical``: the constrained solve (``newton_typical``: Newton per step, then where
   ``||w*||^2/d > 3`` the least reconstruction error with ``||w||^2/d <= 3`` exactly), every one kept.
@@ -29,7 +29,7 @@ from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["soccer-v3", "pick-place-v3"]
 TARGETS = {
-    "drop3": {},
+    "drop3": {"max_noise_sq_norm": 3.0},
     "no_filter": {"max_noise_sq_norm": None},
     "project3": {"project_noise_sq_norm": 3.0, "max_noise_sq_norm": None, "max_recon_error": None},
     "typical": {"inverter": "newton_typical", "max_recon_error": None},
