@@ -36,7 +36,8 @@ def main() -> None:
     for seed in args.seeds:
         run_dir = Path(args.runs) / f"{args.task}-e{args.episodes}-s{seed}{'-' + args.tag if args.tag else ''}"
         cfg = ExperimentConfig(task=args.task, seed=seed, episodes=args.episodes, run_dir=str(run_dir), progress=False)
-        results.append(run_cell(apply_overrides(cfg, args.overrides), log_line=f"seed {seed}: "))
+        m = run_cell(apply_overrides(cfg, args.overrides), log_line=f"seed {seed}: ")
+        results.append({**m, "settings": {**m["settings"], "run_dir": cfg.run_dir}})  # as given (a run read back keeps the path it ran at)
 
     lines = [
         f"FlowDAgger on `{args.task}`, main-job defaults" + (f" with `{' '.join(args.overrides)}`" if args.overrides else "") + f", {args.episodes} adaptation episodes, "
