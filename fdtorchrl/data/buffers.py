@@ -126,11 +126,8 @@ class DualReplayBuffer:
         ``max_bytes`` each (at least one batch a block), for ``n`` updates with no write between them."""
         row_bytes = max(self._row_bytes(rb) for rb in (self.interventions, self.autonomous))
         per_block = max(1, max_bytes // max(1, row_bytes * self.batch_size))
-        done = 0
-        while done < n:
-            k = min(per_block, n - done)
-            yield from self.sample(num_batches=k).unbind(0)
-            done += k
+        for start in range(0, n, per_block):
+            yield from self.sample(num_batches=min(per_block, n - start)).unbind(0)
 
     def _row_bytes(self, rb: TensorDictReplayBuffer) -> int:
         if len(rb) == 0:
