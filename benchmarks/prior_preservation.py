@@ -3,6 +3,7 @@
     python benchmarks/prior_preservation.py                                  # every method x 3 seeds, then the table
     python benchmarks/prior_preservation.py --methods flowdagger sft --seeds 0   # some cells (run two of these at once)
     python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
+    python benchmarks/prior_preservation.py --keep-committed --rerun flowdagger   # keep the committed cells but flowdagger's
 
 Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
 episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
@@ -12,7 +13,10 @@ as the frozen base's row). FlowDAgger's noise policy is deployed on the held-out
 its ``_task`` and ``_density`` variants gate it (``steer_gate``) so it steers only on the
 corrected task's conditioning or near the corrected states. Δ is the held-out mean minus
 the frozen base's, per seed, then averaged. A finished (method, seed) cell is one json file
-under ``--runs``/cells and is read back on a rerun.
+under ``--runs``/cells and is read back on a rerun. ``--keep-committed`` takes the committed
+``results/prior_preservation.json``'s cells (a machine without their run directories) but
+those of the ``--rerun`` methods, and runs only the cells still missing; the table names the
+cells kept and their date.
 """
 from __future__ import annotations
 
@@ -84,6 +88,19 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
     return out
 
 
+def keep_committed(runs: Path, rerun: list[str]) -> None:
+    """Write the committed json's cells but the ``rerun`` methods' into ``runs``/cells, each marked with its date."""
+    path = Path(__file__).parent / "results" / "prior_preservation.json"
+    if not path.is_file():
+        raise SystemExit(f"--keep-committed: no committed results at {path}")
+    saved = json.loads(path.read_text())
+    for c in saved["cells"]:
+        cell = runs / "cells" / f"{c['method']}-s{c['seed']}.json"
+        if c["method"] not in rerun and not cell.is_file():
+            cell.parent.mkdir(parents=True, exist_ok=True)
+            cell.write_text(json.dumps({**c, "kept_from": c.get("kept_from", saved["machine"]["date"])}))
+
+
 def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
     mean = statistics.mean
     cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := runs / "cells" / f"{m}-s{s}.json").is_file()}
@@ -112,6 +129,10 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
         lines.append(f"| {m} | {len(done)} of {len(seeds)} | {in_dist:.2f} ({in_gain:+.2f}) | " + " | ".join(f"{v:.2f}" for v in held.values()) + f" | {held_mean:.2f} | {delta:+.2f} |")
     both = [r["method"] for r in rows if r["method"] != "frozen" and r["in_dist_gain"] >= 0.20 and r["delta_vs_base"] >= -0.10]
     lines += ["", f"Methods with both an in-distribution gain >= +0.20 and a held-out Δ >= -0.10: {', '.join(both) or 'none'}."]
+    kept = sorted({(c["method"], c["kept_from"]) for c in cells.values() if "kept_from" in c})
+    if kept:
+        lines.append("Cells kept from earlier committed results (not re-run): " + ", ".join(
+            f"{m} seed(s) {', '.join(str(s) for (mm, s), c in sorted(cells.items()) if mm == m and c.get('kept_from') == d)} ({d})" for m, d in kept) + ".")
     n_done, n_all = len(cells), len(methods) * len(seeds)
     if n_done < n_all:
         lines.append(f"**Coverage: {n_done} of {n_all} (method, seed) cells finished**; the rest did not run before the deadline.")
@@ -126,10 +147,14 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--runs", default="runs/benchmark-prior-preservation")
     p.add_argument("--table-only", action="store_true")
+    p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
+    p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
     args = p.parse_args()
     quiet()
     torch.set_num_threads(1)
     runs = Path(args.runs)
+    if args.keep_committed:
+        keep_committed(runs, args.rerun)
     if not args.table_only:
         for seed in args.seeds:
             for method in args.methods:
