@@ -177,10 +177,16 @@ def test_the_prediction_uses_the_loss_parameters_whether_or_not_the_module_holds
             p.normal_()
     batch = TensorDict({"observation": torch.randn(5, 3), "noise_target": torch.randn(5, 2, 2)}, [5])
     direct = loss.predict(batch)
+    assert loss._holds_own_params()  # the fast path: no swap
     assert torch.equal(direct, policy(TensorDict({"observation": batch["observation"]}, [5]))["noise"])
     assert direct.abs().sum() > 0
     twin = copy.deepcopy(loss)  # the copy's module no longer holds its loss's tensors
     with torch.no_grad():
         for p in twin.noise_policy.parameters():  # the module's own weights, not the loss's
             p.add_(1.0)
+    assert not twin._holds_own_params()
     torch.testing.assert_close(twin.predict(batch), direct)
+    first = policy.module.mlp[0]
+    first.weight = torch.nn.Parameter(first.weight.detach() + 1.0)  # one tensor replaced on the module alone
+    assert not loss._holds_own_params()
+    torch.testing.assert_close(loss.predict(batch), direct)

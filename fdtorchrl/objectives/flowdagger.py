@@ -73,7 +73,12 @@ class FlowDAggerLoss(LossModule):
         super().__init__()
         self.convert_to_functional(noise_policy, "noise_policy", create_target_params=delay_noise_policy)
         self.delay_noise_policy = delay_noise_policy
-        self._tensor_names = [name for name, _ in noise_policy.named_parameters()], [name for name, _ in noise_policy.named_buffers()]
+        # (owning submodule, attribute, key in noise_policy_params, is a parameter) for every tensor the policy holds
+        self._slots = [
+            (noise_policy.get_submodule(name.rpartition(".")[0]), name.rpartition(".")[2], tuple(name.split(".")), is_param)
+            for is_param, named in ((True, noise_policy.named_parameters()), (False, noise_policy.named_buffers()))
+            for name, _ in named
+        ]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         pass
@@ -100,15 +105,19 @@ class FlowDAggerLoss(LossModule):
     def _holds_own_params(self) -> bool:
         """True when the noise policy's parameters *are* ``noise_policy_params``' (the same objects) and its
         buffers share their memory, as :meth:`convert_to_functional` leaves them; False after e.g. ``loss.to(device)``
-        moved the parameters but not the module, where :meth:`predict` swaps them in."""
-        policy, params = self.noise_policy, self.noise_policy_params
-        names, buffers = self._tensor_names
-        for name in names:
-            if policy.get_parameter(name) is not params.get(tuple(name.split(".")), None):
+        moved the parameters but not the module, where :meth:`predict` swaps them in. Checked on every call
+        (a few microseconds: one read of the parameters, one attribute read per tensor)."""
+        params = dict(self.noise_policy_params.items(include_nested=True, leaves_only=True))
+        if len(params) != len(self._slots):
+            return False
+        for owner, attr, key, is_param in self._slots:
+            mine, theirs = getattr(owner, attr, None), params.get(key)
+            if mine is None or theirs is None:
                 return False
-        for name in buffers:
-            mine, theirs = policy.get_buffer(name), params.get(tuple(name.split(".")), None)
-            if theirs is None or mine.data_ptr() != theirs.data_ptr() or mine.shape != theirs.shape or mine.device != theirs.device:
+            if is_param:
+                if mine is not theirs:
+                    return False
+            elif mine.data_ptr() != theirs.data_ptr() or mine.shape != theirs.shape or mine.device != theirs.device:
                 return False
         return True
 
