@@ -35,6 +35,7 @@ skips it, and leaves them out).
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import functools
 import os
@@ -137,6 +138,24 @@ def update_step(sample: Callable[[], TensorDict], noise_shape: tuple[int, int]) 
     return step
 
 
+def bare_update(buffers: DualReplayBuffer, noise_shape: tuple[int, int]) -> Callable[[], None]:
+    """The floor: the default noise policy's network alone (a copy of its MLP), MSE, backward and the same
+    fused Adam, on one batch already in memory as plain tensors; no TorchRL, no tensordict, no normaliser."""
+    config = FlowDAggerConfig()
+    net = copy.deepcopy(make_noise_policy(OBS_DIM, noise_shape, hidden=config.hidden, depth=config.depth).module.mlp)
+    optimizer = make_adam(net.parameters(), lr=config.lr)
+    batch = buffers.sample()
+    x, y = batch.get(keys.OBS).clone(), batch.get(keys.NOISE_TARGET).flatten(1).clone()
+
+    def step() -> None:
+        value = (net(x) - y).pow(2).mean()
+        optimizer.zero_grad()
+        value.backward()
+        optimizer.step()
+
+    return step
+
+
 def adapter_update(buffers: DualReplayBuffer, noise_shape: tuple[int, int]) -> tuple[Callable[[], None], int]:
     """``FlowDAgger.update`` itself (the default configuration) on these buffers: its
     ``updates_per_episode`` updates, batches read in blocks (``DualReplayBuffer.batches``)."""
@@ -175,6 +194,7 @@ def profile_update(buffers: DualReplayBuffer, noise_shape: tuple[int, int], *, c
         "ms_per_update_baseline": _repeated(update_step(ensemble_sampler(buffers), noise_shape), n),
         "ms_per_update_sample_per_step": _repeated(update_step(buffers.sample, noise_shape), n),
         "ms_per_update_no_sampling": _repeated(update_step(_fixed_batch(buffers), noise_shape), n),
+        "ms_per_update_bare_torch": _repeated(bare_update(buffers, noise_shape), n),
         "ms_per_update": update,
     }
     return {name: ms / n for name, ms in ms_per_call(fns, calls=max(1, calls // n), repeats=repeats).items()}
@@ -201,7 +221,9 @@ def report(results: dict[str, float], settings: dict) -> str:
             f"| full update, one `sample()` per update | {r['ms_per_update_sample_per_step']:.3f} | {r['ms_per_update_baseline']:.3f} | {r['ms_per_update_baseline'] / r['ms_per_update_sample_per_step']:.1f}x faster |",
             "",
             f"The same update on a batch already in memory (no sampling): {r['ms_per_update_no_sampling']:.3f} ms; "
-            f"`FlowDAgger.update` costs {r['ms_per_update'] / r['ms_per_update_no_sampling']:.2f}x that.",
+            f"`FlowDAgger.update` costs {r['ms_per_update'] / r['ms_per_update_no_sampling']:.2f}x that. "
+            f"The network alone (a copy of the noise policy's MLP, MSE, backward, the same fused Adam, plain tensors in memory): "
+            f"{r['ms_per_update_bare_torch']:.3f} ms; `FlowDAgger.update` costs {r['ms_per_update'] / r['ms_per_update_bare_torch']:.2f}x that floor.",
             "",
             f"Absolute times move with the machine's load (cores: {settings['cores']}, shared with other jobs when run here; one-minute load average "
             f"{settings['load_average']:.1f} at the start); the ratios compare variants timed in the same rounds.",
@@ -495,7 +517,7 @@ def session_report(r: dict, sampling: dict | None) -> str:
             f"the simulator's own time is {b['simulate_s']:.1f} s in-process and {r['simulate_s']:.1f} s with the worker stepping beside the loop (the ratio counts both processes' steps).",
         ]
     if sampling is not None:
-        lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample ({sampling['ms_per_sample_in_blocks']:.3f} ms a batch in blocks, as updates read them), {sampling['ms_per_update']:.3f} ms per update (`FlowDAgger.update`)."]
+        lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample ({sampling['ms_per_sample_in_blocks']:.3f} ms a batch in blocks, as updates read them), {sampling['ms_per_update']:.3f} ms per update (`FlowDAgger.update`; the network's own step, plain PyTorch: {sampling['ms_per_update_bare_torch']:.3f} ms, so {sampling['ms_per_update'] / sampling['ms_per_update_bare_torch']:.2f}x that floor)."]
     lines += [
         "",
         f"One-minute load average when the run started: {r.get('load_avg_start', float('nan')):.1f} on {machine()['cores']} cores. "
