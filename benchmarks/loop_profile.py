@@ -493,6 +493,9 @@ def session_report(r: dict, sampling: dict | None) -> str:
             "(snapshots, results, and the wait for the last evaluation)."
         ),
         "",
+        f"An update inside this session (`train` + `buffer_sample` over {r['updates']} updates, on the session's own buffers): "
+        f"**{r['ms_per_update_in_session']:.2f} ms** (issue 18's bar for one full update: ≤ 3 ms; the microbenchmark's `ms_per_update` below times it on two 5000-row buffers).",
+        "",
         "| phase | s | share of session | definition |",
         "|---|---|---|---|",
         *rows,
@@ -566,6 +569,7 @@ def main() -> None:
     if not (args.session or args.session_only):
         return
     r = profile_session(args.episodes)
+    r["ms_per_update_in_session"] = (r["phases_s"]["train"] + r["phases_s"]["buffer_sample"]) / max(1, r["updates"]) * 1e3
     if args.baseline:  # the same session with its evaluations in this process (before they ran in the background)
         b = profile_session(args.episodes, eval_in_background=False)
         r["inline_eval_baseline"] = {k: b[k] for k in ("session_s", "simulate_s", "ratio_session_to_simulate", "base_sr", "adapted_sr")}
