@@ -1,6 +1,7 @@
 """Success rate of a chunk policy on a fixed set of initial states, through a TorchRL collector."""
 from __future__ import annotations
 
+import io
 import math
 import os
 import pickle
@@ -67,6 +68,7 @@ class Evaluation:
     ):
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
+        self.base = base
         self.episodes, self.seed, self.execute_steps, self.max_steps = episodes, seed, execute_steps, max_steps
         self.backend, self.workers, self.ray_address = backend, workers, ray_address
         self.per_worker = math.ceil(episodes / workers)
@@ -149,6 +151,10 @@ class BackgroundEvaluation:
     The session's adaptation loop keeps collecting and training while the worker evaluates
     the policy as it was when submitted (pickled at :meth:`submit`: later updates do not
     reach it), so on two cores an evaluation costs the loop almost nothing but the copy.
+    The frozen base is sent once, when the worker starts: a submitted policy that holds
+    this very ``base`` object refers to the worker's copy instead of carrying its weights
+    again (a policy holding a trained copy of it, as SFT's and LoRA-DAgger's do, is sent
+    whole). The base must therefore stay frozen in place, as every adapter here keeps it.
     The worker (spawned on the first submit) builds the evaluation envs once and serves
     every evaluation of the session; its results are the ones :class:`Evaluation` computes
     in this process from the same policy (tested). It exits with its parent.
@@ -159,16 +165,23 @@ class BackgroundEvaluation:
 
     def __init__(self, env_fn: EnvFn, base: GenerativePolicy, **settings):
         self._init = pickle.dumps((env_fn, base, settings))
+        self._base = base
         self._pool: ProcessPoolExecutor | None = None
         self._futures: dict[Any, Future] = {}
 
     def submit(self, chunk_policy: TensorDictModuleBase, tag: Any) -> None:
         """Start evaluating ``chunk_policy`` as it is now; :meth:`results` returns it under ``tag``."""
-        payload = pickle.dumps(chunk_policy)  # the snapshot is taken here, before training moves on
+        payload = self.snapshot(chunk_policy)  # taken here, before training moves on
         if self._pool is None:
             ctx = torch.multiprocessing.get_context("spawn")
             self._pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=_start_worker, initargs=(self._init, torch.get_num_threads(), os.getpid()))
         self._futures[tag] = self._pool.submit(_evaluate_in_worker, payload)
+
+    def snapshot(self, chunk_policy: TensorDictModuleBase) -> bytes:
+        """The bytes :meth:`submit` sends: ``chunk_policy`` pickled, the frozen base by reference."""
+        out = io.BytesIO()
+        _BaseByReference(out, self._base).dump(chunk_policy)
+        return out.getvalue()
 
     @property
     def pending(self) -> list:
@@ -184,6 +197,24 @@ class BackgroundEvaluation:
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
         self._futures.clear()
+
+
+class _BaseByReference(pickle.Pickler):
+    """Pickles an object graph with ``base`` left out, named by reference (the worker has its own copy)."""
+
+    def __init__(self, file, base: GenerativePolicy):
+        super().__init__(file, protocol=pickle.HIGHEST_PROTOCOL)
+        self.base = base
+
+    def persistent_id(self, obj):
+        return "base" if obj is self.base else None
+
+
+class _WorkerUnpickler(pickle.Unpickler):
+    def persistent_load(self, pid):
+        if pid != "base":
+            raise pickle.UnpicklingError(f"unknown reference {pid!r} in an evaluation snapshot (expected 'base')")
+        return _WORKER.base
 
 
 _WORKER: Evaluation | None = None
@@ -204,4 +235,4 @@ def _start_worker(init: bytes, threads: int, parent: int) -> None:
 
 
 def _evaluate_in_worker(payload: bytes) -> EvalResult:
-    return _WORKER.run(pickle.loads(payload))
+    return _WORKER.run(_WorkerUnpickler(io.BytesIO(payload)).load())

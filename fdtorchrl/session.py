@@ -318,13 +318,22 @@ class Session:
         for g, st in zip(gens, states):
             g.set_state(st)
         if episode in self.evaluation.pending:  # in-process it is already done: nothing to keep
-            weights = {k: v.detach().to("cpu", copy=True) for k, v in actor.state_dict().items()}  # a copy: training goes on
+            # a copy (training goes on) of every tensor but the frozen base's: the checkpoint holds the base once, by its fingerprint
+            frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
+            weights = {k: v.detach().to("cpu", copy=True) for k, v in actor.state_dict(keep_vars=True).items() if id(v) not in frozen}
             self.pending_evals[episode] = {"state": weights, "generators": states}
 
     def _snapshot_actor(self, episode: int, snapshot: dict[str, Any]):
         """The actor a pending evaluation was submitted with, rebuilt from its checkpointed snapshot."""
         actor = self._base_actor() if episode == 0 else copy.deepcopy(self.adapter.actor, {id(self.base): self.base})
-        actor.load_state_dict(snapshot["state"])
+        frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
+        tensors = actor.state_dict(keep_vars=True)
+        own = {k for k, v in tensors.items() if id(v) not in frozen}
+        saved = snapshot["state"]
+        if not own <= set(saved) <= set(tensors):  # the base's tensors are the session's own (its fingerprint is checked on open)
+            raise RunDirError(self.run_dir / CHECKPOINT, f"the pending evaluation of episode {episode} does not match the actor: "
+                              f"missing {sorted(own - set(saved))[:3]}, unknown {sorted(set(saved) - set(tensors))[:3]}")
+        actor.load_state_dict({k: saved[k] for k in own}, strict=False)  # checkpoints before 2026-12-17 also hold the base's: skipped
         for g, st in zip(generators(actor), snapshot["generators"]):
             g.set_state(st)
         return actor

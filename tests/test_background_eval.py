@@ -40,6 +40,8 @@ def test_an_evaluation_pending_at_a_crash_is_run_again_on_resume(tmp_path, monke
         session.run()
     state = safe_torch_load(tmp_path / "crashed" / CHECKPOINT)
     assert state["episode"] == 2 and sorted(state["pending_evals"]) == [0, 1, 2] and state["evals"] == []
+    snapshots = [state["pending_evals"][e]["state"] for e in (1, 2)]
+    assert all(snapshot and not any(k.endswith("dummy") for k in snapshot) for snapshot in snapshots)  # the noise policy's weights, not the base's
     monkeypatch.undo()
     base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
     resumed = Session.open(tmp_path / "crashed", base=base, env_fn=PointEnv, operator=GoalOperator()).run()
@@ -54,3 +56,21 @@ def test_an_env_factory_that_cannot_be_sent_to_a_worker_is_evaluated_in_process(
     session = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2), env_fn=lambda: PointEnv(), operator=GoalOperator())
     assert type(session.evaluation) is Evaluation
     assert len(session.run()["evaluations"]) == 2
+
+
+def test_a_snapshot_refers_to_the_frozen_base_instead_of_carrying_its_weights():
+    import pickle
+
+    import torch
+
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=3, action_dim=2, horizon=4))
+    evaluation = BackgroundEvaluation(PointEnv, base, episodes=2, seed=0, execute_steps=2, max_steps=8)
+    steered = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0)))
+    whole = len(pickle.dumps(steered))
+    assert len(evaluation.snapshot(steered)) < whole / 20  # the base's weights are sent once, at the worker's start
+    copied = SteeredPolicy(FlowMatchingPolicy(FlowMatchingConfig(obs_dim=3, action_dim=2, horizon=4)), StandardNormalNoise(base.noise_shape))
+    assert len(evaluation.snapshot(copied)) > whole / 2  # another base (a fine-tuned copy) travels whole
