@@ -4,6 +4,7 @@
     python benchmarks/prior_preservation.py --methods flowdagger sft --seeds 0   # some cells (run two of these at once)
     python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
     python benchmarks/prior_preservation.py --keep-committed --rerun flowdagger   # keep the committed cells but flowdagger's
+    python benchmarks/prior_preservation.py --noise-norms                     # what the noise policy outputs on each task
 
 Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
 episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
@@ -101,6 +102,51 @@ def keep_committed(runs: Path, rerun: list[str]) -> None:
             cell.write_text(json.dumps({**c, "kept_from": c.get("kept_from", saved["machine"]["date"])}))
 
 
+def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
+    """``||pi(s)||^2 / d`` of each finished FlowDAgger run's noise policy (the ungated network, which the gated
+    variants share) at the evaluation's initial states of hammer and of each held-out task; N(0, I) draws give 1.
+    Writes prior_preservation_noise.{md,json}; reads run directories, changes none."""
+    from tensordict import TensorDict
+
+    from fdtorchrl import keys
+    from fdtorchrl.generalist import task_evaluation
+    from fdtorchrl.policies import load_policy
+    from fdtorchrl.runs import load_noise_policy
+
+    tasks, rows = [TASK, *HELD_OUT_TASKS], {}
+    for seed in seeds:
+        cfg = cell_config("flowdagger", seed, runs, episodes)
+        run = Path(cfg.run_dir)
+        if not (run / "noise_policy.pt").is_file():
+            continue
+        base, policy = load_policy(run / "base.pt").freeze(), load_noise_policy(run / "noise_policy.pt")
+        rows[seed] = {}
+        for task in tasks:
+            evaluation = task_evaluation(cfg, base, task)
+            try:
+                evaluation.env.set_seed(evaluation.seed)
+                obs = evaluation.env.reset().get(keys.OBS)[: cfg.eval_episodes]
+            finally:
+                evaluation.close()
+            with torch.no_grad():
+                w = policy(TensorDict({keys.OBS: obs}, obs.shape[:1])).get(keys.NOISE)
+            norms = w.flatten(1).pow(2).mean(1)
+            rows[seed][task] = {"median": norms.median().item(), "max": norms.max().item(), "atypical": (norms > 3).double().mean().item()}
+        cell = runs / "cells" / f"flowdagger-s{seed}.json"
+        if cell.is_file():  # the same run's success rates beside them
+            saved = json.loads(cell.read_text())
+            for task in tasks:
+                rows[seed][task]["sr"] = saved["in_dist_sr"] if task == TASK else saved["held_out"][task]
+    lines = [
+        f"`flowdagger`'s noise policy after {episodes} episodes on {TASK}, at the 25 evaluation initial states of each task: "
+        "median ||pi(s)||^2/d (N(0, I) draws: 1), in brackets the share above 3, then the run's success rate on that task "
+        "(`prior_preservation.md`'s cell). The gated variants train the same network.",
+        "", "| seed | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |", "|---|" + "---|" * len(tasks),
+        *(f"| {seed} | " + " | ".join(f"{r[t]['median']:.2f} ({r[t]['atypical']:.0%}), SR {r[t]['sr']:.2f}" if "sr" in r[t] else f"{r[t]['median']:.2f} ({r[t]['atypical']:.0%})" for t in tasks) + " |" for seed, r in rows.items()),
+    ]
+    write("prior_preservation_noise", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "seeds": rows}, "\n".join(lines))
+
+
 def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
     mean = statistics.mean
     cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := runs / "cells" / f"{m}-s{s}.json").is_file()}
@@ -147,12 +193,15 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--runs", default="runs/benchmark-prior-preservation")
     p.add_argument("--table-only", action="store_true")
+    p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task (prior_preservation_noise.md)")
     p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
     p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
     args = p.parse_args()
     quiet()
     torch.set_num_threads(1)
     runs = Path(args.runs)
+    if args.noise_norms:
+        return noise_norms(runs, args.seeds, args.episodes)
     if args.keep_committed:
         keep_committed(runs, args.rerun)
     if not args.table_only:
