@@ -72,8 +72,12 @@ def plot_curves(cells: dict, tasks: list[str], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(tasks), figsize=(3.2 * len(tasks), 3.0), squeeze=False)
-    for ax, task in zip(axes[0], tasks):
+    cols = min(len(tasks), 6)
+    rows = -(-len(tasks) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 3.0 * rows), squeeze=False)
+    for ax in axes.flat[len(tasks):]:
+        ax.set_visible(False)
+    for ax, task in zip(axes.flat, tasks):
         for method in CURVES:
             runs = cells.get((task, method))
             if not runs:
@@ -85,8 +89,13 @@ def plot_curves(cells: dict, tasks: list[str], path: Path) -> None:
         ax.set_title(task, fontsize=9)
         ax.set_xlabel("adaptation episodes")
         ax.set_ylim(-0.02, 1.02)
-    axes[0][0].set_ylabel("success rate")
-    axes[0][-1].legend(fontsize=7, loc="lower right")
+    for row in axes:
+        row[0].set_ylabel("success rate")
+    handles = {}  # every method drawn anywhere, in the last panel's legend
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    axes.flat[len(tasks) - 1].legend(list(handles.values()), list(handles), fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -313,6 +322,9 @@ def generalist(args) -> None:
                   + f" (base {mean(base_sr[t] for t in shared):.2f})."]
     payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "coverage": {"cells": n_cells, "of": n_all},
                "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
+    if covered:
+        plot_curves(cells, covered, RESULTS / "method_comparison_generalist_curves.png")
+        lines += ["", "Learning curves: `method_comparison_generalist_curves.png` (mean over the seeds that finished, min/max shaded)."]
     write("method_comparison_generalist", payload, "\n".join(lines))
 
 
