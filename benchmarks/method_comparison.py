@@ -320,6 +320,19 @@ def generalist(args) -> None:
         lines += ["", f"On the {len(shared)} task(s) every shown method covers ({', '.join(shared)}), mean SR: "
                   + ", ".join(f"{m} {mean(r['adapted_sr'] for t in shared for r in cells[(t, m)]):.2f}" for m in methods)
                   + f" (base {mean(base_sr[t] for t in shared):.2f})."]
+    if "flowdagger" in methods:  # where it ranks: against each method on the (task, seed) cells both ran
+        by_seed = {k: {(t, r["seed"]): r["gain"] for (t, m), rs in cells.items() if m == k for r in rs} for k in methods}
+        pairs = []
+        for other in [m for m in methods if m != "flowdagger"]:
+            both = sorted(by_seed["flowdagger"].keys() & by_seed[other].keys())
+            if both:
+                fd, ot = mean(by_seed["flowdagger"][c] for c in both), mean(by_seed[other][c] for c in both)
+                ahead = sum(by_seed["flowdagger"][c] > by_seed[other][c] for c in both)
+                tied = sum(by_seed["flowdagger"][c] == by_seed[other][c] for c in both)
+                pairs.append(f"| {other} | {len(both)} ({len({t for t, _ in both})} tasks) | {fd:+.2f} | {ot:+.2f} | {fd - ot:+.2f} | {ahead} / {tied} / {len(both) - ahead - tied} |")
+        if pairs:
+            lines += ["", "FlowDAgger against each method on the (task, seed) cells both ran (mean gain over the base):", "",
+                      "| method | paired cells | flowdagger | method | difference | flowdagger ahead / tied / behind |", "|---|---|---|---|---|---|", *pairs]
     payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "coverage": {"cells": n_cells, "of": n_all},
                "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
     if covered:
