@@ -319,16 +319,13 @@ class Session:
             g.set_state(st)
         if episode in self.evaluation.pending:  # in-process it is already done: nothing to keep
             # a copy (training goes on) of every tensor but the frozen base's: the checkpoint holds the base once, by its fingerprint
-            frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
-            weights = {k: v.detach().to("cpu", copy=True) for k, v in actor.state_dict(keep_vars=True).items() if id(v) not in frozen}
+            weights = {k: v.detach().to("cpu", copy=True) for k, v in self._trained_tensors(actor).items()}
             self.pending_evals[episode] = {"state": weights, "generators": states}
 
     def _snapshot_actor(self, episode: int, snapshot: dict[str, Any]):
         """The actor a pending evaluation was submitted with, rebuilt from its checkpointed snapshot."""
         actor = self._base_actor() if episode == 0 else copy.deepcopy(self.adapter.actor, {id(self.base): self.base})
-        frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
-        tensors = actor.state_dict(keep_vars=True)
-        own = {k for k, v in tensors.items() if id(v) not in frozen}
+        tensors, own = actor.state_dict(keep_vars=True), set(self._trained_tensors(actor))
         saved = snapshot["state"]
         if not own <= set(saved) <= set(tensors):  # the base's tensors are the session's own (its fingerprint is checked on open)
             raise RunDirError(self.run_dir / CHECKPOINT, f"the pending evaluation of episode {episode} does not match the actor: "
@@ -337,6 +334,11 @@ class Session:
         for g, st in zip(generators(actor), snapshot["generators"]):
             g.set_state(st)
         return actor
+
+    def _trained_tensors(self, actor) -> dict[str, torch.Tensor]:
+        """``actor``'s state-dict entries (the tensors themselves) that are not the frozen base's."""
+        frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
+        return {k: v for k, v in actor.state_dict(keep_vars=True).items() if id(v) not in frozen}
 
     def _harvest_evals(self, logger=None, *, wait: bool = False) -> None:
         """Move finished evaluations into :attr:`evals` (all of them with ``wait``) and log them."""
