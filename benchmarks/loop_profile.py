@@ -35,7 +35,6 @@ skips it, and leaves them out).
 from __future__ import annotations
 
 import argparse
-import copy
 import dataclasses
 import functools
 import os
@@ -139,10 +138,10 @@ def update_step(sample: Callable[[], TensorDict], noise_shape: tuple[int, int]) 
 
 
 def bare_update(buffers: DualReplayBuffer, noise_shape: tuple[int, int]) -> Callable[[], None]:
-    """The floor: the default noise policy's network alone (a copy of its MLP), MSE, backward and the same
+    """The floor: the default noise policy's network alone (its MLP, without the normaliser), MSE, backward and the same
     fused Adam, on one batch already in memory as plain tensors; no TorchRL, no tensordict, no normaliser."""
     config = FlowDAggerConfig()
-    net = copy.deepcopy(make_noise_policy(OBS_DIM, noise_shape, hidden=config.hidden, depth=config.depth).module.mlp)
+    net = make_noise_policy(OBS_DIM, noise_shape, hidden=config.hidden, depth=config.depth).module.mlp
     optimizer = make_adam(net.parameters(), lr=config.lr)
     batch = buffers.sample()
     x, y = batch.get(keys.OBS).clone(), batch.get(keys.NOISE_TARGET).flatten(1).clone()
@@ -222,7 +221,7 @@ def report(results: dict[str, float], settings: dict) -> str:
             "",
             f"The same update on a batch already in memory (no sampling): {r['ms_per_update_no_sampling']:.3f} ms; "
             f"`FlowDAgger.update` costs {r['ms_per_update'] / r['ms_per_update_no_sampling']:.2f}x that. "
-            f"The network alone (a copy of the noise policy's MLP, MSE, backward, the same fused Adam, plain tensors in memory): "
+            f"The network alone (the noise policy's MLP, MSE, backward, the same fused Adam, plain tensors in memory): "
             f"{r['ms_per_update_bare_torch']:.3f} ms; `FlowDAgger.update` costs {r['ms_per_update'] / r['ms_per_update_bare_torch']:.2f}x that floor.",
             "",
             f"Absolute times move with the machine's load (cores: {settings['cores']}, shared with other jobs when run here; one-minute load average "
@@ -440,6 +439,7 @@ def profile_session(episodes: int, *, eval_in_background: bool = True) -> dict:
         "create_s": created - start,
         "calls": {f"{scope}/{phase}": n for (scope, phase), n in sorted(clock.calls.items())},
         "updates": metrics["totals"]["updates"],
+        "ms_per_update_in_session": (phases["train"] + phases["buffer_sample"]) / max(1, metrics["totals"]["updates"]) * 1e3,
         "env_steps_train": metrics["totals"]["env_steps"],
         "episodes": episodes,
         "load_avg_start": load_avg_start,
@@ -569,7 +569,6 @@ def main() -> None:
     if not (args.session or args.session_only):
         return
     r = profile_session(args.episodes)
-    r["ms_per_update_in_session"] = (r["phases_s"]["train"] + r["phases_s"]["buffer_sample"]) / max(1, r["updates"]) * 1e3
     if args.baseline:  # the same session with its evaluations in this process (before they ran in the background)
         b = profile_session(args.episodes, eval_in_background=False)
         r["inline_eval_baseline"] = {k: b[k] for k in ("session_s", "simulate_s", "ratio_session_to_simulate", "base_sr", "adapted_sr")}

@@ -52,10 +52,15 @@ def cell_config(method: str, seed: int, runs: Path, episodes: int) -> Experiment
     )
 
 
+def cell_path(runs: Path, method: str, seed: int) -> Path:
+    """Where a finished (method, seed) cell's json lives."""
+    return runs / "cells" / f"{method}-s{seed}.json"
+
+
 def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
     from fdtorchrl.session import Session
 
-    cell = runs / "cells" / f"{method}-s{seed}.json"
+    cell = cell_path(runs, method, seed)
     if cell.is_file():
         return json.loads(cell.read_text())
     cfg = cell_config(method, seed, runs, episodes)
@@ -96,7 +101,7 @@ def keep_committed(runs: Path, rerun: list[str]) -> None:
         raise SystemExit(f"--keep-committed: no committed results at {path}")
     saved = json.loads(path.read_text())
     for c in saved["cells"]:
-        cell = runs / "cells" / f"{c['method']}-s{c['seed']}.json"
+        cell = cell_path(runs, c["method"], c["seed"])
         if c["method"] not in rerun and not cell.is_file():
             cell.parent.mkdir(parents=True, exist_ok=True)
             cell.write_text(json.dumps({**c, "kept_from": c.get("kept_from", saved["machine"]["date"])}))
@@ -110,16 +115,15 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
 
     from fdtorchrl import keys
     from fdtorchrl.generalist import task_evaluation
-    from fdtorchrl.policies import load_policy
-    from fdtorchrl.runs import load_noise_policy
+    from fdtorchrl.runs import load_run
 
-    tasks, rows = [TASK, *HELD_OUT_TASKS], {}
+    tasks, rows, n_eval = [TASK, *HELD_OUT_TASKS], {}, cell_config("flowdagger", 0, runs, episodes).eval_episodes
     for seed in seeds:
         cfg = cell_config("flowdagger", seed, runs, episodes)
         run = Path(cfg.run_dir)
         if not (run / "noise_policy.pt").is_file():
             continue
-        base, policy = load_policy(run / "base.pt").freeze(), load_noise_policy(run / "noise_policy.pt")
+        base, policy, _ = load_run(run)  # the noise policy checked against the run's base
         rows[seed] = {}
         for task in tasks:
             evaluation = task_evaluation(cfg, base, task)
@@ -132,13 +136,13 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
                 w = policy(TensorDict({keys.OBS: obs}, obs.shape[:1])).get(keys.NOISE)
             norms = w.flatten(1).pow(2).mean(1)
             rows[seed][task] = {"median": norms.median().item(), "max": norms.max().item(), "atypical": (norms > 3).double().mean().item()}
-        cell = runs / "cells" / f"flowdagger-s{seed}.json"
+        cell = cell_path(runs, "flowdagger", seed)
         if cell.is_file():  # the same run's success rates beside them
             saved = json.loads(cell.read_text())
             for task in tasks:
                 rows[seed][task]["sr"] = saved["in_dist_sr"] if task == TASK else saved["held_out"][task]
     lines = [
-        f"`flowdagger`'s noise policy after {episodes} episodes on {TASK}, at the 25 evaluation initial states of each task: "
+        f"`flowdagger`'s noise policy after {episodes} episodes on {TASK}, at the {n_eval} evaluation initial states of each task: "
         "median ||pi(s)||^2/d (N(0, I) draws: 1), in brackets the share above 3, then the run's success rate on that task "
         "(`prior_preservation.md`'s cell). The gated variants train the same network.",
         "", "| seed | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |", "|---|" + "---|" * len(tasks),
@@ -149,7 +153,7 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
 
 def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
     mean = statistics.mean
-    cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := runs / "cells" / f"{m}-s{s}.json").is_file()}
+    cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := cell_path(runs, m, s)).is_file()}
     frozen = {s: cells[("frozen", s)] for s in seeds if ("frozen", s) in cells}
     rows, lines = [], [
         f"Each method adapts the mt17 generalist base (its seed = the run's seed) on `{TASK}` for {episodes} episodes "
