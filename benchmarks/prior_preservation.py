@@ -5,6 +5,7 @@
     python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
     python benchmarks/prior_preservation.py --keep-committed --rerun flowdagger   # keep the committed cells but flowdagger's
     python benchmarks/prior_preservation.py --noise-norms                     # what the noise policy outputs on each task
+    python benchmarks/prior_preservation.py --reevaluate                      # held-out columns of older cells, seeded per task
 
 Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
 episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
@@ -37,6 +38,9 @@ from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
 
 TASK = "hammer-v3"
 GENERALIST_RUNS = "runs/benchmark-generalist-base"  # generalist_base.py's cells
+# how an adapted policy's held-out evaluation draws its noise (fdtorchrl.generalist.evaluate_tasks): since 2026-12-17 its generators
+# are seeded per task like the frozen base's, so a closed gate reproduces the frozen row's draws; before, they ran on from task to task
+SEEDING = "per task, as the frozen base"
 METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "flowdagger", "flowdagger_task", "flowdagger_density"]
 VARIANTS = {
     "flowdagger_task": ("flowdagger", {"steer_gate": "task", "gate_cond_dim": 17}),
@@ -58,8 +62,6 @@ def cell_path(runs: Path, method: str, seed: int) -> Path:
 
 
 def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
-    from fdtorchrl.session import Session
-
     cell = cell_path(runs, method, seed)
     if cell.is_file():
         return json.loads(cell.read_text())
@@ -75,23 +77,54 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
         in_dist, held, extra = res.pop(TASK), res, {}
     else:
         metrics = run_cell(cfg, log_line=f"{method} seed {seed}: ")
-        session = Session.open(cfg.run_dir)  # the adapted policy as the run left it
-        try:
-            held = evaluate_tasks(session.cfg, session.base, HELD_OUT_TASKS, actor=session.adapter.actor)
-        finally:
-            session.close()
-            del session
-            gc.collect()  # the session's evaluation envs (see fdtorchrl.generalist.evaluate_tasks)
+        held = held_out(cfg)
         in_dist = metrics["evaluations"][-1]["successes"]
         extra = {"base_sr": metrics["base_sr"], "wall_time_s": metrics["wall_time_s"], "totals": metrics["totals"]}
     out = {
         "method": method, "seed": seed, "in_dist_sr": sum(in_dist) / len(in_dist), "in_dist_successes": in_dist,
-        "held_out": {t: sum(v) / len(v) for t, v in held.items()}, "held_out_successes": held, **extra,
+        "held_out": {t: sum(v) / len(v) for t, v in held.items()}, "held_out_successes": held, "held_out_seeding": SEEDING, **extra,
     }
     cell.parent.mkdir(parents=True, exist_ok=True)
     cell.write_text(json.dumps(out))
     print(f"{method} seed {seed}: in-dist {out['in_dist_sr']:.2f}, held-out {statistics.mean(out['held_out'].values()):.2f}", flush=True)
     return out
+
+
+def held_out(cfg: ExperimentConfig) -> dict[str, list[bool]]:
+    """The held-out tasks' successes of the adapted policy a finished run left in ``cfg.run_dir``."""
+    from fdtorchrl.session import Session
+
+    session = Session.open(cfg.run_dir)
+    try:
+        return evaluate_tasks(session.cfg, session.base, HELD_OUT_TASKS, actor=session.adapter.actor)
+    finally:
+        session.close()
+        del session
+        gc.collect()  # the session's evaluation envs (see fdtorchrl.generalist.evaluate_tasks)
+
+
+def reevaluate(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
+    """Evaluate the held-out tasks again for finished cells evaluated before ``SEEDING`` (a cell whose run
+    directory is gone, kept from committed results, is run again whole); the in-distribution result stays."""
+    for seed in seeds:
+        for method in methods:
+            cell = cell_path(runs, method, seed)
+            if method == "frozen" or not cell.is_file():
+                continue
+            saved = json.loads(cell.read_text())
+            if saved.get("held_out_seeding") == SEEDING:
+                continue
+            cfg = cell_config(method, seed, runs, episodes)
+            if not (Path(cfg.run_dir) / "metrics.json").is_file():
+                cell.unlink()
+                run_one(method, seed, runs, episodes)
+                continue
+            held = held_out(cfg)
+            saved.update(held_out={t: sum(v) / len(v) for t, v in held.items()}, held_out_successes=held, held_out_seeding=SEEDING,
+                         held_out_before={"held_out": saved["held_out"], "seeding": saved.get("held_out_seeding", "the actor's own generators, carried from task to task")})
+            cell.write_text(json.dumps(saved))
+            print(f"{method} seed {seed}: held-out {statistics.mean(saved['held_out'].values()):.2f} "
+                  f"(was {statistics.mean(saved['held_out_before']['held_out'].values()):.2f})", flush=True)
 
 
 def keep_committed(runs: Path, rerun: list[str]) -> None:
@@ -183,6 +216,13 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
     if kept:
         lines.append("Cells kept from earlier committed results (not re-run): " + ", ".join(
             f"{m} seed(s) {', '.join(str(s) for (mm, s), c in sorted(cells.items()) if mm == m and c.get('kept_from') == d)} ({d})" for m, d in kept) + ".")
+    older = sorted(f"{m} seed {s}" for (m, s), c in cells.items() if m != "frozen" and c.get("held_out_seeding") != SEEDING)
+    if older:
+        lines.append("Held-out columns evaluated before per-task seeding (the adapted policy's generators ran on from task to task, so a closed "
+                     f"gate did not reproduce the frozen row's draws): {', '.join(older)}.")
+    else:
+        lines.append("Every held-out evaluation seeds the policy's generators per task as the frozen base's are seeded, so where a gate is closed "
+                     "it draws exactly the frozen row's noise.")
     n_done, n_all = len(cells), len(methods) * len(seeds)
     if n_done < n_all:
         lines.append(f"**Coverage: {n_done} of {n_all} (method, seed) cells finished**; the rest did not run before the deadline.")
@@ -200,6 +240,7 @@ def main() -> None:
     p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task (prior_preservation_noise.md)")
     p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
     p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
+    p.add_argument("--reevaluate", action="store_true", help="evaluate the held-out tasks again where a finished cell predates per-task seeding")
     args = p.parse_args()
     quiet()
     torch.set_num_threads(1)
@@ -208,7 +249,9 @@ def main() -> None:
         return noise_norms(runs, args.seeds, args.episodes)
     if args.keep_committed:
         keep_committed(runs, args.rerun)
-    if not args.table_only:
+    if args.reevaluate:
+        reevaluate(runs, args.methods, args.seeds, args.episodes)
+    elif not args.table_only:
         for seed in args.seeds:
             for method in args.methods:
                 run_one(method, seed, runs, args.episodes)

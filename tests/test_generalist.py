@@ -114,6 +114,47 @@ def test_held_out_evaluation_builds_each_tasks_conditioned_env(cache):
     assert task_env(cfg).conditioning == tuple(ts.one_hot("push-v3").tolist())
 
 
+def test_held_out_evaluation_draws_the_frozen_bases_noise_in_any_task_order(cache):
+    from fdtorchrl.generalist import base_actor
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    cfg = ExperimentConfig(task="drawer-close-v3", base=tiny_generalist(), max_episode_steps=8, eval_episodes=2, cache_dir=str(cache), progress=False)
+    base = load_or_pretrain(cfg.base, cache_dir=cache, progress=False)
+    ts = cfg.base.task_set
+    drawer = torch.cat([torch.zeros(3, 39), ts.one_hot("drawer-close-v3").expand(3, -1)], -1)
+    gen = torch.Generator().manual_seed(123)  # not the evaluation's seed: evaluate_tasks reseeds it per task
+    gated = SteeredPolicy(base, GatedNoise(StandardNormalNoise(base.noise_shape, generator=gen), ConstantNoise(), ConditioningGate(2).fit(drawer)))
+    before = gen.get_state()
+
+    def noise_of(actor, tasks):  # every noise the actor wrote on push, in order
+        seen = []
+
+        class Recorder(torch.nn.Module):
+            in_keys, out_keys = actor.in_keys, actor.out_keys
+
+            def __init__(self):
+                super().__init__()
+                self.inner = actor
+
+            def forward(self, td):
+                td = self.inner(td)
+                if self.task == "push-v3":
+                    seen.append(td.get(keys.NOISE).clone())
+                return td
+
+        rec = Recorder()
+        for task in tasks:
+            rec.task = task
+            evaluate_tasks(cfg, base, [task], actor=rec)
+        return torch.cat(seen)
+
+    alone, after_drawer = noise_of(gated, ["push-v3"]), noise_of(gated, ["drawer-close-v3", "push-v3"])
+    frozen = noise_of(base_actor(base, cfg.eval_seed), ["push-v3"])
+    assert frozen.shape[0] >= 2 and torch.equal(alone, after_drawer)  # the order of the tasks does not move the draws
+    assert torch.equal(alone, frozen)  # the closed gate: the frozen base's own draws, not the actor's generator's
+    assert torch.equal(gen.get_state(), before)  # and the actor's generator is put back
+
+
 def test_scripted_expert_ignores_the_conditioning():
     from fdtorchrl.operators.scripted import MetaWorldExpert
 
