@@ -66,10 +66,11 @@ def main() -> None:
     hammer = rows.get("hammer-v3", {}).get("sr", float("nan"))
     summary = {"adapt_in_band": len(in_band), "adapt_tasks": len(adapt), "hammer_sr": hammer, "held_out_mean": held_mean}
     lines = [
-        f"Generalist base `{args.tasks}`: flow matching, width {base_cfg.hidden}, depth {base_cfg.depth}, {base_cfg.steps} steps, "
-        f"observation + {len(ts.tasks)}-d task one-hot, tasks sampled equally, action noise {base_cfg.action_noise}; "
+        f"Generalist base `{args.tasks}`: flow matching, width {base_cfg.hidden}, depth {base_cfg.depth}, {base_cfg.steps} gradient steps, "
+        f"observation + {len(ts.tasks)}-d task one-hot, tasks sampled equally; `demos`: the task's scripted demos, their actions perturbed by "
+        f"Gaussian noise of std {base_cfg.action_noise}; "
         f"{args.episodes} evaluation episodes per task (initial-state seeds {args.eval_seed}..{args.eval_seed + args.episodes - 1}), "
-        f"base seeds {args.seeds}; pretraining {', '.join(f'{s}: {v:.0f} s' for s, v in pretrain_s.items())} (0 s: cached).",
+        f"base seeds {args.seeds}; pretraining {', '.join(f'{s}: {v:.0f} s' for s, v in pretrain_s.items())} (0 s: read from the cache).",
         "",
         "| task | role | demos | SR (mean) | per seed |",
         "|---|---|---|---|---|",
