@@ -24,9 +24,9 @@ from tensordict.nn import TensorDictModuleBase
 from _common import finished_run
 from fdtorchrl import keys
 from fdtorchrl.algorithms.dsrl import DSRLConfig
-from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.noise_space import NoiseSpaceGym
 from fdtorchrl.evaluation import Evaluation
+from fdtorchrl.experiment import task_env
 from fdtorchrl.io import atomic_json_dump
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -60,8 +60,8 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
     torch.set_num_threads(cfg.torch_threads)
     run_dir.mkdir(parents=True, exist_ok=True)
     base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=False)
-    evaluation = Evaluation(TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps), base, episodes=cfg.eval_episodes, seed=cfg.eval_seed,
-                            execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)  # the session's own evaluation
+    evaluation = Evaluation(task_env(cfg), base, episodes=cfg.eval_episodes, seed=cfg.eval_seed,
+                            execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)  # the session's own evaluation (conditioned for a generalist base)
 
     def eval_point(actor, episode: int) -> dict:
         res = evaluation.run(actor)
@@ -69,7 +69,8 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
 
     base_eval = eval_point(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed))), 0)
     dsrl = DSRLConfig(**cfg.algo)
-    env = NoiseSpaceGym(cfg.task, base, execute_steps=cfg.execute_steps, bound=dsrl.bound, reward=dsrl.reward, max_episode_steps=cfg.max_episode_steps, normalize_obs=True)
+    env = NoiseSpaceGym(cfg.task, base, execute_steps=cfg.execute_steps, bound=dsrl.bound, reward=dsrl.reward, max_episode_steps=cfg.max_episode_steps, normalize_obs=True,
+                        conditioning=cfg.base_conditioning())
     model = SAC(
         "MlpPolicy", env, learning_rate=dsrl.lr, buffer_size=dsrl.capacity, learning_starts=dsrl.learning_starts, batch_size=dsrl.batch_size,
         tau=dsrl.tau, gamma=dsrl.gamma, train_freq=(1, "episode"), gradient_steps=dsrl.updates_per_episode, ent_coef="auto",

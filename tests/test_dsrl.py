@@ -1,4 +1,5 @@
 """DSRL's noise-space env and the transitions DSRL derives from ordinary rollouts."""
+import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
@@ -54,6 +55,22 @@ def test_chunk_transitions_match_the_noise_space_env(reward):
     torch.testing.assert_close(derived.get(keys.OBS), direct.get(keys.OBS))
     for key in (keys.OBS, keys.REWARD, keys.DONE, keys.TRUNCATED):
         torch.testing.assert_close(derived.get((keys.NEXT, key)), direct.get((keys.NEXT, key)))
+
+
+def test_gym_noise_space_env_appends_the_conditioning_the_base_reads():
+    from fdtorchrl.envs.noise_space import NoiseSpaceGym
+
+    torch.manual_seed(0)
+    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=41, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
+    seen = []
+    sample = base.sample
+    base.sample = lambda obs, noise: seen.append(obs.clone()) or sample(obs, noise)
+    env = NoiseSpaceGym("assembly-v3", base, max_episode_steps=16, conditioning=[0.0, 1.0])
+    obs, _ = env.reset(seed=5)
+    assert env.observation_space.shape == (41,) and env.observation_space.contains(obs) and obs[-2:].tolist() == [0.0, 1.0]
+    obs, *_ = env.step(np.zeros(16, dtype=np.float32))
+    assert obs.shape == (41,) and obs[-2:].tolist() == [0.0, 1.0]
+    assert len(seen) == 1 and seen[0].shape == (1, 41) and seen[0][0, -2:].tolist() == [0.0, 1.0]
 
 
 def test_gym_noise_space_env_gives_the_same_transitions():

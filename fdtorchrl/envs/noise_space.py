@@ -100,23 +100,33 @@ class NoiseSpaceGym(gym.Env):
     actions on a :class:`~fdtorchrl.envs.metaworld.MetaWorldTask`, stopping at a
     done, with the reward summed over the executed steps (``"success"``: 1 on
     success). With ``normalize_obs`` the observations are passed through the
-    base's own normaliser (what our DSRL's networks see first).
+    base's own normaliser (what our DSRL's networks see first). ``conditioning`` (a generalist
+    base's task one-hot, any vector) is appended to every observation, as
+    :class:`~fdtorchrl.envs.conditioning.AppendConditioning` appends it to a TorchRL env's.
     """
 
     metadata: dict = {"render_modes": []}
 
-    def __init__(self, task: str, base: GenerativePolicy, *, execute_steps: int = 4, bound: float = 1.5, reward: str = "success", max_episode_steps: int = 300, normalize_obs: bool = False):
+    def __init__(self, task: str, base: GenerativePolicy, *, execute_steps: int = 4, bound: float = 1.5, reward: str = "success", max_episode_steps: int = 300,
+                 normalize_obs: bool = False, conditioning=None):
         from fdtorchrl.envs.metaworld import MetaWorldTask
 
         if reward not in ("success", "dense"):
             raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
         self.task = MetaWorldTask(task, max_episode_steps=max_episode_steps)
         self.base, self.execute_steps, self.reward, self.normalize_obs = base, execute_steps, reward, normalize_obs
+        self.conditioning = None if conditioning is None else torch.as_tensor(conditioning, dtype=torch.float32).flatten().numpy()
         d = base.noise_shape[0] * base.noise_shape[1]
-        self.observation_space = self.task.observation_space
+        space = self.task.observation_space
+        if self.conditioning is not None:
+            space = gym.spaces.Box(np.concatenate([space.low, self.conditioning]), np.concatenate([space.high, self.conditioning]), dtype=space.dtype)
+        self.observation_space = space
         self.action_space = gym.spaces.Box(-bound, bound, (d,), np.float32)
         self._obs: np.ndarray | None = None
         self.env_steps = 0  # env steps executed so far
+
+    def _conditioned(self, obs: np.ndarray) -> np.ndarray:
+        return obs if self.conditioning is None else np.concatenate([obs, self.conditioning.astype(obs.dtype)])
 
     def _out(self, obs: np.ndarray) -> np.ndarray:
         if not self.normalize_obs:
@@ -126,7 +136,8 @@ class NoiseSpaceGym(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self._obs, info = self.task.reset(seed=seed)
+        obs, info = self.task.reset(seed=seed)
+        self._obs = self._conditioned(obs)
         return self._out(self._obs), info
 
     @torch.no_grad()
@@ -135,7 +146,8 @@ class NoiseSpaceGym(gym.Env):
         chunk = self.base.sample(torch.from_numpy(self._obs)[None], noise)[0, : self.execute_steps].clamp(-1.0, 1.0).numpy()
         total, terminated, truncated, info = 0.0, False, False, {}
         for a in chunk:
-            self._obs, r, terminated, truncated, info = self.task.step(a)
+            obs, r, terminated, truncated, info = self.task.step(a)
+            self._obs = self._conditioned(obs)
             self.env_steps += 1
             total += float(info["success"][0]) if self.reward == "success" else r
             if terminated or truncated:
