@@ -31,6 +31,7 @@ from pathlib import Path
 import torch
 
 from _common import quiet, run_cell, write
+from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
 from fdtorchrl.envs.conditioning import HELD_OUT_TASKS
 from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.generalist import evaluate_tasks
@@ -176,8 +177,9 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
                 rows[seed][task]["sr"] = saved["in_dist_sr"] if task == TASK else saved["held_out"][task]
     lines = [
         f"`flowdagger`'s noise policy after {episodes} episodes on {TASK}, at the {n_eval} evaluation initial states of each task: "
-        "median ||pi(s)||^2/d (N(0, I) draws: 1), in brackets the share above 3, then the run's success rate on that task "
-        "(`prior_preservation.md`'s cell). The gated variants train the same network.",
+        "median ||pi(s)||^2/d (d: the noise's dimension, H x A; N(0, I) draws give 1, and 3 is the old typicality filter's bound), in brackets the "
+        "share above 3, then the run's success rate on that task (`prior_preservation.md`'s cell). The gated variants train this same network on "
+        "the same corrections; their gate decides where it is used.",
         "", "| seed | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |", "|---|" + "---|" * len(tasks),
         *(f"| {seed} | " + " | ".join(f"{r[t]['median']:.2f} ({r[t]['atypical']:.0%}), SR {r[t]['sr']:.2f}" if "sr" in r[t] else f"{r[t]['median']:.2f} ({r[t]['atypical']:.0%})" for t in tasks) + " |" for seed, r in rows.items()),
     ]
@@ -191,8 +193,11 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
     rows, lines = [], [
         f"Each method adapts the mt17 generalist base (its seed = the run's seed) on `{TASK}` for {episodes} episodes "
         f"(SFT: {episodes} scripted demos), then is evaluated on {TASK} and on the 5 held-out tasks, 25 fixed episodes each "
-        "(the frozen base's initial states); means over the seeds that finished. Δ: held-out mean minus the frozen base's, same seed. "
-        "FlowDAgger's noise policy is deployed on the held-out tasks too; `_task` and `_density` gate it (prior-preserving steering).",
+        "(the frozen base's initial states); means over the seeds that finished. In-dist SR (Δ): the SR on the adapted task and its change from "
+        "the frozen base's, same seed; Δ vs base: held-out mean minus the frozen base's, same seed. "
+        "FlowDAgger's noise policy is deployed on the held-out tasks too; `_task` and `_density` gate it (prior-preserving steering): `_task` steers only "
+        f"where the observation's 17-d task one-hot is a corrected task's, `_density` only within {FlowDAggerConfig().gate_radius} RMS standard deviations "
+        "(of the base's observation statistics) of a corrected state, blending back to N(0, I) by twice that.",
         "",
         "| method | seeds | in-dist SR (Δ) | " + " | ".join(t.removesuffix("-v3") for t in HELD_OUT_TASKS) + " | held-out mean | Δ vs base |",
         "|---|---|---|" + "---|" * len(HELD_OUT_TASKS) + "---|---|",
