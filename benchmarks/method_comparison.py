@@ -294,12 +294,18 @@ def generalist(args) -> None:
     mean = statistics.mean
     methods = [m for m in args.methods if any((t, m) in cells for t in tasks)]
     covered = [t for t in tasks if any((t, m) in cells for m in methods)]
-    base_sr = {t: mean(r["base_sr"] for m in methods for r in cells.get((t, m), [])) for t in covered}
+    per_seed = {t: {} for t in covered}  # every run of a seed evaluates the same base on the same episodes
+    for (t, _), runs in cells.items():
+        for r in runs:
+            per_seed.setdefault(t, {}).setdefault(r["seed"], []).append(r["base_sr"])
+    base_sr = {t: mean(mean(v) for v in per_seed[t].values()) for t in covered}  # each seed counts once, however many methods ran it
     n_cells, n_all = sum(len(v) for v in cells.values()), len(tasks) * len(args.methods) * len(seeds)
     lines = [
         f"Every method adapts the same frozen `{args.base}` generalist base (base seed = run seed) on each task from {episodes} episodes "
         f"(SFT: {episodes} scripted demos), {eval_episodes} fixed evaluation episodes; success rate after adaptation, mean over the seeds that finished "
-        f"(in brackets when fewer than {len(seeds)}).",
+        f"(in brackets when fewer than {len(seeds)}). `base`: the frozen base's SR, mean over the seeds that ran. `flowdagger` is the library's "
+        "default (every inverted target kept, `max_noise_sq_norm=None`); `flowdagger_drop3` drops targets with ||w*||^2/d > 3, the default before "
+        "2026-12-17. Per-seed values: the json's `cells[].runs`.",
         "",
         f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {len(args.methods)} methods x seeds {seeds}); `-`: not run.",
         "",
@@ -315,11 +321,12 @@ def generalist(args) -> None:
         lines.append(f"| {t} | {base_sr[t]:.2f} | " + " | ".join(row) + " |")
     gain = {m: [r["gain"] for t in covered for r in cells.get((t, m), [])] for m in methods}
     lines.append("| **mean gain over own base** | | " + " | ".join(f"{mean(g):+.2f} ({len(g)} runs)" if g else "-" for g in gain.values()) + " |")
-    shared = [t for t in covered if all((t, m) in cells for m in methods)]
-    if shared:
-        lines += ["", f"On the {len(shared)} task(s) every shown method covers ({', '.join(shared)}), mean SR: "
-                  + ", ".join(f"{m} {mean(r['adapted_sr'] for t in shared for r in cells[(t, m)]):.2f}" for m in methods)
-                  + f" (base {mean(base_sr[t] for t in shared):.2f})."]
+    runs_of = {m: {(t, r["seed"]): r for (t, mm), rs in cells.items() if mm == m for r in rs} for m in methods}
+    common = sorted(set.intersection(*(set(v) for v in runs_of.values()))) if methods else []
+    if common:  # paired: the (task, seed) cells every shown method ran
+        lines += ["", f"On the {len(common)} (task, seed) cells every shown method ran ({len({t for t, _ in common})} tasks), mean SR: "
+                  + ", ".join(f"{m} {mean(runs_of[m][c]['adapted_sr'] for c in common):.2f}" for m in methods)
+                  + f" (base {mean(runs_of[methods[0]][c]['base_sr'] for c in common):.2f})."]
     if "flowdagger" in methods:  # where it ranks: against each method on the (task, seed) cells both ran
         by_seed = {k: {(t, r["seed"]): r["gain"] for (t, m), rs in cells.items() if m == k for r in rs} for k in methods}
         pairs = []
@@ -331,8 +338,10 @@ def generalist(args) -> None:
                 tied = sum(by_seed["flowdagger"][c] == by_seed[other][c] for c in both)
                 pairs.append(f"| {other} | {len(both)} ({len({t for t, _ in both})} tasks) | {fd:+.2f} | {ot:+.2f} | {fd - ot:+.2f} | {ahead} / {tied} / {len(both) - ahead - tied} |")
         if pairs:
-            lines += ["", "FlowDAgger against each method on the (task, seed) cells both ran (mean gain over the base):", "",
-                      "| method | paired cells | flowdagger | method | difference | flowdagger ahead / tied / behind |", "|---|---|---|---|---|---|", *pairs]
+            lines += ["", "FlowDAgger against each baseline on the (task, seed) cells both ran: mean gain over the base, their difference "
+                      "(flowdagger minus baseline), and in how many cells FlowDAgger's adapted SR is above, equal to or below the baseline's "
+                      "(one evaluation episode is 0.04 of SR; 25-episode SRs near 0.5 are ±0.1):", "",
+                      "| baseline | paired cells | flowdagger gain | baseline gain | difference | flowdagger above / equal / below |", "|---|---|---|---|---|---|", *pairs]
     payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "coverage": {"cells": n_cells, "of": n_all},
                "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
     if covered:
