@@ -294,11 +294,9 @@ def generalist(args) -> None:
     mean = statistics.mean
     methods = [m for m in args.methods if any((t, m) in cells for t in tasks)]
     covered = [t for t in tasks if any((t, m) in cells for m in methods)]
-    per_seed = {t: {} for t in covered}  # every run of a seed evaluates the same base on the same episodes
-    for (t, _), runs in cells.items():
-        for r in runs:
-            per_seed.setdefault(t, {}).setdefault(r["seed"], []).append(r["base_sr"])
-    base_sr = {t: mean(mean(v) for v in per_seed[t].values()) for t in covered}  # each seed counts once, however many methods ran it
+    runs_of = {m: {(t, r["seed"]): r for (t, mm), rs in cells.items() if mm == m for r in rs} for m in methods}
+    base_of = {c: r["base_sr"] for m in methods for c, r in runs_of[m].items()}  # every run of a (task, seed) evaluates the same base on the same episodes
+    base_sr = {t: mean(v for (tt, _), v in base_of.items() if tt == t) for t in covered}  # each seed counts once, however many methods ran it
     n_cells, n_all = sum(len(v) for v in cells.values()), len(tasks) * len(args.methods) * len(seeds)
     lines = [
         f"Every method adapts the same frozen `{args.base}` generalist base (base seed = run seed) on each task from {episodes} episodes "
@@ -321,14 +319,13 @@ def generalist(args) -> None:
         lines.append(f"| {t} | {base_sr[t]:.2f} | " + " | ".join(row) + " |")
     gain = {m: [r["gain"] for t in covered for r in cells.get((t, m), [])] for m in methods}
     lines.append("| **mean gain over own base** | | " + " | ".join(f"{mean(g):+.2f} ({len(g)} runs)" if g else "-" for g in gain.values()) + " |")
-    runs_of = {m: {(t, r["seed"]): r for (t, mm), rs in cells.items() if mm == m for r in rs} for m in methods}
     common = sorted(set.intersection(*(set(v) for v in runs_of.values()))) if methods else []
     if common:  # paired: the (task, seed) cells every shown method ran
         lines += ["", f"On the {len(common)} (task, seed) cells every shown method ran ({len({t for t, _ in common})} tasks), mean SR: "
                   + ", ".join(f"{m} {mean(runs_of[m][c]['adapted_sr'] for c in common):.2f}" for m in methods)
                   + f" (base {mean(runs_of[methods[0]][c]['base_sr'] for c in common):.2f})."]
     if "flowdagger" in methods:  # where it ranks: against each method on the (task, seed) cells both ran
-        by_seed = {k: {(t, r["seed"]): r["gain"] for (t, m), rs in cells.items() if m == k for r in rs} for k in methods}
+        by_seed = {m: {c: r["gain"] for c, r in runs_of[m].items()} for m in methods}
         pairs = []
         for other in [m for m in methods if m != "flowdagger"]:
             both = sorted(by_seed["flowdagger"].keys() & by_seed[other].keys())

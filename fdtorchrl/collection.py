@@ -22,6 +22,7 @@ updates, so its next episode may start on weights one update old.
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
 from typing import Any, Callable, Iterator, Sequence
 
 import torch
@@ -67,6 +68,22 @@ def generators(obj: Any) -> list[torch.Generator]:
         elif isinstance(o, dict):
             stack.extend(o.values())
     return found
+
+
+@contextmanager
+def generators_kept(obj: Any) -> Iterator[list[torch.Tensor]]:
+    """Run the block, then put back every generator :func:`generators` finds in ``obj`` and torch's global one.
+
+    Yields the states the generators had on entry (what a checkpoint of the block's draws needs).
+    """
+    gens = generators(obj)
+    states = [g.get_state() for g in gens]
+    try:
+        with torch.random.fork_rng(devices=[]):
+            yield states
+    finally:
+        for g, state in zip(gens, states):
+            g.set_state(state)
 
 
 def reseed(obj: Any, seed: int) -> int:

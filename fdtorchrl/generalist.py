@@ -11,7 +11,7 @@ import gc
 
 import torch
 
-from fdtorchrl.collection import generators, reseed
+from fdtorchrl.collection import generators_kept, reseed
 from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.experiment import ExperimentConfig, task_env
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
@@ -39,30 +39,22 @@ def evaluate_tasks(
 ) -> dict[str, list[bool]]:
     """Each task's evaluation successes of ``actor`` (default: the frozen base, :func:`base_actor`), one env at a time.
 
-    Every task starts from the same random state: the frozen base draws its noise from a
-    fresh generator seeded with the evaluation's seed; a given ``actor`` has its generators
-    (:func:`~fdtorchrl.collection.reseed`, the first one with that very seed) and torch's
-    global one seeded the same way, and put back afterwards. A task's result therefore does
-    not depend on which tasks were evaluated before it, and an actor that leaves the base's
-    N(0, I) draw alone (a closed prior-preserving gate) gets exactly the frozen base's draws.
+    Every task starts from the same random state: the policy's generators
+    (:func:`~fdtorchrl.collection.reseed`, the first one with the evaluation's seed, as the
+    frozen base's is) and torch's global one are seeded per task, and put back afterwards.
+    A task's result therefore does not depend on which tasks were evaluated before it, and
+    an actor that leaves the base's N(0, I) draw alone (a closed prior-preserving gate)
+    gets exactly the frozen base's draws.
     """
     out = {}
     for task in tasks:
         evaluation = task_evaluation(cfg, base, task, episodes=episodes, seed=seed)
         try:
-            if actor is None:
-                out[task] = list(evaluation.run(base_actor(base, evaluation.seed)).successes)
-                continue
-            gens = generators(actor)
-            states = [g.get_state() for g in gens]
-            try:
-                with torch.random.fork_rng(devices=[]):
-                    torch.manual_seed(evaluation.seed)
-                    reseed(actor, evaluation.seed)
-                    out[task] = list(evaluation.run(actor).successes)
-            finally:
-                for g, state in zip(gens, states):
-                    g.set_state(state)
+            policy = actor if actor is not None else base_actor(base, evaluation.seed)
+            with generators_kept(policy):
+                torch.manual_seed(evaluation.seed)
+                reseed(policy, evaluation.seed)
+                out[task] = list(evaluation.run(policy).successes)
         finally:
             evaluation.close()
             del evaluation

@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
-from fdtorchrl.collection import episodes, generators, make_collector, model_path, sync_weights
+from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.data.storage import check_buffers
@@ -311,12 +311,8 @@ class Session:
         moves the draws of the adaptation episodes, wherever it runs. Until it finishes, its weights and generator
         states are part of every checkpoint (:attr:`pending_evals`).
         """
-        gens = generators(actor)
-        states = [g.get_state() for g in gens]
-        with torch.random.fork_rng(devices=[]):  # nor torch's global generator
+        with generators_kept(actor) as states:  # and torch's global generator
             self.evaluation.submit(on_device(actor, self.device), episode)
-        for g, st in zip(gens, states):
-            g.set_state(st)
         if episode in self.evaluation.pending:  # in-process it is already done: nothing to keep
             # a copy (training goes on) of every tensor but the frozen base's: the checkpoint holds the base once, by its fingerprint
             weights = {k: v.detach().to("cpu", copy=True) for k, v in self._trained_tensors(actor).items()}

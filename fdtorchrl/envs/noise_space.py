@@ -115,9 +115,9 @@ class NoiseSpaceGym(gym.Env):
             raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
         self.task = MetaWorldTask(task, max_episode_steps=max_episode_steps)
         self.base, self.execute_steps, self.reward, self.normalize_obs = base, execute_steps, reward, normalize_obs
-        self.conditioning = None if conditioning is None else torch.as_tensor(conditioning, dtype=torch.float32).flatten().numpy()
         d = base.noise_shape[0] * base.noise_shape[1]
         space = self.task.observation_space
+        self.conditioning = None if conditioning is None else np.asarray(conditioning, dtype=space.dtype).ravel()
         if self.conditioning is not None:
             space = gym.spaces.Box(np.concatenate([space.low, self.conditioning]), np.concatenate([space.high, self.conditioning]), dtype=space.dtype)
         self.observation_space = space
@@ -126,7 +126,7 @@ class NoiseSpaceGym(gym.Env):
         self.env_steps = 0  # env steps executed so far
 
     def _conditioned(self, obs: np.ndarray) -> np.ndarray:
-        return obs if self.conditioning is None else np.concatenate([obs, self.conditioning.astype(obs.dtype)])
+        return obs if self.conditioning is None else np.concatenate([obs, self.conditioning])
 
     def _out(self, obs: np.ndarray) -> np.ndarray:
         if not self.normalize_obs:
