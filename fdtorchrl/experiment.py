@@ -156,13 +156,15 @@ def lift_config(**fields) -> ExperimentConfig:
     clean chunks are reachable only from atypical noise (median ``||w*||^2 / d`` 15-90) and
     FlowDAgger lost SR; from 60 the clean chunk sits at typical noise (median 0.25, 98% kept)
     while the base, as noisy as its demos, still fails often (benchmarks/README.md, "Lift DDIM").
-    The expert takes over at an action gap of 1.5 (a gripper command of the wrong sign
-    alone is a gap of 2; at MetaWorld's 0.5 the expert held 91% of the steps of a 5-demo
-    base's episodes); 15 evaluation rollouts, as in the paper's Lift figure.
+    The expert takes over at an action gap of 1.0 (a gripper command of the wrong sign alone
+    is a gap of 2). At 1.5 it corrected fewer episodes and steps, and on the states it reached
+    by itself the noise policy learnt from them stayed farther from the expert: on tuning
+    seeds FlowDAgger gained +0.00-0.03 after 50 episodes at 1.5 and +0.23-0.30 at 1.0
+    (benchmarks/README.md, "Lift DDIM"). 15 evaluation rollouts, as in the paper's Lift figure.
     """
     horizon = fields.pop("max_episode_steps", 80)
     base = fields.pop("base", PretrainConfig(task="Lift", family="ddim", num_demos=60, action_noise=0.4, max_episode_steps=horizon))
-    settings = dict(task="Lift", max_episode_steps=horizon, base=base, disagreement_threshold=1.5, eval_episodes=15, eval_every=5)
+    settings = dict(task="Lift", max_episode_steps=horizon, base=base, disagreement_threshold=1.0, eval_episodes=15, eval_every=5)
     return ExperimentConfig(**{**settings, **fields})
 
 
