@@ -14,11 +14,12 @@ RESULTS = Path(__file__).parent / "results"
 NOT_RESULT_SETTINGS = ("run_dir", "progress", "logger", "persist")  # settings a finished run may differ in and still count
 
 
-def machine() -> dict:
+def machine(threads: int | None = None) -> dict:
+    """Where a result ran; ``threads``: the torch threads its runs used, when not this process's."""
     return {
         "cpu": platform.processor() or platform.machine(),
         "cores": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": torch.get_num_threads() if threads is None else threads,
         "python": platform.python_version(),
         "torch": torch.__version__,
         "platform": platform.platform(),
@@ -26,10 +27,11 @@ def machine() -> dict:
     }
 
 
-def write(name: str, payload: dict, markdown: str) -> None:
+def write(name: str, payload: dict, markdown: str, *, threads: int | None = None) -> None:
+    """``benchmarks/results/{name}.{json,md}``; ``threads`` as :func:`machine` takes it (a table read back from run directories)."""
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / f"{name}.json").write_text(json.dumps({"machine": machine(), **payload}, indent=2, default=str))
-    m = machine()
+    m = machine(threads)
+    (RESULTS / f"{name}.json").write_text(json.dumps({"machine": m, **payload}, indent=2, default=str))
     header = f"Machine: {m['cores']} cores ({m['cpu']}), torch {m['torch']} ({m['torch_threads']} threads), Python {m['python']}, {m['date']}.\n\n"
     (RESULTS / f"{name}.md").write_text(header + markdown + "\n")
     print(header + markdown)

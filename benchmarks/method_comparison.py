@@ -281,6 +281,7 @@ def generalist(args) -> None:
     seeds, episodes, eval_episodes = args.seeds or [0, 1, 2], args.episodes or 50, args.eval_episodes
     quiet()
     cells: dict[tuple[str, str], list[dict]] = {}
+    threads: set[int] = set()  # what the cells ran with (read back with --available, this process never set it)
     order = [(seed, task, method) for seed in seeds for task in tasks for method in args.methods]  # seed 0 across tasks first
     for n, (seed, task, method) in enumerate(order, 1):
         algorithm, algo = VARIANTS.get(method, (method, {}))
@@ -291,6 +292,7 @@ def generalist(args) -> None:
         m = finished_run(cfg) if args.available else run_method(cfg, log_line=f"[{n}/{len(order)}] {task} {method} seed {seed}: ")
         if m is not None:
             cells.setdefault((task, method), []).append(m)
+            threads.add(cfg.torch_threads)
     mean = statistics.mean
     methods = [m for m in args.methods if any((t, m) in cells for t in tasks)]
     covered = [t for t in tasks if any((t, m) in cells for m in methods)]
@@ -344,7 +346,7 @@ def generalist(args) -> None:
     if covered:
         plot_curves(cells, covered, RESULTS / "method_comparison_generalist_curves.png")
         lines += ["", "Learning curves: `method_comparison_generalist_curves.png` (mean over the seeds that finished, min/max shaded)."]
-    write("method_comparison_generalist", payload, "\n".join(lines))
+    write("method_comparison_generalist", payload, "\n".join(lines), threads=threads.pop() if len(threads) == 1 else None)
 
 
 if __name__ == "__main__":
