@@ -46,6 +46,12 @@ def quiet() -> None:
     warnings.filterwarnings("ignore")  # benchmark tables only
 
 
+def cell_threads(runs) -> int | None:
+    """The torch threads every one of ``runs`` (their metrics) ran with, ``None`` if they differ or none is given."""
+    threads = {m["settings"].get("torch_threads") for m in runs}
+    return threads.pop() if len(threads) == 1 else None
+
+
 def finished_run(cfg) -> dict | None:
     """The metrics in ``cfg.run_dir`` if that run finished with the same settings (``NOT_RESULT_SETTINGS`` aside)."""
     done = Path(cfg.run_dir) / "metrics.json"

@@ -21,7 +21,7 @@ import json
 from pathlib import Path
 from statistics import mean
 
-from _common import RESULTS, finished_run, quiet, run_cell, write
+from _common import RESULTS, cell_threads, finished_run, quiet, run_cell, write
 from fdtorchrl.experiment import ExperimentConfig, lift_config
 
 #: columns: name -> (algorithm, overrides of lift_config's algo settings)
@@ -89,6 +89,7 @@ def main() -> None:
     quiet()
     results: dict[str, dict] = {}
     missing: list[str] = []
+    cells: list[dict] = []
     for seed in seeds:
         for method in args.methods:
             cfg = cell_config(method, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, seed=seed, runs=args.runs)
@@ -96,6 +97,7 @@ def main() -> None:
             if m is None:
                 missing.append(f"{method} seed {seed}")
                 continue
+            cells.append(m)
             results.setdefault(method, {"runs": []})["runs"].append(
                 {k: m[k] for k in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s", "algo_config")}
             )
@@ -138,7 +140,7 @@ def main() -> None:
         lines += ["", f"**Partial table**: not finished when it was written: {', '.join(missing)}."]
     name = "lift_ddim_quick" if args.quick else "lift_ddim"
     plot({k: [x["evaluations"] for x in r["runs"]] for k, r in results.items()}, RESULTS / f"{name}.png", eval_episodes)
-    write(name, {"results": results}, "\n".join(lines))
+    write(name, {"results": results}, "\n".join(lines), threads=cell_threads(cells))
 
 
 if __name__ == "__main__":

@@ -35,7 +35,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from _common import RESULTS, finished_run, quiet, run_cell, task_base, write
+from _common import RESULTS, cell_threads, finished_run, quiet, run_cell, task_base, write
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
@@ -281,7 +281,6 @@ def generalist(args) -> None:
     seeds, episodes, eval_episodes = args.seeds or [0, 1, 2], args.episodes or 50, args.eval_episodes
     quiet()
     cells: dict[tuple[str, str], list[dict]] = {}
-    threads: set[int] = set()  # what the cells ran with (read back with --available, this process never set it)
     order = [(seed, task, method) for seed in seeds for task in tasks for method in args.methods]  # seed 0 across tasks first
     for n, (seed, task, method) in enumerate(order, 1):
         algorithm, algo = VARIANTS.get(method, (method, {}))
@@ -292,7 +291,6 @@ def generalist(args) -> None:
         m = finished_run(cfg) if args.available else run_method(cfg, log_line=f"[{n}/{len(order)}] {task} {method} seed {seed}: ")
         if m is not None:
             cells.setdefault((task, method), []).append(m)
-            threads.add(cfg.torch_threads)
     mean = statistics.mean
     methods = [m for m in args.methods if any((t, m) in cells for t in tasks)]
     covered = [t for t in tasks if any((t, m) in cells for m in methods)]
@@ -346,7 +344,7 @@ def generalist(args) -> None:
     if covered:
         plot_curves(cells, covered, RESULTS / "method_comparison_generalist_curves.png")
         lines += ["", "Learning curves: `method_comparison_generalist_curves.png` (mean over the seeds that finished, min/max shaded)."]
-    write("method_comparison_generalist", payload, "\n".join(lines), threads=threads.pop() if len(threads) == 1 else None)
+    write("method_comparison_generalist", payload, "\n".join(lines), threads=cell_threads(m for ms in cells.values() for m in ms))
 
 
 if __name__ == "__main__":
