@@ -47,8 +47,8 @@ def quiet() -> None:
 
 
 def cell_threads(runs) -> int | None:
-    """The torch threads every one of ``runs`` (their metrics) ran with, ``None`` if they differ or none is given."""
-    threads = {m["settings"].get("torch_threads") for m in runs}
+    """The torch threads every one of ``runs`` (their metrics, or cells that record ``torch_threads``) ran with, ``None`` if they differ or none is given."""
+    threads = {m["torch_threads"] if "torch_threads" in m else m["settings"].get("torch_threads") for m in runs}
     return threads.pop() if len(threads) == 1 else None
 
 
@@ -136,3 +136,21 @@ def expert_chunk_set(task: str, horizon: int, *, chunks: int, seed: int):
     env.close()
     idx = torch.randperm(data.batch_size[0], generator=torch.Generator().manual_seed(seed))[:chunks]
     return data[idx].get(keys.OBS), data[idx].get(keys.EXPERT_CHUNK)
+
+
+class ZeroNoise(torch.nn.Module):
+    """``w = 0`` for every observation: what a noise policy that regresses to the mean of symmetric targets deploys."""
+
+    def __init__(self, noise_shape):
+        from fdtorchrl import keys
+
+        super().__init__()
+        self.noise_shape = tuple(noise_shape)
+        self.in_keys, self.out_keys = [keys.OBS], [keys.NOISE]
+
+    def forward(self, td):
+        from fdtorchrl import keys
+
+        obs = td.get(keys.OBS)
+        td.set(keys.NOISE, obs.new_zeros(*obs.shape[:-1], *self.noise_shape))
+        return td

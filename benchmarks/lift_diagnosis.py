@@ -20,6 +20,7 @@ from pathlib import Path
 
 import torch
 
+from _common import ZeroNoise
 from fdtorchrl import keys
 
 
@@ -115,20 +116,6 @@ def TensorDictLike(obs: torch.Tensor):
     from tensordict import TensorDict
 
     return TensorDict({keys.OBS: obs}, batch_size=[obs.shape[0]])
-
-
-class ZeroNoise(torch.nn.Module):
-    """``w = 0`` for every observation: what a noise policy that regresses to the mean of symmetric targets deploys."""
-
-    def __init__(self, noise_shape):
-        super().__init__()
-        self.noise_shape = tuple(noise_shape)
-        self.in_keys, self.out_keys = [keys.OBS], [keys.NOISE]
-
-    def forward(self, td):
-        obs = td.get(keys.OBS)
-        td.set(keys.NOISE, obs.new_zeros(*obs.shape[:-1], *self.noise_shape))
-        return td
 
 
 def main() -> None:

@@ -24,7 +24,9 @@ any (a partial table while cells still run elsewhere).
 generalist base (``PretrainConfig(tasks="mt17")``, base seed = the run's seed) on each of
 the twelve adaptation tasks, the task chosen by its one-hot; results go to
 ``method_comparison_generalist.{md,json}``. With ``--available`` the table is built from the
-cells that finished (missing ones shown as ``-``, coverage stated) and no cell is run.
+cells that finished (missing ones shown as ``-``, coverage stated) and no cell is run; with
+``--keep-committed`` a cell the runs directory lacks is taken from the committed
+``method_comparison_generalist.json`` instead of being run (another machine's cells stand).
 """
 from __future__ import annotations
 
@@ -187,7 +189,7 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=25)
     p.add_argument("--quick", action="store_true", help="2 tasks, 1 seed, 10 episodes, 10 evaluation episodes")
     p.add_argument("--runs", default="runs/benchmark-method-comparison")
-    p.add_argument("--keep-committed", action="store_true", help="run only --methods; every other column from the committed results json")
+    p.add_argument("--keep-committed", action="store_true", help="run only --methods; every other column from the committed results json (with --base: a cell not in --runs is taken from the committed json, not run)")
     p.add_argument("--finished-only", action="store_true", help="read finished runs back, run none (an unfinished cell is an error)")
     p.add_argument("--base", default="", help="a generalist task set (mt17): every task adapts that one base (issue 14)")
     p.add_argument("--available", action="store_true", help="with --base: a partial table from the finished cells, running none")
@@ -264,7 +266,7 @@ def main() -> None:
         lines.append(f"| {k} | {mean(m['wall_time_s'] for m in runs):.0f} | {mean(m['totals'].get('env_steps', 0) for m in runs):.0f} | {mean(m['totals'].get('updates', 0) for m in runs):.0f} |")
     plot_curves(cells, tasks, RESULTS / f"{name}_curves.png")
     lines += ["", f"Learning curves: `{name}_curves.png` (mean over seeds, min/max shaded)."]
-    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in stored.items()]}
+    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [stored_run(m) for m in ms]} for (t, k), ms in stored.items()]}
     if args.keep_committed:  # every committed cell stays in the json (other tasks too), each saying where it came from
         for c in payload["cells"]:
             c["origin"] = origin[(c["task"], c["method"])]
@@ -280,24 +282,34 @@ def generalist(args) -> None:
     tasks = args.tasks or [t for t in ts.tasks if ts.role(t) == "adapt"]
     seeds, episodes, eval_episodes = args.seeds or [0, 1, 2], args.episodes or 50, args.eval_episodes
     quiet()
+    kept = committed_generalist() if args.keep_committed else {}
+    # the table covers every committed cell too, so running a few cells never drops the others from the json
+    all_methods = [m for m in METHODS if m in args.methods or any(k[1] == m for k in kept)]
+    all_seeds = sorted(set(seeds) | {k[2] for k in kept})
     cells: dict[tuple[str, str], list[dict]] = {}
-    order = [(seed, task, method) for seed in seeds for task in tasks for method in args.methods]  # seed 0 across tasks first
+    n_kept = 0
+    order = [(seed, task, method) for seed in all_seeds for task in tasks for method in all_methods]  # seed 0 across tasks first
     for n, (seed, task, method) in enumerate(order, 1):
         algorithm, algo = VARIANTS.get(method, (method, {}))
         cfg = ExperimentConfig(
             task=task, algorithm=algorithm, algo=algo, seed=seed, episodes=episodes, eval_every=args.eval_every, eval_episodes=eval_episodes,
             base=PretrainConfig(tasks=args.base), progress=False, run_dir=str(Path(args.runs) / f"{ts.name}-{task}-{method}-e{episodes}-n{eval_episodes}-s{seed}"),
         )
-        m = finished_run(cfg) if args.available else run_method(cfg, log_line=f"[{n}/{len(order)}] {task} {method} seed {seed}: ")
+        m = finished_run(cfg)
+        if m is None and (task, method, seed) in kept:  # not on this machine: the committed cell stands, not re-run
+            m, n_kept = kept[(task, method, seed)], n_kept + 1
+        elif m is None and not args.available and seed in seeds and method in args.methods:
+            m = run_method(cfg, log_line=f"[{n}/{len(order)}] {task} {method} seed {seed}: ")
         if m is not None:
             cells.setdefault((task, method), []).append(m)
     mean = statistics.mean
-    methods = [m for m in args.methods if any((t, m) in cells for t in tasks)]
+    seeds = all_seeds
+    methods = [m for m in all_methods if any((t, m) in cells for t in tasks)]
     covered = [t for t in tasks if any((t, m) in cells for m in methods)]
     runs_of = {m: {(t, r["seed"]): r for (t, mm), rs in cells.items() if mm == m for r in rs} for m in methods}
     base_of = {c: r["base_sr"] for m in methods for c, r in runs_of[m].items()}  # every run of a (task, seed) evaluates the same base on the same episodes
     base_sr = {t: mean(v for (tt, _), v in base_of.items() if tt == t) for t in covered}  # each seed counts once, however many methods ran it
-    n_cells, n_all = sum(len(v) for v in cells.values()), len(tasks) * len(args.methods) * len(seeds)
+    n_cells, n_all = sum(len(v) for v in cells.values()), len(tasks) * len(all_methods) * len(seeds)
     lines = [
         f"Every method adapts the same frozen `{args.base}` generalist base (base seed = run seed) on each task from {episodes} episodes "
         f"(SFT: {episodes} scripted demos), {eval_episodes} fixed evaluation episodes; success rate after adaptation, mean over the seeds that finished "
@@ -305,7 +317,8 @@ def generalist(args) -> None:
         "default (every inverted target kept, `max_noise_sq_norm=None`); `flowdagger_drop3` drops targets with ||w*||^2/d > 3, the default before "
         "2026-12-17. Per-seed values: the json's `cells[].runs`.",
         "",
-        f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {len(args.methods)} methods x seeds {seeds}); `-`: not run.",
+        f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {len(all_methods)} methods x seeds {seeds}); `-`: not run."
+        + (f" {n_kept} cells are the committed results' (their run directories were not on the machine that wrote this table; each names its source in the json's `origin`)." if n_kept else ""),
         "",
         "| task | base | " + " | ".join(methods) + " |",
         "|---|---|" + "---|" * len(methods),
@@ -340,11 +353,32 @@ def generalist(args) -> None:
                       "(one evaluation episode is 0.04 of SR; 25-episode SRs near 0.5 are ±0.1):", "",
                       "| baseline | paired cells | flowdagger gain | baseline gain | difference | flowdagger above / equal / below |", "|---|---|---|---|---|---|", *pairs]
     payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "coverage": {"cells": n_cells, "of": n_all},
-               "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()]}
+               "cells": [{"task": t, "method": k, "runs": [stored_run(m) for m in ms]} for (t, k), ms in cells.items()]}
     if covered:
         plot_curves(cells, covered, RESULTS / "method_comparison_generalist_curves.png")
         lines += ["", "Learning curves: `method_comparison_generalist_curves.png` (mean over the seeds that finished, min/max shaded)."]
-    write("method_comparison_generalist", payload, "\n".join(lines), threads=cell_threads(m for ms in cells.values() for m in ms))
+    write("method_comparison_generalist", payload, "\n".join(lines), threads=cell_threads(stored_run(m) for ms in cells.values() for m in ms))
+
+
+def stored_run(m: dict) -> dict:
+    """What the generalist json keeps of a run's metrics (or of a committed cell, which is that already)."""
+    out = {x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")}
+    out["torch_threads"] = m["torch_threads"] if "torch_threads" in m else m["settings"]["torch_threads"]
+    if "origin" in m:
+        out["origin"] = m["origin"]
+    else:  # a run read from its directory: when it finished
+        out["origin"] = "finished " + time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime((Path(m["run_dir"]) / "metrics.json").stat().st_mtime))
+    return out
+
+
+def committed_generalist() -> dict[tuple[str, str, int], dict]:
+    """The committed generalist cells, ``(task, method, seed) -> run``; older cells get the table's torch threads and date."""
+    path = RESULTS / "method_comparison_generalist.json"
+    if not path.is_file():
+        raise SystemExit(f"--keep-committed: no committed results at {path}")
+    old = json.loads(path.read_text())
+    default = {"torch_threads": old["machine"]["torch_threads"], "origin": f"committed table of {old['machine']['date']}"}
+    return {(c["task"], c["method"], r["seed"]): {**default, **r} for c in old["cells"] for r in c["runs"]}
 
 
 if __name__ == "__main__":
