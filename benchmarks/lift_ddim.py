@@ -111,7 +111,8 @@ def main() -> None:
         f"robosuite Lift (Panda, OSC position control, {lift.max_episode_steps}-step episodes). Every method adapts the same frozen DDIM base per seed "
         f"({lift.base.num_demos} demos at action noise {lift.base.action_noise}, K={lift.base.num_steps}, eta=0, base seed = seed) from {episodes} episodes; "
         f"seeds {sorted({x['seed'] for r in results.values() for x in r['runs']})}; {eval_episodes} fixed evaluation rollouts per point; FlowDAgger's expert takes over at an action gap of {lift.disagreement_threshold}. "
-        "`flowdagger` is `lift_config(algorithm=\"flowdagger\")`'s default (the typical target); `flowdagger_drop3` the settings it replaced.",
+        "`flowdagger` is `lift_config(algorithm=\"flowdagger\")`'s default (the typical target)"
+        + ("; `flowdagger_drop3` the settings it replaced." if "flowdagger_drop3" in results else "."),
         "",
         "| method | seed | base SR | " + " | ".join(f"SR after {e}" for e in points) + " | gain | corrected episodes / steps | kept / dropped | wall time |",
         "|---|---|---|" + "---|" * len(points) + "---|---|---|---|",
