@@ -4,7 +4,7 @@
     python benchmarks/prior_preservation.py --methods flowdagger sft --seeds 0   # some cells (run two of these at once)
     python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
     python benchmarks/prior_preservation.py --keep-committed --rerun flowdagger   # keep the committed cells but flowdagger's
-    python benchmarks/prior_preservation.py --noise-norms                     # what the noise policy outputs on each task
+    python benchmarks/prior_preservation.py --noise-norms                     # what the noise policy outputs on each task, and two controls
     python benchmarks/prior_preservation.py --reevaluate                      # held-out columns of older cells, seeded per task
 
 Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
@@ -30,7 +30,8 @@ from pathlib import Path
 
 import torch
 
-from _common import quiet, run_cell, write
+from _common import ZeroNoise, quiet, run_cell, write
+from fdtorchrl import keys
 from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
 from fdtorchrl.envs.conditioning import HELD_OUT_TASKS
 from fdtorchrl.experiment import ExperimentConfig
@@ -147,7 +148,6 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
     Writes prior_preservation_noise.{md,json}; reads run directories, changes none."""
     from tensordict import TensorDict
 
-    from fdtorchrl import keys
     from fdtorchrl.generalist import task_evaluation
     from fdtorchrl.runs import load_run
 
@@ -170,6 +170,7 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
                 w = policy(TensorDict({keys.OBS: obs}, obs.shape[:1])).get(keys.NOISE)
             norms = w.flatten(1).pow(2).mean(1)
             rows[seed][task] = {"median": norms.median().item(), "max": norms.max().item(), "atypical": (norms > 3).double().mean().item()}
+        rows[seed]["controls"] = controls(cfg, base, policy)
         cell = cell_path(runs, "flowdagger", seed)
         if cell.is_file():  # the same run's success rates beside them
             saved = json.loads(cell.read_text())
@@ -183,7 +184,40 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
         "", "| seed | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |", "|---|" + "---|" * len(tasks),
         *(f"| {seed} | " + " | ".join(f"{r[t]['median']:.2f} ({r[t]['atypical']:.0%}), SR {r[t]['sr']:.2f}" if "sr" in r[t] else f"{r[t]['median']:.2f} ({r[t]['atypical']:.0%})" for t in tasks) + " |" for seed, r in rows.items()),
     ]
+    names = {"zero_noise": "frozen base, w = 0", "fed_task_conditioning": f"noise policy fed {TASK}'s one-hot"}
+    lines += [
+        "", "Two controls, same evaluation episodes and seeding as `prior_preservation.md`: the frozen base deployed with w = 0 everywhere (a "
+        f"deterministic noise that no task fitted; {TASK} too), and the trained noise policy fed {TASK}'s one-hot in place of each held-out "
+        "task's (the base still sees the task's own). Held-out mean in the last column.", "",
+        "| seed | control | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " | held-out mean |", "|---|---|" + "---|" * (len(tasks) + 1),
+        *(f"| {seed} | {names[k]} | " + " | ".join(f"{c[t]:.2f}" if t in c else "-" for t in tasks) + f" | {statistics.mean(c[t] for t in HELD_OUT_TASKS):.2f} |"
+          for seed, r in rows.items() for k, c in r["controls"].items()),
+    ]
     write("prior_preservation_noise", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "seeds": rows}, "\n".join(lines))
+
+
+class FedConditioning(torch.nn.Module):
+    """``noise_policy`` given ``conditioning`` in place of the observation's own (the last entries); the base is not affected."""
+
+    def __init__(self, noise_policy, conditioning: torch.Tensor):
+        super().__init__()
+        self.noise_policy, self.conditioning = noise_policy, conditioning
+        self.in_keys, self.out_keys = [keys.OBS], [keys.NOISE]
+
+    def forward(self, td):
+        obs = td.get(keys.OBS).clone()
+        obs[..., -self.conditioning.numel():] = self.conditioning
+        td.set(keys.NOISE, self.noise_policy(td.clone(False).set(keys.OBS, obs)).get(keys.NOISE))
+        return td
+
+
+def controls(cfg: ExperimentConfig, base, noise_policy) -> dict[str, dict[str, float]]:
+    """Success rates of the two controls of ``noise_norms`` (w = 0 on every task; the noise policy fed ``cfg.task``'s one-hot on the held-out tasks)."""
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    zero = evaluate_tasks(cfg, base, [TASK, *HELD_OUT_TASKS], actor=SteeredPolicy(base, ZeroNoise(base.noise_shape)))
+    fed = evaluate_tasks(cfg, base, HELD_OUT_TASKS, actor=SteeredPolicy(base, FedConditioning(noise_policy, cfg.base_conditioning())))
+    return {name: {t: sum(v) / len(v) for t, v in res.items()} for name, res in (("zero_noise", zero), ("fed_task_conditioning", fed))}
 
 
 def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
@@ -242,7 +276,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--runs", default="runs/benchmark-prior-preservation")
     p.add_argument("--table-only", action="store_true")
-    p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task (prior_preservation_noise.md)")
+    p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task, and two controls (prior_preservation_noise.md)")
     p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
     p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
     p.add_argument("--reevaluate", action="store_true", help="evaluate the held-out tasks again where a finished cell predates per-task seeding")
