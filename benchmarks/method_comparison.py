@@ -41,7 +41,7 @@ from _common import RESULTS, cell_threads, finished_run, quiet, run_cell, task_b
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
-METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter", "flowdagger_drop3"]
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_density"]
 # columns that run a registered algorithm with other settings: name -> (algorithm, overrides)
 VARIANTS = {
     # added after seed 0 showed the typicality filter dropping >50% of the corrections on the
@@ -50,9 +50,12 @@ VARIANTS = {
     # the default before 2026-12-17 (drop ||w*||^2/d > 3): since then `flowdagger` keeps every target,
     # so `flowdagger_nofilter` is the default's settings and this column is the filter's
     "flowdagger_drop3": ("flowdagger", {"max_noise_sq_norm": 3.0}),
+    # prior-preserving steering (issue 14): steers only near corrected states; on a generalist base this
+    # column says what the gate costs on the task being adapted (prior_preservation.md says what it saves)
+    "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),
 }
-DEFAULT_METHODS = METHODS[:7]  # the filter's columns (`_nofilter`, `_drop3`) run when named
-CURVES = ["flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "residual_dagger", "dsrl", "dsrl_sb3"]
+DEFAULT_METHODS = METHODS[:7]  # the variants' columns (`_nofilter`, `_drop3`, `_density`) run when named
+CURVES = ["flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_density", "residual_dagger", "dsrl", "dsrl_sb3"]
 
 
 def run_method(cfg: ExperimentConfig, log_line: str, *, finished_only: bool = False) -> dict:
@@ -315,7 +318,8 @@ def generalist(args) -> None:
         f"(SFT: {episodes} scripted demos), {eval_episodes} fixed evaluation episodes; success rate after adaptation, mean over the seeds that finished "
         f"(in brackets when fewer than {len(seeds)}). `base`: the frozen base's SR, mean over the seeds that ran. `flowdagger` is the library's "
         "default (every inverted target kept, `max_noise_sq_norm=None`); `flowdagger_drop3` drops targets with ||w*||^2/d > 3, the default before "
-        "2026-12-17. Per-seed values: the json's `cells[].runs`.",
+        "2026-12-17; `flowdagger_density` is the default with the density gate (`steer_gate=\"density\"`: steers only near corrected states, "
+        "else N(0, I); `prior_preservation.md`). Per-seed values: the json's `cells[].runs`.",
         "",
         f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {len(all_methods)} methods x seeds {seeds}); `-`: not run."
         + (f" {n_kept} cells are the committed results' (their run directories were not on the machine that wrote this table; each names its source in the json's `origin`)." if n_kept else ""),
