@@ -55,6 +55,7 @@ VARIANTS = {
     "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),
 }
 DEFAULT_METHODS = METHODS[:7]  # the variants' columns (`_nofilter`, `_drop3`, `_density`) run when named
+RUN_FIELDS = ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")  # what a results json keeps of a run's metrics
 CURVES = ["flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_density", "residual_dagger", "dsrl", "dsrl_sb3"]
 
 
@@ -269,7 +270,7 @@ def main() -> None:
         lines.append(f"| {k} | {mean(m['wall_time_s'] for m in runs):.0f} | {mean(m['totals'].get('env_steps', 0) for m in runs):.0f} | {mean(m['totals'].get('updates', 0) for m in runs):.0f} |")
     plot_curves(cells, tasks, RESULTS / f"{name}_curves.png")
     lines += ["", f"Learning curves: `{name}_curves.png` (mean over seeds, min/max shaded)."]
-    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [stored_run(m) for m in ms]} for (t, k), ms in stored.items()]}
+    payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "cells": [{"task": t, "method": k, "runs": [{x: m[x] for x in RUN_FIELDS} for m in ms]} for (t, k), ms in stored.items()]}
     if args.keep_committed:  # every committed cell stays in the json (other tasks too), each saying where it came from
         for c in payload["cells"]:
             c["origin"] = origin[(c["task"], c["method"])]
@@ -356,17 +357,18 @@ def generalist(args) -> None:
                       "(flowdagger minus baseline), and in how many cells FlowDAgger's adapted SR is above, equal to or below the baseline's "
                       "(one evaluation episode is 0.04 of SR; 25-episode SRs near 0.5 are ±0.1):", "",
                       "| baseline | paired cells | flowdagger gain | baseline gain | difference | flowdagger above / equal / below |", "|---|---|---|---|---|---|", *pairs]
+    stored = {k: [stored_run(m) for m in ms] for k, ms in cells.items()}
     payload = {"args": vars(args), "tasks": tasks, "seeds": seeds, "episodes": episodes, "coverage": {"cells": n_cells, "of": n_all},
-               "cells": [{"task": t, "method": k, "runs": [stored_run(m) for m in ms]} for (t, k), ms in cells.items()]}
+               "cells": [{"task": t, "method": k, "runs": rs} for (t, k), rs in stored.items()]}
     if covered:
         plot_curves(cells, covered, RESULTS / "method_comparison_generalist_curves.png")
         lines += ["", "Learning curves: `method_comparison_generalist_curves.png` (mean over the seeds that finished, min/max shaded)."]
-    write("method_comparison_generalist", payload, "\n".join(lines), threads=cell_threads(stored_run(m) for ms in cells.values() for m in ms))
+    write("method_comparison_generalist", payload, "\n".join(lines), threads=cell_threads(r for rs in stored.values() for r in rs))
 
 
 def stored_run(m: dict) -> dict:
     """What the generalist json keeps of a run's metrics (or of a committed cell, which is that already)."""
-    out = {x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")}
+    out = {x: m[x] for x in RUN_FIELDS}
     out["torch_threads"] = m["torch_threads"] if "torch_threads" in m else m["settings"]["torch_threads"]
     if "origin" in m:
         out["origin"] = m["origin"]
