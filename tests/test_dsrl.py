@@ -1,8 +1,11 @@
 """DSRL's noise-space env and the transitions DSRL derives from ordinary rollouts."""
+import warnings
+
 import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictModuleBase
+from torchrl.envs import TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from fdtorchrl import keys
@@ -30,7 +33,10 @@ class _FixedNoise(TensorDictModuleBase):
 
 def test_noise_space_env_passes_specs_and_steps_one_chunk_per_action():
     base = _base()
-    env = make_noise_space_env("assembly-v3", base, execute_steps=3, seed=0, max_episode_steps=12)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="Nested TransformedEnvs")  # built flat, not wrapped twice
+        env = make_noise_space_env("assembly-v3", base, execute_steps=3, seed=0, max_episode_steps=12)
+    assert not isinstance(env.base_env, TransformedEnv)
     check_env_specs(env)
     spec = env.action_spec
     assert spec.shape == (16,) and float(spec.space.low.min()) == -1.5 and float(spec.space.high.max()) == 1.5

@@ -22,7 +22,7 @@ from typing import Any
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.envs import SerialEnv, TransformedEnv
+from torchrl.envs import SerialEnv
 
 from fdtorchrl import keys
 from fdtorchrl.console.config import ConsoleConfig
@@ -79,7 +79,7 @@ class ConsoleEnv:
             except TypeError:  # a user's env: no task objects, no frames
                 handles = None
             self.console.bind(handles)
-            env = env.append_transform(ConsoleTransform(self.console)) if isinstance(env, TransformedEnv) else TransformedEnv(env, ConsoleTransform(self.console))
+            env = env.append_transform(ConsoleTransform(self.console))
         return env
 
 

@@ -113,7 +113,7 @@ class DeploymentEnv:
         if env.batch_size != torch.Size([self.num_envs]):
             raise ValueError(f"the env factory built an env of batch size {list(env.batch_size)}, expected [{self.num_envs}]: env_fn must return one unbatched env")
         transforms = [] if _has(env.full_observation_spec, keys.STEP_COUNT) else [StepCounter()]
-        env = TransformedEnv(env, Compose(*transforms, deployment_primer(self.action_shape, self.noise_shape)))
+        env = env.append_transform(Compose(*transforms, deployment_primer(self.action_shape, self.noise_shape)))  # in place if the factory built a TransformedEnv
         if self.seed is not None:
             env.set_seed(self.seed)
         if self.episode_rng_state is not None:

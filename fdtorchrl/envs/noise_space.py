@@ -90,7 +90,8 @@ def make_noise_space_env(
         raise ValueError(f"reward must be 'success' or 'dense', got {reward!r}")
     env = make_env(task, seed=seed, max_episode_steps=max_episode_steps)
     per_step = [SuccessReward(success_key=keys.SUCCESS)] if reward == "success" else []
-    return TransformedEnv(env, Compose(*per_step, MultiAction(reward_aggregation="sum"), NoiseToChunk(base, execute_steps=execute_steps, bound=bound)))
+    # append_transform extends make_env's TransformedEnv in place (wrapping it again would nest TransformedEnvs)
+    return env.append_transform(Compose(*per_step, MultiAction(reward_aggregation="sum"), NoiseToChunk(base, execute_steps=execute_steps, bound=bound)))
 
 
 class NoiseSpaceGym(gym.Env):
