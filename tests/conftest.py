@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
 
 class LinearFieldPolicy(GenerativePolicy):
@@ -61,6 +62,12 @@ def linear_policy():
 @pytest.fixture
 def sine_policy():
     return SineFieldPolicy()
+
+
+@pytest.fixture
+def metaworld_base():
+    """A tiny frozen flow-matching base of MetaWorld's shapes (39-d observation, 4-d action, horizon 4), seeded by ``_seed``."""
+    return FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
 
 
 @pytest.fixture(autouse=True)

@@ -16,11 +16,6 @@ from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPol
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 
 
-def _base():
-    torch.manual_seed(0)
-    return FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
-
-
 class _FixedNoise(TensorDictModuleBase):
     def __init__(self, noise):
         super().__init__()
@@ -31,8 +26,8 @@ class _FixedNoise(TensorDictModuleBase):
         return td
 
 
-def test_noise_space_env_passes_specs_and_steps_one_chunk_per_action():
-    base = _base()
+def test_noise_space_env_passes_specs_and_steps_one_chunk_per_action(metaworld_base):
+    base = metaworld_base
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="Nested TransformedEnvs")  # built flat, not wrapped twice
         env = make_noise_space_env("assembly-v3", base, execute_steps=3, seed=0, max_episode_steps=12)
@@ -47,8 +42,8 @@ def test_noise_space_env_passes_specs_and_steps_one_chunk_per_action():
 
 
 @pytest.mark.parametrize("reward", ["success", "dense"])
-def test_chunk_transitions_match_the_noise_space_env(reward):
-    base = _base()
+def test_chunk_transitions_match_the_noise_space_env(reward, metaworld_base):
+    base = metaworld_base
     noise = torch.randn(4, 4, generator=torch.Generator().manual_seed(1)).clamp(-1.5, 1.5)
     action_env = make_metaworld_env("assembly-v3", num_envs=1, seed=5, max_episode_steps=16)
     rollout = action_env.rollout(16, ChunkExecutor(SteeredPolicy(base, _FixedNoise(noise)), execute_steps=4), break_when_any_done=True)
@@ -79,10 +74,10 @@ def test_gym_noise_space_env_appends_the_conditioning_the_base_reads():
     assert len(seen) == 1 and seen[0].shape == (1, 41) and seen[0][0, -2:].tolist() == [0.0, 1.0]
 
 
-def test_gym_noise_space_env_gives_the_same_transitions():
+def test_gym_noise_space_env_gives_the_same_transitions(metaworld_base):
     from fdtorchrl.envs.noise_space import NoiseSpaceGym
 
-    base = _base()
+    base = metaworld_base
     noise = torch.randn(16, generator=torch.Generator().manual_seed(2)).clamp(-1.5, 1.5)
     torchrl_env = make_noise_space_env("assembly-v3", base, seed=5, max_episode_steps=16, reward="dense")
     direct = torchrl_env.rollout(4, TensorDictModule(lambda o: noise.expand(*o.shape[:-1], 16), in_keys=[keys.OBS], out_keys=[keys.ACTION]))

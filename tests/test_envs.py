@@ -10,7 +10,6 @@ from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.deployment import DeploymentEnv
 from fdtorchrl.envs.metaworld import make_metaworld_env
 from fdtorchrl.operators.scripted import MetaWorldExpert
-from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
 GOAL = slice(36, 39)
 
@@ -148,11 +147,10 @@ def test_an_in_process_evaluation_of_lift_runs_again_on_the_same_envs():
     assert [r.env_steps for r in runs] == [12, 12, 12]
 
 
-def test_deployment_env_extends_a_batched_factory_env_flat():
+def test_deployment_env_extends_a_batched_factory_env_flat(metaworld_base):
     """The evaluator's path: ``TaskEnv.batched`` builds a TransformedEnv, which DeploymentEnv extends in place."""
-    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, depth=1)).freeze()
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="Nested TransformedEnvs")
-        env = DeploymentEnv(TaskEnv("assembly-v3", max_episode_steps=5), base, num_envs=2, seed=0)()
+        env = DeploymentEnv(TaskEnv("assembly-v3", max_episode_steps=5), metaworld_base, num_envs=2, seed=0)()
     assert not isinstance(env.base_env, TransformedEnv) and env.batch_size == (2,)
     check_env_specs(env)

@@ -30,7 +30,6 @@ from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.io import CHECKPOINT, RunDirError, RunLock, load_config_json, safe_torch_load
 from fdtorchrl.operators.replay import ReplayOperator
 from fdtorchrl.operators.teleop import DeviceEvent, QueueDevice, TeleopOperator
-from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 from fdtorchrl.session import Session
 from fdtorchrl.testing import stored_bytes
 from tiny import tiny_config
@@ -212,9 +211,8 @@ def test_a_nested_buffer_round_trips_and_a_missing_nested_file_is_refused(tmp_pa
 
 # --- cases 6 and 7, and the detach: a correction batch is validated whole -----------------
 @pytest.fixture
-def adapter(tmp_path):
-    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
-    return build("flowdagger", base, obs_dim=39, config=make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None), storage_dir=tmp_path / "buffers")
+def adapter(tmp_path, metaworld_base):
+    return build("flowdagger", metaworld_base, obs_dim=39, config=make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None), storage_dir=tmp_path / "buffers")
 
 
 def corrections_batch(n: int = 4, dtype=torch.float32, seed: int = 0, **fields) -> TensorDict:

@@ -94,11 +94,10 @@ def test_a_truncated_checkpoint_is_named_and_a_new_session_never_overwrites_one(
 
 
 @pytest.mark.parametrize("name", ["flowdagger", "frozen", "sft", "lora_dagger", "residual_dagger", "dsrl"])
-def test_every_algorithm_state_round_trips_through_a_checkpoint(tmp_path, name):
+def test_every_algorithm_state_round_trips_through_a_checkpoint(tmp_path, name, metaworld_base):
     from fdtorchrl.algorithms import build, make_config
-    from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
-    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
+    base = metaworld_base
     a = build(name, base, obs_dim=39, config=make_config(name), storage_dir=tmp_path / "a")
     for obj in a.stateful().values():  # move every generator and weight away from a fresh build's
         if isinstance(obj, torch.Generator):
