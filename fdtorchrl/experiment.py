@@ -125,6 +125,9 @@ class ExperimentConfig:
             raise ValueError(f"a person at the keyboard operates in this process: operator='keyboard' needs backend='direct', got {self.backend!r}")
         if self.frames_per_batch is not None and (self.frames_per_batch < 1 or self.frames_per_batch % self.workers):
             raise ValueError(f"frames_per_batch must be a positive multiple of workers={self.workers} or None, got {self.frames_per_batch}")
+        gate = self.algo.get("steer_gate", "always")
+        if gate != "always" and self.backend != "direct":  # the gate is refit from this process's corrections, not synced as weights
+            raise ValueError(f"steer_gate={gate!r} is refit in this process and worker processes would steer with a closed gate: it needs backend='direct', got {self.backend!r}")
         if self.operator not in ("scripted", "replay", "keyboard", "console"):
             raise ValueError(f"operator must be 'scripted', 'replay', 'keyboard' or 'console', got {self.operator!r}")
         if self.operator == "console" and self.backend != "direct":

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
 from tensordict.nn import TensorDictModule
 
 from fdtorchrl.io import safe_torch_load
-from fdtorchrl.modules.noise_policy import make_noise_policy
+from fdtorchrl.modules.noise_policy import GatedNoise, StandardNormalNoise, gate_from_state, make_noise_policy
 from fdtorchrl.policies import load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -14,7 +15,10 @@ from fdtorchrl.policies.steered import SteeredPolicy
 
 def load_noise_policy(path: str | Path) -> TensorDictModule:
     """A noise policy saved by a FlowDAgger run (``noise_policy.pt``), in eval mode."""
-    ckpt = safe_torch_load(path)
+    return _noise_policy(safe_torch_load(path))
+
+
+def _noise_policy(ckpt: dict) -> TensorDictModule:
     head = {"head": "pca", "k": ckpt["k"]} if ckpt.get("head") == "pca" else {}
     policy = make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"], **head)
     policy.module.load_state_dict(ckpt["state_dict"])
@@ -25,19 +29,29 @@ def load_run(run_dir: str | Path) -> tuple[GenerativePolicy, TensorDictModule, S
     """``(base, noise_policy, steered_policy)`` from a FlowDAgger run directory.
 
     ``steered_policy(td)`` reads ``"observation"`` and writes ``"noise"`` and
-    ``"action_chunk"``: ``a = base.sample(s, pi_w(s))``.
+    ``"action_chunk"``: ``a = base.sample(s, pi_w(s))``; for a run with a steering gate
+    (``steer_gate`` ``"task"`` or ``"density"``) the gated noise, as the run evaluated it.
     """
     run_dir = Path(run_dir)
     base = load_policy(run_dir / "base.pt").freeze()
     return base, *steer(base, run_dir / "noise_policy.pt")
 
 
-def steer(base: GenerativePolicy, noise_policy_path: str | Path) -> tuple[TensorDictModule, SteeredPolicy]:
-    """``(noise_policy, steered_policy)`` for ``base``; a noise policy trained on another base is refused."""
-    noise_policy = load_noise_policy(noise_policy_path)
+def steer(base: GenerativePolicy, noise_policy_path: str | Path, *, generator: torch.Generator | None = None) -> tuple[TensorDictModule, SteeredPolicy]:
+    """``(noise_policy, steered_policy)`` for ``base``; a noise policy trained on another base is refused.
+
+    A noise policy saved with a steering gate steers through it (:class:`GatedNoise`): where the
+    gate is closed the noise is an N(0, I) draw from ``generator`` (default: torch's global one).
+    """
+    ckpt = safe_torch_load(noise_policy_path)
+    noise_policy = _noise_policy(ckpt)
     if tuple(noise_policy.module.noise_shape) != tuple(base.noise_shape):
         raise ValueError(f"noise policy outputs {noise_policy.module.noise_shape}, but the base expects noise of shape {base.noise_shape}")
-    trained_on = safe_torch_load(noise_policy_path).get("base_fingerprint")
+    trained_on = ckpt.get("base_fingerprint")
     if trained_on is not None and trained_on != base.fingerprint():
         raise ValueError(f"{noise_policy_path} was trained on base {trained_on}, not on this base ({base.fingerprint()})")
-    return noise_policy, SteeredPolicy(base, noise_policy)
+    noise = noise_policy
+    if "gate" in ckpt:
+        gate = gate_from_state(ckpt["gate"], noise_policy.module.obs_norm, ckpt["obs_dim"])
+        noise = GatedNoise(StandardNormalNoise(base.noise_shape, generator=generator), noise_policy, gate)
+    return noise_policy, SteeredPolicy(base, noise)

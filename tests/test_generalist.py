@@ -222,3 +222,39 @@ def test_flowdagger_task_gate_steers_only_on_the_corrected_tasks_conditioning():
         make_config("flowdagger", steer_gate="task")
     with pytest.raises(ValueError, match="steer_gate"):
         make_config("flowdagger", steer_gate="sometimes")
+
+
+@pytest.mark.parametrize("gate_name", ["task", "density"])
+def test_a_gated_noise_policy_loads_back_steering_through_its_fitted_gate(tmp_path, gate_name):
+    from fdtorchrl.runs import steer
+
+    torch.manual_seed(0)
+    base = get_family("flow_matching").build(obs_dim=41, action_dim=4, horizon=4, num_steps=4, hidden=32, depth=1).freeze()
+    cfg = make_config("flowdagger", steer_gate=gate_name, gate_cond_dim=2, max_recon_error=None, max_noise_sq_norm=None, updates_per_episode=3, batch_size=8, hidden=16)
+    adapter = build("flowdagger", base, obs_dim=41, config=cfg)
+    corrected = torch.cat([torch.randn(8, 39), torch.tensor([1.0, 0.0]).expand(8, -1)], -1)
+    adapter.observe_corrections(TensorDict({keys.OBS: corrected, keys.EXPERT_CHUNK: torch.rand(8, 4, 4) * 0.5}, [8]))
+    assert adapter.update()["updates"] == 3
+    elsewhere = torch.cat([torch.randn(4, 39) + 100.0, torch.tensor([0.0, 1.0]).expand(4, -1)], -1)  # another task, far from every correction
+    assert (adapter.gate(corrected) == 1).all() and (adapter.gate(elsewhere) == 0).all()
+    torch.save(adapter.checkpoints()["noise_policy"], tmp_path / "noise_policy.pt")
+
+    noise_policy, steered = steer(base, tmp_path / "noise_policy.pt", generator=torch.Generator().manual_seed(5))
+    frozen = StandardNormalNoise((4, 4), generator=torch.Generator().manual_seed(5))
+    closed = steered(TensorDict({keys.OBS: elsewhere}, [4])).get(keys.NOISE)
+    assert torch.equal(closed, frozen(TensorDict({keys.OBS: elsewhere}, [4])).get(keys.NOISE))  # the base's own draws where it was not corrected
+    opened = steered(TensorDict({keys.OBS: corrected}, [8])).get(keys.NOISE)
+    assert torch.allclose(opened, adapter.deployed(TensorDict({keys.OBS: corrected}, [8])).get(keys.NOISE))
+    assert not torch.allclose(opened, frozen(TensorDict({keys.OBS: corrected}, [8])).get(keys.NOISE))
+
+    tampered = torch.load(tmp_path / "noise_policy.pt", weights_only=True)
+    tampered["gate"]["kind"] = "always-open"
+    torch.save(tampered, tmp_path / "tampered.pt")
+    with pytest.raises(ValueError, match="unknown steering gate 'always-open'"):
+        steer(base, tmp_path / "tampered.pt")
+
+
+def test_a_steering_gate_refuses_worker_backends():
+    ExperimentConfig(algo={"steer_gate": "task", "gate_cond_dim": 17})  # the direct backend: fine
+    with pytest.raises(ValueError, match="steer_gate='task'.*needs backend='direct', got 'process'"):
+        ExperimentConfig(backend="process", workers=2, algo={"steer_gate": "task", "gate_cond_dim": 17})

@@ -19,7 +19,7 @@ from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
-from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, make_noise_policy
+from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, gate_state, make_noise_policy
 from fdtorchrl.objectives import LOSSES, check_loss_name, mean_terms, sum_losses
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -271,6 +271,7 @@ class FlowDAgger(Adapter):
             "noise_policy": {
                 "state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden,
                 "depth": self.config.depth, "base_fingerprint": self.base.fingerprint(), **head,
+                **({} if self.gate is None else {"gate": gate_state(self.gate)}),  # load_run deploys it as evaluated
             }
         }
 

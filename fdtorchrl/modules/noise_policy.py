@@ -227,6 +227,36 @@ class DensityGate(nn.Module):
         return ((2 * self.radius - self.distance(obs)) / self.radius).clamp(0.0, 1.0)
 
 
+def gate_state(gate: nn.Module) -> dict:
+    """A fitted gate as plain numbers and tensors, saved beside the noise policy (:func:`gate_from_state` rebuilds it)."""
+    if isinstance(gate, ConditioningGate):
+        return {"kind": "task", "cond_dim": gate.cond_dim, "atol": gate.atol, "known": gate.known.clone()}
+    if isinstance(gate, DensityGate):
+        return {"kind": "density", "radius": gate.radius, "states": gate.states.clone()}
+    raise TypeError(f"no saved form for a steering gate of type {type(gate).__name__}; expected ConditioningGate or DensityGate")
+
+
+def gate_from_state(state: dict, obs_norm: nn.Module, obs_dim: int) -> nn.Module:
+    """The gate :func:`gate_state` saved; the density gate measures after ``obs_norm`` (the noise policy's)."""
+    kind = state.get("kind") if isinstance(state, dict) else None
+    if kind not in ("task", "density"):
+        raise ValueError(f"unknown steering gate {kind!r} in the checkpoint; expected 'task' or 'density'")
+    try:
+        if kind == "task":
+            gate, fitted, width = ConditioningGate(int(state["cond_dim"]), atol=float(state["atol"])), state["known"], int(state["cond_dim"])
+        else:
+            gate, fitted, width = DensityGate(obs_norm, radius=float(state["radius"])), state["states"], obs_dim
+    except KeyError as err:
+        raise ValueError(f"the saved {kind} gate lacks {err.args[0]!r}") from None
+    if not isinstance(fitted, torch.Tensor) or fitted.dim() != 2 or (fitted.shape[0] and fitted.shape[1] != width):
+        raise ValueError(f"the saved {kind} gate's fitted states should be a [n, {width}] tensor, got {getattr(fitted, 'shape', type(fitted).__name__)}")
+    if kind == "task":
+        gate.known = fitted.float()
+    else:
+        gate.states = fitted.float()
+    return gate
+
+
 class GatedNoise(TensorDictModuleBase):
     """``w = g * policy(s) + (1 - g) * w0`` with ``w0`` the fallback's N(0, I) draw and ``g = gate(s)`` in [0, 1].
 
