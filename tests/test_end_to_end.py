@@ -46,6 +46,26 @@ def test_load_run_restores_the_steered_policy(tmp_path):
     torch.testing.assert_close(td["action_chunk"], expected)
 
 
+def test_load_run_of_a_gated_run_steers_through_the_gate_it_saved(tmp_path):
+    import dataclasses
+
+    from tensordict import TensorDict
+
+    from fdtorchrl.runs import load_run
+
+    cfg = tiny_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1)
+    run(dataclasses.replace(cfg, algo={**cfg.algo, "steer_gate": "density"}))
+    saved = safe_torch_load(tmp_path / "run" / "noise_policy.pt")["gate"]
+    assert saved["kind"] == "density" and saved["states"].shape[0] > 0  # fitted on the run's corrections
+    base, noise_policy, policy = load_run(tmp_path / "run")
+    far = torch.full((3, 39), 1e3)  # no correction near: the gate is closed, the noise is the base's own N(0, I) draw
+    torch.manual_seed(7)
+    noise = policy(TensorDict({"observation": far}, [3]))["noise"]
+    torch.manual_seed(7)
+    assert torch.equal(noise, torch.randn(3, *base.noise_shape))
+    assert not torch.equal(noise, noise_policy(TensorDict({"observation": far}, [3]))["noise"])
+
+
 def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatch):
     import fdtorchrl.pretrain as pretrain
     from fdtorchrl.pretrain import load_or_pretrain, pretrain_base
