@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictModule
 
-from fdtorchrl.io import safe_torch_load
+from fdtorchrl.io import CONFIG, RunDirError, read_json, safe_torch_load
 from fdtorchrl.modules.noise_policy import GatedNoise, StandardNormalNoise, gate_from_state, make_noise_policy
 from fdtorchrl.policies import load_policy
 from fdtorchrl.policies.base import GenerativePolicy
@@ -25,16 +25,29 @@ def _noise_policy(ckpt: dict) -> TensorDictModule:
     return policy.eval()
 
 
-def load_run(run_dir: str | Path) -> tuple[GenerativePolicy, TensorDictModule, SteeredPolicy]:
+def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None) -> tuple[GenerativePolicy, TensorDictModule, SteeredPolicy]:
     """``(base, noise_policy, steered_policy)`` from a FlowDAgger run directory.
 
     ``steered_policy(td)`` reads ``"observation"`` and writes ``"noise"`` and
     ``"action_chunk"``: ``a = base.sample(s, pi_w(s))``; for a run with a steering gate
-    (``steer_gate`` ``"task"`` or ``"density"``) the gated noise, as the run evaluated it.
+    (``steer_gate`` ``"task"`` or ``"density"``) the gated noise, as the run evaluated it, with
+    ``generator`` drawing the N(0, I) noise where the gate is closed (default: torch's global one).
     """
     run_dir = Path(run_dir)
     base = load_policy(run_dir / "base.pt").freeze()
-    return base, *steer(base, run_dir / "noise_policy.pt")
+    noise_policy, steered = steer(base, run_dir / "noise_policy.pt", generator=generator)
+    gate = _steer_gate(run_dir)
+    if gate != "always" and steered.noise_source is noise_policy:  # a gated run from before noise_policy.pt saved its gate
+        raise RunDirError(run_dir / "noise_policy.pt", f"the run steered through a {gate!r} gate that this file does not hold; "
+                          "Session.open(run_dir).adapter.actor refits it from the run's corrections")
+    return base, noise_policy, steered
+
+
+def _steer_gate(run_dir: Path) -> str:
+    """The ``steer_gate`` a run's ``config.json`` names (``"always"`` without one)."""
+    cfg = read_json(run_dir / CONFIG) if (run_dir / CONFIG).is_file() else {}
+    algo = cfg.get("algo") if isinstance(cfg, dict) else None
+    return algo.get("steer_gate", "always") if isinstance(algo, dict) else "always"
 
 
 def steer(base: GenerativePolicy, noise_policy_path: str | Path, *, generator: torch.Generator | None = None) -> tuple[TensorDictModule, SteeredPolicy]:

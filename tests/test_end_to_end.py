@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from fdtorchrl.experiment import run
-from fdtorchrl.io import safe_torch_load
+from fdtorchrl.io import RunDirError, safe_torch_load
 from fdtorchrl.pretrain import PretrainConfig
 from tiny import tiny_config
 
@@ -57,13 +57,17 @@ def test_load_run_of_a_gated_run_steers_through_the_gate_it_saved(tmp_path):
     run(dataclasses.replace(cfg, algo={**cfg.algo, "steer_gate": "density"}))
     saved = safe_torch_load(tmp_path / "run" / "noise_policy.pt")["gate"]
     assert saved["kind"] == "density" and saved["states"].shape[0] > 0  # fitted on the run's corrections
-    base, noise_policy, policy = load_run(tmp_path / "run")
+    base, noise_policy, policy = load_run(tmp_path / "run", generator=torch.Generator().manual_seed(7))
     far = torch.full((3, 39), 1e3)  # no correction near: the gate is closed, the noise is the base's own N(0, I) draw
-    torch.manual_seed(7)
     noise = policy(TensorDict({"observation": far}, [3]))["noise"]
-    torch.manual_seed(7)
-    assert torch.equal(noise, torch.randn(3, *base.noise_shape))
+    assert torch.equal(noise, torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(7)))
     assert not torch.equal(noise, noise_policy(TensorDict({"observation": far}, [3]))["noise"])
+
+    ckpt = safe_torch_load(tmp_path / "run" / "noise_policy.pt")  # a gated run written before the gate was saved
+    del ckpt["gate"]
+    torch.save(ckpt, tmp_path / "run" / "noise_policy.pt")
+    with pytest.raises(RunDirError, match="steered through a 'density' gate that this file does not hold"):
+        load_run(tmp_path / "run")
 
 
 def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatch):

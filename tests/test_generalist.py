@@ -230,6 +230,7 @@ def test_a_gated_noise_policy_loads_back_steering_through_its_fitted_gate(tmp_pa
 
     torch.manual_seed(0)
     base = get_family("flow_matching").build(obs_dim=41, action_dim=4, horizon=4, num_steps=4, hidden=32, depth=1).freeze()
+    base.obs_norm.std.fill_(0.01)  # the density gate measures in these units: a state 0.1 off a correction is 10 std away, closed
     cfg = make_config("flowdagger", steer_gate=gate_name, gate_cond_dim=2, max_recon_error=None, max_noise_sq_norm=None, updates_per_episode=3, batch_size=8, hidden=16)
     adapter = build("flowdagger", base, obs_dim=41, config=cfg)
     corrected = torch.cat([torch.randn(8, 39), torch.tensor([1.0, 0.0]).expand(8, -1)], -1)
@@ -246,6 +247,11 @@ def test_a_gated_noise_policy_loads_back_steering_through_its_fitted_gate(tmp_pa
     opened = steered(TensorDict({keys.OBS: corrected}, [8])).get(keys.NOISE)
     assert torch.allclose(opened, adapter.deployed(TensorDict({keys.OBS: corrected}, [8])).get(keys.NOISE))
     assert not torch.allclose(opened, frozen(TensorDict({keys.OBS: corrected}, [8])).get(keys.NOISE))
+    if gate_name == "density":  # the reloaded gate normalises as the trained one: closed 10 std off the corrections
+        off = corrected + 0.1
+        assert (adapter.gate(off) == 0).all()
+        got = steered(TensorDict({keys.OBS: off}, [8])).get(keys.NOISE)
+        assert torch.equal(got, frozen(TensorDict({keys.OBS: off}, [8])).get(keys.NOISE))
 
     tampered = torch.load(tmp_path / "noise_policy.pt", weights_only=True)
     tampered["gate"]["kind"] = "always-open"
