@@ -55,6 +55,7 @@ def steer(base: GenerativePolicy, noise_policy_path: str | Path, *, generator: t
 
     A noise policy saved with a steering gate steers through it (:class:`GatedNoise`): where the
     gate is closed the noise is an N(0, I) draw from ``generator`` (default: torch's global one).
+    One saved before its first update deploys those draws everywhere, as its run did.
     """
     ckpt = safe_torch_load(noise_policy_path)
     noise_policy = _noise_policy(ckpt)
@@ -64,7 +65,9 @@ def steer(base: GenerativePolicy, noise_policy_path: str | Path, *, generator: t
     if trained_on is not None and trained_on != base.fingerprint():
         raise ValueError(f"{noise_policy_path} was trained on base {trained_on}, not on this base ({base.fingerprint()})")
     noise = noise_policy
-    if "gate" in ckpt:
+    if ckpt.get("updates") == 0:  # never trained: the run deployed the base's own N(0, I) draws, not the zero-initialised network
+        noise = StandardNormalNoise(base.noise_shape, generator=generator)
+    elif "gate" in ckpt:
         gate = gate_from_state(ckpt["gate"], noise_policy.module.obs_norm, ckpt["obs_dim"])
         noise = GatedNoise(StandardNormalNoise(base.noise_shape, generator=generator), noise_policy, gate)
     return noise_policy, SteeredPolicy(base, noise)

@@ -70,6 +70,23 @@ def test_load_run_of_a_gated_run_steers_through_the_gate_it_saved(tmp_path):
         load_run(tmp_path / "run")
 
 
+def test_load_run_of_a_run_that_never_updated_deploys_the_bases_own_noise(tmp_path):
+    import dataclasses
+
+    from tensordict import TensorDict
+
+    from fdtorchrl.runs import load_run
+
+    cfg = tiny_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1)
+    metrics = run(dataclasses.replace(cfg, algo={**cfg.algo, "updates_per_episode": 0}))
+    assert metrics["totals"]["updates"] == 0
+    base, noise_policy, policy = load_run(tmp_path / "run", generator=torch.Generator().manual_seed(3))
+    obs = torch.randn(3, 39)
+    noise = policy(TensorDict({"observation": obs}, [3]))["noise"]
+    assert torch.equal(noise, torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(3)))  # as the run evaluated it
+    assert not torch.equal(noise, noise_policy(TensorDict({"observation": obs}, [3]))["noise"])  # not the zero-initialised network
+
+
 def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatch):
     import fdtorchrl.pretrain as pretrain
     from fdtorchrl.pretrain import load_or_pretrain, pretrain_base

@@ -271,6 +271,7 @@ class FlowDAgger(Adapter):
             "noise_policy": {
                 "state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden,
                 "depth": self.config.depth, "base_fingerprint": self.base.fingerprint(), **head,
+                "updates": self.num_updates,  # 0: the run steered with N(0, I) throughout, and load_run deploys that
                 **({} if self.gate is None else {"gate": gate_state(self.gate)}),  # load_run deploys it as evaluated
             }
         }
