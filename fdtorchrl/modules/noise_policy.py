@@ -243,18 +243,21 @@ def gate_from_state(state: dict, obs_norm: nn.Module, obs_dim: int) -> nn.Module
         raise ValueError(f"unknown steering gate {kind!r} in the checkpoint; expected 'task' or 'density'")
     try:
         if kind == "task":
-            gate, fitted, width = ConditioningGate(int(state["cond_dim"]), atol=float(state["atol"])), state["known"], int(state["cond_dim"])
+            gate = ConditioningGate(int(state["cond_dim"]), atol=float(state["atol"]))
+            gate.known = _fitted(state["known"], gate.cond_dim, kind)
         else:
-            gate, fitted, width = DensityGate(obs_norm, radius=float(state["radius"])), state["states"], obs_dim
+            gate = DensityGate(obs_norm, radius=float(state["radius"]))
+            gate.states = _fitted(state["states"], obs_dim, kind)
     except KeyError as err:
         raise ValueError(f"the saved {kind} gate lacks {err.args[0]!r}") from None
-    if not isinstance(fitted, torch.Tensor) or fitted.dim() != 2 or (fitted.shape[0] and fitted.shape[1] != width):
-        raise ValueError(f"the saved {kind} gate's fitted states should be a [n, {width}] tensor, got {getattr(fitted, 'shape', type(fitted).__name__)}")
-    if kind == "task":
-        gate.known = fitted.float()
-    else:
-        gate.states = fitted.float()
     return gate
+
+
+def _fitted(t, width: int, kind: str) -> torch.Tensor:
+    """A saved gate's fitted states, checked to be ``[n, width]`` (``n`` may be 0)."""
+    if not isinstance(t, torch.Tensor) or t.dim() != 2 or (t.shape[0] and t.shape[1] != width):
+        raise ValueError(f"the saved {kind} gate's fitted states should be a [n, {width}] tensor, got {getattr(t, 'shape', type(t).__name__)}")
+    return t.float()
 
 
 class GatedNoise(TensorDictModuleBase):
