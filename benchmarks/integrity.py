@@ -323,7 +323,40 @@ def _cases() -> list[Case]:
     add("session.py resume of a missing directory", none, lambda s: [PY, SESSION, "resume", str(s.scratch / "nowhere")])
     add("session.py export without OUT_DIR", none, lambda s: [PY, SESSION, "export", str(s.run)])
     add("session.py reinvert --inverter nope", none, lambda s: [PY, SESSION, "reinvert", str(s.run), "--inverter", "nope"])
+    # the families of the second round, each in its own function below
+    for family in (console_cases, symlink_cases, config_cases, checkpoint_cases, capacity_cases, worker_cases):
+        family(add)
     return c
+
+
+# --- console: hostile messages over a real socket on 127.0.0.1 --------------------------------
+def console_cases(add) -> None:
+    """Cases whose names contain ``console`` (and ``overflow`` for the huge integer and seq)."""
+
+
+# --- symlinks at every level of a run directory ------------------------------------------------
+def symlink_cases(add) -> None:
+    """Cases whose names contain ``symlink``."""
+
+
+# --- config.json values: paths, ranges, extremes of each type ----------------------------------
+def config_cases(add) -> None:
+    """Cases on untrusted ``config.json`` values and command-line settings."""
+
+
+# --- checkpoints with hostile shapes -------------------------------------------------------------
+def checkpoint_cases(add) -> None:
+    """Cases on crafted ``base.pt``, ``noise_policy.pt`` and ``session.pt``."""
+
+
+# --- full buffers and exports ----------------------------------------------------------------------
+def capacity_cases(add) -> None:
+    """Cases whose names contain ``capacity`` (a full buffer), and the export's loose ends."""
+
+
+# --- worker deaths -------------------------------------------------------------------------------
+def worker_cases(add) -> None:
+    """Cases where an evaluation worker dies; each must end in one error line, never a hang."""
 
 
 def keys_obs() -> str:
