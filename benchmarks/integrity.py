@@ -15,7 +15,8 @@ run as a subprocess (``recipes/session.py resume|export``, ``recipes/flowdagger_
 - ``handled``: a benign or recoverable input treated correctly (the case's own check, e.g. a bad
   teleop event dropped and counted, float64 corrections stored as float32);
 - ``silent``: exit code 0 with the damage accepted (no check of the case passed);
-- ``traceback``: a Python traceback on stderr, any other exit, or a timeout.
+- ``traceback``: a Python traceback on stderr, or any other exit;
+- ``hang``: the command did not return within ``TIMEOUT_S`` (it is killed).
 
 Every file of the scratch run directory and export is hashed before and after the command
 (``bytes_changed``; ``session.lock`` is left out only when it existed and was empty before and
@@ -34,6 +35,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 from pathlib import Path
 
@@ -47,7 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 SESSION = str(ROOT / "recipes" / "session.py")
 RECIPE = str(ROOT / "recipes" / "flowdagger_metaworld.py")
-TIMEOUT_S = 180
+TIMEOUT_S = 120  # a case that has not returned by then counts as a hang
 CORR, INTV = Path("buffers") / "corrections", Path("buffers") / "interventions"
 
 
@@ -210,6 +212,7 @@ class Case:
     command: object  # (scratch) -> argv
     accept: object = None  # (proc, scratch) -> bool: exit 0 is "handled" when it passes, else "silent"
     after: object = None  # (scratch) -> extra damage found after the command (e.g. a stray run dir), or ""
+    on_error: bool = False  # exit 2 with one error line is the intended handling, when ``accept`` passes too (a dead worker)
 
 
 def none(s) -> None:
@@ -219,8 +222,8 @@ def none(s) -> None:
 def _cases() -> list[Case]:
     c: list[Case] = []
 
-    def add(name, tamper, command, accept=None, after=None):
-        c.append(Case(name, tamper, command, accept, after))
+    def add(name, tamper, command, accept=None, after=None, on_error=False):
+        c.append(Case(name, tamper, command, accept, after, on_error))
 
     obs, chunk = "observation.memmap", "expert_chunk.memmap"
     # controls: an undamaged run directory and export are accepted (the suite does not refuse everything)
@@ -356,7 +359,76 @@ def capacity_cases(add) -> None:
 
 # --- worker deaths -------------------------------------------------------------------------------
 def worker_cases(add) -> None:
-    """Cases where an evaluation worker dies; each must end in one error line, never a hang."""
+    """Cases where an evaluation worker dies or could not start; each ends in one error line (or runs in-process), never a hang.
+
+    Each runs a user's script in SCRATCH on the pristine base cache; a dead worker's case is ``handled``
+    when the script ends in one ``error:`` line, the run is checkpointed, and ``recipes/session.py
+    resume`` then finishes it with every evaluation (the one the worker never returned included).
+    """
+    def script(body: str):
+        return lambda s: (s.scratch / "user_recipe.py").write_text(WORKER_SETTINGS.format(root=s.scratch, cache=s.cache) + textwrap.dedent(body))
+
+    def run_script(s):
+        return [PY, str(s.scratch / "user_recipe.py")]
+
+    guarded_run = textwrap.dedent("""
+        def main():
+            with exit_on_error():
+                session = Session.create(config({hidden}))
+            with exit_on(WorkerDied):
+                session.run()
+
+        if __name__ == "__main__":
+            main()
+    """)
+    add("worker: an unguarded user script (a spawned evaluation worker would run it again) evaluates in-process",
+        script("print('SR', Session.create(config()).run()['adapted_sr'])\n"), run_script,
+        lambda p, s: "SR " in p.stdout and "evaluating in this process" in p.stderr and sorted(d.name for d in s.scratch.iterdir() if d.is_dir()) == ["export", "run", "user_run"])
+    add("worker: an unguarded user script with backend='process' (its workers would run it again)",
+        script("with exit_on_error():\n    Session.create(config(backend='process', workers=2))\n"), run_script, after=lambda s: "a run directory was written" if (s.scratch / "user_run").exists() else "")
+    add("worker: the evaluation worker dies at start-up, the base larger than a pipe's buffer (was: the parent blocked writing it)",
+        script("import os\nif __name__ == '__mp_main__':\n    os._exit(3)\n" + guarded_run.format(hidden="hidden=128")), run_script, worker_died_then_resumed, on_error=True)
+    add("worker: the evaluation worker is killed (SIGKILL) after the first episode",
+        script("import multiprocessing, os, signal\nfrom fdtorchrl.algorithms.flowdagger import FlowDAgger\n_update = FlowDAgger.update\n"
+               "def update(self):\n    for child in multiprocessing.active_children():\n        os.kill(child.pid, signal.SIGKILL)\n    return _update(self)\n"
+               "FlowDAgger.update = update\n" + guarded_run.format(hidden="")), run_script, worker_died_then_resumed, on_error=True)
+    add("worker: the evaluation env factory raises in the worker only",
+        script("import os\nfrom fdtorchrl.envs import TaskEnv\nPARENT = os.getpid() if __name__ == '__main__' else None\n"
+               "class Env(TaskEnv):\n    def batched(self, num_envs):\n        if __name__ != '__main__':\n            raise OSError('no simulator licence in this process')\n        return super().batched(num_envs)\n"
+               + guarded_run.format(hidden="").replace("Session.create(config())", "Session.create(config(), env_fn=Env('assembly-v3', max_episode_steps=40))")),
+        run_script, worker_died_then_resumed, on_error=True)
+
+
+WORKER_SETTINGS = """
+import sys
+from fdtorchrl import ExperimentConfig, Session
+from fdtorchrl.cli import exit_on, exit_on_error
+from fdtorchrl.logs import quiet_logs
+from fdtorchrl.pretrain import PretrainConfig
+from fdtorchrl.workers import WorkerDied
+quiet_logs()
+
+def config(hidden=32, **overrides):
+    return ExperimentConfig(
+        task="assembly-v3", episodes=2, eval_every=2, eval_episodes=2, max_episode_steps=40, gate="random", random_takeover=(2, 10), takeover_steps=12,
+        base=PretrainConfig(num_demos=2, train_steps=30, hidden=hidden, depth=1, batch_size=32),
+        algo={{"updates_per_episode": 2, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0, "max_noise_sq_norm": None}},
+        run_dir="{root}/user_run", cache_dir="{cache}", progress=False, logger="", **overrides)
+"""
+
+
+def worker_died_then_resumed(proc, s) -> str:
+    """What is wrong after a dead worker's script (``""`` when nothing): its run is checkpointed and resumes whole."""
+    run = s.scratch / "user_run"
+    if "evaluation worker process died" not in proc.stderr:
+        return "the error does not say that the evaluation worker died"
+    if not (run / "session.pt").is_file():
+        return "no checkpoint was left"
+    proc = run_cmd([PY, SESSION, "resume", str(run)])
+    if proc.returncode != 0:
+        return f"resume failed: {(proc.stderr.strip().splitlines() or ['?'])[-1][:120]}"
+    evals = [e["episode"] for e in json.loads((run / "metrics.json").read_text())["evaluations"]]
+    return "" if evals == [0, 2] else f"resumed evaluations {evals}, expected [0, 2]"
 
 
 def keys_obs() -> str:
@@ -412,17 +484,25 @@ def run_cmd(argv: list[str]) -> subprocess.CompletedProcess:
     try:
         return subprocess.run(argv, env=env(), capture_output=True, text=True, timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired as err:
-        return subprocess.CompletedProcess(argv, 124, err.stdout or "", f"timed out after {TIMEOUT_S} s")
+        return subprocess.CompletedProcess(argv, HANG, err.stdout or "", f"did not return within {TIMEOUT_S} s")
+
+
+HANG = -1000  # run_cmd's return code for a command it killed at TIMEOUT_S
 
 
 def classify(proc, case: Case, s: Scratch) -> tuple[str, str]:
     err_lines = [line for line in proc.stderr.splitlines() if line.strip()]
     errors = [line for line in err_lines if line.startswith("error:")]
+    if proc.returncode == HANG:
+        return "hang", proc.stderr
     if "Traceback (most recent call last)" in proc.stderr or proc.returncode not in (0, 2):
         return "traceback", (err_lines[-1] if err_lines else f"exit code {proc.returncode}")
+    if proc.returncode == 2 and case.on_error:
+        problem = case.accept(proc, s) if len(errors) == 1 else f"{len(errors)} error lines"
+        return ("handled", errors[0]) if not problem else ("traceback", f"{errors[0] if errors else 'exit code 2'}; then: {problem}")
     if proc.returncode == 2:
         return ("refused", errors[0]) if errors else ("traceback", err_lines[-1] if err_lines else "exit code 2, nothing on stderr")
-    ok = case.accept is not None and case.accept(proc, s)
+    ok = case.accept is not None and not case.on_error and case.accept(proc, s)  # a dead worker that exits 0 went unreported
     out_lines = [line for line in proc.stdout.splitlines() if line.strip()]
     return ("handled" if ok else "silent"), (out_lines[-1] if out_lines else "exit code 0, nothing printed")[:300]
 
@@ -450,7 +530,12 @@ def run_two(s: Scratch) -> tuple[str, str, bool]:
     while time.time() - t0 < TIMEOUT_S and first.poll() is None and not (lock.exists() and lock.read_text().strip()):
         time.sleep(0.05)
     second = run_cmd(resume(s))
-    out, err = first.communicate(timeout=TIMEOUT_S)
+    try:
+        out, err = first.communicate(timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        first.kill()
+        first.communicate()
+        return "hang", f"the first resume did not return within {TIMEOUT_S} s", True
     refused = second.returncode == 2 and "in use by process" in second.stderr and "Traceback" not in second.stderr
     first_ok = first.returncode == 0 and "Traceback" not in err
     msg = [line for line in second.stderr.splitlines() if line.startswith("error:")]
@@ -536,12 +621,12 @@ def main() -> None:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     total = time.perf_counter() - t0
-    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback")}
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback", "hang")}
     payloads = sum(r["payload_ran"] for r in rows)
     refused_changed = sum(r["bytes_changed"] for r in rows if r["outcome"] == "refused")
-    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks. "
-            f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks** "
-            f"over {len(rows)} cases ({total / 60:.1f} min).")
+    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks, 0 hangs (a case not back within {TIMEOUT_S} s). "
+            f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks, "
+            f"{counts['hang']} hangs** over {len(rows)} cases ({total / 60:.1f} min).")
     esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731
     md = [
         f"## Integrity attack suite ({len(rows)} cases)",
@@ -560,7 +645,7 @@ def main() -> None:
           for i, r in enumerate(rows)],
     ]
     write("integrity" if not args.only else "integrity_partial", {"settings": vars(args), "totals": counts, "payloads_run": payloads, "refused_with_bytes_changed": refused_changed,
-                                                                  "wall_s": total, "cases": rows}, "\n".join(md))
+                                                                  "hangs": counts["hang"], "timeout_s": TIMEOUT_S, "wall_s": total, "cases": rows}, "\n".join(md))
 
 
 if __name__ == "__main__":

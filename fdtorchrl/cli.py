@@ -348,9 +348,19 @@ def exit_on_error(*also: type[Exception]) -> Iterator[None]:
 
     Wrap what reads the command line, not the run it starts: a bug deeper down keeps its traceback.
     """
+    with exit_on(ValueError, TypeError, *also):
+        yield
+
+
+@contextlib.contextmanager
+def exit_on(*errors: type[BaseException]) -> Iterator[None]:
+    """Turn one of ``errors`` raised inside into ``error: ...`` on stderr and exit code 2 (and nothing else).
+
+    Wrap a run with ``exit_on(WorkerDied)``: a dead worker is one line, a bug keeps its traceback.
+    """
     try:
         yield
-    except (ValueError, TypeError, *also) as err:
+    except errors as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         raise SystemExit(2) from None
 

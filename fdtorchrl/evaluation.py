@@ -8,6 +8,7 @@ import pickle
 import threading
 import time
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +22,7 @@ from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor
+from fdtorchrl.workers import WorkerDied
 
 
 @dataclass
@@ -167,6 +169,7 @@ class BackgroundEvaluation:
         self._init = pickle.dumps((env_fn, base, settings))
         self._base = base
         self._pool: ProcessPoolExecutor | None = None
+        self._started: Future | None = None
         self._futures: dict[Any, Future] = {}
 
     def submit(self, chunk_policy: TensorDictModuleBase, tag: Any) -> None:
@@ -174,8 +177,15 @@ class BackgroundEvaluation:
         payload = self.snapshot(chunk_policy)  # taken here, before training moves on
         if self._pool is None:
             ctx = torch.multiprocessing.get_context("spawn")
-            self._pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=_start_worker, initargs=(self._init, torch.get_num_threads(), os.getpid()))
-        self._futures[tag] = self._pool.submit(_evaluate_in_worker, payload)
+            # the base travels as the first task, not in the spawn pipe: a worker that dies at start-up
+            # then breaks the pool (a WorkerDied here) instead of blocking this process on a full pipe
+            self._pool = ProcessPoolExecutor(1, mp_context=ctx, initializer=_watch_parent, initargs=(os.getpid(),))
+            self._started = self._pool.submit(_start_worker, self._init, torch.get_num_threads())
+        try:
+            self._futures[tag] = self._pool.submit(_evaluate_in_worker, payload)
+        except BrokenProcessPool as err:  # the worker died earlier: :meth:`results` says so, after the caller's checkpoint
+            self._futures[tag] = failed = Future()
+            failed.set_exception(err)
 
     def snapshot(self, chunk_policy: TensorDictModuleBase) -> bytes:
         """The bytes :meth:`submit` sends: ``chunk_policy`` pickled, the frozen base by reference."""
@@ -190,7 +200,25 @@ class BackgroundEvaluation:
     def results(self, wait: bool = False) -> list[tuple[Any, EvalResult]]:
         """The evaluations finished since the last call (all of them with ``wait``), in submission order."""
         done = [tag for tag, fut in self._futures.items() if wait or fut.done()]
-        return [(tag, self._futures.pop(tag).result()) for tag in done]
+        out = []
+        for tag in done:
+            try:  # the pool watches its worker: a dead one fails every pending future (no wait outlives it)
+                out.append((tag, self._futures[tag].result()))
+            except Exception as err:
+                problem = self._start_problem()
+                if not (problem or isinstance(err, BrokenProcessPool)):
+                    raise  # the evaluation itself failed: its own error
+                raise WorkerDied(f"the evaluation worker process died before returning the evaluation of episode {tag}{problem}") from None
+            del self._futures[tag]
+        return out
+
+    def _start_problem(self) -> str:
+        """Why the worker could not start (its own error), or ``""``."""
+        started = self._started
+        if started is None or not started.done() or started.cancelled():
+            return ""
+        err = started.exception()
+        return "" if err is None or isinstance(err, BrokenProcessPool) else f" (at start-up: {type(err).__name__}: {' '.join(str(err).split())[:200]})"
 
     def close(self) -> None:
         if self._pool is not None:
@@ -220,13 +248,10 @@ class _WorkerUnpickler(pickle.Unpickler):
 _WORKER: Evaluation | None = None
 
 
-def _start_worker(init: bytes, threads: int, parent: int) -> None:
-    global _WORKER
-    torch.set_num_threads(threads)
-    env_fn, base, settings = pickle.loads(init)  # from the parent process, not from a file
-    _WORKER = Evaluation(env_fn, base, **settings)
+def _watch_parent(parent: int) -> None:
+    """The worker's initializer: exit when the session's process is gone (a killed session leaves no evaluator)."""
 
-    def exit_with_parent() -> None:  # a killed session must not leave its evaluator behind
+    def exit_with_parent() -> None:
         while os.getppid() == parent:
             time.sleep(0.5)
         os._exit(0)
@@ -234,5 +259,15 @@ def _start_worker(init: bytes, threads: int, parent: int) -> None:
     threading.Thread(target=exit_with_parent, daemon=True).start()
 
 
+def _start_worker(init: bytes, threads: int) -> None:
+    """The worker's first task: build the evaluation envs once, from the parent's pickle (never from a file)."""
+    global _WORKER
+    torch.set_num_threads(threads)
+    env_fn, base, settings = pickle.loads(init)
+    _WORKER = Evaluation(env_fn, base, **settings)
+
+
 def _evaluate_in_worker(payload: bytes) -> EvalResult:
+    if _WORKER is None:
+        raise RuntimeError("the evaluation worker did not start (its first task failed)")
     return _WORKER.run(_WorkerUnpickler(io.BytesIO(payload)).load())

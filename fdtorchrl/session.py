@@ -63,6 +63,7 @@ from fdtorchrl.policies import FAMILIES, load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+from fdtorchrl.workers import GUARD_HINT, WorkerDied, unguarded_main
 
 log = logging.getLogger(__name__)
 
@@ -156,6 +157,9 @@ class Session:
         if cfg.base_path is not None and not Path(cfg.base_path).is_file():
             raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
         make_config(cfg.algorithm, **cfg.algo)  # an unknown algorithm or setting, before any work
+        script = unguarded_main() if cfg.backend == "process" else None
+        if script is not None:  # each worker would start this session again, and never come up
+            raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
         if operator is None and cfg.operator == "scripted" and env_fn is None:
             scripted_expert(cfg.task)  # an unknown task names the known ones
         if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
@@ -241,7 +245,7 @@ class Session:
                     self._env_rng = _episode_rng_state(collector.env)
                 if episode % cfg.eval_every == 0 or episode == cfg.episodes:
                     self._submit_eval(self.adapter.actor, episode)
-                self._harvest_evals(logger)
+                died = self._harvest_evals(logger)
                 if logger is not None:
                     for k, v in step_metrics.items():
                         logger.log_scalar(f"train/{k}", float(v), step=episode)
@@ -250,8 +254,12 @@ class Session:
                     with open(self.run_dir / EPISODES, "a") as f:
                         f.write(json.dumps({"episode": episode, **step_metrics, "totals": self.totals}) + "\n")
                     self.save()
+                if died is not None:  # this episode is checkpointed first: the evaluation runs again on resume
+                    raise died
                 bar.set_postfix(sr=self.evals[-1]["success_rate"] if self.evals else None, interventions=self.totals["intervened_episodes"])
-            self._harvest_evals(logger, wait=True)
+            died = self._harvest_evals(logger, wait=True)
+            if died is not None:
+                raise died
         except BaseException:
             self.close()  # a crashed session lets the next process in
             raise
@@ -293,7 +301,11 @@ class Session:
         """In a worker process beside the loop when ``cfg.eval_in_background`` allows it, else in this process."""
         cfg = self.cfg
         settings = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
-        if cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
+        script = unguarded_main() if cfg.eval_in_background else None
+        if script is not None:
+            log.warning("evaluating in this process: %s starts the session outside `if __name__ == \"__main__\":`, so a worker process "
+                        "would run it again (%s to evaluate in the background)", script, GUARD_HINT)
+        elif cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
             try:
                 return BackgroundEvaluation(self.env_fn, self.base, **settings)  # pickles what the worker will build from
             except Exception as err:  # a lambda env factory, a class defined in a notebook, ...
@@ -336,9 +348,19 @@ class Session:
         frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
         return {k: v for k, v in actor.state_dict(keep_vars=True).items() if id(v) not in frozen}
 
-    def _harvest_evals(self, logger=None, *, wait: bool = False) -> None:
-        """Move finished evaluations into :attr:`evals` (all of them with ``wait``) and log them."""
-        for episode, res in self.evaluation.results(wait=wait):
+    def _harvest_evals(self, logger=None, *, wait: bool = False) -> WorkerDied | None:
+        """Move finished evaluations into :attr:`evals` (all of them with ``wait``) and log them.
+
+        Returns (does not raise) the error of a dead evaluation worker, naming this run and how
+        to go on: the caller checkpoints first, so the unfinished evaluations run again on resume.
+        """
+        try:
+            finished = self.evaluation.results(wait=wait)
+        except WorkerDied as err:
+            how = f"resume with `python recipes/session.py resume {self.run_dir}`" if self.cfg.persist else "run it again"
+            return WorkerDied(f"{err}; every episode up to {self.episode} is kept and the unfinished evaluations run again: "
+                              f"{how} (with --eval_in_background false to evaluate in this process)")
+        for episode, res in finished:
             self.pending_evals.pop(episode, None)
             self.evals.append({"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "returns": res.returns, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second})
             self.evals.sort(key=lambda e: e["episode"])

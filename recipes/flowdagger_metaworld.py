@@ -12,7 +12,8 @@ import logging
 import sys
 
 from fdtorchrl import ExperimentConfig, format_summary, from_cli, Session
-from fdtorchrl.cli import exit_on_error
+from fdtorchrl.cli import exit_on, exit_on_error
+from fdtorchrl.workers import WorkerDied
 from fdtorchrl.logs import quiet_logs
 
 
@@ -22,7 +23,8 @@ def main(argv: list[str]) -> None:
     quiet_logs()
     with exit_on_error(OSError, KeyError):  # a setting Session.create refuses: one line, exit code 2
         session = Session.create(config)
-    print(format_summary(session.run()))
+    with exit_on(WorkerDied):  # a dead evaluation worker: one line (the run is checkpointed; resume goes on)
+        print(format_summary(session.run()))
 
 
 if __name__ == "__main__":
