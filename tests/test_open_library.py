@@ -86,7 +86,7 @@ def test_readme_recipe_runs_as_written(tmp_path, monkeypatch):
     lines = block.group(1).strip().splitlines()
     assert 15 <= len(lines) <= 32
     monkeypatch.chdir(tmp_path)
-    scope: dict = {}
+    scope: dict = {"__name__": "__main__"}  # as a script runs it
     exec(compile(block.group(1), "README.md", "exec"), scope)  # noqa: S102  (our own README)
     assert scope["metrics"]["totals"]["updates"] > 0
 
