@@ -355,6 +355,17 @@ def exit_on_error(*also: type[Exception]) -> Iterator[None]:
         raise SystemExit(2) from None
 
 
+@contextlib.contextmanager
+def exit_on(*errors: type[Exception]) -> Iterator[None]:
+    """Turn exactly ``errors`` into ``error: ...`` and exit code 2: for what stops a run on purpose
+    (:class:`~fdtorchrl.data.storage.BufferFull`), wrapped around the run; any other error keeps its traceback."""
+    try:
+        yield
+    except errors as err:
+        print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def from_cli(config: T, argv: Sequence[str] | None = None, *, prog: str | None = None, description: str | None = None) -> T:
     """:func:`apply_overrides` for a program's ``main``: an error is one line on stderr and exit code 2.
 

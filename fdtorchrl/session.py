@@ -50,7 +50,7 @@ from fdtorchrl.algorithms.base import Adapter, build, make_config
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
-from fdtorchrl.data.storage import check_buffers
+from fdtorchrl.data.storage import check_buffers, prune_buffers
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
@@ -362,6 +362,7 @@ class Session:
             "adapter": to_cpu(self.adapter.state_dict()),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
+        prune_buffers(self.run_dir / "buffers", state["adapter"])  # a buffer that grew: its old directory is no longer named
 
     def _restore(self, state: dict[str, Any]) -> None:
         if state["algorithm"] != self.cfg.algorithm:

@@ -17,8 +17,9 @@ import logging
 import sys
 
 from fdtorchrl import ExperimentConfig, format_summary, from_cli
-from fdtorchrl.cli import exit_on_error, parse
+from fdtorchrl.cli import exit_on, exit_on_error, parse
 from fdtorchrl.console.config import ConsoleConfig, split_console_args
+from fdtorchrl.data.storage import BufferFull
 from fdtorchrl.logs import quiet_logs
 
 
@@ -46,7 +47,8 @@ def main(argv: list[str]) -> None:
         config = from_cli(ExperimentConfig(operator="console"), rest, description=__doc__.split("\n\n")[0])
         with exit_on_error(OSError, KeyError):  # a setting Session.create refuses, or a port in use: one line, exit code 2
             console, session = app.create_session(config, console_cfg, announce=announce)
-    print(format_summary(app.run(console, session)))
+    with exit_on(BufferFull):  # a buffer of corrections at its max_capacity: everything checkpointed is kept
+        print(format_summary(app.run(console, session)))
 
 
 if __name__ == "__main__":

@@ -12,7 +12,8 @@ import logging
 import sys
 
 from fdtorchrl import ExperimentConfig, format_summary, from_cli, Session
-from fdtorchrl.cli import exit_on_error
+from fdtorchrl.cli import exit_on, exit_on_error
+from fdtorchrl.data.storage import BufferFull
 from fdtorchrl.logs import quiet_logs
 
 
@@ -22,7 +23,8 @@ def main(argv: list[str]) -> None:
     quiet_logs()
     with exit_on_error(OSError, KeyError):  # a setting Session.create refuses: one line, exit code 2
         session = Session.create(config)
-    print(format_summary(session.run()))
+    with exit_on(BufferFull):  # a buffer of corrections at its max_capacity: everything checkpointed is kept
+        print(format_summary(session.run()))
 
 
 if __name__ == "__main__":

@@ -25,9 +25,10 @@ import tyro
 
 from fdtorchrl import Session, format_summary
 from fdtorchrl.algorithms import FlowDAggerConfig  # reinvert's settings: FlowDAgger stores inverted targets
-from fdtorchrl.cli import exit_on_error, given_settings, parse, pop_dict_items
+from fdtorchrl.cli import exit_on, exit_on_error, given_settings, parse, pop_dict_items
 from fdtorchrl.console.config import ConsoleConfig, is_console_session, split_console_args
 from fdtorchrl.data import export_corrections
+from fdtorchrl.data.storage import BufferFull
 from fdtorchrl.logs import quiet_logs
 
 RunDir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR", help="the session's run directory")]
@@ -87,14 +88,16 @@ def main(argv: list[str]) -> None:
 
         with exit_on_error(OSError, KeyError):
             console_, session = app.open_session(command.run_dir, console, restart=command.restart, announce=lambda url: print(f"console: open {url}", flush=True))
-        print(format_summary(app.run(console_, session)))
+        with exit_on(BufferFull):  # a buffer of corrections at its max_capacity: everything checkpointed is kept
+            print(format_summary(app.run(console_, session)))
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
     with exit_on_error(OSError, KeyError):  # no session there, one of another format, or an unknown algorithm in its config.json
         resume = {"restart": command.restart, "device": command.device} if isinstance(command, Resume) else {}
         session = Session.open(command.run_dir, algo=algo, **resume)
     if isinstance(command, Resume):
-        print(format_summary(session.run()))
+        with exit_on(BufferFull):  # a buffer of corrections at its max_capacity: everything checkpointed is kept
+            print(format_summary(session.run()))
     else:
         out = session.reinvert()
         session.close()

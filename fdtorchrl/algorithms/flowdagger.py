@@ -16,7 +16,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
-from fdtorchrl.data.storage import make_storage
+from fdtorchrl.data.storage import make_room, make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
 from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, gate_state, make_noise_policy
@@ -66,7 +66,11 @@ class FlowDAggerConfig:
             the default there for world-action models).
         pca_k: basis size of the ``"pca"`` head (at most the noise's dimension: larger values are clamped to it).
         pca_warmup: inverted targets to collect before the basis is fit; no update runs before.
-        capacity: items per replay buffer.
+        capacity: items each replay buffer is built for. The raw corrections and their inverted
+            targets never overwrite one: full, they grow (twice the size, see
+            :func:`~fdtorchrl.data.storage.make_room`); the autonomous buffer keeps the last ``capacity``.
+        max_capacity: the most raw corrections kept; a batch that would pass it is refused whole
+            (:class:`~fdtorchrl.data.storage.BufferFull`) before anything is written.
         seed: seeds the N(0, I) draws used before the noise policy has been trained.
         steer_gate: where the trained noise policy steers (prior-preserving steering):
             ``"always"`` (everywhere it is deployed, the paper's method), ``"task"``
@@ -100,6 +104,7 @@ class FlowDAggerConfig:
     pca_k: int = 64
     pca_warmup: int = 256
     capacity: int = 20_000
+    max_capacity: int = 1_000_000
     seed: int = 0
     steer_gate: str = "always"
     gate_cond_dim: int = 0
@@ -123,6 +128,8 @@ class FlowDAggerConfig:
             raise ValueError(f"steer_gate='task' needs gate_cond_dim >= 1 (the task conditioning's size), got {self.gate_cond_dim}")
         if self.gate_radius <= 0:
             raise ValueError(f"gate_radius must be > 0, got {self.gate_radius}")
+        if self.capacity < 1 or self.max_capacity < self.capacity:
+            raise ValueError(f"need 1 <= capacity <= max_capacity, got capacity={self.capacity}, max_capacity={self.max_capacity}")
 
 
 class FlowDAgger(Adapter):
@@ -155,8 +162,8 @@ class FlowDAgger(Adapter):
             project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
         )
         self.obs_dim = obs_dim
-        self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections"))
-        self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity, directory=storage_dir)
+        self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections", grow=True))
+        self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity, max_capacity=config.max_capacity, directory=storage_dir)
         head = {"head": "pca", "k": min(config.pca_k, base.noise_shape[0] * base.noise_shape[1])} if config.head == "pca" else {}
         self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth, **head)
         self.noise_policy.module.obs_norm.copy_from(base)
@@ -188,6 +195,8 @@ class FlowDAgger(Adapter):
         float64 fields are converted and every field is detached; rows with bad values (NaN / inf,
         after conversion, or out of bounds) are dropped (``"rejected"``); inverted chunks the
         filters refuse are ``"dropped"``. Both buffers store the same raw fields (:func:`raw_record`).
+        Neither overwrites a row: full, they grow; a batch that would take the raw corrections past
+        ``max_capacity`` raises :class:`~fdtorchrl.data.storage.BufferFull` before anything is written.
         """
         if not isinstance(corrections, TensorDictBase):
             raise TypeError(f"corrections should be a TensorDict of correction chunks, got {type(corrections).__name__}")
@@ -197,6 +206,7 @@ class FlowDAgger(Adapter):
         if corrections.batch_size[0] == 0:
             return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0}
         raw = raw_record(corrections)
+        make_room([self.corrections, self.buffers.interventions], raw.batch_size[0], limit=self.config.max_capacity, what="raw corrections")
         self.corrections.extend(raw.clone())  # extend writes an "index" entry into what it is given
         self._fit_gate()
         dropped_before = self.inversion.num_dropped
@@ -212,6 +222,7 @@ class FlowDAgger(Adapter):
         self.buffers.interventions.empty()
         self.inversion.num_kept = self.inversion.num_dropped = self.inversion.num_unconverged = 0
         raw = self.corrections[:] if len(self.corrections) else None
+        make_room([self.buffers.interventions], len(self.corrections), limit=self.config.max_capacity, what="inverted corrections")
         kept = self.buffers.extend_interventions(raw.clone()) if raw is not None else 0
         return {"kept": kept, "dropped": self.inversion.num_dropped}
 

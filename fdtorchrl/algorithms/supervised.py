@@ -11,7 +11,7 @@ from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter, make_adam
-from fdtorchrl.data.storage import make_storage
+from fdtorchrl.data.storage import make_room, make_storage
 from fdtorchrl.objectives import mean_terms, sum_losses
 
 
@@ -23,7 +23,9 @@ class SupervisedConfig:
         lr: Adam learning rate of the trained parameters.
         batch_size: items per update.
         updates_per_episode: optimiser steps after each episode.
-        capacity: items kept.
+        capacity: items the buffer is built for; full, it grows (it holds a person's corrections or
+            demonstrations: none is overwritten), up to ``max_capacity``, past which an episode's
+            items are refused (:class:`~fdtorchrl.data.storage.BufferFull`) before anything is written.
         seed: seeds the deployed N(0, I) draws.
     """
 
@@ -31,6 +33,7 @@ class SupervisedConfig:
     batch_size: int = 256
     updates_per_episode: int = 100
     capacity: int = 20_000
+    max_capacity: int = 1_000_000
     seed: int = 0
 
 
@@ -53,11 +56,11 @@ class SupervisedAdapter(Adapter):
 
     def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig, storage_dir: Path | None = None):
         c = config
-        if c.lr <= 0 or c.batch_size < 1 or c.updates_per_episode < 0 or c.capacity < 1:
-            raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, capacity >= 1; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}")
+        if c.lr <= 0 or c.batch_size < 1 or c.updates_per_episode < 0 or not 1 <= c.capacity <= c.max_capacity:
+            raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, 1 <= capacity <= max_capacity; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}, {c.max_capacity}")
         self.optimizer = make_adam(list(params), lr=c.lr)
-        self.buffer = TensorDictReplayBuffer(storage=make_storage(c.capacity, None if storage_dir is None else storage_dir / "chunks"), batch_size=c.batch_size)
-        self.updates_per_episode = c.updates_per_episode
+        self.buffer = TensorDictReplayBuffer(storage=make_storage(c.capacity, None if storage_dir is None else storage_dir / "chunks", grow=True), batch_size=c.batch_size)
+        self.updates_per_episode, self.max_capacity = c.updates_per_episode, c.max_capacity
         self.num_updates = 0
 
     def stateful(self) -> dict[str, Any]:
@@ -74,6 +77,7 @@ class SupervisedAdapter(Adapter):
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         items = self.chunks(rollout)
         if items.batch_size[0]:
+            make_room([self.buffer], items.batch_size[0], limit=self.max_capacity, what="chunk")
             self.buffer.extend(items)
         return {"corrections": items.batch_size[0], "kept": items.batch_size[0]}
 

@@ -10,7 +10,7 @@ from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers import RandomSampler
 
 from fdtorchrl import keys
-from fdtorchrl.data.storage import buffer_state, load_buffer_state, make_storage
+from fdtorchrl.data.storage import buffer_state, load_buffer_state, make_room, make_storage
 from fdtorchrl.inversion.transform import ActionInversion
 
 
@@ -38,7 +38,9 @@ class DualReplayBuffer:
 
     Keyword Args:
         batch_size: samples per batch (even).
-        capacity: items per buffer.
+        capacity: items each buffer is built for; the autonomous one keeps the last ``capacity``.
+        max_capacity: the intervention buffer never overwrites a row: full, it grows, up to this many
+            (:func:`~fdtorchrl.data.storage.make_room`; ``None``: it is a ring of ``capacity`` as well).
         directory: keep both buffers on disk, memory-mapped under ``directory/interventions``
             and ``directory/autonomous`` (``None``: in memory). See :mod:`fdtorchrl.data.storage`.
 
@@ -59,6 +61,7 @@ class DualReplayBuffer:
         *,
         batch_size: int = 256,
         capacity: int = 20_000,
+        max_capacity: int | None = None,
         directory: str | Path | None = None,
     ):
         if batch_size < 2 or batch_size % 2:
@@ -66,7 +69,8 @@ class DualReplayBuffer:
         self.batch_size = batch_size
         self.inversion = inversion
         sub = (lambda name: None) if directory is None else (lambda name: Path(directory) / name)
-        self.interventions = TensorDictReplayBuffer(storage=make_storage(capacity, sub("interventions")), sampler=RandomSampler(), batch_size=batch_size // 2)
+        self.max_capacity = max_capacity
+        self.interventions = TensorDictReplayBuffer(storage=make_storage(capacity, sub("interventions"), grow=max_capacity is not None), sampler=RandomSampler(), batch_size=batch_size // 2)
         self.autonomous = TensorDictReplayBuffer(storage=make_storage(capacity, sub("autonomous")), sampler=RandomSampler(), batch_size=batch_size // 2)
         if inversion is not None:
             self.interventions.append_transform(inversion, invert=True)
@@ -76,6 +80,9 @@ class DualReplayBuffer:
         """Invert and store correction chunks; returns how many were stored (the rest were refused)."""
         if chunks.batch_size[0] == 0:
             return 0
+        if self.max_capacity is not None:
+            make_room([self.interventions], chunks.batch_size[0], limit=self.max_capacity, what="intervention")
+            self._views.pop(id(self.interventions), None)  # it may hold its rows in a new storage
         return len(self.interventions.extend(chunks))
 
     def extend_autonomous(self, chunks: TensorDictBase) -> int:

@@ -20,6 +20,8 @@ SHA-256 of the rows; exports written before it existed are read without it.
 from __future__ import annotations
 
 import json
+import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -29,8 +31,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
-from fdtorchrl.data.memmap import Layout, read_layout, read_rows, rows_digest
-from fdtorchrl.data.storage import check_buffer_state
+from fdtorchrl.data.memmap import NAME, Layout, read_layout, read_rows, rows_digest
+from fdtorchrl.data.storage import _STATE, base_name, check_buffer_state
 from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, load_config_json, read_json, safe_torch_load
 
 RAW_KEYS = (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP, keys.TIMESTAMP)
@@ -79,7 +81,13 @@ def _stored_corrections(run_dir: Path, state: dict[str, Any]) -> TensorDict:
         raise RunDirError(run_dir / CHECKPOINT, "is not a session checkpoint (no adapter state)") from None
     if "corrections" not in objects:
         raise ValueError(f"the {algorithm!r} session in {run_dir} records no raw corrections (FlowDAgger does)")
-    directory = run_dir / BUFFER
+    try:
+        name = (objects["corrections"].get(_STATE) or {}).get("dir", BUFFER.name)  # "corrections_x<capacity>" once it grew
+    except (AttributeError, TypeError):
+        raise RunDirError(run_dir / CHECKPOINT, "holds no valid state for the corrections buffer") from None
+    if not isinstance(name, str) or not NAME.match(name) or base_name(name) != BUFFER.name:
+        raise RunDirError(run_dir / CHECKPOINT, f"names the corrections buffer {str(name)[:80]!r}, expected {BUFFER.name!r} or {BUFFER.name + '_x<capacity>'!r}")
+    directory = run_dir / BUFFER.parent / name
     try:
         rows = check_buffer_state(directory, objects["corrections"])
     except (KeyError, TypeError):
@@ -100,23 +108,66 @@ def export_corrections(run_dir: str | Path, out: str | Path) -> Path:
     """Write the session's corrections to ``out`` (a new directory, written whole or not at all).
 
     Nothing under ``run_dir`` is written; its files are checked first (see the module's docstring).
+    ``out`` may not lie inside ``run_dir`` (symlinks and ``..`` resolved): a run directory holds
+    what its session wrote and nothing else. The export is written into a temporary directory
+    beside ``out``, ``.<name>.export-<pid>-<random>``, then renamed into place; one left by an
+    export that was killed (its process is gone) is removed by the next export into ``out``, and
+    while another live process writes ``out`` the export is refused, as is one that loses the race
+    to rename: ``FileExistsError``, one line, nothing written.
     """
     run_dir, out = Path(run_dir), Path(out)
-    if out.exists():
+    if out.exists() or out.is_symlink():
         raise FileExistsError(f"{out} exists; export into a new directory")
+    inside = run_dir.resolve()
+    if out.resolve() == inside or inside in out.resolve().parents:
+        raise ValueError(f"{out} is inside the run directory {run_dir}; export into a new directory outside it")
     state, info = _session(run_dir)
     td = _stored_corrections(run_dir, state)
     info = {"format": FORMAT, **info, "rows": td.batch_size[0], "keys": list(RAW_KEYS), "sha256": rows_digest(td)}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}."))
+    _clear_stale_exports(out)
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.export-{os.getpid()}-"))
     try:
         td.memmap(tmp / "data")
         (tmp / INFO).write_text(json.dumps(info, indent=2))
-        tmp.rename(out)
+        try:
+            tmp.rename(out)
+        except OSError:
+            if out.exists():  # another export renamed first
+                raise FileExistsError(f"{out} exists (another export wrote it first); export into a new directory") from None
+            raise
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _clear_stale_exports(out: Path) -> None:
+    """Remove the temporary copies of exports into ``out`` whose process is gone; refuse while a live one writes.
+
+    Only a directory (not a link) named ``.<out name>.export-<pid>-<random>`` holding nothing but what an
+    export writes (``data/``, ``info.json``) is ever removed.
+    """
+    pattern = re.compile(re.escape(f".{out.name}.export-") + r"(?P<pid>[0-9]+)-[A-Za-z0-9_]+\Z")
+    for entry in sorted(out.parent.iterdir()):
+        m = pattern.match(entry.name)
+        if m is None or entry.is_symlink() or not entry.is_dir() or not {p.name for p in entry.iterdir()} <= {"data", INFO}:
+            continue
+        pid = int(m["pid"])
+        if pid != os.getpid() and _alive(pid):
+            raise FileExistsError(f"another export (process {pid}) is writing {out}; export into a new directory")
+        if pid != os.getpid():
+            shutil.rmtree(entry)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # another user's process, or not a pid: left alone
+    return True
 
 
 def _read_info(path: Path) -> dict[str, Any]:
@@ -160,6 +211,22 @@ def load_corrections(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
 
 
 def check_rows(td: TensorDictBase) -> None:
+    """Raise a ``ValueError`` naming the key unless ``td`` holds every raw field, each finite.
+
+    A proposed chunk that is NaN whole is the mark of one not given (``raw_record``); any other
+    NaN or inf, in any float field, is refused.
+    """
     missing = [k for k in RAW_KEYS if k not in td.keys()]
     if td.batch_size[0] and missing:
         raise ValueError(f"corrections lack the keys {missing}; expected {list(RAW_KEYS)}")
+    for key in (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.TIMESTAMP):
+        value = td.get(key, None)
+        if not isinstance(value, torch.Tensor) or not value.is_floating_point() or not value.numel():
+            continue
+        rows = value.reshape(value.shape[0], -1)
+        ok = torch.isfinite(rows).all(1)
+        if key == keys.PROPOSED_ACTION:
+            ok |= torch.isnan(rows).all(1)  # not given
+        if not bool(ok.all()):
+            row = int((~ok).nonzero()[0])
+            raise ValueError(f"corrections: {key!r} holds a NaN or inf at row {row}; expected finite values")

@@ -4,12 +4,24 @@ A buffer built with ``make_storage(capacity, directory)`` keeps its items in a
 TorchRL :class:`~torchrl.data.LazyMemmapStorage` under ``directory``: every
 ``extend`` writes straight into memory-mapped files. The session's checkpoint
 records the buffer's length and write cursor and (:func:`buffer_state`) the
-directory's layout (every key's dtype and shape) and a SHA-256 of its first
-``length`` rows. Rows written after the last checkpoint lie beyond that length,
-so :func:`load_buffer_state` after a crash restores exactly the checkpointed
-buffer and the next ``extend`` overwrites them. This holds while the buffer has
-not wrapped around its capacity (a wrapped buffer overwrites checkpointed rows in
-place, so its rows carry no checksum; size ``capacity`` above a session's corrections).
+directory's name and layout (every key's dtype and shape, so its capacity) and a
+SHA-256 of its first ``length`` rows. Rows written after the last checkpoint lie
+beyond that length, so :func:`load_buffer_state` after a crash restores exactly the
+checkpointed buffer and the next ``extend`` overwrites them.
+
+A buffer of a person's work (raw corrections, their inverted targets, a supervised
+baseline's chunks) never overwrites a row: :func:`make_room` is called before each
+``extend`` and grows it when full, to twice its capacity (or what the batch needs),
+in a new directory beside the first one (``corrections`` -> ``corrections_x2048``),
+the rows copied over; the old directory stays until a checkpoint naming the new one
+is on disk (:func:`prune_buffers`), so a kill at any moment leaves the checkpointed
+rows where the checkpoint says. Past ``limit`` rows it raises :class:`BufferFull`
+before anything is written. A ring buffer (successful autonomous chunks, DSRL's
+transitions: nothing a person made) keeps overwriting its oldest rows once full; a
+wrapped ring rewrites checkpointed rows in place, so its checkpoint records
+``"wrapped": True`` and no checksum (a resume after a kill finds the rows the
+episode in progress overwrote), its layout and sizes are still checked, and a
+warning says so when it first wraps.
 
 A run directory may come from someone else: its buffers are read tensors-only
 (:mod:`fdtorchrl.data.memmap`) and checked against the checkpoint
@@ -17,9 +29,14 @@ A run directory may come from someone else: its buffers are read tensors-only
 """
 from __future__ import annotations
 
+import logging
+import re
+import shutil
+import weakref
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
+import torch
 from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 from torchrl.data.replay_buffers.storages import Storage
@@ -27,17 +44,33 @@ from torchrl.data.replay_buffers.storages import Storage
 from fdtorchrl.data.memmap import DTYPES, META, NAME, check_layout, key_name, read_layout, read_rows, rows_digest
 from fdtorchrl.io import RunDirError
 
+log = logging.getLogger(__name__)
+
 _STATE = "fdtorchrl"  # the entry of :func:`buffer_state` that describes the directory
+_GROWN = re.compile(r"(?P<base>[A-Za-z0-9_]+?)_x(?P<capacity>[0-9]+)\Z")  # a grown buffer's directory: <base>_x<capacity>
+_GROWING: "weakref.WeakSet[Storage]" = weakref.WeakSet()  # storages made with grow=True: they never wrap
+_warned_wrap: "weakref.WeakSet[Storage]" = weakref.WeakSet()
 
 
-def make_storage(capacity: int, directory: str | Path | None = None) -> Storage:
-    """A memory-mapped storage under ``directory``, or an in-memory one when it is ``None``."""
+class BufferFull(ValueError):
+    """A buffer that must not overwrite its rows would pass its size limit; nothing was written."""
+
+
+def make_storage(capacity: int, directory: str | Path | None = None, *, grow: bool = False) -> Storage:
+    """A memory-mapped storage under ``directory``, or an in-memory one when it is ``None``.
+
+    ``grow=True``: the buffer never wraps (its owner calls :func:`make_room` before each
+    ``extend``), so a full one still checkpoints a checksum of its rows.
+    """
     if capacity < 1:
         raise ValueError(f"capacity must be >= 1, got {capacity}")
     if directory is None:
-        return LazyTensorStorage(capacity)
-    # existsok: files a killed process created before its first checkpoint are written over
-    return LazyMemmapStorage(capacity, scratch_dir=Path(directory), auto_cleanup=False, existsok=True)
+        storage = LazyTensorStorage(capacity)
+    else:  # existsok: files a killed process created before its first checkpoint are written over
+        storage = LazyMemmapStorage(capacity, scratch_dir=Path(directory), auto_cleanup=False, existsok=True)
+    if grow:
+        _GROWING.add(storage)
+    return storage
 
 
 def _on_disk(rb: ReplayBuffer) -> Path | None:
@@ -45,6 +78,67 @@ def _on_disk(rb: ReplayBuffer) -> Path | None:
     if isinstance(storage, LazyMemmapStorage) and storage.scratch_dir is not None:
         return Path(storage.scratch_dir)
     return None
+
+
+def base_name(name: str) -> str:
+    """The name a buffer's directory had before it grew (``corrections_x2048`` -> ``corrections``)."""
+    m = _GROWN.match(name)
+    return m["base"] if m else name
+
+
+def make_room(buffers: Sequence[ReplayBuffer], n: int, *, limit: int, what: str) -> None:
+    """Make each of ``buffers`` hold ``n`` more rows without overwriting one: grow the full ones.
+
+    All are checked before any grows: when one would pass ``limit`` rows, :class:`BufferFull`
+    is raised and nothing is written. A buffer grows to ``max(2 * capacity, length + n)``
+    rows (at most ``limit``): a new storage of that capacity, in memory or in the directory
+    ``<base>_x<capacity>`` beside its own, with its rows copied in (TorchRL's public
+    ``Storage.set`` and ``ReplayBuffer.set_storage``); the writer goes on after the copied rows.
+
+    Args:
+        buffers: replay buffers that never wrap (a person's corrections and what mirrors them).
+        n: rows about to be extended.
+        limit: the most rows a buffer may hold (``max_capacity``).
+        what: what they hold, for the message.
+    """
+    for rb in buffers:
+        if len(rb.storage) + n > limit:
+            raise BufferFull(
+                f"the {what} buffer holds {len(rb.storage)} rows and may grow to max_capacity={limit}: {n} more would pass it, so none "
+                f"was stored and no stored row was overwritten; raise max_capacity (--algo.max_capacity; for a run, algo.max_capacity in its config.json, then resume)"
+            )
+    for rb in buffers:
+        storage, length = rb.storage, len(rb.storage)
+        if length + n <= storage.max_size:
+            continue
+        capacity = min(limit, max(2 * storage.max_size, length + n))
+        directory = _on_disk(rb)
+        target = None if directory is None else directory.parent / f"{base_name(directory.name)}_x{capacity}"
+        if target is not None and (target.exists() or target.is_symlink()):  # left by a process killed before its next checkpoint: ours, unused
+            target.unlink() if target.is_symlink() or not target.is_dir() else shutil.rmtree(target)
+        grown = make_storage(capacity, target, grow=True)
+        if length:
+            grown.set(torch.arange(length), storage.get(slice(0, length)))
+        rb.set_storage(grown)
+        rb.set_writer(rb.writer)  # the writer writes into the new storage, after the copied rows
+        rb.writer.load_state_dict({**rb.writer.state_dict(), "_cursor": length})  # a full buffer's cursor had come round to 0
+        grown.attach(rb)
+        log.info("grew the %s buffer to %d rows%s", what, capacity, "" if target is None else f" ({target})")
+
+
+def prune_buffers(storage_dir: str | Path, adapter_state: dict[str, Any]) -> None:
+    """Remove the directories under ``storage_dir`` of buffers that grew, now that ``adapter_state`` is on disk.
+
+    For a session to call after its checkpoint is written: only a directory whose name is that
+    of a buffer the checkpoint names, or a grown one of it (``<base>_x<capacity>``), and that the
+    checkpoint does not name, is removed; any other file is left alone.
+    """
+    named = {name for name, _ in buffer_directories(adapter_state)}
+    bases = {base_name(name) for name in named}
+    storage_dir = Path(storage_dir)
+    for entry in sorted(storage_dir.iterdir()) if storage_dir.is_dir() else []:
+        if entry.name not in named and base_name(entry.name) in bases and entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry)
 
 
 def buffer_state(rb: ReplayBuffer) -> dict[str, Any]:
@@ -57,11 +151,15 @@ def buffer_state(rb: ReplayBuffer) -> dict[str, Any]:
         if rb.storage.initialized:  # described from memory: a stray file under ``directory`` cannot fail a save
             n, capacity = len(rb.storage), rb.storage.max_size
             leaves = rb.storage.get(slice(0, 0)).items(include_nested=True, leaves_only=True)
-            wrapped = n >= capacity  # rows are overwritten in place from here on: no checksum
+            wrapped = n >= capacity and rb.storage not in _GROWING  # a full ring rewrites checkpointed rows in place: no checksum
+            if wrapped and rb.storage not in _warned_wrap:
+                _warned_wrap.add(rb.storage)
+                log.warning("the buffer in %s is full (%d rows) and overwrites its oldest rows from now on; its rows are no longer checksummed", directory, capacity)
             state[_STATE] = {
                 "dir": directory.name,
                 "layout": {key_name(k): [str(v.dtype), [capacity, *v.shape[1:]]] for k, v in leaves},
                 "rows": n,
+                "wrapped": wrapped,
                 "sha256": None if wrapped else rows_digest(rb.storage.get(slice(0, n))),
             }
     return state
@@ -104,9 +202,12 @@ def check_buffer_state(directory: str | Path, state: dict[str, Any]) -> TensorDi
 def load_buffer_state(rb: ReplayBuffer, state: dict[str, Any]) -> None:
     """Restore :func:`buffer_state` into a buffer built the same way (same storage directory).
 
+    A buffer that grew is restored at the capacity and in the directory the checkpoint records
+    (``<base>_x<capacity>`` beside the one ``rb`` was built with; no other name is accepted).
     The files are checked (:func:`check_buffer_state`) before anything is written; then the checked
     rows are written back in place, which leaves their bytes as they were.
     """
+    _use_recorded_storage(rb, state)
     directory = _on_disk(rb)
     rows = check_buffer_state(directory, state) if directory is not None else None
     state = {k: v for k, v in state.items() if k != _STATE}
@@ -119,6 +220,39 @@ def load_buffer_state(rb: ReplayBuffer, state: dict[str, Any]) -> None:
         else:  # nothing stored yet: the first extend lays the files out again
             state = {**state, "_storage": {**state["_storage"], "initialized": False}}
     rb.load_state_dict({**state, "_transforms": rb.state_dict()["_transforms"]})
+
+
+def _use_recorded_storage(rb: ReplayBuffer, state: dict[str, Any]) -> None:
+    """Give ``rb`` a storage of the checkpointed capacity (and directory) where they differ from its own."""
+    directory, storage = _on_disk(rb), rb.storage
+    try:
+        if directory is not None:
+            info = state.get(_STATE)
+            if info is None or not state["_storage"]["initialized"]:
+                return  # a checkpoint of an earlier version, or nothing stored: the buffer as built
+            name, capacities = info["dir"], {int(shape[0]) for _, shape in info["layout"].values()}
+        else:
+            tensors = state["_storage"]["_storage"] if state["_storage"]["initialized"] else {}
+            name, capacities = None, {int(t.shape[0]) for t in tensors.values() if isinstance(t, torch.Tensor) and t.ndim}
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError):
+        raise RunDirError(directory or Path("."), "the checkpoint holds no valid state for this buffer") from None
+    if len(capacities) != 1:
+        return  # nothing stored in memory; on disk check_buffer_state names what is wrong
+    capacity = capacities.pop()
+    if directory is not None:
+        base = base_name(directory.name)
+        if name not in (base, f"{base}_x{capacity}"):
+            raise RunDirError(directory, f"the checkpoint describes the buffer {str(name)[:80]!r} of capacity {capacity}, expected {base!r} or {base + '_x' + str(capacity)!r}")
+        if name == directory.name and capacity == storage.max_size:
+            return
+    elif capacity == storage.max_size:
+        return
+    if capacity < 1:
+        raise RunDirError(directory or Path("."), f"the checkpoint records a capacity of {capacity} for this buffer")
+    recorded = make_storage(capacity, None if directory is None else directory.parent / name, grow=storage in _GROWING)
+    rb.set_storage(recorded)
+    rb.set_writer(rb.writer)
+    recorded.attach(rb)
 
 
 def buffer_directories(state: Any) -> list[tuple[str, dict[str, Any]]]:

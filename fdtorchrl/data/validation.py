@@ -9,8 +9,11 @@ A batch of correction chunks is checked whole before anything is stored:
 - **conversion**: every field is detached and cast to what is stored (float32 chunks and
   observations, int64 counters, float64 timestamps), so a float64 batch is stored, not refused;
 - **values** (a glitch in the data; dropped row by row and counted, so a session goes on):
-  a NaN or inf after conversion (a float64 ``1e300`` becomes inf in float32), an action
-  outside the bounds.
+  a NaN or inf in the observation or the expert chunk after conversion (a float64 ``1e300``
+  becomes inf in float32), an action outside the bounds; the warning names the field;
+- **program-written values** (a bug in the caller; raises a ``ValueError`` naming the field and
+  the row): a NaN or inf ``"proposed_action"`` or ``"timestamp"``, before anything is stored (a
+  stored NaN proposed chunk means only "not given", see ``raw_record``).
 
 Nothing already stored changes in either case.
 """
@@ -73,6 +76,18 @@ def stored_fields(td: TensorDictBase) -> TensorDict:
     return TensorDict(out, batch_size=td.batch_size[:1])
 
 
+def check_finite_metadata(td: TensorDictBase) -> None:
+    """Raise a ``ValueError`` naming the field and its first row when ``"proposed_action"`` or ``"timestamp"`` holds a NaN or inf."""
+    for name in (keys.PROPOSED_ACTION, keys.TIMESTAMP):
+        value = td.get(name, None)
+        if value is None or not value.numel():
+            continue
+        finite = torch.isfinite(value.reshape(value.shape[0], -1)).all(1)
+        if not bool(finite.all()):
+            row = int((~finite).nonzero()[0])
+            raise ValueError(f"{name!r} holds a NaN or inf at row {row} ({str(value[row].flatten()[:4].tolist())[:80]}); expected finite values: nothing was stored")
+
+
 def valid_rows(td: TensorDictBase, *, action_bound: float | None) -> torch.Tensor:
     """``[N]`` bool: observation and chunk finite, and every action within ``[-action_bound, action_bound]``."""
     chunks, obs = td.get(keys.EXPERT_CHUNK), td.get(keys.OBS)
@@ -90,9 +105,11 @@ def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, action_bo
     """
     check_chunk_layout(td, noise_shape, obs_dim)
     td = stored_fields(td)
+    check_finite_metadata(td)
     ok = valid_rows(td, action_bound=action_bound)
     dropped = int((~ok).sum())
     if dropped:
         rows = (~ok).nonzero().flatten().tolist()
-        log.warning("dropped %d of %d correction chunks with NaN/inf values (after conversion to float32) or actions outside +-%s (rows %s)", dropped, ok.numel(), action_bound, rows[:10])
+        bad = [name for name in (keys.OBS, keys.EXPERT_CHUNK) if not bool(torch.isfinite(td.get(name)[~ok]).all())]
+        log.warning("dropped %d of %d correction chunks with NaN/inf values in %s (after conversion to float32) or actions outside +-%s (rows %s)", dropped, ok.numel(), bad or "no field", action_bound, rows[:10])
     return td[ok], dropped
