@@ -350,8 +350,96 @@ def checkpoint_cases(add) -> None:
 
 
 # --- full buffers and exports ----------------------------------------------------------------------
+GROWN = """
+from pathlib import Path
+from tensordict import TensorDict
+from fdtorchrl import keys
+from fdtorchrl.algorithms import build, make_config
+from fdtorchrl.data.storage import check_buffers, prune_buffers
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+torch.manual_seed(0)
+base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
+where = Path(sys.argv[1])
+def adapter(**settings):
+    config = make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None, **settings)
+    return build("flowdagger", base, obs_dim=39, config=config, storage_dir=where)
+def batch(n, start=0, **fields):
+    g = torch.Generator().manual_seed(start)
+    td = {keys.OBS: torch.randn(n, 39, generator=g), keys.EXPERT_CHUNK: torch.rand(n, 4, 4, generator=g) * 2 - 1,
+          keys.PROPOSED_ACTION: torch.zeros(n, 4, 4), keys.EPISODE: torch.zeros(n, dtype=torch.long), keys.STEP: torch.arange(start, start + n),
+          keys.TIMESTAMP: torch.full((n,), 1.7e9, dtype=torch.float64)}
+    return TensorDict({**td, **fields}, [n])
+"""
+KILLED_EXPORT = """
+import os, signal
+import fdtorchrl.data.corrections as c
+class Killing:
+    def dumps(self, *a, **k):
+        os.kill(os.getpid(), signal.SIGKILL)  # killed mid-export: its data written, info.json not
+c.json = Killing()
+c.export_corrections(sys.argv[1], sys.argv[2])
+"""
+TWO_EXPORTS = """
+import subprocess
+argv = [sys.executable, sys.argv[1], "export", sys.argv[2], sys.argv[3]]
+procs = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+done = [(p.wait(timeout=150), p.stderr.read()) for p in procs]
+won = [rc for rc, _ in done].count(0)
+lost = [err.strip() for rc, err in done if rc == 2 and err.strip().startswith("error:") and "\\n" not in err.strip() and ("exists" in err or "another export" in err)]
+print("HANDLED" if won == 1 and len(lost) == 1 else f"ACCEPTED {done}", lost)
+"""
+
+
+def _checkpoint_dir(s, name: str) -> None:
+    """The checkpoint names ``name`` for the corrections buffer, and the directory is renamed to match."""
+    state = torch.load(s.run / "session.pt", weights_only=True)
+    state["adapter"]["objects"]["corrections"]["fdtorchrl"]["dir"] = name
+    (s.run / CORR).rename(s.run / "buffers" / name)
+    torch.save(state, s.run / "session.pt")
+
+
+def _killed_export(s) -> None:
+    subprocess.run(api(KILLED_EXPORT, s.run, s.out), env=env(), capture_output=True, timeout=TIMEOUT_S)
+    assert any(p.name.startswith(f".{s.out.name}.export-") for p in s.scratch.iterdir()), "the kill left no temporary copy"
+
+
+def _stored_rows_match_totals(run: Path, more_than: int) -> bool:
+    from fdtorchrl.data import load_corrections
+
+    totals = json.loads((run / "metrics.json").read_text())["totals"]
+    rows = load_corrections(run)[0].batch_size[0]
+    return rows == totals["corrections"] - totals["rejected"] and rows > more_than
+
+
 def capacity_cases(add) -> None:
     """Cases whose names contain ``capacity`` (a full buffer), and the export's loose ends."""
+    add("capacity: 3,000 corrections into capacity 1,000, checkpointed and loaded back: all kept, checksummed", none, lambda s: api(
+        GROWN + "a = adapter(capacity=1000)\nfor i in range(6):\n    a.observe_corrections(batch(500, 500 * i))\nstate = a.state_dict()\nprune_buffers(where, state)\n"
+        "check_buffers(where, state)\nb = adapter(capacity=1000)\nb.load_state_dict(state)\nsteps = b.corrections[:][keys.STEP].tolist()\n"
+        "ok = steps == list(range(3000)) and len(b.buffers.interventions) == 3000 and state['objects']['corrections']['fdtorchrl']['sha256'] is not None\n"
+        "print('HANDLED' if ok else f'LOST {len(steps)} rows')", s.scratch / "buffers"), stdout_says("HANDLED"))
+    add("capacity: a batch past max_capacity is refused before anything is written", none, lambda s: api(
+        GROWN + "a = adapter(capacity=8, max_capacity=16)\na.observe_corrections(batch(12))\ntry:\n    a.observe_corrections(batch(8, 100))\n"
+        "finally:\n    assert a.corrections[:][keys.STEP].tolist() == list(range(12)) and len(a.buffers.interventions) == 12, 'rows changed'\nprint('ACCEPTED')", s.scratch / "buffers"))
+    add("capacity: a session whose corrections pass its configured capacity (--algo.capacity 4): every one stored", none,
+        lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--algo.capacity", "4"], lambda p, s: _stored_rows_match_totals(s.new_run, 4))
+    add("capacity: resume after config.json's capacity was lowered below the stored rows (2 more episodes)",
+        lambda s: edit_json(s.run / "config.json", lambda d: (d["algo"].update(capacity=2), d.update(episodes=4))), resume, lambda p, s: _stored_rows_match_totals(s.run, 2))
+    add("capacity: the checkpoint names a grown corrections directory of another capacity (corrections_x999): resume",
+        lambda s: _checkpoint_dir(s, "corrections_x999"), resume)
+    add("capacity: the checkpoint names the autonomous buffer's directory for the corrections: export",
+        lambda s: (shutil.rmtree(s.run / "buffers" / "autonomous"), _checkpoint_dir(s, "autonomous")), export)
+    add("capacity: observe_corrections with proposed_action = inf", none, lambda s: api(
+        GROWN + "a = adapter()\nb = batch(4)\nb[keys.PROPOSED_ACTION][1] = float('inf')\na.observe_corrections(b)\nprint('ACCEPTED', len(a.corrections))", s.scratch / "buffers"))
+    add("capacity: observe_corrections with timestamp = NaN", none, lambda s: api(
+        GROWN + "a = adapter()\nb = batch(4)\nb[keys.TIMESTAMP][3] = float('nan')\na.observe_corrections(b)\nprint('ACCEPTED', len(a.corrections))", s.scratch / "buffers"))
+    add("export loose end: killed mid-write, then exported again: its temporary copy is cleaned", _killed_export, export,
+        lambda p, s: (s.out / "info.json").is_file() and not [q for q in s.scratch.iterdir() if q.name.startswith(f".{s.out.name}.")])
+    add("export loose end: two exports into one OUT at once (one writes, the other is refused in one line)", none,
+        lambda s: api(TWO_EXPORTS, SESSION, s.run, s.out), stdout_says("HANDLED"))
+    add("export loose end: into RUN/buffers/x (the next resume would fail)", none, lambda s: [PY, SESSION, "export", str(s.run), str(s.run / "buffers" / "x")])
+    add("export loose end: into RUN through a symlink and '..'", lambda s: (s.scratch / "link").symlink_to(s.run / "buffers"),
+        lambda s: [PY, SESSION, "export", str(s.run), str(s.scratch / "link" / ".." / "x")])
 
 
 # --- worker deaths -------------------------------------------------------------------------------
@@ -507,6 +595,7 @@ def display(argv: list[str], s: Scratch) -> str:
     if argv[:2] == [PY, "-c"]:
         body = "\n".join(line[4:] for line in argv[2].split("try:\n", 1)[1].split("\nexcept", 1)[0].splitlines())
         body = body.replace(FLOWDAGGER.strip(), "[a tiny FlowDAgger adapter holding 4 corrections; batch(): 4 more]")
+        body = body.replace(GROWN.strip(), "[adapter(**settings): a tiny FlowDAgger adapter on SCRATCH/buffers; batch(n, start): n corrections]")
         body = body.replace(TELEOP.strip().split("device.push")[0].strip(), "[a TeleopOperator on a QueueDevice]")
         body = body.split("\nout = op.act")[0] + " ; [act, then check nothing was taken over and the event was counted]" if "op.act" in body else body
         shown = " ; ".join(line.strip() for line in body.splitlines() if line.strip())
