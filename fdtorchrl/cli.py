@@ -365,6 +365,19 @@ def exit_on(*errors: type[BaseException]) -> Iterator[None]:
         raise SystemExit(2) from None
 
 
+@contextlib.contextmanager
+def exit_on_stop() -> Iterator[None]:
+    """Wrap a session's run: what stops it on purpose, having checkpointed everything it kept, is one
+    ``error: ...`` line and exit code 2: a dead evaluation worker (:class:`~fdtorchrl.workers.WorkerDied`),
+    a buffer of corrections at its ``max_capacity`` (:class:`~fdtorchrl.data.storage.BufferFull`).
+    Any other error keeps its traceback."""
+    from fdtorchrl.data.storage import BufferFull
+    from fdtorchrl.workers import WorkerDied
+
+    with exit_on(WorkerDied, BufferFull):
+        yield
+
+
 def from_cli(config: T, argv: Sequence[str] | None = None, *, prog: str | None = None, description: str | None = None) -> T:
     """:func:`apply_overrides` for a program's ``main``: an error is one line on stderr and exit code 2.
 

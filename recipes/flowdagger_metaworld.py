@@ -12,8 +12,7 @@ import logging
 import sys
 
 from fdtorchrl import ExperimentConfig, format_summary, from_cli, Session
-from fdtorchrl.cli import exit_on, exit_on_error
-from fdtorchrl.workers import WorkerDied
+from fdtorchrl.cli import exit_on_error, exit_on_stop
 from fdtorchrl.logs import quiet_logs
 
 
@@ -23,7 +22,7 @@ def main(argv: list[str]) -> None:
     quiet_logs()
     with exit_on_error(OSError, KeyError):  # a setting Session.create refuses: one line, exit code 2
         session = Session.create(config)
-    with exit_on(WorkerDied):  # a dead evaluation worker: one line (the run is checkpointed; resume goes on)
+    with exit_on_stop():  # a dead evaluation worker, a full buffer: one line, everything checkpointed is kept
         print(format_summary(session.run()))
 
 
