@@ -33,6 +33,7 @@ import copy
 import dataclasses
 import json
 import logging
+import secrets
 import shutil
 import time
 from pathlib import Path
@@ -47,6 +48,7 @@ from tqdm.auto import tqdm
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
+from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
@@ -114,6 +116,7 @@ class Session:
         self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator)
         self.sync_model_id = model_path(self.behaviour, self.adapter.actor, self.adapter.trained_part)
         self.episode = 0
+        self.run_id = secrets.token_hex(8) if state is None else state.get("run_id")  # this run's files carry it (None: a run from before run ids)
         self.wall_time_s = 0.0  # summed over every process that ran the session
         self.totals = dict.fromkeys(_TOTALS, 0)
         self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
@@ -211,6 +214,7 @@ class Session:
         cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
         state = safe_torch_load(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
+        check_session(run_dir / CHECKPOINT, state, FORMAT, cfg.episodes)  # its keys, types and counters, before anything is built from it
         if state is not None and state.get("format") != FORMAT:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
@@ -350,6 +354,7 @@ class Session:
         """Write ``session.pt`` atomically: a crash mid-write leaves the previous one intact."""
         state = {
             "format": FORMAT,
+            "run_id": self.run_id,
             "episode": self.episode,
             "wall_time_s": self.wall_time_s,
             "totals": dict(self.totals),
@@ -366,7 +371,12 @@ class Session:
     def _restore(self, state: dict[str, Any]) -> None:
         if state["algorithm"] != self.cfg.algorithm:
             raise ValueError(f"{self.run_dir / CHECKPOINT} holds a {state['algorithm']!r} session, the config says {self.cfg.algorithm!r}")
-        self.adapter.load_state_dict(state["adapter"])
+        try:
+            self.adapter.load_state_dict(state["adapter"])
+        except RunDirError:
+            raise
+        except ValueError as err:  # a state that does not fit this adapter's networks
+            raise RunDirError(self.run_dir / CHECKPOINT, str(err)) from None
         self.episode, self.totals, self.evals = state["episode"], {**self.totals, **state["totals"]}, state["evals"]
         self.pending_evals = state.get("pending_evals", {})
         self.wall_time_s = state["wall_time_s"]
@@ -409,12 +419,13 @@ class Session:
             "settings": dataclasses.asdict(cfg),
             "algo_config": dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)),  # resolved: defaults included
             "run_dir": str(self.run_dir),
+            "run_id": self.run_id,
         }
         atomic_json_dump(metrics, self.run_dir / "metrics.json")
         if self.base.family in FAMILIES:
             atomic_torch_save(to_cpu(self.base.checkpoint()), self.run_dir / BASE)
         for name, ckpt in self.adapter.checkpoints().items():
-            atomic_torch_save(to_cpu(ckpt), self.run_dir / f"{name}.pt")
+            atomic_torch_save({**to_cpu(ckpt), "run_id": self.run_id}, self.run_dir / f"{name}.pt")  # load_run checks it against session.pt
         plot_success(self.evals, base_eval["success_rate"], self.run_dir / "success_rate.png", title=f"{cfg.algorithm} on {cfg.task} (seed {cfg.seed})")
         self.close()
         return metrics

@@ -28,6 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
 
+from fdtorchrl.checkpoints import cut, state_problem, tensor
 from fdtorchrl.data.storage import buffer_state, load_buffer_state
 from fdtorchrl.policies.base import GenerativePolicy
 
@@ -113,10 +114,22 @@ class Adapter(ABC):
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` into an adapter built with the same config and base."""
+        """Restore :meth:`state_dict` into an adapter built with the same config and base.
+
+        A state that does not fit (other objects or counters, a module's missing or unexpected keys,
+        a tensor of another shape or dtype, a generator's or optimiser's state of another form) raises
+        one-line :class:`ValueError` before anything is restored.
+        """
         objects = self.stateful()
+        if not isinstance(state, dict) or not isinstance(state.get("objects"), dict) or not isinstance(state.get("counters"), dict):
+            raise ValueError(f"the adapter's state should be a dict of 'objects' and 'counters', got {cut(state)}")
         if set(objects) != set(state["objects"]):
-            raise ValueError(f"the checkpoint holds state for {sorted(state['objects'])}, but this {type(self).__name__} has {sorted(objects)}")
+            raise ValueError(f"the checkpoint holds state for {sorted(state['objects'], key=repr)}, but this {type(self).__name__} has {sorted(objects)}")
+        if not set(state["counters"]) <= set(self.counters):  # fewer: a checkpoint from before a counter was added
+            raise ValueError(f"the checkpoint holds counters {cut(sorted(state['counters'], key=repr))}, but this {type(self).__name__} has {sorted(self.counters)}")
+        problem = next((p for name, obj in objects.items() for p in [_fit_problem(obj, state["objects"][name], f"the adapter's {name!r}")] if p), None)
+        if problem:
+            raise ValueError(problem)
         for name, obj in objects.items():
             if isinstance(obj, torch.Generator):
                 obj.set_state(state["objects"][name])
@@ -127,6 +140,26 @@ class Adapter(ABC):
         for c, v in state["counters"].items():
             head, _, leaf = c.rpartition(".")
             setattr(_getattr(self, head) if head else self, leaf, v)
+
+
+def _fit_problem(obj: Any, saved: Any, where: str) -> str | None:
+    """What keeps ``saved`` from restoring into ``obj`` (a module, an optimiser, a generator), or ``None``; buffers are checked on load."""
+    if isinstance(obj, torch.Generator):
+        return tensor(torch.uint8, tuple(obj.get_state().shape))(saved, f"{where} generator state")
+    if isinstance(obj, torch.nn.Module):
+        return state_problem(obj.state_dict(), saved, where)
+    if isinstance(obj, torch.optim.Optimizer):
+        params = [p for group in obj.param_groups for p in group["params"]]
+        groups = saved.get("param_groups") if isinstance(saved, dict) else None
+        if not isinstance(groups, list) or not isinstance(saved.get("state"), dict) or [len(g.get("params", ())) if isinstance(g, dict) else -1 for g in groups] != [len(g["params"]) for g in obj.param_groups]:
+            return f"{where} is not the state of this optimiser (its groups of {[len(g['params']) for g in obj.param_groups]} parameters)"
+        for i, slots in saved["state"].items():
+            if not isinstance(i, int) or not 0 <= i < len(params) or not isinstance(slots, dict):
+                return f"{where} holds state for parameter {cut(i)}, of {len(params)}"
+            bad = next((k for k, v in slots.items() if isinstance(v, torch.Tensor) and v.dim() and v.shape != params[i].shape), None)
+            if bad is not None:
+                return f"{where}[{i}][{bad!r}] is {cut(slots[bad])}, the parameter has shape {list(params[i].shape)}"
+    return None
 
 
 def _getattr(obj: Any, path: str) -> Any:

@@ -41,8 +41,12 @@ def get_family(name: str) -> type:
 
 
 def load_policy(path):
-    """A saved base policy of any family (the checkpoint names its family)."""
-    from fdtorchrl.io import safe_torch_load
+    """A saved base policy of any family (the checkpoint names its family).
 
-    ckpt = safe_torch_load(path)
-    return get_family(ckpt.get("family", "flow_matching")).from_checkpoint(ckpt)
+    The file is checked before anything is built (:mod:`fdtorchrl.checkpoints`): its keys and their
+    types, a config of the family's fields, finite weights of exactly the shapes that config gives;
+    anything else is a :class:`~fdtorchrl.io.RunDirError` naming the file and the key.
+    """
+    from fdtorchrl.checkpoints import load_policy_file
+
+    return load_policy_file(path)

@@ -103,9 +103,5 @@ class DDIMPolicy(FlowMatchingPolicy):
         return {**super().checkpoint(), "eta": self.eta, "alpha_min": self.alpha_min}
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict) -> "DDIMPolicy":
-        if ckpt.get("family") != cls.family:
-            raise ValueError(f"checkpoint holds a {ckpt.get('family')!r} policy, expected {cls.family!r}")
-        policy = cls(FlowMatchingConfig(**ckpt["config"]), eta=ckpt["eta"], alpha_min=ckpt["alpha_min"])
-        policy.load_state_dict(ckpt["state_dict"])
-        return policy
+    def shell(cls, ckpt: dict) -> "DDIMPolicy":
+        return cls(FlowMatchingConfig(**ckpt["config"]), eta=ckpt["eta"], alpha_min=ckpt["alpha_min"])

@@ -120,10 +120,16 @@ class FlowMatchingPolicy(GenerativePolicy):
         return {"family": self.family, "config": asdict(self.config), "state_dict": self.state_dict()}
 
     @classmethod
+    def shell(cls, ckpt: dict) -> "FlowMatchingPolicy":
+        """The policy ``ckpt`` describes, before its weights are loaded (built on the meta device, it checks a file's sizes)."""
+        return cls(cls.config_class(**ckpt["config"]))
+
+    @classmethod
     def from_checkpoint(cls, ckpt: dict) -> "FlowMatchingPolicy":
+        """The policy :meth:`checkpoint` saved (:func:`fdtorchrl.policies.load_policy` checks a file first)."""
         if ckpt.get("family") != cls.family:
             raise ValueError(f"checkpoint holds a {ckpt.get('family')!r} policy, expected {cls.family!r}")
-        policy = cls(cls.config_class(**ckpt["config"]))
+        policy = cls.shell(ckpt)
         policy.load_state_dict(ckpt["state_dict"])
         return policy
 
@@ -134,6 +140,6 @@ class FlowMatchingPolicy(GenerativePolicy):
 
     @classmethod
     def load(cls, path: str | Path) -> "FlowMatchingPolicy":
-        from fdtorchrl.io import safe_torch_load
+        from fdtorchrl.checkpoints import load_policy_file
 
-        return cls.from_checkpoint(safe_torch_load(path))
+        return load_policy_file(path, cls)
