@@ -28,7 +28,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
 
-from fdtorchrl.checkpoints import cut, state_problem, tensor
+from fdtorchrl.checkpoints import cut, mapping, state_problem, tensor
 from fdtorchrl.data.storage import buffer_state, load_buffer_state
 from fdtorchrl.policies.base import GenerativePolicy
 
@@ -146,8 +146,8 @@ def _fit_problem(obj: Any, saved: Any, where: str) -> str | None:
     """What keeps ``saved`` from restoring into ``obj`` (a module, an optimiser, a generator), or ``None``; buffers are checked on load."""
     if isinstance(obj, torch.Generator):
         return tensor(torch.uint8, tuple(obj.get_state().shape))(saved, f"{where} generator state")
-    if isinstance(obj, torch.nn.Module):
-        return state_problem(obj.state_dict(), saved, where)
+    if isinstance(obj, torch.nn.Module):  # its keys, shapes and dtypes, and finite weights (a module that went NaN is not resumed)
+        return state_problem(obj.state_dict(), saved, where) or mapping(tensor(finite=True))(saved, where)
     if isinstance(obj, torch.optim.Optimizer):
         params = [p for group in obj.param_groups for p in group["params"]]
         groups = saved.get("param_groups") if isinstance(saved, dict) else None
