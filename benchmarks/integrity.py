@@ -346,7 +346,78 @@ def config_cases(add) -> None:
 
 # --- checkpoints with hostile shapes -------------------------------------------------------------
 def checkpoint_cases(add) -> None:
-    """Cases on crafted ``base.pt``, ``noise_policy.pt`` and ``session.pt``."""
+    """Cases on crafted ``base.pt``, ``noise_policy.pt`` and ``session.pt``: sizes in a config that would allocate what the
+    file does not hold, other top-level types, missing and extra keys, tensors of other shapes and dtypes, NaN weights,
+    negative sizes and counters, another run's file. ``resume`` reads base.pt and session.pt; ``load_run`` all three."""
+    load_run = lambda s: api("from fdtorchrl.runs import load_run\nload_run(sys.argv[1])\nprint('ACCEPTED')", s.run)  # noqa: E731
+    load_policy = lambda s: api("from fdtorchrl.policies import load_policy\nload_policy(sys.argv[1])\nprint('ACCEPTED')", s.run / "base.pt")  # noqa: E731
+
+    def crafted(name, change):  # load RUN/name, change it in place, save it back
+        def tamper(s):
+            ckpt = torch.load(s.run / name, weights_only=True)
+            change(ckpt)
+            torch.save(ckpt, s.run / name)
+        return tamper
+
+    def replaced(name, value):
+        return lambda s: torch.save(value, s.run / name)
+
+    def first_weight(sd):
+        return next(k for k in sd if k.endswith("weight"))
+
+    def reshape_first(sd):
+        sd[first_weight(sd)] = torch.zeros(3, 3)
+
+    def nan_first(sd):
+        sd[first_weight(sd)].view(-1)[0] = float("nan")
+
+    other = lambda *names: lambda s: [shutil.copy(s.other / n, s.run / n) for n in names]  # noqa: E731
+    add("checkpoint control: load_run of an undamaged run (base.pt, noise_policy.pt, session.pt)", none, load_run, stdout_says("ACCEPTED"))
+    # base.pt
+    add("base.pt config hidden=200000 (160 GB if built): resume", crafted("base.pt", lambda c: c["config"].update(hidden=200_000)), resume)
+    add("base.pt config hidden=200000 (160 GB if built): load_policy", crafted("base.pt", lambda c: c["config"].update(hidden=200_000)), load_policy)
+    add("base.pt config hidden=10**30: load_run", crafted("base.pt", lambda c: c["config"].update(hidden=10**30)), load_run)
+    add("base.pt config depth=10**7: load_policy", crafted("base.pt", lambda c: c["config"].update(depth=10**7)), load_policy)
+    add("base.pt config num_steps=10**9 (another base by fingerprint): resume", crafted("base.pt", lambda c: c["config"].update(num_steps=10**9)), resume)
+    add("base.pt config negative horizon: load_policy", crafted("base.pt", lambda c: c["config"].update(horizon=-4)), load_policy)
+    add("base.pt replaced by a list: resume", replaced("base.pt", [1, 2]), resume)
+    add("base.pt replaced by an int: load_policy", replaced("base.pt", 7), load_policy)
+    add("base.pt replaced by a str: load_run", replaced("base.pt", "base"), load_run)
+    add("base.pt missing its state_dict key: load_policy", crafted("base.pt", lambda c: c.pop("state_dict")), load_policy)
+    add("base.pt with an extra key: load_policy", crafted("base.pt", lambda c: c.update(extra=1)), load_policy)
+    add("base.pt weight of another shape: resume", crafted("base.pt", lambda c: reshape_first(c["state_dict"])), resume)
+    add("base.pt weights as float64: load_policy", crafted("base.pt", lambda c: c["state_dict"].update({k: v.double() for k, v in c["state_dict"].items()})), load_policy)
+    add("base.pt NaN weight: resume", crafted("base.pt", lambda c: nan_first(c["state_dict"])), resume)
+    add("base.pt from another run (OTHER_RUN): load_run", other("base.pt"), load_run)
+    # noise_policy.pt (load_run reads it; resume does not)
+    add("noise_policy.pt hidden=200000 (160 GB if built): load_run", crafted("noise_policy.pt", lambda c: c.update(hidden=200_000)), load_run)
+    add("noise_policy.pt depth=10**7: load_run", crafted("noise_policy.pt", lambda c: c.update(depth=10**7)), load_run)
+    add("noise_policy.pt replaced by a list: load_run", replaced("noise_policy.pt", [{}]), load_run)
+    add("noise_policy.pt replaced by None: load_run", replaced("noise_policy.pt", None), load_run)
+    add("noise_policy.pt of only {'state_dict': {}}: load_run", replaced("noise_policy.pt", {"state_dict": {}}), load_run)
+    add("noise_policy.pt with an extra key: load_run", crafted("noise_policy.pt", lambda c: c.update(extra=1)), load_run)
+    add("noise_policy.pt negative obs_dim: load_run", crafted("noise_policy.pt", lambda c: c.update(obs_dim=-39)), load_run)
+    add("noise_policy.pt hidden as a str: load_run", crafted("noise_policy.pt", lambda c: c.update(hidden="32")), load_run)
+    add("noise_policy.pt weight of another shape: load_run", crafted("noise_policy.pt", lambda c: reshape_first(c["state_dict"])), load_run)
+    add("noise_policy.pt NaN weight: load_run", crafted("noise_policy.pt", lambda c: nan_first(c["state_dict"])), load_run)
+    add("noise_policy.pt from another run (OTHER_RUN): load_run", other("noise_policy.pt"), load_run)
+    add("noise_policy.pt of another run on the same base (its run id): load_run", crafted("noise_policy.pt", lambda c: c.update(run_id="0123456789abcdef")), load_run)
+    add("noise_policy.pt and base.pt both from another run: load_run", other("noise_policy.pt", "base.pt"), load_run)
+    add("noise_policy.pt from before run ids were recorded: load_run (loads, with a warning)", crafted("noise_policy.pt", lambda c: c.pop("run_id")), load_run,
+        lambda p, s: "ACCEPTED" in p.stdout and "origin cannot be checked" in p.stderr)
+    # session.pt
+    add("session.pt of only {'format': 1}: resume", replaced("session.pt", {"format": 1}), resume)
+    add("session.pt of only {'format': 1}: load_run", replaced("session.pt", {"format": 1}), load_run)
+    add("session.pt replaced by a list: resume", replaced("session.pt", [1]), resume)
+    add("session.pt negative adapter counter: resume", crafted("session.pt", lambda c: c["adapter"]["counters"].update(num_updates=-1)), resume)
+    add("session.pt negative totals: resume", crafted("session.pt", lambda c: c["totals"].update(kept=-18)), resume)
+    add("session.pt episode past the config's episodes: resume", crafted("session.pt", lambda c: c.update(episode=5)), resume)
+    add("session.pt with an extra key: resume", crafted("session.pt", lambda c: c.update(extra=1)), resume)
+    add("session.pt noise-policy weight of another shape: resume", crafted("session.pt", lambda c: reshape_first(c["adapter"]["objects"]["noise_policy"])), resume)
+    add("session.pt noise-policy state missing a key: resume", crafted("session.pt", lambda c: c["adapter"]["objects"]["noise_policy"].popitem()), resume)
+    add("session.pt noise-policy NaN weight: resume (training goes on from it)", crafted("session.pt", lambda c: nan_first(c["adapter"]["objects"]["noise_policy"])), resume)
+    add("session.pt optimiser state of another shape: resume", crafted("session.pt", lambda c: c["adapter"]["objects"]["optimizer"]["state"][0].update(exp_avg=torch.zeros(2))), resume)
+    add("session.pt torch generator state as float: resume", crafted("session.pt", lambda c: c["rng"].update(torch=c["rng"]["torch"].float())), resume)
 
 
 # --- full buffers and exports ----------------------------------------------------------------------
