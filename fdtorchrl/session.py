@@ -242,6 +242,7 @@ class Session:
         try:
             stream = episodes(collector) if collector is not None else iter(())
             for episode in bar:
+                self.adapter.check_room(cfg.max_episode_steps)  # a full buffer stops the session before an episode, never after
                 step_metrics = self._episode(next(stream))
                 self.totals["sync_bytes"] += sync_weights(collector, self.behaviour, self.sync_model_id)
                 self.episode = episode

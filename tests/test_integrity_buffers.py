@@ -176,3 +176,32 @@ def test_an_export_into_the_run_directory_is_refused(small_run, tmp_path, via_li
     with pytest.raises(ValueError, match="is inside the run directory"):
         export_corrections(small_run, out)
     assert digest(small_run) == before and not (small_run / "buffers" / "x").exists()
+
+
+def test_a_session_stops_before_an_episode_its_corrections_buffer_could_not_keep(tmp_path):
+    """At max_capacity the session stops before the next episode, not after a person's corrections were collected."""
+    from tiny import tiny_config
+
+    from fdtorchrl import Session
+
+    Session.create(tiny_config(tmp_path, episodes=1)).run()
+    run = tmp_path / "run"
+    opened = Session.open(run)
+    stored = len(opened.adapter.corrections)
+    opened.close()
+    config = json_load(run / CONFIG)
+    config.update(episodes=2)
+    config["algo"].update(capacity=stored, max_capacity=stored + config["max_episode_steps"] - 1)  # one episode could pass it
+    atomic_json_dump(config, run / CONFIG)
+    before = digest(run / "buffers")
+    session = Session.open(run)
+    with pytest.raises(BufferFull, match="max_capacity"):
+        session.run()
+    assert torch.load(run / CHECKPOINT, weights_only=True)["episode"] == 1  # no episode was run, none was half kept
+    assert digest(run / "buffers") == before
+
+
+def json_load(path: Path) -> dict:
+    import json
+
+    return json.loads(path.read_text())

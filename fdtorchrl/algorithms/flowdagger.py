@@ -16,7 +16,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
-from fdtorchrl.data.storage import make_room, make_storage
+from fdtorchrl.data.storage import check_room, make_room, make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
 from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, gate_state, make_noise_policy
@@ -212,6 +212,9 @@ class FlowDAgger(Adapter):
         dropped_before = self.inversion.num_dropped
         kept = self.buffers.extend_interventions(raw)
         return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before}
+
+    def check_room(self, rows: int) -> None:
+        check_room([self.corrections, self.buffers.interventions], rows, limit=self.config.max_capacity, what="raw corrections")
 
     def reinvert(self) -> dict[str, int]:
         """Recompute every intervention target from :attr:`corrections` with the current inversion.

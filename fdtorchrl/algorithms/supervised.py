@@ -11,7 +11,7 @@ from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter, make_adam
-from fdtorchrl.data.storage import make_room, make_storage
+from fdtorchrl.data.storage import check_room, make_room, make_storage
 from fdtorchrl.objectives import mean_terms, sum_losses
 
 
@@ -80,6 +80,9 @@ class SupervisedAdapter(Adapter):
             make_room([self.buffer], items.batch_size[0], limit=self.max_capacity, what="chunk")
             self.buffer.extend(items)
         return {"corrections": items.batch_size[0], "kept": items.batch_size[0]}
+
+    def check_room(self, rows: int) -> None:
+        check_room([self.buffer], rows, limit=self.max_capacity, what="chunk")
 
     def update(self) -> dict[str, float]:
         if len(self.buffer) == 0 or self.updates_per_episode == 0:

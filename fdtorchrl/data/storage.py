@@ -86,6 +86,16 @@ def base_name(name: str) -> str:
     return m["base"] if m else name
 
 
+def check_room(buffers: Sequence[ReplayBuffer], n: int, *, limit: int, what: str) -> None:
+    """Raise :class:`BufferFull` when one of ``buffers`` cannot take ``n`` more rows within ``limit``; writes nothing."""
+    for rb in buffers:
+        if len(rb.storage) + n > limit:
+            raise BufferFull(
+                f"the {what} buffer holds {len(rb.storage)} rows and may grow to max_capacity={limit}: {n} more could pass it, so none "
+                f"was stored and no stored row was overwritten; raise max_capacity (--algo.max_capacity; for a run, algo.max_capacity in its config.json, then resume)"
+            )
+
+
 def make_room(buffers: Sequence[ReplayBuffer], n: int, *, limit: int, what: str) -> None:
     """Make each of ``buffers`` hold ``n`` more rows without overwriting one: grow the full ones.
 
@@ -93,7 +103,7 @@ def make_room(buffers: Sequence[ReplayBuffer], n: int, *, limit: int, what: str)
     is raised and nothing is written. A buffer grows to ``max(2 * capacity, length + n)``
     rows (at most ``limit``): a new storage of that capacity, in memory or in the directory
     ``<base>_x<capacity>`` beside its own, with its rows copied in (TorchRL's public
-    ``Storage.set`` and ``ReplayBuffer.set_storage``); the writer goes on after the copied rows.
+    ``ReplayBuffer.set_storage``, ``set_writer`` and ``extend``); the writer goes on after the copied rows.
 
     Args:
         buffers: replay buffers that never wrap (a person's corrections and what mirrors them).
@@ -101,12 +111,7 @@ def make_room(buffers: Sequence[ReplayBuffer], n: int, *, limit: int, what: str)
         limit: the most rows a buffer may hold (``max_capacity``).
         what: what they hold, for the message.
     """
-    for rb in buffers:
-        if len(rb.storage) + n > limit:
-            raise BufferFull(
-                f"the {what} buffer holds {len(rb.storage)} rows and may grow to max_capacity={limit}: {n} more would pass it, so none "
-                f"was stored and no stored row was overwritten; raise max_capacity (--algo.max_capacity; for a run, algo.max_capacity in its config.json, then resume)"
-            )
+    check_room(buffers, n, limit=limit, what=what)
     for rb in buffers:
         storage, length = rb.storage, len(rb.storage)
         if length + n <= storage.max_size:
@@ -116,13 +121,11 @@ def make_room(buffers: Sequence[ReplayBuffer], n: int, *, limit: int, what: str)
         target = None if directory is None else directory.parent / f"{base_name(directory.name)}_x{capacity}"
         if target is not None and (target.exists() or target.is_symlink()):  # left by a process killed before its next checkpoint: ours, unused
             target.unlink() if target.is_symlink() or not target.is_dir() else shutil.rmtree(target)
-        grown = make_storage(capacity, target, grow=True)
-        if length:
-            grown.set(torch.arange(length), storage.get(slice(0, length)))
-        rb.set_storage(grown)
-        rb.set_writer(rb.writer)  # the writer writes into the new storage, after the copied rows
-        rb.writer.load_state_dict({**rb.writer.state_dict(), "_cursor": length})  # a full buffer's cursor had come round to 0
-        grown.attach(rb)
+        rows = storage.get(slice(0, length)).clone() if length else None
+        rb.set_storage(make_storage(capacity, target, grow=True))
+        rb.set_writer(type(rb.writer)())  # a fresh writer: the rows go back in by extend, and it goes on after them
+        if rows is not None:
+            rb.extend(rows)
         log.info("grew the %s buffer to %d rows%s", what, capacity, "" if target is None else f" ({target})")
 
 
