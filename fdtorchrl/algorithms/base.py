@@ -81,12 +81,12 @@ class Adapter(ABC):
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         """Store what the algorithm learns from one collected rollout ``[B, T]``; returns counters."""
 
-    @abstractmethod
     def check_room(self, rows: int) -> None:
         """Raise :class:`~fdtorchrl.data.storage.BufferFull` before an episode of at most ``rows`` items that
         a buffer which must not overwrite could not keep whole (the session checks before each episode, so a
         person's corrections are never collected only to be refused). Default: nothing to check."""
 
+    @abstractmethod
     def update(self) -> dict[str, float]:
         """Run this round's optimiser steps; returns metrics (``"updates"``: steps taken)."""
 
