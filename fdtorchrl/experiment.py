@@ -17,6 +17,7 @@ from typing import Any
 import torch
 
 from fdtorchrl.envs import TaskEnv
+from fdtorchrl.limits import COUNT, SEED, STEPS, check_lengths, check_ranges, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -66,8 +67,9 @@ class ExperimentConfig:
         replay_from: session directory or exported corrections played back by ``operator="replay"``.
         base_path: a saved base policy (a run's ``base.pt``, or any checkpoint
             :func:`fdtorchrl.policies.load_policy` reads) to adapt instead of pretraining one. A
-            session records ``"base.pt"`` here, its own copy: a relative path is read from the
-            run directory when the file is there, else from the working directory.
+            session records ``"base.pt"`` here, its own copy, and a resumed one reads its base
+            only from there (``config.json`` is not trusted: a path outside the run directory
+            is refused; pass ``Session.open(run_dir, base=...)`` for another).
         backend: where rollouts and evaluations run: ``"direct"`` (this process), ``"process"``
             (``workers`` processes) or ``"ray"`` (``workers`` Ray actors); see :mod:`fdtorchrl.collection`.
         workers: collector workers of the ``"process"`` and ``"ray"`` backends.
@@ -81,6 +83,13 @@ class ExperimentConfig:
             (in-process backend, CPU, a picklable env factory and base; otherwise, or with
             ``False``, in this process between episodes). Each evaluates the policy as it was
             when its episode ended, and gives the same numbers either way.
+
+    Ranges (checked when the config is built, a resumed session's ``config.json`` included; see
+    :mod:`fdtorchrl.limits`): seeds in ``[0, 2**31 - 1]``; ``episodes`` in ``[0, 10**6]``, ``eval_every``
+    in ``[1, 10**6]``, ``eval_episodes`` in ``[1, 1000]``; ``max_episode_steps``, ``takeover_steps`` and
+    ``random_takeover``'s bounds at most ``10**5``; ``execute_steps`` in ``[1, 1024]``;
+    ``disagreement_threshold`` finite in ``[0, 10**6]``; ``torch_threads`` and ``workers`` in
+    ``[1, 256]``; ``frames_per_batch`` at most ``10**6``; names at most 256 characters, paths 4096.
     """
 
     task: str = "assembly-v3"
@@ -119,6 +128,18 @@ class ExperimentConfig:
         from fdtorchrl.collection import check_backend
         from fdtorchrl.devices import check_device
 
+        check_lengths(self, ("task", "algorithm", "gate", "logger", "operator", "backend", "device"), paths=("run_dir", "cache_dir", "replay_from", "base_path", "ray_address"))
+        check_ranges(self, {
+            "seed": SEED, "base_seed": SEED, "eval_seed": SEED, "episodes": COUNT, "eval_every": (1, COUNT[1]), "eval_episodes": (1, 1000),
+            "max_episode_steps": STEPS, "execute_steps": (1, 1024), "disagreement_threshold": (0, 1e6), "takeover_steps": STEPS,
+            "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]),
+        })
+        takeover = self.random_takeover
+        if not (isinstance(takeover, (tuple, list)) and len(takeover) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in takeover)
+                and 0 <= takeover[0] <= takeover[1] <= STEPS[1]):
+            raise ValueError(f"ExperimentConfig.random_takeover must be two integers low <= high in [0, {STEPS[1]}], got {cut(takeover)}")
+        if not isinstance(self.algo, dict):
+            raise ValueError(f"ExperimentConfig.algo must be a dict of the algorithm's settings, got {cut(self.algo)}")
         check_backend(self.backend, self.workers)
         check_device(self.device)
         if self.operator == "keyboard" and self.backend != "direct":

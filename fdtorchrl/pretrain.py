@@ -27,6 +27,7 @@ from fdtorchrl import keys
 from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.envs import make_env
 from fdtorchrl.envs.conditioning import TaskSet, task_set
+from fdtorchrl.limits import BATCH, DEPTH, LR, SEED, STEPS, WIDTH, check_lengths, check_ranges
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import get_family
@@ -68,6 +69,11 @@ class PretrainConfig:
             its per-task demo counts replace ``num_demos`` and ``task`` plays no part.
 
     ``train_steps=None`` is 3000 for one task, the task set's own count for a generalist.
+
+    Ranges (:mod:`fdtorchrl.limits`): ``num_demos`` in ``[1, 10**5]``, ``action_noise`` finite in
+    ``[0, 10]``, ``max_episode_steps`` in ``[1, 10**5]``, ``horizon`` in ``[1, 1024]``, ``num_steps``
+    in ``[1, 10**4]``, ``hidden`` in ``[1, 2**14]``, ``depth`` in ``[1, 64]``, ``train_steps`` in
+    ``[1, 10**8]``, ``batch_size`` in ``[1, 2**20]``, ``lr`` finite in ``(0, 10]``, ``seed`` in ``[0, 2**31 - 1]``.
     """
 
     task: str = "assembly-v3"
@@ -87,6 +93,11 @@ class PretrainConfig:
     tasks: str = ""
 
     def __post_init__(self):
+        check_lengths(self, ("task", "labels", "family", "tasks"))
+        check_ranges(self, {
+            "num_demos": (1, 10**5), "action_noise": (0, 10.0), "max_episode_steps": STEPS, "horizon": (1, 1024), "num_steps": (1, 10**4),
+            "hidden": WIDTH, "depth": DEPTH, "train_steps": (1, 10**8), "batch_size": BATCH, "lr": LR, "seed": SEED,
+        })
         if self.num_demos < 1:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
         if self.action_noise < 0:

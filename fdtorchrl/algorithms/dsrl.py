@@ -27,6 +27,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.chunks import chunk_transitions
 from fdtorchrl.data.storage import make_storage
+from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, WIDTH, check_lengths, check_ranges
 from fdtorchrl.objectives import mean_terms, sum_losses
 from fdtorchrl.modules.normalizer import Normalizer, mlp
 from fdtorchrl.policies.base import GenerativePolicy
@@ -62,6 +63,16 @@ class DSRLConfig:
     updates_per_episode: int = 100
     learning_starts: int = 256
     capacity: int = 100_000
+
+    #: ranges of the settings (:func:`fdtorchrl.limits.check_ranges`)
+    LIMITS = {
+        "bound": (0, 100.0, "open"), "gamma": (0, 1.0), "tau": (0, 1.0, "open"), "lr": LR, "hidden": WIDTH, "depth": DEPTH, "batch_size": BATCH,
+        "updates_per_episode": COUNT, "learning_starts": (0, CAPACITY[1]), "capacity": CAPACITY,
+    }
+
+    def __post_init__(self):
+        check_ranges(self)
+        check_lengths(self, ("reward",))
 
 
 class _QNet(nn.Module):

@@ -97,6 +97,8 @@ class LoRADAggerConfig(CorrectionConfig):
     rank: int = 8
     alpha: float = 16.0
 
+    LIMITS = {"rank": (1, 1024), "alpha": (0, 1e6, "open")}
+
 
 class LoRADAgger(SupervisedAdapter):
     def __init__(self, config: LoRADAggerConfig, base: GenerativePolicy, storage_dir: Path | None = None):

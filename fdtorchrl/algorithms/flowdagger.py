@@ -15,6 +15,7 @@ from torchrl.objectives import SoftUpdate
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.buffers import DualReplayBuffer
+from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.data.validation import screen_chunks
@@ -105,7 +106,17 @@ class FlowDAggerConfig:
     gate_cond_dim: int = 0
     gate_radius: float = 0.5
 
+    #: ranges of the numeric settings (:func:`fdtorchrl.limits.check_ranges`)
+    LIMITS = {
+        "max_recon_error": (0, 1e6), "max_noise_sq_norm": (0, 1e6), "project_noise_sq_norm": (0, 1e6, "open"), "action_bound": (0, 1e6, "open"),
+        "chunk_stride": (1, 10**4), "batch_size": BATCH, "updates_per_episode": COUNT, "lr": LR, "ema_decay": (0, 1.0), "hidden": WIDTH,
+        "depth": DEPTH, "pca_k": (1, WIDTH[1]), "pca_warmup": (2, CAPACITY[1]), "capacity": CAPACITY, "seed": SEED, "gate_cond_dim": (0, 4096),
+        "gate_radius": (0, 1e6, "open"),
+    }
+
     def __post_init__(self):
+        check_ranges(self)
+        check_lengths(self, ("inverter", "loss", "head", "steer_gate"))
         if self.updates_per_episode < 0:
             raise ValueError(f"updates_per_episode must be >= 0, got {self.updates_per_episode}")
         if self.lr <= 0:

@@ -9,6 +9,7 @@ import torch
 from tensordict import TensorDictBase
 
 from fdtorchrl.algorithms.base import Adapter, register
+from fdtorchrl.limits import SEED, check_ranges
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -19,6 +20,9 @@ class FrozenConfig:
     """Attributes: seed: seeds the noise draws."""
 
     seed: int = 0
+
+    def __post_init__(self):
+        check_ranges(self, {"seed": SEED})
 
 
 class FrozenBase(Adapter):

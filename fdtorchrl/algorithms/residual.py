@@ -21,6 +21,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import register
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter
 from fdtorchrl.data.chunks import correction_chunks
+from fdtorchrl.limits import DEPTH, WIDTH
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.modules.normalizer import Normalizer, mlp
 from fdtorchrl.policies.base import GenerativePolicy
@@ -73,6 +74,8 @@ class ResidualDAggerConfig(CorrectionConfig):
 
     hidden: int = 256
     depth: int = 2
+
+    LIMITS = {"hidden": WIDTH, "depth": DEPTH}
 
 
 class ResidualDAgger(SupervisedAdapter):

@@ -12,6 +12,7 @@ from torchrl.data import TensorDictReplayBuffer
 
 from fdtorchrl.algorithms.base import Adapter, make_adam
 from fdtorchrl.data.storage import make_storage
+from fdtorchrl.limits import BATCH, CAPACITY, COUNT, LR, SEED, check_ranges
 from fdtorchrl.objectives import mean_terms, sum_losses
 
 
@@ -33,12 +34,20 @@ class SupervisedConfig:
     capacity: int = 20_000
     seed: int = 0
 
+    #: ranges of the settings, merged with a subclass's own ``LIMITS`` (:func:`fdtorchrl.limits.check_ranges`)
+    LIMITS = {"lr": LR, "batch_size": BATCH, "updates_per_episode": COUNT, "capacity": CAPACITY, "seed": SEED}
+
+    def __post_init__(self):
+        check_ranges(self)
+
 
 @dataclass
 class CorrectionConfig(SupervisedConfig):
     """Attributes: chunk_stride: one correction chunk every this many steps of a takeover."""
 
     chunk_stride: int = 1
+
+    LIMITS = {"chunk_stride": (1, 10**4)}
 
 
 class SupervisedAdapter(Adapter):
