@@ -159,8 +159,6 @@ class ExperimentConfig:
             raise ValueError(f"gate must be 'disagreement', 'random' or 'both', got {self.gate!r}")
         if isinstance(self.base, PretrainConfig) and self.base.tasks:
             self.base_conditioning()  # the adapted task must be one of the generalist's
-        if self.episodes < 0 or self.eval_every < 1 or self.eval_episodes < 1:
-            raise ValueError(f"need episodes >= 0, eval_every >= 1, eval_episodes >= 1; got {self.episodes}, {self.eval_every}, {self.eval_episodes}")
 
     def base_conditioning(self) -> torch.Tensor | None:
         """What the env appends to the observation for the base: ``task``'s one-hot for a generalist base, else ``None``."""

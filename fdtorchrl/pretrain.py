@@ -98,15 +98,9 @@ class PretrainConfig:
             "num_demos": (1, 10**5), "action_noise": (0, 10.0), "max_episode_steps": STEPS, "horizon": (1, 1024), "num_steps": (1, 10**4),
             "hidden": WIDTH, "depth": DEPTH, "train_steps": (1, 10**8), "batch_size": BATCH, "lr": LR, "seed": SEED,
         })
-        if self.num_demos < 1:
-            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
-        if self.action_noise < 0:
-            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
         get_family(self.family)  # raises on an unknown name
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
-        if self.train_steps is not None and self.train_steps < 1:
-            raise ValueError(f"train_steps must be >= 1 or None, got {self.train_steps}")
         if self.tasks:
             task_set(self.tasks)  # raises on an unknown set
 

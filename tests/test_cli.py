@@ -105,7 +105,7 @@ def test_a_preset_keeps_its_defaults_and_other_configs_parse():
     cfg = apply_overrides(lift_config(), ["--episodes", "3"])
     assert cfg == lift_config(episodes=3)
     assert apply_overrides(PretrainConfig(), ["--num_demos", "3", "--family", "ddim"]) == PretrainConfig(num_demos=3, family="ddim")
-    with pytest.raises(CLIError, match="num_demos must be >= 1, got 0"):
+    with pytest.raises(CLIError, match=r"PretrainConfig.num_demos must be an integer in \[1, 100000\], got 0"):
         apply_overrides(PretrainConfig(), ["--num_demos", "0"])
 
 

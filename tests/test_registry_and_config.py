@@ -24,5 +24,5 @@ def test_make_config_applies_overrides_and_refuses_unknown_fields():
     assert isinstance(cfg, FlowDAggerConfig) and cfg.lr == 3e-4 and cfg.inverter_kwargs == {"num_iters": 7}
     with pytest.raises(TypeError, match="no field"):
         make_config("flowdagger", learning_rate=1.0)
-    with pytest.raises(ValueError, match="lr must be > 0, got -1"):
+    with pytest.raises(ValueError, match=r"FlowDAggerConfig.lr must be a finite number in \(0, 10.0\], got -1"):
         make_config("flowdagger", lr=-1)

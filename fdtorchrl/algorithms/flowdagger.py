@@ -117,14 +117,8 @@ class FlowDAggerConfig:
     def __post_init__(self):
         check_ranges(self)
         check_lengths(self, ("inverter", "loss", "head", "steer_gate"))
-        if self.updates_per_episode < 0:
-            raise ValueError(f"updates_per_episode must be >= 0, got {self.updates_per_episode}")
-        if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.head not in ("full", "pca"):
             raise ValueError(f"head must be 'full' or 'pca', got {self.head!r}")
-        if self.pca_warmup < 2:
-            raise ValueError(f"pca_warmup must be >= 2, got {self.pca_warmup}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         check_loss_name(self.loss)
@@ -132,8 +126,6 @@ class FlowDAggerConfig:
             raise ValueError(f"steer_gate must be 'always', 'task' or 'density', got {self.steer_gate!r}")
         if self.steer_gate == "task" and self.gate_cond_dim < 1:
             raise ValueError(f"steer_gate='task' needs gate_cond_dim >= 1 (the task conditioning's size), got {self.gate_cond_dim}")
-        if self.gate_radius <= 0:
-            raise ValueError(f"gate_radius must be > 0, got {self.gate_radius}")
 
 
 class FlowDAgger(Adapter):
