@@ -4,6 +4,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import pickle
+import re
 import tempfile
 import types
 import typing
@@ -12,9 +14,15 @@ from typing import Any
 
 import torch
 
+from fdtorchrl.limits import cut
+
 # The files of a session's run directory (see :mod:`fdtorchrl.session`).
 CHECKPOINT = "session.pt"
 CONFIG = "config.json"
+#: the largest JSON file of a run directory or an export that is read (config.json, info.json, meta.json)
+JSON_MAX_BYTES = 16 * 2**20
+#: the most entries :func:`refuse_links` looks at: a run directory holds a few dozen
+WALK_MAX_ENTRIES = 100_000
 
 
 class RunDirError(ValueError):
@@ -52,15 +60,64 @@ def atomic_json_dump(obj: Any, path: str | Path) -> None:
     atomic_write(Path(path), lambda f: f.write(json.dumps(obj, indent=2, default=str).encode()))
 
 
+def refuse_links(root: str | Path) -> None:
+    """Raise :class:`RunDirError` naming the first symbolic or hard link under the directory ``root``.
+
+    A run directory or an export may come from someone else: a link inside it (``buffers/``, a
+    buffer's folder, ``session.pt``, ``episodes.jsonl``, ``logs/``, an export's ``data/``, ...)
+    would make a session write, or a reader read, a file outside it. ``root`` itself may be
+    reached through a link (the path is the user's); nothing below it may be one, and no regular
+    file below it may have a second name (a hard link: a buffer's memory map is written in place).
+    The walk reads only, follows no link and stops after :data:`WALK_MAX_ENTRIES` entries.
+    """
+    root, seen, stack = Path(root), 0, [Path(root)]
+    while stack:
+        directory = stack.pop()
+        try:
+            entries = list(os.scandir(directory))
+        except OSError as err:
+            raise RunDirError(directory, f"cannot be listed ({err.strerror})") from None
+        for entry in entries:
+            seen += 1
+            if seen > WALK_MAX_ENTRIES:
+                raise RunDirError(root, f"holds more than {WALK_MAX_ENTRIES} files; not a run directory or an export")
+            if entry.is_symlink():
+                raise RunDirError(entry.path, f"is a symbolic link (to {cut(os.readlink(entry.path))}): refusing to follow it out of {root}")
+            if entry.is_dir(follow_symlinks=False):
+                stack.append(Path(entry.path))
+            elif entry.is_file(follow_symlinks=False) and entry.stat(follow_symlinks=False).st_nlink > 1:
+                raise RunDirError(entry.path, "is a hard link (the file has another name elsewhere): refusing to write or read it through this one")
+
+
+def append_line(path: str | Path, line: str) -> None:
+    """Append ``line`` and a newline to the file ``path`` (created if needed), never through a symbolic link."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOFOLLOW", 0), 0o644)
+    with os.fdopen(fd, "ab") as f:
+        f.write(line.encode() + b"\n")
+
+
 def safe_torch_load(path: str | Path) -> Any:
-    """Load a checkpoint with ``weights_only=True``; a missing or corrupt file raises a named error."""
+    """Load a checkpoint with ``weights_only=True``; a missing, linked, corrupt or pickling file raises a named error.
+
+    A file holding anything but tensors and plain containers (a pickled object, whose loading could
+    run code) is refused as untrusted: fdtorchrl never loads it any other way.
+    """
     path = Path(path)
+    if path.is_symlink():
+        raise RunDirError(path, "is a symbolic link: refusing to load a checkpoint through it")
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:  # torch's weights-only unpickler met more than tensors and plain containers
+        found = re.search(r"Unsupported global: GLOBAL ([\w.]+)", str(err))
+        opcode = re.search(r"Unsupported operand \w+", str(err))
+        what = f"holds a pickled object ({cut(found.group(1), 120)}), not only tensors" if found else f"is not a plain-tensor checkpoint ({opcode.group(0) if opcode else 'pickle data'})"
+        raise RunDirError(path, f"checkpoint could not be loaded: it {what}; the file is not trusted and will not be loaded") from None
     except Exception as err:
-        raise RunDirError(path, f"checkpoint could not be loaded (corrupt, truncated or not a safe checkpoint): {err}") from err
+        first = next((ln.strip() for ln in str(err).splitlines() if ln.strip()), type(err).__name__).split(". ")[0]
+        reason = "" if "weights_only" in first else f": {first[:200]}"
+        raise RunDirError(path, f"checkpoint could not be loaded (corrupt, truncated or not a safe checkpoint){reason}") from None
 
 
 def read_json(path: str | Path) -> Any:
@@ -68,6 +125,8 @@ def read_json(path: str | Path) -> Any:
     path = Path(path)
     if not path.is_file() or path.is_symlink():
         raise RunDirError(path, "missing (or not a regular file)")
+    if path.stat().st_size > JSON_MAX_BYTES:
+        raise RunDirError(path, f"is {path.stat().st_size} bytes, more than the {JSON_MAX_BYTES} a JSON file of fdtorchrl's may hold")
     data = path.read_bytes()
     try:
         text = data.decode("utf-8")
@@ -77,6 +136,10 @@ def read_json(path: str | Path) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as err:
         raise RunDirError(path, f"not valid JSON ({err.msg} at line {err.lineno} column {err.colno}); the file is damaged or truncated") from None
+    except RecursionError:
+        raise RunDirError(path, "nests its JSON too deeply to be read; the file is damaged or hostile") from None
+    except ValueError as err:  # e.g. an integer of more than 4300 digits
+        raise RunDirError(path, f"not valid JSON ({str(err)[:120]})") from None
 
 
 def load_config_json(path: str | Path) -> dict[str, Any]:
@@ -126,7 +189,7 @@ def _dataclass_problem(cls: type, value: Any, where: str, *, partial: bool = Fal
     if missing:
         return f"missing key(s) {[where + n for n in missing]} of {cls.__name__}"
     if extra:
-        return f"unexpected key(s) {[where + n for n in extra]}; {cls.__name__} has no such field"
+        return f"unexpected key(s) {cut([where + n for n in extra], 200)}; {cls.__name__} has no such field"
     for name in (n for n in names if n in value):
         problem = _type_problem(hints[name], value[name], f"{where}{name}")
         if problem:
@@ -142,7 +205,7 @@ def _type_problem(hint: Any, value: Any, where: str) -> str | None:
     if origin in (typing.Union, types.UnionType):
         if any(_type_problem(a, value, where) is None for a in args):
             return None
-        return f"key {where!r} is {value!r} ({_json_type(value)}), expected {_hint_name(hint)}"
+        return f"key {where!r} is {cut(value)} ({_json_type(value)}), expected {_hint_name(hint)}"
     ok = {
         type(None): value is None,
         bool: isinstance(value, bool),
@@ -159,7 +222,7 @@ def _type_problem(hint: Any, value: Any, where: str) -> str | None:
         ok = isinstance(value, list)
     if ok is None:
         raise TypeError(f"load_config_json cannot check the annotation {hint!r} of {where!r}")
-    return None if ok else f"key {where!r} is {value!r} ({_json_type(value)}), expected {_hint_name(hint)}"
+    return None if ok else f"key {where!r} is {cut(value)} ({_json_type(value)}), expected {_hint_name(hint)}"
 
 
 def _hint_name(hint: Any) -> str:

@@ -6,7 +6,7 @@ from pathlib import Path
 import torch
 from tensordict.nn import TensorDictModule
 
-from fdtorchrl.io import CONFIG, RunDirError, read_json, safe_torch_load
+from fdtorchrl.io import CONFIG, RunDirError, read_json, refuse_links, safe_torch_load
 from fdtorchrl.modules.noise_policy import GatedNoise, StandardNormalNoise, gate_from_state, make_noise_policy
 from fdtorchrl.policies import load_policy
 from fdtorchrl.policies.base import GenerativePolicy
@@ -34,6 +34,7 @@ def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None) -
     ``generator`` drawing the N(0, I) noise where the gate is closed (default: torch's global one).
     """
     run_dir = Path(run_dir)
+    refuse_links(run_dir)  # no file is read through a link out of the run directory
     base = load_policy(run_dir / "base.pt").freeze()
     noise_policy, steered = steer(base, run_dir / "noise_policy.pt", generator=generator)
     gate = _steer_gate(run_dir)

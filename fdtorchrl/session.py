@@ -13,7 +13,8 @@ continues a killed one. After every episode the session writes, in this order:
    generator), the evaluations so far (and the snapshots of those still running
    in the background evaluator) and the base's fingerprint.
 
-A kill at any moment leaves the previous ``session.pt`` loadable; data written
+A new session writes a first ``session.pt`` at episode 0, so a kill at any moment,
+the first episode included, leaves a previous ``session.pt`` loadable; data written
 after it lies past the buffer lengths it records and is overwritten on resume,
 so at most the episode in progress is lost. A resumed session replays that
 episode from the same generator states, so on one CPU thread it reaches the
@@ -55,7 +56,10 @@ from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success, task_env
-from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, RunLock, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, safe_torch_load
+from fdtorchrl.io import (
+    CHECKPOINT, CONFIG, RunDirError, RunLock, append_line, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, refuse_links, safe_torch_load,
+)
+from fdtorchrl.limits import cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
@@ -123,6 +127,8 @@ class Session:
                 self._submit_eval(self._snapshot_actor(episode, snapshot), episode)
         else:  # a new session's episode log starts empty
             (run_dir / EPISODES).unlink(missing_ok=True)
+            if cfg.persist:  # a checkpoint at episode 0: a kill during the first episode resumes like any other
+                self.save()
 
     # --- building ------------------------------------------------------------
     @classmethod
@@ -167,12 +173,14 @@ class Session:
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             if (run_dir / CHECKPOINT).exists():
                 raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
+            if run_dir.is_dir():
+                refuse_links(run_dir)  # nothing is written through a link out of the run directory
             base = resolve_base(cfg, base)  # pretrains (or loads from cache) when no base is given
             check_env(probe, base, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
-        if cfg.base_path is None and base.family in FAMILIES:  # resume loads the very same base back, wherever the directory moves
-            atomic_torch_save(base.checkpoint(), run_dir / BASE)
+        if base.family in FAMILIES:  # resume loads the very same base back from the run directory, wherever it moves
+            atomic_torch_save(to_cpu(base.checkpoint()), run_dir / BASE)
             cfg = dataclasses.replace(cfg, base_path=BASE)
         lock = RunLock(run_dir).acquire()
         try:
@@ -196,28 +204,45 @@ class Session:
         ``config.json``'s ``base_path`` unless ``base`` is given.
 
         One process at a time: the run directory is locked (:class:`~fdtorchrl.io.RunLock`)
-        until :meth:`close`, and a second process is refused, naming the holder. Episodes or
-        buffers without a checkpoint are refused (a deleted ``session.pt`` must not silently
-        start over); ``restart=True`` deletes them and starts from episode 0 on purpose.
+        until :meth:`close`, and a second process is refused, naming the holder. A session
+        checkpoints at episode 0, so only a kill before that leaves none: it starts from
+        episode 0, discarding what it left. Episodes or buffer data without a checkpoint
+        are refused (a deleted ``session.pt`` must not silently start over; see
+        :func:`_uncheckpointed`); ``restart=True`` deletes them and starts from episode 0 on purpose.
+
+        ``config.json`` is not trusted (README, "Which files of a run directory are trusted"):
+        no link may lie inside ``run_dir``, every setting is type- and range-checked, and the base
+        is read back only from the run directory's own file that ``base_path`` names (a relative
+        path inside it, its ``base.pt``), never pretrained into ``cache_dir``, unless ``base`` is given.
         """
+        if not isinstance(run_dir, (str, Path)):
+            raise TypeError(f"run_dir must be a path, got {type(run_dir).__name__}")
         run_dir = Path(run_dir)
+        if not run_dir.is_dir():
+            raise FileNotFoundError(f"{run_dir} holds no session: no such directory")
+        refuse_links(run_dir)  # reads only, before anything is read through a link or written through one
         if not (run_dir / CONFIG).is_file():
             raise FileNotFoundError(f"{run_dir} holds no session: {CONFIG} is missing")
         refuse_if_in_use(run_dir)  # reads only: a refused command changes no byte
-        leftovers = [] if (run_dir / CHECKPOINT).exists() else [p for p in (run_dir / EPISODES, run_dir / "buffers") if p.exists()]
-        if leftovers and not restart:
-            raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(p.name for p in leftovers)}: refusing to start over (restart on purpose with --restart)")
+        checkpointed = (run_dir / CHECKPOINT).exists()
+        leftovers = [] if checkpointed else [p for p in (run_dir / EPISODES, run_dir / "buffers") if p.exists()]
+        covered = [] if checkpointed or restart else _uncheckpointed(run_dir, leftovers)
+        if covered:
+            raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(covered)}: refusing to start over (restart on purpose with --restart)")
         settings = load_config_json(run_dir / CONFIG)
         cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
-        state = safe_torch_load(run_dir / CHECKPOINT) if (run_dir / CHECKPOINT).exists() else None
+        make_config(cfg.algorithm, **cfg.algo)  # every algorithm setting checked, before anything is written
+        if base is None:
+            base = load_policy(own_base(run_dir, cfg.base_path))
+        state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
         if state is not None and state.get("format") != FORMAT:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
             check_buffers(run_dir / "buffers", state["adapter"])  # reads only: nothing is written for a damaged run
         lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
         try:
-            for p in leftovers:  # restart=True
+            for p in leftovers:  # restart=True, or what a kill inside create() left before the first checkpoint
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
             return cls(cfg, run_dir, state, base=base, env_fn=env_fn, operator=operator, lock=lock)
         except BaseException:
@@ -247,8 +272,7 @@ class Session:
                         logger.log_scalar(f"train/{k}", float(v), step=episode)
                 self.wall_time_s = wall_before + time.perf_counter() - t_start
                 if cfg.persist:
-                    with open(self.run_dir / EPISODES, "a") as f:
-                        f.write(json.dumps({"episode": episode, **step_metrics, "totals": self.totals}) + "\n")
+                    append_line(self.run_dir / EPISODES, json.dumps({"episode": episode, **step_metrics, "totals": self.totals}))
                     self.save()
                 bar.set_postfix(sr=self.evals[-1]["success_rate"] if self.evals else None, interventions=self.totals["intervened_episodes"])
             self._harvest_evals(logger, wait=True)
@@ -444,6 +468,42 @@ def refuse_if_in_use(run_dir: Path) -> None:
         os.close(fd)
 
 
+def _uncheckpointed(run_dir: Path, leftovers: list[Path]) -> list[str]:
+    """What ``run_dir``, which has no ``session.pt``, holds that a checkpoint covered (starting over would lose it).
+
+    A session writes ``session.pt`` at episode 0, before any episode runs: without one, a complete
+    line in ``episodes.jsonl``, a file under ``buffers/`` or a ``metrics.json`` means a checkpoint
+    existed and was deleted (or the run predates the episode-0 checkpoint). What a kill before
+    that first checkpoint leaves (empty buffer folders, no complete episode line) is no such data.
+    """
+    def holds_data(p: Path) -> bool:
+        if p.is_dir():
+            return any(q.is_file() for q in p.rglob("*"))
+        return any(_episode_of(ln) is not None for ln in p.read_bytes().decode("utf-8", "replace").splitlines())
+
+    return [p.name for p in leftovers if holds_data(p)] or (["metrics.json"] if (run_dir / "metrics.json").exists() else [])
+
+
+def own_base(run_dir: Path, base_path: str | None) -> Path:
+    """The run directory's own base file that ``config.json``'s ``base_path`` names (checked, not read).
+
+    ``config.json`` is not trusted: ``base_path`` must be a relative path inside ``run_dir`` (the
+    session records ``"base.pt"``, its own copy), so a resumed session reads no file elsewhere
+    and pretrains nothing; another base is the caller's to pass (``Session.open(run_dir, base=...)``).
+    """
+    where = run_dir / CONFIG
+    how = "pass the base to resume with: Session.open(run_dir, base=...)"
+    if base_path is None:
+        raise RunDirError(where, f"records no base_path (the session adapted a base of your own, or the file was edited): {how}")
+    parts = Path(base_path).parts
+    if not parts or Path(base_path).is_absolute() or ".." in parts:
+        raise RunDirError(where, f"base_path {cut(base_path)} must name a file of the run directory (its own {BASE}); a resumed session reads no base from elsewhere: {how}")
+    path = run_dir / base_path
+    if not path.is_file():
+        raise RunDirError(path, f"missing (config.json's base_path): {how}")
+    return path
+
+
 def resolve_base(cfg: ExperimentConfig, base: GenerativePolicy | None) -> GenerativePolicy:
     """The session's frozen base: ``base`` itself, else the one at ``cfg.base_path`` (a relative path names a file
     of the run directory when it has one, e.g. its own ``base.pt``), else pretrained (or cached)."""
@@ -468,7 +528,7 @@ def _episode_rng_state(env) -> list | None:
 def _episode_of(line: str) -> int | None:
     try:
         return int(json.loads(line)["episode"])
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, RecursionError):
         return None  # a line cut by the crash
 
 

@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -51,7 +52,8 @@ def test_kill_9_at_random_moments_then_resume(tmp_path, reference):
     cfg, expected = reference
     run_dir = tmp_path / "killed"
     run_dir.mkdir()
-    atomic_json_dump(dataclasses.asdict(dataclasses.replace(cfg, run_dir=str(run_dir))), run_dir / "config.json")
+    shutil.copy(tmp_path / "reference" / "base.pt", run_dir / "base.pt")  # a resumed session reads its base from its own directory only
+    atomic_json_dump(dataclasses.asdict(dataclasses.replace(cfg, run_dir=str(run_dir), base_path="base.pt")), run_dir / "config.json")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1]), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "fdtorchrl.session", "resume", str(run_dir)]
     for kill_after in (1, 2, 3):  # kill once the checkpoint reaches this episode, plus a random delay
@@ -74,13 +76,9 @@ def test_kill_9_at_random_moments_then_resume(tmp_path, reference):
     assert logged == [1, 2, 3, 4]  # one line per episode, none from a killed process left over
 
 
-def test_resume_refuses_a_checkpoint_of_another_base(tmp_path, reference):
-    cfg, _ = reference
-    config = json.loads((tmp_path / "reference" / "config.json").read_text())
-    config["base_seed"], config["base_path"] = 7, None  # another base policy, pretrained instead of the run's base.pt
-    (tmp_path / "reference" / "config.json").write_text(json.dumps(config))
+def test_resume_refuses_a_checkpoint_of_another_base(tmp_path, reference, metaworld_base):
     with pytest.raises(ValueError, match="was written for base [0-9a-f]{16}.*but this session's base is [0-9a-f]{16}"):
-        Session.open(tmp_path / "reference")
+        Session.open(tmp_path / "reference", base=metaworld_base)  # another base policy than the run's base.pt
 
 
 def test_a_truncated_checkpoint_is_named_and_a_new_session_never_overwrites_one(tmp_path, reference):

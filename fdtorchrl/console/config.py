@@ -66,13 +66,12 @@ def split_console_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 def is_console_session(run_dir) -> bool:
     """Whether ``run_dir``'s ``config.json`` names ``operator="console"`` (``False`` for an unreadable one:
     :meth:`~fdtorchrl.session.Session.open` then reports what is wrong with it, as for any session)."""
-    import json
     from pathlib import Path
 
-    from fdtorchrl.io import CONFIG
+    from fdtorchrl.io import CONFIG, read_json
 
     try:
-        config = json.loads((Path(run_dir) / CONFIG).read_bytes())
+        config = read_json(Path(run_dir) / CONFIG)  # capped in size and depth: config.json is not trusted
     except (OSError, ValueError):
         return False
     return isinstance(config, dict) and config.get("operator") == "console"

@@ -31,7 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from fdtorchrl import keys
 from fdtorchrl.data.memmap import Layout, read_layout, read_rows, rows_digest
 from fdtorchrl.data.storage import check_buffer_state
-from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, load_config_json, read_json, safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, load_config_json, read_json, refuse_links, safe_torch_load
 
 RAW_KEYS = (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP, keys.TIMESTAMP)
 INFO = "info.json"
@@ -62,7 +62,8 @@ def _check_raw_layout(directory: Path, layout: Layout, *, extra: tuple[str, ...]
 
 
 def _session(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
-    """``(checkpoint, info)`` of the session in ``run_dir``, each read once."""
+    """``(checkpoint, info)`` of the session in ``run_dir``, each read once (no link inside it is followed)."""
+    refuse_links(run_dir)
     state = safe_torch_load(run_dir / CHECKPOINT)
     cfg = load_config_json(run_dir / CONFIG)
     try:
@@ -93,6 +94,7 @@ def _stored_corrections(run_dir: Path, state: dict[str, Any]) -> TensorDict:
 def session_corrections(run_dir: str | Path) -> TensorDict:
     """The raw corrections of the session in ``run_dir`` as of its last checkpoint (in memory; reads only)."""
     run_dir = Path(run_dir)
+    refuse_links(run_dir)
     return _stored_corrections(run_dir, safe_torch_load(run_dir / CHECKPOINT))
 
 
@@ -140,6 +142,8 @@ def load_corrections(path: str | Path) -> tuple[TensorDict, dict[str, Any]]:
         RunDirError: a file is not what the checkpoint or ``info.json`` says (see the module's docstring).
     """
     path = Path(path)
+    if path.is_dir():
+        refuse_links(path)  # no file is read through a link out of the directory
     if (path / CHECKPOINT).exists():
         state, info = _session(path)
         return _stored_corrections(path, state), info
