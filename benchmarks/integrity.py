@@ -336,12 +336,89 @@ def console_cases(add) -> None:
 
 # --- symlinks at every level of a run directory ------------------------------------------------
 def symlink_cases(add) -> None:
-    """Cases whose names contain ``symlink``."""
+    """Cases whose names contain ``symlink``: a file or folder of RUN or EXPORT moved to ``SCRATCH/target``, a link left in its place.
+
+    The target's bytes are hashed after the tamper and again after the command (``target_changed``): a
+    command that writes through the link, or grows a file there, counts as bytes changed. Resumes run
+    with ``episodes`` raised from 2 to 3, so a resume that is not refused writes the buffers.
+    """
+    more = lambda s: edit_json(s.run / "config.json", lambda d: d.update(episodes=3))  # noqa: E731
+    for level in ["buffers", "buffers/corrections", "buffers/corrections/observation.memmap", "session.pt", "config.json", "base.pt", "episodes.jsonl", "session.lock"]:
+        add(f"symlink at RUN/{level}: resume", lambda s, lv=level: (more(s), link_out(s, s.run, lv)), resume, after=target_changed)
+    add("symlink at RUN/buffers: export", lambda s: link_out(s, s.run, "buffers"), export, after=target_changed)
+    add("symlink at RUN/buffers/corrections: load_corrections", lambda s: link_out(s, s.run, "buffers/corrections"), lambda s: api(LOAD, s.run), after=target_changed)
+    add("symlink at RUN/noise_policy.pt: load_run", lambda s: link_out(s, s.run, "noise_policy.pt"),
+        lambda s: api("from fdtorchrl import load_run\nload_run(sys.argv[1])\nprint('ACCEPTED')", s.run), after=target_changed)
+    add("symlink (dangling) at RUN/logs: resume", lambda s: (more(s), (s.run / "logs").symlink_to(s.scratch / "target" / "logs")), resume,
+        after=lambda s: "written through the dangling link" if (s.scratch / "target").exists() else "")
+    add("hard link (not a symlink) at RUN/buffers/corrections/observation.memmap: resume", lambda s: (more(s), link_out(s, s.run, CORR / "observation.memmap", hard=True)),
+        resume, after=target_changed)
+    for level in ["data", "data/expert_chunk.memmap", "data/meta.json", "info.json"]:
+        add(f"symlink at EXPORT/{level}: load_corrections", lambda s, lv=level: link_out(s, s.export, lv), lambda s: api(LOAD, s.export), after=target_changed)
+    add("symlink at RUN itself (the path the user names; its contents are real): resume", link_run, resume, finished)
+
+
+def link_out(s, root: Path, rel, *, hard: bool = False) -> None:
+    """Move ``root/rel`` to ``SCRATCH/target/rel`` and leave a symbolic (or hard) link to it; hash the target."""
+    src, dst = root / rel, s.scratch / "target" / rel
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(src, dst)
+    os.link(dst, src) if hard else src.symlink_to(dst)
+    s.target_hashes = snapshot(s.scratch / "target") if dst.is_dir() else {str(dst): hashlib.sha256(dst.read_bytes()).hexdigest()}
+
+
+def target_changed(s) -> str:
+    """"bytes changed in the link's target" when a file under ``SCRATCH/target`` changed (or appeared) since :func:`link_out`."""
+    files = changed(s.target_hashes, snapshot(s.scratch / "target"))
+    return f"bytes changed in the link's target ({', '.join(files)})" if files else ""
+
+
+def link_run(s) -> None:
+    real = s.scratch / "real-run"
+    s.run.rename(real)
+    s.run.symlink_to(real)
 
 
 # --- config.json values: paths, ranges, extremes of each type ----------------------------------
 def config_cases(add) -> None:
-    """Cases on untrusted ``config.json`` values and command-line settings."""
+    """Cases on untrusted ``config.json`` values and command-line settings (names contain ``config`` or ``command line``).
+
+    config.json is edited and the session resumed: its paths must not make resume read or write outside
+    RUN (a pretrained base in its ``cache_dir``, a ``base_path`` elsewhere), and every numeric field at its
+    type's extremes (0, -1, 10**18, NaN, Infinity: Python's ``json`` writes and reads them) must be refused in
+    one line before anything is written. The same values on ``flowdagger_metaworld``'s command line.
+    """
+    def cfg_edit(**changes):
+        return lambda s: edit_json(s.run / "config.json", lambda d: d.update(changes))
+
+    def algo_edit(**changes):
+        return lambda s: edit_json(s.run / "config.json", lambda d: d["algo"].update(changes))
+
+    no_cache = lambda s: "a base was written into config.json's cache_dir" if (s.scratch / "cache-x").exists() else ""  # noqa: E731
+    add("config.json base_path null, cache_dir relative (../..): resume pretrains nowhere", lambda s: edit_json(
+        s.run / "config.json", lambda d: d.update(base_path=None, cache_dir=os.path.relpath(s.scratch / "cache-x"))), resume, after=no_cache)
+    add("config.json base_path ../../etc/passwd: resume", cfg_edit(base_path="../../etc/passwd"), resume)
+    add("config.json base_path: another run's base.pt (absolute): resume", lambda s: edit_json(s.run / "config.json", lambda d: d.update(base_path=str(s.other / "base.pt"))), resume)
+    add("config.json base_path: a copy of the run's own base.pt outside RUN: resume", lambda s: (
+        shutil.copy(s.run / "base.pt", s.scratch / "base-copy.pt"), edit_json(s.run / "config.json", lambda d: d.update(base_path=str(s.scratch / "base-copy.pt")))), resume)
+    add("config.json run_dir names another directory: resume stays in RUN", lambda s: edit_json(
+        s.run / "config.json", lambda d: d.update(run_dir=str(s.scratch / "elsewhere"))), resume,
+        lambda p, s: not (s.scratch / "elsewhere").exists(), after=lambda s: "wrote into config.json's run_dir" if (s.scratch / "elsewhere").exists() else "")
+    for field, value in [("episodes", 10**18), ("episodes", -1), ("eval_episodes", 10**9), ("torch_threads", -3), ("seed", 10**18),
+                         ("disagreement_threshold", float("nan")), ("max_episode_steps", float("inf")), ("random_takeover", [120, 20]), ("task", "x" * 10**7)]:
+        shown = value if not isinstance(value, str) else f"a {len(value) // 10**6} MB string"
+        add(f"config.json {field} = {shown}: resume", cfg_edit(**{field: value}), resume)
+    for field, value in [("batch_size", 10**12), ("lr", float("nan")), ("capacity", 10**18), ("hidden", 10**6), ("updates_per_episode", 10**9)]:
+        add(f"config.json algo.{field} = {value}: resume", algo_edit(**{field: value}), resume)
+    add("config.json base.hidden = 200000: resume", lambda s: edit_json(s.run / "config.json", lambda d: d["base"].update(hidden=200_000)), resume)
+    add("config.json nested 200000 deep: resume", lambda s: (s.run / "config.json").write_text("[" * 200_000 + "]" * 200_000), resume)
+    add("config.json of 20 MB: resume", lambda s: (s.run / "config.json").write_text(" " * (20 * 2**20) + "{}"), resume)
+    add("config.json seed with 5000 digits: resume", lambda s: (s.run / "config.json").write_text(
+        (s.run / "config.json").read_text().replace('"seed": 0', '"seed": ' + "9" * 5000, 1)), resume)
+    for flag, value in [("--episodes", "1000000000"), ("--eval_episodes", "1000000000"), ("--algo.batch_size", "1000000000000"),
+                        ("--base.hidden", "200000"), ("--task", "x" * 100_000)]:
+        shown = value if len(value) < 20 else f"[{len(value)} characters]"
+        add(f"config on the command line: {flag} {shown} (no stray run dir)", none, lambda s, f=flag, v=value: [PY, RECIPE, *cli_settings(s.cache, s.new_run), f, v], after=stray_run_dir)
 
 
 # --- checkpoints with hostile shapes -------------------------------------------------------------
