@@ -15,7 +15,8 @@ run as a subprocess (``recipes/session.py resume|export``, ``recipes/flowdagger_
 - ``handled``: a benign or recoverable input treated correctly (the case's own check, e.g. a bad
   teleop event dropped and counted, float64 corrections stored as float32);
 - ``silent``: exit code 0 with the damage accepted (no check of the case passed);
-- ``traceback``: a Python traceback on stderr, any other exit, or a timeout.
+- ``traceback``: a Python traceback on stderr, or any other exit;
+- ``hang``: the command did not return within ``TIMEOUT_S`` (it is killed).
 
 Every file of the scratch run directory and export is hashed before and after the command
 (``bytes_changed``; ``session.lock`` is left out only when it existed and was empty before and
@@ -34,6 +35,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 from pathlib import Path
 
@@ -47,7 +49,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PY = sys.executable
 SESSION = str(ROOT / "recipes" / "session.py")
 RECIPE = str(ROOT / "recipes" / "flowdagger_metaworld.py")
-TIMEOUT_S = 180
+TIMEOUT_S = 120  # a case that has not returned by then counts as a hang
 CORR, INTV = Path("buffers") / "corrections", Path("buffers") / "interventions"
 
 
@@ -210,6 +212,7 @@ class Case:
     command: object  # (scratch) -> argv
     accept: object = None  # (proc, scratch) -> bool: exit 0 is "handled" when it passes, else "silent"
     after: object = None  # (scratch) -> extra damage found after the command (e.g. a stray run dir), or ""
+    on_error: bool = False  # exit 2 with one error line is the intended handling, when ``accept`` passes too (a dead worker)
 
 
 def none(s) -> None:
@@ -219,8 +222,8 @@ def none(s) -> None:
 def _cases() -> list[Case]:
     c: list[Case] = []
 
-    def add(name, tamper, command, accept=None, after=None):
-        c.append(Case(name, tamper, command, accept, after))
+    def add(name, tamper, command, accept=None, after=None, on_error=False):
+        c.append(Case(name, tamper, command, accept, after, on_error))
 
     obs, chunk = "observation.memmap", "expert_chunk.memmap"
     # controls: an undamaged run directory and export are accepted (the suite does not refuse everything)
@@ -423,17 +426,245 @@ def config_cases(add) -> None:
 
 # --- checkpoints with hostile shapes -------------------------------------------------------------
 def checkpoint_cases(add) -> None:
-    """Cases on crafted ``base.pt``, ``noise_policy.pt`` and ``session.pt``."""
+    """Cases on crafted ``base.pt``, ``noise_policy.pt`` and ``session.pt``: sizes in a config that would allocate what the
+    file does not hold, other top-level types, missing and extra keys, tensors of other shapes and dtypes, NaN weights,
+    negative sizes and counters, another run's file. ``resume`` reads base.pt and session.pt; ``load_run`` all three."""
+    load_run = lambda s: api("from fdtorchrl.runs import load_run\nload_run(sys.argv[1])\nprint('ACCEPTED')", s.run)  # noqa: E731
+    load_policy = lambda s: api("from fdtorchrl.policies import load_policy\nload_policy(sys.argv[1])\nprint('ACCEPTED')", s.run / "base.pt")  # noqa: E731
+
+    def crafted(name, change):  # load RUN/name, change it in place, save it back
+        def tamper(s):
+            ckpt = torch.load(s.run / name, weights_only=True)
+            change(ckpt)
+            torch.save(ckpt, s.run / name)
+        return tamper
+
+    def replaced(name, value):
+        return lambda s: torch.save(value, s.run / name)
+
+    def first_weight(sd):
+        return next(k for k in sd if k.endswith("weight"))
+
+    def reshape_first(sd):
+        sd[first_weight(sd)] = torch.zeros(3, 3)
+
+    def nan_first(sd):
+        sd[first_weight(sd)].view(-1)[0] = float("nan")
+
+    other = lambda *names: lambda s: [shutil.copy(s.other / n, s.run / n) for n in names]  # noqa: E731
+    add("checkpoint control: load_run of an undamaged run (base.pt, noise_policy.pt, session.pt)", none, load_run, stdout_says("ACCEPTED"))
+    # base.pt
+    add("base.pt config hidden=200000 (160 GB if built): resume", crafted("base.pt", lambda c: c["config"].update(hidden=200_000)), resume)
+    add("base.pt config hidden=200000 (160 GB if built): load_policy", crafted("base.pt", lambda c: c["config"].update(hidden=200_000)), load_policy)
+    add("base.pt config hidden=10**30: load_run", crafted("base.pt", lambda c: c["config"].update(hidden=10**30)), load_run)
+    add("base.pt config depth=10**7: load_policy", crafted("base.pt", lambda c: c["config"].update(depth=10**7)), load_policy)
+    add("base.pt config num_steps=10**9 (another base by fingerprint): resume", crafted("base.pt", lambda c: c["config"].update(num_steps=10**9)), resume)
+    add("base.pt config negative horizon: load_policy", crafted("base.pt", lambda c: c["config"].update(horizon=-4)), load_policy)
+    add("base.pt replaced by a list: resume", replaced("base.pt", [1, 2]), resume)
+    add("base.pt replaced by an int: load_policy", replaced("base.pt", 7), load_policy)
+    add("base.pt replaced by a str: load_run", replaced("base.pt", "base"), load_run)
+    add("base.pt missing its state_dict key: load_policy", crafted("base.pt", lambda c: c.pop("state_dict")), load_policy)
+    add("base.pt with an extra key: load_policy", crafted("base.pt", lambda c: c.update(extra=1)), load_policy)
+    add("base.pt weight of another shape: resume", crafted("base.pt", lambda c: reshape_first(c["state_dict"])), resume)
+    add("base.pt weights as float64: load_policy", crafted("base.pt", lambda c: c["state_dict"].update({k: v.double() for k, v in c["state_dict"].items()})), load_policy)
+    add("base.pt NaN weight: resume", crafted("base.pt", lambda c: nan_first(c["state_dict"])), resume)
+    add("base.pt from another run (OTHER_RUN): load_run", other("base.pt"), load_run)
+    # noise_policy.pt (load_run reads it; resume does not)
+    add("noise_policy.pt hidden=200000 (160 GB if built): load_run", crafted("noise_policy.pt", lambda c: c.update(hidden=200_000)), load_run)
+    add("noise_policy.pt depth=10**7: load_run", crafted("noise_policy.pt", lambda c: c.update(depth=10**7)), load_run)
+    add("noise_policy.pt replaced by a list: load_run", replaced("noise_policy.pt", [{}]), load_run)
+    add("noise_policy.pt replaced by None: load_run", replaced("noise_policy.pt", None), load_run)
+    add("noise_policy.pt of only {'state_dict': {}}: load_run", replaced("noise_policy.pt", {"state_dict": {}}), load_run)
+    add("noise_policy.pt with an extra key: load_run", crafted("noise_policy.pt", lambda c: c.update(extra=1)), load_run)
+    add("noise_policy.pt negative obs_dim: load_run", crafted("noise_policy.pt", lambda c: c.update(obs_dim=-39)), load_run)
+    add("noise_policy.pt hidden as a str: load_run", crafted("noise_policy.pt", lambda c: c.update(hidden="32")), load_run)
+    add("noise_policy.pt weight of another shape: load_run", crafted("noise_policy.pt", lambda c: reshape_first(c["state_dict"])), load_run)
+    add("noise_policy.pt NaN weight: load_run", crafted("noise_policy.pt", lambda c: nan_first(c["state_dict"])), load_run)
+    add("noise_policy.pt from another run (OTHER_RUN): load_run", other("noise_policy.pt"), load_run)
+    add("noise_policy.pt of another run on the same base (its run id): load_run", crafted("noise_policy.pt", lambda c: c.update(run_id="0123456789abcdef")), load_run)
+    add("noise_policy.pt and base.pt both from another run: load_run", other("noise_policy.pt", "base.pt"), load_run)
+    add("noise_policy.pt from before run ids were recorded: load_run (loads, with a warning)", crafted("noise_policy.pt", lambda c: c.pop("run_id")), load_run,
+        lambda p, s: "ACCEPTED" in p.stdout and "origin cannot be checked" in p.stderr)
+    # session.pt
+    add("session.pt of only {'format': 1}: resume", replaced("session.pt", {"format": 1}), resume)
+    add("session.pt of only {'format': 1}: load_run", replaced("session.pt", {"format": 1}), load_run)
+    add("session.pt replaced by a list: resume", replaced("session.pt", [1]), resume)
+    add("session.pt negative adapter counter: resume", crafted("session.pt", lambda c: c["adapter"]["counters"].update(num_updates=-1)), resume)
+    add("session.pt negative totals: resume", crafted("session.pt", lambda c: c["totals"].update(kept=-18)), resume)
+    add("session.pt episode past the config's episodes: resume", crafted("session.pt", lambda c: c.update(episode=5)), resume)
+    add("session.pt with an extra key: resume", crafted("session.pt", lambda c: c.update(extra=1)), resume)
+    add("session.pt noise-policy weight of another shape: resume", crafted("session.pt", lambda c: reshape_first(c["adapter"]["objects"]["noise_policy"])), resume)
+    add("session.pt noise-policy state missing a key: resume", crafted("session.pt", lambda c: c["adapter"]["objects"]["noise_policy"].popitem()), resume)
+    add("session.pt noise-policy NaN weight: resume (training goes on from it)", crafted("session.pt", lambda c: nan_first(c["adapter"]["objects"]["noise_policy"])), resume)
+    add("session.pt optimiser state of another shape: resume", crafted("session.pt", lambda c: c["adapter"]["objects"]["optimizer"]["state"][0].update(exp_avg=torch.zeros(2))), resume)
+    add("session.pt torch generator state as float: resume", crafted("session.pt", lambda c: c["rng"].update(torch=c["rng"]["torch"].float())), resume)
 
 
 # --- full buffers and exports ----------------------------------------------------------------------
+GROWN = """
+from pathlib import Path
+from tensordict import TensorDict
+from fdtorchrl import keys
+from fdtorchrl.algorithms import build, make_config
+from fdtorchrl.data.storage import check_buffers, prune_buffers
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+torch.manual_seed(0)
+base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
+where = Path(sys.argv[1])
+def adapter(**settings):
+    config = make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None, **settings)
+    return build("flowdagger", base, obs_dim=39, config=config, storage_dir=where)
+def batch(n, start=0, **fields):
+    g = torch.Generator().manual_seed(start)
+    td = {keys.OBS: torch.randn(n, 39, generator=g), keys.EXPERT_CHUNK: torch.rand(n, 4, 4, generator=g) * 2 - 1,
+          keys.PROPOSED_ACTION: torch.zeros(n, 4, 4), keys.EPISODE: torch.zeros(n, dtype=torch.long), keys.STEP: torch.arange(start, start + n),
+          keys.TIMESTAMP: torch.full((n,), 1.7e9, dtype=torch.float64)}
+    return TensorDict({**td, **fields}, [n])
+"""
+KILLED_EXPORT = """
+import os, signal
+import fdtorchrl.data.corrections as c
+class Killing:
+    def dumps(self, *a, **k):
+        os.kill(os.getpid(), signal.SIGKILL)  # killed mid-export: its data written, info.json not
+c.json = Killing()
+c.export_corrections(sys.argv[1], sys.argv[2])
+"""
+TWO_EXPORTS = """
+import subprocess
+argv = [sys.executable, sys.argv[1], "export", sys.argv[2], sys.argv[3]]
+procs = [subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+done = [(p.wait(timeout=150), p.stderr.read()) for p in procs]
+won = [rc for rc, _ in done].count(0)
+lost = [err.strip() for rc, err in done if rc == 2 and err.strip().startswith("error:") and "\\n" not in err.strip() and ("exists" in err or "another export" in err)]
+print("HANDLED" if won == 1 and len(lost) == 1 else f"ACCEPTED {done}", lost)
+"""
+
+
+def _checkpoint_dir(s, name: str) -> None:
+    """The checkpoint names ``name`` for the corrections buffer, and the directory is renamed to match."""
+    state = torch.load(s.run / "session.pt", weights_only=True)
+    state["adapter"]["objects"]["corrections"]["fdtorchrl"]["dir"] = name
+    (s.run / CORR).rename(s.run / "buffers" / name)
+    torch.save(state, s.run / "session.pt")
+
+
+def _killed_export(s) -> None:
+    subprocess.run(api(KILLED_EXPORT, s.run, s.out), env=env(), capture_output=True, timeout=TIMEOUT_S)
+    assert any(p.name.startswith(f".{s.out.name}.export-") for p in s.scratch.iterdir()), "the kill left no temporary copy"
+
+
+def _stored_rows_match_totals(run: Path, more_than: int) -> bool:
+    from fdtorchrl.data import load_corrections
+
+    totals = json.loads((run / "metrics.json").read_text())["totals"]
+    rows = load_corrections(run)[0].batch_size[0]
+    return rows == totals["corrections"] - totals["rejected"] and rows > more_than
+
+
 def capacity_cases(add) -> None:
     """Cases whose names contain ``capacity`` (a full buffer), and the export's loose ends."""
+    add("capacity: 3,000 corrections into capacity 1,000, checkpointed and loaded back: all kept, checksummed", none, lambda s: api(
+        GROWN + "a = adapter(capacity=1000)\nfor i in range(6):\n    a.observe_corrections(batch(500, 500 * i))\nstate = a.state_dict()\nprune_buffers(where, state)\n"
+        "check_buffers(where, state)\nb = adapter(capacity=1000)\nb.load_state_dict(state)\nsteps = b.corrections[:][keys.STEP].tolist()\n"
+        "ok = steps == list(range(3000)) and len(b.buffers.interventions) == 3000 and state['objects']['corrections']['fdtorchrl']['sha256'] is not None\n"
+        "print('HANDLED' if ok else f'LOST {len(steps)} rows')", s.scratch / "buffers"), stdout_says("HANDLED"))
+    add("capacity: a batch past max_capacity is refused before anything is written", none, lambda s: api(
+        GROWN + "a = adapter(capacity=8, max_capacity=16)\na.observe_corrections(batch(12))\ntry:\n    a.observe_corrections(batch(8, 100))\n"
+        "finally:\n    assert a.corrections[:][keys.STEP].tolist() == list(range(12)) and len(a.buffers.interventions) == 12, 'rows changed'\nprint('ACCEPTED')", s.scratch / "buffers"))
+    add("capacity: a session whose corrections pass its configured capacity (--algo.capacity 4): every one stored", none,
+        lambda s: [PY, RECIPE, *cli_settings(s.cache, s.new_run), "--algo.capacity", "4"], lambda p, s: _stored_rows_match_totals(s.new_run, 4))
+    add("capacity: resume after config.json's capacity was lowered below the stored rows (2 more episodes)",
+        lambda s: edit_json(s.run / "config.json", lambda d: (d["algo"].update(capacity=2), d.update(episodes=4))), resume, lambda p, s: _stored_rows_match_totals(s.run, 2))
+    add("capacity: the checkpoint names a grown corrections directory of another capacity (corrections_x999): resume",
+        lambda s: _checkpoint_dir(s, "corrections_x999"), resume)
+    add("capacity: the checkpoint names the autonomous buffer's directory for the corrections: export",
+        lambda s: (shutil.rmtree(s.run / "buffers" / "autonomous"), _checkpoint_dir(s, "autonomous")), export)
+    add("capacity: observe_corrections with proposed_action = inf", none, lambda s: api(
+        GROWN + "a = adapter()\nb = batch(4)\nb[keys.PROPOSED_ACTION][1] = float('inf')\na.observe_corrections(b)\nprint('ACCEPTED', len(a.corrections))", s.scratch / "buffers"))
+    add("capacity: observe_corrections with timestamp = NaN", none, lambda s: api(
+        GROWN + "a = adapter()\nb = batch(4)\nb[keys.TIMESTAMP][3] = float('nan')\na.observe_corrections(b)\nprint('ACCEPTED', len(a.corrections))", s.scratch / "buffers"))
+    add("export loose end: killed mid-write, then exported again: its temporary copy is cleaned", _killed_export, export,
+        lambda p, s: (s.out / "info.json").is_file() and not [q for q in s.scratch.iterdir() if q.name.startswith(f".{s.out.name}.")])
+    add("export loose end: two exports into one OUT at once (one writes, the other is refused in one line)", none,
+        lambda s: api(TWO_EXPORTS, SESSION, s.run, s.out), stdout_says("HANDLED"))
+    add("export loose end: into RUN/buffers/x (the next resume would fail)", none, lambda s: [PY, SESSION, "export", str(s.run), str(s.run / "buffers" / "x")])
+    add("export loose end: into RUN through a symlink and '..'", lambda s: (s.scratch / "link").symlink_to(s.run / "buffers"),
+        lambda s: [PY, SESSION, "export", str(s.run), str(s.scratch / "link" / ".." / "x")])
 
 
 # --- worker deaths -------------------------------------------------------------------------------
 def worker_cases(add) -> None:
-    """Cases where an evaluation worker dies; each must end in one error line, never a hang."""
+    """Cases where an evaluation worker dies or could not start; each ends in one error line (or runs in-process), never a hang.
+
+    Each runs a user's script in SCRATCH on the pristine base cache; a dead worker's case is ``handled``
+    when the script ends in one ``error:`` line, the run is checkpointed, and ``recipes/session.py
+    resume`` then finishes it with every evaluation (the one the worker never returned included).
+    """
+    def script(body: str):
+        return lambda s: (s.scratch / "user_recipe.py").write_text(WORKER_SETTINGS.format(root=s.scratch, cache=s.cache) + textwrap.dedent(body))
+
+    def run_script(s):
+        return [PY, str(s.scratch / "user_recipe.py")]
+
+    guarded_run = textwrap.dedent("""
+        def main():
+            with exit_on_error():
+                session = Session.create(config({hidden}))
+            with exit_on(WorkerDied):
+                session.run()
+
+        if __name__ == "__main__":
+            main()
+    """)
+    add("worker: an unguarded user script (a spawned evaluation worker would run it again) evaluates in-process",
+        script("print('SR', Session.create(config()).run()['adapted_sr'])\n"), run_script,
+        lambda p, s: "SR " in p.stdout and "evaluating in this process" in p.stderr and sorted(d.name for d in s.scratch.iterdir() if d.is_dir()) == ["export", "run", "user_run"])
+    add("worker: an unguarded user script with backend='process' (its workers would run it again)",
+        script("with exit_on_error():\n    Session.create(config(backend='process', workers=2))\n"), run_script, after=lambda s: "a run directory was written" if (s.scratch / "user_run").exists() else "")
+    add("worker: the evaluation worker dies at start-up, the base larger than a pipe's buffer (was: the parent blocked writing it)",
+        script("import os\nif __name__ == '__mp_main__':\n    os._exit(3)\n" + guarded_run.format(hidden="hidden=128")), run_script, worker_died_then_resumed, on_error=True)
+    add("worker: the evaluation worker is killed (SIGKILL) after the first episode",
+        script("import multiprocessing, os, signal\nfrom fdtorchrl.algorithms.flowdagger import FlowDAgger\n_update = FlowDAgger.update\n"
+               "def update(self):\n    for child in multiprocessing.active_children():\n        os.kill(child.pid, signal.SIGKILL)\n    return _update(self)\n"
+               "FlowDAgger.update = update\n" + guarded_run.format(hidden="")), run_script, worker_died_then_resumed, on_error=True)
+    add("worker: the evaluation env factory raises in the worker only",
+        script("import os\nfrom fdtorchrl.envs import TaskEnv\nPARENT = os.getpid() if __name__ == '__main__' else None\n"
+               "class Env(TaskEnv):\n    def batched(self, num_envs):\n        if __name__ != '__main__':\n            raise OSError('no simulator licence in this process')\n        return super().batched(num_envs)\n"
+               + guarded_run.format(hidden="").replace("Session.create(config())", "Session.create(config(), env_fn=Env('assembly-v3', max_episode_steps=40))")),
+        run_script, worker_died_then_resumed, on_error=True)
+
+
+WORKER_SETTINGS = """
+import sys
+from fdtorchrl import ExperimentConfig, Session
+from fdtorchrl.cli import exit_on, exit_on_error
+from fdtorchrl.logs import quiet_logs
+from fdtorchrl.pretrain import PretrainConfig
+from fdtorchrl.workers import WorkerDied
+quiet_logs()
+
+def config(hidden=32, **overrides):
+    return ExperimentConfig(
+        task="assembly-v3", episodes=2, eval_every=2, eval_episodes=2, max_episode_steps=40, gate="random", random_takeover=(2, 10), takeover_steps=12,
+        base=PretrainConfig(num_demos=2, train_steps=30, hidden=hidden, depth=1, batch_size=32),
+        algo={{"updates_per_episode": 2, "batch_size": 16, "successful_only": False, "hidden": 32, "max_recon_error": 1.0, "max_noise_sq_norm": None}},
+        run_dir="{root}/user_run", cache_dir="{cache}", progress=False, logger="", **overrides)
+"""
+
+
+def worker_died_then_resumed(proc, s) -> str:
+    """What is wrong after a dead worker's script (``""`` when nothing): its run is checkpointed and resumes whole."""
+    run = s.scratch / "user_run"
+    if "evaluation worker process died" not in proc.stderr:
+        return "the error does not say that the evaluation worker died"
+    if not (run / "session.pt").is_file():
+        return "no checkpoint was left"
+    proc = run_cmd([PY, SESSION, "resume", str(run)])
+    if proc.returncode != 0:
+        return f"resume failed: {(proc.stderr.strip().splitlines() or ['?'])[-1][:120]}"
+    evals = [e["episode"] for e in json.loads((run / "metrics.json").read_text())["evaluations"]]
+    return "" if evals == [0, 2] else f"resumed evaluations {evals}, expected [0, 2]"
 
 
 def keys_obs() -> str:
@@ -489,17 +720,25 @@ def run_cmd(argv: list[str]) -> subprocess.CompletedProcess:
     try:
         return subprocess.run(argv, env=env(), capture_output=True, text=True, timeout=TIMEOUT_S)
     except subprocess.TimeoutExpired as err:
-        return subprocess.CompletedProcess(argv, 124, err.stdout or "", f"timed out after {TIMEOUT_S} s")
+        return subprocess.CompletedProcess(argv, HANG, err.stdout or "", f"did not return within {TIMEOUT_S} s")
+
+
+HANG = -1000  # run_cmd's return code for a command it killed at TIMEOUT_S
 
 
 def classify(proc, case: Case, s: Scratch) -> tuple[str, str]:
     err_lines = [line for line in proc.stderr.splitlines() if line.strip()]
     errors = [line for line in err_lines if line.startswith("error:")]
+    if proc.returncode == HANG:
+        return "hang", proc.stderr
     if "Traceback (most recent call last)" in proc.stderr or proc.returncode not in (0, 2):
         return "traceback", (err_lines[-1] if err_lines else f"exit code {proc.returncode}")
+    if proc.returncode == 2 and case.on_error:
+        problem = case.accept(proc, s) if len(errors) == 1 else f"{len(errors)} error lines"
+        return ("handled", errors[0]) if not problem else ("traceback", f"{errors[0] if errors else 'exit code 2'}; then: {problem}")
     if proc.returncode == 2:
         return ("refused", errors[0]) if errors else ("traceback", err_lines[-1] if err_lines else "exit code 2, nothing on stderr")
-    ok = case.accept is not None and case.accept(proc, s)
+    ok = case.accept is not None and not case.on_error and case.accept(proc, s)  # a dead worker that exits 0 went unreported
     out_lines = [line for line in proc.stdout.splitlines() if line.strip()]
     return ("handled" if ok else "silent"), (out_lines[-1] if out_lines else "exit code 0, nothing printed")[:300]
 
@@ -527,7 +766,12 @@ def run_two(s: Scratch) -> tuple[str, str, bool]:
     while time.time() - t0 < TIMEOUT_S and first.poll() is None and not (lock.exists() and lock.read_text().strip()):
         time.sleep(0.05)
     second = run_cmd(resume(s))
-    out, err = first.communicate(timeout=TIMEOUT_S)
+    try:
+        out, err = first.communicate(timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        first.kill()
+        first.communicate()
+        return "hang", f"the first resume did not return within {TIMEOUT_S} s", True
     refused = second.returncode == 2 and "in use by process" in second.stderr and "Traceback" not in second.stderr
     first_ok = first.returncode == 0 and "Traceback" not in err
     msg = [line for line in second.stderr.splitlines() if line.startswith("error:")]
@@ -584,6 +828,7 @@ def display(argv: list[str], s: Scratch) -> str:
     if argv[:2] == [PY, "-c"]:
         body = "\n".join(line[4:] for line in argv[2].split("try:\n", 1)[1].split("\nexcept", 1)[0].splitlines())
         body = body.replace(FLOWDAGGER.strip(), "[a tiny FlowDAgger adapter holding 4 corrections; batch(): 4 more]")
+        body = body.replace(GROWN.strip(), "[adapter(**settings): a tiny FlowDAgger adapter on SCRATCH/buffers; batch(n, start): n corrections]")
         body = body.replace(TELEOP.strip().split("device.push")[0].strip(), "[a TeleopOperator on a QueueDevice]")
         body = body.split("\nout = op.act")[0] + " ; [act, then check nothing was taken over and the event was counted]" if "op.act" in body else body
         shown = " ; ".join(line.strip() for line in body.splitlines() if line.strip())
@@ -613,12 +858,12 @@ def main() -> None:
     finally:
         shutil.rmtree(work, ignore_errors=True)
     total = time.perf_counter() - t0
-    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback")}
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback", "hang")}
     payloads = sum(r["payload_ran"] for r in rows)
     refused_changed = sum(r["bytes_changed"] for r in rows if r["outcome"] == "refused")
-    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks. "
-            f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks** "
-            f"over {len(rows)} cases ({total / 60:.1f} min).")
+    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks, 0 hangs (a case not back within {TIMEOUT_S} s). "
+            f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks, "
+            f"{counts['hang']} hangs** over {len(rows)} cases ({total / 60:.1f} min).")
     esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731
     md = [
         f"## Integrity attack suite ({len(rows)} cases)",
@@ -637,7 +882,7 @@ def main() -> None:
           for i, r in enumerate(rows)],
     ]
     write("integrity" if not args.only else "integrity_partial", {"settings": vars(args), "totals": counts, "payloads_run": payloads, "refused_with_bytes_changed": refused_changed,
-                                                                  "wall_s": total, "cases": rows}, "\n".join(md))
+                                                                  "hangs": counts["hang"], "timeout_s": TIMEOUT_S, "wall_s": total, "cases": rows}, "\n".join(md))
 
 
 if __name__ == "__main__":

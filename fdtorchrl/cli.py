@@ -348,11 +348,34 @@ def exit_on_error(*also: type[Exception]) -> Iterator[None]:
 
     Wrap what reads the command line, not the run it starts: a bug deeper down keeps its traceback.
     """
+    with exit_on(ValueError, TypeError, *also):
+        yield
+
+
+@contextlib.contextmanager
+def exit_on(*errors: type[BaseException]) -> Iterator[None]:
+    """Turn one of ``errors`` raised inside into ``error: ...`` on stderr and exit code 2 (and nothing else).
+
+    Wrap a run with ``exit_on(WorkerDied)``: a dead worker is one line, a bug keeps its traceback.
+    """
     try:
         yield
-    except (ValueError, TypeError, *also) as err:
+    except errors as err:
         print(f"error: {' '.join(str(err).split())}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+@contextlib.contextmanager
+def exit_on_stop() -> Iterator[None]:
+    """Wrap a session's run: what stops it on purpose, having checkpointed everything it kept, is one
+    ``error: ...`` line and exit code 2: a dead evaluation worker (:class:`~fdtorchrl.workers.WorkerDied`),
+    a buffer of corrections at its ``max_capacity`` (:class:`~fdtorchrl.data.storage.BufferFull`).
+    Any other error keeps its traceback."""
+    from fdtorchrl.data.storage import BufferFull
+    from fdtorchrl.workers import WorkerDied
+
+    with exit_on(WorkerDied, BufferFull):
+        yield
 
 
 def from_cli(config: T, argv: Sequence[str] | None = None, *, prog: str | None = None, description: str | None = None) -> T:

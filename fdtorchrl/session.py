@@ -34,6 +34,7 @@ import copy
 import dataclasses
 import json
 import logging
+import secrets
 import shutil
 import time
 from pathlib import Path
@@ -48,10 +49,11 @@ from tqdm.auto import tqdm
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, make_config
+from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
-from fdtorchrl.data.storage import check_buffers
+from fdtorchrl.data.storage import check_buffers, prune_buffers
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
@@ -67,6 +69,7 @@ from fdtorchrl.policies import FAMILIES, load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+from fdtorchrl.workers import GUARD_HINT, WorkerDied, unguarded_main
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +121,7 @@ class Session:
         self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator)
         self.sync_model_id = model_path(self.behaviour, self.adapter.actor, self.adapter.trained_part)
         self.episode = 0
+        self.run_id = secrets.token_hex(8) if state is None else state.get("run_id")  # this run's files carry it (None: a run from before run ids)
         self.wall_time_s = 0.0  # summed over every process that ran the session
         self.totals = dict.fromkeys(_TOTALS, 0)
         self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
@@ -162,6 +166,9 @@ class Session:
         if cfg.base_path is not None and not Path(cfg.base_path).is_file():
             raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
         make_config(cfg.algorithm, **cfg.algo)  # an unknown algorithm or setting, before any work
+        script = unguarded_main() if cfg.backend == "process" else None
+        if script is not None:  # each worker would start this session again, and never come up
+            raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
         if operator is None and cfg.operator == "scripted" and env_fn is None:
             scripted_expert(cfg.task)  # an unknown task names the known ones
         if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
@@ -233,9 +240,10 @@ class Session:
         cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
         make_config(cfg.algorithm, **cfg.algo)  # every algorithm setting checked, before anything is written
+        state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
+        check_session(run_dir / CHECKPOINT, state, FORMAT, cfg.episodes)  # its keys, types and counters, before anything is built from it
         if base is None:
             base = load_policy(own_base(run_dir, cfg.base_path))
-        state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
         if state is not None and state.get("format") != FORMAT:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
@@ -259,6 +267,7 @@ class Session:
         try:
             stream = episodes(collector) if collector is not None else iter(())
             for episode in bar:
+                self.adapter.check_room(cfg.max_episode_steps)  # a full buffer stops the session before an episode, never after
                 step_metrics = self._episode(next(stream))
                 self.totals["sync_bytes"] += sync_weights(collector, self.behaviour, self.sync_model_id)
                 self.episode = episode
@@ -266,7 +275,7 @@ class Session:
                     self._env_rng = _episode_rng_state(collector.env)
                 if episode % cfg.eval_every == 0 or episode == cfg.episodes:
                     self._submit_eval(self.adapter.actor, episode)
-                self._harvest_evals(logger)
+                died = self._harvest_evals(logger)
                 if logger is not None:
                     for k, v in step_metrics.items():
                         logger.log_scalar(f"train/{k}", float(v), step=episode)
@@ -274,8 +283,12 @@ class Session:
                 if cfg.persist:
                     append_line(self.run_dir / EPISODES, json.dumps({"episode": episode, **step_metrics, "totals": self.totals}))
                     self.save()
+                if died is not None:  # this episode is checkpointed first: the evaluation runs again on resume
+                    raise died
                 bar.set_postfix(sr=self.evals[-1]["success_rate"] if self.evals else None, interventions=self.totals["intervened_episodes"])
-            self._harvest_evals(logger, wait=True)
+            died = self._harvest_evals(logger, wait=True)
+            if died is not None:
+                raise died
         except BaseException:
             self.close()  # a crashed session lets the next process in
             raise
@@ -317,7 +330,11 @@ class Session:
         """In a worker process beside the loop when ``cfg.eval_in_background`` allows it, else in this process."""
         cfg = self.cfg
         settings = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
-        if cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
+        script = unguarded_main() if cfg.eval_in_background else None
+        if script is not None:
+            log.warning("evaluating in this process: %s starts the session outside `if __name__ == \"__main__\":`, so a worker process "
+                        "would run it again (%s to evaluate in the background)", script, GUARD_HINT)
+        elif cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
             try:
                 return BackgroundEvaluation(self.env_fn, self.base, **settings)  # pickles what the worker will build from
             except Exception as err:  # a lambda env factory, a class defined in a notebook, ...
@@ -360,9 +377,19 @@ class Session:
         frozen = {id(t) for t in self.base.state_dict(keep_vars=True).values()}
         return {k: v for k, v in actor.state_dict(keep_vars=True).items() if id(v) not in frozen}
 
-    def _harvest_evals(self, logger=None, *, wait: bool = False) -> None:
-        """Move finished evaluations into :attr:`evals` (all of them with ``wait``) and log them."""
-        for episode, res in self.evaluation.results(wait=wait):
+    def _harvest_evals(self, logger=None, *, wait: bool = False) -> WorkerDied | None:
+        """Move finished evaluations into :attr:`evals` (all of them with ``wait``) and log them.
+
+        Returns (does not raise) the error of a dead evaluation worker, naming this run and how
+        to go on: the caller checkpoints first, so the unfinished evaluations run again on resume.
+        """
+        try:
+            finished = self.evaluation.results(wait=wait)
+        except WorkerDied as err:
+            how = f"resume with `python recipes/session.py resume {self.run_dir}`" if self.cfg.persist else "run it again"
+            return WorkerDied(f"{err}; every episode up to {self.episode} is kept and the unfinished evaluations run again: "
+                              f"{how} (with --eval_in_background false to evaluate in this process)")
+        for episode, res in finished:
             self.pending_evals.pop(episode, None)
             self.evals.append({"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "returns": res.returns, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second})
             self.evals.sort(key=lambda e: e["episode"])
@@ -374,6 +401,7 @@ class Session:
         """Write ``session.pt`` atomically: a crash mid-write leaves the previous one intact."""
         state = {
             "format": FORMAT,
+            "run_id": self.run_id,
             "episode": self.episode,
             "wall_time_s": self.wall_time_s,
             "totals": dict(self.totals),
@@ -386,11 +414,17 @@ class Session:
             "adapter": to_cpu(self.adapter.state_dict()),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
+        prune_buffers(self.run_dir / "buffers", state["adapter"])  # a buffer that grew: its old directory is no longer named
 
     def _restore(self, state: dict[str, Any]) -> None:
         if state["algorithm"] != self.cfg.algorithm:
             raise ValueError(f"{self.run_dir / CHECKPOINT} holds a {state['algorithm']!r} session, the config says {self.cfg.algorithm!r}")
-        self.adapter.load_state_dict(state["adapter"])
+        try:
+            self.adapter.load_state_dict(state["adapter"])
+        except RunDirError:
+            raise
+        except ValueError as err:  # a state that does not fit this adapter's networks
+            raise RunDirError(self.run_dir / CHECKPOINT, str(err)) from None
         self.episode, self.totals, self.evals = state["episode"], {**self.totals, **state["totals"]}, state["evals"]
         self.pending_evals = state.get("pending_evals", {})
         self.wall_time_s = state["wall_time_s"]
@@ -433,12 +467,13 @@ class Session:
             "settings": dataclasses.asdict(cfg),
             "algo_config": dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)),  # resolved: defaults included
             "run_dir": str(self.run_dir),
+            "run_id": self.run_id,
         }
         atomic_json_dump(metrics, self.run_dir / "metrics.json")
         if self.base.family in FAMILIES:
             atomic_torch_save(to_cpu(self.base.checkpoint()), self.run_dir / BASE)
         for name, ckpt in self.adapter.checkpoints().items():
-            atomic_torch_save(to_cpu(ckpt), self.run_dir / f"{name}.pt")
+            atomic_torch_save({**to_cpu(ckpt), "run_id": self.run_id}, self.run_dir / f"{name}.pt")  # load_run checks it against session.pt
         plot_success(self.evals, base_eval["success_rate"], self.run_dir / "success_rate.png", title=f"{cfg.algorithm} on {cfg.task} (seed {cfg.seed})")
         self.close()
         return metrics

@@ -25,7 +25,7 @@ import tyro
 
 from fdtorchrl import Session, format_summary
 from fdtorchrl.algorithms import FlowDAggerConfig  # reinvert's settings: FlowDAgger stores inverted targets
-from fdtorchrl.cli import exit_on_error, given_settings, parse, pop_dict_items
+from fdtorchrl.cli import exit_on_error, exit_on_stop, given_settings, parse, pop_dict_items
 from fdtorchrl.console.config import ConsoleConfig, is_console_session, split_console_args
 from fdtorchrl.data import export_corrections
 from fdtorchrl.logs import quiet_logs
@@ -87,14 +87,16 @@ def main(argv: list[str]) -> None:
 
         with exit_on_error(OSError, KeyError):
             console_, session = app.open_session(command.run_dir, console, restart=command.restart, announce=lambda url: print(f"console: open {url}", flush=True))
-        print(format_summary(app.run(console_, session)))
+        with exit_on_stop():  # a dead evaluation worker, a full buffer: one line, everything checkpointed is kept
+            print(format_summary(app.run(console_, session)))
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
     with exit_on_error(OSError, KeyError):  # no session there, one of another format, or an unknown algorithm in its config.json
         resume = {"restart": command.restart, "device": command.device} if isinstance(command, Resume) else {}
         session = Session.open(command.run_dir, algo=algo, **resume)
     if isinstance(command, Resume):
-        print(format_summary(session.run()))
+        with exit_on_stop():  # a dead evaluation worker, a full buffer: one line, everything checkpointed is kept
+            print(format_summary(session.run()))
     else:
         out = session.reinvert()
         session.close()
