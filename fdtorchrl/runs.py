@@ -8,7 +8,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from fdtorchrl.checkpoints import check_noise_policy, check_session
-from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, read_json, safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, read_json, refuse_links, safe_torch_load
 from fdtorchrl.modules.noise_policy import GatedNoise, StandardNormalNoise, gate_from_state, make_noise_policy
 from fdtorchrl.policies import load_policy
 from fdtorchrl.policies.base import GenerativePolicy
@@ -44,6 +44,7 @@ def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None) -
     loads with a warning that its origin cannot be checked.
     """
     run_dir = Path(run_dir)
+    refuse_links(run_dir)  # no file is read through a link out of the run directory
     run_id, fingerprint, record = _run_record(run_dir)
     base = load_policy(run_dir / "base.pt").freeze()
     if fingerprint is not None and base.fingerprint() != fingerprint:

@@ -15,6 +15,7 @@ from torchrl.objectives import SoftUpdate
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.buffers import DualReplayBuffer
+from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import check_room, make_room, make_storage
 from fdtorchrl.data.validation import screen_chunks
@@ -110,15 +111,20 @@ class FlowDAggerConfig:
     gate_cond_dim: int = 0
     gate_radius: float = 0.5
 
+    #: ranges of the numeric settings (:func:`fdtorchrl.limits.check_ranges`)
+    LIMITS = {
+        "max_recon_error": (0, 1e6), "max_noise_sq_norm": (0, 1e6), "project_noise_sq_norm": (0, 1e6, "open"), "action_bound": (0, 1e6, "open"),
+        "chunk_stride": (1, 10**4), "batch_size": BATCH, "updates_per_episode": COUNT, "lr": LR, "ema_decay": (0, 1.0), "hidden": WIDTH,
+        "depth": DEPTH, "pca_k": (1, WIDTH[1]), "pca_warmup": (2, CAPACITY[1]), "capacity": CAPACITY, "max_capacity": CAPACITY, "seed": SEED,
+        "gate_cond_dim": (0, 4096),
+        "gate_radius": (0, 1e6, "open"),
+    }
+
     def __post_init__(self):
-        if self.updates_per_episode < 0:
-            raise ValueError(f"updates_per_episode must be >= 0, got {self.updates_per_episode}")
-        if self.lr <= 0:
-            raise ValueError(f"lr must be > 0, got {self.lr}")
+        check_ranges(self)
+        check_lengths(self, ("inverter", "loss", "head", "steer_gate"))
         if self.head not in ("full", "pca"):
             raise ValueError(f"head must be 'full' or 'pca', got {self.head!r}")
-        if self.pca_warmup < 2:
-            raise ValueError(f"pca_warmup must be >= 2, got {self.pca_warmup}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         check_loss_name(self.loss)
@@ -126,8 +132,6 @@ class FlowDAggerConfig:
             raise ValueError(f"steer_gate must be 'always', 'task' or 'density', got {self.steer_gate!r}")
         if self.steer_gate == "task" and self.gate_cond_dim < 1:
             raise ValueError(f"steer_gate='task' needs gate_cond_dim >= 1 (the task conditioning's size), got {self.gate_cond_dim}")
-        if self.gate_radius <= 0:
-            raise ValueError(f"gate_radius must be > 0, got {self.gate_radius}")
         if self.capacity < 1 or self.max_capacity < self.capacity:
             raise ValueError(f"need 1 <= capacity <= max_capacity, got capacity={self.capacity}, max_capacity={self.max_capacity}")
 
