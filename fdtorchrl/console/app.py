@@ -29,10 +29,11 @@ from fdtorchrl.console.config import ConsoleConfig
 from fdtorchrl.console.live import ConsoleTransform, FrameRenderer, PageDevice, PageEvent, mujoco_handles
 from fdtorchrl.console.server import ConsoleServer
 from fdtorchrl.envs.common import tasks
-from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator
+from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator, short_repr
 
 log = logging.getLogger(__name__)
 
+MAX_SEQ = 2**53 - 1  # the page's seq is a JavaScript number: larger ones are not the page's
 _EXTRA_KEYS = ("yh", "uj", "ik", "ol", "zx", "cv", "bn")  # key pairs (+, -) of dimensions past the first three
 
 
@@ -182,7 +183,7 @@ class Console:
     def _on_message(self, msg: dict[str, Any]) -> str | None:
         if msg["type"] == "pause":
             if not isinstance(msg.get("value"), bool):
-                return f"pause value {msg.get('value')!r}: expected true or false"
+                return f"pause value {short_repr(msg.get('value'))}: expected true or false"
             if msg["value"]:
                 self._paused.set()
             elif self._paused.is_set():  # resuming is input: the deadman clock restarts from it
@@ -191,7 +192,8 @@ class Console:
             self._publish()
             return None
         seq = msg.get("seq")  # the payload is the operator's to check: malformed events are dropped and counted there
-        self.device.push(PageEvent(action=msg.get("action"), takeover=msg.get("takeover"), seq=seq if isinstance(seq, int) and not isinstance(seq, bool) else None))
+        sane = isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= MAX_SEQ  # the page counts from 0; a hostile seq just goes unmeasured
+        self.device.push(PageEvent(action=msg.get("action"), takeover=msg.get("takeover"), seq=seq if sane else None))
         return None
 
     def _send_frame(self, jpeg: bytes) -> None:
@@ -208,7 +210,7 @@ class Console:
             "intervened_steps": totals.get("intervened_steps", 0) + self._episode_intervened,
             "intervened_episodes": totals.get("intervened_episodes", 0) + int(self._episode_intervened > 0),
             "evals": evals, "ack": self._acked,
-            "counters": {"events": self.operator.num_events, "dropped": self.operator.num_dropped, "deadman": self.operator.num_deadman,
+            "counters": {"events": self.operator.num_events, "dropped": self.operator.num_dropped + self.device.discarded, "deadman": self.operator.num_deadman,
                          "refused": self.server.refused, "frames": self.frames_rendered, "render_ms": self.render_ms},
         }
 
@@ -240,9 +242,8 @@ class Console:
         self._next_tick = (self._next_tick if on_grid else now) + self.period  # late by half a period: a new grid, no catching up
         self._last_step, self._woke = now, None
         polled = self.device.polled_seq
-        for seq in range(self._acked + 1, polled + 1):  # the events whose action is in force from this step
-            t = self.device.received_at.get(seq)
-            if t is not None:
+        for seq, t in self.device.received_at.copy().items():  # the events whose action is in force from this step (at most the last 1000)
+            if self._acked < seq <= polled:
                 self.step_latency.append(now - t)
         self._acked = max(self._acked, polled)
         self.phase = "acting"

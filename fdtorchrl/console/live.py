@@ -38,17 +38,30 @@ class PageEvent(DeviceEvent):
 class PageDevice(QueueDevice):
     """The events of the console's page, polled by the operator once per control step.
 
+    At most :attr:`MAX_PENDING` events wait for a poll (a person sends a few per step, and
+    none is read while the session trains): beyond that, new ones are discarded and counted,
+    so a flood costs a bounded amount of work per step.
+
     Attributes:
         polled_seq: the highest ``seq`` polled so far (its action is in force from the next ``env.step``).
         received_at: ``seq -> time.perf_counter()`` when the server received it (the last 1000).
+        discarded: events discarded because :attr:`MAX_PENDING` were waiting.
     """
+
+    MAX_PENDING = 1000
 
     def __init__(self):
         super().__init__()
         self.polled_seq = -1
         self.received_at: dict[int, float] = {}
+        self.discarded = 0
 
     def push(self, event: DeviceEvent) -> None:
+        if self._queue.qsize() >= self.MAX_PENDING:
+            self.discarded += 1
+            if self.discarded == 1 or self.discarded % 1000 == 0:
+                log.warning("discarded a page event: %d wait for the session already (%d discarded so far)", self.MAX_PENDING, self.discarded)
+            return
         seq = getattr(event, "seq", None)
         if isinstance(seq, int):
             self.received_at[seq] = time.perf_counter()

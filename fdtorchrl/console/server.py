@@ -1,11 +1,17 @@
 """The console's web server: one page and one websocket, behind a per-session token (``websockets``).
 
 The server runs its own asyncio loop in a daemon thread. ``GET /?token=T`` serves the page
-(and ``/console.js``); ``/ws?token=T`` opens the websocket. Every message the page sends is a
-JSON object carrying the token; a message that is not JSON, not an object, without the
-right token or of an unknown type is refused (answered ``{"type": "refused"}``) and counted
-in :attr:`ConsoleServer.refused`, as is any request without the token. What passes goes to
-``on_message`` (called in the server's thread); what the session publishes
+(and ``/console.js``); ``/ws?token=T`` opens the websocket. Every request (page, script and
+websocket handshake) must name this server in its ``Host`` header (``127.0.0.1``,
+``localhost`` or ``[::1]``, the configured host, or the address it arrived at, with the
+server's port), which shuts out DNS rebinding, and a request that carries an ``Origin`` must
+come from the server's own origin (``http://`` and such a host), which shuts out other web
+pages; a request that fails either check or lacks the token is refused (403, one line) and
+counted in :attr:`ConsoleServer.refused`. Every message the page sends is a JSON object
+carrying the token; a message that is not JSON (or nested too deeply to read), not an
+object, without the right token or of an unknown type is refused (answered
+``{"type": "refused"}``) and counted, as is one over 4 KiB (its connection is closed). What
+passes goes to ``on_message`` (called in the server's thread); what the session publishes
 (:meth:`ConsoleServer.send_json`, :meth:`ConsoleServer.send_frame`) is broadcast to every page.
 """
 from __future__ import annotations
@@ -20,11 +26,15 @@ from importlib import resources
 from typing import Any, Callable
 from urllib.parse import parse_qs, urlsplit
 
+from fdtorchrl.operators.teleop import short_repr
+
 log = logging.getLogger(__name__)
 
 MESSAGE_TYPES = ("device", "pause")
 _STATIC = {"/": ("index.html", "text/html; charset=utf-8"), "/console.js": ("console.js", "text/javascript; charset=utf-8")}
 _MAX_MESSAGE = 4096  # bytes: a control message is a few numbers
+_LOOPBACK = ("127.0.0.1", "localhost", "::1")
+_WILDCARD = ("", "0.0.0.0", "::")
 
 
 def _websockets():
@@ -133,8 +143,46 @@ class ConsoleServer:
         given = parse_qs(query).get("token", [""])[0]
         return secrets.compare_digest(given.encode(), self.token.encode())
 
+    def _hosts(self, connection) -> set[str]:
+        """The names a request may give this server by: loopback, the configured host, the address it arrived at."""
+        names = {*_LOOPBACK, self.host.lower()} - set(_WILDCARD)
+        local = getattr(connection, "local_address", None)
+        if local:
+            names.add(str(local[0]).lower().removeprefix("::ffff:"))  # an IPv4 client of a dual-stack socket
+        return names
+
+    def _names_this_server(self, netloc: str, connection) -> bool:
+        """``netloc`` (a ``Host`` header, an ``Origin``'s host) is ``host:port`` of this server."""
+        try:
+            url = urlsplit("//" + netloc.strip())
+            return "@" not in netloc and url.port == self.port and (url.hostname or "") in self._hosts(connection)
+        except ValueError:  # a port that is not a number, an unclosed [
+            return False
+
+    def _own_origin(self, origin: str, connection) -> bool:
+        try:
+            url = urlsplit(origin.strip())
+        except ValueError:
+            return False
+        return url.scheme == "http" and not (url.path or url.query or url.fragment) and self._names_this_server(url.netloc, connection)
+
+    def _foreign(self, connection, request) -> str | None:
+        """Why the request's ``Host`` or ``Origin`` is not this server's, else ``None``."""
+        hosts, origins = request.headers.get_all("Host"), request.headers.get_all("Origin")
+        expected = f"this console's address with port {self.port} (127.0.0.1, localhost, [::1] or --console.host)"
+        if len(hosts) != 1 or not self._names_this_server(hosts[0], connection):
+            return f"Host {short_repr(hosts[0] if len(hosts) == 1 else hosts)} is not {expected}"
+        if origins and (len(origins) != 1 or not self._own_origin(origins[0], connection)):
+            return f"Origin {short_repr(origins[0] if len(origins) == 1 else origins)} is not this console's page (http:// and {expected})"
+        return None
+
     def _process_request(self, connection, request):
         url = urlsplit(request.path)
+        foreign = self._foreign(connection, request)
+        if foreign is not None:
+            self.refused += 1
+            log.warning("console refused a request: %s", foreign)
+            return connection.respond(HTTPStatus.FORBIDDEN, foreign + "\n")
         if not self._authorized(url.query):
             self.refused += 1
             return connection.respond(HTTPStatus.FORBIDDEN, "a valid ?token= is required (printed when the console started)\n")
@@ -157,12 +205,19 @@ class ConsoleServer:
             if self.hello is not None:
                 await connection.send(json.dumps(self.hello()))
             async for raw in connection:
-                reason = self._dispatch(raw)
+                try:
+                    reason = self._dispatch(raw)
+                except Exception as err:  # noqa: BLE001 - no message stops the server
+                    reason = f"unreadable message ({type(err).__name__})"
                 if reason is not None:
                     self.refused += 1
-                    log.warning("console refused a message: %s", reason)
+                    if self.refused <= 10 or self.refused % 1000 == 0:  # a flood of bad messages is not a flood of log lines
+                        log.warning("console refused a message (%d so far): %s", self.refused, reason)
                     await connection.send(json.dumps({"type": "refused", "reason": reason, "refused": self.refused}))
-        except Exception as err:  # noqa: BLE001 - a page that went away
+        except Exception as err:  # noqa: BLE001 - a page that went away, or sent a message over the size limit
+            if getattr(getattr(err, "sent", None), "code", None) == 1009:  # websockets closed it: message too big
+                self.refused += 1
+                log.warning("console refused a message over %d bytes and closed its connection", _MAX_MESSAGE)
             log.debug("console connection closed: %s", err)
         finally:
             self._clients.discard(connection)
@@ -173,7 +228,7 @@ class ConsoleServer:
             return "binary message: expected a JSON object"
         try:
             msg = json.loads(raw)
-        except ValueError:
+        except (ValueError, RecursionError):  # RecursionError: nested deeper than Python's JSON reader goes
             return f"not JSON: {raw[:40]!r}"
         if not isinstance(msg, dict):
             return f"expected a JSON object, got {type(msg).__name__}"
@@ -181,7 +236,7 @@ class ConsoleServer:
         if not isinstance(token, str) or not secrets.compare_digest(token.encode(), self.token.encode()):
             return "missing or wrong token"
         if msg.get("type") not in MESSAGE_TYPES:
-            return f"type {msg.get('type')!r}: expected one of {list(MESSAGE_TYPES)}"
+            return f"type {short_repr(msg.get('type'))}: expected one of {list(MESSAGE_TYPES)}"
         reason = self.on_message(msg)
         self.accepted += reason is None
         return reason

@@ -8,8 +8,10 @@ they signal hand-back, and applies the deadman rule when no input arrives for
 ``deadman_s`` seconds (hand back, or pause: keep control and command zero
 motion). Malformed events are dropped whole and counted, and the last good
 command stays in force: anything but a :class:`DeviceEvent`, a command that is
-not a sequence (or tensor / array) of ``action_dim`` finite numbers within the
-bounds (a generator, a string, a NaN), a ``takeover`` that is not a bool or ``None``.
+not a sequence (or tensor / array) of ``action_dim`` numbers, finite in float32
+and within the bounds (a generator, a string, a NaN, a bool, a 4,000-digit
+integer, a nested list), a ``takeover`` that is not a bool or ``None``. No event
+raises out of the poll: one that fails in any other way is dropped and counted too.
 
 :class:`KeyboardDevice` feeds it from a keyboard through ``pynput``
 (``pip install pynput``); tests drive :class:`QueueDevice` with synthetic events.
@@ -17,7 +19,9 @@ bounds (a generator, a string, a NaN), a ``takeover`` that is not a bool or ``No
 from __future__ import annotations
 
 import logging
+import numbers
 import queue
+import reprlib
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
@@ -30,6 +34,26 @@ from tensordict import TensorDictBase
 from fdtorchrl.operators.base import Gate, Operator
 
 log = logging.getLogger(__name__)
+
+
+class _Short(reprlib.Repr):
+    """``repr`` cut to a few elements, levels and characters; a huge integer by its size (its digits are never built)."""
+
+    def __init__(self):
+        super().__init__()
+        self.maxlevel, self.maxlist, self.maxtuple, self.maxdict, self.maxstring, self.maxother = 2, 6, 6, 4, 40, 40
+
+    def repr_int(self, x, level):
+        return repr(x) if x.bit_length() <= 64 else f"<a {x.bit_length()}-bit integer>"
+
+
+def short_repr(value, limit: int = 80) -> str:
+    """``repr(value)`` cut to about ``limit`` characters, cheap for any size of value (for messages that echo input)."""
+    try:
+        text = _Short().repr(value)
+    except Exception:  # noqa: BLE001 - a value whose repr fails is named by its type
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 @dataclass(frozen=True)
@@ -160,26 +184,49 @@ class TeleopOperator(Operator, Gate):
         if not isinstance(ev, DeviceEvent):
             return f"not a DeviceEvent: {type(ev).__name__}"
         if ev.takeover is not None and not isinstance(ev.takeover, (bool, np.bool_)):
-            return f"takeover {ev.takeover!r}: expected True, False or None"
+            return f"takeover {short_repr(ev.takeover)}: expected True, False or None"
         takeover = None if ev.takeover is None else bool(ev.takeover)
         if ev.action is None:
             return None, takeover
-        if not isinstance(ev.action, (Sequence, torch.Tensor, np.ndarray)) or isinstance(ev.action, (str, bytes)):
-            return f"command {type(ev.action).__name__} {ev.action!r}: expected a sequence of {self.action_dim} numbers"
-        try:
-            a = torch.as_tensor(ev.action if not isinstance(ev.action, torch.Tensor) else ev.action.detach(), dtype=torch.float32).clone()
-        except (TypeError, ValueError, RuntimeError):
-            return f"command {ev.action!r}: expected {self.action_dim} numbers"
-        if a.shape != (self.action_dim,) or not torch.isfinite(a).all() or (self.action_bound is not None and (a.abs() > self.action_bound).any()):
-            return f"command {ev.action!r}: expected {self.action_dim} finite values in +-{self.action_bound}"
-        return a, takeover
+        a = self._command(ev.action)
+        return a if isinstance(a, str) else (a, takeover)
+
+    def _command(self, action) -> torch.Tensor | str:
+        """The command as float32, checked before it is converted (its size first), else what is wrong with it."""
+        expected = f"expected {self.action_dim} numbers, finite in float32" + ("" if self.action_bound is None else f" and within +-{self.action_bound}")
+        if isinstance(action, (torch.Tensor, np.ndarray)):
+            real = action.dtype.kind in "iuf" if isinstance(action, np.ndarray) else not (action.dtype == torch.bool or action.is_complex())
+            if tuple(action.shape) != (self.action_dim,) or not real:
+                return f"command of shape {tuple(action.shape)} ({action.dtype}): {expected}"
+            try:
+                a = torch.as_tensor(action.detach() if isinstance(action, torch.Tensor) else action).to(torch.float32).clone()
+            except (TypeError, ValueError, RuntimeError, OverflowError):
+                return f"command {short_repr(action)}: {expected}"
+        elif isinstance(action, Sequence) and not isinstance(action, (str, bytes)):
+            if len(action) != self.action_dim:
+                return f"command of {len(action)} values {short_repr(action)}: {expected}"
+            if not all(isinstance(x, numbers.Real) and not isinstance(x, (bool, np.bool_)) for x in action):
+                return f"command {short_repr(action)}: {expected}"
+            try:
+                a = torch.tensor([float(x) for x in action], dtype=torch.float32)
+            except (TypeError, ValueError, OverflowError):  # an integer too large for a float
+                return f"command {short_repr(action)}: {expected}"
+        else:
+            return f"command {type(action).__name__} {short_repr(action)}: {expected}"
+        if not torch.isfinite(a).all() or (self.action_bound is not None and (a.abs() > self.action_bound).any()):
+            return f"command {short_repr(action)}: {expected}"
+        return a
 
     def _poll(self) -> None:
         for ev in self.device.poll():
-            parsed = self._parse(ev)
+            try:
+                parsed = self._parse(ev)
+            except Exception as err:  # noqa: BLE001 - e.g. a sequence whose len() raises: no event stops the session
+                parsed = f"unreadable event ({type(err).__name__}: {short_repr(str(err))})"
             if isinstance(parsed, str):
                 self.num_dropped += 1
-                log.warning("dropped a device event: %s", parsed)
+                if self.num_dropped <= 10 or self.num_dropped % 1000 == 0:  # a flood of bad events is not a flood of log lines
+                    log.warning("dropped a device event (%d so far): %s", self.num_dropped, parsed)
                 continue
             action, takeover = parsed
             self.num_events += 1
