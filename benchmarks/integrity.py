@@ -331,7 +331,32 @@ def _cases() -> list[Case]:
 
 # --- console: hostile messages over a real socket on 127.0.0.1 --------------------------------
 def console_cases(add) -> None:
-    """Cases whose names contain ``console`` (and ``overflow`` for the huge integer and seq)."""
+    """Cases whose names contain ``console`` (and ``overflow`` for the huge integer and seq).
+
+    Each runs one attack of ``benchmarks/console_attacks.py`` (see its docstring): a console on
+    127.0.0.1 port 0 with ``websockets`` clients holding its token, or a live console session of
+    the tiny settings (base from CACHE, run in NEW_RUN); ``handled`` when it prints HANDLED (the
+    console refused or dropped what it had to, counted it, and a valid event afterwards was in force).
+    """
+    attacks = str(ROOT / "benchmarks" / "console_attacks.py")
+    for name, label in [
+        ("live-huge-int", "console overflow: a 4,000-digit integer action in a live console session"),
+        ("live-huge-seq", "console overflow: seq 10**18 and 2**53-1 in a live console session"),
+        ("huge-int", "console overflow: a 4,001-digit integer action over the socket"),
+        ("huge-seq", "console overflow: seq 10**18, 2**53-1 and a 3,000-digit seq over the socket"),
+        ("nan-inf", "console: NaN, Infinity, 1e39 and number strings as actions"),
+        ("nested", "console: JSON nested 2,000 deep, and a nested action"),
+        ("long-action", "console: an 800-value action, and a 5,000-value one over 4 KiB"),
+        ("wrong-types", "console: wrongly typed actions, takeovers, types and pause values"),
+        ("oversized", "console: a 1 MB message (over the 4 KiB limit)"),
+        ("binary", "console: binary frames"),
+        ("missing-token", "console: a missing or wrong token, on the handshake and in messages"),
+        ("origin", "console: a websocket handshake from a foreign Origin"),
+        ("host", "console: a wrong Host header (DNS rebinding), on the handshake and the page"),
+        ("flood", "console: a flood of 2,000 mixed messages from two clients"),
+    ]:
+        live = name.startswith("live-")
+        add(label, none, lambda s, n=name, live=live: [PY, attacks, n, *([str(s.cache), str(s.new_run)] if live else [])], stdout_says("HANDLED"))
 
 
 # --- symlinks at every level of a run directory ------------------------------------------------
