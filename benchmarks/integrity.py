@@ -659,6 +659,38 @@ def worker_cases(add) -> None:
                + guarded_run.format(hidden="").replace("Session.create(config())", "Session.create(config(), env_fn=Env('assembly-v3', max_episode_steps=40))")),
         run_script, worker_died_then_resumed, on_error=True)
 
+    # a session killed in its first episode (before this checkpointed at episode 0, resume needed --restart)
+    add("worker: a session killed (SIGKILL) during its first episode: resume", none, lambda s: api(KILL_IN_FIRST_EPISODE, RECIPE, SESSION, s.scratch, s.cache),
+        stdout_says("HANDLED"))
+    # the refusal of a planted pickle gives no advice to load it unsafely
+    add("base.pt replaced by a pickle with a payload: load_policy refuses it as untrusted, without torch's weights_only=False advice",
+        lambda s: torch.save({"family": PayloadMarker(s.marker)}, s.run / "base.pt"),
+        lambda s: api("from fdtorchrl.policies import load_policy\ntry:\n    load_policy(sys.argv[1])\nexcept ValueError as err:\n"
+                      "    print('HANDLED' if 'not trusted' in str(err) and 'weights_only' not in str(err) else f'ADVICE {err}')\n", s.run / "base.pt"),
+        stdout_says("HANDLED"))
+
+
+KILL_IN_FIRST_EPISODE = """
+import os, signal, subprocess, time
+from pathlib import Path
+recipe, session_py, scratch, cache = sys.argv[1:5]
+run = Path(scratch) / "killed_run"
+argv = [sys.executable, recipe, "--episodes", "2", "--eval_every", "2", "--eval_episodes", "1", "--max_episode_steps", "40", "--takeover_steps", "12",
+        "--base.num_demos", "2", "--base.train_steps", "30", "--base.hidden", "32", "--base.depth", "1", "--base.batch_size", "32",
+        "--algo.updates_per_episode", "2", "--algo.batch_size", "16", "--algo.hidden", "32", "--algo.max_recon_error", "1.0",
+        "--run_dir", str(run), "--cache_dir", cache, "--progress", "False", "--logger", ""]
+proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+deadline = time.time() + 60
+while time.time() < deadline and not (run / "session.pt").exists() and proc.poll() is None:
+    time.sleep(0.02)
+os.kill(proc.pid, signal.SIGKILL)  # the first episode is under way (or not yet begun): no episode was checkpointed
+proc.wait(timeout=30)
+episodes_before = len((run / "episodes.jsonl").read_text().splitlines()) if (run / "episodes.jsonl").exists() else 0
+done = subprocess.run([sys.executable, session_py, "resume", str(run)], capture_output=True, text=True, timeout=90)
+ok = done.returncode == 0 and (run / "metrics.json").is_file() and episodes_before == 0
+print("HANDLED" if ok else f"NOT RESUMED exit {done.returncode}: {done.stderr.strip().splitlines()[-1:] or ''} (episodes before {episodes_before})")
+"""
+
 
 WORKER_SETTINGS = """
 import sys
