@@ -70,6 +70,21 @@ def test_a_huge_seq_costs_the_training_step_a_bounded_amount_of_work(seq):
     assert console._state_message()["ack"] == (seq if sane else 3)  # what the page is sent stays a JavaScript integer
 
 
+# --- the control rate: no full garbage collection inside an episode ------------------------------
+def test_the_end_of_an_episode_collects_garbage_and_freezes_what_survives():
+    """Full collections scanned the whole heap mid-episode (170-300 ms every ~100 s in the soak); now they run between episodes."""
+    import gc
+
+    console = Console(ConsoleConfig(port=0), action_dim=4)
+    gc.unfreeze()
+    try:
+        console.after_step(TensorDict({"done": torch.ones(1, 1, dtype=torch.bool)}, [1]))
+        assert console.phase == "training"
+        assert gc.get_freeze_count() > 0  # what was alive at the episode's end is no longer scanned by the next episode's collections
+    finally:
+        gc.unfreeze()
+
+
 # --- defect 11: Host and Origin --------------------------------------------------------------
 @pytest.fixture
 def server():

@@ -12,6 +12,7 @@ after every episode, and a killed server loses at most the episode in progress.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import logging
 import threading
 import time
@@ -142,6 +143,7 @@ class Console:
         """Show ``session`` (its episode, totals, evaluations); the next batched env built is its training env."""
         self.session, self._armed, self.phase = session, True, "ready"
         self._publish()
+        collect_garbage()
 
     def take_armed(self) -> bool:
         armed, self._armed = self._armed, False
@@ -262,6 +264,7 @@ class Console:
         if bool(_first(next_td, keys.DONE, False)):
             self.phase, self._last_step, self._next_tick = "training", None, None  # the session trains (and evaluates) before the next episode
             self._publish()
+            collect_garbage()
             return
         if self._next_tick is not None:  # hold the control rate: sleep until the policy's turn, which polls the page's events, ends on the tick
             delay = self._next_tick - max(self._leads, default=0.0) - time.perf_counter()
@@ -273,6 +276,19 @@ class Console:
         self._episode_intervened, self._last_step, self._next_tick, self._woke = 0, None, None, None
         if self._renderer is not None:
             self._renderer.submit(self._handles[1])
+
+
+def collect_garbage() -> None:
+    """A full garbage collection now, between episodes, then every live object frozen (``gc.freeze``).
+
+    Python's full collections scan the whole heap; in a session's process they took 170-300 ms
+    every ~100 s, each one stretching a control period to 2-4 times its length (the console soak).
+    Run here, while the session trains, and with what survives frozen, the collections inside an
+    episode only scan what the episode allocated.
+    """
+    gc.unfreeze()
+    gc.collect()
+    gc.freeze()
 
 
 def _first(td: TensorDictBase, key, default):
