@@ -97,12 +97,9 @@ class Harness:
             return err.code
 
     def until(self, predicate, timeout: float = WAIT_S) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if predicate():
-                return True
-            time.sleep(0.02)
-        return False
+        from fdtorchrl.testing import wait_until
+
+        return wait_until(predicate, timeout)
 
     def step(self):
         """One control step of the training env: the operator polls, the console acknowledges; ``(action, returned)``."""

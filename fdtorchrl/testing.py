@@ -29,6 +29,18 @@ LAYOUT_DEFECTS = ("chunk_horizon", "chunk_action_dim", "obs_dim", "int_dtype", "
 VALUE_DEFECTS = ("nan_chunk", "inf_chunk", "nan_obs", "out_of_bounds")
 
 
+def wait_until(predicate, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
+    """Poll ``predicate()`` until it is true (``True``) or ``timeout`` seconds have passed (``False``): a bounded wait."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(poll_s)
+    return False
+
+
 def malformed_corrections(obs_dim: int, noise_shape: tuple[int, int], *, action_bound: float = 1.0):
     """A strategy of ``(defect, corrections)`` with every row of ``corrections`` defective."""
     from hypothesis import strategies as st

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import pytest
 
+from fdtorchrl.testing import wait_until
+
 pytest.importorskip("websockets")
 
 from fdtorchrl.console.app import Console, keymap  # noqa: E402
@@ -46,13 +48,6 @@ def _get(url: str) -> int:
         return err.code
 
 
-def _until(predicate, timeout: float = 10.0):
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return False
 
 
 def test_page_and_websocket_need_the_token(console):
@@ -88,7 +83,7 @@ def test_control_messages_are_checked_where_they_enter(console):
             ws.send(json.dumps({"type": "device", "action": payload, "token": token}))
         ws.send(json.dumps({"type": "device", "action": [0.5, 0, 0, 1], "takeover": "yes", "token": token}))
         ws.send(json.dumps({"type": "device", "action": [0.5, 0, 0, 1], "takeover": True, "token": token, "seq": 7}))
-        assert _until(lambda: console.server.accepted == 7)
+        assert wait_until(lambda: console.server.accepted == 7)
     import torch
 
     out = console.operator.act(torch.zeros(1, 39))
