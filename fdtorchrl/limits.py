@@ -23,6 +23,7 @@ Examples:
 """
 from __future__ import annotations
 
+import difflib
 import math
 import types
 import typing
@@ -51,6 +52,32 @@ def cut(value: Any, n: int = 80) -> str:
         return text
     size = f"{len(value)} characters" if isinstance(value, str) else f"{len(text)} characters of repr"
     return f"{text[:n]}... ({size})"
+
+
+def closest(name: Any, known: Any, *, listed_by: str | None = None) -> str:
+    """What an error about an unknown ``name`` says of the ``known`` names: the closest (``difflib``) and
+    how many there are, never a kilobyte of names; all of them when they are few, or when none is
+    close and nothing else lists them.
+
+    Args:
+        name: the name given.
+        known: the names it should have been one of.
+
+    Keyword Args:
+        listed_by: what lists every name (e.g. a function), named in the message.
+
+    Examples:
+        >>> closest("hammr", ["hammer", "reach"])
+        "expected one of ['hammer', 'reach']"
+        >>> closest("drawer-clos-v3", [f"t{i}" for i in range(20)] + ["drawer-close-v3", "drawer-open-v3"])
+        "did you mean 'drawer-close-v3' or 'drawer-open-v3'? (22 known)"
+    """
+    known = sorted(known)
+    near = difflib.get_close_matches(name, known, n=3) if isinstance(name, str) and len(name) <= NAME_CHARS else []
+    if len(known) <= 8 or not (near or listed_by):
+        return f"expected one of {known}"
+    ask = f"did you mean {' or '.join(', '.join(map(repr, near)).rsplit(', ', 1))}? " if near else ""
+    return f"{ask}({len(known)} known{f'; {listed_by} lists them' if listed_by else ''})"
 
 
 def check_ranges(obj: Any, limits: dict[str, tuple] | None = None) -> None:

@@ -16,6 +16,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Transform
 
 from fdtorchrl import keys
+from fdtorchrl.limits import closest, cut
 
 __all__ = ["ADAPT_TASKS", "HELD_OUT_TASKS", "TASK_SETS", "AppendConditioning", "TaskSet", "task_set"]
 
@@ -97,7 +98,7 @@ class TaskSet:
     def one_hot(self, task: str) -> torch.Tensor:
         """The conditioning of ``task``: its one-hot over :attr:`tasks`."""
         if task not in self.demos:
-            raise ValueError(f"task {task!r} is not in task set {self.name!r}; expected one of {list(self.demos)}")
+            raise ValueError(f"task {cut(task)} is not in task set {self.name!r}; {closest(task, self.demos)}")
         vec = torch.zeros(len(self.demos))
         vec[self.tasks.index(task)] = 1.0
         return vec

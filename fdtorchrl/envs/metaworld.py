@@ -16,6 +16,7 @@ import numpy as np
 from torchrl.envs import TransformedEnv
 
 from fdtorchrl.envs.common import episode_rng_state, require, set_episode_rng_state, wrap_tasks
+from fdtorchrl.limits import closest, cut
 
 __all__ = ["MetaWorldTask", "make_metaworld_env", "metaworld_task_names", "episode_rng_state", "set_episode_rng_state"]
 
@@ -53,7 +54,7 @@ class MetaWorldTask(gym.Env):
         env_dict = require("metaworld.env_dict")
         name = f"{task}-goal-observable"
         if name not in env_dict.ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE:
-            raise ValueError(f"unknown MetaWorld task {task!r}; expected one of {metaworld_task_names()}")
+            raise ValueError(f"unknown MetaWorld task {cut(task)}; {closest(task, metaworld_task_names(), listed_by='fdtorchrl.envs.metaworld.metaworld_task_names()')}")
         if max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         self.task = task

@@ -6,6 +6,7 @@ import importlib
 import numpy as np
 import torch
 
+from fdtorchrl.limits import closest, cut
 from fdtorchrl.operators.base import Operator
 
 
@@ -22,7 +23,8 @@ class MetaWorldExpert(Operator):
         except ImportError as err:  # pragma: no cover - depends on the install
             raise ImportError("MetaWorldExpert needs the package 'metaworld' (`pip install metaworld`)") from err
         if task not in policies.ENV_POLICY_MAP:
-            raise ValueError(f"MetaWorld has no scripted policy for task {task!r}; known: {sorted(policies.ENV_POLICY_MAP)}")
+            listed_by = "fdtorchrl.envs.metaworld.metaworld_task_names()"
+            raise ValueError(f"MetaWorld has no scripted policy for task {cut(task)}; {closest(task, policies.ENV_POLICY_MAP, listed_by=listed_by)}")
         self.task = task
         self._policy = policies.ENV_POLICY_MAP[task]()
 
