@@ -283,10 +283,23 @@ def _algorithm(argv: Sequence[str], default: str) -> str:
     return name
 
 
+def _refuse_others_settings(argv: Sequence[str], name: str) -> None:
+    """Raise :class:`CLIError` for an ``--algo.NAME`` that is no setting of algorithm ``name`` but one of others'."""
+    from fdtorchrl.algorithms import ALGORITHMS
+
+    settings = {n: {f.name for f in dataclasses.fields(e.config_cls)} for n, e in ALGORITHMS.items()}
+    for field in filter(None, (_flag_name(t, "algo.") for t in argv)):
+        owners = [n for n in sorted(settings) if field in settings[n]]
+        if owners and field not in settings[name]:
+            raise CLIError(f"--algo.{field} is a setting of {', '.join(owners)}, not of {name}: pick --algorithm {owners[0]}, "
+                           f"or see --algorithm {name} --help for {name}'s settings")
+
+
 def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, description: str | None) -> Any:
     from fdtorchrl.algorithms import ALGORITHMS
 
     name = _algorithm(argv, config.algorithm)
+    _refuse_others_settings(argv, name)
     algo_cls = ALGORITHMS[name].config_cls
     help_ = f"the {name!r} algorithm's settings ({algo_cls.__name__}; --algorithm NAME --help lists another's); only those given are stored"
     schema = with_types(type(config), algorithm=Literal[tuple(sorted(ALGORITHMS))], algo=Annotated[algo_cls, tyro.conf.arg(help=help_)])
@@ -296,7 +309,9 @@ def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, descri
     default = schema(**{**values, "algorithm": name, "algo": algo_cls(**preset)})
     parsed = parse(schema, rest, default=default, prog=prog, description=description)
     algo = {**preset, **given_settings(parsed.algo, rest, "algo.", items)}
-    return dataclasses.replace(config, **{**{k: getattr(parsed, k) for k in values}, "algo": algo})
+    follows = "task" not in given_settings(parsed.base, rest, "base.")  # base.task follows task, unless given (ExperimentConfig checks it)
+    base = {**dataclasses.asdict(parsed.base), "task": parsed.task} if follows else parsed.base
+    return dataclasses.replace(config, **{**{k: getattr(parsed, k) for k in values}, "algo": algo, "base": base})
 
 
 def apply_overrides(config: T, argv: Sequence[str], *, prog: str | None = None, description: str | None = None) -> T:
@@ -391,3 +406,33 @@ def from_cli(config: T, argv: Sequence[str] | None = None, *, prog: str | None =
     """
     with exit_on_error():
         return apply_overrides(config, sys.argv[1:] if argv is None else argv, prog=prog, description=description)
+
+
+# --- resuming a session ------------------------------------------------------------------
+RunDir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR", help="the session's run directory")]
+
+
+@dataclasses.dataclass
+class Resume:
+    """Continue a killed session from its last checkpoint (at most the episode in progress is lost)."""
+
+    run_dir: RunDir
+    restart: bool = False
+    """start over from episode 0, deleting the episodes and buffers of a session that has no checkpoint"""
+    device: str | None = None
+    """move the networks to this device ("cpu", "cuda", ...; default: the one the session ran on)"""
+    progress: bool | None = None
+    """show progress bars (default: as the session was started)"""
+    logger: str | None = None
+    """the metrics' TorchRL logger from here on: "csv", "tensorboard", "wandb" or "" for none (default: as the session was started)"""
+
+    def options(self) -> dict[str, Any]:
+        """The keyword arguments of :meth:`~fdtorchrl.session.Session.open` these settings give."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name != "run_dir"}
+
+
+def finished_note(session: Any) -> str | None:
+    """The line a resume command prints before the summary of a session that has nothing left to run (else ``None``)."""
+    if not session.finished:
+        return None
+    return f"{session.run_dir}: the session finished all {session.cfg.episodes} episodes; nothing to resume (its summary follows)"

@@ -17,7 +17,7 @@ from typing import Any
 import torch
 
 from fdtorchrl.envs import TaskEnv
-from fdtorchrl.limits import COUNT, SEED, STEPS, check_lengths, check_ranges, cut
+from fdtorchrl.limits import COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -50,8 +50,12 @@ class ExperimentConfig:
         disagreement_threshold: L2 action gap above which the operator takes over.
         random_takeover: ``(low, high)`` step range of the random gate.
         takeover_steps: steps the operator keeps control (``None``: rest of the episode).
-        base: how the base policy is made (see :class:`PretrainConfig`); ``base.tasks`` (e.g.
-            ``"mt17"``) makes it a generalist, and ``task`` then picks the adapted task and its conditioning.
+        base: how the base policy is made: a :class:`PretrainConfig`, or a dict of its settings
+            (stored as one). ``base.task`` follows ``task``: the base is pretrained on the task it
+            adapts, so ``base.task`` is stored equal to ``task``; a ``base.task`` naming another task
+            is an error naming both (:class:`PretrainConfig`'s default, ``"assembly-v3"``, stands for unset).
+            ``base.tasks`` (e.g. ``"mt17"``) makes it a generalist, pretrained on that task set, and
+            ``task`` then picks the adapted task and its conditioning.
         algo: overrides of the algorithm's config dataclass.
         run_dir: output directory (default ``runs/<task>-<algorithm>-s<seed>-<time>``).
         cache_dir: where pretrained bases are cached (default ``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``).
@@ -134,6 +138,7 @@ class ExperimentConfig:
             "max_episode_steps": STEPS, "execute_steps": (1, 1024), "disagreement_threshold": (0, 1e6), "takeover_steps": STEPS,
             "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]),
         })
+        self.base = _base_for(self.base, self.task)
         takeover = self.random_takeover
         if not (isinstance(takeover, (tuple, list)) and len(takeover) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in takeover)
                 and 0 <= takeover[0] <= takeover[1] <= STEPS[1]):
@@ -157,7 +162,7 @@ class ExperimentConfig:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in ("disagreement", "random", "both"):
             raise ValueError(f"gate must be 'disagreement', 'random' or 'both', got {self.gate!r}")
-        if isinstance(self.base, PretrainConfig) and self.base.tasks:
+        if self.base.tasks:
             self.base_conditioning()  # the adapted task must be one of the generalist's
 
     def base_conditioning(self) -> torch.Tensor | None:
@@ -165,8 +170,29 @@ class ExperimentConfig:
         return self.base.task_set.one_hot(self.task) if self.base.tasks else None
 
     def base_config(self) -> PretrainConfig:
+        """What the base is pretrained (or found in the cache) with: ``base`` on ``task``, seeded by ``base_seed`` or ``seed``."""
         seed = self.seed if self.base_seed is None else self.base_seed
         return dataclasses.replace(self.base, task=self.task, seed=seed)
+
+
+def _base_for(base: Any, task: str) -> PretrainConfig:
+    """``ExperimentConfig.base`` (a :class:`PretrainConfig` or a dict of its settings) as a
+    :class:`PretrainConfig` of ``task``; see ``ExperimentConfig``'s ``base``."""
+    if isinstance(base, dict):
+        names = [f.name for f in dataclasses.fields(PretrainConfig)]
+        unknown = [k for k in base if k not in names]
+        if unknown:
+            raise ValueError(f"ExperimentConfig.base has no setting {cut(unknown[0])}; {closest(unknown[0], names, listed_by='PretrainConfig')}")
+        base = PretrainConfig(**base)
+    if not isinstance(base, PretrainConfig):
+        raise ValueError(f"ExperimentConfig.base must be a PretrainConfig or a dict of its settings, got {cut(base)}")
+    if base.task not in (task, _DEFAULT_BASE_TASK) and not base.tasks:
+        raise ValueError(f"ExperimentConfig.base.task {cut(base.task)} is not its task {cut(task)}: the base is pretrained on the task "
+                         f"it adapts (base.task follows task); set task to {cut(base.task)}, or leave base.task unset")
+    return base if base.task == task else dataclasses.replace(base, task=task)
+
+
+_DEFAULT_BASE_TASK = PretrainConfig.task
 
 
 def lift_config(**fields) -> ExperimentConfig:
@@ -193,7 +219,7 @@ def lift_config(**fields) -> ExperimentConfig:
 def task_env(cfg: ExperimentConfig, task: str | None = None) -> TaskEnv:
     """The env factory of ``task`` (default ``cfg.task``), conditioned as ``cfg``'s base expects
     (a generalist base: the task's one-hot appended to ``"observation"``)."""
-    cfg = cfg if task is None else dataclasses.replace(cfg, task=task)
+    cfg = cfg if task is None else dataclasses.replace(cfg, task=task, base=dataclasses.replace(cfg.base, task=task))
     return TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps, conditioning=cfg.base_conditioning())
 
 

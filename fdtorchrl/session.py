@@ -68,7 +68,7 @@ from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import FAMILIES, load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+from fdtorchrl.pretrain import load_or_pretrain
 from fdtorchrl.workers import GUARD_HINT, WorkerDied, unguarded_main
 
 log = logging.getLogger(__name__)
@@ -82,7 +82,8 @@ _TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "up
 def config_from_dict(d: dict[str, Any]) -> ExperimentConfig:
     """The :class:`ExperimentConfig` that ``dataclasses.asdict`` (or ``config.json``) describes."""
     d = dict(d)
-    d["base"] = PretrainConfig(**d["base"])
+    if isinstance(d.get("base"), dict) and "task" in d:  # the base was pretrained on ``task``, whatever an older file's base.task says
+        d["base"] = {**d["base"], "task": d["task"]}
     d["random_takeover"] = tuple(d["random_takeover"])
     return ExperimentConfig(**d)
 
@@ -139,7 +140,8 @@ class Session:
     def create(
         cls, cfg: ExperimentConfig, *, base: GenerativePolicy | str | Path | None = None, env_fn: EnvFn | None = None, operator: Operator | None = None,
     ) -> "Session":
-        """A new session; its directory must not hold another session's checkpoint.
+        """A new session; its directory must not hold another session's checkpoint, but for one that ran no
+        episode (a start killed before its first, e.g. a console whose page never connected): it starts over there.
 
         Every setting is checked before anything is pretrained, evaluated or written, each
         failure a one-line error naming the value: the algorithm and its settings, the task
@@ -178,8 +180,13 @@ class Session:
         with closing((env_fn or task_env(cfg))()) as probe:
             check_env_keys(probe, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+            leftovers = []
             if (run_dir / CHECKPOINT).exists():
-                raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
+                refuse_links(run_dir)
+                refuse_if_in_use(run_dir)  # a session still at its start (a console waiting for its page) is in use too
+                leftovers = _unstarted(run_dir)
+                if leftovers is None:
+                    raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
             if run_dir.is_dir():
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
             base = resolve_base(cfg, base)  # pretrains (or loads from cache) when no base is given
@@ -191,6 +198,8 @@ class Session:
             cfg = dataclasses.replace(cfg, base_path=BASE)
         lock = RunLock(run_dir).acquire()
         try:
+            for p in leftovers:  # of a start killed before its first episode: this session starts over in its place
+                shutil.rmtree(p) if p.is_dir() else p.unlink()
             atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
             return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator, lock=lock)
         except BaseException:
@@ -201,12 +210,14 @@ class Session:
     def open(
         cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None, base: GenerativePolicy | None = None,
         env_fn: EnvFn | None = None, operator: Operator | None = None, restart: bool = False, device: str | None = None,
+        logger: str | None = None,
     ) -> "Session":
         """Continue the session in ``run_dir`` from its last checkpoint (from the start if it has none).
 
         ``algo`` overrides algorithm settings that do not change what is stored (e.g. the
         inverter or its filters, then :meth:`reinvert`); ``device`` moves the networks elsewhere
-        (a session started on a GPU continues on the CPU, or the other way round). A session created with a user's env
+        (a session started on a GPU continues on the CPU, or the other way round); ``progress`` and
+        ``logger`` replace the stored ones (they change nothing that is stored). A session created with a user's env
         or operator needs them again (``env_fn``, ``operator``); its base is read back from
         ``config.json``'s ``base_path`` unless ``base`` is given.
 
@@ -238,7 +249,8 @@ class Session:
             raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(covered)}: refusing to start over (restart on purpose with --restart)")
         settings = load_config_json(run_dir / CONFIG)
         cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
-        cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress)
+        cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})},
+                                  progress=cfg.progress if progress is None else progress, logger=cfg.logger if logger is None else logger)
         make_config(cfg.algorithm, **cfg.algo)  # every algorithm setting checked, before anything is written
         state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
         check_session(run_dir / CHECKPOINT, state, FORMAT, cfg.episodes)  # its keys, types and counters, before anything is built from it
@@ -256,6 +268,11 @@ class Session:
         except BaseException:
             lock.release()
             raise
+
+    @property
+    def finished(self) -> bool:
+        """Whether every episode ran and every evaluation is in (:meth:`run` then only writes the outputs again)."""
+        return self.episode >= self.cfg.episodes and not self.pending_evals
 
     # --- the loop ------------------------------------------------------------
     def run(self) -> dict[str, Any]:
@@ -517,6 +534,18 @@ def _uncheckpointed(run_dir: Path, leftovers: list[Path]) -> list[str]:
         return any(_episode_of(ln) is not None for ln in p.read_bytes().decode("utf-8", "replace").splitlines())
 
     return [p.name for p in leftovers if holds_data(p)] or (["metrics.json"] if (run_dir / "metrics.json").exists() else [])
+
+
+def _unstarted(run_dir: Path) -> list[Path] | None:
+    """The files to clear when ``run_dir`` holds a session that ran no episode (``session.pt`` at episode 0, no
+    ``metrics.json``: a start killed before its first episode, e.g. a console never opened), else ``None``."""
+    try:
+        state = check_session(run_dir / CHECKPOINT, safe_torch_load(run_dir / CHECKPOINT), FORMAT)
+    except (OSError, ValueError):  # RunDirError included: a damaged checkpoint is not taken for an empty one
+        return None
+    if state["episode"] != 0 or (run_dir / "metrics.json").exists():
+        return None
+    return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers") if p.exists()]
 
 
 def own_base(run_dir: Path, base_path: str | None) -> Path:

@@ -2,7 +2,7 @@
 
     python recipes/console.py                                   # assembly-v3, the page on 127.0.0.1:8765
     python recipes/console.py --task hammer-v3 --episodes 20 --console.control_hz 10 --console.render_size 256
-    python recipes/console.py resume RUN_DIR [--console.port 8765]   # continue a console session
+    python recipes/console.py resume RUN_DIR [--console.port 8765]   # continue a console session (--progress, --logger, --restart)
 
 Takes every setting of recipes/flowdagger_metaworld.py (``--help`` lists them) and the console's
 as ``--console.NAME VALUE`` (``--console.help`` lists them). Prints the page's URL with the
@@ -17,8 +17,8 @@ import logging
 import sys
 
 from fdtorchrl import ExperimentConfig, format_summary, from_cli
-from fdtorchrl.cli import exit_on_error, exit_on_stop, parse
-from fdtorchrl.console.config import ConsoleConfig, split_console_args
+from fdtorchrl.cli import Resume, exit_on_error, exit_on_stop, finished_note, parse
+from fdtorchrl.console.config import parse_console_args, split_console_args
 from fdtorchrl.logs import quiet_logs
 
 
@@ -29,19 +29,20 @@ def announce(url: str) -> None:
 def main(argv: list[str]) -> None:
     rest, console_args = split_console_args(argv)
     with exit_on_error():
-        if console_args == ["--help"]:
-            parse(ConsoleConfig, ["--help"], prog="recipes/console.py --console.NAME VALUE")
-        console_cfg = parse(ConsoleConfig, console_args, prog="recipes/console.py --console.NAME VALUE")
+        console_cfg = parse_console_args(console_args, prog="recipes/console.py --console.NAME VALUE")
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
     from fdtorchrl.console import app
 
     if rest[:1] == ["resume"]:
-        if len(rest) != 2:
-            with exit_on_error():
-                raise ValueError(f"usage: recipes/console.py resume RUN_DIR [--console.NAME VALUE], got {' '.join(rest[1:]) or 'no RUN_DIR'}")
+        with exit_on_error():
+            if len(rest) == 1:
+                raise ValueError("usage: recipes/console.py resume RUN_DIR [--progress BOOL] [--logger NAME] [--console.NAME VALUE], got no RUN_DIR")
+            command = parse(Resume, rest[1:], prog="recipes/console.py resume")
         with exit_on_error(OSError, KeyError):
-            console, session = app.open_session(rest[1], console_cfg, announce=announce)
+            console, session = app.open_session(command.run_dir, console_cfg, announce=announce, **command.options())
+        if note := finished_note(session):
+            print(note)
     else:
         config = from_cli(ExperimentConfig(operator="console"), rest, description=__doc__.split("\n\n")[0])
         with exit_on_error(OSError, KeyError):  # a setting Session.create refuses, or a port in use: one line, exit code 2

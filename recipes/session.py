@@ -1,6 +1,6 @@
 """Work with a stored adaptation session (a run directory of the main job).
 
-    python recipes/session.py resume RUN_DIR                 # continue a killed session
+    python recipes/session.py resume RUN_DIR                 # continue a killed session (--progress false, --logger "")
     python recipes/session.py reinvert RUN_DIR --inverter anderson --inverter_kwargs.tol 1e-5
     python recipes/session.py export RUN_DIR OUT_DIR         # the raw corrections as a dataset
 
@@ -25,23 +25,10 @@ import tyro
 
 from fdtorchrl import Session, format_summary
 from fdtorchrl.algorithms import FlowDAggerConfig  # reinvert's settings: FlowDAgger stores inverted targets
-from fdtorchrl.cli import exit_on_error, exit_on_stop, given_settings, parse, pop_dict_items
-from fdtorchrl.console.config import ConsoleConfig, is_console_session, split_console_args
+from fdtorchrl.cli import Resume, RunDir, exit_on_error, exit_on_stop, finished_note, given_settings, parse, pop_dict_items
+from fdtorchrl.console.config import is_console_session, parse_console_args, split_console_args
 from fdtorchrl.data import export_corrections
 from fdtorchrl.logs import quiet_logs
-
-RunDir = Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="RUN_DIR", help="the session's run directory")]
-
-
-@dataclass
-class Resume:
-    """Continue a killed session from its last checkpoint (at most the episode in progress is lost)."""
-
-    run_dir: RunDir
-    restart: bool = False
-    """start over from episode 0, deleting the episodes and buffers of a session that has no checkpoint"""
-    device: str | None = None
-    """move the networks to this device ("cpu", "cuda", ...; default: the one the session ran on)"""
 
 
 @dataclass
@@ -75,7 +62,7 @@ def main(argv: list[str]) -> None:
     with exit_on_error():
         rest, items = pop_dict_items(argv, "", ["inverter_kwargs"])
         command = parse(Command, rest, description=__doc__.split("\n\n")[0])
-        console = parse(ConsoleConfig, console_args, prog="--console.NAME VALUE")
+        console = parse_console_args(console_args, prog="recipes/session.py resume RUN_DIR --console.NAME VALUE")
     logging.basicConfig(level=logging.WARNING)
     quiet_logs()
     if isinstance(command, Export):
@@ -86,15 +73,18 @@ def main(argv: list[str]) -> None:
         from fdtorchrl.console import app
 
         with exit_on_error(OSError, KeyError):
-            console_, session = app.open_session(command.run_dir, console, restart=command.restart, announce=lambda url: print(f"console: open {url}", flush=True))
+            console_, session = app.open_session(command.run_dir, console, announce=lambda url: print(f"console: open {url}", flush=True), **command.options())
+        if note := finished_note(session):
+            print(note)
         with exit_on_stop():  # a dead evaluation worker, a full buffer: one line, everything checkpointed is kept
             print(format_summary(app.run(console_, session)))
         return
     algo = given_settings(command.settings, rest, "", items) if isinstance(command, Reinvert) else None
     with exit_on_error(OSError, KeyError):  # no session there, one of another format, or an unknown algorithm in its config.json
-        resume = {"restart": command.restart, "device": command.device} if isinstance(command, Resume) else {}
-        session = Session.open(command.run_dir, algo=algo, **resume)
+        session = Session.open(command.run_dir, algo=algo, **(command.options() if isinstance(command, Resume) else {}))
     if isinstance(command, Resume):
+        if note := finished_note(session):
+            print(note)
         with exit_on_stop():  # a dead evaluation worker, a full buffer: one line, everything checkpointed is kept
             print(format_summary(session.run()))
     else:

@@ -321,8 +321,11 @@ def create_session(cfg, config: ConsoleConfig, *, token: str | None = None, anno
     return console, session
 
 
-def open_session(run_dir: str | Path, config: ConsoleConfig, *, token: str | None = None, announce=print, restart: bool = False):
-    """Resume the console session in ``run_dir`` (or any in-process session, now with a person at the console)."""
+def open_session(run_dir: str | Path, config: ConsoleConfig, *, token: str | None = None, announce=print, **resume: Any):
+    """Resume the console session in ``run_dir`` (or any in-process session, now with a person at the console).
+
+    ``resume`` are :meth:`~fdtorchrl.session.Session.open`'s ``restart``, ``device``, ``progress`` and ``logger``.
+    """
     from fdtorchrl.io import CONFIG, load_config_json
     from fdtorchrl.session import Session, config_from_dict
 
@@ -334,7 +337,7 @@ def open_session(run_dir: str | Path, config: ConsoleConfig, *, token: str | Non
     console = _console_for(cfg, config, env_fn, token)
     announce(console.url)
     try:
-        session = Session.open(run_dir, env_fn=console.env_fn(env_fn), operator=console.operator, restart=restart)
+        session = Session.open(run_dir, env_fn=console.env_fn(env_fn), operator=console.operator, **resume)
     except BaseException:
         console.close("failed")
         raise

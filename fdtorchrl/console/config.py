@@ -1,7 +1,7 @@
 """The console's own settings (no server imports: recipes read them without the ``console`` extra)."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Sequence
 
 
@@ -61,6 +61,20 @@ def split_console_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
         if "=" not in token and tokens and not tokens[0].startswith("--"):
             console.append(tokens.pop(0))
     return rest, console
+
+
+@dataclass
+class _Prefixed:
+    console: ConsoleConfig = field(default_factory=ConsoleConfig)
+
+
+def parse_console_args(args: Sequence[str], *, prog: str) -> ConsoleConfig:
+    """The :class:`ConsoleConfig` that ``args`` (:func:`split_console_args`'s, prefix dropped) set;
+    ``--help`` (``--console.help`` on the command line) lists them as spelt there, ``--console.NAME``."""
+    from fdtorchrl.cli import parse
+
+    prefixed = [f"--console.{a[2:]}" if a.startswith("--") and a != "--help" else a for a in args]
+    return parse(_Prefixed, prefixed, prog=prog, description=ConsoleConfig.__doc__.split("\n\n")[0]).console
 
 
 def is_console_session(run_dir) -> bool:
