@@ -51,9 +51,9 @@ class ExperimentConfig:
         random_takeover: ``(low, high)`` step range of the random gate.
         takeover_steps: steps the operator keeps control (``None``: rest of the episode).
         base: how the base policy is made: a :class:`PretrainConfig`, or a dict of its settings
-            (stored as one). ``base.task`` follows ``task``: the base is pretrained on the task it
-            adapts, so ``base.task`` is stored equal to ``task``; a ``base.task`` naming another task
-            is an error naming both (:class:`PretrainConfig`'s default, ``"assembly-v3"``, stands for unset).
+            (stored as one). ``base.task`` follows ``task``, whatever it was given as: the base is
+            pretrained on the task it adapts, so ``base.task`` is stored equal to ``task`` (and
+            ``dataclasses.replace(cfg, task=...)`` moves it along).
             ``base.tasks`` (e.g. ``"mt17"``) makes it a generalist, pretrained on that task set, and
             ``task`` then picks the adapted task and its conditioning.
         algo: overrides of the algorithm's config dataclass.
@@ -186,13 +186,7 @@ def _base_for(base: Any, task: str) -> PretrainConfig:
         base = PretrainConfig(**base)
     if not isinstance(base, PretrainConfig):
         raise ValueError(f"ExperimentConfig.base must be a PretrainConfig or a dict of its settings, got {cut(base)}")
-    if base.task not in (task, _DEFAULT_BASE_TASK) and not base.tasks:
-        raise ValueError(f"ExperimentConfig.base.task {cut(base.task)} is not its task {cut(task)}: the base is pretrained on the task "
-                         f"it adapts (base.task follows task); set task to {cut(base.task)}, or leave base.task unset")
-    return base if base.task == task else dataclasses.replace(base, task=task)
-
-
-_DEFAULT_BASE_TASK = PretrainConfig.task
+    return base if base.task == task else dataclasses.replace(base, task=task)  # task wins: the base is pretrained on the task it adapts
 
 
 def lift_config(**fields) -> ExperimentConfig:

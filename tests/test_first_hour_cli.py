@@ -53,21 +53,19 @@ def test_base_takes_a_dict_of_its_settings_as_algo_does():
         ExperimentConfig(base=3)
 
 
-def test_base_task_follows_task_and_a_conflict_is_an_error_naming_both():
+def test_base_task_follows_task_whatever_it_was_given_as():
+    import dataclasses
+
     assert ExperimentConfig(task="drawer-close-v3").base.task == "drawer-close-v3"
-    assert ExperimentConfig(task="hammer-v3", base={"task": "hammer-v3"}).base.task == "hammer-v3"
     for base in PretrainConfig(task="hammer-v3"), {"task": "hammer-v3"}:
-        with pytest.raises(ValueError, match="base.task 'hammer-v3' is not its task 'assembly-v3'.*base.task follows task"):
-            ExperimentConfig(base=base)
+        assert ExperimentConfig(base=base).base.task == "assembly-v3"  # task wins
     generalist = ExperimentConfig(task="hammer-v3", base=PretrainConfig(tasks="mt17", task="soccer-v3"))
-    assert generalist.base.task == "hammer-v3"  # a generalist's base.task plays no part in its pretraining
+    assert generalist.base.task == "hammer-v3"
     cfg = ExperimentConfig(task="hammer-v3")
+    assert dataclasses.replace(cfg, task="reach-v3").base.task == "reach-v3"
     assert task_env(cfg, "drawer-close-v3").task == "drawer-close-v3"
-    # the command line: --task moves base.task along, from any preset; a --base.task of another task is refused
     assert apply_overrides(cfg, ["--task", "drawer-close-v3"]).base.task == "drawer-close-v3"
-    assert apply_overrides(cfg, ["--task", "reach-v3", "--base.task", "reach-v3"]).base.task == "reach-v3"
-    with pytest.raises(CLIError, match="base.task 'reach-v3' is not its task 'hammer-v3'"):
-        apply_overrides(cfg, ["--base.task", "reach-v3"])
+    assert apply_overrides(cfg, ["--base.task", "reach-v3"]).base.task == "hammer-v3"
 
 
 def test_a_config_json_of_before_the_rule_still_loads(tmp_path):
