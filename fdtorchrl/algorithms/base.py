@@ -178,24 +178,43 @@ Builder = Callable[..., Adapter]
 class _Entry:
     config_cls: type
     builder: Builder
+    requires: dict[str, str]
 
 
 ALGORITHMS: dict[str, _Entry] = {}
 
 
-def register(name: str, config_cls: type) -> Callable[[Builder], Builder]:
+def register(name: str, config_cls: type, *, requires: dict[str, str] | None = None) -> Callable[[Builder], Builder]:
     """Decorator: register ``builder(config, base, *, obs_dim, storage_dir) -> Adapter`` under ``name``.
 
     ``storage_dir`` (``None``: in memory) is where the adapter keeps its replay buffers on disk.
+    ``requires`` names what the algorithm uses of the base beyond the
+    :class:`~fdtorchrl.policies.base.GenerativePolicy` contract's abstract methods, each with what
+    for (e.g. ``{"training_loss": "the loss it fine-tunes with"}``): :func:`check_base` checks them
+    when a session is created, before anything is written.
     """
 
     def deco(builder: Builder) -> Builder:
         if name in ALGORITHMS:
             raise ValueError(f"algorithm {name!r} is already registered")
-        ALGORITHMS[name] = _Entry(config_cls, builder)
+        ALGORITHMS[name] = _Entry(config_cls, builder, dict(requires or {}))
         return builder
 
     return deco
+
+
+def check_base(name: str, base: GenerativePolicy) -> None:
+    """Raise one-line ``TypeError`` when ``base`` lacks what algorithm ``name`` uses of it (its ``requires``).
+
+    A method :class:`~fdtorchrl.policies.base.GenerativePolicy` only declares (``training_loss``) must be
+    defined by the base's class (``None`` there removes an inherited one); any other name must be an
+    attribute of the base that is not ``None``.
+    """
+    for member, purpose in _entry(name).requires.items():
+        declared = getattr(GenerativePolicy, member, None)
+        own = getattr(type(base), member, None) if declared is not None else getattr(base, member, None)
+        if own is None or own is declared:
+            raise TypeError(f"algorithm {name!r} needs the base's {member!r} ({purpose}); {type(base).__name__} does not define it")
 
 
 def _entry(name: str) -> _Entry:
@@ -220,6 +239,7 @@ def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None
     With ``storage_dir`` the adapter's replay buffers live on disk under it (memory-mapped).
     """
     entry = _entry(name)
+    check_base(name, base)
     config = entry.config_cls() if config is None else config
     if not isinstance(config, entry.config_cls):
         raise TypeError(f"algorithm {name!r} expects a {entry.config_cls.__name__}, got {type(config).__name__}")

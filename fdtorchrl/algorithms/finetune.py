@@ -80,7 +80,7 @@ class SFT(SupervisedAdapter):
         return {"sft_policy": self.policy.checkpoint()}
 
 
-@register("sft", SFTConfig)
+@register("sft", SFTConfig, requires={"training_loss": "training_loss(obs, actions), the loss it fine-tunes every weight with", "checkpoint": "how it saves the fine-tuned copy"})
 def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> SFT:
     return SFT(config, base, storage_dir)
 
@@ -130,6 +130,6 @@ class LoRADAgger(SupervisedAdapter):
         return {"lora": {"state_dict": state, "rank": self.config.rank, "alpha": self.config.alpha}}
 
 
-@register("lora_dagger", LoRADAggerConfig)
+@register("lora_dagger", LoRADAggerConfig, requires={"training_loss": "training_loss(obs, actions), the loss it trains the adapters with", "net": "the velocity network it adds LoRA adapters to"})
 def build_lora_dagger(config: LoRADAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> LoRADAgger:
     return LoRADAgger(config, base, storage_dir)

@@ -37,7 +37,9 @@ class GenerativePolicy(nn.Module, ABC):
     Subclasses define :attr:`noise_shape` ``(H, A)``, :attr:`num_steps` ``K``,
     :meth:`encode`, and :meth:`velocity`. :meth:`sample` then runs the K-step
     explicit sampler; :attr:`deterministic` is ``False`` for samplers that
-    draw fresh noise per step (DDPM), which inversion refuses.
+    draw fresh noise per step (DDPM), which inversion refuses. The fine-tuning
+    baselines (SFT, LoRA-DAgger) also need :meth:`training_loss`, checked when a
+    session is created (:func:`fdtorchrl.algorithms.base.check_base`).
     """
 
     noise_shape: tuple[int, int]

@@ -228,11 +228,10 @@ class WorldActionModel(FlowMatchingPolicy):
         pred = self.velocity(c_in * x_noisy, t.to(x0.dtype), self.encode(batch.get(keys.OBS)))
         return (pred - (x0 - c_skip * x_noisy) / c_out).pow(2).mean()
 
-    def training_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError(
-            "a world-action model trains on joint latents (demo_loss: chunks, future observations and values); "
-            "action-only fine-tuning (SFT, LoRA-DAgger) has no targets for its state and value frames"
-        )
+    #: none: a world-action model trains on joint latents (:meth:`demo_loss`: chunks, future observations
+    #: and values), and action-only fine-tuning (SFT, LoRA-DAgger) has no targets for its state and value
+    #: frames; ``None`` removes the inherited one, so a session refuses those algorithms before any work
+    training_loss = None
 
 
 def _pad(x: torch.Tensor, size: int) -> torch.Tensor:
