@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import difflib
 import json
 import logging
 import secrets
@@ -48,14 +49,15 @@ from tqdm.auto import tqdm
 
 import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, build, make_config
+from fdtorchrl.algorithms.base import Adapter, build, check_base, make_config
 from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.data.storage import check_buffers, prune_buffers
+from fdtorchrl.envs import task_names
 from fdtorchrl.envs.common import episode_rng_state
-from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys
+from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
@@ -144,7 +146,8 @@ class Session:
         Every setting is checked before anything is pretrained, evaluated or written, each
         failure a one-line error naming the value: the algorithm and its settings, the task
         or the env's specs (``"observation"``, an ``"action"`` of the base's action size, a
-        ``"success"`` flag), the operator.
+        ``"success"`` flag) and one real reset and step against them, what the algorithm calls on
+        the base (:func:`~fdtorchrl.algorithms.base.check_base`), the operator.
 
         Args:
             cfg: the settings.
@@ -169,21 +172,29 @@ class Session:
         script = unguarded_main() if cfg.backend == "process" else None
         if script is not None:  # each worker would start this session again, and never come up
             raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
+        if env_fn is None and cfg.task not in task_names():
+            near = difflib.get_close_matches(cfg.task, task_names(), n=2)
+            how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your fdtorchrl.operators.base.Operator)")
+            raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's (fdtorchrl.envs.task_names()): for your own env, pass {how} to Session.create"
+                             + (f"; or did you mean {' or '.join(map(repr, near))}?" if near else ""))
         if operator is None and cfg.operator == "scripted" and env_fn is None:
-            scripted_expert(cfg.task)  # an unknown task names the known ones
+            scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
         if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
             raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
         if operator is None and cfg.operator == "replay":
             load_corrections(cfg.replay_from)  # a damaged or planted recording is refused before the run directory is made
         with closing((env_fn or task_env(cfg))()) as probe:
-            check_env_keys(probe, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
+            env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
+            check_env_keys(probe, name=env_name)
+            check_env_step(probe, name=env_name)  # one real reset and step: what the collectors will read
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             if (run_dir / CHECKPOINT).exists():
                 raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
             if run_dir.is_dir():
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
             base = resolve_base(cfg, base)  # pretrains (or loads from cache) when no base is given
-            check_env(probe, base, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
+            check_env(probe, base, name=env_name)
+            check_base(cfg.algorithm, base)  # what the algorithm calls on the base, before its first update
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
         if base.family in FAMILIES:  # resume loads the very same base back from the run directory, wherever it moves

@@ -5,7 +5,7 @@ from torchrl.envs import TransformedEnv
 
 from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
 
-__all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "TaskEnv", "make_env", "make_noise_space_env"]
+__all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "TaskEnv", "make_env", "make_noise_space_env", "task_names"]
 
 
 def make_env(task: str, **kwargs) -> TransformedEnv:
@@ -19,6 +19,17 @@ def make_env(task: str, **kwargs) -> TransformedEnv:
     from fdtorchrl.envs.metaworld import make_metaworld_env
 
     return make_metaworld_env(task, **kwargs)
+
+
+def task_names() -> list[str]:
+    """Every task :func:`make_env` builds: robosuite's, then MetaWorld v3's (empty without MetaWorld)."""
+    try:
+        from fdtorchrl.envs.metaworld import metaworld_task_names
+
+        metaworld = metaworld_task_names()
+    except ImportError:
+        metaworld = []
+    return [*ROBOSUITE_TASKS, *metaworld]
 
 
 class TaskEnv:

@@ -8,7 +8,8 @@ far into it the env is, and how long the operator still holds control.
 :class:`~torchrl.envs.TensorDictPrimer`), so the env resets it with each episode and
 carries it from one step to the next in any collector, worker or Ray actor.
 
-A user's env enters through :func:`check_env` (its specs against the base) and
+A user's env enters through :func:`check_env` (its specs against the base), :func:`check_env_step`
+(one real reset and step against those specs) and
 :class:`DeploymentEnv` (a picklable factory that batches copies of it and adds the
 transforms), which is what the session hands to TorchRL's collectors.
 """
@@ -21,6 +22,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, TensorDictPrimer, TransformedEnv
 
 from fdtorchrl import keys
+from fdtorchrl.limits import cut
 from fdtorchrl.policies.base import GenerativePolicy
 
 EnvFn = Callable[[], EnvBase]
@@ -63,7 +65,59 @@ def check_env_keys(env: EnvBase, *, name: str = "env") -> int:
         raise ValueError(f"{name} needs an {keys.ACTION!r} vector in its action spec (keys: {sorted(map(str, env.full_action_spec.keys(True, True)))})")
     if not (_has(obs_spec, keys.SUCCESS) or _has(env.full_done_spec, keys.SUCCESS)):
         raise ValueError(f"{name} reports no {keys.SUCCESS!r} (a bool per step, in its observation or done spec): success rates and successful chunks need it")
+    success = _spec(env, keys.SUCCESS)
+    if success.dtype != torch.bool or success.shape[env.batch_dims :].numel() != 1:
+        raise ValueError(f"{name}'s {keys.SUCCESS!r} spec is {_what(success)}, expected {_SUCCESS}: declare it so, "
+                         f"e.g. default_info_dict_reader([{keys.SUCCESS!r}], spec=[Categorical(2, shape=(1,), dtype=torch.bool)])")
     return obs_shape[0]
+
+
+#: what a session reads as ``"success"``: one flag per step, like ``"done"``
+_SUCCESS = "torch.bool of shape [1]"
+
+
+def _spec(env: EnvBase, key: str):
+    return env.full_observation_spec[key] if _has(env.full_observation_spec, key) else env.full_done_spec[key]
+
+
+def _what(x) -> str:
+    """A tensor's (or spec's) dtype and shape, as an error quotes it."""
+    return f"{x.dtype} of shape {list(x.shape)}"
+
+
+def check_env_step(env: EnvBase, *, name: str = "env") -> None:
+    """One real reset and one real step of ``env`` (a random action; torch's generator is put back):
+    the ``"observation"`` and ``"success"`` it returns must have the dtypes and shapes of its specs
+    (which :func:`check_env_keys` checked). Each failure, the env's own error included, is one ``ValueError`` naming the key.
+    """
+    out = {}
+    for stage in ("reset", "step"):
+        try:
+            with torch.random.fork_rng(devices=[]):
+                out[stage] = env.reset() if stage == "reset" else env.rand_step(out["reset"].clone()).get(keys.NEXT)
+        except Exception as err:
+            raise ValueError(f"{name} failed at its first {stage}{_reading(err)}: {type(err).__name__}: {cut(str(err), 200)}") from None
+        for key in (keys.OBS, keys.SUCCESS):
+            spec, value = _spec(env, key), out[stage].get(key, None)
+            if value is None and (stage == "step" or key == keys.OBS):
+                raise ValueError(f"{name} returned no {key!r} after its first {stage}, though its specs declare it ({_what(spec)})")
+            if value is not None and (not isinstance(value, torch.Tensor) or value.dtype != spec.dtype or value.shape != spec.shape):
+                found = _what(value) if isinstance(value, torch.Tensor) else type(value).__name__
+                raise ValueError(f"{name}'s {key!r} after its first {stage} is {found}, but its spec says {_what(spec)}")
+
+
+def _reading(err: BaseException) -> str:
+    """`` reading info['key']`` when ``err`` was raised inside a TorchRL info-dict reader (a gymnasium env's
+    info values must be numpy arrays: TorchRL's reader fails on a Python ``bool`` or ``float``), else ``""``."""
+    import traceback
+
+    from torchrl.envs.gym_like import BaseInfoDictReader
+
+    for frame, _ in traceback.walk_tb(err.__traceback__):
+        if isinstance(frame.f_locals.get("self"), BaseInfoDictReader):
+            key = frame.f_locals.get("key")
+            return f" reading info[{key!r}] (expected a numpy array, for {keys.SUCCESS!r} np.array([flag]))" if key is not None else " in its info-dict reader"
+    return ""
 
 
 def check_env(env: EnvBase, base: GenerativePolicy, *, name: str = "env") -> int:
