@@ -9,6 +9,7 @@ from fdtorchrl.devices import OnDevice, check_device, on_device
 from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.io import safe_torch_load
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 from fdtorchrl.policies.steered import SteeredPolicy
 from fdtorchrl.session import CHECKPOINT, Session
 from tiny import tiny_config
@@ -57,7 +58,8 @@ def test_on_device_moves_inputs_and_outputs_and_leaves_the_cpu_path_untouched(li
 def test_adapter_to_moves_every_network_and_trains_there(linear_policy, algorithm):
     device = torch.device(DEVICES[-1])
     algo = {"updates_per_episode": 2, "batch_size": 4} | ({"learning_starts": 1} if algorithm == "dsrl" else {})
-    adapter = build(algorithm, linear_policy, obs_dim=3, config=make_config(algorithm, **algo)).to(device)
+    base = linear_policy if algorithm != "sft" else FlowMatchingPolicy(FlowMatchingConfig(obs_dim=3, action_dim=2, horizon=4, hidden=8, depth=1, cond_dim=8))  # sft needs a training_loss
+    adapter = build(algorithm, base, obs_dim=3, config=make_config(algorithm, **algo)).to(device)
     modules = [v for v in vars(adapter).values() if isinstance(v, torch.nn.Module)]
     assert modules and all(t.device == device for m in modules for t in [*m.parameters(), *m.buffers()])
     assert adapter.device == device
