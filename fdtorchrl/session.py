@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import difflib
 import json
 import logging
 import secrets
@@ -63,7 +62,7 @@ from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, 
 from fdtorchrl.io import (
     CHECKPOINT, CONFIG, RunDirError, RunLock, append_line, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, refuse_links, safe_torch_load,
 )
-from fdtorchrl.limits import cut
+from fdtorchrl.limits import closest, cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
@@ -175,10 +174,9 @@ class Session:
         if script is not None:  # each worker would start this session again, and never come up
             raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
         if env_fn is None and cfg.task not in task_names():
-            near = difflib.get_close_matches(cfg.task, task_names(), n=2)
             how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your fdtorchrl.operators.base.Operator)")
-            raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's (fdtorchrl.envs.task_names()): for your own env, pass {how} to Session.create"
-                             + (f"; or did you mean {' or '.join(map(repr, near))}?" if near else ""))
+            raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
+                             + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()"))
         if operator is None and cfg.operator == "scripted" and env_fn is None:
             scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
         if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):

@@ -89,7 +89,7 @@ def test_an_unknown_task_names_the_closest_and_a_count_not_every_task(monkeypatc
         assert len(str(err.value)) < 250 and "window-open-v3" not in str(err.value)
     assert run_recipe("flowdagger_metaworld.py", ["--task", "drawer-clos-v3", "--run_dir", str(tmp_path / "run")], monkeypatch) == 2
     line = one_error_line(capsys)
-    assert "'drawer-clos-v3'" in line and "did you mean 'drawer-close-v3'" in line and len(line) < 250
+    assert "'drawer-clos-v3'" in line and "did you mean 'drawer-close-v3'" in line and len(line) < 320  # not the 1 kB of every name
     assert not (tmp_path / "run").exists()
 
 

@@ -133,9 +133,9 @@ def test_check_env_step_resets_and_steps_once_and_leaves_torchs_generator_alone(
 
 
 @pytest.mark.parametrize("task, operator, expected", [
-    ("reach2d", None, r"^task 'reach2d' is none of fdtorchrl's \(fdtorchrl.envs.task_names\(\)\): for your own env, pass env_fn= \(your TorchRL env\) and operator= "),
+    ("reach2d", None, r"^task 'reach2d' is none of fdtorchrl's: for your own env, pass env_fn= \(your TorchRL env\) and operator= .*task_names\(\) lists them"),
     ("reach2d", GoalOperator(), r"for your own env, pass env_fn= \(your TorchRL env\) to Session.create(;|$)"),
-    ("assembly-v2", None, r"; or did you mean 'assembly-v3'"),
+    ("assembly-v2", None, r"; did you mean 'assembly-v3'"),
 ])
 def test_an_unknown_task_without_env_fn_says_to_pass_env_fn_and_operator(tmp_path, task, operator, expected):
     with pytest.raises(ValueError, match=expected):
