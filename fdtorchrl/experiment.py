@@ -56,7 +56,8 @@ class ExperimentConfig:
         run_dir: output directory (default ``runs/<task>-<algorithm>-s<seed>-<time>``).
         cache_dir: where pretrained bases are cached (default ``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``).
         progress: show progress bars.
-        torch_threads: intra-op threads of torch (1 is fastest for these small networks on 2 cores).
+        torch_threads: intra-op threads of torch, pretraining included (1 is fastest for these small
+            networks on 2 cores, and keeps its speed beside other processes: ``benchmarks/results/pretrain_threads.md``).
         logger: TorchRL logger for per-episode and evaluation metrics under ``<run_dir>/logs``:
             ``"csv"``, ``"tensorboard"`` or ``"wandb"`` (when installed), ``""`` for none.
         persist: keep the replay buffers on disk under ``<run_dir>/buffers`` and checkpoint
@@ -300,17 +301,31 @@ def plot_success(evals: list[dict], base_sr: float, path: Path, *, title: str) -
     plt.close(fig)
 
 
+#: the summary's rows of session totals: label, the totals it shows (see ``Adapter.reports``).
+_TOTAL_ROWS = (
+    ("interventions (episodes / steps)", ("intervened_episodes", "intervened_steps")),
+    ("inverted chunks kept / dropped", ("kept", "dropped")),
+    ("autonomous chunks stored", ("autonomous",)),
+    ("chunks stored for regression", ("corrections",)),
+    ("optimiser steps", ("updates",)),
+)
+_REPORTED_BEFORE = ("intervened_episodes", "intervened_steps", "kept", "dropped", "autonomous", "updates")  # every run's rows before "reported"
+_ORIGINS = {"cached": "none (cached base)", "given": "none (base given)"}
+
+
 def format_summary(m: dict[str, Any]) -> str:
-    t = m["totals"]
+    """The main job's summary of ``metrics.json``: the totals the algorithm reports (``m["reported"]``;
+    for a run from before that was recorded, the rows every summary had then), pretraining and session times apart."""
+    t, reported = m["totals"], set(m.get("reported", _REPORTED_BEFORE))
+    totals = [(label, " / ".join(str(t[k]) for k in ks)) for label, ks in _TOTAL_ROWS if set(ks) <= reported]
+    origin = m.get("base_origin")
     rows = [
         ("base SR", f"{m['base_sr']:.2f}"),
         ("adapted SR", f"{m['adapted_sr']:.2f}"),
         ("gain", f"{m['gain']:+.2f}"),
-        ("interventions (episodes / steps)", f"{t['intervened_episodes']} / {t['intervened_steps']}"),
-        ("inverted chunks kept / dropped", f"{t['kept']} / {t['dropped']}"),
-        ("autonomous chunks stored", f"{t['autonomous']}"),
-        ("optimiser steps", f"{t['updates']}"),
-        ("wall time", f"{m['wall_time_s']:.0f} s"),
+        *totals,
+        ("pretraining", f"{m['pretrain_s']:.0f} s" if origin == "pretrained" else _ORIGINS.get(origin, "not recorded")),
+        ("session time", f"{m['wall_time_s']:.0f} s"),
         ("run directory", m["run_dir"]),
     ]
     width = max(len(r[0]) for r in rows)

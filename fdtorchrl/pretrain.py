@@ -15,6 +15,9 @@ import hashlib
 import json
 import logging
 import os
+import sys
+import time
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -136,6 +139,15 @@ class PretrainConfig:
             payload["demos"] = self.task_set.demos
         return hashlib.sha1(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:10]
 
+    def describe(self, family: str | None = None) -> str:
+        """What this base is, in words: its family (``family``, default ``self.family``), size, demos and training steps."""
+        if self.tasks:
+            ts = self.task_set
+            what = f"task set {ts.name} ({len(ts.demos)} tasks, {sum(ts.demos.values())} scripted demos)"
+        else:
+            what = f"{self.task} ({self.num_demos} scripted demos)"
+        size = f"hidden {self.hidden}, depth {self.depth}, H={self.horizon}, K={self.num_steps}"
+        return f"{family or self.family} base ({size}) for {what}, {self.steps} training steps"
 
 
 class NoisyExpertPolicy(TensorDictModuleBase):
@@ -282,15 +294,52 @@ def default_cache_dir() -> Path:
     return Path(os.environ.get("FDTORCHRL_CACHE", Path.home() / ".cache" / "fdtorchrl"))
 
 
-def load_or_pretrain(cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True, family: type | None = None) -> FlowMatchingPolicy:
-    """The cached base of ``family`` (default: ``cfg.family``) for ``cfg`` if there is one, else pretrain it and cache it."""
+def cache_path(cfg: PretrainConfig, cache_dir: str | Path | None = None, family: type | None = None) -> Path:
+    """Where :func:`load_or_pretrain` caches the base of ``family`` (default: ``cfg.family``) for ``cfg``."""
     family = family or get_family(cfg.family)
     prefix = "base" if family is FlowMatchingPolicy else f"base-{family.family}"
-    path = Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.name}-{cfg.digest()}.pt"
+    return Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.name}-{cfg.digest()}.pt"
+
+
+@contextmanager
+def torch_threads(n: int | None):
+    """Run the block with ``n`` intra-op torch threads (``None``: as set), restoring the setting after."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _say(message: str, progress: bool) -> None:
+    """A stage's line: on stderr beside the progress bars when ``progress``, else logged at INFO (tests and benchmarks stay quiet)."""
+    if progress:
+        tqdm.write(message, file=sys.stderr)
+    else:
+        log.info(message)
+
+
+def load_or_pretrain(
+    cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True, family: type | None = None, threads: int | None = 1,
+) -> FlowMatchingPolicy:
+    """The cached base of ``family`` (default: ``cfg.family``) for ``cfg`` if there is one, else pretrain it and cache it.
+
+    Says which, in a line naming the base (:meth:`PretrainConfig.describe`) and the cache file, and
+    when pretrained, how long it took. ``threads``: intra-op torch threads while pretraining (restored
+    after; ``None``: as set). One thread is the default: on a loaded 2-core machine two threads ran
+    the training steps several times slower (``benchmarks/results/pretrain_threads.md``).
+    """
+    family = family or get_family(cfg.family)
+    path = cache_path(cfg, cache_dir, family)
     if path.is_file():
-        log.info("loading cached base policy %s", path)
+        _say(f"base: the cached {cfg.describe(family.family)}: {path}", progress)
         return family.load(path).freeze()
-    policy = pretrain_base(cfg, progress=progress, family=family)
+    _say(f"pretraining the {cfg.describe(family.family)} : collecting the demos, then training; caches it at {path}", progress)
+    start = time.perf_counter()
+    with torch_threads(threads):
+        policy = pretrain_base(cfg, progress=progress, family=family)
     policy.save(path)
-    log.info("cached base policy at %s", path)
+    _say(f"pretrained in {time.perf_counter() - start:.0f} s on {threads or torch.get_num_threads()} torch thread(s): {path}", progress)
     return policy

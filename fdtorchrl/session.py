@@ -68,7 +68,7 @@ from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import FAMILIES, load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+from fdtorchrl.pretrain import PretrainConfig, cache_path, load_or_pretrain
 from fdtorchrl.workers import GUARD_HINT, WorkerDied, unguarded_main
 
 log = logging.getLogger(__name__)
@@ -92,9 +92,10 @@ class Session:
 
     def __init__(
         self, cfg: ExperimentConfig, run_dir: Path, state: dict[str, Any] | None = None, *, base: GenerativePolicy | None = None,
-        env_fn: EnvFn | None = None, operator: Operator | None = None, lock: RunLock | None = None,
+        env_fn: EnvFn | None = None, operator: Operator | None = None, lock: RunLock | None = None, pretrain: dict[str, Any] | None = None,
     ):
         self.cfg, self.run_dir, self.lock = cfg, run_dir, lock
+        self.pretrain = pretrain  # where the base came from and the seconds spent making it ({"origin", "s"}; None: not recorded)
         torch.set_num_threads(cfg.torch_threads)
         self.device = check_device(cfg.device)
         self.base = resolve_base(cfg, base).to(self.device)
@@ -182,7 +183,10 @@ class Session:
                 raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
             if run_dir.is_dir():
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
+            origin = "given" if base is not None or cfg.base_path is not None else "cached" if cache_path(cfg.base_config(), cfg.cache_dir).is_file() else "pretrained"
+            start = time.perf_counter()
             base = resolve_base(cfg, base)  # pretrains (or loads from cache) when no base is given
+            pretrain = {"origin": origin, "s": time.perf_counter() - start if origin == "pretrained" else 0.0}
             check_env(probe, base, name="the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}")
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -192,7 +196,7 @@ class Session:
         lock = RunLock(run_dir).acquire()
         try:
             atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
-            return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator, lock=lock)
+            return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator, lock=lock, pretrain=pretrain)
         except BaseException:
             lock.release()
             raise
@@ -404,6 +408,7 @@ class Session:
             "run_id": self.run_id,
             "episode": self.episode,
             "wall_time_s": self.wall_time_s,
+            "pretrain": self.pretrain,
             "totals": dict(self.totals),
             "evals": self.evals,
             "pending_evals": self.pending_evals,
@@ -428,6 +433,7 @@ class Session:
         self.episode, self.totals, self.evals = state["episode"], {**self.totals, **state["totals"]}, state["evals"]
         self.pending_evals = state.get("pending_evals", {})
         self.wall_time_s = state["wall_time_s"]
+        self.pretrain = state.get("pretrain")  # the first process's: a resumed one reads its base back
         torch.set_rng_state(state["rng"]["torch"])
         for k, g in self.rngs.items():
             g.set_state(state["rng"][k])
@@ -463,7 +469,10 @@ class Session:
             "evaluations": self.evals,
             "eval_initial_state_seeds": [cfg.eval_seed + i for i in range(cfg.eval_episodes)],
             "totals": dict(self.totals),
+            "reported": list(self.adapter.reports),
             "wall_time_s": self.wall_time_s,
+            "pretrain_s": None if self.pretrain is None else self.pretrain["s"],
+            "base_origin": None if self.pretrain is None else self.pretrain["origin"],
             "settings": dataclasses.asdict(cfg),
             "algo_config": dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)),  # resolved: defaults included
             "run_dir": str(self.run_dir),
@@ -548,7 +557,7 @@ def resolve_base(cfg: ExperimentConfig, base: GenerativePolicy | None) -> Genera
             path = Path(cfg.run_dir) / path  # the run directory's own copy
         base = load_policy(path)
     elif base is None:
-        base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress)
+        base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress, threads=cfg.torch_threads)
     return base.freeze()
 
 

@@ -90,6 +90,11 @@ class Adapter(ABC):
     def update(self) -> dict[str, float]:
         """Run this round's optimiser steps; returns metrics (``"updates"``: steps taken)."""
 
+    #: the session totals this algorithm's summary reports (:func:`~fdtorchrl.experiment.format_summary`
+    #: shows a row only when it reports all of the row's totals): e.g. ``"intervened_episodes"`` and
+    #: ``"intervened_steps"`` where an operator takes over, ``"kept"`` and ``"dropped"`` where corrections are inverted.
+    reports: tuple[str, ...] = ("updates",)
+
     #: attribute paths of int counters restored on resume (e.g. ``"num_updates"``, ``"inversion.num_dropped"``).
     counters: tuple[str, ...] = ()
 

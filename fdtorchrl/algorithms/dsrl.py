@@ -103,6 +103,7 @@ class SACNoise(TensorDictModuleBase):
 class DSRL(Adapter):
     trained_part = "noise_source"
     collects = "autonomous"
+    reports = ("autonomous", "updates")
 
     counters = ("num_updates",)
 

@@ -60,6 +60,7 @@ class SFTConfig(SupervisedConfig):
 
 class SFT(SupervisedAdapter):
     collects = "demonstration"
+    reports = ("corrections", "updates")  # demonstrations: no takeovers
 
     def __init__(self, config: SFTConfig, base: GenerativePolicy, storage_dir: Path | None = None):
         self.policy = copy.deepcopy(base).requires_grad_(True).eval()

@@ -152,6 +152,7 @@ class FlowDAgger(Adapter):
     """
 
     trained_part = "noise_source"
+    reports = ("intervened_episodes", "intervened_steps", "kept", "dropped", "autonomous", "updates")
     counters = ("num_updates", "num_rejected", "_episodes", "inversion.num_kept", "inversion.num_dropped", "inversion.num_unconverged")
 
     def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):

@@ -28,6 +28,7 @@ class FrozenConfig:
 class FrozenBase(Adapter):
     trained_part = None
     collects = "autonomous"
+    reports = ()
 
     def __init__(self, base: GenerativePolicy, *, seed: int):
         self.actor = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed)))

@@ -62,6 +62,7 @@ class SupervisedAdapter(Adapter):
     """
 
     counters = ("num_updates",)
+    reports = ("intervened_episodes", "intervened_steps", "corrections", "updates")
 
     def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig, storage_dir: Path | None = None):
         c = config
