@@ -336,7 +336,7 @@ def load_or_pretrain(
     if path.is_file():
         _say(f"base: the cached {cfg.describe(family.family)}: {path}", progress)
         return family.load(path).freeze()
-    _say(f"pretraining the {cfg.describe(family.family)} : collecting the demos, then training; caches it at {path}", progress)
+    _say(f"pretraining the {cfg.describe(family.family)}: collecting the demos, then training; caches it at {path}", progress)
     start = time.perf_counter()
     with torch_threads(threads):
         policy = pretrain_base(cfg, progress=progress, family=family)
