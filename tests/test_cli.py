@@ -1,7 +1,6 @@
 """The typed command line: --help lists every setting, every error is one line and exit code 2."""
 import importlib
 import os
-import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -13,19 +12,10 @@ from fdtorchrl.algorithms import DSRLConfig, FlowDAggerConfig, make_config
 from fdtorchrl.cli import CLIError, apply_overrides, from_cli
 from fdtorchrl.experiment import ExperimentConfig, lift_config
 from fdtorchrl.pretrain import PretrainConfig
+from tiny import run_recipe
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPES = ROOT / "recipes"
-
-
-def run_recipe(name, argv, monkeypatch):
-    """Run ``recipes/<name>`` as ``__main__`` with ``argv``; returns its exit code (0 if it returned)."""
-    monkeypatch.setattr(sys, "argv", [str(RECIPES / name), *argv])
-    try:
-        runpy.run_path(str(RECIPES / name), run_name="__main__")
-    except SystemExit as exit_:
-        return exit_.code
-    return 0
 
 
 def help_text(argv, capsys):

@@ -1,7 +1,6 @@
 """A user's first hour on the command line: typed configs on both sides, errors that say what to do."""
 import dataclasses
 import json
-import runpy
 import sys
 from pathlib import Path
 
@@ -12,19 +11,8 @@ from fdtorchrl.experiment import ExperimentConfig, task_env
 from fdtorchrl.io import RunDirError, RunLock
 from fdtorchrl.pretrain import PretrainConfig
 from fdtorchrl.session import CHECKPOINT, Session, config_from_dict
-from tiny import tiny_config
+from tiny import run_recipe, tiny_config
 
-RECIPES = Path(__file__).resolve().parents[1] / "recipes"
-
-
-def run_recipe(name, argv, monkeypatch):
-    """Run ``recipes/<name>`` as ``__main__`` with ``argv``; returns its exit code (0 if it returned)."""
-    monkeypatch.setattr(sys, "argv", [str(RECIPES / name), *argv])
-    try:
-        runpy.run_path(str(RECIPES / name), run_name="__main__")
-    except SystemExit as exit_:
-        return exit_.code
-    return 0
 
 
 def one_error_line(capsys) -> str:

@@ -1,4 +1,8 @@
 """Toy-scale settings and stand-ins shared by the tests."""
+import runpy
+import sys
+from pathlib import Path
+
 import torch
 
 from fdtorchrl import keys
@@ -53,3 +57,16 @@ def crash_on_update(session, n: int) -> None:
         return update()
 
     session.adapter.update = crashing
+
+
+RECIPES = Path(__file__).resolve().parents[1] / "recipes"
+
+
+def run_recipe(name, argv, monkeypatch):
+    """Run ``recipes/<name>`` as ``__main__`` with ``argv``; returns its exit code (0 if it returned)."""
+    monkeypatch.setattr(sys, "argv", [str(RECIPES / name), *argv])
+    try:
+        runpy.run_path(str(RECIPES / name), run_name="__main__")
+    except SystemExit as exit_:
+        return exit_.code
+    return 0
