@@ -5,7 +5,14 @@ Nested keys are tuples, as in TorchRL.
 """
 
 # Environment.
-OBS = "observation"
+OBS = "observation"  # a vector [*B, D], or a TensorDict of named entries (fdtorchrl.observations)
+# Entries of a multi-modal observation (LeRobot's feature names, "observation." dropped, dots as nesting).
+STATE = "state"  # ("observation", "state"): proprioception, float32 [*B, S] (LeRobot: observation.state)
+IMAGES = "images"  # ("observation", "images", camera): uint8 [*B, 3, H, W] (LeRobot: observation.images.<camera>)
+TASK = "task"  # ("observation", "task"): the instruction, one str per sample (LeRobot: task)
+ENV_STATE = "environment_state"  # ("observation", "environment_state") (LeRobot: observation.environment_state)
+PRIVILEGED = "privileged_state"  # the simulator's full state, for scripted teachers; the policy never reads it
+RENDER = "render"  # [*B, 1] bool, written by the deployed policy: the next observation is read (a decision)
 ACTION = "action"
 REWARD = "reward"
 DONE = "done"
@@ -20,6 +27,7 @@ NOISE = "noise"  # the noise w that produced the current action chunk, [*B, H, A
 ACTION_CHUNK = "action_chunk"  # the chunk the base produced from NOISE, [*B, H, A]
 CHUNK_START = "chunk_start"  # True on the step where a new chunk was sampled
 PROPOSED_ACTION = "proposed_action"  # the policy's action before any operator takeover
+BASE_FEATURES = "base_features"  # the base's detached features of the observation, [*B, F] (base.features)
 
 # Per-env deployment state, carried from step to step in the tensordict (declared by
 # fdtorchrl.envs.deployment.deployment_primer, so it survives any collector or worker).
