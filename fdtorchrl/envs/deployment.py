@@ -23,6 +23,7 @@ from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, TensorDictPri
 
 from fdtorchrl import keys
 from fdtorchrl.limits import cut
+from fdtorchrl.observations import check_observation, describe
 from fdtorchrl.policies.base import GenerativePolicy
 
 EnvFn = Callable[[], EnvBase]
@@ -49,18 +50,24 @@ def _has(spec, key) -> bool:
     return key in spec.keys(True, True)
 
 
-def check_env_keys(env: EnvBase, *, name: str = "env") -> int:
-    """Check that ``env`` has what a session reads; returns the observation size.
+def check_env_keys(env: EnvBase, *, name: str = "env") -> int | None:
+    """Check that ``env`` has what a session reads; returns the observation size (``None`` for a dict observation).
 
-    An ``"observation"`` vector, an ``"action"`` vector and a boolean ``"success"`` (in the
-    observation or done specs). Each failure is one ``ValueError`` naming the spec.
+    An ``"observation"`` (a vector, or a ``Composite`` of named entries: :mod:`fdtorchrl.observations`),
+    an ``"action"`` vector and a boolean ``"success"`` (in the observation or done specs). Each failure
+    is one ``ValueError`` naming the spec.
     """
     obs_spec = env.full_observation_spec
-    if not _has(obs_spec, keys.OBS):
-        raise ValueError(f"{name} has no {keys.OBS!r} in its observation spec (keys: {sorted(map(str, obs_spec.keys(True, True)))}); rename it, e.g. with torchrl.envs.RenameTransform")
-    obs_shape = tuple(obs_spec[keys.OBS].shape[env.batch_dims :])
-    if len(obs_shape) != 1:
-        raise ValueError(f"{name}'s {keys.OBS!r} has shape {list(obs_shape)} per env, expected a vector [obs_dim]")
+    if not (keys.OBS in obs_spec.keys()):
+        hint = " (TorchRL's 'pixels': fdtorchrl.observations.torchrl_names(env) moves it into the observation)" if "pixels" in obs_spec.keys() else ""
+        raise ValueError(f"{name} has no {keys.OBS!r} in its observation spec (keys: {sorted(map(str, obs_spec.keys(True, True)))}){hint}; rename it, e.g. with torchrl.envs.RenameTransform")
+    if isinstance(obs_spec[keys.OBS], Composite):
+        obs_dim = None
+    else:
+        obs_shape = tuple(obs_spec[keys.OBS].shape[env.batch_dims :])
+        if len(obs_shape) != 1:
+            raise ValueError(f"{name}'s {keys.OBS!r} has shape {list(obs_shape)} per env, expected a vector [obs_dim] or a Composite of named entries (fdtorchrl.observations)")
+        obs_dim = obs_shape[0]
     if not _has(env.full_action_spec, keys.ACTION) or len(env.full_action_spec[keys.ACTION].shape[env.batch_dims :]) != 1:
         raise ValueError(f"{name} needs an {keys.ACTION!r} vector in its action spec (keys: {sorted(map(str, env.full_action_spec.keys(True, True)))})")
     if not (_has(obs_spec, keys.SUCCESS) or _has(env.full_done_spec, keys.SUCCESS)):
@@ -69,7 +76,7 @@ def check_env_keys(env: EnvBase, *, name: str = "env") -> int:
     if success.dtype != torch.bool or success.shape[env.batch_dims :].numel() != 1:
         raise ValueError(f"{name}'s {keys.SUCCESS!r} spec is {_what(success)}, expected {_SUCCESS}: declare it so, "
                          f"e.g. default_info_dict_reader([{keys.SUCCESS!r}], spec=[Categorical(2, shape=(1,), dtype=torch.bool)])")
-    return obs_shape[0]
+    return obs_dim
 
 
 #: what a session reads as ``"success"``: one flag per step, like ``"done"``
@@ -97,7 +104,10 @@ def check_env_step(env: EnvBase, *, name: str = "env") -> None:
                 out[stage] = env.reset() if stage == "reset" else env.rand_step(out["reset"].clone()).get(keys.NEXT)
         except Exception as err:
             raise ValueError(f"{name} failed at its first {stage}{_reading(err)}: {type(err).__name__}: {cut(str(err), 200)}") from None
-        for key in (keys.OBS, keys.SUCCESS):
+        obs_spec = env.full_observation_spec[keys.OBS]
+        if isinstance(obs_spec, Composite):
+            check_observation(out[stage].get(keys.OBS, None), env.full_observation_spec_unbatched[keys.OBS], name=f"{name}'s {keys.OBS!r} after its first {stage}", batch_dims=env.batch_dims)
+        for key in (keys.OBS, keys.SUCCESS) if not isinstance(obs_spec, Composite) else (keys.SUCCESS,):
             spec, value = _spec(env, key), out[stage].get(key, None)
             if value is None and (stage == "step" or key == keys.OBS):
                 raise ValueError(f"{name} returned no {key!r} after its first {stage}, though its specs declare it ({_what(spec)})")
@@ -120,18 +130,30 @@ def _reading(err: BaseException) -> str:
     return ""
 
 
-def check_env(env: EnvBase, base: GenerativePolicy, *, name: str = "env") -> int:
-    """:func:`check_env_keys`, then the env against ``base``: its action size and observation size; returns the latter."""
+def check_env(env: EnvBase, base: GenerativePolicy, *, name: str = "env") -> int | None:
+    """:func:`check_env_keys`, then the env against ``base``: its action size and observation (its size,
+    or for a dict every entry the base's ``observation_spec`` names); returns the size (``None``: a dict)."""
     obs_dim = check_env_keys(env, name=name)
     act_dim = env.full_action_spec[keys.ACTION].shape[-1]
     if act_dim != base.action_shape[1]:
         raise ValueError(f"{name}'s {keys.ACTION!r} has {act_dim} dims, but the base's chunks have {base.action_shape[1]} (action_shape {list(base.action_shape)})")
+    if obs_dim is None:
+        unbatched = env.full_observation_spec_unbatched[keys.OBS]
+        wanted = base.observation_spec
+        if not isinstance(wanted, Composite):
+            raise ValueError(f"{name}'s {keys.OBS!r} is a dict {describe(unbatched)}, but the base reads a vector {describe(wanted)}")
+        check_observation(unbatched.zero(), wanted, name=f"{name}'s {keys.OBS!r} (its spec)", batch_dims=0)
+        probe = unbatched.zero((1,))
+    else:
+        probe = torch.zeros(1, obs_dim)
     try:
         with torch.no_grad():
-            base.sample(torch.zeros(1, obs_dim), torch.zeros(1, *base.noise_shape))
+            base.sample(probe, torch.zeros(1, *base.noise_shape))
     except Exception as err:  # the base's own error, named
-        raise ValueError(f"the base cannot act on {name}'s observations of size {obs_dim}: {type(err).__name__}: {err}") from None
+        what = f"of size {obs_dim}" if obs_dim is not None else describe(env.full_observation_spec_unbatched[keys.OBS])
+        raise ValueError(f"the base cannot act on {name}'s observations {what}: {type(err).__name__}: {err}") from None
     return obs_dim
+
 
 
 class DeploymentEnv:

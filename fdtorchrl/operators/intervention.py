@@ -12,6 +12,13 @@ from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.policies.steered import ChunkExecutor
 
 
+def operator_view(td: TensorDictBase):
+    """What an operator acts on: the simulator's full state (``"privileged_state"``) where the env reports
+    one (a pixel env's scripted teacher reads the state the policy does not), else the observation."""
+    privileged = td.get(keys.PRIVILEGED, None)
+    return privileged if privileged is not None else td.get(keys.OBS)
+
+
 class InterventionPolicy(TensorDictModuleBase):
     """Deploy ``executor``; where ``gate`` fires, the operator acts for ``takeover_steps`` steps.
 
@@ -61,7 +68,7 @@ class InterventionPolicy(TensorDictModuleBase):
                 self.gate.reset(started)
         td = self.executor(td)
         proposed = td.get(keys.ACTION)
-        expert = self.operator.act(td.get(keys.OBS))
+        expert = self.operator.act(operator_view(td))
         self._check(expert, proposed)
         expert = expert.to(proposed)
         td.set(keys.PROPOSED_ACTION, proposed)

@@ -67,8 +67,34 @@ class GenerativePolicy(nn.Module, ABC):
         return chunks
 
     @abstractmethod
-    def encode(self, obs: torch.Tensor) -> torch.Tensor:
-        """Conditioning for ``obs`` ``[*B, obs_dim]``, computed once and reused by every velocity call."""
+    def encode(self, obs) -> torch.Tensor:
+        """Conditioning for ``obs`` (a vector ``[*B, obs_dim]`` or a TensorDict of batch ``[*B]``,
+        :mod:`fdtorchrl.observations`), computed once and reused by every velocity call."""
+
+    def features(self, cond) -> torch.Tensor:
+        """``[*B, F]`` features of the conditioning :meth:`encode` returned: what the noise policy's default
+        encoder for multi-modal observations reads (``"base_features"``), computed once per decision and
+        shared with the sampler. The conditioning itself by default; a family whose conditioning is not
+        one vector per sample (a VLA's prefix) pools it."""
+        if not isinstance(cond, torch.Tensor):
+            raise NotImplementedError(f"{type(self).__name__}.encode returns a {type(cond).__name__}; define features(cond) -> [*B, F] to use the base's features")
+        return cond
+
+    @property
+    def feature_dim(self) -> int:
+        """``F`` of :meth:`features`."""
+        return int(self.features(self.encode(self.observation_spec.zero((1,)))).shape[-1])
+
+    @property
+    def observation_spec(self):
+        """The (unbatched) TorchRL spec of the observation the base reads: ``Unbounded((obs_dim,))`` for a
+        vector base (from ``config.obs_dim``), a ``Composite`` for a multi-modal one (override)."""
+        from torchrl.data import Unbounded
+
+        dim = getattr(getattr(self, "config", None), "obs_dim", None)
+        if dim is None:
+            raise NotImplementedError(f"{type(self).__name__} declares no observation_spec (and has no config.obs_dim)")
+        return Unbounded((int(dim),), dtype=torch.float32)
 
     @abstractmethod
     def velocity(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor) -> torch.Tensor:
@@ -103,21 +129,29 @@ class GenerativePolicy(nn.Module, ABC):
         world-action model's target: 0, the mean of N(0, I), one per row of ``cond``."""
         return cond.new_zeros(cond.shape[0], *self.noise_shape)
 
-    def sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    def sample(self, obs, noise: torch.Tensor) -> torch.Tensor:
         """The action chunk ``[*B, H, A]`` that ``noise`` produces at ``obs``; deterministic."""
-        self.check_noise(noise, obs.shape[:-1])
+        from fdtorchrl.observations import batch_shape
+
+        self.check_noise(noise, batch_shape(obs))
         cond = self.encode(obs)
         return self.decode(self.sample_from_cond(cond, noise), cond)
 
     @torch.no_grad()
-    def check_deterministic(self, obs_dim: int, *, batch: int = 4, seed: int = 0) -> None:
+    def check_deterministic(self, obs_dim: int | None = None, *, batch: int = 4, seed: int = 0) -> None:
         """Sample twice from the same noise and observations; raise if the chunks differ.
 
         Catches a sampler that draws fresh noise per step even when :attr:`deterministic`
         says otherwise (inversion assumes ``a = sample(s, w)`` is a function of ``w``).
+        Observations: ``obs_dim`` Gaussian vectors, or (``None``) random draws of :attr:`observation_spec`.
         """
         gen = torch.Generator().manual_seed(seed)
-        obs = torch.randn(batch, obs_dim, generator=gen)
+        if obs_dim is None:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(seed)
+                obs = self.observation_spec.rand((batch,))
+        else:
+            obs = torch.randn(batch, obs_dim, generator=gen)
         noise = torch.randn(batch, *self.noise_shape, generator=gen)
         gap = (self.sample(obs, noise) - self.sample(obs, noise)).abs().max().item()
         if not self.deterministic or gap != 0:

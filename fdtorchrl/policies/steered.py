@@ -6,6 +6,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from fdtorchrl import keys
+from fdtorchrl.observations import check_observation
 from fdtorchrl.policies.base import GenerativePolicy
 
 
@@ -16,6 +17,12 @@ class SteeredPolicy(TensorDictModuleBase):
     :class:`~fdtorchrl.modules.noise_policy.StandardNormalNoise` for the frozen
     base, the noise policy for FlowDAgger, a SAC actor for DSRL. It may be
     replaced at any time (``steered.noise_source = ...``).
+
+    The base encodes the observation once per decision: the sampler reuses that conditioning,
+    and a noise source that reads ``"base_features"`` (a module of it lists the key among its
+    ``in_keys``) gets ``base.features(cond)``, detached, without a second pass. The observation is
+    checked against ``base.observation_spec`` first (:func:`~fdtorchrl.observations.check_observation`):
+    a missing camera, an HWC or float image, a NaN raise one ``ValueError`` naming the key.
 
     Args:
         base: the frozen generative policy.
@@ -31,9 +38,28 @@ class SteeredPolicy(TensorDictModuleBase):
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
+        obs = td.get(keys.OBS)
+        spec = self._spec()
+        if spec is not None:
+            check_observation(obs, spec)
+        cond = self.base.encode(obs)
+        if self._reads_features():
+            td.set(keys.BASE_FEATURES, self.base.features(cond).detach())
         td = self.noise_source(td)
-        td.set(keys.ACTION_CHUNK, self.base.sample(td.get(keys.OBS), td.get(keys.NOISE)))
+        noise = td.get(keys.NOISE)
+        self.base.check_noise(noise, td.batch_size)
+        td.set(keys.ACTION_CHUNK, self.base.decode(self.base.sample_from_cond(cond, noise), cond))
         return td
+
+    def _spec(self):
+        """The base's observation spec, or ``None`` for a base that declares none."""
+        try:
+            return self.base.observation_spec
+        except NotImplementedError:
+            return None
+
+    def _reads_features(self) -> bool:
+        return any(keys.BASE_FEATURES in getattr(m, "in_keys", ()) for m in self.noise_source.modules())
 
 
 class ChunkExecutor(TensorDictModuleBase):
@@ -47,7 +73,9 @@ class ChunkExecutor(TensorDictModuleBase):
     :func:`~fdtorchrl.envs.deployment.deployment_primer` among its transforms (the
     session adds it). An env replans on a reset (``"step_count" == 0``), when its
     chunk prefix is used up, or when :meth:`replan` marks it (an operator taking
-    over or handing back). Writes ``"action"``, ``"chunk_start"`` and the state.
+    over or handing back). Writes ``"action"``, ``"chunk_start"`` and the state, and ``"render"``:
+    True where the next step samples a chunk, so an env with cameras renders only the frames a
+    decision reads (a new episode's first observation is always rendered).
 
     TorchRL's ``MultiStepActorWrapper`` keeps a chunk cache in the tensordict too,
     but it writes back only the chunk keys it indexes along time, so the noise of a
@@ -68,12 +96,13 @@ class ChunkExecutor(TensorDictModuleBase):
         self.chunk_policy = chunk_policy
         self.execute_steps = execute_steps
         self.in_keys = [keys.OBS, keys.STEP_COUNT, keys.ACTION_CHUNK, keys.NOISE, keys.CHUNK_OFFSET]
-        self.out_keys = [keys.ACTION, keys.NOISE, keys.ACTION_CHUNK, keys.CHUNK_START, keys.CHUNK_OFFSET]
+        self.out_keys = [keys.ACTION, keys.NOISE, keys.ACTION_CHUNK, keys.CHUNK_START, keys.CHUNK_OFFSET, keys.RENDER]
 
     def replan(self, td: TensorDictBase, mask: torch.Tensor) -> None:
         """Make the envs where ``mask`` ``[B]`` is True sample a new chunk at their next step."""
         offset = td.get(keys.CHUNK_OFFSET)
         td.set(keys.CHUNK_OFFSET, torch.where(mask.reshape(offset.shape), torch.full_like(offset, self.execute_steps), offset))
+        td.set(keys.RENDER, td.get(keys.CHUNK_OFFSET) >= self.execute_steps)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if td.batch_dims != 1:
@@ -101,4 +130,5 @@ class ChunkExecutor(TensorDictModuleBase):
         td.set(keys.NOISE, noise)
         td.set(keys.CHUNK_START, fresh.unsqueeze(-1))
         td.set(keys.CHUNK_OFFSET, (offset + 1).unsqueeze(-1))
+        td.set(keys.RENDER, (offset + 1 >= self.execute_steps).unsqueeze(-1))  # the next step decides: its observation is read
         return td
