@@ -171,21 +171,23 @@ def load_policy_file(path: str | Path, cls: type | None = None):
 NOISE_POLICY = record(
     {"state_dict": WEIGHTS, "obs_dim": count(1), "noise_shape": items(count(1), 2), "hidden": count(1), "depth": count(0)},
     {"head": lambda v, w: None if v in ("full", "pca") else f"{w} is {cut(v)}, expected 'full' or 'pca'", "k": count(1),
-     "base_fingerprint": of(str), "updates": count(), "gate": of(dict), "run_id": maybe(of(str))},
+     "base_fingerprint": of(str), "updates": count(), "gate": of(dict), "run_id": maybe(of(str)),
+     "encoder": lambda v, w: None if v in ("base_features", "own_conv", "state_mlp") else f"{w} is {cut(v)}, expected 'base_features', 'own_conv' or 'state_mlp'",
+     "obs_spec": of(dict)},
 )
 
 
 def check_noise_policy(path: str | Path, ckpt: Any) -> dict:
     """``ckpt``, a loaded ``noise_policy.pt``, once its keys, sizes and tensors are those of the network it describes (finite weights)."""
-    from fdtorchrl.modules.noise_policy import make_noise_policy
+    from fdtorchrl.modules.noise_policy import noise_policy_shell
 
     path = Path(path)
     check(path, ckpt, NOISE_POLICY)
     if ckpt.get("head") == "pca" and "k" not in ckpt:
         raise RunDirError(path, "the checkpoint: a 'pca' head without its key 'k'")
-    head = {"head": "pca", "k": ckpt["k"]} if ckpt.get("head") == "pca" else {}
-    shell = _on_meta(path, lambda: make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"], **head),
-                     ckpt["depth"], ckpt["state_dict"], "noise-policy network")
+    if ckpt.get("encoder") == "own_conv" and "obs_spec" not in ckpt:
+        raise RunDirError(path, "the checkpoint: an 'own_conv' encoder without its key 'obs_spec'")
+    shell = _on_meta(path, lambda: noise_policy_shell(ckpt), ckpt["depth"], ckpt["state_dict"], "noise-policy network")
     check(path, ckpt["state_dict"], lambda v, where: state_problem(shell.module.state_dict(), v))
     return ckpt
 

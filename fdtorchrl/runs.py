@@ -9,7 +9,7 @@ from tensordict.nn import TensorDictModule
 
 from fdtorchrl.checkpoints import check_noise_policy, check_session
 from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, read_json, refuse_links, safe_torch_load
-from fdtorchrl.modules.noise_policy import GatedNoise, StandardNormalNoise, gate_from_state, make_noise_policy
+from fdtorchrl.modules.noise_policy import GatedNoise, StandardNormalNoise, gate_from_state, noise_policy_shell
 from fdtorchrl.policies import load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -24,13 +24,12 @@ def load_noise_policy(path: str | Path) -> TensorDictModule:
 
 def _noise_policy(path: str | Path, ckpt: dict) -> TensorDictModule:
     check_noise_policy(path, ckpt)  # keys, sizes against its tensors, finite weights: before anything is built
-    head = {"head": "pca", "k": ckpt["k"]} if ckpt.get("head") == "pca" else {}
-    policy = make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"], **head)
+    policy = noise_policy_shell(ckpt)
     policy.module.load_state_dict(ckpt["state_dict"])
     return policy.eval()
 
 
-def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None) -> tuple[GenerativePolicy, TensorDictModule, SteeredPolicy]:
+def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None, base: GenerativePolicy | None = None) -> tuple[GenerativePolicy, TensorDictModule, SteeredPolicy]:
     """``(base, noise_policy, steered_policy)`` from a FlowDAgger run directory.
 
     ``steered_policy(td)`` reads ``"observation"`` and writes ``"noise"`` and
@@ -40,14 +39,18 @@ def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None) -
 
     Every file must be this run's: ``base.pt`` the base ``session.pt`` was written for, and
     ``noise_policy.pt`` written by the run whose id ``session.pt`` (without one, ``metrics.json``)
-    records; a file of another run is refused. A file of a run from before run ids were recorded
+    records; a file of another run is refused. ``base``: the run's base when it is a user's own
+    (no ``base.pt`` is saved for a family fdtorchrl does not know); it must be the one the run adapted. A file of a run from before run ids were recorded
     loads with a warning that its origin cannot be checked.
     """
     run_dir = Path(run_dir)
     refuse_links(run_dir)  # no file is read through a link out of the run directory
     run_id, fingerprint, record = _run_record(run_dir)
-    base = load_policy(run_dir / "base.pt").freeze()
+    given = base is not None
+    base = base.freeze() if given else load_policy(run_dir / "base.pt").freeze()
     if fingerprint is not None and base.fingerprint() != fingerprint:
+        if given:
+            raise ValueError(f"the base given is {base.fingerprint()}, but {record} was written for base {fingerprint}: pass the base this run adapted")
         raise RunDirError(run_dir / "base.pt", f"is base {base.fingerprint()}, but {record} was written for base {fingerprint}: it is another run's base")
     path = run_dir / "noise_policy.pt"
     ckpt = safe_torch_load(path)

@@ -222,6 +222,16 @@ def check_base(name: str, base: GenerativePolicy) -> None:
             raise TypeError(f"algorithm {name!r} needs the base's {member!r} ({purpose}); {type(base).__name__} does not define it")
 
 
+def vector_only(name: str, obs_dim: int | None, base: GenerativePolicy) -> int:
+    """``obs_dim``, or one ``ValueError`` for an algorithm whose networks read a vector when the observation is a dict."""
+    if obs_dim is None:
+        from fdtorchrl.observations import describe
+
+        raise ValueError(f"{name} reads a vector observation, but this one is a dict {describe(base.observation_spec)}; "
+                         "with cameras use flowdagger, sft, lora_dagger or frozen")
+    return obs_dim
+
+
 def _entry(name: str) -> _Entry:
     if name not in ALGORITHMS:
         raise KeyError(f"unknown algorithm {name!r}; known algorithms: {sorted(ALGORITHMS)}")

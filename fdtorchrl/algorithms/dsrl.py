@@ -24,7 +24,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, make_adam, register
+from fdtorchrl.algorithms.base import Adapter, make_adam, register, vector_only
 from fdtorchrl.data.chunks import chunk_transitions
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, WIDTH, check_lengths, check_ranges
@@ -168,4 +168,4 @@ class DSRL(Adapter):
 def build_dsrl(config: DSRLConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> DSRL:
     if config.reward not in ("success", "dense"):
         raise ValueError(f"reward must be 'success' or 'dense', got {config.reward!r}")
-    return DSRL(config, base, obs_dim=obs_dim, storage_dir=storage_dir)
+    return DSRL(config, base, obs_dim=vector_only("dsrl", obs_dim, base), storage_dir=storage_dir)

@@ -39,8 +39,8 @@ def demonstration_chunks(rollout: TensorDictBase, horizon: int) -> TensorDict:
             obs.append(rollout.get(keys.OBS)[b, t])
             chunks.append(rollout.get(keys.ACTION)[b, t[:, None] + torch.arange(horizon)])
     if not obs:
-        obs_dim, act_dim = rollout.get(keys.OBS).shape[-1], rollout.get(keys.ACTION).shape[-1]
-        return TensorDict({keys.OBS: torch.zeros(0, obs_dim), keys.EXPERT_CHUNK: torch.zeros(0, horizon, act_dim)}, [0])
+        act_dim = rollout.get(keys.ACTION).shape[-1]
+        return TensorDict({keys.OBS: rollout.get(keys.OBS)[0, :0].clone(), keys.EXPERT_CHUNK: torch.zeros(0, horizon, act_dim)}, [0])
     o, c = torch.cat(obs), torch.cat(chunks)
     return TensorDict({keys.OBS: o, keys.EXPERT_CHUNK: c}, [o.shape[0]])
 

@@ -10,17 +10,19 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
+from torchrl.envs.transforms import ExcludeTransform
 from torchrl.objectives import SoftUpdate
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, make_adam, register
 from fdtorchrl.data.buffers import DualReplayBuffer
-from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges
+from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges, cut
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import check_room, make_room, make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
-from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, gate_state, make_noise_policy
+from fdtorchrl.modules.noise_policy import ENCODERS, ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, gate_state, make_noise_policy
+from fdtorchrl.observations import describe, spec_to_plain, stored
 from fdtorchrl.objectives import LOSSES, check_loss_name, mean_terms, sum_losses
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -84,6 +86,12 @@ class FlowDAggerConfig:
         gate_cond_dim: size of the task conditioning at the end of the observation (``"task"`` gate).
         gate_radius: the density gate's fully-open radius, in RMS standard deviations of the base's
             observation statistics.
+        encoder: what the noise policy reads (:data:`~fdtorchrl.modules.noise_policy.ENCODERS`):
+            ``"base_features"`` (the base's own features of the observation, computed once per decision
+            and shared with the sampler; stored with each chunk, so training never runs the base's
+            encoder), ``"own_conv"`` (a small conv of its own on the cameras, trained with the noise
+            regression) or ``"state_mlp"`` (an MLP on a vector observation, the paper's setup).
+            ``"auto"`` (the default): ``"state_mlp"`` for a vector observation, ``"base_features"`` for a dict.
     """
 
     inverter: str | None = None
@@ -110,6 +118,7 @@ class FlowDAggerConfig:
     steer_gate: str = "always"
     gate_cond_dim: int = 0
     gate_radius: float = 0.5
+    encoder: str = "auto"
 
     #: ranges of the numeric settings (:func:`fdtorchrl.limits.check_ranges`)
     LIMITS = {
@@ -122,7 +131,9 @@ class FlowDAggerConfig:
 
     def __post_init__(self):
         check_ranges(self)
-        check_lengths(self, ("inverter", "loss", "head", "steer_gate"))
+        check_lengths(self, ("inverter", "loss", "head", "steer_gate", "encoder"))
+        if self.encoder not in ("auto", *ENCODERS):
+            raise ValueError(f"encoder must be 'auto' or one of {list(ENCODERS)}, got {cut(self.encoder)}")
         if self.head not in ("full", "pca"):
             raise ValueError(f"head must be 'full' or 'pca', got {self.head!r}")
         if not 0.0 <= self.ema_decay < 1.0:
@@ -155,24 +166,32 @@ class FlowDAgger(Adapter):
     reports = ("intervened_episodes", "intervened_steps", "kept", "dropped", "autonomous", "updates")
     counters = ("num_updates", "num_rejected", "_episodes", "inversion.num_kept", "inversion.num_dropped", "inversion.num_unconverged")
 
-    def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
+    def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int | None, storage_dir: Path | None = None):
         self.config = config
         self.base = base
+        self.obs_spec = base.observation_spec if obs_dim is None else None  # a dict observation: the base says what it reads
+        self.encoder = resolve_encoder(config, obs_dim, self.obs_spec)
         base.check_deterministic(obs_dim)  # before any correction is collected, not at the first inversion
         inverter = base.default_inverter if config.inverter is None else config.inverter
         if inverter != base.default_inverter:
             log.warning("inverting a %s base with %r; its family's inverter is %r (--algo.inverter %s)", base.family, inverter, base.default_inverter, base.default_inverter)
         self.inversion = ActionInversion(
             base, inverter=inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
-            project_noise_sq_norm=config.project_noise_sq_norm, **config.inverter_kwargs
+            project_noise_sq_norm=config.project_noise_sq_norm, features=self.encoder == "base_features", **config.inverter_kwargs
         )
         self.obs_dim = obs_dim
         self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections", grow=True))
         self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity, max_capacity=config.max_capacity, directory=storage_dir)
+        if self.encoder == "base_features":  # the targets are trained on the base's features: the images stay in `corrections` alone
+            self.buffers.interventions.append_transform(ExcludeTransform(keys.OBS, inverse=True), invert=True)
         head = {"head": "pca", "k": min(config.pca_k, base.noise_shape[0] * base.noise_shape[1])} if config.head == "pca" else {}
-        self.noise_policy = make_noise_policy(obs_dim, base.noise_shape, hidden=config.hidden, depth=config.depth, **head)
-        self.noise_policy.module.obs_norm.copy_from(base)
+        reads = base.feature_dim if self.encoder == "base_features" else obs_dim
+        self.noise_policy = make_noise_policy(reads, base.noise_shape, hidden=config.hidden, depth=config.depth, encoder=self.encoder, obs_spec=self.obs_spec, **head)
+        if self.encoder == "state_mlp":
+            self.noise_policy.module.obs_norm.copy_from(base)
         self.loss = LOSSES[config.loss](self.noise_policy, delay_noise_policy=config.ema_decay > 0)
+        if self.encoder == "base_features":
+            self.loss.set_keys(observation=keys.BASE_FEATURES)
         self.target_update = SoftUpdate(self.loss, eps=config.ema_decay) if config.ema_decay > 0 else None
         self.deployed = self.loss.target_policy() if config.ema_decay > 0 else self.noise_policy
         self.optimizer = make_adam(self.loss.parameters(), lr=config.lr)
@@ -189,8 +208,19 @@ class FlowDAgger(Adapter):
         corrections = correction_chunks(rollout, self.base.action_shape[0], stride=self.config.chunk_stride, episode_offset=self._episodes)
         self._episodes += rollout.batch_size[0]
         out = self.observe_corrections(corrections)
-        out["autonomous"] = self.buffers.extend_autonomous(autonomous_chunks(rollout, successful_only=self.config.successful_only))
+        out["autonomous"] = self.buffers.extend_autonomous(self._with_features(autonomous_chunks(rollout, successful_only=self.config.successful_only)))
         return out
+
+    @torch.no_grad()
+    def _with_features(self, chunks: TensorDictBase, block: int = 256) -> TensorDictBase:
+        """``chunks`` as the autonomous buffer keeps them: for the ``"base_features"`` encoder, the base's features of
+        their observations instead of the observations (images are not stored twice), else as they are."""
+        if self.encoder != "base_features" or chunks.batch_size[0] == 0:
+            return chunks
+        obs = stored(chunks.get(keys.OBS))
+        parts = [self.base.features(self.base.encode(obs[i : i + block].to(self.base.device))).float().cpu() for i in range(0, chunks.batch_size[0], block)]
+        chunks.set(keys.BASE_FEATURES, torch.cat(parts))
+        return chunks.exclude(keys.OBS)  # what the noise policy trains on; the observation itself is not read again
 
     def observe_corrections(self, corrections: TensorDictBase) -> dict[str, float]:
         """Record, invert and store correction chunks (``"observation"``, ``"expert_chunk"``, ...).
@@ -206,7 +236,7 @@ class FlowDAgger(Adapter):
         if not isinstance(corrections, TensorDictBase):
             raise TypeError(f"corrections should be a TensorDict of correction chunks, got {type(corrections).__name__}")
         n = corrections.batch_size[0] if corrections.batch_dims else 0
-        corrections, rejected = screen_chunks(corrections, self.base.action_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim)
+        corrections, rejected = screen_chunks(corrections, self.base.action_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim, obs_spec=self.obs_spec)
         self.num_rejected += rejected
         if corrections.batch_size[0] == 0:
             return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0}
@@ -286,14 +316,29 @@ class FlowDAgger(Adapter):
     def checkpoints(self) -> dict[str, dict]:
         net = self.deployed.module
         head = {"head": "pca", "k": net.k} if self.config.head == "pca" else {"head": "full"}
+        reads = {"encoder": self.encoder, **({"obs_spec": spec_to_plain(self.obs_spec)} if self.encoder == "own_conv" else {})}
         return {
             "noise_policy": {
-                "state_dict": net.state_dict(), "obs_dim": net.obs_norm.mean.numel(), "noise_shape": list(net.noise_shape), "hidden": self.config.hidden,
+                **reads,
+                "state_dict": net.state_dict(), "obs_dim": self.base.feature_dim if self.encoder == "base_features" else net.obs_norm.mean.numel(),
+                "noise_shape": list(net.noise_shape), "hidden": self.config.hidden,
                 "depth": self.config.depth, "base_fingerprint": self.base.fingerprint(), **head,
                 "updates": self.num_updates,  # 0: the run steered with N(0, I) throughout, and load_run deploys that
                 **({} if self.gate is None else {"gate": gate_state(self.gate)}),  # load_run deploys it as evaluated
             }
         }
+
+
+def resolve_encoder(config: FlowDAggerConfig, obs_dim: int | None, obs_spec) -> str:
+    """The noise policy's encoder for an observation of size ``obs_dim`` (``None``: the dict ``obs_spec``); one-line errors for a misfit."""
+    encoder = config.encoder if config.encoder != "auto" else ("state_mlp" if obs_dim is not None else "base_features")
+    if obs_dim is None and encoder == "state_mlp":
+        raise ValueError(f"encoder 'state_mlp' reads a vector observation, but this one is a dict {describe(obs_spec)}: use 'base_features' or 'own_conv' (--algo.encoder)")
+    if obs_dim is not None and encoder == "own_conv":
+        raise ValueError(f"encoder 'own_conv' reads camera images, but this observation is a vector of {obs_dim}: use 'state_mlp' or 'base_features' (--algo.encoder)")
+    if obs_dim is None and config.steer_gate != "always":
+        raise ValueError(f"steer_gate {config.steer_gate!r} measures vector observations; this one is a dict {describe(obs_spec)}: use steer_gate 'always'")
+    return encoder
 
 
 def make_gate(config: FlowDAggerConfig, obs_norm: torch.nn.Module) -> torch.nn.Module | None:
@@ -316,7 +361,7 @@ def raw_record(corrections: TensorDictBase) -> TensorDictBase:
 
     return TensorDict(
         {
-            keys.OBS: corrections.get(keys.OBS).detach().float(),
+            keys.OBS: stored(corrections.get(keys.OBS)),
             keys.EXPERT_CHUNK: chunks,
             keys.PROPOSED_ACTION: field(keys.PROPOSED_ACTION, torch.full_like(chunks, float("nan")), torch.float32),
             keys.EPISODE: field(keys.EPISODE, torch.full((n,), -1, dtype=torch.long), torch.long),
@@ -328,5 +373,5 @@ def raw_record(corrections: TensorDictBase) -> TensorDictBase:
 
 
 @register("flowdagger", FlowDAggerConfig)
-def build_flowdagger(config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> FlowDAgger:
+def build_flowdagger(config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int | None, storage_dir: Path | None = None) -> FlowDAgger:
     return FlowDAgger(config, base, obs_dim=obs_dim, storage_dir=storage_dir)

@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import register
+from fdtorchrl.algorithms.base import register, vector_only
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.limits import DEPTH, WIDTH
@@ -111,4 +111,4 @@ class ResidualDAgger(SupervisedAdapter):
 
 @register("residual_dagger", ResidualDAggerConfig)
 def build_residual_dagger(config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> ResidualDAgger:
-    return ResidualDAgger(config, base, obs_dim=obs_dim, storage_dir=storage_dir)
+    return ResidualDAgger(config, base, obs_dim=vector_only("residual_dagger", obs_dim, base), storage_dir=storage_dir)

@@ -1,5 +1,8 @@
 """From a collected rollout ``[B, T]`` to training chunks.
 
+An observation may be a vector or a TensorDict (cameras, state; :mod:`fdtorchrl.observations`):
+either is indexed the same way, and images stay uint8.
+
 Correction chunks are the operator's executed actions: the observation where
 a chunk starts and the H actions that followed, all under the operator's
 control in one episode. Autonomous chunks are the noise the policy used for
@@ -53,12 +56,12 @@ def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1,
             s = start + t
             rows.append((b, s, ep + episode_offset, t))
             next_ok = t + stride
-    obs_dim = rollout.get(keys.OBS).shape[-1]
+    obs = rollout.get(keys.OBS)
     act_dim = rollout.get(keys.ACTION).shape[-1]
     if not rows:
         return TensorDict(
             {
-                keys.OBS: torch.zeros(0, obs_dim),
+                keys.OBS: obs[0, :0].clone(),
                 keys.EXPERT_CHUNK: torch.zeros(0, horizon, act_dim),
                 keys.PROPOSED_ACTION: torch.zeros(0, horizon, act_dim),
                 keys.EPISODE: torch.zeros(0, dtype=torch.long),
@@ -72,7 +75,7 @@ def correction_chunks(rollout: TensorDictBase, horizon: int, *, stride: int = 1,
     window = s_idx[:, None] + torch.arange(horizon)
     return TensorDict(
         {
-            keys.OBS: rollout.get(keys.OBS)[b_idx, s_idx],
+            keys.OBS: obs[b_idx, s_idx],
             keys.EXPERT_CHUNK: rollout.get(keys.ACTION)[b_idx[:, None], window],
             keys.PROPOSED_ACTION: rollout.get(keys.PROPOSED_ACTION)[b_idx[:, None], window],
             keys.EPISODE: torch.tensor([r[2] for r in rows]),
@@ -106,7 +109,7 @@ def autonomous_chunks(rollout: TensorDictBase, *, successful_only: bool = True) 
     obs = rollout.get(keys.OBS)
     noise = rollout.get(keys.NOISE)
     if not picks:
-        return TensorDict({keys.OBS: obs.new_zeros(0, obs.shape[-1]), keys.NOISE_TARGET: noise.new_zeros(0, *noise.shape[-2:])}, batch_size=[0])
+        return TensorDict({keys.OBS: obs[0, :0].clone(), keys.NOISE_TARGET: noise.new_zeros(0, *noise.shape[-2:])}, batch_size=[0])
     b_idx = torch.tensor([p[0] for p in picks])
     t_idx = torch.tensor([p[1] for p in picks])
     return TensorDict({keys.OBS: obs[b_idx, t_idx], keys.NOISE_TARGET: noise[b_idx, t_idx]}, batch_size=[len(picks)])

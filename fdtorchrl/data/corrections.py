@@ -51,8 +51,23 @@ RAW_LAYOUT = {
 _INFO_FIELDS = {"format": str, "task": str, "base_fingerprint": str, "noise_shape": list, "rows": int, "keys": list, "sha256": str}
 
 
+#: what an entry of a multi-modal observation may be: float32 (state) or uint8 (images), at least [N, d]
+_OBS_ENTRY = (torch.float32, torch.uint8)
+
+
 def _check_raw_layout(directory: Path, layout: Layout, *, extra: tuple[str, ...] = ()) -> None:
-    """Raise unless ``layout`` holds exactly the raw fields (plus ``extra``) with their dtypes and shapes."""
+    """Raise unless ``layout`` holds exactly the raw fields (plus ``extra``) with their dtypes and shapes.
+
+    The observation is one float32 ``[N, D]`` entry, or a dict's entries (``observation/state``,
+    ``observation/images/<camera>``: float32 or uint8, each at least ``[N, d]``)."""
+    prefix = keys.OBS + "/"
+    entries = {k: v for k, v in layout.items() if k.startswith(prefix)}
+    for key, (dtype, shape) in entries.items():
+        if dtype not in _OBS_ENTRY or len(shape) < 2:
+            raise RunDirError(directory / f"{key}.memmap", f"is {dtype} {list(shape)}, expected an observation entry of {[str(d) for d in _OBS_ENTRY]} with at least 2 dims")
+    if entries:
+        layout = {k: v for k, v in layout.items() if k not in entries}
+        layout[keys.OBS] = (torch.float32, (0, 0))  # checked above, entry by entry
     if set(layout) - set(extra) != set(RAW_KEYS):
         raise RunDirError(directory / "meta.json", f"holds keys {sorted(layout)}, expected the raw correction fields {list(RAW_KEYS)}")
     for key, (dtype, ndim) in RAW_LAYOUT.items():
@@ -95,7 +110,7 @@ def _stored_corrections(run_dir: Path, state: dict[str, Any]) -> TensorDict:
         raise RunDirError(run_dir / CHECKPOINT, "holds no valid state for the corrections buffer") from None
     if rows is None:
         return TensorDict({}, [0])
-    _check_raw_layout(directory, {k: (rows.get(k).dtype, tuple(rows.get(k).shape)) for k in rows.keys()}, extra=("index",))
+    _check_raw_layout(directory, {"/".join(k) if isinstance(k, tuple) else k: (v.dtype, tuple(v.shape)) for k, v in rows.items(True, True)}, extra=("index",))
     return rows.select(*RAW_KEYS)
 
 

@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
+from fdtorchrl.observations import check_observation, finite_rows, is_dict, stored
 
 log = logging.getLogger(__name__)
 
@@ -39,19 +40,28 @@ _OPTIONAL = {
 }
 
 
-def check_chunk_layout(td: TensorDictBase, noise_shape: tuple[int, int], obs_dim: int | None = None) -> None:
-    """Raise a ``ValueError`` naming the key, its shape or dtype, and what was expected."""
+def check_chunk_layout(td: TensorDictBase, noise_shape: tuple[int, int], obs_dim: int | None = None, obs_spec=None) -> None:
+    """Raise a ``ValueError`` naming the key, its shape or dtype, and what was expected.
+
+    A multi-modal ``"observation"`` (a TensorDict) is checked against ``obs_spec`` when given
+    (:func:`~fdtorchrl.observations.check_observation`, values left to :func:`valid_rows`)."""
     n = td.batch_size[0] if td.batch_dims else None
     chunks, obs = td.get(keys.EXPERT_CHUNK, None), td.get(keys.OBS, None)
     if td.batch_dims != 1 or chunks is None or obs is None:
         raise ValueError(f"expected a [N] TensorDict with {keys.OBS!r} and {keys.EXPERT_CHUNK!r}, got batch size {list(td.batch_size)} and keys {sorted(map(str, td.keys()))}")
     if not isinstance(chunks, torch.Tensor) or tuple(chunks.shape) != (n, *noise_shape):
         raise ValueError(f"{keys.EXPERT_CHUNK!r} has shape {_shape(chunks)}, expected [N, H, A] = {[n, *noise_shape]}")
-    if not isinstance(obs, torch.Tensor) or obs.ndim != 2 or obs.shape[0] != n or (obs_dim is not None and obs.shape[1] != obs_dim):
+    if is_dict(obs):
+        if obs_spec is not None:
+            check_observation(obs, obs_spec, name=repr(keys.OBS), batch_dims=1, values=False)
+        if tuple(obs.batch_size) != (n,):
+            raise ValueError(f"{keys.OBS!r} has batch size {list(obs.batch_size)}, expected [N] = {[n]}")
+    elif not isinstance(obs, torch.Tensor) or obs.ndim != 2 or obs.shape[0] != n or (obs_dim is not None and obs.shape[1] != obs_dim):
         raise ValueError(f"{keys.OBS!r} has shape {_shape(obs)}, expected [N, obs_dim] = {[n, obs_dim if obs_dim is not None else 'obs_dim']}")
-    for name, value in ((keys.EXPERT_CHUNK, chunks), (keys.OBS, obs)):
-        if value.dtype not in _FLOATS:
-            raise ValueError(f"{name!r} has dtype {value.dtype}, expected torch.float32 or torch.float64")
+    elif obs.dtype not in _FLOATS:
+        raise ValueError(f"{keys.OBS!r} has dtype {obs.dtype}, expected torch.float32 or torch.float64")
+    if chunks.dtype not in _FLOATS:
+        raise ValueError(f"{keys.EXPERT_CHUNK!r} has dtype {chunks.dtype}, expected torch.float32 or torch.float64")
     for name, (row_shape, dtypes, _) in _OPTIONAL.items():
         value = td.get(name, None)
         if value is None:
@@ -69,7 +79,7 @@ def _shape(value) -> list[int] | str:
 
 def stored_fields(td: TensorDictBase) -> TensorDict:
     """The checked fields of ``td``, detached and cast to the dtypes a buffer stores (other keys are left out)."""
-    out = {keys.OBS: td.get(keys.OBS).detach().to(torch.float32), keys.EXPERT_CHUNK: td.get(keys.EXPERT_CHUNK).detach().to(torch.float32)}
+    out = {keys.OBS: stored(td.get(keys.OBS)), keys.EXPERT_CHUNK: td.get(keys.EXPERT_CHUNK).detach().to(torch.float32)}
     for name, (_, _, dtype) in _OPTIONAL.items():
         if name in td.keys():
             out[name] = td.get(name).detach().to(dtype)
@@ -91,25 +101,25 @@ def check_finite_metadata(td: TensorDictBase) -> None:
 def valid_rows(td: TensorDictBase, *, action_bound: float | None) -> torch.Tensor:
     """``[N]`` bool: observation and chunk finite, and every action within ``[-action_bound, action_bound]``."""
     chunks, obs = td.get(keys.EXPERT_CHUNK), td.get(keys.OBS)
-    ok = torch.isfinite(chunks.flatten(1)).all(1) & torch.isfinite(obs).all(1)
+    ok = torch.isfinite(chunks.flatten(1)).all(1) & finite_rows(obs)
     if action_bound is not None:
         ok &= (chunks.flatten(1).abs() <= action_bound).all(1)
     return ok
 
 
-def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, action_bound: float | None, obs_dim: int | None = None) -> tuple[TensorDictBase, int]:
+def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, action_bound: float | None, obs_dim: int | None = None, obs_spec=None) -> tuple[TensorDictBase, int]:
     """``(rows that pass, number dropped)``; a layout error raises (see :func:`check_chunk_layout`).
 
     The rows come back as :func:`stored_fields` makes them: detached, float32 (float64 is
     converted first, and a value float32 cannot hold is dropped as inf).
     """
-    check_chunk_layout(td, noise_shape, obs_dim)
+    check_chunk_layout(td, noise_shape, obs_dim, obs_spec)
     td = stored_fields(td)
     check_finite_metadata(td)
     ok = valid_rows(td, action_bound=action_bound)
     dropped = int((~ok).sum())
     if dropped:
         rows = (~ok).nonzero().flatten().tolist()
-        bad = [name for name in (keys.OBS, keys.EXPERT_CHUNK) if not bool(torch.isfinite(td.get(name)[~ok]).all())]
+        bad = [name for name, fine in ((keys.OBS, finite_rows(td.get(keys.OBS))), (keys.EXPERT_CHUNK, torch.isfinite(td.get(keys.EXPERT_CHUNK).flatten(1)).all(1))) if not bool(fine[~ok].all())]
         log.warning("dropped %d of %d correction chunks with NaN/inf values in %s (after conversion to float32) or actions outside +-%s (rows %s)", dropped, ok.numel(), bad or "no field", action_bound, rows[:10])
     return td[ok], dropped

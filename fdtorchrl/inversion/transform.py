@@ -11,6 +11,7 @@ from torchrl.envs.transforms import Transform
 
 from fdtorchrl import keys
 from fdtorchrl.inversion.solvers import get_inverter
+from fdtorchrl.observations import finite_rows, flatten_batch, is_dict
 from fdtorchrl.policies.base import GenerativePolicy
 
 log = logging.getLogger(__name__)
@@ -28,7 +29,10 @@ def validate_chunks(obs: torch.Tensor, chunks: torch.Tensor, noise_shape: tuple[
     if not chunks.is_floating_point():
         raise ValueError(f"expert chunks have dtype {chunks.dtype}, expected a floating dtype")
     for name, value in (("expert chunk", chunks), ("observation", obs)):
-        bad = ~torch.isfinite(value.reshape(*value.shape[:batch_dims], -1)).all(-1).reshape(-1)
+        if is_dict(value):
+            bad = ~finite_rows(flatten_batch(value, batch_dims))
+        else:
+            bad = ~torch.isfinite(value.reshape(*value.shape[:batch_dims], -1)).all(-1).reshape(-1)
         if bad.any():
             rows = bad.nonzero().flatten().tolist()
             raise ValueError(f"{name}s contain NaN or inf at rows {rows[:10]} (of {bad.numel()}); expected finite values")
@@ -50,7 +54,10 @@ class ActionInversion(Transform):
     not a failed solve. Chunks the
     filter refuses are counted in :attr:`num_dropped`, the others in :attr:`num_kept`;
     chunks whose solver missed its tolerance are counted in :attr:`num_unconverged`
-    (and refused only if their reconstruction is too poor). ``encode(obs)`` runs once per chunk.
+    (and refused only if their reconstruction is too poor). ``encode(obs)`` runs once per chunk;
+    with ``features=True`` the base's features of it are written too (``"base_features"``, what the
+    noise policy's ``"base_features"`` encoder trains on, so no training batch runs the base's encoder).
+    The observation may be a vector or a TensorDict (:mod:`fdtorchrl.observations`).
 
     Where rows can be dropped, they are:
 
@@ -115,10 +122,12 @@ class ActionInversion(Transform):
         max_recon_error: float | None = 1e-2,
         max_noise_sq_norm: float | None = None,
         project_noise_sq_norm: float | None = None,
+        features: bool = False,
         **inverter_kwargs,
     ):
-        super().__init__(in_keys=[keys.OBS, keys.EXPERT_CHUNK], out_keys=list(self.written_keys))
+        super().__init__(in_keys=[keys.OBS, keys.EXPERT_CHUNK], out_keys=list(self.written_keys) + ([keys.BASE_FEATURES] if features else []))
         self.policy = policy
+        self.features = features
         self.inverter_name = inverter
         self.inverter = get_inverter(inverter)
         try:
@@ -142,7 +151,7 @@ class ActionInversion(Transform):
         batch, nb = td.batch_size, td.batch_dims
         validate_chunks(obs, chunks, self.policy.action_shape, batch_dims=nb)
         home, device = chunks.device, self.policy.device  # invert where the base runs, store where td lives
-        obs = obs.reshape(-1, *obs.shape[nb:]).to(device)
+        obs = flatten_batch(obs, nb).to(device)
         chunks = chunks.reshape(-1, *chunks.shape[nb:]).float().to(device)
         cond = self.policy.encode(obs)
         target = self.policy.inversion_target(cond, chunks)  # the chunk itself, for an action head
@@ -162,6 +171,7 @@ class ActionInversion(Transform):
             keys.INV_NFE: result.nfe,
             keys.NOISE_SQ_NORM: noise.flatten(1).pow(2).sum(1) / d,
             keys.INV_ATYPICAL: torch.zeros(noise.shape[0], dtype=torch.bool) if result.atypical is None else result.atypical,
+            **({keys.BASE_FEATURES: self.policy.features(cond).detach().float()} if self.features else {}),
         }
         for key, value in out.items():
             td.set(key, value.reshape((*batch, *value.shape[1:])).to(home))

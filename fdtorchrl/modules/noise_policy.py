@@ -8,6 +8,7 @@ from torch import nn
 
 from fdtorchrl import keys
 from fdtorchrl.modules.normalizer import Normalizer, mlp
+from fdtorchrl.observations import batch_shape
 
 
 class StandardNormalNoise(TensorDictModuleBase):
@@ -29,8 +30,9 @@ class StandardNormalNoise(TensorDictModuleBase):
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         obs = td.get(keys.OBS)
-        noise = torch.randn(*obs.shape[:-1], *self.noise_shape, generator=self.generator, dtype=obs.dtype)  # a CPU generator:
-        noise = noise.to(obs.device)  # the same draws on any device
+        dtype = obs.dtype if isinstance(obs, torch.Tensor) and obs.is_floating_point() else torch.float32
+        noise = torch.randn(*batch_shape(obs), *self.noise_shape, generator=self.generator, dtype=dtype)  # a CPU generator:
+        noise = noise.to(obs.device if obs.device is not None else td.device or "cpu")  # the same draws on any device
         td.set(keys.NOISE, noise)
         return td
 
@@ -142,15 +144,100 @@ class PCANoisePolicyNet(nn.Module):
         return self.reconstruct(self.mlp(self.obs_norm(obs)))
 
 
+class ConvNoisePolicyNet(nn.Module):
+    """The noise policy's own vision: a small conv per camera plus the normalised state, then an MLP (encoder ``"own_conv"``).
+
+    Reads a multi-modal observation (:mod:`fdtorchrl.observations`): every ``("images", camera)``
+    of ``obs_spec`` (uint8 ``[3, H, W]``, scaled to [0, 1]) through its own TorchRL ``ConvNet``
+    (``channels``, 3x3, stride 2) and a linear layer to ``image_features``, beside ``"state"``
+    when the spec has one; trained with the noise regression, unlike ``"base_features"``, which reuses
+    the base's encoder. The last layer starts at zero, as :class:`NoisePolicyNet`'s.
+
+    Args:
+        obs_spec: the observation's ``Composite`` spec (unbatched).
+        noise_shape: ``(H, A)`` of the base policy.
+
+    Keyword Args:
+        hidden: MLP width.
+        depth: hidden layers.
+        channels: conv channels per layer.
+        image_features: features per camera.
+    """
+
+    def __init__(self, obs_spec, noise_shape: tuple[int, int], *, hidden: int = 256, depth: int = 2, channels: tuple[int, ...] = (16, 32, 32), image_features: int = 64):
+        super().__init__()
+        from torchrl.modules import ConvNet
+
+        from fdtorchrl.observations import is_image_key
+
+        self.noise_shape = tuple(noise_shape)
+        self.cameras = [key for key in obs_spec.keys(True, True) if is_image_key(key)]
+        if not self.cameras:
+            raise ValueError(f"the 'own_conv' noise-policy encoder needs camera images in the observation, got {sorted(map(str, obs_spec.keys(True, True)))}")
+        self.has_state = keys.STATE in obs_spec.keys()
+        state_dim = int(obs_spec[keys.STATE].shape[-1]) if self.has_state else 0
+        self.obs_norm = Normalizer(max(state_dim, 1))
+        self.convs = nn.ModuleList()
+        for key in self.cameras:
+            c, h, w = obs_spec[key].shape[-3:]
+            conv = ConvNet(in_features=c, num_cells=list(channels), kernel_sizes=3, strides=2, paddings=1, activation_class=nn.SiLU)
+            with torch.no_grad():
+                flat = conv(torch.zeros(1, c, h, w)).shape[-1]
+            self.convs.append(nn.Sequential(conv, nn.Linear(flat, image_features), nn.SiLU()))
+        self.mlp = mlp(image_features * len(self.cameras) + state_dim, noise_shape[0] * noise_shape[1], hidden, depth, zero_last=True)
+
+    def forward(self, obs) -> torch.Tensor:
+        parts = []
+        for key, conv in zip(self.cameras, self.convs):
+            img = obs.get(key)
+            batch = img.shape[:-3]
+            parts.append(conv(img.reshape(-1, *img.shape[-3:]).float() / 255.0).reshape(*batch, -1))
+        if self.has_state:
+            parts.append(self.obs_norm(obs.get(keys.STATE)))
+        return self.mlp(torch.cat(parts, dim=-1)).view(*obs.batch_size, *self.noise_shape)
+
+
 NOISE_HEADS = {"full": NoisePolicyNet, "pca": PCANoisePolicyNet}
+#: what the noise policy reads (:func:`make_noise_policy`): the base's features, its own conv on the cameras, an MLP on a vector
+ENCODERS = ("base_features", "own_conv", "state_mlp")
 
 
-def make_noise_policy(obs_dim: int, noise_shape: tuple[int, int], *, head: str = "full", **kwargs) -> TensorDictModule:
-    """A noise-policy net (``head``: ``"full"`` :class:`NoisePolicyNet`, ``"pca"`` :class:`PCANoisePolicyNet`)
-    as a ``TensorDictModule`` reading ``"observation"``, writing ``"noise"``."""
+def make_noise_policy(obs_dim: int | None, noise_shape: tuple[int, int], *, head: str = "full", encoder: str = "state_mlp", obs_spec=None, **kwargs) -> TensorDictModule:
+    """A noise-policy net as a ``TensorDictModule`` writing ``"noise"``.
+
+    ``encoder`` picks what it reads (issue 28's three observation encoders):
+
+    * ``"state_mlp"``: ``head`` (``"full"`` :class:`NoisePolicyNet`, ``"pca"`` :class:`PCANoisePolicyNet`)
+      on the vector ``"observation"`` of size ``obs_dim``;
+    * ``"base_features"``: the same head on ``"base_features"``, the base's own features of the
+      observation (``obs_dim``: their size, ``base.feature_dim``), computed once per decision by the
+      :class:`~fdtorchrl.policies.steered.SteeredPolicy` that also samples from them: no second vision network;
+    * ``"own_conv"``: :class:`ConvNoisePolicyNet` on the multi-modal ``"observation"`` (``obs_spec``).
+    """
+    if encoder not in ENCODERS:
+        raise ValueError(f"noise-policy encoder must be one of {list(ENCODERS)}, got {encoder!r}")
     if head not in NOISE_HEADS:
         raise ValueError(f"noise-policy head must be one of {sorted(NOISE_HEADS)}, got {head!r}")
-    return TensorDictModule(NOISE_HEADS[head](obs_dim, noise_shape, **kwargs), in_keys=[keys.OBS], out_keys=[keys.NOISE])
+    if encoder == "own_conv":
+        if head != "full":
+            raise ValueError(f"the 'own_conv' encoder has the 'full' head only, got head={head!r}")
+        if obs_spec is None:
+            raise ValueError("the 'own_conv' encoder needs obs_spec, the observation's Composite spec")
+        return TensorDictModule(ConvNoisePolicyNet(obs_spec, noise_shape, **kwargs), in_keys=[keys.OBS], out_keys=[keys.NOISE])
+    if obs_dim is None:
+        raise ValueError(f"the {encoder!r} encoder needs the size of the vector it reads (obs_dim)")
+    in_key = keys.BASE_FEATURES if encoder == "base_features" else keys.OBS
+    return TensorDictModule(NOISE_HEADS[head](obs_dim, noise_shape, **kwargs), in_keys=[in_key], out_keys=[keys.NOISE])
+
+
+def noise_policy_shell(ckpt: dict) -> TensorDictModule:
+    """The noise policy a ``noise_policy.pt`` describes, before its weights are loaded (its encoder, head and sizes)."""
+    from fdtorchrl.observations import spec_from_plain
+
+    head = {"head": "pca", "k": ckpt["k"]} if ckpt.get("head") == "pca" else {}
+    encoder = ckpt.get("encoder", "state_mlp")  # files from before encoders existed read the observation vector
+    spec = spec_from_plain(ckpt["obs_spec"]) if encoder == "own_conv" else None
+    return make_noise_policy(ckpt["obs_dim"], tuple(ckpt["noise_shape"]), hidden=ckpt["hidden"], depth=ckpt["depth"], encoder=encoder, obs_spec=spec, **head)
 
 
 # --- prior-preserving steering: where the noise policy has no business, the base's own N(0, I) -------
