@@ -70,3 +70,30 @@ def run_recipe(name, argv, monkeypatch):
     except SystemExit as exit_:
         return exit_.code
     return 0
+
+
+def camera_base(size: int = 8, horizon: int = 4, seed: int = 0, cameras=("top",)):
+    """A tiny flow-matching base on :class:`tests.user_env.CameraPointEnv`'s dict observation: the state and the
+    camera's pixels (scaled to [0, 1]) into the vector encoder. Random weights."""
+    from torchrl.data import Bounded, Composite, Unbounded
+
+    from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
+
+    class CameraBase(FlowMatchingPolicy):
+        family = "camera_test"
+
+        def __init__(self):
+            torch.manual_seed(seed)
+            super().__init__(FlowMatchingConfig(obs_dim=2 + 3 * size * size * len(cameras), action_dim=2, horizon=horizon, num_steps=4, cond_dim=16, hidden=32, depth=1))
+            self.encodes = 0
+
+        @property
+        def observation_spec(self):
+            return Composite({keys.STATE: Unbounded((2,)), keys.IMAGES: Composite({c: Bounded(0, 255, (3, size, size), dtype=torch.uint8) for c in cameras})})
+
+        def encode(self, obs):
+            self.encodes += 1
+            imgs = [obs.get((keys.IMAGES, c)).float().flatten(-3) / 255.0 for c in cameras]
+            return super().encode(torch.cat([obs.get(keys.STATE), *imgs], -1))
+
+    return CameraBase().freeze()

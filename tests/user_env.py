@@ -57,3 +57,86 @@ class GoalOperator(Operator):
 
     def act(self, obs):
         return ((obs[..., 2:] - obs[..., :2]) * 10).clamp(-1, 1)
+
+
+class CameraPointEnv(EnvBase):
+    """:class:`PointEnv` seen through a camera: the goal is only in the image.
+
+    ``"observation"`` is a dict (fdtorchrl.observations): ``"state"`` (the point's position, float32 [2])
+    and ``("images", camera)`` for each of ``cameras`` (uint8 [3, size, size]: the goal as a bright pixel, the
+    point as a dim one; a second camera sees the scene transposed);
+    the full state (position, goal) is ``"privileged_state"``, which the operator reads. A frame is
+    rendered only where the step's input says ``"render"`` (or carries no such flag), and at resets;
+    :attr:`renders` counts them.
+    """
+
+    def __init__(self, horizon: int = 30, size: int = 8, batch_size=(), cameras=("top",)):
+        super().__init__(batch_size=batch_size)
+        self.horizon, self.size, self.cameras = horizon, size, tuple(cameras)
+        b = tuple(self.batch_size)
+        self.observation_spec = Composite(
+            {
+                keys.OBS: Composite(
+                    {keys.STATE: Unbounded(shape=(*b, 2)), keys.IMAGES: Composite({c: Bounded(0, 255, (*b, 3, size, size), dtype=torch.uint8) for c in self.cameras}, shape=b)}, shape=b
+                ),
+                keys.PRIVILEGED: Unbounded(shape=(*b, 4)),
+                keys.SUCCESS: Categorical(2, shape=(*b, 1), dtype=torch.bool),
+                "t": Unbounded(shape=(*b, 1), dtype=torch.long),
+            },
+            shape=b,
+        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*b, 2))
+        self.reward_spec = Unbounded(shape=(*b, 1))
+        self.rng = torch.Generator().manual_seed(0)
+        self.renders = 0
+        self.frame = torch.zeros(*b, 3, size, size, dtype=torch.uint8)
+
+    def _pixel(self, xy):
+        return ((xy.clamp(-1, 1) + 1) / 2 * (self.size - 1)).round().long()
+
+    def _render(self, full, mask):
+        frame = self.frame.clone()
+        for i in mask.reshape(-1).nonzero().flatten().tolist():
+            img = torch.zeros(3, self.size, self.size, dtype=torch.uint8)
+            pos, goal = full.reshape(-1, 4)[i, :2], full.reshape(-1, 4)[i, 2:]
+            gx, gy = self._pixel(goal).tolist()
+            px, py = self._pixel(pos).tolist()
+            img[0, gy, gx] = 255
+            img[1, py, px] = 128
+            frame.view(-1, 3, self.size, self.size)[i] = img
+            self.renders += 1
+        self.frame = frame
+        return frame
+
+    def _obs(self, full, t, mask):
+        frame = self._render(full, mask)
+        views = {c: frame if i == 0 else frame.transpose(-1, -2).contiguous() for i, c in enumerate(self.cameras)}  # "side": the same scene, transposed
+        return {keys.OBS: TensorDict({keys.STATE: full[..., :2].clone(), keys.IMAGES: views}, self.batch_size),
+                keys.PRIVILEGED: full, "t": t}
+
+    def _reset(self, td):
+        b = tuple(self.batch_size)
+        full = torch.rand(*b, 4, generator=self.rng) * 2 - 1
+        everyone = torch.ones(b or (1,), dtype=torch.bool)
+        return TensorDict({**self._obs(full, torch.zeros(*b, 1, dtype=torch.long), everyone), keys.SUCCESS: torch.zeros(*b, 1, dtype=torch.bool)}, self.batch_size)
+
+    def _step(self, td):
+        full, t = td.get(keys.PRIVILEGED), td.get("t") + 1
+        pos = full[..., :2] + 0.1 * td.get(keys.ACTION).clamp(-1, 1)
+        full = torch.cat([pos, full[..., 2:]], -1)
+        render = td.get(keys.RENDER, None)
+        mask = torch.ones(tuple(self.batch_size) or (1,), dtype=torch.bool) if render is None else render.reshape(tuple(self.batch_size) or (1,))
+        success = ((pos - full[..., 2:]).norm(dim=-1, keepdim=True) < 0.1)
+        done = success | (t >= self.horizon)
+        return TensorDict({**self._obs(full, t, mask), keys.SUCCESS: success, keys.REWARD: -(pos - full[..., 2:]).norm(dim=-1, keepdim=True),
+                           keys.TERMINATED: success, keys.TRUNCATED: done & ~success, keys.DONE: done}, self.batch_size)
+
+    def _set_seed(self, seed):
+        self.rng.manual_seed(int(seed))
+
+
+class PrivilegedGoalOperator(Operator):
+    """Heads for the goal, reading the full state (position, goal) the policy does not see."""
+
+    def act(self, obs):
+        return ((obs[..., 2:] - obs[..., :2]) * 10).clamp(-1, 1)
