@@ -9,7 +9,7 @@ state is a function of its seed alone.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -49,6 +49,8 @@ class MetaWorldTask(gym.Env):
     metadata: dict[str, Any] = {"render_modes": []}
     #: cameras of MetaWorld's scene that look through a flipped frame: their images are rendered upside down
     upside_down_cameras = ("corner", "corner2", "corner3")
+    #: the observation's leading entries that are proprioception: hand position (xyz) and gripper opening
+    proprio_dim = 4
 
     def __init__(self, task: str, *, max_episode_steps: int = 300, terminate_on_success: bool = True):
         env_dict = require("metaworld.env_dict")
@@ -103,8 +105,16 @@ def make_metaworld_env(
     seed: int | None = None,
     max_episode_steps: int = 300,
     terminate_on_success: bool = True,
+    cameras: Sequence[str] = (),
+    image_size: int = 64,
 ) -> TransformedEnv:
     """A TorchRL env over one MetaWorld task: float32 ``"observation"``, ``"success"``, ``"step_count"``.
+
+    With ``cameras`` (e.g. ``("corner", "gripperPOV")``) the observation is a dict instead:
+    ``("observation", "state")`` the hand position and gripper opening (float32 ``[4]``),
+    ``("observation", "images", camera)`` uint8 ``[3, image_size, image_size]``, and the
+    39-d vector moves to ``"privileged_state"`` (the scripted teacher's); cameras render
+    only where the ``"render"`` flag asks (:class:`~fdtorchrl.envs.cameras.RenderCameras`).
 
     With ``num_envs`` the copies run in one gymnasium ``SyncVectorEnv`` under one
     :class:`~torchrl.envs.GymWrapper` (batch size ``[num_envs]``, see
@@ -120,6 +130,8 @@ def make_metaworld_env(
         seed: seeds the episode generator(s).
         max_episode_steps: truncation horizon.
         terminate_on_success: end the episode on success.
+        cameras: camera names of MetaWorld's scene (``()``: the vector env).
+        image_size: images' height and width in pixels.
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -130,4 +142,9 @@ def make_metaworld_env(
     def make() -> MetaWorldTask:
         return MetaWorldTask(task, max_episode_steps=max_episode_steps, terminate_on_success=terminate_on_success)
 
-    return wrap_tasks(make, num_envs=num_envs, seed=seed)
+    env = wrap_tasks(make, num_envs=num_envs, seed=seed)
+    if cameras:
+        from fdtorchrl.envs.cameras import add_cameras
+
+        add_cameras(env, cameras, image_size)
+    return env

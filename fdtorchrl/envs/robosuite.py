@@ -29,7 +29,7 @@ every copy in every process has the same cube (unseeded, two copies differ by ~1
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -64,6 +64,8 @@ class RobosuiteLift(gym.Env):
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
+    #: the observation's leading entries that are proprioception: end-effector position and finger joints
+    proprio_dim = 5
 
     def __init__(self, *, max_episode_steps: int = 80, terminate_on_success: bool = True):
         suite = require("robosuite", extra="robosuite")
@@ -122,8 +124,16 @@ def make_robosuite_env(
     seed: int | None = None,
     max_episode_steps: int = 80,
     terminate_on_success: bool = True,
+    cameras: Sequence[str] = (),
+    image_size: int = 64,
 ) -> TransformedEnv:
     """A TorchRL env over robosuite's Lift: float32 ``"observation"`` (17), ``"success"``, ``"step_count"``.
+
+    With ``cameras`` (e.g. ``("agentview", "robot0_eye_in_hand")``) the observation is a dict:
+    ``("observation", "state")`` the end-effector position and finger joints (float32 ``[5]``),
+    ``("observation", "images", camera)`` uint8 ``[3, image_size, image_size]``, and the
+    17-d vector moves to ``"privileged_state"``
+    (:class:`~fdtorchrl.envs.cameras.RenderCameras`).
 
     Batched like :func:`~fdtorchrl.envs.metaworld.make_metaworld_env` (one
     ``SyncVectorEnv`` of ``num_envs`` copies, copy ``i`` seeded ``seed + i``).
@@ -140,4 +150,9 @@ def make_robosuite_env(
     def make() -> RobosuiteLift:
         return RobosuiteLift(max_episode_steps=max_episode_steps, terminate_on_success=terminate_on_success)
 
-    return wrap_tasks(make, num_envs=num_envs, seed=seed)
+    env = wrap_tasks(make, num_envs=num_envs, seed=seed)
+    if cameras:
+        from fdtorchrl.envs.cameras import add_cameras
+
+        add_cameras(env, cameras, image_size)
+    return env
