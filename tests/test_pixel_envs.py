@@ -129,6 +129,11 @@ def test_task_env_pickles_and_batches():
     assert env.reset()[*IMAGE, "gripperPOV"].shape == (2, 3, SIZE, SIZE)
     env.close()
     assert repr(TaskEnv(TASK)) == f"TaskEnv({TASK!r}, max_episode_steps=300)"  # the vector factory as before
+    conditioned = TaskEnv(TASK, max_episode_steps=STEPS, cameras=("corner",), image_size=SIZE, conditioning=[0.0, 1.0])()
+    check_env_specs(conditioned)
+    td = conditioned.reset()
+    assert torch.equal(td[keys.OBS, keys.STATE], torch.cat([td[keys.PRIVILEGED][:4], torch.tensor([0.0, 1.0])]))
+    conditioned.close()
 
 
 def test_robosuite_lift_cameras():

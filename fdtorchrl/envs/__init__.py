@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from torchrl.envs import TransformedEnv
 
+from fdtorchrl import keys
 from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
 
 __all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "TaskEnv", "make_env", "make_noise_space_env", "task_names"]
@@ -40,7 +41,8 @@ class TaskEnv:
     wrappers); :class:`~fdtorchrl.envs.deployment.DeploymentEnv` uses it. ``conditioning``
     (a vector, e.g. the task's one-hot of a generalist base's
     :class:`~fdtorchrl.envs.conditioning.TaskSet`) is appended to ``"observation"``
-    (:class:`~fdtorchrl.envs.conditioning.AppendConditioning`). ``cameras`` (e.g.
+    (:class:`~fdtorchrl.envs.conditioning.AppendConditioning`), or to ``("observation", "state")``
+    with cameras. ``cameras`` (e.g.
     ``("corner",)``) makes the observation a dict of proprioception and ``image_size``
     pixel images (:mod:`fdtorchrl.envs.cameras`); ``()`` is the vector env.
     """
@@ -51,8 +53,6 @@ class TaskEnv:
         if isinstance(cameras, str):
             raise ValueError(f"cameras must be a sequence of camera names, got the string {cameras!r}; write ({cameras!r},)")
         self.cameras, self.image_size = tuple(cameras), int(image_size)
-        if self.cameras and self.conditioning is not None:
-            raise ValueError("TaskEnv cannot append conditioning to a camera observation yet: pass cameras=() or conditioning=None")
 
     def __call__(self) -> TransformedEnv:
         return self._conditioned(make_env(self.task, max_episode_steps=self.max_episode_steps, **self._camera_kwargs()))
@@ -67,7 +67,8 @@ class TaskEnv:
         if self.conditioning is not None:
             from fdtorchrl.envs.conditioning import AppendConditioning
 
-            env.append_transform(AppendConditioning(self.conditioning))
+            key = (keys.OBS, keys.STATE) if self.cameras else keys.OBS
+            env.append_transform(AppendConditioning(self.conditioning, key=key))
         return env
 
     def __repr__(self) -> str:

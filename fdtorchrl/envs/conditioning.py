@@ -1,4 +1,4 @@
-"""Task conditioning of a generalist base: a vector appended to ``"observation"``.
+"""Task conditioning of a generalist base: a vector appended to ``"observation"`` (or its ``"state"``).
 
 A generalist base is one policy for many tasks that sees which task it is doing
 through its observation: :class:`AppendConditioning` (a TorchRL transform) appends a
@@ -35,6 +35,10 @@ class AppendConditioning(Transform):
     Args:
         vector: the conditioning, ``[C]`` (a task one-hot, a language embedding, ...).
 
+    Keyword Args:
+        key: the vector entry it is appended to: ``"observation"``, or
+            ``("observation", "state")`` for a camera observation.
+
     Examples:
         >>> from fdtorchrl.envs import make_env
         >>> env = make_env("hammer-v3", max_episode_steps=5)
@@ -44,8 +48,8 @@ class AppendConditioning(Transform):
         torch.Size([41])
     """
 
-    def __init__(self, vector):
-        super().__init__(in_keys=[keys.OBS], out_keys=[keys.OBS])
+    def __init__(self, vector, *, key=keys.OBS):
+        super().__init__(in_keys=[key], out_keys=[key])
         vector = torch.as_tensor(vector, dtype=torch.float32)
         if vector.ndim != 1 or vector.numel() < 1 or not torch.isfinite(vector).all():
             raise ValueError(f"the conditioning must be a finite non-empty vector [C], got shape {list(vector.shape)}")
@@ -58,9 +62,10 @@ class AppendConditioning(Transform):
         return self._call(tensordict_reset)
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
-        old = observation_spec[keys.OBS]
+        key = self.in_keys[0]
+        old = observation_spec[key]
         shape = (*old.shape[:-1], old.shape[-1] + self.vector.numel())
-        observation_spec[keys.OBS] = Unbounded(shape=shape, dtype=old.dtype, device=old.device)
+        observation_spec[key] = Unbounded(shape=shape, dtype=old.dtype, device=old.device)
         return observation_spec
 
 

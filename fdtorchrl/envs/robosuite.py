@@ -1,4 +1,4 @@
-"""robosuite's Lift (Panda) as a TorchRL environment: low-dimensional state, no rendering.
+"""robosuite's Lift (Panda) as a TorchRL environment: low-dimensional state, or cameras plus proprioception.
 
 The arm runs robosuite's operational-space position controller (``OSC_POSITION``:
 end-effector orientation held at its initial value), so an action is
@@ -25,6 +25,11 @@ reset, so an episode's initial state is a function of its seed alone, as for
 (``hard_reset=False``): a reset costs a few milliseconds instead of a model reload.
 The cube's size is drawn once, when the model is built, from robosuite's seed 0, so
 every copy in every process has the same cube (unseeded, two copies differ by ~1.6 mm).
+
+With ``cameras`` (``"agentview"``, ``"robot0_eye_in_hand"``, ...) the observation is
+proprioception (``0:5`` above) plus images, rendered by
+:class:`~fdtorchrl.envs.cameras.RenderCameras` from the sim's own model and data
+(robosuite's offscreen renderer stays off); the 17 numbers become ``"privileged_state"``.
 """
 from __future__ import annotations
 
