@@ -17,7 +17,10 @@ without the flag (``env.rollout``, a user's loop) it renders every step, and it 
 renders the copies a reset starts. Where a copy is not rendered its images are **the previous
 frame** (the one last rendered), so an image is only fresh at a decision point.
 :attr:`RenderCameras.renders` counts renders per copy (one render draws every camera once);
-:func:`render_cameras` finds the transform in an env.
+:func:`render_cameras` finds the transform in an env. The flag reaches the transform wherever
+the policy steps the env in its own process (the library's batched envs, ``SerialEnv``,
+collector workers); a ``ParallelEnv`` passes only its specs' input keys to its workers, so
+there the flag is dropped and every step renders.
 
 Rendering reads the task's ``(MjModel, MjData)`` (``task.mujoco_model_data()``) and never
 writes them, so a rollout's physics is the same whether or not it renders. Renderers are
@@ -90,7 +93,8 @@ class RenderCameras(Transform):
         state_dim: how many leading entries of the vector observation are the proprioception.
 
     Keyword Args:
-        upside_down: cameras whose frames look upside down; their images are turned by 180 degrees.
+        upside_down: cameras whose frames look upside down; their images are turned by 180 degrees
+            (MetaWorld's ``corner`` camera's up axis points down: a vertical flip alone would mirror it).
 
     Attributes:
         renders: int64 numpy array ``[copies]``, renders of each copy so far (each draws every camera).
