@@ -1,4 +1,4 @@
-"""robosuite's Lift (Panda) as a TorchRL environment: low-dimensional state, no rendering.
+"""robosuite's Lift (Panda) as a TorchRL environment: low-dimensional state, or cameras plus proprioception.
 
 The arm runs robosuite's operational-space position controller (``OSC_POSITION``:
 end-effector orientation held at its initial value), so an action is
@@ -25,11 +25,16 @@ reset, so an episode's initial state is a function of its seed alone, as for
 (``hard_reset=False``): a reset costs a few milliseconds instead of a model reload.
 The cube's size is drawn once, when the model is built, from robosuite's seed 0, so
 every copy in every process has the same cube (unseeded, two copies differ by ~1.6 mm).
+
+With ``cameras`` (``"agentview"``, ``"robot0_eye_in_hand"``, ...) the observation is
+proprioception (``0:5`` above) plus images, rendered by
+:class:`~fdtorchrl.envs.cameras.RenderCameras` from the sim's own model and data
+(robosuite's offscreen renderer stays off); the 17 numbers become ``"privileged_state"``.
 """
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import Any, Sequence
 
 import gymnasium as gym
 import numpy as np
@@ -64,6 +69,8 @@ class RobosuiteLift(gym.Env):
     """
 
     metadata: dict[str, Any] = {"render_modes": []}
+    #: the observation's leading entries that are proprioception: end-effector position and finger joints
+    proprio_dim = 5
 
     def __init__(self, *, max_episode_steps: int = 80, terminate_on_success: bool = True):
         suite = require("robosuite", extra="robosuite")
@@ -122,8 +129,16 @@ def make_robosuite_env(
     seed: int | None = None,
     max_episode_steps: int = 80,
     terminate_on_success: bool = True,
+    cameras: Sequence[str] = (),
+    image_size: int = 64,
 ) -> TransformedEnv:
     """A TorchRL env over robosuite's Lift: float32 ``"observation"`` (17), ``"success"``, ``"step_count"``.
+
+    With ``cameras`` (e.g. ``("agentview", "robot0_eye_in_hand")``) the observation is a dict:
+    ``("observation", "state")`` the end-effector position and finger joints (float32 ``[5]``),
+    ``("observation", "images", camera)`` uint8 ``[3, image_size, image_size]``, and the
+    17-d vector moves to ``"privileged_state"``
+    (:class:`~fdtorchrl.envs.cameras.RenderCameras`).
 
     Batched like :func:`~fdtorchrl.envs.metaworld.make_metaworld_env` (one
     ``SyncVectorEnv`` of ``num_envs`` copies, copy ``i`` seeded ``seed + i``).
@@ -140,4 +155,9 @@ def make_robosuite_env(
     def make() -> RobosuiteLift:
         return RobosuiteLift(max_episode_steps=max_episode_steps, terminate_on_success=terminate_on_success)
 
-    return wrap_tasks(make, num_envs=num_envs, seed=seed)
+    env = wrap_tasks(make, num_envs=num_envs, seed=seed)
+    if cameras:
+        from fdtorchrl.envs.cameras import add_cameras
+
+        add_cameras(env, cameras, image_size)
+    return env
