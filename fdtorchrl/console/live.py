@@ -183,7 +183,7 @@ class FrameRenderer:
             renderer.update_scene(data, camera=self.camera)
             pixels = renderer.render()
             if self.flip:
-                pixels = np.flipud(pixels)
+                pixels = pixels[::-1, ::-1]  # the camera's up axis points down: turned 180 degrees (flipud alone mirrors it)
             buf = io.BytesIO()
             Image.fromarray(np.ascontiguousarray(pixels)).save(buf, format="JPEG", quality=self.quality)
             self.seconds += time.perf_counter() - t0

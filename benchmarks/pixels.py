@@ -1,0 +1,173 @@
+"""FlowDAgger on an image-conditioned base: cameras plus proprioception, no object state (issue 28).
+
+    python benchmarks/pixels.py                                  # every task x encoder x seed below
+    python benchmarks/pixels.py --tasks hammer-v3 --seeds 0 --encoders base_features
+
+Each cell is a whole session: the task's pixel base (pretrained once from scripted demos rendered at
+chunk boundaries, cached; the same base for every seed), 50 adaptation episodes with the scripted
+teacher reading the privileged state, 25 fixed evaluation episodes before and after. The noise
+policy's observation encoder is the cell's: ``base_features`` (the default for a dict observation),
+``own_conv``, or ``state_mlp`` on the state-only base of the same task (the reference). Evaluation
+runs in the session's process, so its timers see every simulator step and every render: ``simulate_s``
+is every ``MetaWorldTask.step``, ``render_s`` every render of ``RenderCameras``, ``session_s`` the
+sessions' wall time. ``bytes_per_chunk``: the bytes every buffer of a session spends on one stored
+correction chunk; ``raw_bytes_per_chunk``: its images (uint8) plus its state. A finished cell is
+read back from its run directory (with its timers, ``<run>.timing.json`` beside it), so an interrupted run resumes.
+Writes benchmarks/results/pixels.{md,json}.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import statistics
+import time
+from pathlib import Path
+
+from _common import pixel_base, quiet, run_cell, task_base, write
+
+ENCODERS = ("base_features", "own_conv", "state_mlp")
+DEFAULT_TASKS = ("hammer-v3", "assembly-v3", "button-press-topdown-v3")
+
+
+class Timers:
+    """Seconds in the simulator and the renderer, and renders, while a cell runs in this process."""
+
+    def __init__(self):
+        from fdtorchrl.envs.cameras import RenderCameras
+        from fdtorchrl.envs.metaworld import MetaWorldTask
+
+        self.simulate_s = self.render_s = 0.0
+        self.renders = 0
+        step, render = MetaWorldTask.step, RenderCameras._render
+        timers = self
+
+        def timed_step(task, action):
+            t0 = time.perf_counter()
+            try:
+                return step(task, action)
+            finally:
+                timers.simulate_s += time.perf_counter() - t0
+
+        def timed_render(transform, mask):
+            t0 = time.perf_counter()
+            try:
+                return render(transform, mask)
+            finally:
+                timers.render_s += time.perf_counter() - t0
+                timers.renders += int(mask.sum())
+
+        MetaWorldTask.step, RenderCameras._render = timed_step, timed_render
+
+    def read(self) -> dict:
+        return {"simulate_s": self.simulate_s, "render_s": self.render_s, "renders": self.renders}
+
+
+def buffer_bytes(run_dir: Path) -> dict:
+    """Bytes per row of each buffer of a finished session, and a correction's raw bytes (its observation)."""
+    from fdtorchrl.data.memmap import read_layout
+
+    rows = {}
+    for directory in sorted((run_dir / "buffers").iterdir()):
+        _, layout = read_layout(directory)
+        rows[directory.name.split("_x")[0]] = {key: dtype.itemsize * _numel(shape[1:]) for key, (dtype, shape) in layout.items() if key != "index"}
+    corrections = rows.get("corrections", {})
+    raw = sum(v for k, v in corrections.items() if k.startswith("observation"))
+    per_chunk = sum(sum(rows.get(name, {}).values()) for name in ("corrections", "interventions"))
+    return {"bytes_per_chunk": per_chunk, "raw_bytes_per_chunk": raw, "autonomous_bytes_per_row": sum(rows.get("autonomous", {}).values()), "rows": rows}
+
+
+def _numel(shape) -> int:
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n
+
+
+def cell_config(task: str, encoder: str, seed: int, args):
+    from fdtorchrl.experiment import ExperimentConfig
+
+    base = task_base(task) if encoder == "state_mlp" else pixel_base(task, cameras=args.cameras, image_size=args.image_size)
+    run_dir = Path(args.runs) / f"{task}-{encoder}-s{seed}"
+    return ExperimentConfig(task=task, seed=seed, base_seed=0, episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes,
+                            base=base, algo={"encoder": encoder}, eval_in_background=False, run_dir=str(run_dir), progress=False, logger="")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    p.add_argument("--encoders", nargs="+", default=list(ENCODERS), choices=ENCODERS)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--eval-episodes", type=int, default=25)
+    p.add_argument("--cameras", default="corner")
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--runs", default="runs/benchmark-pixels")
+    args = p.parse_args()
+    quiet()
+    timers = Timers()
+    cells, timing = [], []
+    for task in args.tasks:
+        for encoder in args.encoders:
+            for seed in args.seeds:
+                cfg = cell_config(task, encoder, seed, args)
+                side = Path(cfg.run_dir).with_suffix(".timing.json")  # beside the run directory, which holds the session's files alone
+                before = timers.read()
+                m = run_cell(cfg, log_line=f"{task} {encoder} seed {seed}: ")
+                if not side.is_file():  # a cell run now: its timers (a finished cell read back keeps the ones it saved)
+                    after = timers.read()
+                    side.write_text(json.dumps({k: after[k] - before[k] for k in after} | {"session_s": m["wall_time_s"]}))
+                t = json.loads(side.read_text())
+                cell = {"task": task, "encoder": encoder, "seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                        "session_s": t["session_s"], "simulate_s": t["simulate_s"], "render_s": t["render_s"], "renders": t["renders"],
+                        "kept": m["totals"].get("kept", 0), "intervened_steps": m["totals"].get("intervened_steps", 0)}
+                if encoder != "state_mlp":
+                    cell.update({k: v for k, v in buffer_bytes(Path(cfg.run_dir)).items() if k != "rows"})
+                cells.append(cell)
+                timing.append(t)
+                report(cells, args)
+
+
+def report(cells: list[dict], args) -> None:
+    default = "base_features"
+    pixel = [c for c in cells if c["encoder"] != "state_mlp"]
+    session_s, simulate_s, render_s = (sum(c[k] for c in pixel) for k in ("session_s", "simulate_s", "render_s"))
+    renders = sum(c["renders"] for c in pixel)
+    first = next((c for c in cells if c["encoder"] == default and "bytes_per_chunk" in c), None)
+    payload = {
+        "cells": [{k: c[k] for k in ("task", "encoder", "seed", "base_sr", "adapted_sr", "gain")} for c in cells],
+        "default_encoder": default,
+        "renders_per_s": renders / render_s if render_s else None,
+        "session_s": session_s, "simulate_s": simulate_s, "render_s": render_s,
+        "bytes_per_chunk": first["bytes_per_chunk"] if first else None, "raw_bytes_per_chunk": first["raw_bytes_per_chunk"] if first else None,
+        "cells_detail": cells, "args": vars(args),
+    }
+    lines = [
+        f"FlowDAgger on the image-conditioned base: camera(s) `{args.cameras}` at {args.image_size}x{args.image_size} plus proprioception (hand position, gripper), "
+        f"no object state; {args.episodes} adaptation episodes, {args.eval_episodes} fixed evaluation episodes per point; one pixel base per task (base seed 0), "
+        "adaptation seeds as listed. `state_mlp` runs on the state-only base of the same task (the reference). Command: `python benchmarks/pixels.py`.",
+        "",
+        f"Coverage: {len(cells)} of {len(args.tasks) * len(args.encoders) * len(args.seeds)} cells.",
+        "",
+        "| task | encoder | seed | base SR | adapted SR | gain | session (s) | simulate (s) | render (s) | renders |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        lines.append(f"| {c['task']} | {c['encoder']} | {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['session_s']:.0f} | {c['simulate_s']:.1f} | {c['render_s']:.1f} | {c['renders']} |")
+    lines += ["", "| encoder | cells | mean gain | spread (sd) |", "|---|---|---|---|"]
+    for enc in args.encoders:
+        gains = [c["gain"] for c in cells if c["encoder"] == enc]
+        if gains:
+            sd = statistics.stdev(gains) if len(gains) > 1 else 0.0
+            lines.append(f"| {enc}{' (default)' if enc == default else ''} | {len(gains)} | **{statistics.mean(gains):+.2f}** | {sd:.2f} |")
+    if pixel and simulate_s + render_s:
+        lines += ["", f"Pixel sessions: {session_s:.0f} s wall ÷ ({simulate_s:.0f} s physics + {render_s:.0f} s rendering) = **{session_s / (simulate_s + render_s):.2f}** (bar ≤ 2.0); "
+                  f"{renders} renders, {payload['renders_per_s']:.0f} renders/s."]
+    if first:
+        lines.append(f"Bytes per stored correction chunk (every buffer holding it): {first['bytes_per_chunk']}; its images plus state: {first['raw_bytes_per_chunk']} "
+                     f"(ratio **{first['bytes_per_chunk'] / first['raw_bytes_per_chunk']:.3f}**, bar ≤ 1.1); an autonomous chunk: {first['autonomous_bytes_per_row']} bytes (the base's features, no images).")
+    write("pixels", payload, "\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
