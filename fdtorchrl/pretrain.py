@@ -7,6 +7,10 @@ seed, and cached on disk under a name derived from its settings.
 With ``tasks`` (a :class:`~fdtorchrl.envs.conditioning.TaskSet`'s name, e.g. ``"mt17"``) it is a
 generalist base: scripted demos of every task of the set (each task's own count), each
 observation with the task's one-hot appended, tasks sampled equally in training.
+
+With ``cameras`` (e.g. ``"corner"``) it is a pixel base (:mod:`fdtorchrl.policies.pixels`): the demos
+run on the camera env, rendered only where a chunk starts (every ``demo_stride`` steps); the
+scripted teacher reads the privileged state, the base the images and the proprioception.
 """
 from __future__ import annotations
 
@@ -44,6 +48,9 @@ log = logging.getLogger(__name__)
 #: autoreset disabled (bases cached before that fix were trained on other demos).
 PIPELINE_VERSION = 2
 
+#: the family of a pixel base (``PretrainConfig.cameras``)
+PIXEL_FAMILY = "pixel_flow_matching"
+
 
 @dataclass
 class PretrainConfig:
@@ -70,13 +77,19 @@ class PretrainConfig:
         tasks: ``""`` (a base for ``task`` alone) or a generalist's task set
             (:func:`~fdtorchrl.envs.conditioning.task_set`: ``"mt17"`` or ``"task:demos,..."``);
             its per-task demo counts replace ``num_demos`` and ``task`` plays no part.
+        cameras: ``""`` (a state base) or the cameras of a pixel base, comma-separated
+            (``"corner"``, ``"corner,gripperPOV"``; family ``"pixel_flow_matching"``).
+        image_size: a pixel base's image height and width.
+        demo_stride: a pixel base's demos are rendered, and give a chunk, every ``demo_stride``
+            steps (``0``: every ``horizon`` steps, at the chunk boundaries).
 
     ``train_steps=None`` is 3000 for one task, the task set's own count for a generalist.
 
     Ranges (:mod:`fdtorchrl.limits`): ``num_demos`` in ``[1, 10**5]``, ``action_noise`` finite in
     ``[0, 10]``, ``max_episode_steps`` in ``[1, 10**5]``, ``horizon`` in ``[1, 1024]``, ``num_steps``
     in ``[1, 10**4]``, ``hidden`` in ``[1, 2**14]``, ``depth`` in ``[1, 64]``, ``train_steps`` in
-    ``[1, 10**8]``, ``batch_size`` in ``[1, 2**20]``, ``lr`` finite in ``(0, 10]``, ``seed`` in ``[0, 2**31 - 1]``.
+    ``[1, 10**8]``, ``batch_size`` in ``[1, 2**20]``, ``lr`` finite in ``(0, 10]``, ``seed`` in ``[0, 2**31 - 1]``,
+    ``image_size`` in ``[8, 1024]``, ``demo_stride`` in ``[0, 1024]``.
     """
 
     task: str = "assembly-v3"
@@ -94,18 +107,31 @@ class PretrainConfig:
     seed: int = 0
     family: str = "flow_matching"
     tasks: str = ""
+    cameras: str = ""
+    image_size: int = 64
+    demo_stride: int = 0
 
     def __post_init__(self):
-        check_lengths(self, ("task", "labels", "family", "tasks"))
+        check_lengths(self, ("task", "labels", "family", "tasks", "cameras"))
         check_ranges(self, {
             "num_demos": (1, 10**5), "action_noise": (0, 10.0), "max_episode_steps": STEPS, "horizon": (1, 1024), "num_steps": (1, 10**4),
             "hidden": WIDTH, "depth": DEPTH, "train_steps": (1, 10**8), "batch_size": BATCH, "lr": LR, "seed": SEED,
+            "image_size": (8, 1024), "demo_stride": (0, 1024),
         })
         get_family(self.family)  # raises on an unknown name
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
         if self.tasks:
             task_set(self.tasks)  # raises on an unknown set
+        if bool(self.cameras) != (self.family == PIXEL_FAMILY):
+            raise ValueError(f"cameras={self.cameras!r} with family={self.family!r}: a pixel base needs both cameras and family {PIXEL_FAMILY!r}, a state base neither")
+        if self.cameras and self.tasks:
+            raise ValueError(f"cameras={self.cameras!r} with tasks={self.tasks!r}: a pixel base is for one task")
+
+    @property
+    def stride(self) -> int:
+        """Steps between a pixel base's rendered demo observations (``demo_stride``, or ``horizon``)."""
+        return self.demo_stride or self.horizon
 
     @property
     def task_set(self) -> TaskSet | None:
@@ -130,10 +156,15 @@ class PretrainConfig:
         ``family`` is left out (the cache file's prefix names it), so flow-matching bases
         cached before families were selectable keep their names; so is ``tasks`` for a
         single-task base, and ``train_steps`` enters resolved. A generalist's digest holds its
-        per-task demo counts instead of ``task`` and ``num_demos``.
+        per-task demo counts instead of ``task`` and ``num_demos``. A pixel base's fields
+        (``cameras``, ``image_size``, ``demo_stride``) enter only for a pixel base, so a state base's
+        digest is the one it had before they existed.
         """
         payload = {**asdict(self), "pipeline_version": PIPELINE_VERSION, "train_steps": self.steps}
         payload.pop("family")
+        if not self.cameras:
+            for name in ("cameras", "image_size", "demo_stride"):
+                del payload[name]
         if payload.pop("tasks"):
             del payload["task"], payload["num_demos"]
             payload["demos"] = self.task_set.demos
@@ -144,6 +175,8 @@ class PretrainConfig:
         if self.tasks:
             ts = self.task_set
             what = f"task set {ts.name} ({len(ts.demos)} tasks, {sum(ts.demos.values())} scripted demos)"
+        elif self.cameras:
+            what = f"{self.task} (camera(s) {self.cameras} at {self.image_size}x{self.image_size}, {self.num_demos} scripted demos rendered every {self.stride} steps)"
         else:
             what = f"{self.task} ({self.num_demos} scripted demos)"
         size = f"hidden {self.hidden}, depth {self.depth}, H={self.horizon}, K={self.num_steps}"
@@ -151,15 +184,22 @@ class PretrainConfig:
 
 
 class NoisyExpertPolicy(TensorDictModuleBase):
-    """Executes the operator's action plus Gaussian noise; records the clean one as ``"expert_action"``."""
+    """Executes the operator's action plus Gaussian noise; records the clean one as ``"expert_action"``.
 
-    def __init__(self, operator: Operator, *, noise_std: float, generator: torch.Generator | None = None):
+    The operator reads ``"privileged_state"`` where the env gives it (a scripted teacher of a
+    camera env), else ``"observation"``. With ``render_every``, it writes ``"render"``: True
+    where the next observation's step count is a multiple of ``render_every`` (a camera env
+    renders only there).
+    """
+
+    def __init__(self, operator: Operator, *, noise_std: float, generator: torch.Generator | None = None, render_every: int | None = None):
         super().__init__()
         self.operator = operator
         self.noise_std = noise_std
         self.generator = generator
+        self.render_every = render_every
         self.in_keys = [keys.OBS]
-        self.out_keys = [keys.ACTION, keys.EXPERT_ACTION]
+        self.out_keys = [keys.ACTION, keys.EXPERT_ACTION] + ([keys.RENDER] if render_every else [])
 
     def reset_state(self) -> None:
         """Episode-boundary hook of the adaptation loop; the operator is reset per env on ``step_count == 0``."""
@@ -169,49 +209,57 @@ class NoisyExpertPolicy(TensorDictModuleBase):
             started = td.get(keys.STEP_COUNT).reshape(td.batch_size[0]) == 0
             if started.any():
                 self.operator.reset(started)
-        expert = self.operator.act(td.get(keys.OBS))
+        expert = self.operator.act(td.get(keys.PRIVILEGED) if keys.PRIVILEGED in td.keys() else td.get(keys.OBS))
         noise = torch.randn(expert.shape, generator=self.generator) * self.noise_std
         td.set(keys.EXPERT_ACTION, expert)
         td.set(keys.ACTION, (expert + noise).clamp(-1.0, 1.0))
+        if self.render_every and keys.STEP_COUNT in td.keys():  # without a step count the env renders every step
+            td.set(keys.RENDER, (td.get(keys.STEP_COUNT) + 1) % self.render_every == 0)
         return td
 
 
 @torch.no_grad()
-def collect_demos(operator: Operator, env, *, max_steps: int, noise_std: float, seed: int) -> TensorDictBase:
-    """One episode per env of a batched env, ``[B, T]``; only each env's first episode is meaningful."""
+def collect_demos(operator: Operator, env, *, max_steps: int, noise_std: float, seed: int, render_every: int | None = None) -> TensorDictBase:
+    """One episode per env of a batched env, ``[B, T]``; only each env's first episode is meaningful
+    (``render_every``: see :class:`NoisyExpertPolicy`)."""
     env.set_seed(seed)
-    policy = NoisyExpertPolicy(operator, noise_std=noise_std, generator=torch.Generator().manual_seed(seed))
+    policy = NoisyExpertPolicy(operator, noise_std=noise_std, generator=torch.Generator().manual_seed(seed), render_every=render_every)
     return env.rollout(max_steps, policy, break_when_any_done=False)
 
 
-def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "executed", gamma: float = 0.99) -> TensorDict:
+def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "executed", gamma: float = 0.99, stride: int = 1) -> TensorDict:
     """``(observation, chunk)`` pairs from the first episode of each env, if it succeeded.
 
     ``labels`` picks the chunk: the ``"executed"`` actions or the clean ``"expert"`` ones.
     Each pair also carries what a world-action model predicts: ``"future_observation"``, the
     observation ``horizon`` steps later (the episode's last one where it ends sooner), and
-    ``"value"``, ``gamma ** (steps from the chunk's start to the success)``.
+    ``"value"``, ``gamma ** (steps from the chunk's start to the success)``. A chunk starts
+    every ``stride`` steps (where a camera env rendered). An observation TensorDict (a camera
+    env's) gets no ``"future_observation"``: the observation ``horizon`` steps on may not be rendered.
     """
     obs, chunks, future, value = [], [], [], []
     seen: set[int] = set()
     source = rollout.get(keys.ACTION if labels == "executed" else keys.EXPERT_ACTION)
+    vector = isinstance(rollout.get(keys.OBS), torch.Tensor)
     for b, start, stop, success in episode_segments(rollout):
         if b in seen:
             continue
         seen.add(b)
         if not success or stop - start < horizon:
             continue
-        t = torch.arange(start, stop - horizon + 1)
+        t = torch.arange(start, stop - horizon + 1, stride)
         obs.append(rollout.get(keys.OBS)[b, t])
         chunks.append(source[b, t[:, None] + torch.arange(horizon)])
-        future.append(rollout.get((keys.NEXT, keys.OBS))[b, (t + horizon - 1).clamp(max=stop - 1)])
+        if vector:
+            future.append(rollout.get((keys.NEXT, keys.OBS))[b, (t + horizon - 1).clamp(max=stop - 1)])
         value.append(gamma ** (stop - t).to(torch.float32))
     if not obs:
         raise RuntimeError("no successful demonstration: lower action_noise or raise max_episode_steps")
     obs_t = torch.cat(obs)
-    return TensorDict(
-        {keys.OBS: obs_t, keys.EXPERT_CHUNK: torch.cat(chunks), keys.FUTURE_OBS: torch.cat(future), keys.VALUE: torch.cat(value)}, batch_size=[obs_t.shape[0]]
-    )
+    data = {keys.OBS: obs_t, keys.EXPERT_CHUNK: torch.cat(chunks), keys.VALUE: torch.cat(value)}
+    if vector:
+        data[keys.FUTURE_OBS] = torch.cat(future)
+    return TensorDict(data, batch_size=[obs_t.shape[0]])
 
 
 def train_flow_matching(
@@ -244,12 +292,14 @@ def train_flow_matching(
 
 def task_demo_chunks(cfg: PretrainConfig, task: str, num_demos: int) -> TensorDict:
     """:func:`demo_chunks` of ``num_demos`` noisy scripted demos of ``task`` under ``cfg``'s settings."""
-    env = make_env(task, num_envs=num_demos, max_episode_steps=cfg.max_episode_steps)
-    rollout = collect_demos(scripted_expert(task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed)
+    pixels = {"cameras": tuple(cfg.cameras.split(",")), "image_size": cfg.image_size} if cfg.cameras else {}
+    env = make_env(task, num_envs=num_demos, max_episode_steps=cfg.max_episode_steps, **pixels)
+    stride = cfg.stride if cfg.cameras else None
+    rollout = collect_demos(scripted_expert(task), env, max_steps=cfg.max_episode_steps, noise_std=cfg.action_noise, seed=cfg.seed, render_every=stride)
     env.close()
     del env
     gc.collect()  # a closed batch of MetaWorld envs sits in reference cycles until collected (one per task of a generalist)
-    return demo_chunks(rollout, cfg.horizon, labels=cfg.labels)
+    return demo_chunks(rollout, cfg.horizon, labels=cfg.labels, stride=stride or 1)
 
 
 def generalist_demo_chunks(cfg: PretrainConfig) -> tuple[TensorDict, torch.Tensor]:
@@ -283,8 +333,14 @@ def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type | 
         data, weights = generalist_demo_chunks(cfg)
     else:
         data, weights = task_demo_chunks(cfg, cfg.task, cfg.num_demos), None
-    policy = family.build(obs_dim=data.get(keys.OBS).shape[-1], action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
-    policy.obs_norm.fit(data.get(keys.OBS))
+    sizes = dict(action_dim=data.get(keys.EXPERT_CHUNK).shape[-1], horizon=cfg.horizon, num_steps=cfg.num_steps, hidden=cfg.hidden, depth=cfg.depth)
+    if cfg.cameras:
+        state = data.get((keys.OBS, keys.STATE))
+        policy = family.build(state_dim=state.shape[-1], cameras=cfg.cameras, image_size=cfg.image_size, **sizes)
+        policy.state_norm.fit(state)
+    else:
+        policy = family.build(obs_dim=data.get(keys.OBS).shape[-1], **sizes)
+        policy.obs_norm.fit(data.get(keys.OBS))
     train_flow_matching(policy, data, steps=cfg.steps, batch_size=cfg.batch_size, lr=cfg.lr, seed=cfg.seed, progress=progress, weights=weights)
     return policy.freeze()
 

@@ -1,4 +1,4 @@
-"""Base policies: the contract, the three families by name (``--base.family``), and steering."""
+"""Base policies: the contract, the families by name (``--base.family``), and steering."""
 from __future__ import annotations
 
 import importlib
@@ -29,6 +29,7 @@ FAMILIES = {
     "flow_matching": "fdtorchrl.policies.flow_matching:FlowMatchingPolicy",
     "ddim": "fdtorchrl.policies.diffusion:DDIMPolicy",
     "wam": "fdtorchrl.policies.world_action:WorldActionModel",
+    "pixel_flow_matching": "fdtorchrl.policies.pixels:PixelFlowMatchingPolicy",
 }
 
 
