@@ -187,3 +187,24 @@ def test_demo_chunks_of_a_camera_rollout_start_only_where_it_rendered():
     assert data.get((keys.OBS, keys.STATE))[:, 0].tolist() == [0.0, 4.0]  # starts 0 and 4; 8 has no full chunk
     assert data.get(keys.EXPERT_CHUNK)[1, :, 0].tolist() == [4.0, 5.0, 6.0, 7.0]
     assert keys.FUTURE_OBS not in data.keys()
+
+
+def test_a_tiny_pixel_base_pretrains_on_the_camera_env_and_is_cached(tmp_path, monkeypatch):
+    pytest.importorskip("metaworld")
+    from fdtorchrl.envs import cameras
+    from fdtorchrl.pretrain import cache_path, load_or_pretrain
+
+    renders = []
+    close = cameras.RenderCameras.close
+    monkeypatch.setattr(cameras.RenderCameras, "close", lambda self: renders.append(self.renders.copy()) or close(self))
+    cfg = PretrainConfig(task="drawer-close-v3", num_demos=2, max_episode_steps=150, train_steps=3, batch_size=8, hidden=16, depth=1,
+                         cameras="corner", image_size=16, family="pixel_flow_matching")
+    base = load_or_pretrain(cfg, cache_dir=tmp_path, progress=False)
+    assert [p.name for p in tmp_path.iterdir()] == [cache_path(cfg, tmp_path).name] == [f"base-pixel_flow_matching-drawer-close-v3-{cfg.digest()}.pt"]
+    assert isinstance(base, PixelFlowMatchingPolicy) and base.config.state_dim == 4 and base.cameras == ("corner",)
+    assert (base.state_norm.std != 1).all()  # fit on the demos' proprioception
+    # one render at the reset, then one per chunk of 4 steps: never every step
+    steps = 150
+    assert renders and (renders[0] <= 1 + steps // 4 + 1).all() and (renders[0] >= 2).all()
+    again = load_or_pretrain(cfg, cache_dir=tmp_path, progress=False)
+    assert again.fingerprint() == base.fingerprint()
