@@ -213,9 +213,11 @@ def lift_config(**fields) -> ExperimentConfig:
 
 def task_env(cfg: ExperimentConfig, task: str | None = None) -> TaskEnv:
     """The env factory of ``task`` (default ``cfg.task``), conditioned as ``cfg``'s base expects
-    (a generalist base: the task's one-hot appended to ``"observation"``)."""
+    (a generalist base: the task's one-hot appended to ``"observation"``), with the cameras of a
+    pixel base (``--base.cameras corner``: images plus proprioception, :mod:`fdtorchrl.envs.cameras`)."""
     cfg = cfg if task is None else dataclasses.replace(cfg, task=task, base=dataclasses.replace(cfg.base, task=task))
-    return TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps, conditioning=cfg.base_conditioning())
+    cameras = tuple(c.strip() for c in cfg.base.cameras.split(",")) if cfg.base.cameras else ()  # a pixel base: the env renders its cameras
+    return TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps, conditioning=cfg.base_conditioning(), cameras=cameras, image_size=cfg.base.image_size)
 
 
 def make_logger(cfg: ExperimentConfig, run_dir: Path):

@@ -189,3 +189,17 @@ def test_an_env_whose_images_do_not_match_its_specs_is_refused_before_anything_i
     with pytest.raises(ValueError, match=r"images\.top.*HWC"):
         Session.create(cfg, base=camera_base(), env_fn=HWCCameraEnv, operator=PrivilegedGoalOperator())
     assert not Path(cfg.run_dir).exists()
+
+
+def test_a_metaworld_camera_session_runs_from_its_config(tmp_path):
+    """``--base.family pixel_flow_matching --base.cameras corner``: the pixel env, the pixel base pretrained on its demos, FlowDAgger on the base's features."""
+    from fdtorchrl.pretrain import PretrainConfig
+
+    base = PretrainConfig(task="hammer-v3", family="pixel_flow_matching", cameras="corner", image_size=32, num_demos=2, train_steps=10, hidden=32, depth=1, batch_size=16)
+    cfg = ExperimentConfig(task="hammer-v3", episodes=2, eval_every=2, eval_episodes=1, max_episode_steps=30, gate="random", random_takeover=(2, 8), takeover_steps=10,
+                           base=base, algo={"updates_per_episode": 3, "batch_size": 8, "successful_only": False, "hidden": 16, "max_recon_error": 1.0},
+                           run_dir=str(tmp_path / "run"), cache_dir=str(tmp_path / "cache"), progress=False, logger="", eval_in_background=False)
+    metrics = Session.create(cfg).run()
+    assert metrics["totals"]["updates"] == 6 and metrics["totals"]["kept"] > 0
+    rows, _ = load_corrections(cfg.run_dir)
+    assert rows.get((keys.OBS, keys.IMAGES, "corner")).shape[1:] == (3, 32, 32) and rows.get((keys.OBS, keys.STATE)).shape[1:] == (4,)

@@ -118,7 +118,7 @@ class RenderCameras(Transform):
 
     # -- state that never travels -------------------------------------------------------------
     def __getstate__(self):
-        state = self.__dict__.copy()
+        state = super().__getstate__()  # TorchRL's: the container as itself, not its weak reference
         state.update(_tasks=None, _renderers=None, _frames={})
         return state
 
