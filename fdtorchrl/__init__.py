@@ -14,7 +14,11 @@ The subpackages (``fdtorchrl.policies``, ``.inversion``, ``.data``, ``.operators
 from __future__ import annotations
 
 import importlib
+import os
 from typing import TYPE_CHECKING, Any
+
+if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):  # headless: MuJoCo reads it at its first import
+    os.environ["MUJOCO_GL"] = "egl"  # Mesa's EGL renders the task envs' cameras offscreen (fdtorchrl.envs.cameras)
 
 from fdtorchrl import keys
 

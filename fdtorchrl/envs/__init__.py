@@ -1,15 +1,10 @@
 """Environments by task name: MetaWorld v3 tasks (``"assembly-v3"``, ...) and robosuite's ``"Lift"``."""
 from __future__ import annotations
 
-import os
+from torchrl.envs import TransformedEnv
 
-if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):  # headless: MuJoCo reads it at its first import (MetaWorld's)
-    os.environ["MUJOCO_GL"] = "egl"  # Mesa's EGL renders the cameras offscreen (fdtorchrl.envs.cameras)
-
-from torchrl.envs import TransformedEnv  # noqa: E402
-
-from fdtorchrl import keys  # noqa: E402
-from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS  # noqa: E402
+from fdtorchrl import keys
+from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
 
 __all__ = ["ROBOSUITE_TASKS", "NoiseSpaceGym", "NoiseToChunk", "TaskEnv", "make_env", "make_noise_space_env", "task_names"]
 
