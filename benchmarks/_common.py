@@ -154,3 +154,15 @@ class ZeroNoise(torch.nn.Module):
         obs = td.get(keys.OBS)
         td.set(keys.NOISE, obs.new_zeros(*obs.shape[:-1], *self.noise_shape))
         return td
+
+
+# The pixel base of each task (camera "corner" at 64x64, plus proprioception), chosen so the frozen base leaves
+# room to adapt (issue 28: SR 0.15-0.85 over 25 evaluation episodes); see benchmarks/results/pixels.md.
+PIXEL_BASES: dict[str, dict] = {}
+
+
+def pixel_base(task: str, *, cameras: str = "corner", image_size: int = 64):
+    """The image-conditioned base every pixel benchmark uses on ``task`` (:data:`PIXEL_BASES`' settings)."""
+    from fdtorchrl.pretrain import PretrainConfig
+
+    return PretrainConfig(task=task, family="pixel_flow_matching", cameras=cameras, image_size=image_size, **PIXEL_BASES.get(task, {}))
