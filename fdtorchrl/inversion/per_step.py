@@ -8,7 +8,9 @@ constant of ``v`` in ``x``). For a sampler with step coefficients
 ``g_k(x) = (x_{k+1} - gain_k v(x, t_k)) / scale_k``, contracting when
 ``|gain_k / scale_k| * L < 1``. Two solvers of that equation:
 
-* :func:`fixed_point`: Picard iteration ``x <- g_k(x)`` (the paper's default, M = 5).
+* :func:`fixed_point`: Picard iteration ``x <- g_k(x)``: by default until the residual is at most
+  :data:`DEFAULT_TOL` (at most :data:`DEFAULT_MAX_ITERS` iterations per step), or a fixed M
+  iterations when ``num_iters`` is given alone (the paper's M = 5).
 * :func:`anderson`: Anderson acceleration of the same map, started from a
   free linear extrapolation of the already-solved steps; for a smooth field it
   reaches a given residual in far fewer velocity evaluations (on our bases,
@@ -28,6 +30,17 @@ from fdtorchrl.inversion.common import InversionResult, check_invertible, revers
 from fdtorchrl.policies.base import GenerativePolicy
 
 StepMap = Callable[[torch.Tensor, "torch.Tensor | None"], torch.Tensor]
+
+#: :func:`fixed_point`'s default stop: a step's residual ``max|g(x) - x|`` at most this (a few float32
+#: ulps of a unit-scale chunk), so a coarse grid (4 Euler or 7 DDIM steps) iterates until it converges
+#: instead of stopping at a fixed 5 (noise MSE 1e-9 there); a 10-step flow-matching base meets it in
+#: 3 iterations per step (today's M = 5 result to 2e-7).
+DEFAULT_TOL = 1e-6
+#: the most iterations per step under the default tolerance
+DEFAULT_MAX_ITERS = 50
+#: a chunk whose residual grows past this multiple of its first one stops iterating (a step that does
+#: not contract, dt * L >= 1, only grows further; it is flagged not converged)
+DIVERGED = 1e3
 
 
 @torch.no_grad()
@@ -91,7 +104,8 @@ def _picard(g: StepMap, x0: torch.Tensor, stats: _StepStats, *, max_iters: int, 
             best[idx[better]], best_r[idx[better]] = gx[better], r[better]
         x = gx
         if tol is not None:
-            finished, rows, keep = _finish(out, rows, r <= tol, gx)
+            stop = (r <= tol) | ~torch.isfinite(r) | (r > DIVERGED * stats.first[slice(None) if rows is None else rows])
+            finished, rows, keep = _finish(out, rows, stop, gx)
             if finished:
                 return out
             if keep is not None:
@@ -204,19 +218,25 @@ def fixed_point(
     cond: torch.Tensor,
     actions: torch.Tensor,
     *,
-    num_iters: int = 5,
-    tol: float | None = None,
+    num_iters: int | None = None,
+    tol: float | None | str = "auto",
     warm_start: int = 0,
     upto: int | None = None,
     safeguard: bool = False,
 ) -> InversionResult:
     """Per-step fixed-point inversion (paper eq. 3), the default.
 
-    For ``k = K-1 .. 0`` iterate ``x_k <- x_{k+1} - dt v(x_k, t_k)`` from ``x_k = x_{k+1}``.
+    For ``k = K-1 .. 0`` iterate ``x_k <- x_{k+1} - dt v(x_k, t_k)`` from ``x_k = x_{k+1}``,
+    by default until the step's residual is at most :data:`DEFAULT_TOL` (at most
+    :data:`DEFAULT_MAX_ITERS` iterations; a chunk whose residual grows :data:`DIVERGED`-fold
+    stops early). ``result.nfe`` counts the iterations spent, ``result.converged`` flags the
+    chunks whose every step met the tolerance.
 
     Args:
-        num_iters: iterations M per step (the most, when ``tol`` is given).
-        tol: stop a chunk's step once its residual ``max|g(x) - x|`` is at most ``tol``.
+        num_iters: iterations M per step: exactly M when given without ``tol`` (``num_iters=5``:
+            the paper's fixed M = 5), the most when a tolerance applies (``None``: :data:`DEFAULT_MAX_ITERS`).
+        tol: stop a chunk's step once its residual ``max|g(x) - x|`` is at most ``tol``; ``"auto"``:
+            :data:`DEFAULT_TOL` unless ``num_iters`` is given, ``None``: no tolerance (fixed M).
         warm_start: start each step from a polynomial extrapolation of this order (1-3) of the
             solved steps instead of ``x_{k+1}`` (0, the paper's start).
         upto: invert only the first ``upto`` steps; ``actions`` is then the state ``x_upto``
@@ -226,6 +246,11 @@ def fixed_point(
             its first, one-step-lag-like update instead of diverging. Where the map contracts
             the residuals fall and the result is the unguarded one.
     """
+    if isinstance(tol, str):
+        if tol != "auto":
+            raise ValueError(f"tol must be a float > 0, None or 'auto', got {tol!r}")
+        tol = DEFAULT_TOL if num_iters is None else None
+    num_iters = DEFAULT_MAX_ITERS if num_iters is None else num_iters
     _check_iters(num_iters, tol)
     _check_warm(warm_start)
     return _solve_steps(
