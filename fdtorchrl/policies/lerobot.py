@@ -7,15 +7,34 @@ pipelines holding the normalisation statistics); hubs are not needed. Needs the
 
 What is converted (LeRobot -> the :class:`~fdtorchrl.policies.base.GenerativePolicy` contract):
 
-* **Observation.** The adapter acts on a flat vector: the policy's input features in
-  ``config.input_features`` order (state, environment state, images flattened C x H x W in
-  [0, 1]), and with ``n_obs_steps > 1`` that many frames of them, oldest first (the
-  history LeRobot's observation queues would hold; e.g. TorchRL's ``CatFrames``).
-  Language tokens of a fixed instruction are given once (``language_tokens``), or the
-  instruction (``task``) when the preprocessor tokenises it. LeRobot's preprocessor
-  (normalisation) and postprocessor (unnormalisation) run inside the adapter, so the base
-  acts on raw observations and returns raw actions; the sampler state lives in the
-  normalised space, where inversion happens.
+* **Observation.** The contract's observation TensorDict (:mod:`fdtorchrl.observations`), batch
+  ``[B]``: every entry of ``config.input_features`` under its name with ``observation.`` dropped
+  and dots as nesting (``("state")``, ``("environment_state")``, ``("images", camera)`` uint8
+  ``[B, 3, H, W]``, converted here to LeRobot's float ``[0, 1]``), and ``("task")``, one
+  instruction per sample, for a policy whose preprocessor tokenises it (π0, π0.5, SmolVLA with
+  their LeRobot processors). With ``n_obs_steps > 1`` (diffusion) every entry carries that many
+  frames, oldest first, after the batch dim (``[B, T, ...]``: the history LeRobot's queues would
+  hold, e.g. TorchRL's ``CatFrames`` with ``dim=-4`` for images); :attr:`observation_spec` says
+  all of it. LeRobot's preprocessor (task tokenizer, device step, normalisation) and
+  postprocessor (unnormalisation) run inside the adapter, so the base acts on raw observations
+  and returns raw actions; the sampler state lives in the normalised space, where inversion
+  happens. Every entry is checked first (missing, dtype, shape, HWC images, NaN), each problem a
+  one-line ``ValueError`` naming the key.
+
+  The flat vector of the earlier adapters still works (backward compatibility): the input
+  features in ``config.input_features`` order (images flattened C x H x W in [0, 1]),
+  ``n_obs_steps`` frames of them, with a fixed instruction given once per adapter
+  (``language_tokens`` ``[L]``, or ``task`` for a preprocessor that tokenises it). π0.5 reads the
+  state only from its prompt (its preprocessor writes the discretised state into the tokens):
+  fixed ``language_tokens`` leave the state out, which the adapter warns about at construction.
+* **Device.** The adapter runs where its policy's weights are (``from_pretrained(path, device=...)``,
+  default: the checkpoint's ``config.device``, LeRobot's own choice when it is unavailable);
+  the preprocessor's device step is kept and sent there too. Returned chunks are on the device of
+  the sampler state.
+* **Features.** :meth:`~LeRobotPolicy.features` pools the prefix for the noise policy's default
+  encoder: a VLA's KV cache's last layer (keys and values, mean over the valid prefix tokens;
+  π0 appends its padded state, which is not in its prefix), the diffusion policy's global
+  conditioning as it is; :attr:`~LeRobotPolicy.feature_dim` is its width.
 * **Prefix once.** :meth:`encode` runs LeRobot's own input handling and prefix: the VLM's
   KV cache for a VLA (captured at the first ``denoise_step`` call of LeRobot's own
   ``predict_action_chunk``, which then stops), the global conditioning for the diffusion
@@ -40,16 +59,33 @@ What is converted (LeRobot -> the :class:`~fdtorchrl.policies.base.GenerativePol
 from __future__ import annotations
 
 import math
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 from unittest import mock
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
+from fdtorchrl import keys
 from fdtorchrl.policies.base import GenerativePolicy
 
 STATE, ENV_STATE, LANG_TOKENS, LANG_MASK = "observation.state", "observation.environment_state", "observation.language.tokens", "observation.language.attention_mask"
+PREFIX = "observation."
+
+
+def entry_key(feature: str) -> tuple[str, ...]:
+    """The observation dict's key of a LeRobot input feature: ``observation.images.top`` -> ``("images", "top")``."""
+    return tuple(feature.removeprefix(PREFIX).split("."))
+
+
+def _label(key: tuple[str, ...]) -> str:
+    return "observation[" + repr(key[0] if len(key) == 1 else key) + "]"
+
+
+def _finite(name: str, x: torch.Tensor) -> None:
+    if x.is_floating_point() and not bool(torch.isfinite(x).all()):
+        raise ValueError(f"{name} holds a NaN or inf; expected finite values")
 
 
 class _Prefix(Exception):
@@ -72,33 +108,46 @@ def _capture(module: torch.nn.Module, method: str):
 
 
 class LeRobotPolicy(GenerativePolicy):
-    """What the LeRobot adapters share: the flat observation layout, the processors, the prefix counter.
+    """What the LeRobot adapters share: the observation (dict or flat), the processors, the checks, the prefix counter.
 
     Args:
-        policy: a LeRobot ``PreTrainedPolicy`` (built from a config or ``from_pretrained``).
+        policy: a LeRobot ``PreTrainedPolicy`` (built from a config or ``from_pretrained``), on the
+            device the adapter runs on.
 
     Keyword Args:
-        preprocessor: LeRobot's policy preprocessor pipeline (normalisation); ``None``: inputs pass unchanged.
+        preprocessor: LeRobot's policy preprocessor pipeline (tokenizer, device, normalisation); ``None``: inputs pass unchanged.
         postprocessor: LeRobot's postprocessor pipeline (unnormalisation); ``None``: outputs pass unchanged.
-        language_tokens: ``[L]`` token ids of the instruction, for policies that read language.
+        language_tokens: ``[L]`` token ids of one fixed instruction, for policies that read language
+            (per-sample instructions: the observation's ``"task"`` through the preprocessor's tokenizer).
         language_mask: ``[L]`` attention mask of ``language_tokens`` (default: all ones).
-        task: the instruction, for a preprocessor that tokenises it.
+        task: one fixed instruction, for a preprocessor that tokenises it (used where the observation has no ``"task"``).
     """
 
     family = "lerobot"
+    #: the policy reads an instruction (the VLAs); the diffusion policy ignores an observation's ``"task"``
+    reads_language = True
 
     def __init__(self, policy, *, preprocessor=None, postprocessor=None, language_tokens: torch.Tensor | None = None, language_mask: torch.Tensor | None = None, task: str | None = None):
         super().__init__()
         self.policy = policy
         self.preprocessor, self.postprocessor, self.task = preprocessor, postprocessor, task
+        steps = [type(step).__name__ for step in getattr(preprocessor, "steps", [])]
+        #: the preprocessor builds the prompt from a task string (LeRobot's tokenizer step)
+        self.tokenizes = "TokenizerProcessorStep" in steps
         cfg = policy.config
         self.layout = [(key, tuple(f.shape)) for key, f in cfg.input_features.items()]
         self.frame_dim = sum(math.prod(shape) for _, shape in self.layout)
         self.n_obs_steps = int(getattr(cfg, "n_obs_steps", 1))
         self.action_dim = int(cfg.output_features["action"].shape[0])
         if language_tokens is not None:
-            tokens = torch.as_tensor(language_tokens, dtype=torch.long).reshape(-1)
-            mask = torch.ones_like(tokens, dtype=torch.bool) if language_mask is None else torch.as_tensor(language_mask, dtype=torch.bool).reshape(-1)
+            tokens = torch.as_tensor(language_tokens)
+            if tokens.ndim != 1 or tokens.is_floating_point():
+                raise ValueError(
+                    f"language_tokens has shape {list(tokens.shape)} and dtype {tokens.dtype}, expected integer token ids [L] of one instruction "
+                    f"(per-sample instructions: a 'task' string per sample in the observation dict, tokenised by the policy's preprocessor)"
+                )
+            tokens = tokens.long()
+            mask = torch.ones_like(tokens, dtype=torch.bool) if language_mask is None else torch.as_tensor(language_mask, dtype=torch.bool)
             if mask.shape != tokens.shape:
                 raise ValueError(f"language_mask has shape {tuple(mask.shape)}, expected {tuple(tokens.shape)} (one per token)")
             self.register_buffer("language_tokens", tokens)
@@ -106,19 +155,114 @@ class LeRobotPolicy(GenerativePolicy):
         else:
             self.language_tokens = self.language_mask = None
         self.prefix_passes = 0
+        self._feature_dim = None
 
     @property
     def obs_dim(self) -> int:
         """Size of the flat observation: ``n_obs_steps`` frames of the input features."""
         return self.n_obs_steps * self.frame_dim
 
-    def lerobot_batch(self, obs: torch.Tensor) -> dict:
-        """LeRobot's (preprocessed) batch for flat observations ``[B, obs_dim]``."""
+    @property
+    def needs_task(self) -> bool:
+        """The observation dict must carry a ``"task"`` per sample (a tokenising preprocessor, no fixed instruction)."""
+        return self.tokenizes and self.language_tokens is None and self.task is None
+
+    @property
+    def observation_spec(self):
+        """The (unbatched) observation dict this base reads, from ``config.input_features``:
+        images ``Bounded(0, 255, uint8)``, state vectors ``Unbounded`` float32 (each with a leading
+        ``n_obs_steps`` dim when it is above 1), and ``"task"`` (``NonTensor`` str) where :attr:`needs_task`."""
+        from torchrl.data import Bounded, Composite, NonTensor, Unbounded
+
+        time = (self.n_obs_steps,) if self.n_obs_steps > 1 else ()
+        spec = Composite()
+        for feature, shape in self.layout:
+            key, shape = entry_key(feature), (*time, *shape)
+            spec[key] = Bounded(0, 255, shape, dtype=torch.uint8) if key[0] == keys.IMAGES else Unbounded(shape, dtype=torch.float32)
+        if self.needs_task:
+            spec[keys.TASK] = NonTensor(shape=(), example_data="")
+        return spec
+
+    def batch_size(self, obs) -> int:
+        """The batch ``B`` of an observation (a ``[B]`` TensorDict or a ``[B, obs_dim]`` vector); anything else is refused."""
+        if isinstance(obs, TensorDictBase):
+            if obs.batch_dims != 1:
+                raise ValueError(f"observation has batch size {list(obs.batch_size)}, expected one batch dim [B]")
+            return obs.batch_size[0]
+        if not isinstance(obs, torch.Tensor):
+            raise ValueError(f"observation is a {type(obs).__module__}.{type(obs).__name__}, expected a torch TensorDict {self._spec_words()} or a tensor [B, {self.obs_dim}]")
         if obs.ndim != 2 or obs.shape[-1] != self.obs_dim:
             raise ValueError(
                 f"observation has shape {tuple(obs.shape)}, expected [B, {self.obs_dim}] ({self.n_obs_steps} frame(s) of {self.frame_dim}: "
-                + ", ".join(f"{k} {list(s)}" for k, s in self.layout) + ")"
+                + ", ".join(f"{k} {list(s)}" for k, s in self.layout) + f"), or a TensorDict {self._spec_words()}"
             )
+        return obs.shape[0]
+
+    def _spec_words(self) -> str:
+        time = [self.n_obs_steps] if self.n_obs_steps > 1 else []
+        parts = [f"{'.'.join(entry_key(k))}: {'uint8' if entry_key(k)[0] == keys.IMAGES else 'float32'} {[*time, *s]}" for k, s in self.layout]
+        return "{" + ", ".join(parts + (["task: str"] if self.needs_task else [])) + "}"
+
+    def _dict_batch(self, obs: TensorDictBase) -> dict:
+        """LeRobot's raw batch from the observation dict: every input feature checked, images as float [0, 1], the tasks as a list."""
+        n, time = obs.batch_size[0], (self.n_obs_steps,) if self.n_obs_steps > 1 else ()
+        batch = {}
+        for feature, shape in self.layout:
+            key, want = entry_key(feature), [*time, *shape]
+            name = _label(key)
+            x = obs.get(key, None)
+            if x is None:
+                present = sorted(".".join(k) if isinstance(k, tuple) else k for k in obs.keys(True, True))
+                raise ValueError(f"{name} is missing (the observation holds {present}), expected {'uint8' if key[0] == keys.IMAGES else 'float32'} {want} per sample")
+            if not isinstance(x, torch.Tensor):
+                raise ValueError(f"{name} is a {type(x).__name__}, expected a tensor {want} per sample")
+            got = list(x.shape[1:])
+            if key[0] == keys.IMAGES:
+                if len(got) == len(want) and got[-1] == 3 and got[-3] != 3 and got[-3:-1] == want[-2:]:
+                    raise ValueError(f"{name} has shape {got} (HWC), expected CHW {want}: permute it, e.g. with torchrl.envs.ToTensorImage")
+                if x.dtype != torch.uint8:
+                    raise ValueError(f"{name} has dtype {x.dtype}, expected uint8 in 0..255 (the adapter converts to LeRobot's float [0, 1])")
+            elif not x.is_floating_point():
+                raise ValueError(f"{name} has dtype {x.dtype}, expected float32")
+            if got != want:
+                raise ValueError(f"{name} has shape {got} per sample, expected {want}" + (f" ({self.n_obs_steps} frames, oldest first)" if time else ""))
+            _finite(name, x)
+            batch[feature] = x.float() / 255 if key[0] == keys.IMAGES else x.float()
+        task = obs.get(keys.TASK, None) if self.reads_language else None  # a policy without language leaves it
+        if task is not None:
+            tasks = task.tolist() if hasattr(task, "tolist") else task
+            if isinstance(tasks, str):
+                tasks = [tasks] * n
+            if not (isinstance(tasks, list) and len(tasks) == n and all(isinstance(t, str) for t in tasks)):
+                raise ValueError(f"observation['task'] is {type(task).__name__} {tasks!r:.80}, expected one str per sample ({n})")
+            if not self.tokenizes:
+                raise ValueError("observation['task'] is given but this adapter's preprocessor has no tokenizer step: pass LeRobot's preprocessor (e.g. make_pre_post_processors), or language_tokens for one fixed instruction")
+            batch["task"] = tasks
+        elif self.needs_task:
+            raise ValueError(f"observation['task'] is missing, expected one instruction (str) per sample: the preprocessor tokenises it")
+        return batch
+
+    def lerobot_batch(self, obs) -> dict:
+        """LeRobot's (preprocessed) batch for an observation dict ``[B]`` or flat observations ``[B, obs_dim]``."""
+        n = self.batch_size(obs)
+        if isinstance(obs, TensorDictBase):
+            batch = self._dict_batch(obs)
+        else:
+            _finite("observation", obs)
+            batch = self._flat_batch(obs)
+        if self.language_tokens is not None:
+            batch[LANG_TOKENS] = self.language_tokens.expand(n, -1)
+            batch[LANG_MASK] = self.language_mask.expand(n, -1)
+        if self.task is not None and "task" not in batch:
+            batch["task"] = [self.task] * n
+        if self.tokenizes and "task" not in batch and self.language_tokens is None:
+            raise ValueError("this policy's preprocessor tokenises a task: give the observation as a TensorDict with a 'task' per sample, or pass task=... (one instruction)")
+        device = self.device
+        batch = {k: v.to(device) if isinstance(v, torch.Tensor) else v for k, v in batch.items()}
+        return self.preprocessor(batch) if self.preprocessor is not None else batch
+
+    def _flat_batch(self, obs: torch.Tensor) -> dict:
+        """The raw batch of flat observations ``[B, obs_dim]`` (the earlier adapters' layout)."""
         n = obs.shape[0]
         frames = obs.float().reshape(n, self.n_obs_steps, self.frame_dim)
         batch, start = {}, 0
@@ -127,12 +271,43 @@ class LeRobotPolicy(GenerativePolicy):
             x = frames[..., start : start + size].reshape(n, self.n_obs_steps, *shape)
             batch[key] = x if self.n_obs_steps > 1 else x[:, 0]
             start += size
-        if self.language_tokens is not None:
-            batch[LANG_TOKENS] = self.language_tokens.expand(n, -1)
-            batch[LANG_MASK] = self.language_mask.expand(n, -1)
-        if self.task is not None:
-            batch["task"] = [self.task] * n
-        return self.preprocessor(batch) if self.preprocessor is not None else batch
+        return batch
+
+    def check_noise(self, noise: torch.Tensor, batch_shape) -> None:
+        """Noise of shape ``[B, *noise_shape]``, float32 (LeRobot's models run in float32), finite."""
+        if not isinstance(noise, torch.Tensor):
+            raise ValueError(f"noise is a {type(noise).__name__}, expected a float32 tensor {(*batch_shape, *self.noise_shape)}")
+        super().check_noise(noise, batch_shape)
+        if noise.dtype != torch.float32:
+            raise ValueError(f"noise has dtype {noise.dtype}, expected torch.float32 (LeRobot's models and the step sizes are float32)")
+        _finite("noise", noise)
+
+    def check_chunks(self, cond, chunks: torch.Tensor) -> None:
+        """Raw expert chunks to invert: ``[N, *action_shape]`` with ``N`` the conditioning's batch, float, finite."""
+        n = cond.batch_size[0] if isinstance(cond, TensorDictBase) else cond.shape[0]
+        if not isinstance(chunks, torch.Tensor) or not chunks.is_floating_point():
+            raise ValueError(f"chunks are {chunks.dtype if isinstance(chunks, torch.Tensor) else type(chunks).__name__}, expected float chunks [{n}, {self.action_shape[0]}, {self.action_shape[1]}]")
+        if tuple(chunks.shape) != (n, *self.action_shape):
+            raise ValueError(f"chunks have shape {tuple(chunks.shape)}, expected {(n, *self.action_shape)} (the conditioning's batch, then the action chunk; nothing is broadcast)")
+        _finite("chunks", chunks)
+
+    def sample(self, obs, noise: torch.Tensor) -> torch.Tensor:
+        """The raw action chunk ``[B, *action_shape]`` that ``noise`` produces at ``obs`` (a dict or flat); deterministic."""
+        self.check_noise(noise, (self.batch_size(obs),))
+        cond = self.encode(obs)
+        return self.decode(self.sample_from_cond(cond, noise), cond)
+
+    @property
+    def feature_dim(self) -> int:
+        """Width of :meth:`features` (found once from a zero observation; not counted in :attr:`prefix_passes`)."""
+        if self._feature_dim is None:
+            obs = self.observation_spec.zero().unsqueeze(0)
+            if self.needs_task:
+                obs.set_non_tensor(keys.TASK, "")
+            passes = self.prefix_passes
+            self._feature_dim = int(self.features(self.encode(obs)).shape[-1])
+            self.prefix_passes = passes
+        return self._feature_dim
 
     def normalize_actions(self, chunks: torch.Tensor) -> torch.Tensor:
         """Raw env actions ``[N, H, A]`` in the model's normalised action space (the preprocessor's normaliser steps)."""
@@ -148,7 +323,8 @@ class LeRobotPolicy(GenerativePolicy):
         return transition[TransitionKey.ACTION]
 
     def unnormalize_actions(self, chunks: torch.Tensor) -> torch.Tensor:
-        return chunks if self.postprocessor is None else self.postprocessor(chunks)
+        """Model-space chunks in the env's units (the postprocessor), on the device they came from (LeRobot's ends on the CPU)."""
+        return chunks if self.postprocessor is None else self.postprocessor(chunks).to(chunks.device)
 
     def fingerprint(self) -> str:
         """The weights' hash (:meth:`GenerativePolicy.fingerprint`) and the processors' statistics."""
@@ -163,10 +339,10 @@ class LeRobotPolicy(GenerativePolicy):
         return h.hexdigest()[:16]
 
     @torch.no_grad()
-    def reference_sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    def reference_sample(self, obs, noise: torch.Tensor) -> torch.Tensor:
         """LeRobot's own ``predict_action_chunk(batch, noise=...)`` (unnormalised): what :meth:`sample` must equal."""
         self.policy.reset()
-        out = self.policy.predict_action_chunk(self.lerobot_batch(obs), noise=noise.float())
+        out = self.policy.predict_action_chunk(self.lerobot_batch(obs), noise=noise.float().to(self.device))
         self.policy.reset()
         return self.unnormalize_actions(out)
 
@@ -194,6 +370,14 @@ class LeRobotFlowPolicy(LeRobotPolicy):
         self.noise_shape = (int(cfg.chunk_size), int(cfg.max_action_dim))
         self.num_steps = int(cfg.num_steps if name == "smolvla" else cfg.num_inference_steps)
         self._sliding = None
+        if name == "pi05" and self.language_tokens is not None and not getattr(cfg, "use_proprioceptive_memory", False):
+            warnings.warn(
+                "pi05 reads the state only from its prompt (LeRobot's preprocessor writes the discretised state into the tokens); "
+                "fixed language_tokens leave the state out, so its chunks ignore observation.state: give a 'task' per sample "
+                "with LeRobot's pi05 preprocessor instead",
+                UserWarning,
+                stacklevel=2,
+            )
 
     @property
     def action_shape(self) -> tuple[int, int]:
@@ -212,13 +396,14 @@ class LeRobotFlowPolicy(LeRobotPolicy):
         return mask
 
     @torch.no_grad()
-    def encode(self, obs: torch.Tensor) -> TensorDict:
+    def encode(self, obs) -> TensorDict:
+        """The prefix of ``obs`` (an observation dict ``[B]`` or flat ``[B, obs_dim]``), by LeRobot's own ``predict_action_chunk``."""
+        n = self.batch_size(obs)
         batch = self.lerobot_batch(obs)
-        n = obs.shape[0]
         self.policy.reset()
         try:
             with _capture(self.policy.model, "denoise_step"):
-                self.policy.predict_action_chunk(batch, noise=torch.zeros(n, *self.noise_shape))
+                self.policy.predict_action_chunk(batch, noise=torch.zeros(n, *self.noise_shape, device=self.device))
         except _Prefix as got:
             kw = got.kwargs
         else:
@@ -240,20 +425,31 @@ class LeRobotFlowPolicy(LeRobotPolicy):
 
         n = x.shape[0]
         cache = DynamicCache(tuple((cond[f"k{i}"], cond[f"v{i}"], sw) for i, sw in enumerate(self._sliding)))
-        timestep = (1.0 - torch.as_tensor(t, dtype=torch.float64)).to(torch.float32).expand(n)
+        timestep = (1.0 - torch.as_tensor(t, dtype=torch.float64, device=x.device)).to(torch.float32).expand(n)
         kwargs = dict(prefix_pad_masks=cond["prefix_pad_masks"], past_key_values=cache, x_t=x.float(), timestep=timestep)
         if "state" in cond.keys():
             kwargs["state"] = cond["state"]
         return -self.policy.model.denoise_step(**kwargs).to(x.dtype)
 
+    def features(self, cond: TensorDict) -> torch.Tensor:
+        """``[B, F]``: the KV cache's last layer, keys and values averaged over the valid prefix tokens
+        (π0: its padded state appended, the state being outside its prefix)."""
+        last = len(self._sliding) - 1
+        k, v = cond[f"k{last}"], cond[f"v{last}"]  # [B, heads, L, head_dim]
+        mask = cond["prefix_pad_masks"][:, None, : k.shape[2], None].to(k.dtype)
+        pooled = torch.cat([(k * mask).sum(2), (v * mask).sum(2)], -1) / mask.sum(2).clamp_min(1)
+        parts = [pooled.flatten(1)] + ([cond["state"].to(k.dtype)] if "state" in cond.keys() else [])
+        return torch.cat(parts, -1).detach()
+
     def reference_noise(self, cond: TensorDict) -> torch.Tensor:
-        return torch.zeros(cond.batch_size[0], *self.noise_shape)
+        return torch.zeros(cond.batch_size[0], *self.noise_shape, device=cond.device)
 
     def decode(self, x: torch.Tensor, cond) -> torch.Tensor:
         return self.unnormalize_actions(x[..., : self.action_dim])
 
     def inversion_target(self, cond: TensorDict, chunks: torch.Tensor) -> torch.Tensor:
         """The base's own final state at the reference noise, with its live dims set to the normalised ``chunks``."""
+        self.check_chunks(cond, chunks)
         x = self.sample_from_cond(cond, self.reference_noise(cond)).clone()
         x[..., : self.action_dim] = self.normalize_actions(chunks).to(x.dtype)
         return x
@@ -269,8 +465,12 @@ class LeRobotDiffusionPolicy(LeRobotPolicy):
     """
 
     family = "lerobot_diffusion"
+    reads_language = False
 
     def __init__(self, policy, *, clip_sample: str = "refuse", **kwargs):
+        name = getattr(policy, "name", type(policy).__name__)
+        if name != "diffusion":
+            raise ValueError(f"LeRobotDiffusionPolicy adapts LeRobot's 'diffusion' policy, got a {name!r} policy" + (" (pi0, pi05, smolvla: LeRobotFlowPolicy)" if name in ("pi0", "pi05", "smolvla") else ""))
         cfg = policy.config
         if cfg.noise_scheduler_type != "DDIM":
             raise ValueError(
@@ -310,15 +510,21 @@ class LeRobotDiffusionPolicy(LeRobotPolicy):
     def step_coefficients(self, dtype: torch.dtype = torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
         return self._scale.to(dtype), self._gain.to(dtype)
 
-    @torch.no_grad()
-    def encode(self, obs: torch.Tensor) -> torch.Tensor:
+    def _history(self, obs) -> dict:
         batch = self.lerobot_batch(obs)
         if self.n_obs_steps == 1:  # LeRobot stacks the history itself from its queues; offline batches carry it
             batch = {k: v.unsqueeze(1) if k in (STATE, ENV_STATE) else v for k, v in batch.items()}
+        return batch
+
+    @torch.no_grad()
+    def encode(self, obs) -> torch.Tensor:
+        """The global conditioning of ``obs`` (an observation dict ``[B]`` or flat ``[B, obs_dim]``), by LeRobot's own ``predict_action_chunk``."""
+        n = self.batch_size(obs)
+        batch = self._history(obs)
         self.policy.reset()
         try:
             with _capture(self.policy.diffusion, "conditional_sample"):
-                self.policy.predict_action_chunk(batch, noise=torch.zeros(obs.shape[0], *self.noise_shape))
+                self.policy.predict_action_chunk(batch, noise=torch.zeros(n, *self.noise_shape, device=self.device))
         except _Prefix as got:
             cond = got.kwargs["global_cond"]
         else:
@@ -333,28 +539,33 @@ class LeRobotDiffusionPolicy(LeRobotPolicy):
         steps = self.timesteps[k].expand(x.shape[0])
         return self.policy.diffusion.unet(x.float(), steps, global_cond=cond).to(x.dtype)
 
+    def features(self, cond: torch.Tensor) -> torch.Tensor:
+        """``[B, F]``: the global conditioning itself (state, image features, environment state over the history)."""
+        return cond.detach()
+
     def decode(self, x: torch.Tensor, cond) -> torch.Tensor:
         return self.unnormalize_actions(x[..., self.window[0] : self.window[1], :])
 
     def inversion_target(self, cond: torch.Tensor, chunks: torch.Tensor) -> torch.Tensor:
         """The base's own final state at the reference noise, with the executed window set to the normalised ``chunks``."""
+        self.check_chunks(cond, chunks)
         x = self.sample_from_cond(cond, self.reference_noise(cond)).clone()
         x[..., self.window[0] : self.window[1], :] = self.normalize_actions(chunks).to(x.dtype)
         return x
 
-    def reference_sample(self, obs: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
-        batch = self.lerobot_batch(obs)
-        if self.n_obs_steps == 1:
-            batch = {k: v.unsqueeze(1) if k in (STATE, ENV_STATE) else v for k, v in batch.items()}
+    def reference_sample(self, obs, noise: torch.Tensor) -> torch.Tensor:
+        batch = self._history(obs)
         self.policy.reset()
         with torch.no_grad():
-            out = self.policy.predict_action_chunk(batch, noise=noise.float())
+            out = self.policy.predict_action_chunk(batch, noise=noise.float().to(self.device))
         return self.unnormalize_actions(out)
 
 
-def from_pretrained(path: str | Path, **kwargs) -> LeRobotPolicy:
+def from_pretrained(path: str | Path, *, device: str | torch.device | None = None, **kwargs) -> LeRobotPolicy:
     """The adapter for the LeRobot checkpoint in the local directory ``path`` (config, weights and, when
-    saved, the pre/post-processors). ``kwargs`` go to the adapter (e.g. ``clip_sample="off"``, ``language_tokens``)."""
+    saved, the pre/post-processors). ``device``: where the policy and the preprocessor's device step
+    run (``None``: the checkpoint's ``config.device``, LeRobot's automatic choice where that is
+    unavailable). ``kwargs`` go to the adapter (e.g. ``clip_sample="off"``, ``language_tokens``)."""
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 
@@ -362,10 +573,11 @@ def from_pretrained(path: str | Path, **kwargs) -> LeRobotPolicy:
     if not (path / "config.json").is_file():
         raise FileNotFoundError(f"{str(path)!r} is not a LeRobot checkpoint directory (no config.json; write one with policy.save_pretrained)")
     cfg = PreTrainedConfig.from_pretrained(path)
-    cfg.device = "cpu"
-    policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg).eval()
+    if device is not None:
+        cfg.device = str(torch.device(device))
+    policy = get_policy_class(cfg.type).from_pretrained(path, config=cfg).eval().to(cfg.device)
     pre = post = None
     if any(path.glob("policy_preprocessor*.json")):
-        pre, post = make_pre_post_processors(cfg, pretrained_path=str(path))
+        pre, post = make_pre_post_processors(cfg, pretrained_path=str(path), preprocessor_overrides={"device_processor": {"device": cfg.device}})
     cls = LeRobotDiffusionPolicy if cfg.type == "diffusion" else LeRobotFlowPolicy
     return cls(policy, preprocessor=pre, postprocessor=post, **kwargs)
