@@ -2,6 +2,7 @@
 FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
 
     python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
+    python benchmarks/lerobot_bench.py images         # ~2 min: the same on the observation dict (two cameras, a task per sample)
     python benchmarks/lerobot_bench.py e2e            # per task: train the base (6-7 min beside two other processes on the 2 cores, 34 min at load 5-11), then 3 seeds x (FlowDAgger, DSRL)
     python benchmarks/lerobot_bench.py e2e --tasks hammer-v3 --seeds 0
 
@@ -109,6 +110,38 @@ def adapters_part(out: dict, runs: Path) -> None:
                 row["chunk_change_live_resampled"] = (base.sample(obs, torch.where(live, other, noise)) - chunk).pow(2).mean().item()
                 row["chunk_change_padded_resampled"] = (base.sample(obs, torch.where(live, noise, other)) - chunk).pow(2).mean().item()
         out["adapters"][name] = row
+        cell.parent.mkdir(parents=True, exist_ok=True)
+        cell.write_text(json.dumps(row, indent=2))
+        print(name, {k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
+
+
+def images_part(out: dict, runs: Path) -> None:
+    """Exactness and inversion on the observation dict: two uint8 cameras, a different instruction per sample, LeRobot's own processors."""
+    from fdtorchrl.inversion.per_step import euler_reverse, fixed_point
+    from fdtorchrl.policies import lerobot_tiny as tiny
+
+    for name in ["pi0", "pi05", "smolvla", "diffusion"]:
+        cell = runs / "adapters_images" / f"{name}.json"
+        if cell.is_file():
+            out["adapters_images"][name] = json.loads(cell.read_text())
+            continue
+        base = tiny.tiny_image_base(name)
+        obs = tiny.tiny_observation(base, 3, seed=0)
+        noise = torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            diff = (base.sample(obs, noise) - base.reference_sample(obs, noise)).abs().max().item()
+            cond = base.encode(obs)
+            final = base.sample_from_cond(cond, noise)
+            fp, lag = fixed_point(base, cond, final), euler_reverse(base, cond, final)
+        row = {
+            "max_abs_diff": diff, "fp_mse": (fp.noise - noise).pow(2).mean().item(), "reverse_mse": (lag.noise - noise).pow(2).mean().item(),
+            "cameras": [".".join(k[1:]) for k in base.observation_spec.keys(True, True) if isinstance(k, tuple) and k[0] == "images"],
+            "image_shape": list(tiny.CAMERA_IMAGE), "per_sample_task": base.reads_language and len(set(obs["task"].tolist())) == 3,
+            "fp_iters": fp.nfe.double().mean().item() / base.num_steps, "fp_iters_max_chunk": fp.nfe.max().item() / base.num_steps,
+            "fp_converged": bool(fp.converged.all()), "num_steps": base.num_steps, "feature_dim": base.feature_dim,
+            "preprocessor": [type(step).__name__ for step in base.preprocessor.steps],
+        }
+        out["adapters_images"][name] = row
         cell.parent.mkdir(parents=True, exist_ok=True)
         cell.write_text(json.dumps(row, indent=2))
         print(name, {k: (f"{v:.3g}" if isinstance(v, float) else v) for k, v in row.items()}, flush=True)
@@ -255,7 +288,12 @@ def e2e_part(out: dict, tasks: list[str], seeds: list[int], runs: Path, episodes
 
 
 def save(out: dict, episodes: int) -> None:
-    """Merge with the committed json (cells of the other part are kept) and rewrite both files."""
+    """Merge with the committed json (cells of the other parts, and fields other scripts write, are kept) and rewrite both files."""
+    committed = json.loads((RESULTS / "lerobot.json").read_text()) if (RESULTS / "lerobot.json").is_file() else {}
+    for part in ("adapters", "adapters_images", "bases"):
+        out[part] = out[part] or committed.get(part, {})
+    if not out["cells"]:
+        out["cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end", [])}
     lines = ["LeRobot bases (issue 15). Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
              f"expert width 64, one 28x28 camera, {LANG_TOKENS} language tokens), batch 8, one thread; inversion = per-step FP, M = 5, on the model's own chunks; "
              "'prefix per step' recomputes `encode` inside every velocity call. Timings shared the 2 cores with other processes (best of 3).", ""]
@@ -270,6 +308,17 @@ def save(out: dict, episodes: int) -> None:
         for name, r in out["adapters"].items():
             if "chunk_change_live_resampled" in r:
                 lines.append(f"| {name} | {r['chunk_change_live_resampled']:.2e} | {r['chunk_change_padded_resampled']:.2e} |")
+    if out["adapters_images"]:
+        lines += ["", "On the observation dict (issue 28; `python benchmarks/lerobot_bench.py images`): the same tiny policies with two uint8 cameras "
+                  f"`{list(tiny_cameras())}` of {'x'.join(map(str, tiny_image()[1:]))} (the VLAs resize them to 28x28 themselves), batch 3 with a different instruction per sample "
+                  "tokenised by the policy's own LeRobot preprocessor (a character-level tokenizer stands in for the hub's), through the adapter vs LeRobot's "
+                  "`predict_action_chunk` with the same noise; inversion = per-step FP with its default tolerance (1e-6, at most 50 iterations per step) "
+                  "vs the Euler / DDIM reverse pass, on the model's own chunks.", "",
+                  "| adapter | cameras | per-sample task | max abs diff vs LeRobot | FP MSE | reverse MSE | FP iterations per step (mean, worst chunk) | steps |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for name, r in out["adapters_images"].items():
+            lines.append(f"| {name} | {', '.join(r['cameras'])} | {'yes' if r['per_sample_task'] else 'no (no language)'} | {r['max_abs_diff']:.1e} | {r['fp_mse']:.1e} | "
+                         f"{r['reverse_mse']:.1e} | {r['fp_iters']:.1f}, {r['fp_iters_max_chunk']:.1f} | {r['num_steps']} |")
     cells = list(out["cells"].values())
     if cells or out["bases"]:
         lines += ["", f"End to end: a LeRobot `DiffusionPolicy` (state-only MetaWorld observation, DDIM, 10 steps, horizon 8, 4 executed) trained with LeRobot's own model, "
@@ -304,15 +353,30 @@ def save(out: dict, episodes: int) -> None:
               "so a tiny SmolVLA would cost about what a diffusion base above costs per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
               "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
               "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
-    payload = {"adapters": out["adapters"], "end_to_end": cells, "bases": out["bases"]}
+    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere (e.g. end_to_end_pixels) are kept
+    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": cells, "bases": out["bases"]})
     write("lerobot", payload, "\n".join(lines))
+
+
+def tiny_cameras():
+    from fdtorchrl.policies.lerobot_tiny import CAMERAS
+
+    return CAMERAS
+
+
+def tiny_image():
+    from fdtorchrl.policies.lerobot_tiny import CAMERA_IMAGE
+
+    return CAMERA_IMAGE
 
 
 def load_cells(runs: Path) -> dict:
     """Every finished cell under ``runs``: adapter rows, trained bases, sessions (the tables are rebuilt from them)."""
-    out = {"adapters": {}, "cells": {}, "bases": {}}
+    out = {"adapters": {}, "adapters_images": {}, "cells": {}, "bases": {}}
     for f in sorted((runs / "adapters").glob("*.json")):
         out["adapters"][f.stem] = json.loads(f.read_text())
+    for f in sorted((runs / "adapters_images").glob("*.json")):
+        out["adapters_images"][f.stem] = json.loads(f.read_text())
     for task in TASKS:
         base = runs / f"base-{task}"
         if (base / "fdtorchrl_train.json").is_file() and (base / "fdtorchrl_clip.json").is_file():
@@ -329,7 +393,7 @@ def load_cells(runs: Path) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser()
-    p.add_argument("part", choices=["adapters", "e2e", "report"])
+    p.add_argument("part", choices=["adapters", "images", "e2e", "report"])
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--seeds", type=int, nargs="+", default=SEEDS)
     p.add_argument("--episodes", type=int, default=50)
@@ -341,6 +405,8 @@ def main() -> None:
     out = load_cells(runs)
     if args.part == "adapters":
         adapters_part(out, runs)
+    elif args.part == "images":
+        images_part(out, runs)
     elif args.part == "e2e":
         e2e_part(out, args.tasks, args.seeds, runs, args.episodes)
     save(load_cells(runs), args.episodes)

@@ -303,3 +303,200 @@ def test_a_session_adapts_a_tiny_lerobot_diffusion_base_and_its_optimiser_steps_
     m = Session.create(cfg, base=base).run()
     assert m["totals"]["updates"] == 12  # 3 episodes x 4 optimiser steps
     assert m["totals"]["kept"] > 0 and m["totals"]["intervened_steps"] > 0
+
+
+# --- LeRobot bases on the observation dict: two cameras, one instruction per sample (issue 28) ----------------
+_LEROBOT_IMAGES: dict = {}
+
+
+def _lerobot_image_base(name: str):
+    """The adapter of a tiny ``name`` with two 32 x 32 cameras and LeRobot's own processors (built once per session)."""
+    _require_lerobot()
+    from fdtorchrl.policies.lerobot_tiny import tiny_image_base
+
+    if name not in _LEROBOT_IMAGES:
+        _LEROBOT_IMAGES[name] = tiny_image_base(name)
+    return _LEROBOT_IMAGES[name]
+
+
+@pytest.mark.parametrize("name", LEROBOT)
+def test_lerobot_images_and_per_sample_tasks_sample_as_lerobot_does_and_invert(name):
+    from torchrl.data import Bounded
+
+    from fdtorchrl.policies.lerobot_tiny import CAMERAS, tiny_observation
+
+    base = _lerobot_image_base(name)
+    spec = base.observation_spec
+    for cam in CAMERAS:
+        assert isinstance(spec["images", cam], Bounded) and spec["images", cam].dtype == torch.uint8
+    assert ("task" in spec.keys()) is (name != "diffusion")
+    obs = tiny_observation(base, 3, seed=1)
+    noise = torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(1))
+    ours = base.sample(obs, noise)
+    assert (ours - base.reference_sample(obs, noise)).abs().max() <= 1e-5  # LeRobot's own predict_action_chunk, same noise
+    cond = base.encode(obs)
+    final = base.sample_from_cond(cond, noise)
+    fp, lag = fixed_point(base, cond, final), euler_reverse(base, cond, final)
+    assert 100 * (fp.noise - noise).pow(2).mean() < (lag.noise - noise).pow(2).mean() and fp.converged.all()
+    assert base.features(cond).shape == (3, base.feature_dim)
+
+
+@pytest.mark.parametrize("name", ["pi0", "smolvla"])
+def test_lerobot_each_samples_task_conditions_its_own_row(name):
+    from tensordict import NonTensorStack
+
+    from fdtorchrl.policies.lerobot_tiny import tiny_observation
+
+    base = _lerobot_image_base(name)
+    obs = tiny_observation(base, 3, seed=2)
+    noise = torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(2))
+    before = base.sample(obs, noise)
+    tasks = obs["task"].tolist()
+    obs["task"] = NonTensorStack(tasks[0], "wipe the table clean now", tasks[2])
+    after = base.sample(obs, noise)
+    moved = (after - before).abs().amax((1, 2))
+    assert moved[1] > 1e-3 and moved[[0, 2]].max() <= 1e-5
+
+
+def test_lerobot_pi05_reads_the_state_through_its_prompt_and_warns_when_fixed_tokens_leave_it_out():
+    from fdtorchrl.policies.lerobot import LeRobotFlowPolicy
+    from fdtorchrl.policies.lerobot_tiny import tiny_observation
+
+    base = _lerobot_image_base("pi05")
+    obs = tiny_observation(base, 3, seed=3)
+    noise = torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(3))
+    moved = obs.clone()
+    moved["state"] = -moved["state"]
+    assert (base.sample(moved, noise) - base.sample(obs, noise)).abs().max() > 1e-3  # the prompt carries the state
+    with pytest.warns(UserWarning, match="pi05 reads the state only from its prompt"):
+        LeRobotFlowPolicy(base.policy, language_tokens=torch.arange(3, 9))
+
+
+def test_lerobot_default_fixed_point_converges_on_coarse_grids():
+    # the issue's check: 5 iterations stop at a noise MSE of 1e-9 for pi05 with 4 steps; the default tolerance goes on
+    _require_lerobot()
+    from fdtorchrl.policies.lerobot import LeRobotFlowPolicy
+    from fdtorchrl.policies.lerobot_tiny import tiny_pi05
+
+    policy = tiny_pi05()
+    policy.config.num_inference_steps = 4
+    base = LeRobotFlowPolicy(policy, language_tokens=torch.arange(3, 9)).freeze()
+    obs, noise = _lerobot_chunks(base, seed=8)
+    cond = base.encode(obs)
+    final = base.sample_from_cond(cond, noise)
+    five, default = fixed_point(base, cond, final, num_iters=5), fixed_point(base, cond, final)
+    assert (five.nfe == 5 * 4).all()  # num_iters alone: a fixed M
+    assert (default.noise - noise).pow(2).mean() < 1e-12 < (five.noise - noise).pow(2).mean()
+    assert default.converged.all() and (default.nfe > five.nfe).any() and (default.nfe <= 50 * 4).all()
+
+
+# bad input: each refused with one line naming the key and what was expected
+def _bad_obs(base, change):
+    from fdtorchrl.policies.lerobot_tiny import tiny_observation
+
+    obs = tiny_observation(base, 3, seed=4)
+    change(obs)
+    return obs
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda o: o.del_(("images", "wrist")), r"observation\[\('images', 'wrist'\)\] is missing"),
+        (lambda o: o.set(("images", "top"), o["images", "top"].permute(0, 2, 3, 1).contiguous(), inplace=False), r"\[32, 32, 3\] \(HWC\), expected CHW \[3, 32, 32\]"),
+        (lambda o: o.set(("images", "top"), o["images", "top"].float(), inplace=False), r"'top'\)\] has dtype torch.float32, expected uint8"),
+        (lambda o: o.set(("images", "top"), o["images", "top"][..., :16, :16].contiguous(), inplace=False), r"has shape \[3, 16, 16\] per sample, expected \[3, 32, 32\]"),
+        (lambda o: o["state"].__setitem__((1, 2), float("nan")), r"observation\['state'\] holds a NaN or inf"),
+        (lambda o: o.del_("task"), r"observation\['task'\] is missing, expected one instruction \(str\) per sample"),
+    ],
+)
+def test_lerobot_bad_observation_dict_is_refused_naming_the_key(change, message):
+    base = _lerobot_image_base("pi0")
+    with pytest.raises(ValueError, match=message):
+        base.encode(_bad_obs(base, change))
+
+
+def test_lerobot_flat_observation_with_inf_is_refused():
+    base = _lerobot_base("diffusion")
+    obs, noise = _lerobot_chunks(base)
+    obs[0, 3] = float("inf")
+    with pytest.raises(ValueError, match="observation holds a NaN or inf"):
+        base.sample(obs, noise)
+
+
+def test_lerobot_numpy_observation_is_refused():
+    base = _lerobot_base("diffusion")
+    obs, noise = _lerobot_chunks(base)
+    with pytest.raises(ValueError, match=r"observation is a numpy.ndarray, expected a torch TensorDict .* or a tensor \[B, "):
+        base.sample(obs.numpy(), noise)
+
+
+def test_lerobot_batched_language_tokens_are_refused():
+    base = _lerobot_base("pi0")
+    with pytest.raises(ValueError, match=r"language_tokens has shape \[3, 10\] .* expected integer token ids \[L\] of one instruction"):
+        type(base)(base.policy, language_tokens=torch.arange(30).reshape(3, 10))
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda n: n.long(), r"noise has dtype torch.int64, expected torch.float32"),
+        (lambda n: n.half(), r"noise has dtype torch.float16, expected torch.float32"),
+        (lambda n: n.index_put((torch.tensor([0]),), torch.tensor(float("nan"))), r"noise holds a NaN or inf"),
+    ],
+)
+def test_lerobot_noise_of_the_wrong_dtype_or_not_finite_is_refused(make, message):
+    base = _lerobot_base("smolvla")
+    obs, noise = _lerobot_chunks(base)
+    with pytest.raises(ValueError, match=message):
+        base.sample(obs, make(noise))
+
+
+@pytest.mark.parametrize(
+    "make, message",
+    [
+        (lambda c: c[..., :1], r"chunks have shape \(4, \d+, 1\), expected \(4, \d+, 4\) .*nothing is broadcast"),  # last dim 1
+        (lambda c: torch.cat([c, c[..., :1]], -1), r"chunks have shape \(4, \d+, 5\), expected \(4, \d+, 4\)"),  # one action dim too many
+        (lambda c: c[:3], r"chunks have shape \(3, \d+, 4\), expected \(4, \d+, 4\) \(the conditioning's batch"),  # batch mismatch
+        (lambda c: c.index_put((torch.tensor([1]),), torch.tensor(float("inf"))), r"chunks holds a NaN or inf"),
+    ],
+)
+@pytest.mark.parametrize("name", ["pi0", "diffusion"])
+def test_lerobot_chunks_to_invert_must_match_the_conditioning_exactly(name, make, message):
+    base = _lerobot_base(name)
+    obs, noise = _lerobot_chunks(base)
+    cond = base.encode(obs)
+    chunks = base.sample(obs, noise)
+    with pytest.raises(ValueError, match=message):
+        base.inversion_target(cond, make(chunks))
+
+
+def test_lerobot_diffusion_adapter_refuses_an_act_policy():
+    _require_lerobot()
+    from lerobot.policies.act.configuration_act import ACTConfig
+    from lerobot.policies.act.modeling_act import ACTPolicy
+
+    from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy
+    from fdtorchrl.policies.lerobot_tiny import _features
+
+    inputs, outputs = _features(state=4, action=4, image=None, env_state=6)
+    act = ACTPolicy(ACTConfig(input_features=inputs, output_features=outputs, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1,
+                              n_decoder_layers=1, use_vae=False, pretrained_backbone_weights=None, chunk_size=4, n_action_steps=4, device="cpu"))
+    with pytest.raises(ValueError, match="LeRobotDiffusionPolicy adapts LeRobot's 'diffusion' policy, got a 'act' policy"):
+        LeRobotDiffusionPolicy(act)
+
+
+def test_lerobot_from_pretrained_follows_the_device_and_keeps_the_preprocessors_device_step(tmp_path):
+    from lerobot.processor import DeviceProcessorStep
+
+    from fdtorchrl.policies.lerobot import from_pretrained
+
+    base = _lerobot_base("diffusion", stats=True)
+    base.policy.save_pretrained(tmp_path)
+    base.preprocessor.save_pretrained(tmp_path)
+    base.postprocessor.save_pretrained(tmp_path)
+    again = from_pretrained(tmp_path, device="cpu")
+    steps = [s for s in again.preprocessor.steps if isinstance(s, DeviceProcessorStep)]
+    assert len(steps) == 1 and steps[0].device == "cpu" and again.device == torch.device("cpu")
+    with pytest.raises(Exception, match="meta|device"):
+        from_pretrained(tmp_path, device="not-a-device")
