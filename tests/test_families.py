@@ -487,11 +487,11 @@ def test_lerobot_diffusion_adapter_refuses_an_act_policy():
 
 
 def test_lerobot_from_pretrained_follows_the_device_and_keeps_the_preprocessors_device_step(tmp_path):
+    base = _lerobot_base("diffusion", stats=True)
     from lerobot.processor import DeviceProcessorStep
 
     from fdtorchrl.policies.lerobot import from_pretrained
 
-    base = _lerobot_base("diffusion", stats=True)
     base.policy.save_pretrained(tmp_path)
     base.preprocessor.save_pretrained(tmp_path)
     base.postprocessor.save_pretrained(tmp_path)
