@@ -27,7 +27,7 @@ from torchrl.envs import SerialEnv
 
 from fdtorchrl import keys
 from fdtorchrl.console.config import ConsoleConfig
-from fdtorchrl.console.live import ConsoleTransform, FrameRenderer, PageDevice, PageEvent, mujoco_handles
+from fdtorchrl.console.live import ConsoleTransform, FrameRenderer, PageDevice, PageEvent, PolicyView, mujoco_handles, policy_images
 from fdtorchrl.console.server import ConsoleServer
 from fdtorchrl.envs.common import tasks
 from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator, short_repr
@@ -117,6 +117,7 @@ class Console:
         self._paused = threading.Event()
         self._armed = False
         self._renderer: FrameRenderer | None = None
+        self.policy_view = PolicyView(self.server.send_json)  # what the policy sees, where its observation has images
         self._handles = None  # (MjModel, MjData, upside-down cameras) of the training env's scene
         self._last_step: float | None = None  # when the last action reached env.step
         self._next_tick: float | None = None  # when the next one is due (a fixed grid of control periods)
@@ -162,6 +163,7 @@ class Console:
         self._publish()
         if self._renderer is not None:
             self._renderer.close()
+        self.policy_view.close()
         time.sleep(0.2)  # let the last message leave
         self.server.stop()
 
@@ -180,7 +182,7 @@ class Console:
         self.page_seen.set()
         return {"type": "hello", **self.info, "action_dim": self.action_dim, "keymap": self.keymap, "defaults": self.defaults,
                 "control_hz": self.config.control_hz, "render_size": self.config.render_size, "deadman_s": self.config.deadman_s,
-                "on_deadman": self.config.on_deadman, "state": self._state_message()}
+                "on_deadman": self.config.on_deadman, "state": self._state_message(), "policy_view": self.policy_view.last}
 
     def _on_message(self, msg: dict[str, Any]) -> str | None:
         if msg["type"] == "pause":
@@ -213,7 +215,8 @@ class Console:
             "intervened_episodes": totals.get("intervened_episodes", 0) + int(self._episode_intervened > 0),
             "evals": evals, "ack": self._acked,
             "counters": {"events": self.operator.num_events, "dropped": self.operator.num_dropped + self.device.discarded, "deadman": self.operator.num_deadman,
-                         "refused": self.server.refused, "frames": self.frames_rendered, "render_ms": self.render_ms},
+                         "refused": self.server.refused, "frames": self.frames_rendered, "render_ms": self.render_ms,
+                         "policy_views": self.policy_view.sent},
         }
 
     def _publish(self) -> None:
@@ -258,9 +261,12 @@ class Console:
         }
         self._publish()
 
-    def after_step(self, next_td: TensorDictBase) -> None:
+    def after_step(self, next_td: TensorDictBase, td: TensorDictBase | None = None) -> None:
+        """After ``env.step(td)``: frames (the policy's only where ``td``'s render flag asked for them), then the control rate."""
         if self._renderer is not None:
             self._renderer.submit(self._handles[1])
+        if td is None or _first(td, keys.RENDER, True):  # no flag: the cameras render every step
+            self.policy_view.submit(policy_images(next_td), step=int(_first(next_td, keys.STEP_COUNT, 0)))
         if bool(_first(next_td, keys.DONE, False)):
             self.phase, self._last_step, self._next_tick = "training", None, None  # the session trains (and evaluates) before the next episode
             self._publish()
@@ -272,10 +278,13 @@ class Console:
                 time.sleep(delay)
             self._woke = time.perf_counter()
 
-    def after_reset(self, td: TensorDictBase) -> None:
+    def after_reset(self, td: TensorDictBase, td_in: TensorDictBase | None = None) -> None:
+        """After a reset (``td``: its output, ``td_in``: its input): fresh frames of the first copy, if it was reset."""
         self._episode_intervened, self._last_step, self._next_tick, self._woke = 0, None, None, None
         if self._renderer is not None:
             self._renderer.submit(self._handles[1])
+        if td_in is None or _first(td_in, "_reset", True):  # a reset renders the cameras of the copies it resets
+            self.policy_view.submit(policy_images(td), step=0)
 
 
 def collect_garbage() -> None:

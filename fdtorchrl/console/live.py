@@ -9,9 +9,13 @@
 - :class:`FrameRenderer` renders the MuJoCo scene offscreen (``MUJOCO_GL=egl`` without a GPU) in
   its own thread from copies of the state, so a slow software renderer never stretches a
   control period; frames are JPEG-encoded and broadcast.
+- :class:`PolicyView` sends the page what the policy sees: the first copy's camera images of a
+  dict observation (:func:`policy_images`), PNG-encoded in its own thread, at their own
+  resolution, only where they are fresh (the console decides: a decision point or a reset).
 """
 from __future__ import annotations
 
+import base64
 import io
 import logging
 import threading
@@ -20,9 +24,11 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
+import torch
 from tensordict import TensorDictBase
 from torchrl.envs import Transform
 
+from fdtorchrl import keys
 from fdtorchrl.operators.teleop import DeviceEvent, QueueDevice
 
 log = logging.getLogger(__name__)
@@ -93,11 +99,11 @@ class ConsoleTransform(Transform):
         return tensordict
 
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
-        self.console.after_step(next_tensordict)
+        self.console.after_step(next_tensordict, tensordict)
         return next_tensordict
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
-        self.console.after_reset(tensordict_reset)
+        self.console.after_reset(tensordict_reset, tensordict)
         return tensordict_reset
 
 
@@ -190,3 +196,109 @@ class FrameRenderer:
             self.rendered += 1
             self.send(buf.getvalue())
         renderer.close()
+
+
+def policy_images(td: TensorDictBase) -> dict[str, np.ndarray]:
+    """``{camera: HWC uint8 array}``: the first copy's ``("observation", "images", camera)`` of ``td``.
+
+    Empty for a vector observation, a dict one without images, and images that are not uint8
+    ``[*B, 3, H, W]`` (logged once: the console shows what it can and the session goes on).
+    """
+    images = td.get((keys.OBS, keys.IMAGES), None) if isinstance(td.get(keys.OBS, None), TensorDictBase) else None
+    out: dict[str, np.ndarray] = {}
+    for name, image in ({} if images is None else images.items()):
+        if not (isinstance(image, torch.Tensor) and image.dtype == torch.uint8 and image.ndim >= 3 and image.shape[-3] == 3):
+            _warn_once(name, f"the console shows no image of camera {name!r}: expected uint8 [*B, 3, H, W], got "
+                             f"{getattr(image, 'dtype', type(image).__name__)} of shape {list(getattr(image, 'shape', []))}")
+            continue
+        first = image.reshape(-1, *image.shape[-3:])[0]
+        out[str(name)] = first.permute(1, 2, 0).contiguous().cpu().numpy()  # a copy: the env writes its next frame elsewhere
+    return out
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(name: str, message: str) -> None:
+    if name not in _WARNED:
+        _WARNED.add(name)
+        log.warning(message)
+
+
+class PolicyView:
+    """Encode the policy's camera images in a thread; each set goes to ``send(message)``.
+
+    :meth:`submit` (the control thread) takes :func:`policy_images`' arrays and returns at
+    once; the thread encodes the newest set when it is free (a set submitted while it encodes
+    replaces the waiting one, counted in :attr:`skipped`), so no more sets leave than are
+    submitted, one per env step at most. The message is
+    ``{"type": "policy_view", "step": int, "cameras": [{"name", "width", "height", "png"}]}``
+    (``png``: base64, lossless: the page shows exactly the policy's pixels).
+
+    Attributes:
+        submitted, sent, skipped: sets given, encoded and sent, replaced before encoding.
+        seconds: time spent encoding. last: the last message sent (a new page's first view).
+    """
+
+    def __init__(self, send: Callable[[dict[str, Any]], None]):
+        self.send = send
+        self.submitted = self.sent = self.skipped = 0
+        self.seconds = 0.0
+        self.last: dict[str, Any] | None = None
+        self._pending: tuple[int, dict[str, np.ndarray]] | None = None
+        self._cond = threading.Condition()
+        self._closed = False
+        self._thread: threading.Thread | None = None
+
+    def submit(self, images: dict[str, np.ndarray], step: int = 0) -> None:
+        if not images:
+            return
+        with self._cond:
+            if self._closed:
+                return
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name="fdtorchrl-policy-view", daemon=True)
+                self._thread.start()
+            self.skipped += self._pending is not None
+            self.submitted += 1
+            self._pending = (int(step), images)
+            self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+
+    @staticmethod
+    def encode(images: dict[str, np.ndarray], step: int = 0) -> dict[str, Any]:
+        """The page's message of ``images`` (``{camera: HWC uint8}``)."""
+        from PIL import Image
+
+        cameras = []
+        for name, pixels in images.items():
+            buf = io.BytesIO()
+            Image.fromarray(pixels).save(buf, format="PNG", compress_level=1)
+            cameras.append({"name": name, "width": int(pixels.shape[1]), "height": int(pixels.shape[0]),
+                            "png": base64.b64encode(buf.getvalue()).decode("ascii")})
+        return {"type": "policy_view", "step": step, "cameras": cameras}
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                (step, images), self._pending = self._pending, None
+            t0 = time.perf_counter()
+            try:
+                message = self.encode(images, step)
+            except Exception as err:  # noqa: BLE001 - the page shows no policy view; the session goes on
+                _warn_once("<encode>", f"the console cannot encode the policy's images ({type(err).__name__}: {err})")
+                continue
+            self.seconds += time.perf_counter() - t0
+            self.sent += 1
+            self.last = message
+            self.send(message)

@@ -4,7 +4,7 @@
   const token = new URLSearchParams(location.search).get("token") || "";
   const $ = (id) => document.getElementById(id);
   // What tests and benchmarks read: every state message's summary, frame arrivals, key-to-step latencies.
-  const record = (window.fdConsole = { hello: null, state: null, steps: [], frames: 0, frameTimes: [], frameSizes: [], phases: [], latencies: [], refused: [], sent: 0 });
+  const record = (window.fdConsole = { hello: null, state: null, steps: [], frames: 0, frameTimes: [], frameSizes: [], policyViews: 0, policyCameras: {}, phases: [], latencies: [], refused: [], sent: 0 });
   let ws = null, seq = 0, held = new Set(), pending = new Map(), frameUrl = null;
   let padTakeover = false, padLast = 0, padWasActive = false;
 
@@ -45,6 +45,28 @@
     frameUrl = URL.createObjectURL(blob);
     $("frame").src = frameUrl;
   }
+  // The policy's camera images, each at its own size scaled up by a whole factor (pixelated: the pixels it reads).
+  function onPolicyView(msg) {
+    const box = $("policy-cams");
+    record.policyViews++;
+    for (const cam of msg.cameras) {
+      let fig = Array.from(box.children).find((f) => f.dataset.camera === cam.name);
+      if (!fig) {
+        fig = document.createElement("figure");
+        fig.dataset.camera = cam.name;
+        fig.appendChild(document.createElement("img")).alt = `camera ${cam.name} as the policy sees it`;
+        fig.appendChild(document.createElement("figcaption"));
+        box.appendChild(fig);
+      }
+      const img = fig.firstChild, scale = Math.max(1, Math.floor(256 / Math.max(cam.width, cam.height)));
+      img.width = cam.width * scale; img.height = cam.height * scale;
+      img.src = "data:image/png;base64," + cam.png;
+      fig.lastChild.textContent = `${cam.name} (${cam.width}x${cam.height})`;
+      record.policyCameras[cam.name] = { width: cam.width, height: cam.height, step: msg.step };
+    }
+    $("policy-step").textContent = msg.step;
+    $("policy").className = "panel shown";
+  }
   function onJson(msg) {
     if (msg.type === "hello") {
       record.hello = msg;
@@ -52,6 +74,9 @@
       const keys = Object.entries(msg.keymap).map(([k, [d, v]]) => `${k}: dim ${d} ${v > 0 ? "+" : ""}${v}`);
       $("keys").textContent = `keys: t take over / hand back, p pause; ${keys.join(", ")}; gamepad: sticks = dims 0-2, A = dim 3, Y = take over`;
       onJson(msg.state);
+      if (msg.policy_view) onPolicyView(msg.policy_view);
+    } else if (msg.type === "policy_view") {
+      onPolicyView(msg);
     } else if (msg.type === "state") {
       onState(msg);
     } else if (msg.type === "refused") {
