@@ -72,7 +72,7 @@ def finite_rows(obs: Observation) -> torch.Tensor:
     ok = torch.ones(n, dtype=torch.bool)
     for value in leaves(obs).values():
         if value.is_floating_point():
-            ok &= torch.isfinite(value.reshape(n, -1)).all(1)
+            ok &= torch.isfinite(value[:, None] if value.ndim == 1 else value.flatten(1)).all(1)  # not reshape(n, -1): ambiguous for n = 0
     return ok
 
 
