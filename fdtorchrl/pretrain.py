@@ -78,7 +78,8 @@ class PretrainConfig:
             (:func:`~fdtorchrl.envs.conditioning.task_set`: ``"mt17"`` or ``"task:demos,..."``);
             its per-task demo counts replace ``num_demos`` and ``task`` plays no part.
         cameras: ``""`` (a state base) or the cameras of a pixel base, comma-separated
-            (``"corner"``, ``"corner,gripperPOV"``; family ``"pixel_flow_matching"``).
+            (``"corner"``, ``"corner,gripperPOV"``); cameras with the default family pick
+            ``"pixel_flow_matching"``, the flow-matching family that reads them.
         image_size: a pixel base's image height and width.
         demo_stride: a pixel base's demos are rendered, and give a chunk, every ``demo_stride``
             steps (``0``: every ``horizon`` steps, at the chunk boundaries).
@@ -118,6 +119,8 @@ class PretrainConfig:
             "hidden": WIDTH, "depth": DEPTH, "train_steps": (1, 10**8), "batch_size": BATCH, "lr": LR, "seed": SEED,
             "image_size": (8, 1024), "demo_stride": (0, 1024),
         })
+        if self.cameras and self.family == "flow_matching":
+            self.family = PIXEL_FAMILY  # cameras name a pixel base: the one flow-matching family that reads them
         get_family(self.family)  # raises on an unknown name
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")

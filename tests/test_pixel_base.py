@@ -142,8 +142,9 @@ def test_a_state_configs_digest_is_unchanged():
     assert len({pixel.digest(), PretrainConfig(task="hammer-v3", cameras="corner", family="pixel_flow_matching", image_size=48).digest(),
                 PretrainConfig(task="hammer-v3", cameras="corner", family="pixel_flow_matching", demo_stride=2).digest()}) == 3
     assert pixel.stride == 4
+    assert PretrainConfig(task="hammer-v3", cameras="corner") == pixel  # cameras alone pick the pixel family
     with pytest.raises(ValueError, match="a pixel base needs both cameras and family 'pixel_flow_matching'"):
-        PretrainConfig(cameras="corner")
+        PretrainConfig(cameras="corner", family="ddim")
     with pytest.raises(ValueError, match="a pixel base needs both"):
         PretrainConfig(family="pixel_flow_matching")
 
