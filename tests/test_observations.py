@@ -49,6 +49,11 @@ def test_a_vector_env_and_a_two_camera_env_run_the_same_session(tmp_path):
     assert images.dtype == torch.uint8 and images.shape[1:] == (3, 8, 8) and int(images.max()) == 255  # bytes, with the goal in them
     assert rows.get((keys.OBS, keys.STATE)).dtype == torch.float32
     assert keys.PRIVILEGED not in rows.get(keys.OBS).keys()  # the teacher's state is not the policy's observation
+    from fdtorchrl.data.memmap import read_layout
+
+    stored = {d.name: set(read_layout(d)[1]) for d in (tmp_path / "c" / "run" / "buffers").iterdir()}
+    assert {"observation/images/side", "observation/state"} <= stored["corrections"]  # the images are stored once, with the corrections
+    assert "base_features" in stored["interventions"] and not any(k.startswith("observation") for k in stored["interventions"] | stored["autonomous"])
 
 
 def test_images_round_trip_through_the_buffers_an_export_and_a_resume_bit_for_bit(tmp_path):

@@ -183,7 +183,9 @@ class FlowDAgger(Adapter):
         self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections", grow=True))
         self.buffers = DualReplayBuffer(self.inversion, batch_size=config.batch_size, capacity=config.capacity, max_capacity=config.max_capacity, directory=storage_dir)
         if self.encoder == "base_features":  # the targets are trained on the base's features: the images stay in `corrections` alone
-            self.buffers.interventions.append_transform(ExcludeTransform(keys.OBS, inverse=True), invert=True)
+            # the write path (invert=True) runs the chain last to first, calling each transform's forward: first in
+            # the chain, the exclusion runs after the inversion, which reads the observation
+            self.buffers.interventions.insert_transform(0, ExcludeTransform(keys.OBS), invert=True)
         head = {"head": "pca", "k": min(config.pca_k, base.noise_shape[0] * base.noise_shape[1])} if config.head == "pca" else {}
         reads = base.feature_dim if self.encoder == "base_features" else obs_dim
         self.noise_policy = make_noise_policy(reads, base.noise_shape, hidden=config.hidden, depth=config.depth, encoder=self.encoder, obs_spec=self.obs_spec, **head)
