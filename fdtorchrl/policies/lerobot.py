@@ -171,9 +171,14 @@ class LeRobotPolicy(GenerativePolicy):
     def observation_spec(self):
         """The (unbatched) observation dict this base reads, from ``config.input_features``:
         images ``Bounded(0, 255, uint8)``, state vectors ``Unbounded`` float32 (each with a leading
-        ``n_obs_steps`` dim when it is above 1), and ``"task"`` (``NonTensor`` str) where :attr:`needs_task`."""
+        ``n_obs_steps`` dim when it is above 1), and ``"task"`` (``NonTensor`` str) where :attr:`needs_task`.
+        A policy of state vectors alone (no camera, no instruction to tokenise) reads the flat vector
+        ``Unbounded([obs_dim])`` instead, its features in ``config.input_features`` order: what a
+        vector env (MetaWorld's 39-d state) gives, so such a policy runs on it as before."""
         from torchrl.data import Bounded, Composite, NonTensor, Unbounded
 
+        if not self.needs_task and not any(entry_key(feature)[0] == keys.IMAGES for feature, _ in self.layout):
+            return Unbounded((self.obs_dim,), dtype=torch.float32)
         time = (self.n_obs_steps,) if self.n_obs_steps > 1 else ()
         spec = Composite()
         for feature, shape in self.layout:
