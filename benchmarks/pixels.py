@@ -27,7 +27,7 @@ from pathlib import Path
 from _common import pixel_base, quiet, run_cell, task_base, write
 
 ENCODERS = ("base_features", "own_conv", "state_mlp")
-DEFAULT_TASKS = ("hammer-v3", "assembly-v3", "button-press-topdown-v3")
+DEFAULT_TASKS = ("hammer-v3", "dial-turn-v3", "lever-pull-v3")  # the tasks whose pixel base leaves room (_common.PIXEL_BASES)
 
 
 class Timers:
