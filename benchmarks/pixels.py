@@ -2,6 +2,7 @@
 
     python benchmarks/pixels.py                                  # every task x encoder x seed below
     python benchmarks/pixels.py --tasks hammer-v3 --seeds 0 --encoders base_features
+    python benchmarks/pixels.py --finished-only                  # the table of the cells run so far
 
 Each cell is a whole session: the task's pixel base (pretrained once from scripted demos rendered at
 chunk boundaries, cached; the same base for every seed), 50 adaptation episodes with the scripted
@@ -24,7 +25,7 @@ import statistics
 import time
 from pathlib import Path
 
-from _common import pixel_base, quiet, run_cell, task_base, write
+from _common import finished_run, pixel_base, quiet, run_cell, task_base, write
 
 ENCODERS = ("base_features", "own_conv", "state_mlp")
 DEFAULT_TASKS = ("hammer-v3", "dial-turn-v3", "lever-pull-v3")  # the tasks whose pixel base leaves room (_common.PIXEL_BASES)
@@ -103,6 +104,7 @@ def main() -> None:
     p.add_argument("--cameras", default="corner")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--runs", default="runs/benchmark-pixels")
+    p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
     args = p.parse_args()
     quiet()
     timers = Timers()
@@ -112,6 +114,8 @@ def main() -> None:
             for seed in args.seeds:
                 cfg = cell_config(task, encoder, seed, args)
                 side = Path(cfg.run_dir).with_suffix(".timing.json")  # beside the run directory, which holds the session's files alone
+                if args.finished_only and (finished_run(cfg) is None or not side.is_file()):
+                    continue  # a table of what has run: its coverage line counts the cells left out
                 before = timers.read()
                 m = run_cell(cfg, log_line=f"{task} {encoder} seed {seed}: ")
                 if not side.is_file():  # a cell run now: its timers (a finished cell read back keeps the ones it saved)
@@ -130,7 +134,7 @@ def main() -> None:
 
 def report(cells: list[dict], args) -> None:
     default = "base_features"
-    pixel = [c for c in cells if c["encoder"] != "state_mlp"]
+    pixel = [c for c in cells if c["encoder"] == default]  # the timing fields: the default encoder's sessions (own_conv's apart, below)
     session_s, simulate_s, render_s = (sum(c[k] for c in pixel) for k in ("session_s", "simulate_s", "render_s"))
     renders = sum(c["renders"] for c in pixel)
     first = next((c for c in cells if c["encoder"] == default and "bytes_per_chunk" in c), None)
@@ -160,9 +164,21 @@ def report(cells: list[dict], args) -> None:
         if gains:
             sd = statistics.stdev(gains) if len(gains) > 1 else 0.0
             lines.append(f"| {enc}{' (default)' if enc == default else ''} | {len(gains)} | **{statistics.mean(gains):+.2f}** | {sd:.2f} |")
+    tasks = list(dict.fromkeys(c["task"] for c in cells))
+    lines += ["", "Mean gain per task (cells):", "", "| task | " + " | ".join(args.encoders) + " |", "|---|" + "---|" * len(args.encoders)]
+    for task in tasks:
+        row = []
+        for enc in args.encoders:
+            mine = [c for c in cells if c["task"] == task and c["encoder"] == enc]
+            row.append(f"{statistics.mean(c['gain'] for c in mine):+.2f} ({len(mine)}; base {mine[0]['base_sr']:.2f})" if mine else "-")
+        lines.append(f"| {task} | " + " | ".join(row) + " |")
     if pixel and simulate_s + render_s:
-        lines += ["", f"Pixel sessions: {session_s:.0f} s wall ÷ ({simulate_s:.0f} s physics + {render_s:.0f} s rendering) = **{session_s / (simulate_s + render_s):.2f}** (bar ≤ 2.0); "
+        lines += ["", f"Pixel sessions of the default encoder: {session_s:.0f} s wall ÷ ({simulate_s:.0f} s physics + {render_s:.0f} s rendering) = **{session_s / (simulate_s + render_s):.2f}** (bar ≤ 2.0); "
                   f"{renders} renders, {payload['renders_per_s']:.0f} renders/s."]
+        own = [c for c in cells if c["encoder"] == "own_conv"]
+        if own:
+            wall, busy = sum(c["session_s"] for c in own), sum(c["simulate_s"] + c["render_s"] for c in own)
+            lines.append(f"`own_conv` sessions (its conv trained at every update): {wall:.0f} s wall ÷ {busy:.0f} s physics + rendering = {wall / busy:.2f}.")
     if first:
         lines.append(f"Bytes per stored correction chunk (every buffer holding it): {first['bytes_per_chunk']}; its images plus state: {first['raw_bytes_per_chunk']} "
                      f"(ratio **{first['bytes_per_chunk'] / first['raw_bytes_per_chunk']:.3f}**, bar ≤ 1.1); an autonomous chunk: {first['autonomous_bytes_per_row']} bytes (the base's features, no images).")

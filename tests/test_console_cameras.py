@@ -29,23 +29,12 @@ from fdtorchrl.console.config import ConsoleConfig  # noqa: E402
 from fdtorchrl.envs import TaskEnv  # noqa: E402
 from fdtorchrl.envs.cameras import render_cameras  # noqa: E402
 from test_console import _wait, browser, needs_browser  # noqa: E402,F401 - the browser fixture
+from tiny import render_every  # noqa: E402
 
 TASK, SIZE, STEPS = "reach-v3", 48, 12
 CAMERAS = ("corner", "gripperPOV")
 IMAGES = (keys.OBS, keys.IMAGES)
 
-
-def every_third(env):
-    """A random policy that asks for the next observation on every third step (``"render"`` True)."""
-    calls = [0]
-
-    def policy(td):
-        calls[0] += 1
-        td.set(keys.ACTION, env.action_spec.rand())
-        td.set(keys.RENDER, torch.full((*td.batch_size, 1), calls[0] % 3 == 0))
-        return td
-
-    return policy
 
 
 def _console_env(cameras):
@@ -86,12 +75,13 @@ class Reader:
 def test_policy_view_is_sent_only_where_the_images_are_fresh(cameras):
     console, env = _console_env(cameras)
     reader = Reader(console)
+    closed = False
     try:
         assert wait_until(lambda: console.page_seen.is_set())
-        rollout = env.rollout(STEPS, every_third(env), break_when_any_done=False)
+        rollout = env.rollout(STEPS, render_every(env, 3), break_when_any_done=False)
         view = console.policy_view
         if not cameras:  # a vector observation: no policy view, nothing else changes
-            assert wait_until(lambda: len(reader.of("state")) > STEPS)
+            assert wait_until(lambda: len(reader.of("state")) >= STEPS)  # one per step
             assert view.submitted == 0 and reader.of("policy_view") == [] and reader.of("hello")[0]["policy_view"] is None
             return
         flags = rollout[keys.RENDER][0, :, 0].tolist()
@@ -104,24 +94,27 @@ def test_policy_view_is_sent_only_where_the_images_are_fresh(cameras):
         assert steps == sorted(set(steps)) and set(steps) <= set(fresh_steps) and steps[-1] == fresh_steps[-1]  # the newest is never skipped
         for m in messages:
             assert [(c["name"], c["width"], c["height"]) for c in m["cameras"]] == [(c, SIZE, SIZE) for c in CAMERAS]
-        last = rollout[-1]  # the last step asked for its observation (STEPS is a multiple of 3): exactly those pixels
+        last = rollout[0, -1]  # the last step (of the one copy) asked for its observation (STEPS is a multiple of 3): exactly those pixels
         assert flags[-1]
         for cam in messages[-1]["cameras"]:
             from PIL import Image
 
             pixels = np.asarray(Image.open(io.BytesIO(base64.b64decode(cam["png"]))))
-            assert np.array_equal(pixels, last["next", *IMAGES, cam["name"]][0].permute(1, 2, 0).numpy())
+            assert np.array_equal(pixels, last["next", *IMAGES, cam["name"]].permute(1, 2, 0).numpy())
+        console.close()  # publishes a last state, after the last view left (each step's state precedes its view)
+        closed = True
         assert wait_until(lambda: reader.of("state")[-1]["counters"]["policy_views"] == view.sent)
     finally:
         reader.close()
         env.close()
-        console.close()
+        if not closed:
+            console.close()
 
 
 @needs_browser
 def test_page_shows_each_policy_camera_at_its_size(browser):
     console, env = _console_env(CAMERAS)
-    stepper = threading.Thread(target=lambda: env.rollout(STEPS, every_third(env), break_when_any_done=False), daemon=True)
+    stepper = threading.Thread(target=lambda: env.rollout(STEPS, render_every(env, 3), break_when_any_done=False), daemon=True)
     stepper.start()  # waits for the page in the console's first step
     try:
         page = browser.new_page(bypass_csp=True)  # Playwright's polling evaluates strings; the page's own policy forbids that

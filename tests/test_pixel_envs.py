@@ -14,24 +14,13 @@ from torchrl.envs.utils import check_env_specs
 from fdtorchrl import keys
 from fdtorchrl.envs import TaskEnv, make_env
 from fdtorchrl.envs.cameras import render_cameras
+from tiny import render_every
 
 pytest.importorskip("metaworld")
 
 TASK, SIZE, STEPS = "reach-v3", 48, 20
 IMAGE = (keys.OBS, keys.IMAGES)
 
-
-def every_fourth(env):
-    """A random policy that asks for the next observation on every 4th call (``"render"`` True)."""
-    calls = [0]
-
-    def policy(td):
-        calls[0] += 1
-        td.set(keys.ACTION, env.action_spec.rand())
-        td.set(keys.RENDER, torch.full((*td.batch_size, 1), calls[0] % 4 == 0))
-        return td
-
-    return policy
 
 
 @pytest.mark.parametrize("cameras", [("corner",), ("corner", "gripperPOV")])
@@ -52,7 +41,7 @@ def test_specs_shapes_and_state(cameras, num_envs):
 
 def test_renders_only_where_the_flag_asks():
     env = make_env(TASK, cameras=("corner",), image_size=SIZE, max_episode_steps=STEPS, seed=0, num_envs=2)
-    td = env.rollout(STEPS, every_fourth(env))
+    td = env.rollout(STEPS, render_every(env, 4))
     assert td["next", keys.DONE][:, -1].all() and not td["next", keys.DONE][:, :-1].any()  # one episode
     flags = td[keys.RENDER].reshape(2, STEPS)
     assert render_cameras(env).renders.tolist() == (flags.sum(1) + 1).tolist()  # + the reset's render

@@ -10,6 +10,19 @@ from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.pretrain import PretrainConfig
 
 
+def render_every(env, n: int):
+    """A random policy of ``env`` that asks for the next observation on every ``n``-th call (``"render"`` True)."""
+    calls = [0]
+
+    def policy(td):
+        calls[0] += 1
+        td.set(keys.ACTION, env.action_spec.rand())
+        td.set(keys.RENDER, torch.full((*td.batch_size, 1), calls[0] % n == 0))
+        return td
+
+    return policy
+
+
 class ZeroExecutor(torch.nn.Module):
     """A stand-in deployed policy for operator tests: always proposes zeros (A = 4, H = 4)."""
 
