@@ -11,7 +11,7 @@ from fdtorchrl.experiment import ExperimentConfig, task_env
 from fdtorchrl.generalist import evaluate_tasks
 from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise
 from fdtorchrl.policies import FAMILIES, get_family
-from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+from fdtorchrl.pretrain import PIXEL_FAMILY, PretrainConfig, load_or_pretrain
 
 TWO = "drawer-close-v3:1,push-v3:1"  # two tasks whose scripted experts succeed quickly
 
@@ -52,7 +52,11 @@ def test_append_conditioning_transform_widens_observation_and_spec():
         AppendConditioning(torch.zeros(2, 2))
 
 
-@pytest.mark.parametrize("family", sorted(FAMILIES))
+# every family a generalist can be: the pixel base is for one task (PretrainConfig refuses cameras with tasks)
+GENERALIST_FAMILIES = sorted(set(FAMILIES) - {PIXEL_FAMILY})
+
+
+@pytest.mark.parametrize("family", GENERALIST_FAMILIES)
 def test_conditioning_reaches_every_familys_encoder_and_changes_the_sample(family):
     ts = task_set(TWO)
     torch.manual_seed(0)
