@@ -144,7 +144,7 @@ def report(cells: list[dict], args) -> None:
         "renders_per_s": renders / render_s if render_s else None,
         "session_s": session_s, "simulate_s": simulate_s, "render_s": render_s,
         "bytes_per_chunk": first["bytes_per_chunk"] if first else None, "raw_bytes_per_chunk": first["raw_bytes_per_chunk"] if first else None,
-        "cells_detail": cells, "args": vars(args),
+        "cells_detail": cells, "args": {k: v for k, v in vars(args).items() if k != "runs"},  # where the runs lie is this machine's business
     }
     lines = [
         f"FlowDAgger on the image-conditioned base: camera(s) `{args.cameras}` at {args.image_size}x{args.image_size} plus proprioception (hand position, gripper), "
