@@ -157,7 +157,7 @@ class ZeroNoise(torch.nn.Module):
 
 
 # The pixel base of each task (camera "corner" at 64x64, plus proprioception), chosen so the frozen base leaves
-# room to adapt (issue 28: SR 0.15-0.85). Chosen on 25 held-out initial states (seed 20000, not the evaluation
+# room to adapt (issue 28: SR 0.15-0.85). Chosen by benchmarks/pixel_bases.py on 25 held-out initial states (seed 20000, not the evaluation
 # episodes' 10000), 20 demos each: hammer 0.40 (3000 steps); dial-turn 0.28, lever-pull 0.36 (2000 steps);
 # no room: assembly 0.00, button-press-topdown 1.00 (and 0.96 from 4 demos), all at 3000 steps.
 PIXEL_BASES: dict[str, dict] = {
