@@ -81,7 +81,7 @@ def finished_run(cfg) -> dict | None:
 
 
 def run_cell(cfg, *, log_line: str = "") -> dict:
-    """``experiment.run(cfg)``, or the metrics of a finished run with the same settings (see :func:`finished_run`).
+    """``fdtorchrl.run(cfg)``, or the metrics of a finished run with the same settings (see :func:`finished_run`).
 
     Lets a benchmark made of many runs resume where it was interrupted: a finished cell is
     read back, a cell killed mid-way continues from its last checkpoint, a cell with other

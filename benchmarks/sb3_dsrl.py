@@ -8,7 +8,7 @@ learning starts, batch, learning rate, gamma, tau, noise bound, sparse success
 reward), normalised observations as our actor sees them, and evaluates its
 deterministic policy with the same ``evaluate`` on the same initial states.
 It returns (and writes to ``<run_dir>/metrics.json``) metrics in the format of
-``fdtorchrl.experiment.run``; a finished run with the same settings is read back.
+``fdtorchrl.session.run``; a finished run with the same settings is read back.
 """
 from __future__ import annotations
 

@@ -27,8 +27,8 @@ _EXPORTS = {
     # the experiment and its session
     "ExperimentConfig": "fdtorchrl.experiment",
     "lift_config": "fdtorchrl.experiment",
-    "run": "fdtorchrl.experiment",
-    "resume": "fdtorchrl.experiment",
+    "run": "fdtorchrl.session",
+    "resume": "fdtorchrl.session",
     "format_summary": "fdtorchrl.experiment",
     "Session": "fdtorchrl.session",
     "from_cli": "fdtorchrl.cli",
@@ -78,10 +78,10 @@ if TYPE_CHECKING:  # what static tools and IDEs see
     from fdtorchrl.cli import apply_overrides, from_cli
     from fdtorchrl.data import DualReplayBuffer
     from fdtorchrl.envs import make_env
-    from fdtorchrl.experiment import ExperimentConfig, format_summary, lift_config, resume, run
+    from fdtorchrl.experiment import ExperimentConfig, format_summary, lift_config
     from fdtorchrl.inversion import INVERTERS, ActionInversion
     from fdtorchrl.operators import Gate, InterventionPolicy, Operator, scripted_expert
     from fdtorchrl.policies import FAMILIES, GenerativePolicy, SteeredPolicy, load_policy
     from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
     from fdtorchrl.runs import load_run
-    from fdtorchrl.session import Session
+    from fdtorchrl.session import Session, resume, run

@@ -18,7 +18,7 @@ from typing import Any, Callable
 
 import torch
 
-from fdtorchrl.io import RunDirError, _dataclass_problem, safe_torch_load
+from fdtorchrl.io import RunDirError, dataclass_problem, safe_torch_load
 
 Spec = Callable[[Any, str], "str | None"]
 
@@ -143,21 +143,25 @@ def _on_meta(path: Path, build: Callable[[], torch.nn.Module], depth: Any, weigh
 WEIGHTS = mapping(tensor(finite=True))
 
 
-def load_policy_file(path: str | Path, cls: type | None = None):
-    """The base policy saved at ``path`` (of class ``cls``, default: the family it names), checked before it is built."""
-    from fdtorchrl.policies import FAMILIES, get_family
-
+def load_policy_file(path: str | Path, cls: type | None = None, *, family: Callable[[str], type] | None = None):
+    """The base policy saved at ``path``, checked before it is built: of class ``cls``, or of the class
+    ``family(name)`` gives for the family the file names (:func:`fdtorchrl.policies.load_policy` passes
+    the family registry's lookup; an unknown name raises ``KeyError``)."""
     path = Path(path)
     ckpt = check(path, safe_torch_load(path), record({"family": of(str), "config": of(dict), "state_dict": WEIGHTS}, partial=True))
-    if cls is None and ckpt["family"] not in FAMILIES:
-        raise RunDirError(path, f"the checkpoint's family {cut(ckpt['family'])} is unknown; expected one of {sorted(FAMILIES)}")
-    cls = get_family(ckpt["family"]) if cls is None else cls
+    if cls is None:
+        if family is None:
+            raise TypeError("load_policy_file needs the policy class (cls) or a family lookup (family)")
+        try:
+            cls = family(ckpt["family"])
+        except KeyError as err:
+            raise RunDirError(path, f"the checkpoint's family: {err}") from None
     if ckpt["family"] != cls.family:
         raise RunDirError(path, f"the checkpoint holds a {cut(ckpt['family'])} policy, expected {cls.family!r}")
     if not hasattr(cls, "shell"):  # a user's family: its own from_checkpoint checks what it reads
         return cls.from_checkpoint(ckpt)
     config = ckpt["config"]
-    problem = _dataclass_problem(cls.config_class, config, "config.") or next(
+    problem = dataclass_problem(cls.config_class, config, "config.") or next(
         (f"config.{k} is {v!r}, expected a finite number" for k, v in config.items() if isinstance(v, float) and not math.isfinite(v)), None)
     if problem:
         raise RunDirError(path, problem)

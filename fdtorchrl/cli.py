@@ -27,6 +27,8 @@ from typing import Any, Annotated, Iterator, Literal, Sequence, TypeVar
 import tyro
 from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec, PrimitiveTypeInfo
 
+from fdtorchrl.registry import load_plugins
+
 T = TypeVar("T")
 
 _TRUE, _FALSE = ("true", "yes", "1"), ("false", "no", "0")
@@ -252,6 +254,24 @@ def pop_dict_items(argv: Sequence[str], prefix: str, names: Sequence[str]) -> tu
     return rest, items
 
 
+def pop_plugins(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """``(rest, modules)``: ``argv`` without its ``--plugin MODULE`` (or ``--plugin=MODULE``) options, and
+    those modules, in order. They are imported before the other flags are read, so the names they
+    register are choices of the flags (:func:`fdtorchrl.registry.load_plugins`)."""
+    rest, modules, tokens = [], [], iter(argv)
+    for token in tokens:
+        if token == "--plugin":
+            value = next(tokens, None)
+            if value is None or value.startswith("--"):
+                raise CLIError("--plugin expects a module path, e.g. --plugin my_package.plugin")
+            modules.append(value)
+        elif token.startswith("--plugin="):
+            modules.append(token.split("=", 1)[1])
+        else:
+            rest.append(token)
+    return rest, modules
+
+
 def given_settings(settings: Any, argv: Sequence[str], prefix: str, items: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
     """The fields of the parsed dataclass ``settings`` that ``argv`` set as ``--<prefix>name``.
 
@@ -279,7 +299,7 @@ def _algorithm(argv: Sequence[str], default: str) -> str:
         elif token.startswith("--algorithm="):
             name = token.split("=", 1)[1]
     if name not in ALGORITHMS:
-        raise CLIError(f"--algorithm {name!r} is not a registered algorithm; expected one of {sorted(ALGORITHMS)}")
+        raise CLIError(f"--algorithm: {ALGORITHMS.unknown(name)}")
     return name
 
 
@@ -341,6 +361,13 @@ def apply_overrides(config: T, argv: Sequence[str], *, prog: str | None = None, 
     from fdtorchrl.experiment import ExperimentConfig
 
     with _config_errors():
+        argv, modules = pop_plugins(argv)
+        try:
+            load_plugins(modules)
+        except ImportError as err:
+            raise CLIError(str(err)) from err
+        if modules and "plugins" in {f.name for f in dataclasses.fields(config)}:
+            config = dataclasses.replace(config, plugins=tuple(dict.fromkeys([*config.plugins, *modules])))
         if isinstance(config, ExperimentConfig):
             return _apply_experiment(config, argv, prog, description)
         return parse(type(config), argv, default=config, prog=prog, description=description)

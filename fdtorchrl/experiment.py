@@ -3,8 +3,9 @@
 ``run(ExperimentConfig())`` is the main job: it pretrains (or loads) the base,
 evaluates it, adapts it with the chosen algorithm for ``episodes`` episodes
 with the operator in the loop, evaluates every ``eval_every`` episodes on the
-same fixed initial states, and writes a run directory. The loop itself is
-:class:`fdtorchrl.session.Session` (checkpointed after every episode; ``resume``).
+same fixed initial states, and writes a run directory. This module holds the settings and
+turns them into the session's parts (env factory, operator and gate, logger); the loop itself is
+:class:`fdtorchrl.session.Session` (checkpointed after every episode; ``run`` and ``resume`` live there).
 """
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ from typing import Any
 
 import torch
 
+from fdtorchrl.algorithms import ALGORITHMS
 from fdtorchrl.envs import TaskEnv
+from fdtorchrl.io import RunDirError, dataclass_problem, read_json
 from fdtorchrl.limits import COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
@@ -24,6 +27,7 @@ from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies.steered import ChunkExecutor
 from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig
+from fdtorchrl.registry import Registry, load_plugins
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +50,7 @@ class ExperimentConfig:
         eval_seed: initial states of the evaluation episodes (the same at every evaluation).
         max_episode_steps: episode horizon.
         execute_steps: actions played per chunk before resampling (receding horizon).
-        gate: ``"disagreement"``, ``"random"`` or ``"both"``.
+        gate: ``"disagreement"``, ``"random"``, ``"both"``, or a gate registered in :data:`GATES`.
         disagreement_threshold: L2 action gap above which the operator takes over.
         random_takeover: ``(low, high)`` step range of the random gate.
         takeover_steps: steps the operator keeps control (``None``: rest of the episode).
@@ -88,6 +92,10 @@ class ExperimentConfig:
             (in-process backend, CPU, a picklable env factory and base; otherwise, or with
             ``False``, in this process between episodes). Each evaluates the policy as it was
             when its episode ended, and gives the same numbers either way.
+        plugins: modules imported before anything is looked up by name (``--plugin my_package.plugin``):
+            they register a user's algorithms, losses, inverters, families, operators, gates or envs
+            (:mod:`fdtorchrl.registry`). Recorded in ``config.json``; a resumed session does not
+            import them from there (a run directory runs no code): it asks for them again.
 
     Ranges (checked when the config is built, a resumed session's ``config.json`` included; see
     :mod:`fdtorchrl.limits`): seeds in ``[0, 2**31 - 1]``; ``episodes`` in ``[0, 10**6]``, ``eval_every``
@@ -128,6 +136,7 @@ class ExperimentConfig:
     frames_per_batch: int | None = None
     device: str = "cpu"
     eval_in_background: bool = True
+    plugins: tuple[str, ...] = ()
 
     def __post_init__(self):
         from fdtorchrl.collection import check_backend
@@ -146,6 +155,10 @@ class ExperimentConfig:
             raise ValueError(f"ExperimentConfig.random_takeover must be two integers low <= high in [0, {STEPS[1]}], got {cut(takeover)}")
         if not isinstance(self.algo, dict):
             raise ValueError(f"ExperimentConfig.algo must be a dict of the algorithm's settings, got {cut(self.algo)}")
+        if not (isinstance(self.plugins, (tuple, list)) and all(isinstance(p, str) for p in self.plugins)):
+            raise ValueError(f"ExperimentConfig.plugins must be module paths, got {cut(self.plugins)}")
+        self.plugins = tuple(self.plugins)
+        load_plugins(self.plugins)  # before the names below are looked up
         check_backend(self.backend, self.workers)
         check_device(self.device)
         if self.operator == "keyboard" and self.backend != "direct":
@@ -155,14 +168,14 @@ class ExperimentConfig:
         gate = self.algo.get("steer_gate", "always")
         if gate != "always" and self.backend != "direct":  # the gate is refit from this process's corrections, not synced as weights
             raise ValueError(f"steer_gate={gate!r} is refit in this process and worker processes would steer with a closed gate: it needs backend='direct', got {self.backend!r}")
-        if self.operator not in ("scripted", "replay", "keyboard", "console"):
-            raise ValueError(f"operator must be 'scripted', 'replay', 'keyboard' or 'console', got {self.operator!r}")
+        if self.operator not in OPERATORS:
+            raise ValueError(OPERATORS.unknown(self.operator))
         if self.operator == "console" and self.backend != "direct":
             raise ValueError(f"a person at the browser console operates in this process: operator='console' needs backend='direct', got {self.backend!r}")
         if self.logger and self.logger not in _LOGGER_PACKAGES:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
-        if self.gate not in ("disagreement", "random", "both"):
-            raise ValueError(f"gate must be 'disagreement', 'random' or 'both', got {self.gate!r}")
+        if self.gate not in GATES:
+            raise ValueError(GATES.unknown(self.gate))
         if self.base.tasks:
             self.base_conditioning()  # the adapted task must be one of the generalist's
 
@@ -174,6 +187,48 @@ class ExperimentConfig:
         """What the base is pretrained (or found in the cache) with: ``base`` on ``task``, seeded by ``base_seed`` or ``seed``."""
         seed = self.seed if self.base_seed is None else self.base_seed
         return dataclasses.replace(self.base, task=self.task, seed=seed)
+
+
+def load_config_json(path: str | Path) -> dict[str, Any]:
+    """Read a session's ``config.json`` and check it against :class:`ExperimentConfig`.
+
+    Every field must be present, none may be extra, and each value must have its field's JSON type
+    (nested :class:`~fdtorchrl.pretrain.PretrainConfig` included); the ``algo`` overrides must be
+    fields of the registered algorithm's config dataclass, of their types. The dict is returned
+    as read: building the config (and its ``__post_init__`` checks) is the caller's.
+
+    Args:
+        path: the ``config.json`` file.
+
+    Raises:
+        RunDirError: one line naming the file and the first thing wrong (undecodable bytes,
+            truncated JSON, a missing, extra or mistyped key).
+
+    Examples:
+        >>> import dataclasses, json, tempfile
+        >>> from pathlib import Path
+        >>> p = Path(tempfile.mkdtemp()) / "config.json"
+        >>> _ = p.write_text(json.dumps(dataclasses.asdict(ExperimentConfig())))
+        >>> load_config_json(p)["task"]
+        'assembly-v3'
+    """
+    d = read_json(path)
+    if isinstance(d, dict):
+        d = {**_ADDED, **d}  # a file from before these fields existed
+    problem = dataclass_problem(ExperimentConfig, d, "")
+    entry = None if problem else ALGORITHMS.get(d["algorithm"])  # an algorithm registered elsewhere is left to its builder
+    if entry is not None:
+        problem = dataclass_problem(entry.config_cls, d["algo"], "algo.", partial=True)
+    if problem:
+        raise RunDirError(path, problem)
+    missing = [p for p in d["plugins"] if p not in load_plugins()]
+    if missing:  # named, never imported: a run directory runs no code of its own accord
+        raise RunDirError(path, f"names plugin(s) {cut(missing, 200)} that are not loaded: pass --plugin {cut(missing[0])} (or install the package that provides it)")
+    return d
+
+
+#: fields added to ``config.json`` after the first sessions were saved, with the value an older file means.
+_ADDED = {"plugins": []}
 
 
 def _base_for(base: Any, task: str) -> PretrainConfig:
@@ -233,38 +288,82 @@ def make_logger(cfg: ExperimentConfig, run_dir: Path):
         raise ImportError(f"logger {cfg.logger!r} needs the {pkg!r} package (pip install {pkg}), or pick --logger csv") from err
 
 
+#: gates by name (``ExperimentConfig.gate``): ``@GATES.register(name)`` on ``factory(cfg, generator) -> Gate``.
+GATES: Registry = Registry("gate", name="GATES")
+#: operators by name (``ExperimentConfig.operator``): ``@OPERATORS.register(name)`` on ``factory(cfg) -> Operator``.
+#: An operator that is also a :class:`Gate` decides itself when to take over and hand back; any
+#: other takes over where ``cfg.gate`` fires, for ``cfg.takeover_steps``.
+OPERATORS: Registry = Registry("operator", name="OPERATORS")
+
+
+@GATES.register("disagreement")
+def disagreement_gate(cfg: ExperimentConfig, generator: torch.Generator) -> Gate:
+    """Takes over where the operator's action is farther than ``cfg.disagreement_threshold`` from the policy's."""
+    return DisagreementGate(threshold=cfg.disagreement_threshold)
+
+
+@GATES.register("random")
+def random_gate(cfg: ExperimentConfig, generator: torch.Generator) -> Gate:
+    """Takes over once per episode at a step drawn in ``cfg.random_takeover``."""
+    return RandomStepGate(low=cfg.random_takeover[0], high=cfg.random_takeover[1], generator=generator)
+
+
+@GATES.register("both")
+def both_gates(cfg: ExperimentConfig, generator: torch.Generator) -> Gate:
+    """Either of ``"disagreement"`` and ``"random"``."""
+    return AnyGate(disagreement_gate(cfg, generator), random_gate(cfg, generator))
+
+
 def make_gate(cfg: ExperimentConfig, generator: torch.Generator | None = None) -> Gate:
+    """The gate ``cfg.gate`` names (its draws from ``generator``, default seeded by ``cfg.seed + 1``)."""
     gen = torch.Generator().manual_seed(cfg.seed + 1) if generator is None else generator
-    disagreement = DisagreementGate(threshold=cfg.disagreement_threshold)
-    random = RandomStepGate(low=cfg.random_takeover[0], high=cfg.random_takeover[1], generator=gen)
-    return {"disagreement": disagreement, "random": random, "both": AnyGate(disagreement, random)}[cfg.gate]
+    return GATES[cfg.gate](cfg, gen)
+
+
+@OPERATORS.register("scripted")
+def scripted_operator(cfg: ExperimentConfig) -> Operator:
+    """The task's scripted expert."""
+    return scripted_expert(cfg.task)
+
+
+@OPERATORS.register("replay")
+def replay_operator(cfg: ExperimentConfig) -> Operator:
+    """The corrections recorded in ``cfg.replay_from`` (a session directory or an exported dataset),
+    taking over and handing back where they did."""
+    from fdtorchrl.operators.replay import ReplayOperator
+
+    if cfg.replay_from is None:
+        raise ValueError("operator='replay' needs replay_from: a session directory or exported corrections")
+    return ReplayOperator.from_path(cfg.replay_from)
+
+
+@OPERATORS.register("keyboard")
+def keyboard_operator(cfg: ExperimentConfig) -> Operator:
+    """A person at the keyboard (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`; ``t`` takes over
+    and hands back, a deadman rule hands back after a second without input)."""
+    from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator
+
+    return TeleopOperator(KeyboardDevice().start(), action_dim=4)
+
+
+@OPERATORS.register("console")
+def console_operator(cfg: ExperimentConfig) -> Operator:
+    """A person at the browser console: built by ``recipes/console.py``, never from the config alone."""
+    raise ValueError("operator='console' is a person at the browser console: start or resume it with recipes/console.py "
+                     "(recipes/session.py resume does so for a console session), or pass operator=")
 
 
 def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = None) -> tuple[Operator, Gate, int | None]:
-    """``(operator, gate, takeover_steps)`` as ``cfg.operator`` names them.
+    """``(operator, gate, takeover_steps)`` as ``cfg.operator`` names them (:data:`OPERATORS`): an
+    operator that is also a :class:`Gate` gates itself, any other is gated by ``cfg.gate``."""
+    return gated(cfg, OPERATORS[cfg.operator](cfg), generator)
 
-    ``"scripted"``: the task's scripted expert under ``cfg.gate``; ``"replay"``: the corrections
-    recorded in ``cfg.replay_from`` (a session directory or an exported dataset), taking
-    over and handing back where they did; ``"keyboard"``: a person at the keyboard
-    (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`; ``t`` takes over and hands back,
-    a deadman rule hands back after a second without input).
-    """
-    if cfg.operator == "scripted":
-        return scripted_expert(cfg.task), make_gate(cfg, generator), cfg.takeover_steps
-    if cfg.operator == "replay":
-        from fdtorchrl.operators.replay import ReplayOperator
 
-        if cfg.replay_from is None:
-            raise ValueError("operator='replay' needs replay_from: a session directory or exported corrections")
-        op = ReplayOperator.from_path(cfg.replay_from)
-        return op, op, None
-    if cfg.operator == "console":
-        raise ValueError("operator='console' is a person at the browser console: start or resume it with recipes/console.py "
-                         "(recipes/session.py resume does so for a console session), or pass operator=")
-    from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator
-
-    op = TeleopOperator(KeyboardDevice().start(), action_dim=4)
-    return op, op, None
+def gated(cfg: ExperimentConfig, operator: Operator, generator: torch.Generator | None = None) -> tuple[Operator, Gate, int | None]:
+    """``(operator, gate, takeover_steps)``: ``operator`` gating itself when it is a :class:`Gate`, else under ``cfg.gate``."""
+    if isinstance(operator, Gate):
+        return operator, operator, None
+    return operator, make_gate(cfg, generator), cfg.takeover_steps
 
 
 def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None, operator: Operator | None = None):
@@ -276,32 +375,12 @@ def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs
     """
     rngs = rngs or {}
     if adapter.collects == "intervention":
-        if operator is None:
-            operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate"))
-        elif isinstance(operator, Gate):
-            gate, takeover_steps = operator, None
-        else:
-            gate, takeover_steps = make_gate(cfg, rngs.get("gate")), cfg.takeover_steps
+        operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate")) if operator is None else gated(cfg, operator, rngs.get("gate"))
         return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
     if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
         gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)
         return NoisyExpertPolicy(operator or scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
     return executor
-
-
-def run(cfg: ExperimentConfig) -> dict[str, Any]:
-    """Run the experiment as a new :class:`~fdtorchrl.session.Session`; returns (and writes to
-    ``<run_dir>/metrics.json``) its metrics. A killed run continues with :func:`resume`."""
-    from fdtorchrl.session import Session
-
-    return Session.create(cfg).run()
-
-
-def resume(run_dir: str | Path) -> dict[str, Any]:
-    """Continue the session in ``run_dir`` from its last checkpoint."""
-    from fdtorchrl.session import Session
-
-    return Session.open(run_dir).run()
 
 
 def plot_success(evals: list[dict], base_sr: float, path: Path, *, title: str) -> None:

@@ -142,44 +142,7 @@ def read_json(path: str | Path) -> Any:
         raise RunDirError(path, f"not valid JSON ({str(err)[:120]})") from None
 
 
-def load_config_json(path: str | Path) -> dict[str, Any]:
-    """Read a session's ``config.json`` and check it against :class:`~fdtorchrl.experiment.ExperimentConfig`.
-
-    Every field must be present, none may be extra, and each value must have its field's JSON type
-    (nested :class:`~fdtorchrl.pretrain.PretrainConfig` included); the ``algo`` overrides must be
-    fields of the registered algorithm's config dataclass, of their types. The dict is returned
-    as read: building the config (and its ``__post_init__`` checks) is the caller's.
-
-    Args:
-        path: the ``config.json`` file.
-
-    Raises:
-        RunDirError: one line naming the file and the first thing wrong (undecodable bytes,
-            truncated JSON, a missing, extra or mistyped key).
-
-    Examples:
-        >>> import dataclasses, json, tempfile
-        >>> from pathlib import Path
-        >>> from fdtorchrl.experiment import ExperimentConfig
-        >>> p = Path(tempfile.mkdtemp()) / "config.json"
-        >>> _ = p.write_text(json.dumps(dataclasses.asdict(ExperimentConfig())))
-        >>> load_config_json(p)["task"]
-        'assembly-v3'
-    """
-    from fdtorchrl.algorithms import ALGORITHMS  # here: these import the modules that import this one
-    from fdtorchrl.experiment import ExperimentConfig
-
-    d = read_json(path)
-    problem = _dataclass_problem(ExperimentConfig, d, "")
-    entry = None if problem else ALGORITHMS.get(d["algorithm"])  # an algorithm registered elsewhere is left to its builder
-    if entry is not None:
-        problem = _dataclass_problem(entry.config_cls, d["algo"], "algo.", partial=True)
-    if problem:
-        raise RunDirError(path, problem)
-    return d
-
-
-def _dataclass_problem(cls: type, value: Any, where: str, *, partial: bool = False) -> str | None:
+def dataclass_problem(cls: type, value: Any, where: str, *, partial: bool = False) -> str | None:
     """What is wrong with ``value`` as the JSON of dataclass ``cls`` (``partial``: overrides of some fields), or ``None``."""
     if not isinstance(value, dict):
         return f"{where.rstrip('.') or 'the file'} should be a JSON object of {cls.__name__}'s fields, got {type(value).__name__}"
@@ -200,7 +163,7 @@ def _dataclass_problem(cls: type, value: Any, where: str, *, partial: bool = Fal
 def _type_problem(hint: Any, value: Any, where: str) -> str | None:
     """``None`` when the JSON ``value`` fits the annotation ``hint``, else what is wrong."""
     if dataclasses.is_dataclass(hint):
-        return _dataclass_problem(hint, value, where + ".")
+        return dataclass_problem(hint, value, where + ".")
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if origin in (typing.Union, types.UnionType):
         if any(_type_problem(a, value, where) is None for a in args):
@@ -214,14 +177,16 @@ def _type_problem(hint: Any, value: Any, where: str) -> str | None:
         str: isinstance(value, str),
         typing.Any: True,
     }.get(hint)
-    if ok is None and origin is tuple:
+    if ok is None and origin is tuple and len(args) == 2 and args[1] is Ellipsis:  # tuple[X, ...]
+        ok = isinstance(value, list) and all(_type_problem(args[0], v, where) is None for v in value)
+    elif ok is None and origin is tuple:
         ok = isinstance(value, list) and len(value) == len(args) and all(_type_problem(a, v, where) is None for a, v in zip(args, value))
     elif ok is None and origin is dict:
         ok = isinstance(value, dict)
     elif ok is None and origin is list:
         ok = isinstance(value, list)
     if ok is None:
-        raise TypeError(f"load_config_json cannot check the annotation {hint!r} of {where!r}")
+        raise TypeError(f"dataclass_problem cannot check the annotation {hint!r} of {where!r}")
     return None if ok else f"key {where!r} is {cut(value)} ({_json_type(value)}), expected {_hint_name(hint)}"
 
 

@@ -37,7 +37,7 @@ from fdtorchrl.envs.conditioning import TaskSet, task_set
 from fdtorchrl.limits import BATCH, DEPTH, LR, SEED, STEPS, WIDTH, check_lengths, check_ranges
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
-from fdtorchrl.policies import get_family
+from fdtorchrl.policies import FAMILIES, get_family, own_family
 from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
 
 log = logging.getLogger(__name__)
@@ -121,7 +121,9 @@ class PretrainConfig:
         })
         if self.cameras and self.family == "flow_matching":
             self.family = PIXEL_FAMILY  # cameras name a pixel base: the one flow-matching family that reads them
-        get_family(self.family)  # raises on an unknown name
+        if not own_family(self.family):  # one line: an unknown name, or an adapter of another library's checkpoints
+            raise ValueError(FAMILIES.unknown(self.family) if self.family not in FAMILIES else
+                             f"base.family {self.family!r} adapts LeRobot checkpoints, which are loaded (base_path=, from_pretrained), not pretrained here")
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
         if self.tasks:

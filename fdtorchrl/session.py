@@ -58,15 +58,15 @@ from fdtorchrl.envs import task_names
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
-from fdtorchrl.experiment import ExperimentConfig, make_behaviour, make_logger, plot_success, task_env
+from fdtorchrl.experiment import ExperimentConfig, load_config_json, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
-    CHECKPOINT, CONFIG, RunDirError, RunLock, append_line, atomic_json_dump, atomic_torch_save, atomic_write, load_config_json, refuse_links, safe_torch_load,
+    CHECKPOINT, CONFIG, RunDirError, RunLock, append_line, atomic_json_dump, atomic_torch_save, atomic_write, refuse_links, safe_torch_load,
 )
 from fdtorchrl.limits import closest, cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
-from fdtorchrl.policies import FAMILIES, load_policy
+from fdtorchrl.policies import load_policy, own_family
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import cache_path, load_or_pretrain
@@ -206,7 +206,7 @@ class Session:
             check_base(cfg.algorithm, base)  # what the algorithm calls on the base, before its first update
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
-        if base.family in FAMILIES:  # resume loads the very same base back from the run directory, wherever it moves
+        if own_family(base.family):  # resume loads the very same base back from the run directory, wherever it moves
             atomic_torch_save(to_cpu(base.checkpoint()), run_dir / BASE)
             cfg = dataclasses.replace(cfg, base_path=BASE)
         lock = RunLock(run_dir).acquire()
@@ -505,7 +505,7 @@ class Session:
             "run_id": self.run_id,
         }
         atomic_json_dump(metrics, self.run_dir / "metrics.json")
-        if self.base.family in FAMILIES:
+        if own_family(self.base.family):
             atomic_torch_save(to_cpu(self.base.checkpoint()), self.run_dir / BASE)
         for name, ckpt in self.adapter.checkpoints().items():
             atomic_torch_save({**to_cpu(ckpt), "run_id": self.run_id}, self.run_dir / f"{name}.pt")  # load_run checks it against session.pt
@@ -518,6 +518,17 @@ class Session:
         self.evaluation.close()
         if self.lock is not None:
             self.lock.release()
+
+
+def run(cfg: ExperimentConfig) -> dict[str, Any]:
+    """Run the experiment as a new :class:`Session`; returns (and writes to ``<run_dir>/metrics.json``)
+    its metrics. A killed run continues with :func:`resume`."""
+    return Session.create(cfg).run()
+
+
+def resume(run_dir: str | Path) -> dict[str, Any]:
+    """Continue the session in ``run_dir`` from its last checkpoint."""
+    return Session.open(run_dir).run()
 
 
 def refuse_if_in_use(run_dir: Path) -> None:

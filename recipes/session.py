@@ -4,6 +4,9 @@
     python recipes/session.py reinvert RUN_DIR --inverter anderson --inverter_kwargs.tol 1e-5
     python recipes/session.py export RUN_DIR OUT_DIR         # the raw corrections as a dataset
 
+A session started with ``--plugin MODULE`` resumes with the same ``--plugin MODULE`` (a run
+directory names its plugins but never imports them itself).
+
 A session started by ``recipes/console.py`` resumes with its console served again
 (``--console.NAME VALUE`` sets the console's settings, e.g. ``--console.port 8766``).
 
@@ -25,10 +28,11 @@ import tyro
 
 from fdtorchrl import Session, format_summary
 from fdtorchrl.algorithms import FlowDAggerConfig  # reinvert's settings: FlowDAgger stores inverted targets
-from fdtorchrl.cli import Resume, RunDir, exit_on_error, exit_on_stop, finished_note, given_settings, parse, pop_dict_items
+from fdtorchrl.cli import Resume, RunDir, exit_on_error, exit_on_stop, finished_note, given_settings, parse, pop_dict_items, pop_plugins
 from fdtorchrl.console.config import is_console_session, parse_console_args, split_console_args
 from fdtorchrl.data import export_corrections
 from fdtorchrl.logs import quiet_logs
+from fdtorchrl.registry import load_plugins
 
 
 @dataclass
@@ -59,7 +63,9 @@ Command = Union[
 
 def main(argv: list[str]) -> None:
     argv, console_args = split_console_args(argv)
-    with exit_on_error():
+    with exit_on_error(ImportError):
+        argv, plugins = pop_plugins(argv)
+        load_plugins(plugins)  # before the run directory's names are looked up
         rest, items = pop_dict_items(argv, "", ["inverter_kwargs"])
         command = parse(Command, rest, description=__doc__.split("\n\n")[0])
         console = parse_console_args(console_args, prog="recipes/session.py resume RUN_DIR --console.NAME VALUE")

@@ -6,7 +6,7 @@ from tensordict import TensorDict
 from fdtorchrl import keys
 from fdtorchrl.algorithms import ALGORITHMS, build, make_config
 from fdtorchrl.algorithms.residual import ResidualDAggerConfig
-from fdtorchrl.experiment import run
+from fdtorchrl.session import run
 from fdtorchrl.io import safe_torch_load
 from fdtorchrl.modules.lora import LoRALinear, add_lora
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy

@@ -4,7 +4,7 @@ import json
 import pytest
 import torch
 
-from fdtorchrl.experiment import run
+from fdtorchrl.session import run
 from fdtorchrl.io import RunDirError, safe_torch_load
 from fdtorchrl.pretrain import PretrainConfig
 from tiny import tiny_config

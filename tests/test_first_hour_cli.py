@@ -57,7 +57,7 @@ def test_base_task_follows_task_whatever_it_was_given_as():
 
 
 def test_a_config_json_of_before_the_rule_still_loads(tmp_path):
-    from fdtorchrl.io import load_config_json
+    from fdtorchrl.experiment import load_config_json
 
     old = dataclasses.asdict(ExperimentConfig(task="hammer-v3"))
     for stored in ("assembly-v3", "drawer-open-v3"):  # what base.task said when task silently won

@@ -10,7 +10,7 @@ from fdtorchrl.envs.conditioning import ADAPT_TASKS, HELD_OUT_TASKS, TASK_SETS, 
 from fdtorchrl.experiment import ExperimentConfig, task_env
 from fdtorchrl.generalist import evaluate_tasks
 from fdtorchrl.modules.noise_policy import ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise
-from fdtorchrl.policies import FAMILIES, get_family
+from fdtorchrl.policies import FAMILIES, get_family, own_family
 from fdtorchrl.pretrain import PIXEL_FAMILY, PretrainConfig, load_or_pretrain
 
 TWO = "drawer-close-v3:1,push-v3:1"  # two tasks whose scripted experts succeed quickly
@@ -52,8 +52,9 @@ def test_append_conditioning_transform_widens_observation_and_spec():
         AppendConditioning(torch.zeros(2, 2))
 
 
-# every family a generalist can be: the pixel base is for one task (PretrainConfig refuses cameras with tasks)
-GENERALIST_FAMILIES = sorted(set(FAMILIES) - {PIXEL_FAMILY})
+# every family pretrained here that a generalist can be: the pixel base is for one task (PretrainConfig
+# refuses cameras with tasks), and LeRobot's adapters are loaded, not pretrained
+GENERALIST_FAMILIES = sorted(f for f in FAMILIES if own_family(f) and f != PIXEL_FAMILY)
 
 
 @pytest.mark.parametrize("family", GENERALIST_FAMILIES)

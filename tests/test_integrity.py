@@ -26,8 +26,8 @@ from fdtorchrl.algorithms import build, make_config
 from fdtorchrl.data.corrections import RAW_KEYS, export_corrections, load_corrections, session_corrections
 from fdtorchrl.data.memmap import read_layout
 from fdtorchrl.data.storage import check_buffers
-from fdtorchrl.experiment import ExperimentConfig
-from fdtorchrl.io import CHECKPOINT, RunDirError, RunLock, load_config_json, safe_torch_load
+from fdtorchrl.experiment import ExperimentConfig, load_config_json
+from fdtorchrl.io import CHECKPOINT, RunDirError, RunLock, safe_torch_load
 from fdtorchrl.operators.replay import ReplayOperator
 from fdtorchrl.operators.teleop import DeviceEvent, QueueDevice, TeleopOperator
 from fdtorchrl.session import Session

@@ -7,7 +7,7 @@ import shutil
 import pytest
 import torch
 
-from fdtorchrl.experiment import run
+from fdtorchrl.session import run
 from fdtorchrl.io import RunDirError, atomic_json_dump, safe_torch_load
 from fdtorchrl.policies import load_policy
 from fdtorchrl.runs import load_noise_policy, load_run

@@ -30,7 +30,7 @@ def readme_loss():
     namespace: dict = {}
     exec(compile(_readme_block("Add a loss"), str(README), "exec"), namespace)
     yield namespace
-    del LOSSES["flowdagger_typical"]
+    LOSSES.unregister("flowdagger_typical")
 
 
 def _flowdagger(base, seed=0, **config):
@@ -66,14 +66,14 @@ def test_readme_add_a_loss_trains_its_extra_term(readme_loss, monkeypatch):
 
 
 def test_an_unknown_loss_name_fails_when_the_config_is_built():
-    with pytest.raises(ValueError, match=r"unknown loss 'l1'; known losses: \[.*'flowdagger'.*\]"):
+    with pytest.raises(ValueError, match=r"unknown loss 'l1'; known: \[.*'flowdagger'.*\]"):
         make_config("flowdagger", loss="l1")
 
 
 def test_register_loss_refuses_a_taken_name_and_a_non_loss():
     with pytest.raises(ValueError, match="'flowdagger' is already registered"):
         register_loss("flowdagger")(type("Other", (FlowDAggerLoss,), {}))
-    with pytest.raises(TypeError, match="expects a torchrl LossModule subclass"):
+    with pytest.raises(TypeError, match="must be a torchrl LossModule subclass"):
         register_loss("not_a_loss")(torch.nn.MSELoss)
     assert "not_a_loss" not in LOSSES
 

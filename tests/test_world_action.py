@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from fdtorchrl import keys
-from fdtorchrl.experiment import run
+from fdtorchrl.session import run
 from fdtorchrl.inversion.joint import action_slice_optimize, joint_inversion
 from fdtorchrl.inversion.per_step import fixed_point
 from fdtorchrl.io import safe_torch_load

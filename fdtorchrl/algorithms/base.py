@@ -1,13 +1,13 @@
 """One registry of algorithms: each is a config dataclass plus a builder returning an :class:`Adapter`.
 
 The adaptation loop only talks to an :class:`Adapter`, so it never branches
-on the algorithm's name. Add an algorithm with :func:`register`::
+on the algorithm's name. Add an algorithm with ``ALGORITHMS.register``::
 
     @dataclass
     class MyConfig:
         lr: float = 1e-3
 
-    @register("mine", MyConfig)
+    @ALGORITHMS.register("mine", config=MyConfig)
     def build_mine(config: MyConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir=None) -> Adapter:
         ...
 
@@ -31,6 +31,7 @@ from torchrl.data import ReplayBuffer
 from fdtorchrl.checkpoints import cut, mapping, state_problem, tensor
 from fdtorchrl.data.storage import buffer_state, load_buffer_state
 from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.registry import Registry
 
 
 COLLECTS = ("intervention", "autonomous", "demonstration")
@@ -186,11 +187,19 @@ class _Entry:
     requires: dict[str, str]
 
 
-ALGORITHMS: dict[str, _Entry] = {}
+def _algorithm(builder: Builder, *, config: type, requires: dict[str, str] | None = None) -> _Entry:
+    if not isinstance(config, type):
+        raise TypeError(f"an algorithm is registered with its config dataclass, got config={config!r}")
+    return _Entry(config, builder, dict(requires or {}))
+
+
+#: algorithms by name: ``@ALGORITHMS.register(name, config=ConfigClass, requires={...})`` on the builder.
+ALGORITHMS: Registry[_Entry] = Registry("algorithm", entry=_algorithm, name="ALGORITHMS")
 
 
 def register(name: str, config_cls: type, *, requires: dict[str, str] | None = None) -> Callable[[Builder], Builder]:
-    """Decorator: register ``builder(config, base, *, obs_dim, storage_dir) -> Adapter`` under ``name``.
+    """Decorator: register ``builder(config, base, *, obs_dim, storage_dir) -> Adapter`` under ``name``
+    (the same as ``@ALGORITHMS.register(name, config=config_cls, requires=requires)``).
 
     ``storage_dir`` (``None``: in memory) is where the adapter keeps its replay buffers on disk.
     ``requires`` names what the algorithm uses of the base beyond the
@@ -198,14 +207,7 @@ def register(name: str, config_cls: type, *, requires: dict[str, str] | None = N
     for (e.g. ``{"training_loss": "the loss it fine-tunes with"}``): :func:`check_base` checks them
     when a session is created, before anything is written.
     """
-
-    def deco(builder: Builder) -> Builder:
-        if name in ALGORITHMS:
-            raise ValueError(f"algorithm {name!r} is already registered")
-        ALGORITHMS[name] = _Entry(config_cls, builder, dict(requires or {}))
-        return builder
-
-    return deco
+    return ALGORITHMS.register(name, config=config_cls, requires=requires)
 
 
 def check_base(name: str, base: GenerativePolicy) -> None:
@@ -233,8 +235,6 @@ def vector_only(name: str, obs_dim: int | None, base: GenerativePolicy) -> int:
 
 
 def _entry(name: str) -> _Entry:
-    if name not in ALGORITHMS:
-        raise KeyError(f"unknown algorithm {name!r}; known algorithms: {sorted(ALGORITHMS)}")
     return ALGORITHMS[name]
 
 

@@ -24,7 +24,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, make_adam, register, vector_only
+from fdtorchrl.algorithms.base import Adapter, make_adam, ALGORITHMS, vector_only
 from fdtorchrl.data.chunks import chunk_transitions
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, WIDTH, check_lengths, check_ranges
@@ -164,7 +164,7 @@ class DSRL(Adapter):
         return {"dsrl_actor": {"state_dict": self.actor_net.state_dict(), "hidden": self.config.hidden, "depth": self.config.depth, "bound": self.config.bound}}
 
 
-@register("dsrl", DSRLConfig)
+@ALGORITHMS.register("dsrl", config=DSRLConfig)
 def build_dsrl(config: DSRLConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> DSRL:
     if config.reward not in ("success", "dense"):
         raise ValueError(f"reward must be 'success' or 'dense', got {config.reward!r}")

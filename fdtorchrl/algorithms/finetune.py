@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import register
+from fdtorchrl.algorithms.base import ALGORITHMS
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter, SupervisedConfig
 from fdtorchrl.data.chunks import correction_chunks, episode_segments
 from fdtorchrl.modules.lora import add_lora
@@ -81,7 +81,7 @@ class SFT(SupervisedAdapter):
         return {"sft_policy": self.policy.checkpoint()}
 
 
-@register("sft", SFTConfig, requires={"training_loss": "training_loss(obs, actions), the loss it fine-tunes every weight with", "checkpoint": "how it saves the fine-tuned copy"})
+@ALGORITHMS.register("sft", config=SFTConfig, requires={"training_loss": "training_loss(obs, actions), the loss it fine-tunes every weight with", "checkpoint": "how it saves the fine-tuned copy"})
 def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> SFT:
     return SFT(config, base, storage_dir)
 
@@ -131,6 +131,6 @@ class LoRADAgger(SupervisedAdapter):
         return {"lora": {"state_dict": state, "rank": self.config.rank, "alpha": self.config.alpha}}
 
 
-@register("lora_dagger", LoRADAggerConfig, requires={"training_loss": "training_loss(obs, actions), the loss it trains the adapters with", "net": "the velocity network it adds LoRA adapters to"})
+@ALGORITHMS.register("lora_dagger", config=LoRADAggerConfig, requires={"training_loss": "training_loss(obs, actions), the loss it trains the adapters with", "net": "the velocity network it adds LoRA adapters to"})
 def build_lora_dagger(config: LoRADAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> LoRADAgger:
     return LoRADAgger(config, base, storage_dir)

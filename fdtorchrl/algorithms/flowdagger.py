@@ -14,7 +14,7 @@ from torchrl.envs.transforms import ExcludeTransform
 from torchrl.objectives import SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, make_adam, register
+from fdtorchrl.algorithms.base import Adapter, make_adam, ALGORITHMS
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges, cut
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
@@ -374,6 +374,6 @@ def raw_record(corrections: TensorDictBase) -> TensorDictBase:
     )
 
 
-@register("flowdagger", FlowDAggerConfig)
+@ALGORITHMS.register("flowdagger", config=FlowDAggerConfig)
 def build_flowdagger(config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int | None, storage_dir: Path | None = None) -> FlowDAgger:
     return FlowDAgger(config, base, obs_dim=obs_dim, storage_dir=storage_dir)

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from fdtorchrl.algorithms.base import Adapter, register
+from fdtorchrl.algorithms.base import Adapter, ALGORITHMS
 from fdtorchrl.limits import SEED, check_ranges
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.base import GenerativePolicy
@@ -43,6 +43,6 @@ class FrozenBase(Adapter):
         return {"updates": 0}
 
 
-@register("frozen", FrozenConfig)
+@ALGORITHMS.register("frozen", config=FrozenConfig)
 def build_frozen(config: FrozenConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> FrozenBase:
     return FrozenBase(base, seed=config.seed)

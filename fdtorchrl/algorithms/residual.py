@@ -18,7 +18,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import register, vector_only
+from fdtorchrl.algorithms.base import ALGORITHMS, vector_only
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.limits import DEPTH, WIDTH
@@ -109,6 +109,6 @@ class ResidualDAgger(SupervisedAdapter):
         return {"residual": {"state_dict": self.residual.state_dict(), "hidden": self.config.hidden, "depth": self.config.depth}}
 
 
-@register("residual_dagger", ResidualDAggerConfig)
+@ALGORITHMS.register("residual_dagger", config=ResidualDAggerConfig)
 def build_residual_dagger(config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> ResidualDAgger:
     return ResidualDAgger(config, base, obs_dim=vector_only("residual_dagger", obs_dim, base), storage_dir=storage_dir)

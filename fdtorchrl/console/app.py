@@ -351,7 +351,8 @@ def open_session(run_dir: str | Path, config: ConsoleConfig, *, token: str | Non
 
     ``resume`` are :meth:`~fdtorchrl.session.Session.open`'s ``restart``, ``device``, ``progress`` and ``logger``.
     """
-    from fdtorchrl.io import CONFIG, load_config_json
+    from fdtorchrl.experiment import load_config_json
+    from fdtorchrl.io import CONFIG
     from fdtorchrl.session import Session, config_from_dict
 
     path = Path(run_dir) / CONFIG

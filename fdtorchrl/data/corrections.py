@@ -33,7 +33,7 @@ from tensordict import TensorDict, TensorDictBase
 from fdtorchrl import keys
 from fdtorchrl.data.memmap import NAME, Layout, read_layout, read_rows, rows_digest
 from fdtorchrl.data.storage import _STATE, base_name, check_buffer_state
-from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, load_config_json, read_json, refuse_links, safe_torch_load
+from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, read_json, refuse_links, safe_torch_load
 
 RAW_KEYS = (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP, keys.TIMESTAMP)
 INFO = "info.json"
@@ -82,7 +82,9 @@ def _session(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:
     """``(checkpoint, info)`` of the session in ``run_dir``, each read once (no link inside it is followed)."""
     refuse_links(run_dir)
     state = safe_torch_load(run_dir / CHECKPOINT)
-    cfg = load_config_json(run_dir / CONFIG)
+    cfg = read_json(run_dir / CONFIG)  # only its task is read here
+    if not (isinstance(cfg, dict) and isinstance(cfg.get("task"), str)):
+        raise RunDirError(run_dir / CONFIG, "holds no task name (key 'task', a string)")
     try:
         info = {"task": cfg["task"], "base_fingerprint": str(state["base_fingerprint"]), "noise_shape": [int(v) for v in state["noise_shape"]]}
     except (KeyError, TypeError, ValueError) as err:

@@ -25,7 +25,7 @@ from torchrl.envs import Compose, MultiAction, TransformedEnv
 from torchrl.envs.transforms import SuccessReward, Transform
 
 from fdtorchrl import keys
-from fdtorchrl.envs import make_env
+from fdtorchrl.envs.tasks import make_env
 from fdtorchrl.policies.base import GenerativePolicy
 
 

@@ -5,7 +5,7 @@ Every inverter takes the frozen policy, the conditioning ``cond = policy.encode(
 and returns an :class:`InversionResult`. They run backward over the policy's
 time grid from ``x_K = a*`` to ``x_0 = w*`` (convention: ``x(0)`` noise,
 ``x(1)`` action). Pick one by name with :func:`get_inverter`; register your own
-in :data:`INVERTERS` (any callable with the same signature).
+with ``@INVERTERS.register("mine")`` (any callable with the same signature).
 
 =========================  ==================================================  =============================
 name                       what it does                                        backprop through the base
@@ -35,27 +35,25 @@ from fdtorchrl.inversion.joint import joint_inversion
 from fdtorchrl.inversion.newton import newton
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point
 from fdtorchrl.inversion.trajectory import optimize, trajectory_fixed_point
+from fdtorchrl.registry import Registry
 
 Inverter = Callable[..., InversionResult]
 
-INVERTERS: dict[str, Inverter] = {
-    "euler_reverse": euler_reverse,
-    "fixed_point": fixed_point,
-    "anderson": anderson,
-    "newton": newton,
-    # 3.0: FlowDAgger's default drop threshold, so every typical target is kept
-    "newton_typical": functools.partial(newton, max_noise_sq_norm=3.0),
-    "trajectory_fixed_point": trajectory_fixed_point,
-    "optimize": optimize,
-    "map": functools.partial(optimize, init="fixed_point", prior_weight=1e-3, num_iters=50, lr=2e-2),
-    "joint": joint_inversion,
-}
+#: inverters by name: ``@INVERTERS.register("mine")`` on a function of the same signature.
+INVERTERS: Registry[Inverter] = Registry("inverter", name="INVERTERS")
+INVERTERS.register("euler_reverse", euler_reverse)
+INVERTERS.register("fixed_point", fixed_point)
+INVERTERS.register("anderson", anderson)
+INVERTERS.register("newton", newton)
+INVERTERS.register("newton_typical", functools.partial(newton, max_noise_sq_norm=3.0))  # 3.0: FlowDAgger's default drop threshold, so every typical target is kept
+INVERTERS.register("trajectory_fixed_point", trajectory_fixed_point)
+INVERTERS.register("optimize", optimize)
+INVERTERS.register("map", functools.partial(optimize, init="fixed_point", prior_weight=1e-3, num_iters=50, lr=2e-2))
+INVERTERS.register("joint", joint_inversion)
 
 
 def get_inverter(name: str) -> Inverter:
-    """The inverter registered as ``name``; unknown names list the known ones."""
-    if name not in INVERTERS:
-        raise KeyError(f"unknown inverter {name!r}; known inverters: {sorted(INVERTERS)}")
+    """The inverter registered as ``name``; an unknown name is one line naming the closest known ones."""
     return INVERTERS[name]
 
 

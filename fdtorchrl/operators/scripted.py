@@ -73,7 +73,16 @@ class LiftExpert(Operator):
 
 
 def scripted_expert(task: str) -> Operator:
-    """The scripted expert of ``task``: :class:`LiftExpert` for robosuite's Lift, else MetaWorld's."""
-    from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
+    """The scripted expert of ``task``: the ``expert`` it was registered with in
+    :data:`~fdtorchrl.envs.tasks.ENVS` (robosuite's Lift: :class:`LiftExpert`), else MetaWorld's."""
+    from fdtorchrl.envs.tasks import ENVS
 
-    return LiftExpert() if task in ROBOSUITE_TASKS else MetaWorldExpert(task)
+    if task not in ENVS:
+        return MetaWorldExpert(task)
+    expert = ENVS.meta(task).get("expert")
+    if expert is None:
+        raise ValueError(f"env {task!r} was registered without a scripted expert: register it with expert=, or pass operator= (and base_path=: pretraining needs demos)")
+    if isinstance(expert, str):
+        module, _, name = expert.partition(":")
+        expert = getattr(importlib.import_module(module), name)
+    return expert()
