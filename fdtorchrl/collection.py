@@ -12,8 +12,8 @@
   running cluster (``None``: a local Ray instance of ``workers`` CPUs).
 
 Workers build their policy from a copy of the caller's (TorchRL's ``policy_factory``),
-with every :class:`torch.Generator` inside it reseeded per worker after the first
-(:class:`WorkerPolicy`), so workers do not draw the same noise. After an update,
+with the generators it declares (:mod:`fdtorchrl.randomness`) reseeded per worker after
+the first (:class:`WorkerPolicy`), so workers do not draw the same noise. After an update,
 :func:`sync_weights` sends worker processes only the part of the policy that training
 changed (a TorchRL weight-sync scheme by module path: the noise policy, not the base);
 Ray actors get the whole policy (see :func:`sync_weights`). Episodes from
@@ -30,6 +30,8 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
+
+from fdtorchrl.randomness import generators
 
 BACKENDS = ("direct", "process", "ray")
 
@@ -49,30 +51,9 @@ def check_backend(backend: str, workers: int) -> None:
             raise ValueError('backend "ray" needs the ray package: pip install -e ".[ray]"') from None
 
 
-def generators(obj: Any) -> list[torch.Generator]:
-    """Every :class:`torch.Generator` held by ``obj`` and the fdtorchrl objects and modules it holds, in a fixed order."""
-    found, seen, stack = [], set(), [obj]
-    while stack:
-        o = stack.pop()
-        if id(o) in seen:
-            continue
-        seen.add(id(o))
-        if isinstance(o, torch.Generator):
-            found.append(o)
-        elif isinstance(o, (list, tuple)):
-            stack.extend(o)
-        elif isinstance(o, nn.Module) or type(o).__module__.startswith("fdtorchrl"):
-            stack.extend(v for v in vars(o).values() if isinstance(v, (torch.Generator, nn.Module, list, tuple, dict)) or type(v).__module__.startswith("fdtorchrl"))
-            if isinstance(o, nn.Module):
-                stack.extend(o.children())
-        elif isinstance(o, dict):
-            stack.extend(o.values())
-    return found
-
-
 @contextmanager
 def generators_kept(obj: Any) -> Iterator[list[torch.Tensor]]:
-    """Run the block, then put back every generator :func:`generators` finds in ``obj`` and torch's global one.
+    """Run the block, then put back the generators ``obj`` declares (:func:`~fdtorchrl.randomness.generators`) and torch's global one.
 
     Yields the states the generators had on entry (what a checkpoint of the block's draws needs).
     """
@@ -87,7 +68,7 @@ def generators_kept(obj: Any) -> Iterator[list[torch.Tensor]]:
 
 
 def reseed(obj: Any, seed: int) -> int:
-    """Reseed every generator :func:`generators` finds in ``obj``; returns how many."""
+    """Reseed the generators ``obj`` declares (the ``i``-th from ``seed + 7919 * i``); returns how many."""
     found = generators(obj)
     for i, g in enumerate(found):
         g.manual_seed(seed + 7919 * i)
@@ -95,7 +76,7 @@ def reseed(obj: Any, seed: int) -> int:
 
 
 class WorkerPolicy:
-    """A picklable policy factory: the caller's policy as a worker's own copy, its generators reseeded.
+    """A picklable policy factory: the caller's policy as a worker's own copy, its declared generators reseeded.
 
     Args:
         policy: the collection policy (pickled to the worker with the collector).

@@ -39,6 +39,7 @@ from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import get_family
 from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
+from fdtorchrl.randomness import generators
 
 log = logging.getLogger(__name__)
 
@@ -206,6 +207,10 @@ class NoisyExpertPolicy(TensorDictModuleBase):
 
     def reset_state(self) -> None:
         """Episode-boundary hook of the adaptation loop; the operator is reset per env on ``step_count == 0``."""
+
+    def generators(self) -> list[torch.Generator]:
+        """The noise's generator, then the operator's (:mod:`fdtorchrl.randomness`)."""
+        return generators(self.generator, self.operator)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         if keys.STEP_COUNT in td.keys():

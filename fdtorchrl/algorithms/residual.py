@@ -25,6 +25,7 @@ from fdtorchrl.limits import DEPTH, WIDTH
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.modules.normalizer import Normalizer, mlp
 from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.randomness import generators
 
 BASE_CHUNK, RESIDUAL_TARGET = keys.BASE_CHUNK, keys.RESIDUAL_TARGET
 
@@ -52,6 +53,10 @@ class ResidualPolicy(TensorDictModuleBase):
         self.base, self.residual, self.noise_source = base, residual, noise_source
         self.in_keys = [keys.OBS]
         self.out_keys = [keys.NOISE, BASE_CHUNK, keys.ACTION_CHUNK]
+
+    def generators(self) -> list[torch.Generator]:
+        """The noise source's generators, then the residual's and the base's (:mod:`fdtorchrl.randomness`)."""
+        return generators(self.noise_source, self.residual, self.base)
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:

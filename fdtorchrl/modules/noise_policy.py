@@ -28,6 +28,9 @@ class StandardNormalNoise(TensorDictModuleBase):
         self.in_keys = [keys.OBS]
         self.out_keys = [keys.NOISE]
 
+    def generators(self) -> list[torch.Generator]:
+        return [] if self.generator is None else [self.generator]
+
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         obs = td.get(keys.OBS)
         dtype = obs.dtype if isinstance(obs, torch.Tensor) and obs.is_floating_point() else torch.float32

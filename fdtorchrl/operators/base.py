@@ -14,7 +14,14 @@ from tensordict import TensorDictBase
 
 
 class Operator(ABC):
-    """Produces the expert action ``[B, A]`` for a batch of observations ``[B, obs_dim]``."""
+    """Produces the expert action ``[B, A]`` for a batch of observations ``[B, obs_dim]``.
+
+    An operator that draws from a :class:`torch.Generator` of its own declares it: override
+    :meth:`generators` to return it, and the session reseeds it in each collector worker after
+    the first (worker ``i`` from ``seed + 1000 * i``). An undeclared one is never reseeded, so every
+    worker replays the same draws; :class:`~fdtorchrl.session.Session` warns of a generator it finds
+    in the operator's attributes but not in :meth:`generators` (see :mod:`fdtorchrl.randomness`).
+    """
 
     @abstractmethod
     def act(self, obs: torch.Tensor) -> torch.Tensor:
@@ -22,6 +29,10 @@ class Operator(ABC):
 
     def reset(self, mask: torch.Tensor) -> None:
         """Called with the envs that just started an episode (override if the operator has state)."""
+
+    def generators(self) -> list[torch.Generator]:
+        """The generators this operator draws from (default: none; override if it has one)."""
+        return []
 
 
 class Gate(ABC):
@@ -43,3 +54,7 @@ class Gate(ABC):
 
     def reset(self, mask: torch.Tensor) -> None:
         """Called with the envs that just started an episode (override if the gate has state)."""
+
+    def generators(self) -> list[torch.Generator]:
+        """The generators this gate draws from (default: none; override if it has one, as :class:`Operator`)."""
+        return []

@@ -6,6 +6,7 @@ from tensordict import TensorDictBase
 
 from fdtorchrl import keys
 from fdtorchrl.operators.base import Gate
+from fdtorchrl.randomness import generators
 
 
 class DisagreementGate(Gate):
@@ -45,6 +46,9 @@ class RandomStepGate(Gate):
         self.low, self.high = low, high
         self.generator = generator
 
+    def generators(self) -> list[torch.Generator]:
+        return [] if self.generator is None else [self.generator]
+
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         step = td.get(keys.STEP_COUNT).reshape(td.batch_size)
         at = td.get(keys.TAKEOVER_AT, None)
@@ -69,6 +73,9 @@ class AnyGate(Gate):
     def reset(self, mask: torch.Tensor) -> None:
         for g in self.gates:
             g.reset(mask)
+
+    def generators(self) -> list[torch.Generator]:
+        return generators(*self.gates)
 
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
         out = self.gates[0](td)

@@ -10,6 +10,7 @@ from tensordict.nn import TensorDictModuleBase
 from fdtorchrl import keys
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.policies.steered import ChunkExecutor
+from fdtorchrl.randomness import generators
 
 
 def operator_view(td: TensorDictBase):
@@ -54,6 +55,10 @@ class InterventionPolicy(TensorDictModuleBase):
         self.clock = clock
         self.in_keys = [*executor.in_keys, keys.TAKEOVER_LEFT]
         self.out_keys = [*executor.out_keys, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED, keys.TIMESTAMP, keys.TAKEOVER_LEFT]
+
+    def generators(self) -> list[torch.Generator]:
+        """The executor's generators, then the gate's and the operator's (:mod:`fdtorchrl.randomness`)."""
+        return generators(self.executor, self.gate, self.operator)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]

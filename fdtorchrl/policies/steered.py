@@ -8,6 +8,7 @@ from tensordict.nn import TensorDictModuleBase
 from fdtorchrl import keys
 from fdtorchrl.observations import check_observation
 from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.randomness import generators
 
 
 class SteeredPolicy(TensorDictModuleBase):
@@ -35,6 +36,10 @@ class SteeredPolicy(TensorDictModuleBase):
         self.noise_source = noise_source
         self.in_keys = [keys.OBS]
         self.out_keys = [keys.NOISE, keys.ACTION_CHUNK]
+
+    def generators(self) -> list[torch.Generator]:
+        """The noise source's generators, then the base's (:mod:`fdtorchrl.randomness`)."""
+        return generators(self.noise_source, self.base)
 
     @torch.no_grad()
     def forward(self, td: TensorDictBase) -> TensorDictBase:
