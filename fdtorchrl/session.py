@@ -70,6 +70,7 @@ from fdtorchrl.policies import FAMILIES, load_policy
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import cache_path, load_or_pretrain
+from fdtorchrl.randomness import warn_undeclared
 from fdtorchrl.workers import GUARD_HINT, WorkerDied, unguarded_main
 
 log = logging.getLogger(__name__)
@@ -102,6 +103,7 @@ class Session:
         self.device = check_device(cfg.device)
         self.base = resolve_base(cfg, base).to(self.device)
         self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
+        warn_undeclared(operator, self.base)  # a user's generator that would be neither reseeded per worker nor restored
         if state is not None and state["base_fingerprint"] != self.base_fingerprint:
             raise ValueError(
                 f"{run_dir / CHECKPOINT} was written for base {state['base_fingerprint']} (noise shape {state['noise_shape']}), "
