@@ -1,6 +1,11 @@
+import warnings
+from pathlib import Path
+
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
+from torchrl.data.replay_buffers import Sampler
 
 from fdtorchrl import keys
 from fdtorchrl.data.buffers import DualReplayBuffer
@@ -205,3 +210,79 @@ def test_rows_rewritten_or_appended_after_a_sample_are_read(tmp_path):
     refill = TensorDict({keys.OBS: torch.zeros(4, 3), keys.NOISE_TARGET: torch.full((4, 4, 2), -3.0), keys.EXPERT_CHUNK: torch.zeros(4, 4, 2)}, [4])
     buffers.extend_interventions(refill)
     assert (buffers.sample()[keys.NOISE_TARGET][:4] == -3.0).all()
+
+
+class ProportionalSampler(Sampler):
+    """A prioritized TorchRL sampler in plain torch (``PrioritizedSampler`` needs TorchRL's C++ extension):
+    rows drawn in proportion to their priority (1 when written), with the importance weight ``(p / min p) ** -1``."""
+
+    def __init__(self, capacity):
+        self.priority = torch.zeros(capacity)
+
+    def add(self, index):
+        self.priority[index] = 1.0
+
+    def extend(self, index):
+        self.priority[index] = 1.0
+
+    def sample(self, storage, batch_size):
+        p = self.priority[: len(storage)]
+        index = torch.multinomial(p, batch_size, replacement=True)
+        return index, {"priority_weight": p.min() / p[index]}
+
+    def update_priority(self, index, priority, *, storage=None):
+        self.priority[index] = torch.as_tensor(priority, dtype=torch.float)
+
+    def _empty(self):
+        self.priority.zero_()
+
+    def state_dict(self):
+        return {"priority": self.priority.clone()}
+
+    def load_state_dict(self, state_dict):
+        self.priority.copy_(state_dict["priority"])
+
+    def dumps(self, path):
+        torch.save(self.state_dict(), Path(path).with_suffix(".pt"))
+
+    def loads(self, path):
+        self.load_state_dict(torch.load(Path(path).with_suffix(".pt"), weights_only=True))
+
+
+def _torchrl_prioritized(capacity):
+    from torchrl.data.replay_buffers import PrioritizedSampler
+
+    try:
+        return PrioritizedSampler(capacity, alpha=1.0, beta=1.0)
+    except RuntimeError as err:  # its segment trees live in TorchRL's C++ extension, which may not load against this torch
+        pytest.skip(f"TorchRL's PrioritizedSampler cannot be built here: {err}")
+
+
+@pytest.mark.parametrize("make_sampler", [_torchrl_prioritized, ProportionalSampler], ids=["PrioritizedSampler", "plain_torch"])
+def test_a_prioritized_intervention_buffer_keeps_its_weights_and_takes_priorities_back(make_sampler):
+    torch.manual_seed(0)
+    np.random.seed(0)  # TorchRL's PrioritizedSampler draws from numpy
+    buffers = DualReplayBuffer(None, batch_size=32, capacity=64, samplers=(make_sampler(64), None))
+    g = torch.Generator().manual_seed(2)
+    buffers.extend_interventions(TensorDict({keys.OBS: torch.randn(10, 3, generator=g), keys.NOISE_TARGET: torch.randn(10, 4, 2, generator=g)}, [10]))
+    buffers.extend_autonomous(TensorDict({keys.OBS: torch.randn(100, 3, generator=g), keys.NOISE_TARGET: torch.randn(100, 4, 2, generator=g)}, [100]))
+    block = buffers.sample(num_batches=20)  # 320 intervention draws: every one of the 10 rows is drawn
+    assert block.batch_size == torch.Size([20, 32]) and torch.allclose(block["priority_weight"], torch.ones(20, 32))  # equal priorities, uniform draws
+    rows = block[keys.INDEX, keys.INDEX]
+    td_error = torch.where(rows == 3, 1000.0, 1e-3)  # row 3 of the interventions becomes the one to replay
+    block.set("td_error", td_error)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the autonomous rows (a RandomSampler) are skipped, not warned about
+        buffers.update_tensordict_priority(block)
+    for _ in range(10):
+        batch = buffers.sample()
+        ids, rows, weight = batch[keys.BUFFER_IDS], batch[keys.INDEX, keys.INDEX], batch["priority_weight"]
+        assert ids.tolist() == [0] * 16 + [1] * 16  # still 50/50
+        assert (rows[:16] == 3).sum() >= 15  # drawn about 10^6 times as often as any other row
+        torch.testing.assert_close(weight[:16][rows[:16] == 3], torch.full_like(weight[:16][rows[:16] == 3], 1e-6), rtol=1e-3, atol=0)
+        assert (weight[16:] == 1).all()  # a uniform draw needs no correction
+        assert len(set(rows[16:].tolist())) > 8  # the autonomous buffer is still uniform
+    buffers.update_priority(batch[keys.INDEX], torch.where(rows == 3, 1e-3, 1.0))  # and back: row 3 is now the rarest
+    assert not (buffers.sample()[keys.INDEX, keys.INDEX][:16] == 3).all()
+    with pytest.raises(ValueError, match=r"priority must hold one value per sampled row, of shape \(32,\), got \(31,\)"):
+        buffers.update_priority(batch[keys.INDEX], torch.ones(31))
