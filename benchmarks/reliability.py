@@ -88,7 +88,7 @@ def crash_test(kills: int, seed: int) -> dict:
                 state = safe_torch_load(ckpt)
                 row["checkpoint_loads"] = True
                 row["checkpoint_episode"] = state["episode"]
-                held = state["adapter"]["objects"]["corrections"]["_storage"]["_len"]
+                held = state["adapter"]["objects"]["corrections"]["fdtorchrl"]["rows"]
                 logged = next((j["totals"]["corrections"] for j in journal if j["episode"] == state["episode"]), 0)
                 row["corrections_in_checkpoint"] = held
                 row["corrections_lost_beyond_episode_in_progress"] = logged - held

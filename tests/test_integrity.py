@@ -32,6 +32,7 @@ from fdtorchrl.operators.replay import ReplayOperator
 from fdtorchrl.operators.teleop import DeviceEvent, QueueDevice, TeleopOperator
 from fdtorchrl.session import Session
 from fdtorchrl.testing import stored_bytes
+from old_layout import old_buffer_state
 from tiny import tiny_config
 
 CORRECTIONS = Path("buffers") / "corrections"
@@ -196,11 +197,11 @@ def test_a_nested_buffer_round_trips_and_a_missing_nested_file_is_refused(tmp_pa
     rb = buffer()
     rb.extend(_transitions(5, 0))
     state, expected = buffer_state(rb), rb[:].clone()
+    old, oldest = old_buffer_state(rb), old_buffer_state(rb, layouts=False)  # checkpoints of the old layout, and from before layouts were recorded
     assert (state["fdtorchrl"]["sha256"] is None) == (capacity == 5)  # a full buffer's rows are rewritten in place: no checksum
     if capacity > 5:
         rb.extend(_transitions(2, 1))  # written after the checkpoint, as by a killed process
-    legacy = {k: v for k, v in state.items() if k != "fdtorchrl"}  # a checkpoint written before layouts were recorded
-    for s in (state, legacy):
+    for s in (state, old, oldest):
         again = buffer()
         load_buffer_state(again, s)
         assert len(again) == 5 and (again[:] == expected).all()

@@ -20,11 +20,13 @@ from tensordict import TensorDict
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms import build, make_config
+from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.data import corrections as corrections_module
 from fdtorchrl.data.corrections import check_rows, export_corrections, load_corrections
 from fdtorchrl.data.storage import BufferFull, check_buffers, prune_buffers
 from fdtorchrl.experiment import ExperimentConfig
-from fdtorchrl.io import CHECKPOINT, CONFIG, atomic_json_dump
+from fdtorchrl.io import CHECKPOINT, CONFIG, RunDirError, atomic_json_dump
+from old_layout import old_adapter_state, old_buffer_state
 
 
 def adapter(base, storage_dir, **settings):
@@ -106,6 +108,49 @@ def test_a_non_finite_proposed_action_or_timestamp_is_refused_naming_the_key(met
     assert len(a.corrections) == 0 and len(a.buffers.interventions) == 0
     with pytest.raises(ValueError, match=f"'{key}' holds a NaN or inf at row 2"):
         check_rows(b)  # a replayed record is checked the same way
+
+
+# --- issue 30: checkpoints of TorchRL's public pieces; the old layout still resumes -------------------------
+def test_a_buffer_checkpoint_holds_torchrls_public_state_only(metaworld_base, tmp_path):
+    a = adapter(metaworld_base, tmp_path / "buffers", capacity=16)
+    a.observe_corrections(batch(6))
+    state = a.state_dict()["objects"]
+    for s in (state["corrections"], state["buffers"]["interventions"], state["buffers"]["autonomous"]):
+        assert set(s) == {"fdtorchrl", "writer", "sampler"}  # no "_storage": TorchRL's private state-dict layout is not written
+    assert state["corrections"]["fdtorchrl"]["rows"] == 6 and state["corrections"]["writer"] == a.corrections.writer.state_dict()
+    memory = DualReplayBuffer(None, batch_size=4, capacity=8)
+    memory.extend_autonomous(TensorDict({keys.OBS: torch.randn(3, 2), keys.NOISE_TARGET: torch.randn(3, 4, 2)}, [3]))
+    again = DualReplayBuffer(None, batch_size=4, capacity=8)
+    again.load_state_dict(memory.state_dict())
+    assert len(again.autonomous) == 3 and (again.autonomous[:] == memory.autonomous[:]).all()
+    bad = memory.state_dict()
+    bad["autonomous"]["rows"][keys.OBS] = torch.randn(2, 2)  # a row short
+    with pytest.raises(RunDirError, match="records 3 rows in memory for this buffer but holds no tensors of 3 rows"):
+        DualReplayBuffer(None, batch_size=4, capacity=8).load_state_dict(bad)
+
+
+@pytest.mark.parametrize("layouts", [True, False], ids=["old-layout", "before-layouts"])
+def test_a_checkpoint_of_the_old_layout_resumes_whole(metaworld_base, tmp_path, layouts):
+    run = tmp_path / "run"
+    run.mkdir()
+    capacity = 8 if layouts else 16  # buffers grew (to corrections_x16 here) only from the version that recorded layouts
+    a = adapter(metaworld_base, run / "buffers", capacity=capacity)
+    for i in range(3):
+        a.observe_corrections(batch(5, 5 * i))
+    old = old_adapter_state(a, layouts=layouts)
+    assert "_storage" in old["objects"]["corrections"]
+    check_buffers(run / "buffers", old)
+    resumed = adapter(metaworld_base, run / "buffers", capacity=capacity)
+    resumed.load_state_dict(old)
+    assert len(resumed.corrections) == len(resumed.buffers.interventions) == 15
+    assert resumed.corrections[:][keys.STEP].tolist() == list(range(15))
+    resumed.observe_corrections(batch(2, 15))  # and it goes on after the last row, the writer's cursor restored
+    assert resumed.corrections[:][keys.STEP].tolist() == list(range(17))
+    memory = DualReplayBuffer(None, batch_size=4, capacity=8)
+    memory.extend_autonomous(TensorDict({keys.OBS: torch.randn(3, 2), keys.NOISE_TARGET: torch.randn(3, 4, 2)}, [3]))
+    again = DualReplayBuffer(None, batch_size=4, capacity=8)
+    again.load_state_dict({"interventions": old_buffer_state(memory.interventions), "autonomous": old_buffer_state(memory.autonomous)})
+    assert len(again.interventions) == 0 and len(again.autonomous) == 3 and (again.autonomous[:] == memory.autonomous[:]).all()
 
 
 # --- defect 10: export loose ends -----------------------------------------------------------------------------

@@ -26,6 +26,18 @@ warning says so when it first wraps.
 A run directory may come from someone else: its buffers are read tensors-only
 (:mod:`fdtorchrl.data.memmap`) and checked against the checkpoint
 (:func:`check_buffer_state`, :func:`check_buffers`) before anything is written.
+
+A buffer's checkpoint is made of TorchRL's public pieces: its writer's and sampler's own
+``state_dict()``; its rows are restored by the storage's public ``set`` (in memory the
+checkpoint holds them). It does not use TorchRL's ``ReplayBuffer.dumps``/``loads`` (or the
+``TensorStorageCheckpointer`` under them): ``loads`` unpickles what the directory holds
+(``prefetch.pkl``, which ``dumps`` writes, by ``pickle.load``; the storage by
+``TensorDict.load_memmap(..., allow_pickle=True)``), so a file planted in a run directory would
+run code; ``dumps`` copies the whole storage unless it lies where the dump goes; and it writes
+each buffer's cursor and length in files of their own, apart from the session's one
+checkpoint file, so a kill between the two would leave them out of step. Checkpoints written
+before 2026-12-23 hold TorchRL's private ``ReplayBuffer.state_dict()`` layout instead;
+:func:`_from_torchrl_layout` reads them.
 """
 from __future__ import annotations
 
@@ -46,7 +58,8 @@ from fdtorchrl.io import RunDirError
 
 log = logging.getLogger(__name__)
 
-_STATE = "fdtorchrl"  # the entry of :func:`buffer_state` that describes the directory
+_STATE = "fdtorchrl"  # the entry of :func:`buffer_state` that describes the buffer (rows, capacity; on disk its directory)
+_FORMAT = 2  # the layout of :func:`buffer_state`: 2 from 2026-12-23 (public TorchRL pieces), 1 before (:func:`_from_torchrl_layout`)
 _GROWN = re.compile(r"(?P<base>[A-Za-z0-9_]+?)_x(?P<capacity>[0-9]+)\Z")  # a grown buffer's directory: <base>_x<capacity>
 _GROWING: "weakref.WeakSet[Storage]" = weakref.WeakSet()  # storages made with grow=True: they never wrap
 _warned_wrap: "weakref.WeakSet[Storage]" = weakref.WeakSet()
@@ -145,27 +158,76 @@ def prune_buffers(storage_dir: str | Path, adapter_state: dict[str, Any]) -> Non
 
 
 def buffer_state(rb: ReplayBuffer) -> dict[str, Any]:
-    """The buffer's state for a checkpoint; on disk: its length, cursor, layout and a checksum of its rows."""
-    state = dict(rb.state_dict())
-    state.pop("_transforms", None)  # a write-path transform is rebuilt by its owner, not restored
-    directory = _on_disk(rb)
-    if directory is not None:
-        state["_storage"] = {**state["_storage"], "_storage": {}}
-        if rb.storage.initialized:  # described from memory: a stray file under ``directory`` cannot fail a save
-            n, capacity = len(rb.storage), rb.storage.max_size
-            leaves = rb.storage.get(slice(0, 0)).items(include_nested=True, leaves_only=True)
-            wrapped = n >= capacity and rb.storage not in _GROWING  # a full ring rewrites checkpointed rows in place: no checksum
-            if wrapped and rb.storage not in _warned_wrap:
-                _warned_wrap.add(rb.storage)
-                log.warning("the buffer in %s is full (%d rows) and overwrites its oldest rows from now on; its rows are no longer checksummed", directory, capacity)
-            state[_STATE] = {
-                "dir": directory.name,
-                "layout": {key_name(k): [str(v.dtype), [capacity, *v.shape[1:]]] for k, v in leaves},
-                "rows": n,
-                "wrapped": wrapped,
-                "sha256": None if wrapped else rows_digest(rb.storage.get(slice(0, n))),
-            }
+    """The buffer's state for a checkpoint, from TorchRL's public pieces.
+
+    ``"writer"`` and ``"sampler"``: the writer's and the sampler's own ``state_dict()`` (its
+    cursor, a sampler's priorities); ``"fdtorchrl"``: the number of rows and the capacity, and
+    on disk the directory's name, its layout and a checksum of its rows; in memory, ``"rows"``:
+    the stored rows, a nested dict of tensors.
+    """
+    storage = rb.storage
+    n, capacity, directory = len(storage), storage.max_size, _on_disk(rb)
+    info = {"format": _FORMAT, "rows": n, "capacity": capacity, "dir": None, "layout": None, "wrapped": False, "sha256": None}
+    state = {_STATE: info, "writer": rb.writer.state_dict(), "sampler": rb.sampler.state_dict()}
+    if directory is None:
+        if n:
+            state["rows"] = storage.get(slice(0, n)).clone().to_dict()
+        return state
+    info["dir"] = directory.name
+    if storage.initialized:  # described from memory: a stray file under ``directory`` cannot fail a save
+        leaves = storage.get(slice(0, 0)).items(include_nested=True, leaves_only=True)
+        wrapped = n >= capacity and storage not in _GROWING  # a full ring rewrites checkpointed rows in place: no checksum
+        if wrapped and storage not in _warned_wrap:
+            _warned_wrap.add(storage)
+            log.warning("the buffer in %s is full (%d rows) and overwrites its oldest rows from now on; its rows are no longer checksummed", directory, capacity)
+        info.update(
+            layout={key_name(k): [str(v.dtype), [capacity, *v.shape[1:]]] for k, v in leaves},
+            wrapped=wrapped,
+            sha256=None if wrapped else rows_digest(storage.get(slice(0, n))),
+        )
     return state
+
+
+def _current(state: Any, where: Path) -> dict[str, Any]:
+    """``state`` in the layout :func:`buffer_state` writes (one of the old layout read by :func:`_from_torchrl_layout`), checked for form."""
+    try:
+        if isinstance(state, dict) and "_storage" in state:
+            state = _from_torchrl_layout(state)
+        info = state[_STATE]
+        n, capacity, name, layout = int(info["rows"]), info["capacity"], info["dir"], info["layout"]
+        valid = n >= 0 and (capacity is None or int(capacity) >= 1) and (name is None or isinstance(name, str)) and (layout is None or isinstance(layout, dict))
+        valid = valid and isinstance(state["writer"], dict) and isinstance(state["sampler"], dict) and isinstance(info["sha256"], (str, type(None)))
+    except (KeyError, TypeError, ValueError, AttributeError, IndexError):
+        valid = False
+    if not valid:
+        raise RunDirError(where, "the checkpoint holds no valid state for this buffer")
+    return state
+
+
+def _from_torchrl_layout(state: dict[str, Any]) -> dict[str, Any]:
+    """Read a buffer state of the OLD LAYOUT, written before 2026-12-23, into the current one.
+
+    The old layout was TorchRL's private ``ReplayBuffer.state_dict()`` layout: ``"_storage"``
+    holding ``"_storage"`` (the tensors in memory, ``{}`` on disk), ``"initialized"`` and
+    ``"_len"``, beside ``"_writer"`` and ``"_sampler"`` (and ``"fdtorchrl"`` on disk, from the
+    version that recorded layouts on). Kept so that run directories written before then still
+    resume; nothing else reads that layout.
+    """
+    storage = state["_storage"]
+    n = int(storage["_len"]) if storage["initialized"] else 0
+    old = state.get(_STATE)
+    info = {"format": 1, "rows": n, "capacity": None, "dir": None, "layout": None, "wrapped": False, "sha256": None}
+    new = {_STATE: info, "writer": state["_writer"], "sampler": state["_sampler"]}
+    if old is not None:  # on disk
+        capacities = {int(shape[0]) for _, shape in old["layout"].values()}
+        info.update(dir=old["dir"], layout=old["layout"], wrapped=bool(old.get("wrapped", False)), sha256=old["sha256"], capacity=capacities.pop() if len(capacities) == 1 else None)
+    elif storage["initialized"] and storage["_storage"]:  # in memory: the storage's tensors, all its capacity
+        tensors = TensorDict(storage["_storage"], [])
+        capacities = {t.shape[0] for t in tensors.values(True, True) if isinstance(t, torch.Tensor) and t.ndim}
+        if len(capacities) == 1:
+            info["capacity"] = capacities.pop()
+            new["rows"] = TensorDict(storage["_storage"], [info["capacity"]])[:n].to_dict()
+    return new
 
 
 def check_buffer_state(directory: str | Path, state: dict[str, Any]) -> TensorDict | None:
@@ -179,16 +241,16 @@ def check_buffer_state(directory: str | Path, state: dict[str, Any]) -> TensorDi
             another dtype or shape, a wrong byte size, rows that do not match its checksum).
     """
     directory = Path(directory)
+    info = _current(state, directory)[_STATE]
+    n, name, digest = int(info["rows"]), info["dir"], info["sha256"]
     try:
-        n, initialized, info = int(state["_storage"]["_len"]), bool(state["_storage"]["initialized"]), state.get(_STATE)
-        expected = None if info is None else {k: (DTYPES.get(d), tuple(s)) for k, (d, s) in info["layout"].items()}
-        digest = None if info is None else info["sha256"]
-    except (KeyError, TypeError, ValueError, AttributeError):
+        expected = None if info["layout"] is None else {k: (DTYPES.get(d), tuple(s)) for k, (d, s) in info["layout"].items()}
+    except (TypeError, ValueError, AttributeError):
         raise RunDirError(directory, "the checkpoint holds no valid state for this buffer") from None
-    if not initialized or n == 0:
+    if n == 0:
         return None
-    if info is not None and info.get("dir") != directory.name:
-        raise RunDirError(directory, f"the checkpoint describes the buffer {info.get('dir')!r}, not this one")
+    if name is not None and name != directory.name:
+        raise RunDirError(directory, f"the checkpoint describes the buffer {name!r}, not this one")
     if not (directory / META).is_file():
         raise RunDirError(directory / META, f"missing: the checkpoint holds {n} items stored under {directory}")
     capacity, layout = read_layout(directory)
@@ -202,46 +264,50 @@ def check_buffer_state(directory: str | Path, state: dict[str, Any]) -> TensorDi
     return rows
 
 
+def _memory_rows(state: dict[str, Any]) -> TensorDict | None:
+    """The rows an in-memory buffer's state holds, checked: a nested dict of tensors of ``rows`` rows each."""
+    n, rows = int(state[_STATE]["rows"]), state.get("rows")
+    if n == 0:
+        return None
+
+    def tensors(d: Any) -> bool:
+        return isinstance(d, dict) and all(isinstance(v, torch.Tensor) and v.ndim and v.shape[0] == n or tensors(v) for v in d.values())
+
+    if not tensors(rows):
+        raise RunDirError(Path("."), f"the checkpoint records {n} rows in memory for this buffer but holds no tensors of {n} rows")
+    return TensorDict(rows, [n])
+
+
 def load_buffer_state(rb: ReplayBuffer, state: dict[str, Any]) -> None:
-    """Restore :func:`buffer_state` into a buffer built the same way (same storage directory).
+    """Restore :func:`buffer_state` (or one of the old layout) into a buffer built the same way (same storage directory).
 
     A buffer that grew is restored at the capacity and in the directory the checkpoint records
     (``<base>_x<capacity>`` beside the one ``rb`` was built with; no other name is accepted).
-    The files are checked (:func:`check_buffer_state`) before anything is written; then the checked
-    rows are written back in place, which leaves their bytes as they were.
+    The files are checked (:func:`check_buffer_state`) before anything is written; then, through
+    TorchRL's public API, the buffer is emptied, the checked rows are written back in place
+    (``storage.set``, which leaves their bytes as they were) and the writer's and sampler's
+    states are loaded.
     """
+    state = _current(state, _on_disk(rb) or Path("."))
     _use_recorded_storage(rb, state)
     directory = _on_disk(rb)
-    rows = check_buffer_state(directory, state) if directory is not None else None
-    state = {k: v for k, v in state.items() if k != _STATE}
-    if directory is not None:
-        if rows is not None and rows.batch_size[0] and state["_storage"]["initialized"]:
-            capacity = rb.storage.max_size
-            if capacity < rows.batch_size[0]:
-                raise RunDirError(directory, f"holds {rows.batch_size[0]} checkpointed rows, more than this buffer's capacity {capacity}")
-            rb.storage.set(slice(0, rows.batch_size[0]), rows, set_cursor=False)  # maps the existing files (existsok)
-        else:  # nothing stored yet: the first extend lays the files out again
-            state = {**state, "_storage": {**state["_storage"], "initialized": False}}
-    rb.load_state_dict({**state, "_transforms": rb.state_dict()["_transforms"]})
+    rows = check_buffer_state(directory, state) if directory is not None else _memory_rows(state)
+    if rows is not None and rows.batch_size[0] > rb.storage.max_size:
+        raise RunDirError(directory or Path("."), f"holds {rows.batch_size[0]} checkpointed rows, more than this buffer's capacity {rb.storage.max_size}")
+    rb.empty()
+    if rows is not None:
+        rb.storage.set(slice(0, rows.batch_size[0]), rows)  # on disk: maps the existing files (existsok); its length is set
+    rb.writer.load_state_dict(state["writer"])
+    rb.sampler.load_state_dict(state["sampler"])
 
 
 def _use_recorded_storage(rb: ReplayBuffer, state: dict[str, Any]) -> None:
     """Give ``rb`` a storage of the checkpointed capacity (and directory) where they differ from its own."""
-    directory, storage = _on_disk(rb), rb.storage
-    try:
-        if directory is not None:
-            info = state.get(_STATE)
-            if info is None or not state["_storage"]["initialized"]:
-                return  # a checkpoint of an earlier version, or nothing stored: the buffer as built
-            name, capacities = info["dir"], {int(shape[0]) for _, shape in info["layout"].values()}
-        else:
-            tensors = state["_storage"]["_storage"] if state["_storage"]["initialized"] else {}
-            name, capacities = None, {int(t.shape[0]) for t in tensors.values() if isinstance(t, torch.Tensor) and t.ndim}
-    except (KeyError, TypeError, ValueError, AttributeError, IndexError):
-        raise RunDirError(directory or Path("."), "the checkpoint holds no valid state for this buffer") from None
-    if len(capacities) != 1:
-        return  # nothing stored in memory; on disk check_buffer_state names what is wrong
-    capacity = capacities.pop()
+    directory, storage, info = _on_disk(rb), rb.storage, state[_STATE]
+    capacity, name = info["capacity"], info["dir"]
+    if capacity is None or not info["rows"]:
+        return  # not recorded (a checkpoint of an earlier version), or nothing stored: the buffer as built
+    capacity = int(capacity)
     if directory is not None:
         base = base_name(directory.name)
         if name not in (base, f"{base}_x{capacity}"):
@@ -250,8 +316,6 @@ def _use_recorded_storage(rb: ReplayBuffer, state: dict[str, Any]) -> None:
             return
     elif capacity == storage.max_size:
         return
-    if capacity < 1:
-        raise RunDirError(directory or Path("."), f"the checkpoint records a capacity of {capacity} for this buffer")
     recorded = make_storage(capacity, None if directory is None else directory.parent / name, grow=storage in _GROWING)
     rb.set_storage(recorded)
     rb.set_writer(rb.writer)
@@ -262,8 +326,9 @@ def buffer_directories(state: Any) -> list[tuple[str, dict[str, Any]]]:
     """Every on-disk buffer a checkpointed adapter state names: ``(directory name, buffer state)`` pairs."""
     found = []
     if isinstance(state, dict):
-        if isinstance(state.get(_STATE), dict) and "_storage" in state:
-            found.append((state[_STATE]["dir"], state))
+        info = state.get(_STATE)
+        if isinstance(info, dict) and ("_storage" in state or "writer" in state) and (info.get("dir") is not None or "_storage" in state):
+            found.append((info["dir"], state))
         for v in state.values():
             found.extend(buffer_directories(v))
     return found
