@@ -15,7 +15,8 @@ PACKAGE = ROOT / "fdtorchrl"
 
 #: floor -> the modules on it, by dotted prefix (a package's prefix covers its submodules).
 FLOORS = {
-    0: ("fdtorchrl", "fdtorchrl.keys", "fdtorchrl.limits", "fdtorchrl.io", "fdtorchrl.registry", "fdtorchrl.devices", "fdtorchrl.logs", "fdtorchrl.workers"),
+    0: ("fdtorchrl", "fdtorchrl.keys", "fdtorchrl.limits", "fdtorchrl.io", "fdtorchrl.registry", "fdtorchrl.randomness", "fdtorchrl.devices", "fdtorchrl.logs",
+        "fdtorchrl.workers"),
     1: ("fdtorchrl.modules", "fdtorchrl.objectives", "fdtorchrl.observations", "fdtorchrl.checkpoints", "fdtorchrl.data.chunks", "fdtorchrl.data.memmap",
         "fdtorchrl.data.storage", "fdtorchrl.data.validation", "fdtorchrl.data.corrections"),
     2: ("fdtorchrl.policies", "fdtorchrl.inversion", "fdtorchrl.data", "fdtorchrl.envs", "fdtorchrl.operators"),
@@ -35,8 +36,9 @@ def modules() -> dict[str, Path]:
 
 
 def floor(module: str) -> int:
-    """The floor of ``module``: that of the longest prefix naming it in :data:`FLOORS`."""
-    best = max(((len(p), f) for f, prefixes in FLOORS.items() for p in prefixes if module == p or module.startswith(p + ".")), default=None)
+    """The floor of ``module``: that of the longest prefix naming it in :data:`FLOORS` (``"fdtorchrl"`` names only the package's ``__init__``)."""
+    best = max(((len(p), f) for f, prefixes in FLOORS.items() for p in prefixes
+                if module == p or (p != "fdtorchrl" and module.startswith(p + "."))), default=None)  # the package's __init__ alone
     if best is None:
         raise LookupError(f"{module} is on no floor: add it to FLOORS here and to docs/architecture.md")
     return best[1]
@@ -124,6 +126,8 @@ def test_the_checks_catch_a_circle_and_an_upward_import(tmp_path):
     known["fdtorchrl.io"].write_text("def f():\n    from fdtorchrl.session import Session\n")
     assert imports("fdtorchrl.io", known["fdtorchrl.io"], known) == {"fdtorchrl.session"}
     assert floor("fdtorchrl.session") > floor("fdtorchrl.io")
+    with pytest.raises(LookupError, match="fdtorchrl.new_module is on no floor"):
+        floor("fdtorchrl.new_module")
 
 
 def test_the_architecture_document_names_every_floor():
