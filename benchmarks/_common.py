@@ -68,12 +68,13 @@ def finished_run(cfg) -> dict | None:
         settings["base_path"] = None  # a session records its own copy of the base it pretrained or loaded
     # runs since 2026-12-15 record the resolved algorithm config: it is compared instead of the raw
     # overrides (``algo``), so a changed default counts and overrides that resolve alike are the same run
-    skip = NOT_RESULT_SETTINGS + (("algo",) if "algo_config" in saved else ())
+    # (the budget, updates_per_episode and batch_size, is part of the resolved config as well)
+    skip = NOT_RESULT_SETTINGS + (("algo", "updates_per_episode", "batch_size") if "algo_config" in saved else ())
     same = all(settings.get(k, defaults[k]) == v for k, v in current.items() if k not in skip)
     if same and "algo_config" in saved:
         from fdtorchrl.algorithms import make_config
 
-        resolved = json.loads(json.dumps(dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)), default=str))
+        resolved = json.loads(json.dumps(dataclasses.asdict(cfg.algo_config()), default=str))
         fresh = json.loads(json.dumps(dataclasses.asdict(make_config(cfg.algorithm)), default=str))
         # a field added after the run was made counts as its default, as for the settings
         same = all(saved["algo_config"].get(k, fresh[k]) == v for k, v in resolved.items())

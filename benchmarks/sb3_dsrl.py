@@ -23,7 +23,6 @@ from tensordict.nn import TensorDictModuleBase
 
 from _common import finished_run
 from fdtorchrl import keys
-from fdtorchrl.algorithms.dsrl import DSRLConfig
 from fdtorchrl.envs.noise_space import NoiseSpaceGym
 from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.experiment import task_env
@@ -68,7 +67,7 @@ def run_sb3_cell(cfg, *, log_line: str = "") -> dict:
         return {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
 
     base_eval = eval_point(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(cfg.eval_seed))), 0)
-    dsrl = DSRLConfig(**cfg.algo)
+    dsrl = cfg.algo_config()
     env = NoiseSpaceGym(cfg.task, base, execute_steps=cfg.execute_steps, bound=dsrl.bound, reward=dsrl.reward, max_episode_steps=cfg.max_episode_steps, normalize_obs=True,
                         conditioning=cfg.base_conditioning())
     model = SAC(

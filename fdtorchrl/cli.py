@@ -289,6 +289,10 @@ def _dict_fields(cls: type) -> list[str]:
     return [n for n, t in typing.get_type_hints(cls).items() if typing.get_origin(t) is dict]
 
 
+def cut_list(names: list[str]) -> str:
+    return ", ".join(f"algo.{n}" for n in names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+
+
 def _algorithm(argv: Sequence[str], default: str) -> str:
     from fdtorchrl.algorithms import ALGORITHMS
 
@@ -323,7 +327,10 @@ def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, descri
     algo_cls = ALGORITHMS[name].config_cls
     help_ = f"the {name!r} algorithm's settings ({algo_cls.__name__}; --algorithm NAME --help lists another's); only those given are stored"
     schema = with_types(type(config), algorithm=Literal[tuple(sorted(ALGORITHMS))], algo=Annotated[algo_cls, tyro.conf.arg(help=help_)])
-    preset = dict(config.algo) if name == config.algorithm else {}
+    preset = dict(config.algo)
+    if preset and name != config.algorithm:  # never dropped, never carried to another algorithm unasked
+        raise CLIError(f"the defaults set {config.algorithm}'s settings {cut_list(sorted(preset))}, which --algorithm {name} would drop: "
+                       f"start from defaults without them (the budget, --updates_per_episode and --batch_size, is kept across algorithms)")
     rest, items = pop_dict_items(argv, "algo.", _dict_fields(algo_cls))
     values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     default = schema(**{**values, "algorithm": name, "algo": algo_cls(**preset)})

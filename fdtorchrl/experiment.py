@@ -17,10 +17,10 @@ from typing import Any
 
 import torch
 
-from fdtorchrl.algorithms import ALGORITHMS
+from fdtorchrl.algorithms import ALGORITHMS, make_config
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
-from fdtorchrl.limits import COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
+from fdtorchrl.limits import BATCH, COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -60,7 +60,15 @@ class ExperimentConfig:
             ``dataclasses.replace(cfg, task=...)`` moves it along).
             ``base.tasks`` (e.g. ``"mt17"``) makes it a generalist, pretrained on that task set, and
             ``task`` then picks the adapted task and its conditioning.
-        algo: overrides of the algorithm's config dataclass.
+        updates_per_episode: optimiser steps after each episode, for every algorithm that trains (its
+            config's field of that name; the frozen base ignores it). With ``batch_size``, the
+            learning budget: it stays what it is when ``algorithm`` changes.
+        batch_size: samples per optimiser step, for every algorithm that trains.
+        algo: the algorithm's own settings: a dict of some fields of its config dataclass, or an
+            instance of that dataclass (stored as the dict of its fields). A field that is no setting
+            of ``algorithm`` is one error naming the algorithms it belongs to; the budget fields
+            (``updates_per_episode``, ``batch_size``) given here move to the experiment's own, and
+            one given in both places with two values is an error.
         run_dir: output directory (default ``runs/<task>-<algorithm>-s<seed>-<time>``).
         cache_dir: where pretrained bases are cached (default ``$FDTORCHRL_CACHE`` or ``~/.cache/fdtorchrl``).
         progress: show progress bars.
@@ -120,6 +128,8 @@ class ExperimentConfig:
     random_takeover: tuple[int, int] = (20, 120)
     takeover_steps: int | None = 16
     base: PretrainConfig = field(default_factory=PretrainConfig)
+    updates_per_episode: int = 100
+    batch_size: int = 256
     algo: dict[str, Any] = field(default_factory=dict)
     run_dir: str | None = None
     cache_dir: str | None = None
@@ -146,19 +156,18 @@ class ExperimentConfig:
         check_ranges(self, {
             "seed": SEED, "base_seed": SEED, "eval_seed": SEED, "episodes": COUNT, "eval_every": (1, COUNT[1]), "eval_episodes": (1, 1000),
             "max_episode_steps": STEPS, "execute_steps": (1, 1024), "disagreement_threshold": (0, 1e6), "takeover_steps": STEPS,
-            "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]),
+            "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]), "updates_per_episode": COUNT, "batch_size": BATCH,
         })
         self.base = _base_for(self.base, self.task)
         takeover = self.random_takeover
         if not (isinstance(takeover, (tuple, list)) and len(takeover) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in takeover)
                 and 0 <= takeover[0] <= takeover[1] <= STEPS[1]):
             raise ValueError(f"ExperimentConfig.random_takeover must be two integers low <= high in [0, {STEPS[1]}], got {cut(takeover)}")
-        if not isinstance(self.algo, dict):
-            raise ValueError(f"ExperimentConfig.algo must be a dict of the algorithm's settings, got {cut(self.algo)}")
         if not (isinstance(self.plugins, (tuple, list)) and all(isinstance(p, str) for p in self.plugins)):
             raise ValueError(f"ExperimentConfig.plugins must be module paths, got {cut(self.plugins)}")
         self.plugins = tuple(self.plugins)
         load_plugins(self.plugins)  # before the names below are looked up
+        self.algo = _algo_settings(self)
         check_backend(self.backend, self.workers)
         check_device(self.device)
         if self.operator == "keyboard" and self.backend != "direct":
@@ -178,6 +187,12 @@ class ExperimentConfig:
             raise ValueError(GATES.unknown(self.gate))
         if self.base.tasks:
             self.base_conditioning()  # the adapted task must be one of the generalist's
+
+    def algo_config(self) -> Any:
+        """The algorithm's config dataclass: its defaults, ``algo``, and the budget fields it has."""
+        cls = ALGORITHMS[self.algorithm].config_cls
+        budget = {name: getattr(self, name) for name in BUDGET if name in {f.name for f in dataclasses.fields(cls)}}
+        return make_config(self.algorithm, **{**self.algo, **budget})
 
     def base_conditioning(self) -> torch.Tensor | None:
         """What the env appends to the observation for the base: ``task``'s one-hot for a generalist base, else ``None``."""
@@ -228,7 +243,37 @@ def load_config_json(path: str | Path) -> dict[str, Any]:
 
 
 #: fields added to ``config.json`` after the first sessions were saved, with the value an older file means.
-_ADDED = {"plugins": []}
+_ADDED = {"plugins": [], "updates_per_episode": 100, "batch_size": 256}
+
+
+#: the learning budget every training algorithm shares: fields of :class:`ExperimentConfig` and of the algorithms' configs.
+BUDGET = ("updates_per_episode", "batch_size")
+
+
+def _algo_settings(cfg: ExperimentConfig) -> dict[str, Any]:
+    """``cfg.algo`` as the dict of ``cfg.algorithm``'s own settings; its budget fields moved to ``cfg``'s (see ``ExperimentConfig.algo``)."""
+    cls = ALGORITHMS[cfg.algorithm].config_cls  # an unknown algorithm: one line naming the closest
+    algo = cfg.algo
+    if dataclasses.is_dataclass(algo) and not isinstance(algo, type):
+        if type(algo) is not cls:
+            raise ValueError(f"ExperimentConfig.algo is a {type(algo).__name__}, but algorithm {cfg.algorithm!r} takes a {cls.__name__}")
+        algo = {f.name: getattr(algo, f.name) for f in dataclasses.fields(algo)}
+    if not isinstance(algo, dict):
+        raise ValueError(f"ExperimentConfig.algo must be a dict of the algorithm's settings or its {cls.__name__}, got {cut(algo)}")
+    algo, defaults = dict(algo), {f.name: f.default for f in dataclasses.fields(ExperimentConfig)}
+    for name in BUDGET:
+        if name in algo:
+            value, ours = algo.pop(name), getattr(cfg, name)
+            if ours != defaults[name] and ours != value:
+                raise ValueError(f"{name} is given twice, {ours} and algo.{name}={cut(value)}: give it once, as ExperimentConfig.{name} (--{name})")
+            setattr(cfg, name, value)
+    own = {f.name for f in dataclasses.fields(cls)}
+    for name in algo:
+        if name not in own:
+            owners = [n for n in ALGORITHMS if name in {f.name for f in dataclasses.fields(ALGORITHMS[n].config_cls)}]
+            whose = f"a setting of {', '.join(owners)}" if owners else "no algorithm's setting"
+            raise ValueError(f"algo.{str(name)[:80]} is {whose}, not of {cfg.algorithm} (its settings: {sorted(own - set(BUDGET))})")
+    return algo
 
 
 def _base_for(base: Any, task: str) -> PretrainConfig:

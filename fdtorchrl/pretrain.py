@@ -26,11 +26,13 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
+from torchrl.envs.utils import ExplorationType
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tqdm.auto import tqdm
 
 from fdtorchrl import keys
+from fdtorchrl.collection import make_collector
 from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.envs import make_env
 from fdtorchrl.envs.conditioning import TaskSet, task_set
@@ -230,11 +232,19 @@ class NoisyExpertPolicy(TensorDictModuleBase):
 
 @torch.no_grad()
 def collect_demos(operator: Operator, env, *, max_steps: int, noise_std: float, seed: int, render_every: int | None = None) -> TensorDictBase:
-    """One episode per env of a batched env, ``[B, T]``; only each env's first episode is meaningful
-    (``render_every``: see :class:`NoisyExpertPolicy`)."""
+    """``max_steps`` steps of every env of a batched env, ``[B, T]``, through the TorchRL collector that
+    runs every other rollout (:func:`~fdtorchrl.collection.make_collector`); only each env's first
+    episode is meaningful (``render_every``: see :class:`NoisyExpertPolicy`). The same steps as
+    ``env.rollout(max_steps, policy, break_when_any_done=False)``."""
     env.set_seed(seed)
     policy = NoisyExpertPolicy(operator, noise_std=noise_std, generator=torch.Generator().manual_seed(seed), render_every=render_every)
-    return env.rollout(max_steps, policy, break_when_any_done=False)
+    frames = env.batch_size.numel() * max_steps
+    # no frame budget: a collector that reaches its total_frames closes the env, which is the caller's; one batch is taken
+    collector = make_collector(env, policy, frames_per_batch=frames, trajs_per_batch=None, total_frames=-1, exploration_type=ExplorationType.RANDOM)
+    try:
+        return next(iter(collector)).exclude("collector")
+    finally:
+        collector.shutdown(close_env=False)  # the caller's env
 
 
 def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "executed", gamma: float = 0.99, stride: int = 1) -> TensorDict:

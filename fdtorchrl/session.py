@@ -119,7 +119,7 @@ class Session:
             self._submit_eval(self._base_actor(), 0)
         torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
         storage = run_dir / "buffers" if cfg.persist else None
-        self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=make_config(cfg.algorithm, **cfg.algo), storage_dir=storage)
+        self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=cfg.algo_config(), storage_dir=storage)
         self.adapter.to(self.device)
         self.rngs = {"gate": torch.Generator().manual_seed(cfg.seed + 1), "demos": torch.Generator().manual_seed(cfg.seed + 2)}
         executor = ChunkExecutor(on_device(self.adapter.actor, self.device), execute_steps=cfg.execute_steps)
@@ -172,7 +172,7 @@ class Session:
             raise TypeError(f"base must be a GenerativePolicy or the path of a saved one, got {type(base).__name__}")
         if cfg.base_path is not None and not Path(cfg.base_path).is_file():
             raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
-        make_config(cfg.algorithm, **cfg.algo)  # an unknown algorithm or setting, before any work
+        cfg.algo_config()  # an unknown algorithm or setting, before any work
         script = unguarded_main() if cfg.backend == "process" else None
         if script is not None:  # each worker would start this session again, and never come up
             raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
@@ -266,7 +266,7 @@ class Session:
         cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})},
                                   progress=cfg.progress if progress is None else progress, logger=cfg.logger if logger is None else logger)
-        make_config(cfg.algorithm, **cfg.algo)  # every algorithm setting checked, before anything is written
+        cfg.algo_config()  # every algorithm setting checked, before anything is written
         state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
         check_session(run_dir / CHECKPOINT, state, FORMAT, cfg.episodes)  # its keys, types and counters, before anything is built from it
         if base is None:
@@ -502,7 +502,7 @@ class Session:
             "pretrain_s": None if self.pretrain is None else self.pretrain["s"],
             "base_origin": None if self.pretrain is None else self.pretrain["origin"],
             "settings": dataclasses.asdict(cfg),
-            "algo_config": dataclasses.asdict(make_config(cfg.algorithm, **cfg.algo)),  # resolved: defaults included
+            "algo_config": dataclasses.asdict(cfg.algo_config()),  # resolved: defaults included
             "run_dir": str(self.run_dir),
             "run_id": self.run_id,
         }

@@ -1,4 +1,5 @@
 """The typed command line: --help lists every setting, every error is one line and exit code 2."""
+import dataclasses
 import importlib
 import os
 import subprocess
@@ -84,11 +85,47 @@ def test_plain_value_spellings():
 
 def test_only_given_algorithm_settings_are_stored_over_the_preset():
     preset = ExperimentConfig(algo={"lr": 3e-4})
-    assert apply_overrides(preset, ["--algo.batch_size", "64"]).algo == {"lr": 3e-4, "batch_size": 64}
+    assert apply_overrides(preset, ["--algo.ema_decay", "0.9"]).algo == {"lr": 3e-4, "ema_decay": 0.9}
     assert apply_overrides(ExperimentConfig(), ["--algo.lr", "0.001"]).algo == {"lr": 0.001}  # given, though the default
     assert apply_overrides(ExperimentConfig(), ["--episodes", "3"]).algo == {}
-    switched = apply_overrides(preset, ["--algorithm", "dsrl", "--algo.gamma", "0.9"])  # the preset was flowdagger's
+    # a preset of flowdagger's own settings is neither dropped nor carried to another algorithm: one line
+    with pytest.raises(CLIError, match=r"the defaults set flowdagger's settings algo.lr, which --algorithm dsrl would drop"):
+        apply_overrides(preset, ["--algorithm", "dsrl", "--algo.gamma", "0.9"])
+    switched = apply_overrides(ExperimentConfig(), ["--algorithm", "dsrl", "--algo.gamma", "0.9"])
     assert switched.algorithm == "dsrl" and switched.algo == {"gamma": 0.9}
+
+
+def test_swapping_the_algorithm_keeps_the_budget():
+    """The budget (updates per episode, batch size) is the experiment's: an --algorithm swap keeps it, in the CLI and in Python."""
+    preset = ExperimentConfig(algo={"updates_per_episode": 7})  # the budget given as an algorithm setting moves up
+    assert (preset.updates_per_episode, preset.algo) == (7, {})
+    for name in ("residual_dagger", "dsrl", "sft", "lora_dagger", "flowdagger"):
+        swapped = apply_overrides(preset, ["--algorithm", name, "--batch_size", "32"])
+        assert (swapped.algo_config().updates_per_episode, swapped.algo_config().batch_size) == (7, 32), name
+        assert dataclasses.replace(preset, algorithm=name).algo_config().updates_per_episode == 7, name
+    assert apply_overrides(preset, ["--algorithm", "frozen"]).algo_config() == make_config("frozen")  # nothing to train: no budget field
+    with pytest.raises(ValueError, match=r"updates_per_episode is given twice, 5 and algo.updates_per_episode=7"):
+        ExperimentConfig(updates_per_episode=5, algo={"updates_per_episode": 7})
+
+
+def test_a_setting_of_another_algorithm_is_one_error_line():
+    cfg = ExperimentConfig(algo={"inverter": "anderson"})
+    with pytest.raises(ValueError, match=r"^algo.inverter is a setting of flowdagger, not of dsrl \(its settings: \[.*'gamma'.*\]\)$"):
+        dataclasses.replace(cfg, algorithm="dsrl")
+    with pytest.raises(ValueError, match=r"^algo.nope is no algorithm's setting, not of flowdagger"):
+        ExperimentConfig(algo={"nope": 1})
+    with pytest.raises(CLIError, match=r"--algo.inverter is a setting of flowdagger, not of sft"):
+        apply_overrides(ExperimentConfig(), ["--algorithm", "sft", "--algo.inverter", "anderson"])
+
+
+def test_algo_takes_the_algorithms_config_dataclass():
+    from fdtorchrl.algorithms import DSRLConfig, FlowDAggerConfig
+
+    cfg = ExperimentConfig(algo=FlowDAggerConfig(lr=3e-4, batch_size=64))
+    assert cfg.batch_size == 64 and cfg.algo["lr"] == 3e-4 and "batch_size" not in cfg.algo
+    assert cfg.algo_config() == FlowDAggerConfig(lr=3e-4, batch_size=64)
+    with pytest.raises(ValueError, match="ExperimentConfig.algo is a DSRLConfig, but algorithm 'flowdagger' takes a FlowDAggerConfig"):
+        ExperimentConfig(algo=DSRLConfig())
 
 
 def test_a_preset_keeps_its_defaults_and_other_configs_parse():

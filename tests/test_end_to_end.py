@@ -78,7 +78,7 @@ def test_load_run_of_a_run_that_never_updated_deploys_the_bases_own_noise(tmp_pa
     from fdtorchrl.runs import load_run
 
     cfg = tiny_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1)
-    metrics = run(dataclasses.replace(cfg, algo={**cfg.algo, "updates_per_episode": 0}))
+    metrics = run(dataclasses.replace(cfg, updates_per_episode=0))
     assert metrics["totals"]["updates"] == 0
     base, noise_policy, policy = load_run(tmp_path / "run", generator=torch.Generator().manual_seed(3))
     obs = torch.randn(3, 39)

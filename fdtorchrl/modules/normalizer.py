@@ -1,8 +1,14 @@
-"""Observation normalisation stored inside the module that uses it."""
+"""Observation normalisation stored inside the module that uses it, and the networks' MLP.
+
+:class:`Normalizer` is not TorchRL's ``ObservationNorm`` / ``VecNorm`` because those are env
+transforms: a base or noise policy is saved and deployed on its own, on the env's raw observations
+(a LeRobot-style checkpoint), so its statistics travel inside the module.
+"""
 from __future__ import annotations
 
 import torch
 from torch import nn
+from torchrl.modules import MLP
 
 
 class Normalizer(nn.Module):
@@ -42,15 +48,11 @@ class Normalizer(nn.Module):
 
 
 def mlp(in_dim: int, out_dim: int, hidden: int, depth: int, *, zero_last: bool = False) -> nn.Sequential:
-    """``depth`` hidden layers of width ``hidden`` with SiLU; optionally a zero-initialised output layer."""
-    layers: list[nn.Module] = []
-    d = in_dim
-    for _ in range(depth):
-        layers += [nn.Linear(d, hidden), nn.SiLU()]
-        d = hidden
-    last = nn.Linear(d, out_dim)
+    """TorchRL's :class:`~torchrl.modules.MLP`: ``depth`` hidden layers of width ``hidden`` with SiLU;
+    optionally a zero-initialised output layer. (Its layers, their names and their initial draws are
+    those of the hand-made ``nn.Sequential`` it replaced, so saved and cached networks load unchanged.)"""
+    net = MLP(in_features=in_dim, out_features=out_dim, depth=depth, num_cells=hidden, activation_class=nn.SiLU)
     if zero_last:
-        nn.init.zeros_(last.weight)
-        nn.init.zeros_(last.bias)
-    layers.append(last)
-    return nn.Sequential(*layers)
+        nn.init.zeros_(net[-1].weight)
+        nn.init.zeros_(net[-1].bias)
+    return net
