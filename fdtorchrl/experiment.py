@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,16 +19,20 @@ from typing import Any
 import torch
 
 from fdtorchrl.algorithms import ALGORITHMS, make_config
-from fdtorchrl.envs import TaskEnv
+from fdtorchrl.data.corrections import load_corrections
+from fdtorchrl.envs import TaskEnv, task_names
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
 from fdtorchrl.limits import BATCH, COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import scripted_expert
+from fdtorchrl.policies import load_policy
+from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor
-from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig
+from fdtorchrl.pretrain import NoisyExpertPolicy, PretrainConfig, cache_path, load_or_pretrain
 from fdtorchrl.registry import Registry, load_plugins
+from fdtorchrl.workers import GUARD_HINT, unguarded_main
 
 log = logging.getLogger(__name__)
 
@@ -318,6 +323,47 @@ def task_env(cfg: ExperimentConfig, task: str | None = None) -> TaskEnv:
     cfg = cfg if task is None else dataclasses.replace(cfg, task=task, base=dataclasses.replace(cfg.base, task=task))
     cameras = tuple(c.strip() for c in cfg.base.cameras.split(",")) if cfg.base.cameras else ()  # a pixel base: the env renders its cameras
     return TaskEnv(cfg.task, max_episode_steps=cfg.max_episode_steps, conditioning=cfg.base_conditioning(), cameras=cameras, image_size=cfg.base.image_size)
+
+
+# --- assembly: (settings | a user's objects) -> the session's parts --------------------------
+def check_parts(cfg: ExperimentConfig, *, env_fn=None, operator: Operator | None = None) -> None:
+    """Refuse, in one line each and before any env is built or file written, what the parts named by
+    ``cfg`` cannot be: an algorithm setting, a process backend under an unguarded script, a task
+    that is none of the registered envs (without ``env_fn``), a task without a scripted expert for
+    the ``"scripted"`` operator, a missing or damaged replay recording."""
+    cfg.algo_config()
+    script = unguarded_main() if cfg.backend == "process" else None
+    if script is not None:  # each worker would start this session again, and never come up
+        raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
+    if env_fn is None and cfg.task not in task_names():
+        how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your fdtorchrl.operators.base.Operator)")
+        raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
+                         "or register it in fdtorchrl.envs.ENVS; " + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()"))
+    if operator is None and cfg.operator == "scripted" and env_fn is None:
+        scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
+    if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
+        raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
+    if operator is None and cfg.operator == "replay":
+        load_corrections(cfg.replay_from)  # a damaged or planted recording is refused before the run directory is made
+
+
+def make_base(cfg: ExperimentConfig, base: GenerativePolicy | None = None) -> tuple[GenerativePolicy, dict[str, Any]]:
+    """``(frozen base, where it came from)``: ``base`` itself, else the one at ``cfg.base_path`` (a relative
+    path names a file of the run directory when it has one, e.g. its own ``base.pt``), else pretrained
+    or read from the cache. The second item is ``{"origin": "given" | "cached" | "pretrained", "s": seconds pretraining}``."""
+    if base is not None or cfg.base_path is not None:
+        origin = "given"
+    else:
+        origin = "cached" if cache_path(cfg.base_config(), cfg.cache_dir).is_file() else "pretrained"
+    start = time.perf_counter()
+    if base is None and cfg.base_path is not None:
+        path = Path(cfg.base_path)
+        if not path.is_absolute() and cfg.run_dir is not None and (Path(cfg.run_dir) / path).is_file():
+            path = Path(cfg.run_dir) / path  # the run directory's own copy
+        base = load_policy(path)
+    elif base is None:
+        base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress, threads=cfg.torch_threads)
+    return base.freeze(), {"origin": origin, "s": time.perf_counter() - start if origin == "pretrained" else 0.0}
 
 
 def make_logger(cfg: ExperimentConfig, run_dir: Path):

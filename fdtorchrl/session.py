@@ -46,30 +46,25 @@ from tensordict import TensorDictBase
 import torch
 from tqdm.auto import tqdm
 
-import fdtorchrl.algorithms  # noqa: F401  (registers every algorithm)
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, build, check_base, make_config
+from fdtorchrl.algorithms.base import Adapter, build, check_base
 from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
-from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.data.storage import check_buffers, prune_buffers
-from fdtorchrl.envs import task_names
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
-from fdtorchrl.experiment import ExperimentConfig, load_config_json, make_behaviour, make_logger, plot_success, task_env
+from fdtorchrl.experiment import ExperimentConfig, check_parts, load_config_json, make_base, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
     CHECKPOINT, CONFIG, RunDirError, RunLock, append_line, atomic_json_dump, atomic_torch_save, atomic_write, refuse_links, safe_torch_load,
 )
-from fdtorchrl.limits import closest, cut
+from fdtorchrl.limits import cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
-from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import load_policy, own_family
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import cache_path, load_or_pretrain
 from fdtorchrl.randomness import warn_undeclared
 from fdtorchrl.workers import GUARD_HINT, WorkerDied, unguarded_main
 
@@ -101,7 +96,7 @@ class Session:
         self.pretrain = pretrain  # where the base came from and the seconds spent making it ({"origin", "s"}; None: not recorded)
         torch.set_num_threads(cfg.torch_threads)
         self.device = check_device(cfg.device)
-        self.base = resolve_base(cfg, base).to(self.device)
+        self.base = (base.freeze() if base is not None else make_base(cfg)[0]).to(self.device)
         self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
         warn_undeclared(operator, self.base)  # a user's generator that would be neither reseeded per worker nor restored
         if state is not None and state["base_fingerprint"] != self.base_fingerprint:
@@ -172,20 +167,7 @@ class Session:
             raise TypeError(f"base must be a GenerativePolicy or the path of a saved one, got {type(base).__name__}")
         if cfg.base_path is not None and not Path(cfg.base_path).is_file():
             raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
-        cfg.algo_config()  # an unknown algorithm or setting, before any work
-        script = unguarded_main() if cfg.backend == "process" else None
-        if script is not None:  # each worker would start this session again, and never come up
-            raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
-        if env_fn is None and cfg.task not in task_names():
-            how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your fdtorchrl.operators.base.Operator)")
-            raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
-                             + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()"))
-        if operator is None and cfg.operator == "scripted" and env_fn is None:
-            scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
-        if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
-            raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
-        if operator is None and cfg.operator == "replay":
-            load_corrections(cfg.replay_from)  # a damaged or planted recording is refused before the run directory is made
+        check_parts(cfg, env_fn=env_fn, operator=operator)  # every setting, before any work
         with closing((env_fn or task_env(cfg))()) as probe:
             env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
             check_env_keys(probe, name=env_name)
@@ -200,10 +182,7 @@ class Session:
                     raise FileExistsError(f"{run_dir} already holds a session ({CHECKPOINT}); continue it with Session.open({str(run_dir)!r}) or pick another run_dir")
             if run_dir.is_dir():
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
-            origin = "given" if base is not None or cfg.base_path is not None else "cached" if cache_path(cfg.base_config(), cfg.cache_dir).is_file() else "pretrained"
-            start = time.perf_counter()
-            base = resolve_base(cfg, base)  # pretrains (or loads from cache) when no base is given
-            pretrain = {"origin": origin, "s": time.perf_counter() - start if origin == "pretrained" else 0.0}
+            base, pretrain = make_base(cfg, base)  # pretrains (or loads from cache) when no base is given
             check_env(probe, base, name=env_name)
             check_base(cfg.algorithm, base)  # what the algorithm calls on the base, before its first update
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
@@ -597,19 +576,6 @@ def own_base(run_dir: Path, base_path: str | None) -> Path:
     if not path.is_file():
         raise RunDirError(path, f"missing (config.json's base_path): {how}")
     return path
-
-
-def resolve_base(cfg: ExperimentConfig, base: GenerativePolicy | None) -> GenerativePolicy:
-    """The session's frozen base: ``base`` itself, else the one at ``cfg.base_path`` (a relative path names a file
-    of the run directory when it has one, e.g. its own ``base.pt``), else pretrained (or cached)."""
-    if base is None and cfg.base_path is not None:
-        path = Path(cfg.base_path)
-        if not path.is_absolute() and cfg.run_dir is not None and (Path(cfg.run_dir) / path).is_file():
-            path = Path(cfg.run_dir) / path  # the run directory's own copy
-        base = load_policy(path)
-    elif base is None:
-        base = load_or_pretrain(cfg.base_config(), cache_dir=cfg.cache_dir, progress=cfg.progress, threads=cfg.torch_threads)
-    return base.freeze()
 
 
 def _episode_rng_state(env) -> list | None:

@@ -99,7 +99,7 @@ def test_out_of_range_settings_are_one_line_errors_before_anything_is_written(fi
         from_cli(ExperimentConfig(), ["--episodes", "1000000000"])
     assert exit_.value.code == 2 and "ExperimentConfig.episodes must be an integer in [0, 1000000]" in capsys.readouterr().err
     run = _copy(finished, tmp_path)
-    for changes in [{"torch_threads": -3}, {"episodes": 10**18}, {"algo": {**finished[0].algo, "batch_size": 10**12}}]:
+    for changes in [{"torch_threads": -3}, {"episodes": 10**18}, {"batch_size": 10**12}, {"algo": {**finished[0].algo, "capacity": 10**12}}]:
         saved = (run / "config.json").read_text()
         _edit_config(run, **changes)
         before = _hashes(run)

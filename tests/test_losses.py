@@ -190,3 +190,22 @@ def test_the_prediction_uses_the_loss_parameters_whether_or_not_the_module_holds
     first.weight = torch.nn.Parameter(first.weight.detach() + 1.0)  # one tensor replaced on the module alone
     assert not loss._holds_own_params()
     torch.testing.assert_close(loss.predict(batch), direct)
+
+
+def test_every_algorithms_loss_is_a_torchrl_loss_module_with_set_keys():
+    """Every trained algorithm's loss is a TorchRL LossModule reading its keys through set_keys (DSRL's is TorchRL's SACLoss)."""
+    from torchrl.objectives import LossModule
+
+    from fdtorchrl.objectives import GenerativeLoss, ResidualLoss
+
+    base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=3, action_dim=2, horizon=4, num_steps=4, hidden=16, depth=1)).freeze()
+    kinds = {"flowdagger": FlowDAggerLoss, "sft": GenerativeLoss, "lora_dagger": GenerativeLoss, "residual_dagger": ResidualLoss, "dsrl": LossModule}
+    for name, kind in kinds.items():
+        adapter = build(name, base, obs_dim=3, config=make_config(name, batch_size=8))
+        assert isinstance(adapter.loss, LossModule) and isinstance(adapter.loss, kind), name
+    loss = build("residual_dagger", base, obs_dim=3, config=make_config("residual_dagger", batch_size=8)).loss
+    batch = TensorDict({"obs": torch.randn(6, 3), "base_chunk": torch.zeros(6, 4, 2), "residual_target": torch.ones(6, 4, 2)}, [6])
+    with pytest.raises(KeyError):
+        loss(batch)  # "observation" is not there
+    loss.set_keys(observation="obs")
+    assert loss(batch)["loss_residual"] > 0

@@ -25,6 +25,7 @@ from fdtorchrl.algorithms.base import ALGORITHMS
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter, SupervisedConfig
 from fdtorchrl.data.chunks import correction_chunks, episode_segments
 from fdtorchrl.modules.lora import add_lora
+from fdtorchrl.objectives.supervised import GenerativeLoss
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
@@ -45,11 +46,6 @@ def demonstration_chunks(rollout: TensorDictBase, horizon: int) -> TensorDict:
     return TensorDict({keys.OBS: o, keys.EXPERT_CHUNK: c}, [o.shape[0]])
 
 
-def generative_loss(policy: GenerativePolicy, batch: TensorDictBase) -> TensorDict:
-    """The policy's own training loss on ``(observation, expert_chunk)`` pairs, as a ``loss_*`` term."""
-    return TensorDict({keys.LOSS_GENERATIVE: policy.training_loss(batch.get(keys.OBS), batch.get(keys.EXPERT_CHUNK))}, batch_size=[])
-
-
 @dataclass
 class SFTConfig(SupervisedConfig):
     """SFT's settings (see :class:`SupervisedConfig`); ``lr`` applies to every weight of the copy."""
@@ -67,12 +63,10 @@ class SFT(SupervisedAdapter):
         super().__init__(list(self.policy.parameters()), config, storage_dir)
         self.horizon = base.action_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
+        self.loss = GenerativeLoss(self.policy)
 
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
         return demonstration_chunks(rollout, self.horizon)
-
-    def loss(self, batch: TensorDictBase) -> TensorDict:
-        return generative_loss(self.policy, batch)
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "policy": self.policy}
@@ -115,13 +109,11 @@ class LoRADAgger(SupervisedAdapter):
         self.config = config
         self.horizon = base.action_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
+        self.loss = GenerativeLoss(self.policy)
 
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
         c = correction_chunks(rollout, self.horizon, stride=self.config.chunk_stride)
         return c.select(keys.OBS, keys.EXPERT_CHUNK)
-
-    def loss(self, batch: TensorDictBase) -> TensorDict:
-        return generative_loss(self.policy, batch)
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "policy": self.policy}

@@ -13,12 +13,13 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import ALGORITHMS, vector_only
+from fdtorchrl.objectives.supervised import ResidualLoss
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.limits import DEPTH, WIDTH
@@ -92,6 +93,7 @@ class ResidualDAgger(SupervisedAdapter):
         super().__init__(list(self.residual.parameters()), config, storage_dir)
         self.target_noise = torch.Generator().manual_seed(config.seed + 7919)
         self.actor = ResidualPolicy(base, self.residual, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
+        self.loss = ResidualLoss(self.residual)
 
     @torch.no_grad()
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
@@ -102,10 +104,6 @@ class ResidualDAgger(SupervisedAdapter):
             c.set(BASE_CHUNK, base_chunk)
             c.set(RESIDUAL_TARGET, c.get(keys.EXPERT_CHUNK) - base_chunk)
         return c
-
-    def loss(self, batch: TensorDictBase) -> TensorDict:
-        err = self.residual(batch.get(keys.OBS), batch.get(BASE_CHUNK)) - batch.get(RESIDUAL_TARGET)
-        return TensorDict({keys.LOSS_RESIDUAL: err.pow(2).mean()}, batch_size=[])
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "residual": self.residual, "target_noise": self.target_noise}

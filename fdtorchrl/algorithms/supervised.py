@@ -7,6 +7,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from torchrl.objectives import LossModule
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
 
@@ -56,13 +57,16 @@ class CorrectionConfig(SupervisedConfig):
 class SupervisedAdapter(Adapter):
     """Stores chunks from each rollout and regresses on them for ``updates_per_episode`` steps.
 
-    Subclasses set :attr:`actor` (whose ``noise_source`` draws N(0, I)), pass the trained
-    parameters, define :meth:`chunks` (what a rollout contributes) and :meth:`loss`, and add
-    the trained module to :meth:`stateful`. With ``storage_dir`` the buffer lives on disk.
+    Subclasses set :attr:`actor` (whose ``noise_source`` draws N(0, I)) and :attr:`loss` (a TorchRL
+    ``LossModule`` whose ``loss_*`` terms on a sampled batch are summed, trained and logged:
+    :mod:`fdtorchrl.objectives.supervised`), pass the trained parameters, define :meth:`chunks`
+    (what a rollout contributes), and add the trained module to :meth:`stateful`. With
+    ``storage_dir`` the buffer lives on disk.
     """
 
     counters = ("num_updates",)
     reports = ("intervened_episodes", "intervened_steps", "corrections", "updates")
+    loss: LossModule
 
     def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig, storage_dir: Path | None = None):
         c = config
@@ -79,10 +83,6 @@ class SupervisedAdapter(Adapter):
     @abstractmethod
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
         """The ``[N]`` training items one rollout contributes."""
-
-    @abstractmethod
-    def loss(self, batch: TensorDictBase) -> TensorDictBase:
-        """The ``loss_*`` terms on a sampled batch (a TensorDict of scalars): all are summed, trained and logged."""
 
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         items = self.chunks(rollout)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import functools
 
-from torchrl.envs import EnvBase, SerialEnv, TransformedEnv
+from torchrl.envs import SerialEnv, TransformedEnv
 
 from fdtorchrl import keys
 from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
