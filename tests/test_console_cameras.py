@@ -7,6 +7,7 @@ there, a headless page) reads what the console sends. No assertion is on timing.
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import os
@@ -50,7 +51,8 @@ class Reader:
     def __init__(self, console):
         from websockets.sync.client import connect
 
-        self.ws = connect(f"ws://127.0.0.1:{console.server.port}/ws?token={console.server.token}", open_timeout=10)
+        self._stack = contextlib.ExitStack()  # websockets 17 deprecates a connection not entered as a context manager
+        self.ws = self._stack.enter_context(connect(f"ws://127.0.0.1:{console.server.port}/ws?token={console.server.token}", open_timeout=10))
         self.messages: list[dict] = []
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._thread.start()
@@ -67,7 +69,7 @@ class Reader:
         return [m for m in self.messages if m["type"] == kind]
 
     def close(self):
-        self.ws.close()
+        self._stack.close()
         self._thread.join(timeout=10)
 
 

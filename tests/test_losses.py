@@ -98,7 +98,7 @@ def test_sum_losses_sums_every_loss_term_and_reports_each_scalar():
     a, b = torch.tensor(2.0, requires_grad=True), torch.tensor(3.0, requires_grad=True)
     total, terms = sum_losses(TensorDict({"loss_a": a * 1.0, "loss_b": b * b, "alpha": torch.tensor(0.5), "pred": torch.ones(4)}, []))
     total.backward()
-    assert float(total) == 11.0 and terms == {"loss_a": 2.0, "loss_b": 9.0, "alpha": 0.5}
+    assert float(total.detach()) == 11.0 and terms == {"loss_a": 2.0, "loss_b": 9.0, "alpha": 0.5}
     assert a.grad == 1.0 and b.grad == 6.0
     with pytest.raises(ValueError, match="loss term 'loss_v' must be a scalar, got shape \\(3,\\)"):
         sum_losses(TensorDict({"loss_v": torch.ones(3)}, []))
