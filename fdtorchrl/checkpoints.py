@@ -204,7 +204,7 @@ def _session_schema() -> Spec:
             "evals": items(record({"episode": count(), "success_rate": number(0, 1)}, partial=True)),
             "pending_evals": mapping(record({"state": mapping(tensor()), "generators": items(tensor(torch.uint8))}), key=count()),
             "base_fingerprint": of(str), "noise_shape": items(count(1)), "algorithm": of(str),
-            "rng": record({"torch": rng, "gate": rng, "demos": rng, "train_env": maybe(of(list))}),
+            "rng": record({"torch": rng, "gate": rng, "demos": rng, "train_env": maybe(of(list))}, {"operator": items(tensor(torch.uint8))}),
             "adapter": record({"counters": mapping(count()), "objects": of(dict)}),
         },
         {"run_id": maybe(of(str)), "pretrain": maybe(record({"origin": of(str), "s": number(0)}))},

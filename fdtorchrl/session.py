@@ -422,7 +422,8 @@ class Session:
             "base_fingerprint": self.base_fingerprint,
             "noise_shape": list(self.base.noise_shape),
             "algorithm": self.cfg.algorithm,
-            "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng},
+            "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng,
+                    "operator": [g.get_state() for g in generators(self._operator())]},
             "adapter": to_cpu(self.adapter.state_dict()),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
@@ -445,6 +446,12 @@ class Session:
         for k, g in self.rngs.items():
             g.set_state(state["rng"][k])
         self._env_rng = state["rng"]["train_env"]
+        saved, declared = state["rng"].get("operator", []), generators(self._operator())  # a checkpoint from before this: none saved
+        if saved and len(saved) != len(declared):
+            raise ValueError(f"{self.run_dir / CHECKPOINT} holds {len(saved)} generator state(s) of the operator, but this operator declares "
+                             f"{len(declared)}: resume with the operator the session ran with")
+        for g, st in zip(declared, saved):
+            g.set_state(st)
         path = self.run_dir / EPISODES
         if not path.exists() and self.episode > 0:
             log.warning("%s is missing: the log of episodes 1-%d is lost; continuing from %s", path, self.episode, self.run_dir / CHECKPOINT)
@@ -452,6 +459,10 @@ class Session:
             lines = [ln for ln in path.read_bytes().decode("utf-8", errors="replace").splitlines() if ln.strip()]
             kept = [ln for ln in lines if _episode_of(ln) is not None and _episode_of(ln) <= self.episode]
             atomic_write(path, lambda f: f.write("".join(ln + "\n" for ln in kept).encode()))
+
+    def _operator(self) -> Any:
+        """Who corrects in the adaptation episodes (``None`` for an algorithm that collects without one)."""
+        return getattr(self.behaviour, "operator", None)
 
     def reinvert(self) -> dict[str, int]:
         """Recompute the stored intervention targets from the raw corrections, then checkpoint."""

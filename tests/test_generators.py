@@ -147,3 +147,31 @@ def test_a_generator_an_operator_holds_but_does_not_declare_is_named_in_one_warn
         warnings.simplefilter("always")
         Session.create(point_config(tmp_path, run_dir=str(tmp_path / "b")), base=LinearFieldPolicy(rate=-1.0), env_fn=PointEnv, operator=DrawingOperator()).close()
     assert not [w for w in caught if "torch.Generator" in str(w.message)]  # a declared generator: no warning
+
+
+def test_a_resumed_session_restores_the_generators_its_operator_declares(tmp_path):
+    """The operator's declared generators are checkpointed with the session and put back on resume, so its draws continue."""
+    operator = DrawingOperator(seed=3)
+    cfg = point_config(tmp_path, episodes=2, gate="random", random_takeover=(0, 1), takeover_steps=2)
+    session = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0), env_fn=PointEnv, operator=operator)
+    try:
+        session.run()
+    finally:
+        session.close()
+    after = operator.rng.get_state()
+    assert not torch.equal(after, DrawingOperator(seed=3).rng.get_state())  # the operator drew during the episodes
+    fresh = DrawingOperator(seed=3)
+    resumed = Session.open(cfg.run_dir, base=LinearFieldPolicy(rate=-1.0), env_fn=PointEnv, operator=fresh)
+    try:
+        assert torch.equal(fresh.rng.get_state(), after)  # where the first process left it
+    finally:
+        resumed.close()
+    with pytest.raises(ValueError, match="holds 1 generator state\\(s\\) of the operator, but this operator declares 0"):
+        Session.open(cfg.run_dir, base=LinearFieldPolicy(rate=-1.0), env_fn=PointEnv, operator=GoalLikeOperator())
+
+
+class GoalLikeOperator(Operator):
+    """An operator without generators."""
+
+    def act(self, obs):
+        return torch.zeros(obs.shape[0], 2)
