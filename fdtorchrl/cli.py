@@ -205,11 +205,11 @@ def _unwrapped_report(target: Any, kwargs: dict[str, Any]) -> str:
     return report.getvalue()
 
 
-def with_types(cls: type, **types: Any) -> type:
-    """A copy of the dataclass ``cls`` (same fields, defaults and docstring) with some fields' types replaced."""
+def with_types(cls: type, drop: Sequence[str] = (), **types: Any) -> type:
+    """A copy of the dataclass ``cls`` (same fields, defaults and docstring) with some fields' types replaced, and the fields ``drop`` left out."""
     hints = typing.get_type_hints(cls, include_extras=True)
     spec = []
-    for f in dataclasses.fields(cls):
+    for f in (f for f in dataclasses.fields(cls) if f.name not in drop):
         default = {"default": f.default} if f.default is not dataclasses.MISSING else {"default_factory": f.default_factory}
         spec.append((f.name, types.get(f.name, hints[f.name]), dataclasses.field(**default)))
     copy = dataclasses.make_dataclass(cls.__name__, spec)
@@ -324,7 +324,13 @@ def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, descri
 
     name = _algorithm(argv, config.algorithm)
     _refuse_others_settings(argv, name)
-    algo_cls = ALGORITHMS[name].config_cls
+    from fdtorchrl.experiment import BUDGET
+
+    argv = [f"--{t.split('.', 1)[1]}" if _flag_name(t, "algo.") in BUDGET else t for t in argv]  # --algo.batch_size is --batch_size
+    for name_ in BUDGET:
+        if sum(_flag_name(t, "") == name_ for t in argv) > 1:
+            raise CLIError(f"--{name_} is given twice (as --{name_} or --algo.{name_}): give it once")
+    algo_cls = with_types(ALGORITHMS[name].config_cls, drop=BUDGET)  # --help: the algorithm's own settings; the budget is the experiment's
     help_ = f"the {name!r} algorithm's settings ({algo_cls.__name__}; --algorithm NAME --help lists another's); only those given are stored"
     schema = with_types(type(config), algorithm=Literal[tuple(sorted(ALGORITHMS))], algo=Annotated[algo_cls, tyro.conf.arg(help=help_)])
     preset = dict(config.algo)
@@ -338,7 +344,9 @@ def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, descri
     algo = {**preset, **given_settings(parsed.algo, rest, "algo.", items)}
     follows = "task" not in given_settings(parsed.base, rest, "base.")  # base.task follows task, unless given (ExperimentConfig checks it)
     base = {**dataclasses.asdict(parsed.base), "task": parsed.task} if follows else parsed.base
-    return dataclasses.replace(config, **{**{k: getattr(parsed, k) for k in values}, "algo": algo, "base": base})
+    result = dataclasses.replace(config, **{**{k: getattr(parsed, k) for k in values}, "algo": algo, "base": base})
+    result.algo_config()  # every algorithm setting range-checked here, the CLI's copy of its dataclass checks none
+    return result
 
 
 def apply_overrides(config: T, argv: Sequence[str], *, prog: str | None = None, description: str | None = None) -> T:

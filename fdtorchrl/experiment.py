@@ -336,9 +336,9 @@ def check_parts(cfg: ExperimentConfig, *, env_fn=None, operator: Operator | None
     if script is not None:  # each worker would start this session again, and never come up
         raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
     if env_fn is None and cfg.task not in task_names():
-        how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your fdtorchrl.operators.base.Operator)")
+        how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your Operator)")
         raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
-                         "or register it in fdtorchrl.envs.ENVS; " + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()"))
+                         "or register it (fdtorchrl.envs.ENVS); " + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()"))
     if operator is None and cfg.operator == "scripted" and env_fn is None:
         scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
     if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):

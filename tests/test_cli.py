@@ -30,7 +30,8 @@ def test_help_lists_settings_with_type_and_default_per_algorithm(capsys):
     text = help_text([], capsys)
     assert "--episodes INT" in text and f"(default: {ExperimentConfig().episodes})" in text
     assert "--base.num_demos INT" in text and "--progress {true,false}" in text
-    assert "--algo.updates_per_episode INT" in text and f"(default: {FlowDAggerConfig().updates_per_episode})" in text
+    assert "--updates_per_episode INT" in text and f"(default: {ExperimentConfig().updates_per_episode})" in text
+    assert "--algo.updates_per_episode" not in text and "--algo.lr FLOAT" in text  # the budget is the experiment's; --algo.* the algorithm's own
     assert "--algorithm {dsrl,flowdagger,frozen,lora_dagger,residual_dagger,sft}" in text
     dsrl = help_text(["--algorithm", "dsrl"], capsys)
     assert "--algo.gamma FLOAT" in dsrl and f"(default: {DSRLConfig().gamma})" in dsrl
@@ -64,9 +65,10 @@ def test_a_bad_value_is_one_line_and_exit_code_2(argv, value, capsys):
 
 
 def test_readme_overrides_parse_to_the_expected_config():
-    argv = "--task hammer-v3 --episodes 20 --seed 1 --algo.updates_per_episode 200 --base.num_demos 30 --gate both".split()
+    argv = "--task hammer-v3 --episodes 20 --seed 1 --updates_per_episode 200 --base.num_demos 30 --gate both".split()
     expected = ExperimentConfig(task="hammer-v3", episodes=20, seed=1, algo={"updates_per_episode": 200}, base=PretrainConfig(num_demos=30), gate="both")
     assert apply_overrides(ExperimentConfig(), argv) == expected
+    assert apply_overrides(ExperimentConfig(), [a.replace("--updates", "--algo.updates") for a in argv]) == expected  # the old spelling, lifted
     assert apply_overrides(ExperimentConfig(), ["--algorithm", "frozen"]) == ExperimentConfig(algorithm="frozen")
     cfg = apply_overrides(ExperimentConfig(), ["--algo.inverter", "anderson", "--algo.inverter_kwargs.tol", "1e-5", "--algo.inverter-kwargs.safeguard", "true"])
     assert cfg.algo == {"inverter": "anderson", "inverter_kwargs": {"tol": 1e-5, "safeguard": True}}
