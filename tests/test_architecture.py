@@ -139,3 +139,45 @@ def test_the_architecture_document_names_every_floor():
 @pytest.mark.parametrize("module", ["fdtorchrl.io", "fdtorchrl.registry", "fdtorchrl.keys", "fdtorchrl.limits"])
 def test_the_ground_floor_imports_only_the_ground_floor(module):
     assert {t for t in graph()[module] if floor(t) > 0} == set()
+
+
+def test_from_session_create_a_config_climbs_back_up_at_most_three_times(tmp_path):
+    """The way downhill: tracing ``Session.create`` (every call between the package's modules), the
+    distinct calls from a module to one on a higher floor number at most 3 (a lower floor calling
+    back into a component handed to it, e.g. ``randomness.generators`` asking an operator for its
+    generators)."""
+    import sys
+
+    from conftest import LinearFieldPolicy
+    from user_env import GoalOperator, PointEnv
+
+    from fdtorchrl.experiment import ExperimentConfig
+    from fdtorchrl.session import Session
+
+    def package_module(frame):
+        name = frame.f_globals.get("__name__", "")
+        return name if name == "fdtorchrl" or name.startswith("fdtorchrl.") else None
+
+    climbs, rooms = set(), set()
+
+    def profile(frame, event, arg):
+        callee = package_module(frame) if event == "call" else None
+        if callee is None:
+            return
+        rooms.add(callee)
+        caller = frame.f_back
+        while caller is not None and package_module(caller) is None:
+            caller = caller.f_back
+        if caller is not None and floor(callee) > floor(package_module(caller)):
+            climbs.add((package_module(caller), callee, frame.f_code.co_name))
+
+    cfg = ExperimentConfig(task="point", episodes=1, eval_every=1, eval_episodes=1, max_episode_steps=4, run_dir=str(tmp_path / "run"), progress=False,
+                           logger="", eval_in_background=False, updates_per_episode=1, batch_size=4, algo={"hidden": 8, "successful_only": False})
+    sys.setprofile(profile)
+    try:
+        session = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0), env_fn=PointEnv, operator=GoalOperator())
+    finally:
+        sys.setprofile(None)
+    session.close()
+    assert len(rooms) > 10  # the trace saw the way (the session, the experiment, the algorithm, the envs, ...)
+    assert len(climbs) <= 3, sorted(climbs)
