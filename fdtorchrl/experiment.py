@@ -81,6 +81,9 @@ class ExperimentConfig:
         ray_address: the Ray cluster to join (``"auto"``, ``"ray://host:10001"``; ``None``: start a local one).
         frames_per_batch: env steps per collector poll (``None``: 1 in-process, so each episode
             starts after the previous one's update; 32 per worker otherwise).
+        update_every: train after every this many episodes (and after the last), each time for as many
+            episodes' optimiser steps as were collected since (``updates_per_episode`` each), so the
+            optimiser steps per episode stay the same in fewer, longer updates (1: after every episode).
         device: where the networks run and train (``"cpu"``, ``"cuda"``, ``"cuda:1"``); envs, replay
             buffers and files stay on the CPU and every noise draw is made on the CPU
             (:mod:`fdtorchrl.devices`).
@@ -94,7 +97,7 @@ class ExperimentConfig:
     in ``[1, 10**6]``, ``eval_episodes`` in ``[1, 1000]``; ``max_episode_steps``, ``takeover_steps`` and
     ``random_takeover``'s bounds at most ``10**5``; ``execute_steps`` in ``[1, 1024]``;
     ``disagreement_threshold`` finite in ``[0, 10**6]``; ``torch_threads`` and ``workers`` in
-    ``[1, 256]``; ``frames_per_batch`` at most ``10**6``; names at most 256 characters, paths 4096.
+    ``[1, 256]``; ``frames_per_batch`` and ``update_every`` at most ``10**6``; names at most 256 characters, paths 4096.
     """
 
     task: str = "assembly-v3"
@@ -126,6 +129,7 @@ class ExperimentConfig:
     workers: int = 1
     ray_address: str | None = None
     frames_per_batch: int | None = None
+    update_every: int = 1
     device: str = "cpu"
     eval_in_background: bool = True
 
@@ -137,7 +141,7 @@ class ExperimentConfig:
         check_ranges(self, {
             "seed": SEED, "base_seed": SEED, "eval_seed": SEED, "episodes": COUNT, "eval_every": (1, COUNT[1]), "eval_episodes": (1, 1000),
             "max_episode_steps": STEPS, "execute_steps": (1, 1024), "disagreement_threshold": (0, 1e6), "takeover_steps": STEPS,
-            "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]),
+            "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]), "update_every": (1, COUNT[1]),
         })
         self.base = _base_for(self.base, self.task)
         takeover = self.random_takeover

@@ -127,6 +127,7 @@ class Session:
         self.run_id = secrets.token_hex(8) if state is None else state.get("run_id")  # this run's files carry it (None: a run from before run ids)
         self.wall_time_s = 0.0  # summed over every process that ran the session
         self.totals = dict.fromkeys(_TOTALS, 0)
+        self.not_updated = 0  # episodes collected since the last update (cfg.update_every)
         self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
         if state is not None:
             self._restore(state)
@@ -298,7 +299,7 @@ class Session:
             stream = episodes(collector) if collector is not None else iter(())
             for episode in bar:
                 self.adapter.check_room(cfg.max_episode_steps)  # a full buffer stops the session before an episode, never after
-                step_metrics = self._episode(next(stream))
+                step_metrics = self._episode(next(stream), last=episode == cfg.episodes)
                 self.totals["sync_bytes"] += sync_weights(collector, self.behaviour, self.sync_model_id)
                 self.episode = episode
                 if cfg.backend == "direct":  # where the next episode's initial state was drawn from
@@ -342,18 +343,26 @@ class Session:
             sync_model_id=self.sync_model_id, ray_address=cfg.ray_address, worker_seed=cfg.seed,
         )
 
-    def _episode(self, rollout: TensorDictBase) -> dict[str, float]:
+    def _episode(self, rollout: TensorDictBase, *, last: bool = False) -> dict[str, float]:
         self.totals["env_steps"] += rollout.numel()
         if keys.INTERVENED in rollout.keys():
             steps = int(rollout.get(keys.INTERVENED).sum())
             self.totals["intervened_steps"] += steps
             self.totals["intervened_episodes"] += int(steps > 0)
         self.totals["successful_episodes"] += int(rollout.get((keys.NEXT, keys.SUCCESS)).any())
-        step_metrics = {**self.adapter.observe(rollout), **self.adapter.update()}
+        step_metrics = {**self.adapter.observe(rollout), **self._update(last)}
         for k, v in step_metrics.items():
             if k in self.totals:
                 self.totals[k] += v
         return step_metrics
+
+    def _update(self, last: bool) -> dict[str, float]:
+        """Train after every ``cfg.update_every`` episodes and after the last, for every episode collected since."""
+        self.not_updated += 1
+        if self.not_updated < self.cfg.update_every and not last:
+            return {"updates": 0}
+        episodes, self.not_updated = self.not_updated, 0
+        return self.adapter.update() if episodes == 1 else self.adapter.update(episodes=episodes)
 
     # --- evaluations ---------------------------------------------------------
     def _evaluation(self) -> Evaluation | BackgroundEvaluation:
@@ -436,6 +445,7 @@ class Session:
             "wall_time_s": self.wall_time_s,
             "pretrain": self.pretrain,
             "totals": dict(self.totals),
+            "not_updated": self.not_updated,
             "evals": self.evals,
             "pending_evals": self.pending_evals,
             "base_fingerprint": self.base_fingerprint,
@@ -458,6 +468,7 @@ class Session:
             raise RunDirError(self.run_dir / CHECKPOINT, str(err)) from None
         self.episode, self.totals, self.evals = state["episode"], {**self.totals, **state["totals"]}, state["evals"]
         self.pending_evals = state.get("pending_evals", {})
+        self.not_updated = state.get("not_updated", 0)
         self.wall_time_s = state["wall_time_s"]
         self.pretrain = state.get("pretrain")  # the first process's: a resumed one reads its base back
         torch.set_rng_state(state["rng"]["torch"])

@@ -87,8 +87,9 @@ class Adapter(ABC):
         person's corrections are never collected only to be refused). Default: nothing to check."""
 
     @abstractmethod
-    def update(self) -> dict[str, float]:
-        """Run this round's optimiser steps; returns metrics (``"updates"``: steps taken)."""
+    def update(self, episodes: int = 1) -> dict[str, float]:
+        """Run this round's optimiser steps, those of ``episodes`` episodes (the session's ``update_every``
+        passes the episodes collected since the last update); returns metrics (``"updates"``: steps taken)."""
 
     #: the session totals this algorithm's summary reports (:func:`~fdtorchrl.experiment.format_summary`
     #: shows a row only when it reports all of the row's totals): e.g. ``"intervened_episodes"`` and

@@ -140,11 +140,11 @@ class DSRL(Adapter):
             self.buffer.extend(transitions)
         return {"autonomous": transitions.batch_size[0]}
 
-    def update(self) -> dict[str, float]:
+    def update(self, episodes: int = 1) -> dict[str, float]:
         if len(self.buffer) < max(self.config.learning_starts, 1) or self.config.updates_per_episode == 0:
             return {"updates": 0}
         rounds = []
-        for _ in range(self.config.updates_per_episode):
+        for _ in range(self.config.updates_per_episode * episodes):
             total, terms = sum_losses(self.loss(self.buffer.sample().to(self.device)))  # every loss_* term of SACLoss
             for opt in (self.optim_actor, self.optim_critic, self.optim_alpha):
                 opt.zero_grad()

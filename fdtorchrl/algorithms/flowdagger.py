@@ -282,14 +282,14 @@ class FlowDAgger(Adapter):
         if self.gate is not None and len(self.corrections):
             self.gate.fit(self.corrections[:].get(keys.OBS))
 
-    def update(self) -> dict[str, float]:
+    def update(self, episodes: int = 1) -> dict[str, float]:
         if len(self.buffers) == 0 or self.config.updates_per_episode == 0:
             return {"updates": 0}
         if self.config.head == "pca" and not self._fit_basis():
             return {"updates": 0}
         rounds = []
         self.noise_policy.train()
-        for batch in self.buffers.batches(self.config.updates_per_episode):  # one read per block of batches: nothing is stored in between
+        for batch in self.buffers.batches(self.config.updates_per_episode * episodes):  # one read per block of batches: nothing is stored in between
             total, terms = sum_losses(self.loss(batch.to(self.device)))
             self.optimizer.zero_grad()
             total.backward()

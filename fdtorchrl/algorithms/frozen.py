@@ -39,7 +39,7 @@ class FrozenBase(Adapter):
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         return {}
 
-    def update(self) -> dict[str, float]:
+    def update(self, episodes: int = 1) -> dict[str, float]:
         return {"updates": 0}
 
 

@@ -94,11 +94,11 @@ class SupervisedAdapter(Adapter):
     def check_room(self, rows: int) -> None:
         check_room([self.buffer], rows, limit=self.max_capacity, what="chunk")
 
-    def update(self) -> dict[str, float]:
+    def update(self, episodes: int = 1) -> dict[str, float]:
         if len(self.buffer) == 0 or self.updates_per_episode == 0:
             return {"updates": 0}
         rounds = []
-        for _ in range(self.updates_per_episode):
+        for _ in range(self.updates_per_episode * episodes):
             total, terms = sum_losses(self.loss(self.buffer.sample().to(self.device)))
             self.optimizer.zero_grad()
             total.backward()
