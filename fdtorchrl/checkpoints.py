@@ -203,7 +203,7 @@ def _session_schema() -> Spec:
             "rng": record({"torch": rng, "gate": rng, "demos": rng, "train_env": maybe(of(list))}),
             "adapter": record({"counters": mapping(count()), "objects": of(dict)}),
         },
-        {"run_id": maybe(of(str)), "pretrain": maybe(record({"origin": of(str), "s": number(0)}))},
+        {"run_id": maybe(of(str)), "pretrain": maybe(record({"origin": of(str), "s": number(0)})), "not_updated": count()},
     )
 
 
