@@ -1,4 +1,10 @@
-"""Success rate of a chunk policy on a fixed set of initial states, through a TorchRL collector."""
+"""Success rate of a chunk policy on a fixed set of initial states, through TorchRL's evaluator or a collector.
+
+In-process, :func:`evaluate` runs :class:`torchrl.collectors.Evaluator` with ``episode_sampling="per_env"``
+(``env.rollout(break_when_all_done=True)``): each copy of the batched env plays its first episode and
+is then left alone (no reset, no simulation, no chunk sampled) until every copy has finished.
+Worker backends (``"process"``, ``"ray"``) run a TorchRL collector for ``max_steps`` steps of every copy.
+"""
 from __future__ import annotations
 
 import io
@@ -14,11 +20,13 @@ from typing import Any
 
 import torch
 from tensordict.nn import TensorDictModuleBase
+from torchrl.collectors import Evaluator
 from torchrl.envs.utils import ExplorationType
 
 from fdtorchrl import keys
 from fdtorchrl.collection import make_collector
 from fdtorchrl.data.chunks import episode_segments
+from fdtorchrl.envs.common import seed_episodes
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor
@@ -108,43 +116,74 @@ def evaluate(
     chunk_policy: TensorDictModuleBase, env, *, seed: int, execute_steps: int, max_steps: int, episodes: int | None = None,
     backend: str = "direct", ray_address: str | None = None,
 ) -> EvalResult:
-    """Run ``max_steps`` steps of every copy of a batched env through a TorchRL collector; each copy's first episode counts.
+    """Each copy's first episode of a batched env, up to ``max_steps`` steps.
 
-    ``env`` is a batched env (in-process: ``env.set_seed(seed)`` fixes its initial states)
-    or, for the ``"process"`` / ``"ray"`` backends, one env factory per worker, each seeded
-    itself (see :class:`Evaluation`). ``episodes`` keeps the first that many copies.
+    ``env`` is a batched env (in-process: ``env.set_seed(seed)`` fixes its initial states; TorchRL's
+    ``Evaluator`` rolls it out until every copy's episode ended) or, for the ``"process"`` / ``"ray"``
+    backends, one env factory per worker, each seeded itself (see :class:`Evaluation`), run for
+    ``max_steps`` steps of every copy by a collector. ``episodes`` keeps the first that many copies.
+    ``env_steps`` counts the steps of the episodes that count in-process, every step with workers.
     """
     executor = ChunkExecutor(chunk_policy, execute_steps=execute_steps)
     start = time.perf_counter()
     if backend == "direct":
         if keys.CHUNK_OFFSET not in env.observation_spec.keys():
             raise ValueError("evaluate needs an env that carries the deployed policy's state: build it with fdtorchrl.envs.deployment.DeploymentEnv")
-        env.set_seed(seed)  # the same initial states at every evaluation
-        frames = env.batch_size.numel() * max_steps
-    else:
-        frames = sum(fn.num_envs for fn in env) * max_steps
-    # in-process, no frame budget: a collector that reaches its total_frames closes its env, and a
-    # closed robosuite env has no sim left for the next evaluation; one batch is taken either way
+        if not seed_episodes(env, seed):  # the same initial states at every evaluation (built-in tasks: without a reset's simulation)
+            env.set_seed(seed)
+        rollout = _first_episodes(executor, env, max_steps, episodes or env.batch_size.numel())
+        return _result(rollout, rollout.get(_MASK), time.perf_counter() - start)
+    frames = sum(fn.num_envs for fn in env) * max_steps
     collector = make_collector(
-        env, executor, backend=backend, frames_per_batch=frames, trajs_per_batch=None, total_frames=-1 if backend == "direct" else frames,
+        env, executor, backend=backend, frames_per_batch=frames, trajs_per_batch=None, total_frames=frames,
         exploration_type=ExplorationType.DETERMINISTIC, ray_address=ray_address,
     )
     try:
         rollout = next(iter(collector))
     finally:
-        if backend == "direct":
-            collector.shutdown(close_env=False)  # the env serves every evaluation
-        else:
-            collector.shutdown()
-    seconds = time.perf_counter() - start
+        collector.shutdown()
     rollout = rollout.reshape(-1, rollout.shape[-1])[:episodes]
-    first: dict[int, tuple[int, int, bool]] = {}
-    for b, start, stop, success in episode_segments(rollout):
-        first.setdefault(b, (start, stop, success))
-    successes = [first[b][2] for b in range(rollout.batch_size[0])]
+    return _result(rollout, None, time.perf_counter() - start)
+
+
+_MASK = ("collector", "mask")  # where TorchRL's Evaluator marks the steps of each copy's episode
+
+
+def _first_episodes(executor: ChunkExecutor, env, max_steps: int, episodes: int):
+    """The ``[episodes, T]`` rollout of TorchRL's ``Evaluator`` (``per_env``: one episode per copy), with its mask."""
+    batches = []
+
+    def keep(batch):  # the Evaluator hands its padded, masked trajectories to metrics_fn; its own metrics are unused
+        batches.append(batch)
+        return {}
+
+    # a plain callable, not the module: Evaluator.evaluate puts a module in train mode afterwards
+    evaluator = Evaluator(env, lambda td: executor(td), num_trajectories=episodes, max_steps=max_steps, episode_sampling="per_env",
+                          exploration_type=ExplorationType.DETERMINISTIC, metrics_fn=keep, dump_video=False, device="cpu")
+    try:
+        evaluator.evaluate()
+    finally:
+        evaluator.shutdown()  # per_env runs no collector: the env stays open for the next evaluation
+    return batches[0]
+
+
+def _result(rollout, mask: torch.Tensor | None, seconds: float) -> EvalResult:
+    """Each row's first episode (where ``mask`` marks it, else as :func:`episode_segments` finds it)."""
+    if mask is not None:
+        mask = mask.reshape(rollout.shape)
+        rows = [(b, 0, int(mask[b].sum())) for b in range(rollout.shape[0])]
+        successes = [bool(rollout[b, :stop].get((keys.NEXT, keys.SUCCESS)).any()) for b, _, stop in rows]
+        steps = int(mask.sum())
+    else:
+        first: dict[int, tuple[int, int, bool]] = {}
+        for b, start, stop, success in episode_segments(rollout):
+            first.setdefault(b, (start, stop, success))
+        rows = [(b, first[b][0], first[b][1]) for b in range(rollout.shape[0])]
+        successes = [first[b][2] for b in range(rollout.shape[0])]
+        steps = rollout.numel()
     reward = rollout.get((keys.NEXT, "reward"), None)
-    returns = [] if reward is None else [float(reward[b, first[b][0] : first[b][1]].sum()) for b in range(rollout.batch_size[0])]
-    return EvalResult(sum(successes) / len(successes), successes, returns, rollout.numel(), seconds)
+    returns = [] if reward is None else [float(reward[b, start:stop].sum()) for b, start, stop in rows]
+    return EvalResult(sum(successes) / len(successes), successes, returns, steps, seconds)
 
 
 class BackgroundEvaluation:

@@ -14,6 +14,7 @@ import weakref
 from typing import Any, Callable
 
 import gymnasium as gym
+import numpy as np
 import torch
 from torchrl.data import Categorical, Composite
 from torchrl.envs import GymWrapper, StepCounter, TransformedEnv
@@ -49,7 +50,7 @@ def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int |
     else:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
-        gym_env = gym.vector.SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
+        gym_env = _SyncVectorEnv([make] * num_envs, autoreset_mode=gym.vector.AutoresetMode.DISABLED)
         batch = (num_envs,)
     env = GymWrapper(gym_env, categorical_action_encoding=True)
     _TASKS[env] = list(gym_env.envs) if num_envs is not None else [gym_env]
@@ -59,6 +60,19 @@ def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int |
     if seed is not None:
         env.set_seed(seed)
     return env
+
+
+class _SyncVectorEnv(gym.vector.SyncVectorEnv):
+    """gymnasium's ``SyncVectorEnv`` that may step a finished copy before its reset.
+
+    The task classes return a finished episode's last step again without simulating
+    (``MetaWorldTask.step``), so a batched evaluation (TorchRL's ``rollout(break_when_all_done=True)``)
+    leaves finished copies alone while the others play on; gymnasium's vector env asserts instead.
+    """
+
+    def step(self, actions):
+        self._autoreset_envs[:] = False  # autoreset is disabled: the flag only guards against stepping a finished copy
+        return super().step(actions)
 
 
 def tasks(env) -> list[gym.Env]:
@@ -76,6 +90,21 @@ def episode_rng_state(env, *, at_last_reset: bool = False) -> list[dict]:
     finished episode's env at once, so that is where the next episode was drawn from.
     """
     return [task.reset_rng_state if at_last_reset else task._episodes.bit_generator.state for task in tasks(env)]
+
+
+def seed_episodes(env, seed: int) -> bool:
+    """Where ``env.set_seed(seed)`` leaves a :func:`wrap_tasks` env's episode generators (copy ``i``'s
+    restarted at ``seed + i`` and its seeding reset's episode drawn), without simulating that reset:
+    the next reset starts the same episodes. A task class's reset draws one episode seed,
+    ``_episodes.integers(2**31 - 1)``. False (nothing done) for an env :func:`wrap_tasks` did not build."""
+    try:
+        copies = tasks(env)
+    except TypeError:
+        return False
+    for i, task in enumerate(copies):
+        task._episodes = np.random.default_rng(seed + i)
+        task._episodes.integers(2**31 - 1)  # the episode the seeding reset would have played
+    return True
 
 
 def set_episode_rng_state(env, states: list[dict]) -> None:

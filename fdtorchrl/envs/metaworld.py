@@ -37,6 +37,8 @@ class MetaWorldTask(gym.Env):
     and every later one, is a function of ``s``. Observations are float32; the
     task's success is reported as ``info["success"]`` (a bool) and, by default,
     ends the episode.
+    A step after the episode ended (before the next reset) simulates nothing and
+    returns the last one again, reward 0 (a batched evaluation steps finished copies).
 
     Args:
         task: a MetaWorld v3 task name, e.g. ``"assembly-v3"``.
@@ -69,7 +71,7 @@ class MetaWorldTask(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (_OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (_ACT_DIM,), np.float32)
         self._episodes = np.random.default_rng(0)
-        self._t = 0
+        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -78,17 +80,22 @@ class MetaWorldTask(gym.Env):
         self.reset_rng_state = self._episodes.bit_generator.state  # where this episode is drawn from
         self._env.seed(int(self._episodes.integers(2**31 - 1)))
         obs, info = self._env.reset()
-        self._t = 0
+        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
         return obs.astype(np.float32), {"success": np.zeros(1, dtype=bool)}
 
     def step(self, action):
+        if self._ended is not None:  # a batched evaluation leaves finished episodes alone: no simulation
+            return self._ended
         action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
         obs, reward, _, _, info = self._env.step(action)
         self._t += 1
         success = bool(info["success"] > 0)
         terminated = success and self.terminate_on_success
         truncated = self._t >= self.max_episode_steps and not terminated
-        return obs.astype(np.float32), float(reward), terminated, truncated, {"success": np.array([success])}
+        out = obs.astype(np.float32), float(reward), terminated, truncated, {"success": np.array([success])}
+        if terminated or truncated:
+            self._ended = (out[0], 0.0, *out[2:])
+        return out
 
     def mujoco_model_data(self):
         """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""

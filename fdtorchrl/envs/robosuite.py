@@ -87,7 +87,7 @@ class RobosuiteLift(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self._episodes = np.random.default_rng(0)
-        self._t = 0
+        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
 
     @staticmethod
     def _flat(obs: dict) -> np.ndarray:
@@ -102,17 +102,22 @@ class RobosuiteLift(gym.Env):
         self._env.rng = rng  # the arm's initial-joint noise
         self._env.placement_initializer.rng = rng  # the cube's position and yaw
         obs = self._env.reset()
-        self._t = 0
+        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
         return self._flat(obs), {"success": np.zeros(1, dtype=bool)}
 
     def step(self, action):
+        if self._ended is not None:  # a batched evaluation leaves finished episodes alone: no simulation
+            return self._ended
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         obs, reward, _, _ = self._env.step(action)
         self._t += 1
         success = bool(self._env._check_success())
         terminated = success and self.terminate_on_success
         truncated = self._t >= self.max_episode_steps and not terminated
-        return self._flat(obs), float(reward), terminated, truncated, {"success": np.array([success])}
+        out = self._flat(obs), float(reward), terminated, truncated, {"success": np.array([success])}
+        if terminated or truncated:
+            self._ended = (out[0], 0.0, *out[2:])
+        return out
 
     def mujoco_model_data(self):
         """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""

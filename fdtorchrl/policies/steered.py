@@ -73,7 +73,8 @@ class ChunkExecutor(TensorDictModuleBase):
     :func:`~fdtorchrl.envs.deployment.deployment_primer` among its transforms (the
     session adds it). An env replans on a reset (``"step_count" == 0``), when its
     chunk prefix is used up, or when :meth:`replan` marks it (an operator taking
-    over or handing back). Writes ``"action"``, ``"chunk_start"`` and the state, and ``"render"``:
+    over or handing back); an env that TorchRL's partial steps leave out (``"_step"`` False) keeps its
+    state. Writes ``"action"``, ``"chunk_start"`` and the state, and ``"render"``:
     True where the next step samples a chunk, so an env with cameras renders only the frames a
     decision reads (a new episode's first observation is always rendered).
 
@@ -113,6 +114,11 @@ class ChunkExecutor(TensorDictModuleBase):
         fresh = offset >= self.execute_steps
         if keys.STEP_COUNT in td.keys():
             fresh = fresh | (td.get(keys.STEP_COUNT).reshape(n) == 0)
+        # TorchRL's partial steps (``rollout(break_when_all_done=True)``): an env whose episode ended is not
+        # stepped again; it samples no chunk and its state stays as it was
+        active = td.get("_step", None)
+        active = torch.ones(n, dtype=torch.bool) if active is None else active.reshape(n)
+        fresh = fresh & active
         chunk, noise = td.get(keys.ACTION_CHUNK, None), td.get(keys.NOISE, None)
         if fresh.any():
             sub = self.chunk_policy(td.select(keys.OBS)[fresh])
@@ -125,10 +131,10 @@ class ChunkExecutor(TensorDictModuleBase):
                 chunk[fresh] = sub.get(keys.ACTION_CHUNK).to(chunk.dtype)
                 noise[fresh] = sub.get(keys.NOISE).to(noise.dtype)
             offset = torch.where(fresh, torch.zeros_like(offset), offset)
-        td.set(keys.ACTION, chunk[torch.arange(n), offset])
+        td.set(keys.ACTION, chunk[torch.arange(n), offset.clamp(max=chunk.shape[1] - 1)])
         td.set(keys.ACTION_CHUNK, chunk)
         td.set(keys.NOISE, noise)
         td.set(keys.CHUNK_START, fresh.unsqueeze(-1))
-        td.set(keys.CHUNK_OFFSET, (offset + 1).unsqueeze(-1))
-        td.set(keys.RENDER, (offset + 1 >= self.execute_steps).unsqueeze(-1))  # the next step decides: its observation is read
+        td.set(keys.CHUNK_OFFSET, torch.where(active, offset + 1, offset).unsqueeze(-1))
+        td.set(keys.RENDER, ((offset + 1 >= self.execute_steps) & active).unsqueeze(-1))  # the next step decides: its observation is read
         return td
