@@ -4,6 +4,8 @@ In-process, :func:`evaluate` runs :class:`torchrl.collectors.Evaluator` with ``e
 (``env.rollout(break_when_all_done=True)``): each copy of the batched env plays its first episode and
 is then left alone (no reset, no simulation, no chunk sampled) until every copy has finished.
 Worker backends (``"process"``, ``"ray"``) run a TorchRL collector for ``max_steps`` steps of every copy.
+The ``Evaluator`` is not measurably slower than the same ``env.rollout`` without it: 0.59 vs 0.61 of the raw
+simulator's steps/s, paired and interleaved in one run (``benchmarks/results/scaling.md``, within its noise).
 """
 from __future__ import annotations
 
@@ -55,10 +57,13 @@ class Evaluation:
     Every :meth:`run` evaluates on the same episodes, whatever the backend: the envs are
     copies of ``env_fn()`` (batched as :class:`~fdtorchrl.envs.deployment.DeploymentEnv`
     batches them, copy ``j`` seeded ``seed + j``), split over ``workers`` in blocks of
-    ``ceil(episodes / workers)`` copies. A TorchRL collector runs ``max_steps`` steps of
-    every copy with ``ExplorationType.DETERMINISTIC`` (stochastic actors act by their
-    mode); each copy's first episode counts. Policy calls are batched across the copies
-    of a worker. In-process, the batched env is built once and reused.
+    ``ceil(episodes / workers)`` copies. Each copy's first episode counts, played with
+    ``ExplorationType.DETERMINISTIC`` (stochastic actors act by their mode). In-process,
+    TorchRL's ``Evaluator`` plays exactly those episodes on a batched env built once and
+    reused; with workers, a collector runs ``max_steps`` steps of every copy. Policy calls
+    are batched across the copies of a worker. A copy's episode is the same on every backend
+    (its initial state, and its actions for a deterministic chunk policy); a stochastic one
+    draws the same noise until a copy finishes, then in-process the finished copies draw no more.
 
     Args:
         env_fn: the env factory.
