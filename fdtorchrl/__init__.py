@@ -73,15 +73,15 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(__all__))
 
 
-if TYPE_CHECKING:  # what static tools and IDEs see
-    from fdtorchrl.algorithms import ALGORITHMS, Adapter, build, make_config, register
-    from fdtorchrl.cli import apply_overrides, from_cli
-    from fdtorchrl.data import DualReplayBuffer
-    from fdtorchrl.envs import make_env
-    from fdtorchrl.experiment import ExperimentConfig, format_summary, lift_config
-    from fdtorchrl.inversion import INVERTERS, ActionInversion
-    from fdtorchrl.operators import Gate, InterventionPolicy, Operator, scripted_expert
-    from fdtorchrl.policies import FAMILIES, GenerativePolicy, SteeredPolicy, load_policy
-    from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
-    from fdtorchrl.runs import load_run
-    from fdtorchrl.session import Session, resume, run
+if TYPE_CHECKING:  # what static tools and IDEs see (`X as X`: a re-export, also for type checkers of code that uses fdtorchrl)
+    from fdtorchrl.algorithms import ALGORITHMS as ALGORITHMS, Adapter as Adapter, build as build, make_config as make_config, register as register
+    from fdtorchrl.cli import apply_overrides as apply_overrides, from_cli as from_cli
+    from fdtorchrl.data import DualReplayBuffer as DualReplayBuffer
+    from fdtorchrl.envs import make_env as make_env
+    from fdtorchrl.experiment import ExperimentConfig as ExperimentConfig, format_summary as format_summary, lift_config as lift_config
+    from fdtorchrl.inversion import INVERTERS as INVERTERS, ActionInversion as ActionInversion
+    from fdtorchrl.operators import Gate as Gate, InterventionPolicy as InterventionPolicy, Operator as Operator, scripted_expert as scripted_expert
+    from fdtorchrl.policies import FAMILIES as FAMILIES, GenerativePolicy as GenerativePolicy, SteeredPolicy as SteeredPolicy, load_policy as load_policy
+    from fdtorchrl.pretrain import PretrainConfig as PretrainConfig, load_or_pretrain as load_or_pretrain
+    from fdtorchrl.runs import load_run as load_run
+    from fdtorchrl.session import Session as Session, resume as resume, run as run

@@ -22,7 +22,8 @@ import os
 import re
 import sys
 import typing
-from typing import Any, Annotated, Iterator, Literal, Sequence, TypeVar
+from collections.abc import Iterator, Sequence
+from typing import Annotated, Any, Literal, TypeVar
 
 import tyro
 from tyro.constructors import ConstructorRegistry, PrimitiveConstructorSpec, PrimitiveTypeInfo

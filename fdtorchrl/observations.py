@@ -31,15 +31,13 @@ An env declares its observation with its specs (``env.full_observation_spec["obs
 """
 from __future__ import annotations
 
-from typing import Union
-
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Composite, TensorSpec
 
 from fdtorchrl import keys
 
-Observation = Union[torch.Tensor, TensorDictBase]
+Observation = torch.Tensor | TensorDictBase
 
 
 def is_dict(obs) -> bool:

@@ -26,9 +26,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import torch
-from torchrl.envs.utils import ExplorationType
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
 from fdtorchrl import keys

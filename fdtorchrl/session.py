@@ -37,27 +37,35 @@ import logging
 import secrets
 import shutil
 import time
-from pathlib import Path
 from contextlib import closing
+from pathlib import Path
 from typing import Any
 
-from tensordict import TensorDictBase
-
 import torch
+from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, check_base
 from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
-from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.data.storage import check_buffers, prune_buffers
+from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.experiment import ExperimentConfig, check_parts, load_config_json, make_base, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
-    CHECKPOINT, CONFIG, RunDirError, RunLock, append_line, atomic_json_dump, atomic_torch_save, atomic_write, refuse_links, safe_torch_load,
+    CHECKPOINT,
+    CONFIG,
+    RunDirError,
+    RunLock,
+    append_line,
+    atomic_json_dump,
+    atomic_torch_save,
+    atomic_write,
+    refuse_links,
+    safe_torch_load,
 )
 from fdtorchrl.limits import cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
@@ -138,7 +146,7 @@ class Session:
     @classmethod
     def create(
         cls, cfg: ExperimentConfig, *, base: GenerativePolicy | str | Path | None = None, env_fn: EnvFn | None = None, operator: Operator | None = None,
-    ) -> "Session":
+    ) -> Session:
         """A new session; its directory must not hold another session's checkpoint, but for one that ran no
         episode (a start killed before its first, e.g. a console whose page never connected): it starts over there.
 
@@ -205,7 +213,7 @@ class Session:
         cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None, base: GenerativePolicy | None = None,
         env_fn: EnvFn | None = None, operator: Operator | None = None, restart: bool = False, device: str | None = None,
         logger: str | None = None,
-    ) -> "Session":
+    ) -> Session:
         """Continue the session in ``run_dir`` from its last checkpoint (from the start if it has none).
 
         ``algo`` overrides algorithm settings that do not change what is stored (e.g. the

@@ -18,10 +18,11 @@ and draws from, and :attr:`Adapter.counters` its counters: the session saves
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from functools import reduce
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -32,7 +33,6 @@ from fdtorchrl.checkpoints import cut, mapping, state_problem, tensor
 from fdtorchrl.data.storage import buffer_state, load_buffer_state
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.registry import Registry
-
 
 COLLECTS = ("intervention", "autonomous", "demonstration")
 
@@ -66,7 +66,7 @@ class Adapter(ABC):
     #: where the adapter's networks run and its batches are trained (:meth:`to`); data stays on the CPU.
     device: torch.device = torch.device("cpu")
 
-    def to(self, device: torch.device | str) -> "Adapter":
+    def to(self, device: torch.device | str) -> Adapter:
         """Move every network the adapter holds (the actor with its base, the trained modules, the losses) to ``device``.
 
         Parameters move in place, so optimisers keep their references; replay buffers and
@@ -82,7 +82,7 @@ class Adapter(ABC):
     def observe(self, rollout: TensorDictBase) -> dict[str, float]:
         """Store what the algorithm learns from one collected rollout ``[B, T]``; returns counters."""
 
-    def check_room(self, rows: int) -> None:
+    def check_room(self, rows: int) -> None:  # noqa: B027 - an optional hook, not abstract: most algorithms have no such buffer
         """Raise :class:`~fdtorchrl.data.storage.BufferFull` before an episode of at most ``rows`` items that
         a buffer which must not overwrite could not keep whole (the session checks before each episode, so a
         person's corrections are never collected only to be refused). Default: nothing to check."""

@@ -24,12 +24,12 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import SACLoss, SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, make_adam, ALGORITHMS, vector_only
+from fdtorchrl.algorithms.base import ALGORITHMS, Adapter, make_adam, vector_only
 from fdtorchrl.data.chunks import chunk_transitions
 from fdtorchrl.data.storage import make_storage
 from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, WIDTH, check_lengths, check_ranges
-from fdtorchrl.objectives import mean_terms, sum_losses
 from fdtorchrl.modules.normalizer import Normalizer, mlp
+from fdtorchrl.objectives import mean_terms, sum_losses
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
 

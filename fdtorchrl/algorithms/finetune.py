@@ -25,8 +25,8 @@ from fdtorchrl.algorithms.base import ALGORITHMS
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter, SupervisedConfig
 from fdtorchrl.data.chunks import correction_chunks, episode_segments
 from fdtorchrl.modules.lora import add_lora
-from fdtorchrl.objectives.supervised import GenerativeLoss
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.objectives.supervised import GenerativeLoss
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
 

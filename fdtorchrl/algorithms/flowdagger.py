@@ -14,16 +14,16 @@ from torchrl.envs.transforms import ExcludeTransform
 from torchrl.objectives import SoftUpdate
 
 from fdtorchrl import keys
-from fdtorchrl.algorithms.base import Adapter, make_adam, ALGORITHMS
+from fdtorchrl.algorithms.base import ALGORITHMS, Adapter, make_adam
 from fdtorchrl.data.buffers import DualReplayBuffer
-from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges, cut
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import check_room, make_room, make_storage
 from fdtorchrl.data.validation import screen_chunks
 from fdtorchrl.inversion.transform import ActionInversion
+from fdtorchrl.limits import BATCH, CAPACITY, COUNT, DEPTH, LR, SEED, WIDTH, check_lengths, check_ranges, cut
 from fdtorchrl.modules.noise_policy import ENCODERS, ConditioningGate, DensityGate, GatedNoise, StandardNormalNoise, SwitchedNoise, gate_state, make_noise_policy
-from fdtorchrl.observations import describe, spec_to_plain, stored
 from fdtorchrl.objectives import LOSSES, check_loss_name, mean_terms, sum_losses
+from fdtorchrl.observations import describe, spec_to_plain, stored
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
 

@@ -8,7 +8,7 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from fdtorchrl.algorithms.base import Adapter, ALGORITHMS
+from fdtorchrl.algorithms.base import ALGORITHMS, Adapter
 from fdtorchrl.limits import SEED, check_ranges
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.base import GenerativePolicy

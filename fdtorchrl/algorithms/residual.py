@@ -19,12 +19,12 @@ from torch import nn
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import ALGORITHMS, vector_only
-from fdtorchrl.objectives.supervised import ResidualLoss
 from fdtorchrl.algorithms.supervised import CorrectionConfig, SupervisedAdapter
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.limits import DEPTH, WIDTH
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.modules.normalizer import Normalizer, mlp
+from fdtorchrl.objectives.supervised import ResidualLoss
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.randomness import generators
 

@@ -7,9 +7,9 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from torchrl.objectives import LossModule
 from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer
+from torchrl.objectives import LossModule
 
 from fdtorchrl.algorithms.base import Adapter, make_adam
 from fdtorchrl.data.storage import check_room, make_room, make_storage

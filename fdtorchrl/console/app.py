@@ -66,7 +66,7 @@ class ConsoleEnv:
     training env of the in-process collector) gets a :class:`ConsoleTransform`.
     """
 
-    def __init__(self, inner, console: "Console"):
+    def __init__(self, inner, console: Console):
         self.inner, self.console = inner, console
 
     def __call__(self):
@@ -128,7 +128,7 @@ class Console:
         self._state: dict[str, Any] = {}
 
     # --- wiring ------------------------------------------------------------------
-    def start(self) -> "Console":
+    def start(self) -> Console:
         self.server.start()
         return self
 

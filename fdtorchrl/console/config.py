@@ -1,8 +1,8 @@
 """The console's own settings (no server imports: recipes read them without the ``console`` extra)."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 
 @dataclass

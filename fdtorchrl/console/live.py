@@ -20,8 +20,9 @@ import io
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -129,7 +130,7 @@ class FrameRenderer:
 
     def __init__(self, model, send: Callable[[bytes], None], *, size: int, camera: str | None = None, quality: int = 80,
                  upside_down: tuple[str, ...] = ()):
-        import mujoco
+        import mujoco  # noqa: F401 - unused here: a missing mujoco fails in the caller, not in the render thread (which __init__ waits on)
 
         names = [model.camera(i).name for i in range(model.ncam)]
         if camera is None:  # the built-in tasks' overview cameras, else MuJoCo's free camera

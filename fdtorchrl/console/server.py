@@ -17,13 +17,15 @@ passes goes to ``on_message`` (called in the server's thread); what the session 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import secrets
 import threading
+from collections.abc import Callable
 from http import HTTPStatus
 from importlib import resources
-from typing import Any, Callable
+from typing import Any
 from urllib.parse import parse_qs, urlsplit
 
 from fdtorchrl.operators.teleop import short_repr
@@ -78,10 +80,10 @@ class ConsoleServer:
         return f"http://{host}:{self.port}/?token={self.token}"
 
     # --- lifecycle -------------------------------------------------------------
-    def start(self) -> "ConsoleServer":
+    def start(self) -> ConsoleServer:
         """Bind and serve in a daemon thread; returns once listening (an ``OSError`` if the port is taken)."""
         ws_server = _websockets()
-        ready: "asyncio.Future | None" = None
+        ready: asyncio.Future | None = None
         started = threading.Event()
         error: list[BaseException] = []
 
@@ -130,10 +132,8 @@ class ConsoleServer:
         loop = self._loop
         if loop is None or loop.is_closed():
             return
-        try:
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile
             loop.call_soon_threadsafe(self._send_all, data)
-        except RuntimeError:  # the loop closed meanwhile
-            pass
 
     def _send_all(self, data: str | bytes) -> None:
         _websockets().broadcast(self._clients, data)

@@ -2,8 +2,9 @@
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -13,7 +14,6 @@ from torchrl.data.replay_buffers import RandomSampler, Sampler
 from fdtorchrl import keys
 from fdtorchrl.data.storage import buffer_state, load_buffer_state, make_room, make_storage
 from fdtorchrl.inversion.transform import ActionInversion
-
 
 WEIGHT = "priority_weight"  # the importance weight TorchRL's PrioritizedSampler returns with its indices
 

@@ -45,8 +45,9 @@ import logging
 import re
 import shutil
 import weakref
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDict
@@ -61,8 +62,8 @@ log = logging.getLogger(__name__)
 _STATE = "fdtorchrl"  # the entry of :func:`buffer_state` that describes the buffer (rows, capacity; on disk its directory)
 _FORMAT = 2  # the layout of :func:`buffer_state`: 2 from 2026-12-23 (public TorchRL pieces), 1 before (:func:`_from_torchrl_layout`)
 _GROWN = re.compile(r"(?P<base>[A-Za-z0-9_]+?)_x(?P<capacity>[0-9]+)\Z")  # a grown buffer's directory: <base>_x<capacity>
-_GROWING: "weakref.WeakSet[Storage]" = weakref.WeakSet()  # storages made with grow=True: they never wrap
-_warned_wrap: "weakref.WeakSet[Storage]" = weakref.WeakSet()
+_GROWING: weakref.WeakSet[Storage] = weakref.WeakSet()  # storages made with grow=True: they never wrap
+_warned_wrap: weakref.WeakSet[Storage] = weakref.WeakSet()
 
 
 class BufferFull(ValueError):

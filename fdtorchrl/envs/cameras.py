@@ -35,7 +35,7 @@ import atexit
 import os
 import time
 import weakref
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch
@@ -50,7 +50,7 @@ __all__ = ["RenderCameras", "add_cameras", "fast_renderer", "render_cameras"]
 #: transforms holding renderers, closed at exit before EGL terminates (else mujoco's
 #: ``Renderer.__del__`` prints an error per renderer): the hook is registered after the first
 #: renderer exists, so after mujoco's own ``eglTerminate`` hook, and runs before it
-_OPEN: "weakref.WeakSet[RenderCameras]" = weakref.WeakSet()
+_OPEN: weakref.WeakSet[RenderCameras] = weakref.WeakSet()
 _HOOKED: list[bool] = []
 
 

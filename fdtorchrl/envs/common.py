@@ -11,7 +11,8 @@ from __future__ import annotations
 
 import importlib
 import weakref
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import torch
@@ -32,7 +33,7 @@ def require(package: str, extra: str | None = None) -> Any:
 
 
 #: the task objects under each env :func:`wrap_tasks` built (TorchRL's wrapper keeps them private)
-_TASKS: "weakref.WeakKeyDictionary[GymWrapper, list[gym.Env]]" = weakref.WeakKeyDictionary()
+_TASKS: weakref.WeakKeyDictionary[GymWrapper, list[gym.Env]] = weakref.WeakKeyDictionary()
 
 
 def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int | None) -> TransformedEnv:

@@ -15,7 +15,7 @@ transforms), which is what the session hands to TorchRL's collectors.
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torchrl.data import Composite, Unbounded
@@ -58,7 +58,7 @@ def check_env_keys(env: EnvBase, *, name: str = "env") -> int | None:
     is one ``ValueError`` naming the spec.
     """
     obs_spec = env.full_observation_spec
-    if not (keys.OBS in obs_spec.keys()):
+    if keys.OBS not in obs_spec.keys():
         hint = " (TorchRL's 'pixels': fdtorchrl.observations.torchrl_names(env) moves it into the observation)" if "pixels" in obs_spec.keys() else ""
         raise ValueError(f"{name} has no {keys.OBS!r} in its observation spec (keys: {sorted(map(str, obs_spec.keys(True, True)))}){hint}; rename it, e.g. with torchrl.envs.RenameTransform")
     if isinstance(obs_spec[keys.OBS], Composite):

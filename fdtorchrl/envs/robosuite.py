@@ -34,7 +34,8 @@ proprioception (``0:5`` above) plus images, rendered by
 from __future__ import annotations
 
 import logging
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import gymnasium as gym
 import numpy as np

@@ -22,7 +22,7 @@ chunks that never met ``tol`` in :attr:`InversionResult.converged`.
 """
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

@@ -28,7 +28,7 @@ is the whole joint latent the family's ``inversion_target`` builds.
 from __future__ import annotations
 
 import functools
-from typing import Callable
+from collections.abc import Callable
 
 from fdtorchrl.inversion.common import InversionResult, check_invertible
 from fdtorchrl.inversion.joint import joint_inversion

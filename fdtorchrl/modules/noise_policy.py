@@ -267,7 +267,7 @@ class ConditioningGate(nn.Module):
         self.known = torch.zeros(0, cond_dim)  # refit from the corrections, not part of the weights
 
     @torch.no_grad()
-    def fit(self, obs: torch.Tensor) -> "ConditioningGate":
+    def fit(self, obs: torch.Tensor) -> ConditioningGate:
         self.known = torch.unique(obs.reshape(-1, obs.shape[-1])[:, -self.cond_dim :].float(), dim=0)
         return self
 
@@ -301,7 +301,7 @@ class DensityGate(nn.Module):
         self.states = torch.zeros(0, 0)  # refit from the corrections, not part of the weights
 
     @torch.no_grad()
-    def fit(self, obs: torch.Tensor) -> "DensityGate":
+    def fit(self, obs: torch.Tensor) -> DensityGate:
         self.states = self.obs_norm(obs.reshape(-1, obs.shape[-1]).float())
         return self
 

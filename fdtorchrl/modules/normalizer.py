@@ -28,7 +28,7 @@ class Normalizer(nn.Module):
         self.register_buffer("std", torch.ones(dim))
 
     @torch.no_grad()
-    def fit(self, data: torch.Tensor) -> "Normalizer":
+    def fit(self, data: torch.Tensor) -> Normalizer:
         """Set the statistics from ``data`` ``[N, dim]``."""
         flat = data.reshape(-1, self.mean.numel()).float()
         self.mean.copy_(flat.mean(0))
@@ -36,7 +36,7 @@ class Normalizer(nn.Module):
         return self
 
     @torch.no_grad()
-    def copy_from(self, module: nn.Module) -> "Normalizer":
+    def copy_from(self, module: nn.Module) -> Normalizer:
         """Take the statistics of ``module.obs_norm`` (e.g. a base policy's) when it has one; returns ``self``."""
         other = getattr(module, "obs_norm", None)
         if other is not None:

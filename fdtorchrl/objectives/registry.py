@@ -1,7 +1,8 @@
 """Noise-policy losses by name, so the loss FlowDAgger trains is a (JSON-serialisable) config choice."""
 from __future__ import annotations
 
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from torchrl.objectives import LossModule
 

@@ -27,7 +27,7 @@ class Operator(ABC):
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         """The action the operator would execute now, for each env."""
 
-    def reset(self, mask: torch.Tensor) -> None:
+    def reset(self, mask: torch.Tensor) -> None:  # noqa: B027 - an optional hook, not abstract: a stateless operator has nothing to reset
         """Called with the envs that just started an episode (override if the operator has state)."""
 
     def generators(self) -> list[torch.Generator]:
@@ -52,7 +52,7 @@ class Gate(ABC):
         ``takeover_steps``). A device's hand-back signal or a deadman rule overrides this."""
         return torch.zeros(td.batch_size, dtype=torch.bool)
 
-    def reset(self, mask: torch.Tensor) -> None:
+    def reset(self, mask: torch.Tensor) -> None:  # noqa: B027 - an optional hook, not abstract: a stateless gate has nothing to reset
         """Called with the envs that just started an episode (override if the gate has state)."""
 
     def generators(self) -> list[torch.Generator]:

@@ -40,7 +40,7 @@ class ReplayOperator(Operator, Gate):
         self._step: torch.Tensor | None = None
 
     @classmethod
-    def from_path(cls, path: str | Path) -> "ReplayOperator":
+    def from_path(cls, path: str | Path) -> ReplayOperator:
         """From a session directory or exported corrections (see :mod:`fdtorchrl.data.corrections`).
 
         They are read tensors-only and checked (a planted pickle, a missing, truncated or changed

@@ -24,8 +24,8 @@ import queue
 import reprlib
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -110,7 +110,7 @@ class KeyboardDevice(QueueDevice):
         self._takeover = False
         self._listener = None
 
-    def start(self) -> "KeyboardDevice":
+    def start(self) -> KeyboardDevice:
         """Start listening to the keyboard (needs ``pynput`` and a display)."""
         try:
             from pynput import keyboard

@@ -193,7 +193,7 @@ class GenerativePolicy(nn.Module, ABC):
         if tuple(noise.shape) != expected:
             raise ValueError(f"noise has shape {tuple(noise.shape)}, expected {expected} (batch + noise_shape)")
 
-    def freeze(self) -> "GenerativePolicy":
+    def freeze(self) -> GenerativePolicy:
         """Set eval mode and ``requires_grad=False`` on every parameter; returns ``self``."""
         self.eval()
         for p in self.parameters():

@@ -103,5 +103,5 @@ class DDIMPolicy(FlowMatchingPolicy):
         return {**super().checkpoint(), "eta": self.eta, "alpha_min": self.alpha_min}
 
     @classmethod
-    def shell(cls, ckpt: dict) -> "DDIMPolicy":
+    def shell(cls, ckpt: dict) -> DDIMPolicy:
         return cls(FlowMatchingConfig(**ckpt["config"]), eta=ckpt["eta"], alpha_min=ckpt["alpha_min"])

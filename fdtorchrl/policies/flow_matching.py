@@ -110,7 +110,7 @@ class FlowMatchingPolicy(GenerativePolicy):
         return self.flow_matching_loss(obs, actions)
 
     @classmethod
-    def build(cls, **sizes) -> "FlowMatchingPolicy":
+    def build(cls, **sizes) -> FlowMatchingPolicy:
         """A fresh policy of these sizes (``obs_dim``, ``action_dim``, ``horizon``, ``num_steps``, ``hidden``, ``depth``)."""
         return cls(cls.config_class(**sizes))
 
@@ -120,12 +120,12 @@ class FlowMatchingPolicy(GenerativePolicy):
         return {"family": self.family, "config": asdict(self.config), "state_dict": self.state_dict()}
 
     @classmethod
-    def shell(cls, ckpt: dict) -> "FlowMatchingPolicy":
+    def shell(cls, ckpt: dict) -> FlowMatchingPolicy:
         """The policy ``ckpt`` describes, before its weights are loaded (built on the meta device, it checks a file's sizes)."""
         return cls(cls.config_class(**ckpt["config"]))
 
     @classmethod
-    def from_checkpoint(cls, ckpt: dict) -> "FlowMatchingPolicy":
+    def from_checkpoint(cls, ckpt: dict) -> FlowMatchingPolicy:
         """The policy :meth:`checkpoint` saved (:func:`fdtorchrl.policies.load_policy` checks a file first)."""
         if ckpt.get("family") != cls.family:
             raise ValueError(f"checkpoint holds a {ckpt.get('family')!r} policy, expected {cls.family!r}")
@@ -139,7 +139,7 @@ class FlowMatchingPolicy(GenerativePolicy):
         atomic_torch_save(self.checkpoint(), path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "FlowMatchingPolicy":
+    def load(cls, path: str | Path) -> FlowMatchingPolicy:
         from fdtorchrl.checkpoints import load_policy_file
 
         return load_policy_file(path, cls)

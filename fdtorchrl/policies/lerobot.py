@@ -244,7 +244,7 @@ class LeRobotPolicy(GenerativePolicy):
                 raise ValueError("observation['task'] is given but this adapter's preprocessor has no tokenizer step: pass LeRobot's preprocessor (e.g. make_pre_post_processors), or language_tokens for one fixed instruction")
             batch["task"] = tasks
         elif self.needs_task:
-            raise ValueError(f"observation['task'] is missing, expected one instruction (str) per sample: the preprocessor tokenises it")
+            raise ValueError("observation['task'] is missing, expected one instruction (str) per sample: the preprocessor tokenises it")
         return batch
 
     def lerobot_batch(self, obs) -> dict:

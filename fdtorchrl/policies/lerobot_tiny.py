@@ -82,11 +82,10 @@ def tiny_pi05(*, chunk_size: int = 8, seed: int = 0, cameras: tuple[str, ...] = 
 
 def tiny_smolvla(*, chunk_size: int = 8, seed: int = 0, cameras: tuple[str, ...] = ("cam",), image: tuple[int, int, int] = IMAGE, **overrides):
     """A random SmolVLA (``SmolVLAPolicy``) on a tiny ``SmolVLMConfig`` (about 0.5M parameters besides the vocabulary)."""
-    from transformers import SmolVLMConfig
-
     from lerobot.policies.smolvla import smolvlm_with_expert
     from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+    from transformers import SmolVLMConfig
 
     vlm = SmolVLMConfig(
         text_config=dict(hidden_size=WIDTH, intermediate_size=2 * WIDTH, num_hidden_layers=4, num_attention_heads=2, num_key_value_heads=1, vocab_size=1024, head_dim=32),

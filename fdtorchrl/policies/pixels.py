@@ -229,6 +229,6 @@ class PixelFlowMatchingPolicy(FlowMatchingPolicy):
         return (pred - (actions - noise)).pow(2).mean()
 
     @classmethod
-    def build(cls, **sizes) -> "PixelFlowMatchingPolicy":
+    def build(cls, **sizes) -> PixelFlowMatchingPolicy:
         """A fresh policy of these sizes (:class:`PixelFlowMatchingConfig`'s fields)."""
         return cls(cls.config_class(**sizes))
