@@ -58,7 +58,7 @@ _EXPORTS = {
     "load_run": "fdtorchrl.runs",
 }
 
-__all__ = ["keys", *_EXPORTS]
+__all__ = ["keys", *_EXPORTS]  # pyright: ignore[reportUnsupportedDunderAll] - built from _EXPORTS; type checkers read the `X as X` re-exports below
 
 
 def __getattr__(name: str) -> Any:

@@ -175,7 +175,7 @@ def parse(target: Any, argv: Sequence[str], *, default: Any = None, prog: str | 
         prog: program name shown in the help.
         description: help text shown above the settings (default: the dataclass' docstring).
     """
-    kwargs = dict(args=list(argv), prog=prog, description=description, use_underscores=True,
+    kwargs: dict[str, Any] = dict(args=list(argv), prog=prog, description=description, use_underscores=True,
                   config=(tyro.conf.FlagConversionOff,), registry=_registry())
     if default is not None:
         kwargs["default"] = default
@@ -211,7 +211,7 @@ def with_types(cls: type, **types: Any) -> type:
     hints = typing.get_type_hints(cls, include_extras=True)
     spec = []
     for f in dataclasses.fields(cls):
-        default = {"default": f.default} if f.default is not dataclasses.MISSING else {"default_factory": f.default_factory}
+        default: dict[str, Any] = {"default": f.default} if f.default is not dataclasses.MISSING else {"default_factory": f.default_factory}
         spec.append((f.name, types.get(f.name, hints[f.name]), dataclasses.field(**default)))
     copy = dataclasses.make_dataclass(cls.__name__, spec)
     copy.__doc__ = cls.__doc__  # tyro reads each field's help from the "Attributes:" section

@@ -124,7 +124,7 @@ def make_collector(
         worker_seed: worker ``i > 0`` reseeds its generators from ``worker_seed + 1000 * i``; worker 0
             continues the caller's, so one worker replays what the in-process backend draws.
     """
-    common = dict(
+    common: dict[str, Any] = dict(
         frames_per_batch=frames_per_batch, total_frames=total_frames, trajs_per_batch=trajs_per_batch, exploration_type=exploration_type,
         auto_register_policy_transforms=False,
         # no pre-allocated buffers: building them calls the policy once on a made-up step, which

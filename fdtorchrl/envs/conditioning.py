@@ -48,6 +48,8 @@ class AppendConditioning(Transform):
         torch.Size([41])
     """
 
+    vector: torch.Tensor  # buffers (register_buffer): their types for the type checker
+
     def __init__(self, vector, *, key=keys.OBS):
         super().__init__(in_keys=[key], out_keys=[key])
         vector = torch.as_tensor(vector, dtype=torch.float32)

@@ -52,6 +52,8 @@ class SwitchedNoise(TensorDictModuleBase):
         policy: the noise policy deployed once trained.
     """
 
+    use_policy: torch.Tensor  # buffers (register_buffer): their types for the type checker
+
     def __init__(self, fallback: TensorDictModuleBase, policy: TensorDictModuleBase):
         super().__init__()
         self.fallback, self.policy = fallback, policy
@@ -105,6 +107,10 @@ class PCANoisePolicyNet(nn.Module):
         hidden: MLP width.
         depth: hidden layers.
     """
+
+    mean: torch.Tensor  # buffers (register_buffer): their types for the type checker
+    basis: torch.Tensor
+    fitted: torch.Tensor
 
     def __init__(self, obs_dim: int, noise_shape: tuple[int, int], *, k: int = 64, hidden: int = 256, depth: int = 2):
         super().__init__()

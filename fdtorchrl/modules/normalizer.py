@@ -21,6 +21,9 @@ class Normalizer(nn.Module):
         eps: floor on the standard deviation (constant features stay finite).
     """
 
+    mean: torch.Tensor  # buffers (register_buffer): their types for the type checker
+    std: torch.Tensor
+
     def __init__(self, dim: int, *, eps: float = 1e-3):
         super().__init__()
         self.eps = eps

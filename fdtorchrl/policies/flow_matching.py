@@ -75,6 +75,8 @@ class FlowMatchingPolicy(GenerativePolicy):
     family = "flow_matching"
     config_class: type = FlowMatchingConfig
 
+    _freqs: torch.Tensor  # buffers (register_buffer): their types for the type checker
+
     def __init__(self, config: FlowMatchingConfig):
         super().__init__()
         self.config = config

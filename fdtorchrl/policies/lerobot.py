@@ -1,3 +1,5 @@
+# pyright: reportMissingImports=false
+# (lerobot, transformers and tokenizers: the [lerobot] extra, Python >= 3.12 only, absent where CI type-checks on 3.11)
 """LeRobot policies as fdtorchrl bases: π0, π0.5, SmolVLA (flow matching) and the diffusion policy (DDIM).
 
 The way in is a checkpoint directory, ``from_pretrained(path)`` (what LeRobot's
@@ -471,6 +473,10 @@ class LeRobotDiffusionPolicy(LeRobotPolicy):
 
     family = "lerobot_diffusion"
     reads_language = False
+
+    timesteps: torch.Tensor  # buffers (register_buffer): their types for the type checker
+    _scale: torch.Tensor
+    _gain: torch.Tensor
 
     def __init__(self, policy, *, clip_sample: str = "refuse", **kwargs):
         name = getattr(policy, "name", type(policy).__name__)

@@ -1,3 +1,5 @@
+# pyright: reportMissingImports=false
+# (lerobot, transformers and tokenizers: the [lerobot] extra, Python >= 3.12 only, absent where CI type-checks on 3.11)
 """Tiny random LeRobot policies built offline (no hub), for tests and benchmarks of the LeRobot adapters.
 
 Each builder makes a real LeRobot policy class with shrunken backbones: π0 / π0.5 with

@@ -118,6 +118,8 @@ class PixelFlowMatchingPolicy(FlowMatchingPolicy):
     family = "pixel_flow_matching"
     config_class: type = PixelFlowMatchingConfig
 
+    _freqs: torch.Tensor  # buffers (register_buffer): their types for the type checker
+
     def __init__(self, config: PixelFlowMatchingConfig):
         GenerativePolicy.__init__(self)  # FlowMatchingPolicy's own networks read a vector; these read the dict
         self.config = config
