@@ -52,6 +52,8 @@ class SwitchedNoise(TensorDictModuleBase):
         policy: the noise policy deployed once trained.
     """
 
+    use_policy: torch.Tensor  # buffers (register_buffer): their types for the type checker
+
     def __init__(self, fallback: TensorDictModuleBase, policy: TensorDictModuleBase):
         super().__init__()
         self.fallback, self.policy = fallback, policy
@@ -105,6 +107,10 @@ class PCANoisePolicyNet(nn.Module):
         hidden: MLP width.
         depth: hidden layers.
     """
+
+    mean: torch.Tensor  # buffers (register_buffer): their types for the type checker
+    basis: torch.Tensor
+    fitted: torch.Tensor
 
     def __init__(self, obs_dim: int, noise_shape: tuple[int, int], *, k: int = 64, hidden: int = 256, depth: int = 2):
         super().__init__()
@@ -267,7 +273,7 @@ class ConditioningGate(nn.Module):
         self.known = torch.zeros(0, cond_dim)  # refit from the corrections, not part of the weights
 
     @torch.no_grad()
-    def fit(self, obs: torch.Tensor) -> "ConditioningGate":
+    def fit(self, obs: torch.Tensor) -> ConditioningGate:
         self.known = torch.unique(obs.reshape(-1, obs.shape[-1])[:, -self.cond_dim :].float(), dim=0)
         return self
 
@@ -301,7 +307,7 @@ class DensityGate(nn.Module):
         self.states = torch.zeros(0, 0)  # refit from the corrections, not part of the weights
 
     @torch.no_grad()
-    def fit(self, obs: torch.Tensor) -> "DensityGate":
+    def fit(self, obs: torch.Tensor) -> DensityGate:
         self.states = self.obs_norm(obs.reshape(-1, obs.shape[-1]).float())
         return self
 

@@ -21,6 +21,9 @@ class Normalizer(nn.Module):
         eps: floor on the standard deviation (constant features stay finite).
     """
 
+    mean: torch.Tensor  # buffers (register_buffer): their types for the type checker
+    std: torch.Tensor
+
     def __init__(self, dim: int, *, eps: float = 1e-3):
         super().__init__()
         self.eps = eps
@@ -28,7 +31,7 @@ class Normalizer(nn.Module):
         self.register_buffer("std", torch.ones(dim))
 
     @torch.no_grad()
-    def fit(self, data: torch.Tensor) -> "Normalizer":
+    def fit(self, data: torch.Tensor) -> Normalizer:
         """Set the statistics from ``data`` ``[N, dim]``."""
         flat = data.reshape(-1, self.mean.numel()).float()
         self.mean.copy_(flat.mean(0))
@@ -36,7 +39,7 @@ class Normalizer(nn.Module):
         return self
 
     @torch.no_grad()
-    def copy_from(self, module: nn.Module) -> "Normalizer":
+    def copy_from(self, module: nn.Module) -> Normalizer:
         """Take the statistics of ``module.obs_norm`` (e.g. a base policy's) when it has one; returns ``self``."""
         other = getattr(module, "obs_norm", None)
         if other is not None:

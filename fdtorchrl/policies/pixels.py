@@ -118,6 +118,8 @@ class PixelFlowMatchingPolicy(FlowMatchingPolicy):
     family = "pixel_flow_matching"
     config_class: type = PixelFlowMatchingConfig
 
+    _freqs: torch.Tensor  # buffers (register_buffer): their types for the type checker
+
     def __init__(self, config: PixelFlowMatchingConfig):
         GenerativePolicy.__init__(self)  # FlowMatchingPolicy's own networks read a vector; these read the dict
         self.config = config
@@ -229,6 +231,6 @@ class PixelFlowMatchingPolicy(FlowMatchingPolicy):
         return (pred - (actions - noise)).pow(2).mean()
 
     @classmethod
-    def build(cls, **sizes) -> "PixelFlowMatchingPolicy":
+    def build(cls, **sizes) -> PixelFlowMatchingPolicy:
         """A fresh policy of these sizes (:class:`PixelFlowMatchingConfig`'s fields)."""
         return cls(cls.config_class(**sizes))
