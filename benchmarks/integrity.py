@@ -922,6 +922,7 @@ def main() -> None:
             f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks, "
             f"{counts['hang']} hangs** over {len(rows)} cases ({total / 60:.1f} min).")
     esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731
+    esc_message = lambda t: esc(t).replace("][", "]\\[")  # noqa: E731  (a["k"]["j"] is no reference link, in any renderer)
     md = [
         f"## Integrity attack suite ({len(rows)} cases)",
         "",
@@ -935,7 +936,7 @@ def main() -> None:
         "",
         "| # | case | command | outcome | message (first line) | bytes changed | payload ran |",
         "|---|---|---|---|---|---|---|",
-        *[f"| {i + 1} | {esc(r['name'])} | `{esc(r['command'])}` | **{r['outcome']}** | {esc(r['message'][:220])} | {r['bytes_changed']}{' (' + esc(', '.join(r['files_changed'])) + ')' if r['files_changed'] else ''} | {r['payload_ran']} |"
+        *[f"| {i + 1} | {esc(r['name'])} | `{esc(r['command'])}` | **{r['outcome']}** | {esc_message(r['message'][:220])} | {r['bytes_changed']}{' (' + esc(', '.join(r['files_changed'])) + ')' if r['files_changed'] else ''} | {r['payload_ran']} |"
           for i, r in enumerate(rows)],
     ]
     write("integrity" if not args.only else "integrity_partial", {"settings": vars(args), "totals": counts, "payloads_run": payloads, "refused_with_bytes_changed": refused_changed,
