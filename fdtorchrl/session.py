@@ -222,7 +222,7 @@ class Session:
         are refused (a deleted ``session.pt`` must not silently start over; see
         :func:`_uncheckpointed`); ``restart=True`` deletes them and starts from episode 0 on purpose.
 
-        ``config.json`` is not trusted (README, "Which files of a run directory are trusted"):
+        ``config.json`` is not trusted (docs/operations/trust.md, "Which files of a run directory are trusted"):
         no link may lie inside ``run_dir``, every setting is type- and range-checked, and the base
         is read back only from the run directory's own file that ``base_path`` names (a relative
         path inside it, its ``base.pt``), never pretrained into ``cache_dir``, unless ``base`` is given.

@@ -1,8 +1,5 @@
-"""``Session.create`` checks what the algorithm and the collectors will need, before any file; the README's
+"""``Session.create`` checks what the algorithm and the collectors will need, before any file; the docs'
 bring-your-own-gymnasium recipe runs as written, and its velocity example takes a scalar or a ``[B]`` time."""
-import re
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -10,6 +7,7 @@ from torchrl.data import Categorical, Unbounded
 from torchrl.envs import GymWrapper, default_info_dict_reader
 
 from conftest import LinearFieldPolicy
+from docs_blocks import doc_block
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import check_base
 from fdtorchrl.envs.deployment import check_env_step
@@ -19,15 +17,13 @@ from fdtorchrl.policies.world_action import WorldActionConfig, WorldActionModel
 from fdtorchrl.session import Session
 from user_env import GoalOperator, PointEnv
 
-README = Path(__file__).parents[1] / "README.md"
+RECIPE_PAGE = "how-to/own-base-and-env.md"
 
 
 def readme_block(marker: str, name: str) -> dict:
-    """Run the README's python block after ``<!-- marker -->`` as a module named ``name``; returns its globals."""
-    block = re.search(rf"<!-- {marker} -->\s*```python\n(.*?)```", README.read_text(), re.S)
-    assert block is not None, f"README.md lost its {marker} block"
+    """Run the docs' python block after ``<!-- marker -->`` (docs/how-to/own-base-and-env.md) as a module named ``name``; returns its globals."""
     scope: dict = {"__name__": name}
-    exec(compile(block.group(1), "README.md", "exec"), scope)  # noqa: S102  (our own README)
+    exec(compile(doc_block(RECIPE_PAGE, marker), f"docs/{RECIPE_PAGE}", "exec"), scope)  # noqa: S102  (our own docs)
     return scope
 
 

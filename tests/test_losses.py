@@ -1,7 +1,5 @@
 """Losses plug in: a registry by name, every loss_* term summed and logged, TorchRL keys and target parameters."""
 import io
-import re
-from pathlib import Path
 
 import pytest
 import torch
@@ -15,20 +13,16 @@ from fdtorchrl.objectives import LOSSES, FlowDAggerLoss, register_loss, sum_loss
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
 from conftest import LinearFieldPolicy
+from docs_blocks import doc_block
 
-README = Path(__file__).parents[1] / "README.md"
-
-
-def _readme_block(heading: str) -> str:
-    section = README.read_text().split(f"### {heading}\n", 1)[1].split("\n### ", 1)[0]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+LOSS_PAGE = "how-to/extend.md"
 
 
 @pytest.fixture
 def readme_loss():
-    """The README's "Add a loss" block, run as written; unregistered afterwards."""
+    """The docs' "Add a loss" block (docs/how-to/extend.md), run as written; unregistered afterwards."""
     namespace: dict = {}
-    exec(compile(_readme_block("Add a loss"), str(README), "exec"), namespace)
+    exec(compile(doc_block(LOSS_PAGE, "loss-recipe"), f"docs/{LOSS_PAGE}", "exec"), namespace)
     yield namespace
     LOSSES.unregister("flowdagger_typical")
 

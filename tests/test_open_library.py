@@ -1,13 +1,13 @@
 """A user's own base, env and operator through ``Session.create(...).run()``, on TorchRL's collectors."""
 import dataclasses
 import os
-import re
 from pathlib import Path
 
 import pytest
 import torch
 
 from conftest import LinearFieldPolicy
+from docs_blocks import doc_block
 from fdtorchrl import keys
 from fdtorchrl.algorithms import build, make_config
 from fdtorchrl.collection import make_collector
@@ -80,14 +80,12 @@ def test_dsrl_explores_while_collecting_and_acts_by_its_mode_in_evaluation(tmp_p
 
 
 def test_readme_recipe_runs_as_written(tmp_path, monkeypatch):
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
-    block = re.search(r"<!-- user-recipe -->\s*```python\n(.*?)```", readme, re.S)
-    assert block is not None, "README.md lost its user-recipe block"
-    lines = block.group(1).strip().splitlines()
+    block = doc_block("how-to/own-base-and-env.md", "user-recipe")
+    lines = block.strip().splitlines()
     assert 15 <= len(lines) <= 32
     monkeypatch.chdir(tmp_path)
     scope: dict = {"__name__": "__main__"}  # as a script runs it
-    exec(compile(block.group(1), "README.md", "exec"), scope)  # noqa: S102  (our own README)
+    exec(compile(block, "docs/how-to/own-base-and-env.md", "exec"), scope)  # noqa: S102  (our own docs)
     assert scope["metrics"]["totals"]["updates"] > 0
 
 

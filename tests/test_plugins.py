@@ -1,28 +1,26 @@
-"""Plugins: the README's one-file plugin (an env, a loss, an algorithm) seen by the shipped recipe's CLI,
+"""Plugins: the docs' one-file plugin (docs/how-to/extend.md) (an env, a loss, an algorithm) seen by the shipped recipe's CLI,
 through ``--plugin`` and through the ``fdtorchrl.plugins`` entry-point group; one registry pattern."""
 from __future__ import annotations
 
 import json
 import os
-import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from docs_blocks import doc_block
 from fdtorchrl.registry import Registry, UnknownName
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
 RECIPE = ROOT / "recipes" / "flowdagger_metaworld.py"
 TINY = ["--episodes", "2", "--eval_every", "2", "--eval_episodes", "2", "--max_episode_steps", "30", "--base.num_demos", "4",
         "--base.train_steps", "20", "--base.hidden", "16", "--base.depth", "1", "--progress", "False", "--logger", "", "--eval_in_background", "False"]
 
 
 def readme_plugin() -> str:
-    section = README.read_text().split("### A plugin in one file\n", 1)[1].split("\n## ", 1)[0]
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    return doc_block("how-to/extend.md", "plugin-recipe")
 
 
 @pytest.fixture
