@@ -52,7 +52,7 @@ def test_the_session_checks_a_users_env_before_any_work(tmp_path):
         Session.create(point_config(tmp_path), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=renamed)
     with pytest.raises(KeyError, match="unknown algorithm 'nope'"):
         Session.create(point_config(tmp_path, algorithm="nope"), base=base, env_fn=PointEnv)
-    with pytest.raises(TypeError, match="has no field"):
+    with pytest.raises(ValueError, match="algo.lr_typo is no algorithm's setting, not of flowdagger"):  # refused when the config is built
         Session.create(point_config(tmp_path, algo={"lr_typo": 1.0}), base=base, env_fn=PointEnv)
     assert not (tmp_path / "run").exists()  # nothing written for a refused run
 
