@@ -207,7 +207,8 @@ def _session_schema() -> Spec:
             "rng": record({"torch": rng, "gate": rng, "demos": rng, "train_env": maybe(of(list))}, {"operator": items(tensor(torch.uint8))}),
             "adapter": record({"counters": mapping(count()), "objects": of(dict)}),
         },
-        {"run_id": maybe(of(str)), "pretrain": maybe(record({"origin": of(str), "s": number(0)})), "not_updated": count()},
+        {"run_id": maybe(of(str)), "pretrain": maybe(record({"origin": of(str), "s": number(0)})), "not_updated": count(),
+         "start": maybe(record({"success_rate": number(0, 1), "successes": items(of(bool))}))},
     )
 
 

@@ -519,6 +519,7 @@ def format_summary(m: dict[str, Any]) -> str:
         ("base SR", f"{m['base_sr']:.2f}"),
         ("adapted SR", f"{m['adapted_sr']:.2f}"),
         ("gain", f"{m['gain']:+.2f}"),
+        *([("untrained actor SR / gain over it", f"{m['start_sr']:.2f} / {m['gain_over_start']:+.2f}")] if "start_sr" in m else []),
         *totals,
         ("pretraining", f"{m['pretrain_s']:.0f} s" if origin == "pretrained" else _ORIGINS.get(origin, "not recorded")),
         ("session time", f"{m['wall_time_s']:.0f} s"),

@@ -124,6 +124,7 @@ class Session:
         storage = run_dir / "buffers" if cfg.persist else None
         self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=cfg.algo_config(), storage_dir=storage)
         self.adapter.to(self.device)
+        self.start_eval: dict[str, Any] | None = None  # the untrained actor's evaluation (an adapter that does not start from the base)
         self.rngs = {"gate": torch.Generator().manual_seed(cfg.seed + 1), "demos": torch.Generator().manual_seed(cfg.seed + 2)}
         executor = ChunkExecutor(on_device(self.adapter.actor, self.device), execute_steps=cfg.execute_steps)
         self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator)
@@ -134,6 +135,8 @@ class Session:
         self.totals = dict.fromkeys(_TOTALS, 0)
         self.not_updated = 0  # episodes collected since the last update (cfg.update_every)
         self._env_rng: list | None = None  # the train env's episode generators where the next episode starts
+        if state is None and not self.adapter.starts_from_base:
+            self.start_eval = self._evaluate_start()
         if state is not None:
             self._restore(state)
             for episode, snapshot in sorted(self.pending_evals.items()):  # evaluations the killed process had not finished
@@ -369,6 +372,18 @@ class Session:
                 log.info("evaluating in this process: the env factory or the base cannot be sent to a worker (%s)", err)
         return Evaluation(self.env_fn, self.base, **settings, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address)
 
+    def _evaluate_start(self) -> dict[str, Any]:
+        """The untrained actor's success on the evaluation episodes, in this process, before any update
+        (its generators and torch's global one put back afterwards)."""
+        cfg, actor = self.cfg, self.adapter.actor
+        evaluation = Evaluation(self.env_fn, self.base, episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        try:
+            with generators_kept(actor):
+                res = evaluation.run(on_device(actor, self.device))
+        finally:
+            evaluation.close()
+        return {"success_rate": res.success_rate, "successes": res.successes}
+
     def _base_actor(self) -> SteeredPolicy:
         """The frozen base as evaluated at episode 0: N(0, I) noise from the evaluation seed."""
         return SteeredPolicy(self.base, StandardNormalNoise(self.base.noise_shape, generator=torch.Generator().manual_seed(self.cfg.eval_seed)))
@@ -443,6 +458,7 @@ class Session:
             "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng,
                     "operator": [g.get_state() for g in generators(self._operator())]},
             "adapter": to_cpu(self.adapter.state_dict()),
+            "start": self.start_eval,
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
         prune_buffers(self.run_dir / "buffers", state["adapter"])  # a buffer that grew: its old directory is no longer named
@@ -461,6 +477,7 @@ class Session:
         self.not_updated = state.get("not_updated", 0)
         self.wall_time_s = state["wall_time_s"]
         self.pretrain = state.get("pretrain")  # the first process's: a resumed one reads its base back
+        self.start_eval = state.get("start")
         torch.set_rng_state(state["rng"]["torch"])
         for k, g in self.rngs.items():
             g.set_state(state["rng"][k])
@@ -503,6 +520,7 @@ class Session:
             "base_sr": base_eval["success_rate"],
             "adapted_sr": final["success_rate"],
             "gain": final["success_rate"] - base_eval["success_rate"],
+            **({} if self.start_eval is None else {"start_sr": self.start_eval["success_rate"], "gain_over_start": final["success_rate"] - self.start_eval["success_rate"]}),
             "evaluations": self.evals,
             "eval_initial_state_seeds": [cfg.eval_seed + i for i in range(cfg.eval_episodes)],
             "totals": dict(self.totals),

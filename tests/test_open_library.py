@@ -12,7 +12,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms import build, make_config
 from fdtorchrl.collection import make_collector
 from fdtorchrl.envs.deployment import DeploymentEnv
-from fdtorchrl.experiment import ExperimentConfig
+from fdtorchrl.experiment import ExperimentConfig, format_summary
 from fdtorchrl.io import safe_torch_load
 from fdtorchrl.policies.steered import ChunkExecutor
 from fdtorchrl.session import Session
@@ -112,3 +112,19 @@ def test_a_session_on_local_ray_matches_the_in_process_one(tmp_path, monkeypatch
     # two workers collect other episodes (worker 1's env and generators are seeded apart), with as many updates
     assert two["totals"]["updates"] == direct["totals"]["updates"] and two["totals"]["env_steps"] > 0
     assert [len(e["successes"]) for e in two["evaluations"]] == [3, 3]
+
+
+def test_dsrl_is_evaluated_untrained_as_its_own_starting_point(tmp_path):
+    """DSRL's untrained tanh-Gaussian actor is not the base's N(0, I): its session evaluates it before any update and
+    reports the gain over the frozen base and over that starting point (as the DSRL code evaluates its actor at step 0)."""
+    from tiny import tiny_config
+
+    cfg = tiny_config(tmp_path, algorithm="dsrl", algo={"hidden": 16}, updates_per_episode=0, episodes=1, eval_every=1, eval_episodes=3, eval_in_background=False)
+    metrics = Session.create(cfg).run()
+    assert 0.0 <= metrics["start_sr"] <= 1.0 and metrics["totals"]["updates"] == 0
+    assert metrics["gain_over_start"] == pytest.approx(metrics["adapted_sr"] - metrics["start_sr"])
+    assert metrics["adapted_sr"] == metrics["start_sr"]  # no update: the adapted actor is the untrained one, evaluated alike
+    assert "untrained actor SR / gain over it" in format_summary(metrics)
+    flow = Session.create(point_config(tmp_path, run_dir=str(tmp_path / "fd")), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv,
+                          operator=GoalOperator()).run()
+    assert "start_sr" not in flow  # FlowDAgger deploys N(0, I) until its first update: it starts from the base

@@ -96,6 +96,10 @@ class Adapter(ABC):
     #: shows a row only when it reports all of the row's totals): e.g. ``"intervened_episodes"`` and
     #: ``"intervened_steps"`` where an operator takes over, ``"kept"`` and ``"dropped"`` where corrections are inverted.
     reports: tuple[str, ...] = ("updates",)
+    #: whether the untrained :attr:`actor` deploys the base as it is (N(0, I) noise, no correction). One that
+    #: does not (DSRL's tanh-bounded actor) is also evaluated before its first update, as its own starting
+    #: point: the session reports its gain over the frozen base and over that starting point.
+    starts_from_base: bool = True
 
     #: attribute paths of int counters restored on resume (e.g. ``"num_updates"``, ``"inversion.num_dropped"``).
     counters: tuple[str, ...] = ()

@@ -104,6 +104,7 @@ class DSRL(Adapter):
     trained_part = "noise_source"
     collects = "autonomous"
     reports = ("autonomous", "updates")
+    starts_from_base = False  # its untrained tanh-Gaussian actor is not N(0, I): evaluated as its own starting point, as DSRL's code does
 
     counters = ("num_updates",)
 
