@@ -25,6 +25,7 @@ from fdtorchrl.io import RunDirError, dataclass_problem, read_json
 from fdtorchrl.limits import BATCH, COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
+from fdtorchrl.operators.imperfect import apply_operator_model, check_operator_model
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import load_policy
@@ -109,6 +110,10 @@ class ExperimentConfig:
             they register a user's algorithms, losses, inverters, families, operators, gates or envs
             (:mod:`fdtorchrl.registry`). Recorded in ``config.json``; a resumed session does not
             import them from there (a run directory runs no code): it asks for them again.
+        operator_model: an imperfect operator, on top of any (:mod:`fdtorchrl.operators.imperfect`): e.g.
+            ``{"noise": 0.2, "lag": 3, "seed": 0}``; keys ``noise``, ``bias``, ``sloppy``, ``wobble``,
+            ``wobble_period`` (what it does), ``lag``, ``hand_back``, ``attention`` (when it holds control) and
+            ``seed`` (of its draws; default ``seed + 3``). ``{}``: the operator as it is.
 
     Ranges (checked when the config is built, a resumed session's ``config.json`` included; see
     :mod:`fdtorchrl.limits`): seeds in ``[0, 2**31 - 1]``; ``episodes`` in ``[0, 10**6]``, ``eval_every``
@@ -152,6 +157,7 @@ class ExperimentConfig:
     device: str = "cpu"
     eval_in_background: bool = True
     plugins: tuple[str, ...] = ()
+    operator_model: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
         from fdtorchrl.collection import check_backend
@@ -190,6 +196,7 @@ class ExperimentConfig:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in GATES:
             raise ValueError(GATES.unknown(self.gate))
+        check_operator_model(self.operator_model, self.takeover_steps)
         if self.base.tasks:
             self.base_conditioning()  # the adapted task must be one of the generalist's
 
@@ -248,7 +255,7 @@ def load_config_json(path: str | Path) -> dict[str, Any]:
 
 
 #: fields added to ``config.json`` after the first sessions were saved, with the value an older file means.
-_ADDED = {"plugins": [], "updates_per_episode": 100, "batch_size": 256}
+_ADDED = {"plugins": [], "updates_per_episode": 100, "batch_size": 256, "operator_model": {}}
 
 
 #: the learning budget every training algorithm shares: fields of :class:`ExperimentConfig` and of the algorithms' configs.
@@ -451,10 +458,11 @@ def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = Non
 
 
 def gated(cfg: ExperimentConfig, operator: Operator, generator: torch.Generator | None = None) -> tuple[Operator, Gate, int | None]:
-    """``(operator, gate, takeover_steps)``: ``operator`` gating itself when it is a :class:`Gate`, else under ``cfg.gate``."""
-    if isinstance(operator, Gate):
-        return operator, operator, None
-    return operator, make_gate(cfg, generator), cfg.takeover_steps
+    """``(operator, gate, takeover_steps)``: ``operator`` gating itself when it is a :class:`Gate`, else under ``cfg.gate``;
+    with the imperfections ``cfg.operator_model`` names (:func:`fdtorchrl.operators.imperfect.apply_operator_model`, seeded
+    by ``operator_model["seed"]``, default ``cfg.seed + 3``)."""
+    parts = (operator, operator, None) if isinstance(operator, Gate) else (operator, make_gate(cfg, generator), cfg.takeover_steps)
+    return apply_operator_model(cfg.operator_model, *parts, seed=cfg.seed + 3)
 
 
 def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None, operator: Operator | None = None):

@@ -1,25 +1,32 @@
 """Who corrects the robot and when: operators, gates, the intervention wrapper; scripted, replay, teleop."""
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
+from fdtorchrl.operators.imperfect import ActionModel, BiasedOperator, ImperfectControl, NoisyOperator, SloppyOperator, apply_operator_model
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.replay import ReplayOperator
 from fdtorchrl.operators.scripted import LiftExpert, MetaWorldExpert, scripted_expert
 from fdtorchrl.operators.teleop import DeviceEvent, DeviceStream, KeyboardDevice, QueueDevice, TeleopOperator
 
 __all__ = [
+    "ActionModel",
     "AnyGate",
+    "BiasedOperator",
     "DeviceEvent",
     "DeviceStream",
     "DisagreementGate",
     "Gate",
+    "ImperfectControl",
     "InterventionPolicy",
     "KeyboardDevice",
     "LiftExpert",
     "MetaWorldExpert",
+    "NoisyOperator",
     "Operator",
     "QueueDevice",
     "RandomStepGate",
     "ReplayOperator",
+    "SloppyOperator",
     "TeleopOperator",
+    "apply_operator_model",
     "scripted_expert",
 ]
