@@ -12,9 +12,10 @@ from fdtorchrl.experiment import ExperimentConfig, gated, load_config_json
 from fdtorchrl.operators import Gate, InterventionPolicy, Operator
 from fdtorchrl.operators.imperfect import BiasedOperator, ImperfectControl, NoisyOperator, SloppyOperator, apply_operator_model
 from fdtorchrl.randomness import generators, undeclared_generators
-from fdtorchrl.session import Session
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.session import CHECKPOINT, Session
 from test_open_library import point_config
-from tiny import ZeroExecutor
+from tiny import ZeroExecutor, crash_on_update
 from user_env import GoalOperator, PointEnv
 
 
@@ -256,3 +257,16 @@ def test_a_session_with_an_operator_model_learns_and_records_it(tmp_path):
     metrics = session.run()
     assert metrics["totals"]["updates"] > 0 and metrics["totals"]["intervened_steps"] > 0
     assert json.loads((tmp_path / "run" / "config.json").read_text())["operator_model"] == model
+
+
+def test_a_resumed_session_restores_the_models_draws(tmp_path):
+    cfg = point_config(tmp_path, episodes=3, eval_every=3, eval_episodes=1, eval_in_background=False, operator_model={"noise": 0.1, "attention": 0.5})
+    session = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2), env_fn=PointEnv, operator=GoalOperator())
+    crash_on_update(session, 2)
+    with pytest.raises(KeyboardInterrupt):
+        session.run()
+    saved = safe_torch_load(tmp_path / "run" / CHECKPOINT)["rng"]["operator"]
+    assert len(saved) == 2  # attention, noise (the disagreement gate draws none)
+    resumed = Session.open(tmp_path / "run", base=LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2), env_fn=PointEnv, operator=GoalOperator())
+    assert all(torch.equal(g.get_state(), s) for g, s in zip(generators(resumed.behaviour.operator), saved))
+    assert resumed.run()["totals"]["updates"] > 0
