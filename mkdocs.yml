@@ -102,6 +102,7 @@ nav:
           - Method comparison (generalist base): benchmarks/results/method_comparison_generalist.md
           - Method comparison (quick): benchmarks/results/method_comparison_quick.md
           - Noise targets: benchmarks/results/noise_targets.md
+          - Operator models: benchmarks/results/operator_models.md
           - Pixel bases: benchmarks/results/pixels.md
           - Pretraining threads: benchmarks/results/pretrain_threads.md
           - Prior preservation: benchmarks/results/prior_preservation.md
