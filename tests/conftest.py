@@ -7,6 +7,8 @@ import torch
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
 
+pytest_plugins = ["fast_tier"]  # `-m "not slow"` fails when a module's unmarked tests take over 20 s CPU (tests/fast_tier.py)
+
 
 class LinearFieldPolicy(GenerativePolicy):
     """``v(x, t, s) = rate * x + s`` broadcast over the chunk: each Euler step is affine.
