@@ -16,6 +16,7 @@ def _session(tmp_path, name: str, **overrides) -> Session:
 
 
 @pytest.mark.parametrize("algorithm", ["flowdagger", "frozen"])  # a trained noise policy; N(0, I) draws from the actor's generator
+@pytest.mark.slow
 def test_background_evaluations_give_the_in_process_numbers(tmp_path, algorithm):
     settings = {"algorithm": algorithm} | ({"algo": {}} if algorithm == "frozen" else {})
     inline = _session(tmp_path, "inline", eval_in_background=False, **settings)
@@ -31,6 +32,7 @@ def test_background_evaluations_give_the_in_process_numbers(tmp_path, algorithm)
     assert b["totals"] == a["totals"]  # an evaluation, wherever it runs, moves none of the episodes' draws
 
 
+@pytest.mark.slow
 def test_an_evaluation_pending_at_a_crash_is_run_again_on_resume(tmp_path, monkeypatch):
     expected = _session(tmp_path, "reference", eval_in_background=False).run()
     session = _session(tmp_path, "crashed")

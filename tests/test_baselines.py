@@ -23,6 +23,7 @@ def _base_unchanged(tmp_path) -> bool:
 
 
 @pytest.mark.parametrize("name", ["sft", "lora_dagger", "residual_dagger", "dsrl"])
+@pytest.mark.slow
 def test_baseline_update_runs_moves_its_parameters_and_leaves_the_base_frozen(tmp_path, name):
     steps = 300 if name == "sft" else 60  # SFT learns from successful demonstrations only
     algo = {**TINY, "learning_starts": 1, "reward": "dense"} if name == "dsrl" else dict(TINY)

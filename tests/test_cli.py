@@ -178,6 +178,7 @@ def test_session_recipe_parses_its_commands(monkeypatch, capsys, tmp_path):
     assert "3 corrections: 2 kept, 1 dropped" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_a_recipe_process_exits_2_with_one_line():
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, str(RECIPES / "flowdagger_metaworld.py"), "--algo.lr", "abc"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)

@@ -179,6 +179,7 @@ def _finish(proc: subprocess.Popen, timeout: float = 300) -> str:
 
 
 @needs_browser
+@pytest.mark.slow
 def test_browser_takeover_is_recorded_as_a_correction(tmp_path, browser):
     import torch
 
@@ -234,6 +235,7 @@ def test_browser_takeover_is_recorded_as_a_correction(tmp_path, browser):
 
 
 @needs_browser
+@pytest.mark.slow
 def test_killed_console_session_resumes_with_recipes_session(tmp_path, browser):
     """kill -9 in the second episode loses at most that episode; recipes/session.py resume serves the console again."""
     import torch

@@ -114,6 +114,7 @@ def test_policy_view_is_sent_only_where_the_images_are_fresh(cameras):
 
 
 @needs_browser
+@pytest.mark.slow
 def test_page_shows_each_policy_camera_at_its_size(browser):
     console, env = _console_env(CAMERAS)
     stepper = threading.Thread(target=lambda: env.rollout(STEPS, render_every(env, 3), break_when_any_done=False), daemon=True)

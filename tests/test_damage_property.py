@@ -30,6 +30,7 @@ damage = st.tuples(st.integers(0, 10_000), st.sampled_from(["flip", "truncate", 
 
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(damage=damage)
+@pytest.mark.slow
 def test_random_damage_is_refused_naming_a_file_or_resumes_to_the_same_numbers(runs, damage):
     tmp, reference, files = runs
     which, kind, where = damage
@@ -53,3 +54,15 @@ def test_random_damage_is_refused_naming_a_file_or_resumes_to_the_same_numbers(r
     metrics = session.run()
     assert metrics["totals"] == reference["totals"], target
     assert [e["successes"] for e in metrics["evaluations"]] == [e["successes"] for e in reference["evaluations"]], target
+
+
+def test_a_checkpoint_cut_in_half_is_refused_naming_the_run_directory(tmp_path):
+    """The property's refusal on one fixed damage, cheap enough for the fast tier: a created (never run) session's
+    ``session.pt`` truncated to half."""
+    Session.create(tiny_config(tmp_path, logger="")).close()
+    target = tmp_path / "run" / "session.pt"
+    data = target.read_bytes()
+    target.write_bytes(data[: len(data) // 2])
+    with pytest.raises((ValueError, OSError)) as err:
+        Session.open(tmp_path / "run")
+    assert str(tmp_path / "run") in str(err.value) and "session.pt" in str(err.value), err.value

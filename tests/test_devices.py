@@ -66,6 +66,7 @@ def test_adapter_to_moves_every_network_and_trains_there(linear_policy, algorith
 
 
 @pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.slow
 def test_a_session_runs_on_the_device_and_writes_cpu_files(tmp_path, device):
     cfg = tiny_config(tmp_path, device=device)
     session = Session.create(cfg)
@@ -82,6 +83,7 @@ def test_a_session_runs_on_the_device_and_writes_cpu_files(tmp_path, device):
         assert again["totals"] == metrics["totals"]
 
 
+@pytest.mark.slow
 def test_resume_can_move_a_session_to_another_device(tmp_path):
     cfg = tiny_config(tmp_path, episodes=2, eval_every=2)
     Session.create(cfg).run()

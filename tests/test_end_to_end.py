@@ -10,6 +10,7 @@ from fdtorchrl.pretrain import PretrainConfig
 from tiny import tiny_config
 
 
+@pytest.mark.slow
 def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path):
     metrics = run(tiny_config(tmp_path))
     totals = metrics["totals"]
@@ -33,6 +34,7 @@ def test_flowdagger_run_trains_fills_both_buffers_and_keeps_base_frozen(tmp_path
     assert all(torch.equal(cached[k], saved[k]) for k in cached)
 
 
+@pytest.mark.slow
 def test_load_run_restores_the_steered_policy(tmp_path):
     from tensordict import TensorDict
 
@@ -46,6 +48,7 @@ def test_load_run_restores_the_steered_policy(tmp_path):
     torch.testing.assert_close(td["action_chunk"], expected)
 
 
+@pytest.mark.slow
 def test_load_run_of_a_gated_run_steers_through_the_gate_it_saved(tmp_path):
     import dataclasses
 
@@ -70,6 +73,7 @@ def test_load_run_of_a_gated_run_steers_through_the_gate_it_saved(tmp_path):
         load_run(tmp_path / "run")
 
 
+@pytest.mark.slow
 def test_load_run_of_a_run_that_never_updated_deploys_the_bases_own_noise(tmp_path):
     import dataclasses
 
@@ -87,6 +91,7 @@ def test_load_run_of_a_run_that_never_updated_deploys_the_bases_own_noise(tmp_pa
     assert not torch.equal(noise, noise_policy(TensorDict({"observation": obs}, [3]))["noise"])  # not the zero-initialised network
 
 
+@pytest.mark.slow
 def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatch):
     import fdtorchrl.pretrain as pretrain
     from fdtorchrl.pretrain import load_or_pretrain, pretrain_base
@@ -103,6 +108,7 @@ def test_pretraining_is_deterministic_for_a_seed_and_cached(tmp_path, monkeypatc
     assert all(torch.equal(x, y) for x, y in zip(cached.state_dict().values(), again.state_dict().values()))
 
 
+@pytest.mark.slow
 def test_a_run_is_reproducible_whether_or_not_the_base_was_cached(tmp_path):
     first = run(tiny_config(tmp_path, run_dir=str(tmp_path / "a")))  # pretrains the base
     second = run(tiny_config(tmp_path, run_dir=str(tmp_path / "b")))  # loads it from the cache
@@ -112,6 +118,7 @@ def test_a_run_is_reproducible_whether_or_not_the_base_was_cached(tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.slow
 def test_run_logs_metrics_with_torchrl_csv_logger(tmp_path):
     run(tiny_config(tmp_path, episodes=2, eval_every=1, eval_episodes=1))
     scalars = tmp_path / "run" / "logs" / "assembly-v3-flowdagger-s0" / "scalars"

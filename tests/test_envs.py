@@ -96,6 +96,7 @@ def test_set_seed_restores_initial_states_after_copies_finished_at_different_tim
     assert torch.equal(env.reset().get(keys.OBS), first)
 
 
+@pytest.mark.slow
 def test_lift_env_specs_seeding_and_scripted_expert():
     pytest.importorskip("robosuite", reason="robosuite is in the [robosuite] extra, which the README's install includes")
     from fdtorchrl.envs import make_env
@@ -127,6 +128,7 @@ def _act_with(operator):
     return policy
 
 
+@pytest.mark.slow
 def test_an_in_process_evaluation_of_lift_runs_again_on_the_same_envs():
     # TorchRL's collector closes its env once it reaches total_frames, and a closed robosuite env has no sim:
     # the second evaluation of a session used to fail with "'NoneType' object has no attribute 'reset'"

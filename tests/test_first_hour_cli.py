@@ -91,6 +91,7 @@ def test_an_algo_setting_of_another_algorithm_names_its_algorithm():
     assert apply_overrides(ExperimentConfig(), ["--algo.inverter", "anderson"]).algo == {"inverter": "anderson"}
 
 
+@pytest.mark.slow
 def test_resume_takes_progress_and_logger(monkeypatch, capsys, tmp_path, finished_run):
     opened = {}
 
@@ -132,6 +133,7 @@ def test_console_help_lists_the_flags_as_spelt(monkeypatch, capsys):
     assert "--console.prot" in (line := one_error_line(capsys)) and "did you mean --console.port" in line
 
 
+@pytest.mark.slow
 def test_a_start_killed_before_its_first_episode_leaves_a_directory_a_new_start_reuses(tmp_path):
     cfg = tiny_config(tmp_path, episodes=1, eval_every=1, eval_in_background=False, logger="")
     run_dir = Path(cfg.run_dir)

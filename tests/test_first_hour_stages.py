@@ -35,6 +35,7 @@ def runs(tmp_path_factory):
     return flow, sft
 
 
+@pytest.mark.slow
 def test_the_summary_reports_pretraining_and_session_times_apart(runs):
     flow, sft = runs
     assert flow["base_origin"] == "pretrained" and flow["pretrain_s"] > 0
@@ -48,6 +49,7 @@ def test_the_summary_reports_pretraining_and_session_times_apart(runs):
     assert state["pretrain"] == {"origin": "pretrained", "s": flow["pretrain_s"]}
 
 
+@pytest.mark.slow
 def test_each_algorithm_summary_shows_only_its_own_rows(runs):
     flow, sft = runs
     assert "inverted chunks kept / dropped" in format_summary(flow)

@@ -96,6 +96,7 @@ def test_a_generators_method_returning_something_else_is_one_error_line():
         generators(Wrong())
 
 
+@pytest.mark.slow
 def test_a_users_operator_draws_apart_in_each_process_worker(monkeypatch):
     """Worker 0 continues the caller's generator (it replays the in-process backend), worker 1 draws from its own seed."""
     here = Path(__file__).parent

@@ -397,6 +397,7 @@ def test_observe_corrections_of_a_dict_raises_a_type_error(adapter):
         adapter.observe_corrections({keys.OBS: torch.zeros(4, 39)})
 
 
+@pytest.mark.slow
 def test_resume_of_a_config_naming_an_unknown_algorithm_is_one_line(run_dir):
     config = json.loads((run_dir / "config.json").read_text())
     (run_dir / "config.json").write_text(json.dumps({**config, "algorithm": "nope"}))

@@ -165,6 +165,7 @@ c.export_corrections(sys.argv[1], sys.argv[2])
 """
 
 
+@pytest.mark.slow
 def test_a_killed_exports_temporary_copy_is_cleaned_by_the_next_export(small_run, tmp_path):
     out = tmp_path / "exports" / "corr"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
@@ -223,6 +224,7 @@ def test_an_export_into_the_run_directory_is_refused(small_run, tmp_path, via_li
     assert digest(small_run) == before and not (small_run / "buffers" / "x").exists()
 
 
+@pytest.mark.slow
 def test_a_session_stops_before_an_episode_its_corrections_buffer_could_not_keep(tmp_path):
     """At max_capacity the session stops before the next episode, not after a person's corrections were collected."""
     from tiny import tiny_config

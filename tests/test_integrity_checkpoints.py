@@ -77,6 +77,7 @@ def test_a_session_pt_of_only_its_format_is_refused_naming_the_file(tmp_path):
         Session.open(run_dir)
 
 
+@pytest.mark.slow
 def test_a_session_pt_with_a_negative_counter_or_an_episode_past_the_config_is_refused(runs, tmp_path):
     for key, change in [("'num_updates'\\] is -1", lambda s: s["adapter"]["counters"].update(num_updates=-1)), ("records episode 9, past the config's episodes \\(1\\)", lambda s: s.update(episode=9))]:
         run_dir = tmp_path / "run"

@@ -39,6 +39,7 @@ def _edit_config(run: Path, **changes) -> None:
     (run / "config.json").write_text(json.dumps(d))
 
 
+@pytest.mark.slow
 def test_a_link_anywhere_inside_a_run_directory_or_an_export_is_refused_and_its_target_left_unchanged(finished, tmp_path):
     run = _copy(finished, tmp_path)
     export_corrections(run, tmp_path / "export")
@@ -126,6 +127,7 @@ def test_deep_or_huge_json_is_refused_and_a_long_task_name_is_cut(finished, tmp_
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.slow
 def test_a_kill_before_the_first_checkpoint_resumes_plainly_to_the_same_numbers(finished, tmp_path):
     cfg, expected = finished
     cfg = dataclasses.replace(cfg, run_dir=str(tmp_path / "killed"))

@@ -37,6 +37,7 @@ def two_cameras():
     return CameraPointEnv(cameras=("top", "side"))
 
 
+@pytest.mark.slow
 def test_a_vector_env_and_a_two_camera_env_run_the_same_session(tmp_path):
     from conftest import LinearFieldPolicy
 
@@ -196,6 +197,7 @@ def test_an_env_whose_images_do_not_match_its_specs_is_refused_before_anything_i
     assert not Path(cfg.run_dir).exists()
 
 
+@pytest.mark.slow
 def test_a_metaworld_camera_session_runs_from_its_config(tmp_path):
     """``--base.family pixel_flow_matching --base.cameras corner``: the pixel env, the pixel base pretrained on its demos, FlowDAgger on the base's features."""
     from fdtorchrl.pretrain import PretrainConfig

@@ -28,6 +28,7 @@ def point_config(tmp_path, **overrides) -> ExperimentConfig:
     return ExperimentConfig(**{**settings, **overrides})
 
 
+@pytest.mark.slow
 def test_a_users_own_base_env_and_operator_adapt_end_to_end(tmp_path):
     base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
     before = [p.clone() for p in base.parameters()]
@@ -79,6 +80,7 @@ def test_dsrl_explores_while_collecting_and_acts_by_its_mode_in_evaluation(tmp_p
     assert results[0].successes == results[1].successes  # the mode: deterministic
 
 
+@pytest.mark.slow
 def test_readme_recipe_runs_as_written(tmp_path, monkeypatch):
     readme = (Path(__file__).parents[1] / "README.md").read_text()
     block = re.search(r"<!-- user-recipe -->\s*```python\n(.*?)```", readme, re.S)
@@ -91,6 +93,7 @@ def test_readme_recipe_runs_as_written(tmp_path, monkeypatch):
     assert scope["metrics"]["totals"]["updates"] > 0
 
 
+@pytest.mark.slow
 def test_a_session_on_local_ray_matches_the_in_process_one(tmp_path, monkeypatch):
     """One Ray worker replays the in-process session exactly; two workers run the same recipe."""
     pytest.importorskip("ray", reason="the ray extra is part of the README install; CI installs it")

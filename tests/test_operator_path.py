@@ -21,6 +21,7 @@ def recorded(tmp_path):
     return cfg, metrics
 
 
+@pytest.mark.slow
 def test_raw_corrections_are_kept_and_exported_and_loaded_back(tmp_path, recorded):
     cfg, metrics = recorded
     raw = session_corrections(tmp_path / "recorded")
@@ -36,6 +37,7 @@ def test_raw_corrections_are_kept_and_exported_and_loaded_back(tmp_path, recorde
         export_corrections(tmp_path / "recorded", out)
 
 
+@pytest.mark.slow
 def test_reinvert_recomputes_targets_from_the_raw_corrections(tmp_path, recorded):
     session = Session.open(tmp_path / "recorded")
     before = session.adapter.buffers.interventions[:]
@@ -54,6 +56,7 @@ def test_reinvert_recomputes_targets_from_the_raw_corrections(tmp_path, recorded
     reopened.close()
 
 
+@pytest.mark.slow
 def test_replay_operator_reproduces_the_recorded_session(tmp_path, recorded):
     cfg, metrics = recorded
     replay_cfg = dataclasses.replace(cfg, run_dir=str(tmp_path / "replayed"), operator="replay", replay_from=str(tmp_path / "recorded"))

@@ -36,6 +36,7 @@ def run(args, cwd: Path, **env) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, *args], cwd=cwd, env=environ, capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_the_recipe_runs_a_plugins_env_and_loss_from_the_plugin_flag(plugin_dir):
     done = run([str(RECIPE), "--plugin", "my_plugin", "--task", "reach-v0", "--algo.loss", "logged_loss", "--algo.updates_per_episode", "2",
                 "--algo.batch_size", "8", "--run_dir", "run", *TINY], plugin_dir)
@@ -47,6 +48,7 @@ def test_the_recipe_runs_a_plugins_env_and_loss_from_the_plugin_flag(plugin_dir)
     assert config["plugins"] == ["my_plugin"] and config["task"] == "reach-v0" and config["algo"]["loss"] == "logged_loss"
 
 
+@pytest.mark.slow
 def test_the_recipe_sees_a_plugins_algorithm_through_its_entry_point(plugin_dir):
     dist = plugin_dir / "my_plugin-0.1.dist-info"  # what pip install writes for a package declaring the entry point
     dist.mkdir()
@@ -58,6 +60,7 @@ def test_the_recipe_sees_a_plugins_algorithm_through_its_entry_point(plugin_dir)
     assert metrics["settings"]["algorithm"] == "watch" and metrics["algo_config"] == {"note": "hello"}
 
 
+@pytest.mark.slow
 def test_without_the_plugin_its_names_are_one_line_each(plugin_dir):
     done = run([str(RECIPE), "--algorithm", "watch"], plugin_dir)
     assert done.returncode == 2 and done.stderr.count("\n") == 1
@@ -66,6 +69,7 @@ def test_without_the_plugin_its_names_are_one_line_each(plugin_dir):
     assert done.returncode == 2 and "plugin 'not_a_module_here' (--plugin) does not import" in done.stderr
 
 
+@pytest.mark.slow
 def test_a_resumed_session_asks_for_its_plugin_and_never_imports_it_from_the_run_directory(plugin_dir):
     assert run([str(RECIPE), "--plugin", "my_plugin", "--task", "reach-v0", "--algorithm", "watch", "--run_dir", "run", *TINY], plugin_dir).returncode == 0
     (plugin_dir / "my_plugin.py").write_text((plugin_dir / "my_plugin.py").read_text() + "\nopen('imported', 'w').close()\n")

@@ -34,6 +34,7 @@ def reference(tmp_path):
     return cfg, Session.create(cfg).run()
 
 
+@pytest.mark.slow
 def test_a_session_that_crashed_mid_episode_resumes_to_the_same_numbers(tmp_path, reference):
     cfg, expected = reference
     cfg = dataclasses.replace(cfg, run_dir=str(tmp_path / "crashed"))
@@ -48,6 +49,7 @@ def test_a_session_that_crashed_mid_episode_resumes_to_the_same_numbers(tmp_path
     assert [json.loads(ln)["episode"] for ln in lines] == [1, 2, 3, 4]
 
 
+@pytest.mark.slow
 def test_kill_9_at_random_moments_then_resume(tmp_path, reference):
     cfg, expected = reference
     run_dir = tmp_path / "killed"
@@ -76,11 +78,13 @@ def test_kill_9_at_random_moments_then_resume(tmp_path, reference):
     assert logged == [1, 2, 3, 4]  # one line per episode, none from a killed process left over
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_checkpoint_of_another_base(tmp_path, reference, metaworld_base):
     with pytest.raises(ValueError, match="was written for base [0-9a-f]{16}.*but this session's base is [0-9a-f]{16}"):
         Session.open(tmp_path / "reference", base=metaworld_base)  # another base policy than the run's base.pt
 
 
+@pytest.mark.slow
 def test_a_truncated_checkpoint_is_named_and_a_new_session_never_overwrites_one(tmp_path, reference):
     cfg, _ = reference
     with pytest.raises(FileExistsError, match="already holds a session"):
@@ -131,6 +135,7 @@ def _snapshot(run_dir: Path) -> dict:
     return {p.relative_to(run_dir): p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file() and p.name != "session.lock"}
 
 
+@pytest.mark.slow
 def test_one_process_at_a_time_and_a_missing_checkpoint_is_refused_not_restarted(tmp_path, reference):
     from fdtorchrl.io import RunDirError
 

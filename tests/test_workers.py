@@ -33,6 +33,7 @@ def run_script(tmp_path: Path, body: str) -> subprocess.CompletedProcess:
         pytest.fail(f"the script hung for {TIMEOUT_S} s")
 
 
+@pytest.mark.slow
 def test_an_unguarded_script_runs_its_session_with_in_process_evaluation(tmp_path):
     """A recipe without `if __name__ == "__main__":`: a spawned evaluation worker would re-run it (and hit the run lock)."""
     proc = run_script(tmp_path, f"""
@@ -56,6 +57,7 @@ def test_an_unguarded_script_is_refused_the_process_backend_in_one_line(tmp_path
     assert not (tmp_path / "run").exists()  # refused before anything was written
 
 
+@pytest.mark.slow
 def test_an_evaluation_worker_dying_at_start_up_is_one_error_line_and_loses_nothing(tmp_path):
     """The worker dies while it imports the script (before reading what the parent sends it); with a base larger
     than a pipe's buffer the parent used to block forever writing it. Now: one line, a checkpoint, and resume goes on."""

@@ -122,6 +122,7 @@ def test_pca_head_round_trips_its_basis_and_its_state():
         PCANoisePolicyNet(6, shape, k=33)
 
 
+@pytest.mark.slow
 def test_flowdagger_adapts_a_world_action_model_with_the_pca_head(tmp_path):
     base = PretrainConfig(family="wam", num_demos=2, train_steps=30, hidden=32, depth=1, batch_size=32)
     algo = {"inverter": "joint", "head": "pca", "pca_k": 16, "pca_warmup": 8, "updates_per_episode": 4, "batch_size": 16,
