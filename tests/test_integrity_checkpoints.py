@@ -100,6 +100,7 @@ def test_an_adapter_state_that_does_not_fit_is_one_line(metaworld_base):
         adapter.load_state_dict(state)
 
 
+@pytest.mark.slow
 def test_load_run_refuses_a_noise_policy_pt_of_another_run_on_the_same_base(runs):
     a, b = runs
     assert safe_torch_load(a / "base.pt")["state_dict"].keys() == safe_torch_load(b / "base.pt")["state_dict"].keys()
@@ -113,6 +114,7 @@ def test_load_run_refuses_a_noise_policy_pt_of_another_run_on_the_same_base(runs
         (a / "noise_policy.pt.a").replace(a / "noise_policy.pt")
 
 
+@pytest.mark.slow
 def test_load_run_takes_its_own_run_also_after_a_resume_and_warns_on_a_file_without_a_run_id(runs, caplog):
     a, _ = runs
     run_id = safe_torch_load(a / "session.pt")["run_id"]

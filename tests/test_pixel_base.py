@@ -114,6 +114,7 @@ def test_shift_images_translates_each_image_within_the_shift():
     assert shift_images(images, 0) is images
 
 
+@pytest.mark.slow
 def test_a_few_training_steps_reduce_the_loss_on_a_fixed_dataset(policy):
     gen = torch.Generator().manual_seed(2)
     obs = policy.random_observation(16, gen)

@@ -20,6 +20,7 @@ def test_contract_shapes_and_determinism():
         policy.sample(obs, torch.randn(6, 2, 2))
 
 
+@pytest.mark.slow
 def test_flow_matching_learns_a_conditional_target():
     torch.manual_seed(0)
     policy = _tiny()
