@@ -11,6 +11,7 @@ cheap and optional packages (robosuite, pynput, wandb) load only where they are 
 The subpackages (``fdtorchrl.policies``, ``.inversion``, ``.data``, ``.operators``,
 ``.modules``, ``.objectives``, ``.algorithms``, ``.envs``) export their own public names.
 """
+
 from __future__ import annotations
 
 import importlib

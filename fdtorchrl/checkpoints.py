@@ -9,6 +9,7 @@ built from a checkpoint's sizes only once the network those sizes describe, buil
 is allocated is what the file holds. Each problem is one :class:`~fdtorchrl.io.RunDirError`
 naming the file and the key.
 """
+
 from __future__ import annotations
 
 import math
@@ -39,20 +40,24 @@ def cut(value: Any, n: int = 80) -> str:
 
 def of(*types: type) -> Spec:
     """An instance of ``types`` (a bool is not an int)."""
+
     def spec(v, where):
         if isinstance(v, types) and not (isinstance(v, bool) and bool not in types):
             return None
         return f"{where} is {cut(v)} ({type(v).__name__}), expected {' or '.join(t.__name__ for t in types)}"
+
     return spec
 
 
 def number(lo: float = -math.inf, hi: float = math.inf, *, kind: tuple[type, ...] = (int, float)) -> Spec:
     """A finite number in ``[lo, hi]``."""
+
     def spec(v, where):
         problem = of(*kind)(v, where)
         if problem or (math.isfinite(v) and lo <= v <= hi):
             return problem
         return f"{where} is {cut(v)}, expected {'an int' if kind == (int,) else 'a finite number'} in [{lo}, {hi}]"
+
     return spec
 
 
@@ -67,6 +72,7 @@ def maybe(inner: Spec) -> Spec:
 
 def tensor(dtype: torch.dtype | None = None, shape: tuple[int, ...] | None = None, *, finite: bool = False) -> Spec:
     """A tensor (of ``dtype``, ``shape``; with ``finite``, no NaN or inf in a floating one)."""
+
     def spec(v, where):
         if not isinstance(v, torch.Tensor) or (dtype is not None and v.dtype != dtype) or (shape is not None and tuple(v.shape) != tuple(shape)):
             want = " ".join(x for x in (str(dtype or ""), f"{list(shape)}" if shape is not None else "") if x)
@@ -74,6 +80,7 @@ def tensor(dtype: torch.dtype | None = None, shape: tuple[int, ...] | None = Non
         if finite and (v.is_floating_point() or v.is_complex()) and not bool(torch.isfinite(v).all()):
             return f"{where} holds NaN or infinite values"
         return None
+
     return spec
 
 
@@ -93,24 +100,29 @@ def record(fields: dict[str, Spec], optional: dict[str, Spec] | None = None, *, 
             if problem:
                 return problem
         return None
+
     return spec
 
 
 def mapping(value: Spec, key: Spec = of(str)) -> Spec:
     """A dict whose every key fits ``key`` and value fits ``value``."""
+
     def spec(v, where):
         if not isinstance(v, Mapping):
             return f"{where} should be a dict, got {type(v).__name__}"
         return next((p for k, x in v.items() for p in (key(k, f"a key of {where}"), value(x, f"{where}[{cut(k, 40)}]")) if p), None)
+
     return spec
 
 
 def items(inner: Spec, length: int | None = None) -> Spec:
     """A list (or tuple) whose every item fits ``inner`` (of ``length`` items)."""
+
     def spec(v, where):
         if not isinstance(v, (list, tuple)) or (length is not None and len(v) != length):
             return f"{where} is {cut(v)}, expected a list{f' of {length}' if length is not None else ''}"
         return next((p for i, x in enumerate(v) for p in [inner(x, f"{where}[{i}]")] if p), None)
+
     return spec
 
 
@@ -162,7 +174,8 @@ def load_policy_file(path: str | Path, cls: type | None = None, *, family: Calla
         return cls.from_checkpoint(ckpt)
     config = ckpt["config"]
     problem = dataclass_problem(cls.config_class, config, "config.") or next(
-        (f"config.{k} is {v!r}, expected a finite number" for k, v in config.items() if isinstance(v, float) and not math.isfinite(v)), None)
+        (f"config.{k} is {v!r}, expected a finite number" for k, v in config.items() if isinstance(v, float) and not math.isfinite(v)), None
+    )
     if problem:
         raise RunDirError(path, problem)
     template = _on_meta(path, lambda: cls.shell(ckpt), config.get("depth"), ckpt["state_dict"], f"{cls.family} network").checkpoint()
@@ -174,10 +187,16 @@ def load_policy_file(path: str | Path, cls: type | None = None, *, family: Calla
 
 NOISE_POLICY = record(
     {"state_dict": WEIGHTS, "obs_dim": count(1), "noise_shape": items(count(1), 2), "hidden": count(1), "depth": count(0)},
-    {"head": lambda v, w: None if v in ("full", "pca") else f"{w} is {cut(v)}, expected 'full' or 'pca'", "k": count(1),
-     "base_fingerprint": of(str), "updates": count(), "gate": of(dict), "run_id": maybe(of(str)),
-     "encoder": lambda v, w: None if v in ("base_features", "own_conv", "state_mlp") else f"{w} is {cut(v)}, expected 'base_features', 'own_conv' or 'state_mlp'",
-     "obs_spec": of(dict)},
+    {
+        "head": lambda v, w: None if v in ("full", "pca") else f"{w} is {cut(v)}, expected 'full' or 'pca'",
+        "k": count(1),
+        "base_fingerprint": of(str),
+        "updates": count(),
+        "gate": of(dict),
+        "run_id": maybe(of(str)),
+        "encoder": lambda v, w: None if v in ("base_features", "own_conv", "state_mlp") else f"{w} is {cut(v)}, expected 'base_features', 'own_conv' or 'state_mlp'",
+        "obs_spec": of(dict),
+    },
 )
 
 
@@ -200,15 +219,24 @@ def _session_schema() -> Spec:
     rng = tensor(torch.uint8, tuple(torch.get_rng_state().shape))
     return record(
         {
-            "format": count(), "episode": count(), "wall_time_s": number(0), "totals": mapping(number(0)),
+            "format": count(),
+            "episode": count(),
+            "wall_time_s": number(0),
+            "totals": mapping(number(0)),
             "evals": items(record({"episode": count(), "success_rate": number(0, 1)}, partial=True)),
             "pending_evals": mapping(record({"state": mapping(tensor()), "generators": items(tensor(torch.uint8))}), key=count()),
-            "base_fingerprint": of(str), "noise_shape": items(count(1)), "algorithm": of(str),
+            "base_fingerprint": of(str),
+            "noise_shape": items(count(1)),
+            "algorithm": of(str),
             "rng": record({"torch": rng, "gate": rng, "demos": rng, "train_env": maybe(of(list))}, {"operator": items(tensor(torch.uint8))}),
             "adapter": record({"counters": mapping(count()), "objects": of(dict)}),
         },
-        {"run_id": maybe(of(str)), "pretrain": maybe(record({"origin": of(str), "s": number(0)})), "not_updated": count(),
-         "start": maybe(record({"success_rate": number(0, 1), "successes": items(of(bool))}))},
+        {
+            "run_id": maybe(of(str)),
+            "pretrain": maybe(record({"origin": of(str), "s": number(0)})),
+            "not_updated": count(),
+            "start": maybe(record({"success_rate": number(0, 1), "successes": items(of(bool))})),
+        },
     )
 
 

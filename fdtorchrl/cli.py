@@ -13,6 +13,7 @@ Only the algorithm settings given on the command line go into ``ExperimentConfig
 program's ``main``, turns it (and any ``ValueError`` / ``TypeError`` a config raises on its
 values) into one ``error: ...`` line on stderr and exit code 2.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -78,7 +79,9 @@ def _registry() -> ConstructorRegistry:
                 raise ValueError(f"expected {cast.__name__}, got {args[0]!r}") from None
 
         return PrimitiveConstructorSpec(
-            nargs=1, metavar=info.type.__name__.upper(), instance_from_str=parse,
+            nargs=1,
+            metavar=info.type.__name__.upper(),
+            instance_from_str=parse,
             is_instance=lambda x, t=info.type: isinstance(x, t) or (t is float and isinstance(x, int)),
             str_from_instance=lambda x: [str(x)],
         )
@@ -88,8 +91,11 @@ def _registry() -> ConstructorRegistry:
         if info.type is not bool:
             return None
         return PrimitiveConstructorSpec(
-            nargs=1, metavar="{true,false}", instance_from_str=_bool,
-            is_instance=lambda x: isinstance(x, bool), str_from_instance=lambda x: [str(x).lower()],
+            nargs=1,
+            metavar="{true,false}",
+            instance_from_str=_bool,
+            is_instance=lambda x: isinstance(x, bool),
+            str_from_instance=lambda x: [str(x).lower()],
         )
 
     @registry.primitive_rule
@@ -97,8 +103,11 @@ def _registry() -> ConstructorRegistry:
         if info.type is not type(None):
             return None
         return PrimitiveConstructorSpec(
-            nargs=1, metavar="{None}", instance_from_str=_none,
-            is_instance=lambda x: x is None, str_from_instance=lambda x: ["None"],
+            nargs=1,
+            metavar="{None}",
+            instance_from_str=_none,
+            is_instance=lambda x: x is None,
+            str_from_instance=lambda x: ["None"],
         )
 
     @registry.primitive_rule
@@ -106,8 +115,11 @@ def _registry() -> ConstructorRegistry:
         if info.type is not Any:
             return None
         return PrimitiveConstructorSpec(
-            nargs=1, metavar="VALUE", instance_from_str=lambda args: literal(args[0]),
-            is_instance=lambda x: True, str_from_instance=lambda x: [str(x)],
+            nargs=1,
+            metavar="VALUE",
+            instance_from_str=lambda args: literal(args[0]),
+            is_instance=lambda x: True,
+            str_from_instance=lambda x: [str(x)],
         )
 
     @registry.primitive_rule
@@ -126,8 +138,11 @@ def _registry() -> ConstructorRegistry:
                 raise ValueError(f"expected {' '.join(t.__name__ for t in types)}, got {' '.join(args)!r}") from None
 
         return PrimitiveConstructorSpec(
-            nargs=(1, len(types)), metavar=" ".join(t.__name__.upper() for t in types), instance_from_str=parse,
-            is_instance=lambda x: isinstance(x, tuple) and len(x) == len(types), str_from_instance=lambda x: [str(v) for v in x],
+            nargs=(1, len(types)),
+            metavar=" ".join(t.__name__.upper() for t in types),
+            instance_from_str=parse,
+            is_instance=lambda x: isinstance(x, tuple) and len(x) == len(types),
+            str_from_instance=lambda x: [str(v) for v in x],
         )
 
     return registry
@@ -175,8 +190,7 @@ def parse(target: Any, argv: Sequence[str], *, default: Any = None, prog: str | 
         prog: program name shown in the help.
         description: help text shown above the settings (default: the dataclass' docstring).
     """
-    kwargs: dict[str, Any] = dict(args=list(argv), prog=prog, description=description, use_underscores=True,
-                  config=(tyro.conf.FlagConversionOff,), registry=_registry())
+    kwargs: dict[str, Any] = dict(args=list(argv), prog=prog, description=description, use_underscores=True, config=(tyro.conf.FlagConversionOff,), registry=_registry())
     if default is not None:
         kwargs["default"] = default
     report = io.StringIO()
@@ -316,8 +330,7 @@ def _refuse_others_settings(argv: Sequence[str], name: str) -> None:
     for field in filter(None, (_flag_name(t, "algo.") for t in argv)):
         owners = [n for n in sorted(settings) if field in settings[n]]
         if owners and field not in settings[name]:
-            raise CLIError(f"--algo.{field} is a setting of {', '.join(owners)}, not of {name}: pick --algorithm {owners[0]}, "
-                           f"or see --algorithm {name} --help for {name}'s settings")
+            raise CLIError(f"--algo.{field} is a setting of {', '.join(owners)}, not of {name}: pick --algorithm {owners[0]}, or see --algorithm {name} --help for {name}'s settings")
 
 
 def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, description: str | None) -> Any:
@@ -336,8 +349,10 @@ def _apply_experiment(config: Any, argv: Sequence[str], prog: str | None, descri
     schema = with_types(type(config), algorithm=Literal[tuple(sorted(ALGORITHMS))], algo=Annotated[algo_cls, tyro.conf.arg(help=help_)])
     preset = dict(config.algo)
     if preset and name != config.algorithm:  # never dropped, never carried to another algorithm unasked
-        raise CLIError(f"the defaults set {config.algorithm}'s settings {cut_list(sorted(preset))}, which --algorithm {name} would drop: "
-                       f"start from defaults without them (the budget, --updates_per_episode and --batch_size, is kept across algorithms)")
+        raise CLIError(
+            f"the defaults set {config.algorithm}'s settings {cut_list(sorted(preset))}, which --algorithm {name} would drop: "
+            f"start from defaults without them (the budget, --updates_per_episode and --batch_size, is kept across algorithms)"
+        )
     rest, items = pop_dict_items(argv, "algo.", _dict_fields(algo_cls))
     values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
     default = schema(**{**values, "algorithm": name, "algo": algo_cls(**preset)})

@@ -20,6 +20,7 @@ Ray actors get the whole policy (see :func:`sync_weights`). Episodes from
 workers arrive in the order they finish; a worker keeps collecting while the caller
 updates, so its next episode may start on weights one update old.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
@@ -125,7 +126,10 @@ def make_collector(
             continues the caller's, so one worker replays what the in-process backend draws.
     """
     common: dict[str, Any] = dict(
-        frames_per_batch=frames_per_batch, total_frames=total_frames, trajs_per_batch=trajs_per_batch, exploration_type=exploration_type,
+        frames_per_batch=frames_per_batch,
+        total_frames=total_frames,
+        trajs_per_batch=trajs_per_batch,
+        exploration_type=exploration_type,
         auto_register_policy_transforms=False,
         # no pre-allocated buffers: building them calls the policy once on a made-up step, which
         # would draw from its generators and start an episode of a stateful operator

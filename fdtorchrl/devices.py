@@ -15,6 +15,7 @@ checkpoints and exports stay on the CPU. TorchRL's collector can move a whole po
 (``policy_device``), but the deployed policy also holds the operator and the gate, which
 read the env's CPU tensors (a scripted expert steps NumPy): only the networks move here.
 """
+
 from __future__ import annotations
 
 from typing import Any

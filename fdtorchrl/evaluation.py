@@ -7,6 +7,7 @@ Worker backends (``"process"``, ``"ray"``) run a TorchRL collector for ``max_ste
 The ``Evaluator`` is not measurably slower than the same ``env.rollout`` without it: 0.59 vs 0.61 of the raw
 simulator's steps/s, paired and interleaved in one run (``benchmarks/results/scaling.md``, within its noise).
 """
+
 from __future__ import annotations
 
 import io
@@ -78,8 +79,17 @@ class Evaluation:
     """
 
     def __init__(
-        self, env_fn: EnvFn, base: GenerativePolicy, *, episodes: int, seed: int, execute_steps: int, max_steps: int,
-        backend: str = "direct", workers: int = 1, ray_address: str | None = None,
+        self,
+        env_fn: EnvFn,
+        base: GenerativePolicy,
+        *,
+        episodes: int,
+        seed: int,
+        execute_steps: int,
+        max_steps: int,
+        backend: str = "direct",
+        workers: int = 1,
+        ray_address: str | None = None,
     ):
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
@@ -94,8 +104,7 @@ class Evaluation:
     def run(self, chunk_policy: TensorDictModuleBase) -> EvalResult:
         """Evaluate ``chunk_policy`` (writes ``"action_chunk"`` and ``"noise"``, e.g. a ``SteeredPolicy``)."""
         envs = self.env if self.env is not None else self.env_fns
-        return evaluate(chunk_policy, envs, seed=self.seed, execute_steps=self.execute_steps, max_steps=self.max_steps, episodes=self.episodes,
-                        backend=self.backend, ray_address=self.ray_address)
+        return evaluate(chunk_policy, envs, seed=self.seed, execute_steps=self.execute_steps, max_steps=self.max_steps, episodes=self.episodes, backend=self.backend, ray_address=self.ray_address)
 
     # the interface :class:`BackgroundEvaluation` shares: here each evaluation runs at submit
     def submit(self, chunk_policy: TensorDictModuleBase, tag: Any) -> None:
@@ -118,8 +127,15 @@ class Evaluation:
 
 @torch.no_grad()
 def evaluate(
-    chunk_policy: TensorDictModuleBase, env, *, seed: int, execute_steps: int, max_steps: int, episodes: int | None = None,
-    backend: str = "direct", ray_address: str | None = None,
+    chunk_policy: TensorDictModuleBase,
+    env,
+    *,
+    seed: int,
+    execute_steps: int,
+    max_steps: int,
+    episodes: int | None = None,
+    backend: str = "direct",
+    ray_address: str | None = None,
 ) -> EvalResult:
     """Each copy's first episode of a batched env, up to ``max_steps`` steps.
 
@@ -140,8 +156,14 @@ def evaluate(
         return _result(rollout, rollout.get(_MASK), time.perf_counter() - start)
     frames = sum(fn.num_envs for fn in env) * max_steps
     collector = make_collector(
-        env, executor, backend=backend, frames_per_batch=frames, trajs_per_batch=None, total_frames=frames,
-        exploration_type=ExplorationType.DETERMINISTIC, ray_address=ray_address,
+        env,
+        executor,
+        backend=backend,
+        frames_per_batch=frames,
+        trajs_per_batch=None,
+        total_frames=frames,
+        exploration_type=ExplorationType.DETERMINISTIC,
+        ray_address=ray_address,
     )
     try:
         rollout = next(iter(collector))
@@ -163,8 +185,17 @@ def _first_episodes(executor: ChunkExecutor, env, max_steps: int, episodes: int)
         return {}
 
     # a plain callable, not the module: Evaluator.evaluate puts a module in train mode afterwards
-    evaluator = Evaluator(env, lambda td: executor(td), num_trajectories=episodes, max_steps=max_steps, episode_sampling="per_env",
-                          exploration_type=ExplorationType.DETERMINISTIC, metrics_fn=keep, dump_video=False, device="cpu")
+    evaluator = Evaluator(
+        env,
+        lambda td: executor(td),
+        num_trajectories=episodes,
+        max_steps=max_steps,
+        episode_sampling="per_env",
+        exploration_type=ExplorationType.DETERMINISTIC,
+        metrics_fn=keep,
+        dump_video=False,
+        device="cpu",
+    )
     try:
         evaluator.evaluate()
     finally:

@@ -7,6 +7,7 @@ same fixed initial states, and writes a run directory. This module holds the set
 turns them into the session's parts (env factory, operator and gate, logger); the loop itself is
 :class:`fdtorchrl.session.Session` (checkpointed after every episode; ``run`` and ``resume`` live there).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -168,15 +169,30 @@ class ExperimentConfig:
         from fdtorchrl.devices import check_device
 
         check_lengths(self, ("task", "algorithm", "gate", "logger", "operator", "backend", "device"), paths=("run_dir", "cache_dir", "replay_from", "base_path", "ray_address"))
-        check_ranges(self, {
-            "seed": SEED, "base_seed": SEED, "eval_seed": SEED, "episodes": COUNT, "eval_every": (1, COUNT[1]), "eval_episodes": (1, 1000),
-            "max_episode_steps": STEPS, "execute_steps": (1, 1024), "disagreement_threshold": (0, 1e6), "takeover_steps": STEPS,
-            "torch_threads": (1, 256), "workers": (1, 256), "frames_per_batch": (1, COUNT[1]), "updates_per_episode": COUNT, "batch_size": BATCH, "update_every": (1, COUNT[1]),
-        })
+        check_ranges(
+            self,
+            {
+                "seed": SEED,
+                "base_seed": SEED,
+                "eval_seed": SEED,
+                "episodes": COUNT,
+                "eval_every": (1, COUNT[1]),
+                "eval_episodes": (1, 1000),
+                "max_episode_steps": STEPS,
+                "execute_steps": (1, 1024),
+                "disagreement_threshold": (0, 1e6),
+                "takeover_steps": STEPS,
+                "torch_threads": (1, 256),
+                "workers": (1, 256),
+                "frames_per_batch": (1, COUNT[1]),
+                "updates_per_episode": COUNT,
+                "batch_size": BATCH,
+                "update_every": (1, COUNT[1]),
+            },
+        )
         self.base = _base_for(self.base, self.task)
         takeover = self.random_takeover
-        if not (isinstance(takeover, (tuple, list)) and len(takeover) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in takeover)
-                and 0 <= takeover[0] <= takeover[1] <= STEPS[1]):
+        if not (isinstance(takeover, (tuple, list)) and len(takeover) == 2 and all(isinstance(v, int) and not isinstance(v, bool) for v in takeover) and 0 <= takeover[0] <= takeover[1] <= STEPS[1]):
             raise ValueError(f"ExperimentConfig.random_takeover must be two integers low <= high in [0, {STEPS[1]}], got {cut(takeover)}")
         if not (isinstance(self.plugins, (tuple, list)) and all(isinstance(p, str) for p in self.plugins)):
             raise ValueError(f"ExperimentConfig.plugins must be module paths, got {cut(self.plugins)}")
@@ -348,8 +364,10 @@ def check_parts(cfg: ExperimentConfig, *, env_fn=None, operator: Operator | None
         raise ValueError(f"backend='process' spawns workers that re-run {script}; {GUARD_HINT}")
     if env_fn is None and cfg.task not in task_names():
         how = "env_fn= (your TorchRL env)" + ("" if operator is not None else " and operator= (your Operator)")
-        raise ValueError(f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
-                         "or register it (fdtorchrl.envs.ENVS); " + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()"))
+        raise ValueError(
+            f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
+            "or register it (fdtorchrl.envs.ENVS); " + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()")
+        )
     if operator is None and cfg.operator == "scripted" and env_fn is None:
         scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
     if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
@@ -451,8 +469,7 @@ def keyboard_operator(cfg: ExperimentConfig) -> Operator:
 @OPERATORS.register("console")
 def console_operator(cfg: ExperimentConfig) -> Operator:
     """A person at the browser console: built by ``recipes/console.py``, never from the config alone."""
-    raise ValueError("operator='console' is a person at the browser console: start or resume it with recipes/console.py "
-                     "(recipes/session.py resume does so for a console session), or pass operator=")
+    raise ValueError("operator='console' is a person at the browser console: start or resume it with recipes/console.py (recipes/session.py resume does so for a console session), or pass operator=")
 
 
 def make_operator(cfg: ExperimentConfig, generator: torch.Generator | None = None) -> tuple[Operator, Gate, int | None]:

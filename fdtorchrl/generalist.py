@@ -5,6 +5,7 @@ appends (:func:`fdtorchrl.experiment.task_env`); evaluating on a held-out task i
 :class:`~fdtorchrl.evaluation.Evaluation` on that task's env, so what adapting on one task
 does to the others is measured on the same fixed initial states as the adapted task.
 """
+
 from __future__ import annotations
 
 import gc
@@ -29,13 +30,23 @@ def base_actor(base: GenerativePolicy, seed: int) -> SteeredPolicy:
 def task_evaluation(cfg: ExperimentConfig, base: GenerativePolicy, task: str, *, episodes: int | None = None, seed: int | None = None) -> Evaluation:
     """The :class:`Evaluation` of ``task``'s env (conditioned for ``cfg``'s base), ``cfg``'s episodes and seed unless given."""
     return Evaluation(
-        task_env(cfg, task), base, episodes=episodes or cfg.eval_episodes, seed=cfg.eval_seed if seed is None else seed,
-        execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps,
+        task_env(cfg, task),
+        base,
+        episodes=episodes or cfg.eval_episodes,
+        seed=cfg.eval_seed if seed is None else seed,
+        execute_steps=cfg.execute_steps,
+        max_steps=cfg.max_episode_steps,
     )
 
 
 def evaluate_tasks(
-    cfg: ExperimentConfig, base: GenerativePolicy, tasks, actor=None, *, episodes: int | None = None, seed: int | None = None,
+    cfg: ExperimentConfig,
+    base: GenerativePolicy,
+    tasks,
+    actor=None,
+    *,
+    episodes: int | None = None,
+    seed: int | None = None,
 ) -> dict[str, list[bool]]:
     """Each task's evaluation successes of ``actor`` (default: the frozen base, :func:`base_actor`), one env at a time.
 

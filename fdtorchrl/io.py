@@ -1,4 +1,5 @@
 """Files of a run directory: atomic writes, loads that execute no code, checked configs, a run lock."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -21,6 +21,7 @@ Examples:
     ...
     ValueError: C.n must be an integer in [1, 10], got 11
 """
+
 from __future__ import annotations
 
 import difflib

@@ -1,4 +1,5 @@
 """Console hygiene for scripts: keep torchrl's per-env INFO lines and known third-party warnings out."""
+
 from __future__ import annotations
 
 import logging

@@ -29,6 +29,7 @@ An env declares its observation with its specs (``env.full_observation_spec["obs
 ``Composite`` for a dict); a base declares what it reads as :attr:`~fdtorchrl.policies.base.GenerativePolicy.observation_spec`.
 :func:`check_observation` compares a value with a spec and names the first problem.
 """
+
 from __future__ import annotations
 
 import torch
@@ -76,6 +77,7 @@ def finite_rows(obs: Observation) -> torch.Tensor:
 
 def stored(obs: Observation) -> Observation:
     """Detached, float entries as float32, integer entries (images) as they are: what a buffer keeps."""
+
     def cast(x: torch.Tensor) -> torch.Tensor:
         x = x.detach()
         return x.to(torch.float32) if x.is_floating_point() else x

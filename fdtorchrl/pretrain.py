@@ -12,6 +12,7 @@ With ``cameras`` (e.g. ``"corner"``) it is a pixel base (:mod:`fdtorchrl.policie
 run on the camera env, rendered only where a chunk starts (every ``demo_stride`` steps); the
 scripted teacher reads the privileged state, the base the images and the proprioception.
 """
+
 from __future__ import annotations
 
 import gc
@@ -117,16 +118,32 @@ class PretrainConfig:
 
     def __post_init__(self):
         check_lengths(self, ("task", "labels", "family", "tasks", "cameras"))
-        check_ranges(self, {
-            "num_demos": (1, 10**5), "action_noise": (0, 10.0), "max_episode_steps": STEPS, "horizon": (1, 1024), "num_steps": (1, 10**4),
-            "hidden": WIDTH, "depth": DEPTH, "train_steps": (1, 10**8), "batch_size": BATCH, "lr": LR, "seed": SEED,
-            "image_size": (8, 1024), "demo_stride": (0, 1024),
-        })
+        check_ranges(
+            self,
+            {
+                "num_demos": (1, 10**5),
+                "action_noise": (0, 10.0),
+                "max_episode_steps": STEPS,
+                "horizon": (1, 1024),
+                "num_steps": (1, 10**4),
+                "hidden": WIDTH,
+                "depth": DEPTH,
+                "train_steps": (1, 10**8),
+                "batch_size": BATCH,
+                "lr": LR,
+                "seed": SEED,
+                "image_size": (8, 1024),
+                "demo_stride": (0, 1024),
+            },
+        )
         if self.cameras and self.family == "flow_matching":
             self.family = PIXEL_FAMILY  # cameras name a pixel base: the one flow-matching family that reads them
         if not own_family(self.family):  # one line: an unknown name, or an adapter of another library's checkpoints
-            raise ValueError(FAMILIES.unknown(self.family) if self.family not in FAMILIES else
-                             f"base.family {self.family!r} adapts LeRobot checkpoints, which are loaded (base_path=, from_pretrained), not pretrained here")
+            raise ValueError(
+                FAMILIES.unknown(self.family)
+                if self.family not in FAMILIES
+                else f"base.family {self.family!r} adapts LeRobot checkpoints, which are loaded (base_path=, from_pretrained), not pretrained here"
+            )
         if self.labels not in ("executed", "expert"):
             raise ValueError(f"labels must be 'executed' or 'expert', got {self.labels!r}")
         if self.tasks:
@@ -283,7 +300,14 @@ def demo_chunks(rollout: TensorDictBase, horizon: int, *, labels: str = "execute
 
 
 def train_flow_matching(
-    policy: FlowMatchingPolicy, data: TensorDictBase, *, steps: int, batch_size: int, lr: float, seed: int, progress: bool = True,
+    policy: FlowMatchingPolicy,
+    data: TensorDictBase,
+    *,
+    steps: int,
+    batch_size: int,
+    lr: float,
+    seed: int,
+    progress: bool = True,
     weights: torch.Tensor | None = None,
 ) -> list[float]:
     """Fit ``policy`` to ``data`` (``"observation"``, ``"expert_chunk"``, ...) with its family's ``demo_loss``; returns losses.
@@ -398,7 +422,12 @@ def _say(message: str, progress: bool) -> None:
 
 
 def load_or_pretrain(
-    cfg: PretrainConfig, *, cache_dir: str | Path | None = None, progress: bool = True, family: type | None = None, threads: int | None = 1,
+    cfg: PretrainConfig,
+    *,
+    cache_dir: str | Path | None = None,
+    progress: bool = True,
+    family: type | None = None,
+    threads: int | None = 1,
 ) -> FlowMatchingPolicy:
     """The cached base of ``family`` (default: ``cfg.family``) for ``cfg`` if there is one, else pretrain it and cache it.
 

@@ -7,6 +7,7 @@ evaluates; nothing searches a component's attributes for generators it did not d
 :meth:`torch.nn.Module.parameters`, a module that defines no ``generators()`` has those of its
 submodules; any other object has none (draws from torch's global generator are covered apart).
 """
+
 from __future__ import annotations
 
 import inspect
@@ -87,5 +88,7 @@ def warn_undeclared(*components: Any) -> None:
         for where in undeclared_generators(component):
             warnings.warn(
                 f"{where} is a torch.Generator that {type(component).__name__}.generators() does not return: the session neither "
-                "reseeds it per worker nor restores it around evaluations (return it from generators())", UserWarning, stacklevel=2,
+                "reseeds it per worker nor restores it around evaluations (return it from generators())",
+                UserWarning,
+                stacklevel=2,
             )

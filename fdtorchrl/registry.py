@@ -23,6 +23,7 @@ This module is on the ground floor: it imports nothing of the package (``docs/ar
 Each registry lives beside what it registers; a lookup of an unknown name is one line naming the
 closest known names and how to add one.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -74,8 +75,7 @@ class Registry(Mapping[str, T], Generic[T]):
         fdtorchrl.registry.UnknownName: unknown greeting 'helo'; did you mean 'hello'? known: ['hello'] (add one with @GREETINGS.register, or load a plugin with --plugin module.path)
     """
 
-    def __init__(self, kind: str, *, check: Callable[[str, Any], None] | None = None, entry: Callable[..., Any] | None = None,
-                 name: str | None = None):
+    def __init__(self, kind: str, *, check: Callable[[str, Any], None] | None = None, entry: Callable[..., Any] | None = None, name: str | None = None):
         self.kind, self._check, self._entry, self.name = kind, check, entry, name
         self._entries: dict[str, Any] = {}
         self._raw: dict[str, Any] = {}  # what was registered, before ``entry``

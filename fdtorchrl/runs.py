@@ -1,4 +1,5 @@
 """Load what a run directory holds back into Python."""
+
 from __future__ import annotations
 
 import logging
@@ -58,13 +59,13 @@ def load_run(run_dir: str | Path, *, generator: torch.Generator | None = None, b
     if written_by is not None and run_id is not None and written_by != run_id:
         raise RunDirError(path, f"was written by run {written_by}, but {record} records run {run_id}: it is another run's file")
     if written_by is None or run_id is None:
-        log.warning("%s: its origin cannot be checked (%s records no run id: written before run ids were recorded); loading it anyway",
-                    path, path.name if written_by is None else record)
+        log.warning("%s: its origin cannot be checked (%s records no run id: written before run ids were recorded); loading it anyway", path, path.name if written_by is None else record)
     noise_policy, steered = _steer(base, path, ckpt, generator)
     gate = _steer_gate(run_dir)
     if gate != "always" and steered.noise_source is noise_policy:  # a gated run from before noise_policy.pt saved its gate
-        raise RunDirError(run_dir / "noise_policy.pt", f"the run steered through a {gate!r} gate that this file does not hold; "
-                          "Session.open(run_dir).adapter.actor refits it from the run's corrections")
+        raise RunDirError(
+            run_dir / "noise_policy.pt", f"the run steered through a {gate!r} gate that this file does not hold; Session.open(run_dir).adapter.actor refits it from the run's corrections"
+        )
     return base, noise_policy, steered
 
 

@@ -28,6 +28,7 @@ is the task's (:func:`~fdtorchrl.experiment.task_env`: for a generalist base, wi
 TorchRL collectors on the backend ``cfg.backend`` names (:mod:`fdtorchrl.collection`); the
 bit-for-bit resume above holds on the in-process backend with the built-in envs.
 """
+
 from __future__ import annotations
 
 import copy
@@ -97,8 +98,16 @@ class Session:
     """One adaptation session in ``run_dir``: build with :meth:`create` or :meth:`open`, then :meth:`run`."""
 
     def __init__(
-        self, cfg: ExperimentConfig, run_dir: Path, state: dict[str, Any] | None = None, *, base: GenerativePolicy | None = None,
-        env_fn: EnvFn | None = None, operator: Operator | None = None, lock: RunLock | None = None, pretrain: dict[str, Any] | None = None,
+        self,
+        cfg: ExperimentConfig,
+        run_dir: Path,
+        state: dict[str, Any] | None = None,
+        *,
+        base: GenerativePolicy | None = None,
+        env_fn: EnvFn | None = None,
+        operator: Operator | None = None,
+        lock: RunLock | None = None,
+        pretrain: dict[str, Any] | None = None,
     ):
         self.cfg, self.run_dir, self.lock = cfg, run_dir, lock
         self.pretrain = pretrain  # where the base came from and the seconds spent making it ({"origin", "s"}; None: not recorded)
@@ -149,7 +158,12 @@ class Session:
     # --- building ------------------------------------------------------------
     @classmethod
     def create(
-        cls, cfg: ExperimentConfig, *, base: GenerativePolicy | str | Path | None = None, env_fn: EnvFn | None = None, operator: Operator | None = None,
+        cls,
+        cfg: ExperimentConfig,
+        *,
+        base: GenerativePolicy | str | Path | None = None,
+        env_fn: EnvFn | None = None,
+        operator: Operator | None = None,
     ) -> Session:
         """A new session; its directory must not hold another session's checkpoint, but for one that ran no
         episode (a start killed before its first, e.g. a console whose page never connected): it starts over there.
@@ -214,8 +228,16 @@ class Session:
 
     @classmethod
     def open(
-        cls, run_dir: str | Path, *, algo: dict[str, Any] | None = None, progress: bool | None = None, base: GenerativePolicy | None = None,
-        env_fn: EnvFn | None = None, operator: Operator | None = None, restart: bool = False, device: str | None = None,
+        cls,
+        run_dir: str | Path,
+        *,
+        algo: dict[str, Any] | None = None,
+        progress: bool | None = None,
+        base: GenerativePolicy | None = None,
+        env_fn: EnvFn | None = None,
+        operator: Operator | None = None,
+        restart: bool = False,
+        device: str | None = None,
         logger: str | None = None,
     ) -> Session:
         """Continue the session in ``run_dir`` from its last checkpoint (from the start if it has none).
@@ -255,8 +277,9 @@ class Session:
             raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(covered)}: refusing to start over (restart on purpose with --restart)")
         settings = load_config_json(run_dir / CONFIG)
         cfg = config_from_dict({**settings, "device": settings.get("device", "cpu") if device is None else device})
-        cfg = dataclasses.replace(cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})},
-                                  progress=cfg.progress if progress is None else progress, logger=cfg.logger if logger is None else logger)
+        cfg = dataclasses.replace(
+            cfg, run_dir=str(run_dir), algo={**cfg.algo, **(algo or {})}, progress=cfg.progress if progress is None else progress, logger=cfg.logger if logger is None else logger
+        )
         cfg.algo_config()  # every algorithm setting checked, before anything is written
         state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
         check_session(run_dir / CHECKPOINT, state, FORMAT, cfg.episodes)  # its keys, types and counters, before anything is built from it
@@ -325,14 +348,16 @@ class Session:
         """The TorchRL collector of the adaptation episodes on ``cfg.backend``."""
         cfg = self.cfg
         workers = cfg.workers if cfg.backend != "direct" else 1
-        fns = [
-            DeploymentEnv(self.env_fn, self.base, num_envs=1, seed=cfg.seed + 1000 * i, episode_rng_state=self._env_rng if i == 0 else None)
-            for i in range(workers)
-        ]
+        fns = [DeploymentEnv(self.env_fn, self.base, num_envs=1, seed=cfg.seed + 1000 * i, episode_rng_state=self._env_rng if i == 0 else None) for i in range(workers)]
         frames = cfg.frames_per_batch or (1 if cfg.backend == "direct" else 32 * workers)
         return make_collector(
-            fns[0] if cfg.backend == "direct" else fns, self.behaviour, backend=cfg.backend, frames_per_batch=frames,
-            sync_model_id=self.sync_model_id, ray_address=cfg.ray_address, worker_seed=cfg.seed,
+            fns[0] if cfg.backend == "direct" else fns,
+            self.behaviour,
+            backend=cfg.backend,
+            frames_per_batch=frames,
+            sync_model_id=self.sync_model_id,
+            ray_address=cfg.ray_address,
+            worker_seed=cfg.seed,
         )
 
     def _episode(self, rollout: TensorDictBase, *, last: bool = False) -> dict[str, float]:
@@ -363,8 +388,9 @@ class Session:
         settings = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
         script = unguarded_main() if cfg.eval_in_background else None
         if script is not None:
-            log.warning("evaluating in this process: %s starts the session outside `if __name__ == \"__main__\":`, so a worker process "
-                        "would run it again (%s to evaluate in the background)", script, GUARD_HINT)
+            log.warning(
+                'evaluating in this process: %s starts the session outside `if __name__ == "__main__":`, so a worker process would run it again (%s to evaluate in the background)', script, GUARD_HINT
+            )
         elif cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
             try:
                 return BackgroundEvaluation(self.env_fn, self.base, **settings)  # pickles what the worker will build from
@@ -408,8 +434,10 @@ class Session:
         tensors, own = actor.state_dict(keep_vars=True), set(self._trained_tensors(actor))
         saved = snapshot["state"]
         if not own <= set(saved) <= set(tensors):  # the base's tensors are the session's own (its fingerprint is checked on open)
-            raise RunDirError(self.run_dir / CHECKPOINT, f"the pending evaluation of episode {episode} does not match the actor: "
-                              f"missing {sorted(own - set(saved))[:3]}, unknown {sorted(set(saved) - set(tensors))[:3]}")
+            raise RunDirError(
+                self.run_dir / CHECKPOINT,
+                f"the pending evaluation of episode {episode} does not match the actor: missing {sorted(own - set(saved))[:3]}, unknown {sorted(set(saved) - set(tensors))[:3]}",
+            )
         actor.load_state_dict({k: saved[k] for k in own}, strict=False)  # checkpoints before 2026-12-17 also hold the base's: skipped
         for g, st in zip(generators(actor), snapshot["generators"]):
             g.set_state(st)
@@ -430,11 +458,12 @@ class Session:
             finished = self.evaluation.results(wait=wait)
         except WorkerDied as err:
             how = f"resume with `python recipes/session.py resume {self.run_dir}`" if self.cfg.persist else "run it again"
-            return WorkerDied(f"{err}; every episode up to {self.episode} is kept and the unfinished evaluations run again: "
-                              f"{how} (with --eval_in_background false to evaluate in this process)")
+            return WorkerDied(f"{err}; every episode up to {self.episode} is kept and the unfinished evaluations run again: {how} (with --eval_in_background false to evaluate in this process)")
         for episode, res in finished:
             self.pending_evals.pop(episode, None)
-            self.evals.append({"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "returns": res.returns, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second})
+            self.evals.append(
+                {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "returns": res.returns, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
+            )
             self.evals.sort(key=lambda e: e["episode"])
             if logger is not None:
                 logger.log_scalar("eval/success_rate", res.success_rate, step=episode)
@@ -455,8 +484,7 @@ class Session:
             "base_fingerprint": self.base_fingerprint,
             "noise_shape": list(self.base.noise_shape),
             "algorithm": self.cfg.algorithm,
-            "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng,
-                    "operator": [g.get_state() for g in generators(self._operator())]},
+            "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng, "operator": [g.get_state() for g in generators(self._operator())]},
             "adapter": to_cpu(self.adapter.state_dict()),
             "start": self.start_eval,
         }
@@ -484,8 +512,9 @@ class Session:
         self._env_rng = state["rng"]["train_env"]
         saved, declared = state["rng"].get("operator", []), generators(self._operator())  # a checkpoint from before this: none saved
         if saved and len(saved) != len(declared):
-            raise ValueError(f"{self.run_dir / CHECKPOINT} holds {len(saved)} generator state(s) of the operator, but this operator declares "
-                             f"{len(declared)}: resume with the operator the session ran with")
+            raise ValueError(
+                f"{self.run_dir / CHECKPOINT} holds {len(saved)} generator state(s) of the operator, but this operator declares {len(declared)}: resume with the operator the session ran with"
+            )
         for g, st in zip(declared, saved):
             g.set_state(st)
         path = self.run_dir / EPISODES
@@ -586,6 +615,7 @@ def _uncheckpointed(run_dir: Path, leftovers: list[Path]) -> list[str]:
     existed and was deleted (or the run predates the episode-0 checkpoint). What a kill before
     that first checkpoint leaves (empty buffer folders, no complete episode line) is no such data.
     """
+
     def holds_data(p: Path) -> bool:
         if p.is_dir():
             return any(q.is_file() for q in p.rglob("*"))

@@ -13,6 +13,7 @@ test your own operator or adapter::
     def test_my_adapter(case):
         check_rejected(my_adapter, *case)
 """
+
 from __future__ import annotations
 
 import hashlib

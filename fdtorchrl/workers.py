@@ -7,6 +7,7 @@ second session in every worker, which dies on the run lock or spawns workers of 
 :func:`unguarded_main` finds that case before any worker is started, from the call stack
 and the script's syntax tree (the script is parsed, never run).
 """
+
 from __future__ import annotations
 
 import ast
@@ -44,8 +45,7 @@ def unguarded_main() -> str | None:
         tree = ast.parse(Path(path).read_text(encoding="utf-8", errors="replace"))
     except (OSError, SyntaxError, ValueError):
         return None
-    guarded = [range(node.body[0].lineno, (node.body[-1].end_lineno or node.body[-1].lineno) + 1)
-               for node in ast.walk(tree) if isinstance(node, ast.If) and _is_main_test(node.test)]
+    guarded = [range(node.body[0].lineno, (node.body[-1].end_lineno or node.body[-1].lineno) + 1) for node in ast.walk(tree) if isinstance(node, ast.If) and _is_main_test(node.test)]
     return None if all(any(line in span for span in guarded) for line in lines) else str(path)
 
 

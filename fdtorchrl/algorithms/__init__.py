@@ -1,4 +1,5 @@
 """Algorithms, each a config dataclass plus a builder, in one registry."""
+
 from fdtorchrl.algorithms.base import ALGORITHMS, COLLECTS, Adapter, build, make_config, register
 from fdtorchrl.algorithms.dsrl import DSRLConfig
 from fdtorchrl.algorithms.finetune import LoRADAggerConfig, SFTConfig

@@ -15,6 +15,7 @@ An adapter is resumable when :meth:`Adapter.stateful` names what it trains
 and draws from, and :attr:`Adapter.counters` its counters: the session saves
 :meth:`Adapter.state_dict` after every episode.
 """
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
@@ -167,7 +168,11 @@ def _fit_problem(obj: Any, saved: Any, where: str) -> str | None:
     if isinstance(obj, torch.optim.Optimizer):
         params = [p for group in obj.param_groups for p in group["params"]]
         groups = saved.get("param_groups") if isinstance(saved, dict) else None
-        if not isinstance(groups, list) or not isinstance(saved.get("state"), dict) or [len(g.get("params", ())) if isinstance(g, dict) else -1 for g in groups] != [len(g["params"]) for g in obj.param_groups]:
+        if (
+            not isinstance(groups, list)
+            or not isinstance(saved.get("state"), dict)
+            or [len(g.get("params", ())) if isinstance(g, dict) else -1 for g in groups] != [len(g["params"]) for g in obj.param_groups]
+        ):
             return f"{where} is not the state of this optimiser (its groups of {[len(g['params']) for g in obj.param_groups]} parameters)"
         for i, slots in saved["state"].items():
             if not isinstance(i, int) or not 0 <= i < len(params) or not isinstance(slots, dict):
@@ -234,8 +239,7 @@ def vector_only(name: str, obs_dim: int | None, base: GenerativePolicy) -> int:
     if obs_dim is None:
         from fdtorchrl.observations import describe
 
-        raise ValueError(f"{name} reads a vector observation, but this one is a dict {describe(base.observation_spec)}; "
-                         "with cameras use flowdagger, sft, lora_dagger or frozen")
+        raise ValueError(f"{name} reads a vector observation, but this one is a dict {describe(base.observation_spec)}; with cameras use flowdagger, sft, lora_dagger or frozen")
     return obs_dim
 
 

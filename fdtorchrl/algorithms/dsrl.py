@@ -9,6 +9,7 @@ one noise-space transition (:func:`~fdtorchrl.data.chunks.chunk_transitions`),
 exactly what :func:`~fdtorchrl.envs.noise_space.make_noise_space_env` yields.
 Evaluation runs the actor's mode (``ExplorationType.DETERMINISTIC``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -66,8 +67,16 @@ class DSRLConfig:
 
     #: ranges of the settings (:func:`fdtorchrl.limits.check_ranges`)
     LIMITS = {
-        "bound": (0, 100.0, "open"), "gamma": (0, 1.0), "tau": (0, 1.0, "open"), "lr": LR, "hidden": WIDTH, "depth": DEPTH, "batch_size": BATCH,
-        "updates_per_episode": COUNT, "learning_starts": (0, CAPACITY[1]), "capacity": CAPACITY,
+        "bound": (0, 100.0, "open"),
+        "gamma": (0, 1.0),
+        "tau": (0, 1.0, "open"),
+        "lr": LR,
+        "hidden": WIDTH,
+        "depth": DEPTH,
+        "batch_size": BATCH,
+        "updates_per_episode": COUNT,
+        "learning_starts": (0, CAPACITY[1]),
+        "capacity": CAPACITY,
     }
 
     def __post_init__(self):

@@ -10,6 +10,7 @@ both deploy the copy with the N(0, I) draw.
   (its original weights frozen) on the same human-gated correction chunks
   FlowDAgger inverts.
 """
+
 from __future__ import annotations
 
 import copy
@@ -123,6 +124,8 @@ class LoRADAgger(SupervisedAdapter):
         return {"lora": {"state_dict": state, "rank": self.config.rank, "alpha": self.config.alpha}}
 
 
-@ALGORITHMS.register("lora_dagger", config=LoRADAggerConfig, requires={"training_loss": "training_loss(obs, actions), the loss it trains the adapters with", "net": "the velocity network it adds LoRA adapters to"})
+@ALGORITHMS.register(
+    "lora_dagger", config=LoRADAggerConfig, requires={"training_loss": "training_loss(obs, actions), the loss it trains the adapters with", "net": "the velocity network it adds LoRA adapters to"}
+)
 def build_lora_dagger(config: LoRADAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> LoRADAgger:
     return LoRADAgger(config, base, storage_dir)

@@ -1,4 +1,5 @@
 """FlowDAgger (paper §4.3): invert corrections, regress a noise policy, steer the frozen base."""
+
 from __future__ import annotations
 
 import logging
@@ -122,9 +123,22 @@ class FlowDAggerConfig:
 
     #: ranges of the numeric settings (:func:`fdtorchrl.limits.check_ranges`)
     LIMITS = {
-        "max_recon_error": (0, 1e6), "max_noise_sq_norm": (0, 1e6), "project_noise_sq_norm": (0, 1e6, "open"), "action_bound": (0, 1e6, "open"),
-        "chunk_stride": (1, 10**4), "batch_size": BATCH, "updates_per_episode": COUNT, "lr": LR, "ema_decay": (0, 1.0), "hidden": WIDTH,
-        "depth": DEPTH, "pca_k": (1, WIDTH[1]), "pca_warmup": (2, CAPACITY[1]), "capacity": CAPACITY, "max_capacity": CAPACITY, "seed": SEED,
+        "max_recon_error": (0, 1e6),
+        "max_noise_sq_norm": (0, 1e6),
+        "project_noise_sq_norm": (0, 1e6, "open"),
+        "action_bound": (0, 1e6, "open"),
+        "chunk_stride": (1, 10**4),
+        "batch_size": BATCH,
+        "updates_per_episode": COUNT,
+        "lr": LR,
+        "ema_decay": (0, 1.0),
+        "hidden": WIDTH,
+        "depth": DEPTH,
+        "pca_k": (1, WIDTH[1]),
+        "pca_warmup": (2, CAPACITY[1]),
+        "capacity": CAPACITY,
+        "max_capacity": CAPACITY,
+        "seed": SEED,
         "gate_cond_dim": (0, 4096),
         "gate_radius": (0, 1e6, "open"),
     }
@@ -176,8 +190,13 @@ class FlowDAgger(Adapter):
         if inverter != base.default_inverter:
             log.warning("inverting a %s base with %r; its family's inverter is %r (--algo.inverter %s)", base.family, inverter, base.default_inverter, base.default_inverter)
         self.inversion = ActionInversion(
-            base, inverter=inverter, max_recon_error=config.max_recon_error, max_noise_sq_norm=config.max_noise_sq_norm,
-            project_noise_sq_norm=config.project_noise_sq_norm, features=self.encoder == "base_features", **config.inverter_kwargs
+            base,
+            inverter=inverter,
+            max_recon_error=config.max_recon_error,
+            max_noise_sq_norm=config.max_noise_sq_norm,
+            project_noise_sq_norm=config.project_noise_sq_norm,
+            features=self.encoder == "base_features",
+            **config.inverter_kwargs,
         )
         self.obs_dim = obs_dim
         self.corrections = TensorDictReplayBuffer(storage=make_storage(config.capacity, None if storage_dir is None else storage_dir / "corrections", grow=True))
@@ -322,9 +341,13 @@ class FlowDAgger(Adapter):
         return {
             "noise_policy": {
                 **reads,
-                "state_dict": net.state_dict(), "obs_dim": self.base.feature_dim if self.encoder == "base_features" else net.obs_norm.mean.numel(),
-                "noise_shape": list(net.noise_shape), "hidden": self.config.hidden,
-                "depth": self.config.depth, "base_fingerprint": self.base.fingerprint(), **head,
+                "state_dict": net.state_dict(),
+                "obs_dim": self.base.feature_dim if self.encoder == "base_features" else net.obs_norm.mean.numel(),  # pyright: ignore[reportAttributeAccessIssue, reportFunctionMemberAccess]  (a NoisePolicyNet: TensorDictModule.module is typed as any callable)
+                "noise_shape": list(net.noise_shape),
+                "hidden": self.config.hidden,
+                "depth": self.config.depth,
+                "base_fingerprint": self.base.fingerprint(),
+                **head,
                 "updates": self.num_updates,  # 0: the run steered with N(0, I) throughout, and load_run deploys that
                 **({} if self.gate is None else {"gate": gate_state(self.gate)}),  # load_run deploys it as evaluated
             }

@@ -1,4 +1,5 @@
 """The frozen base: no adaptation, the N(0, I) draw at every chunk."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass

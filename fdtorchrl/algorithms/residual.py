@@ -6,6 +6,7 @@ deployed chunk is ``base.sample(s, w) + delta(s, base.sample(s, w))`` with
 observation a base chunk is drawn (as at deployment) and the network regresses
 ``expert chunk - base chunk``. The base is never trained.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -86,6 +87,7 @@ class ResidualDAggerConfig(CorrectionConfig):
 
 class ResidualDAgger(SupervisedAdapter):
     trained_part = "residual"
+
     def __init__(self, config: ResidualDAggerConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None):
         self.base, self.config = base, config
         self.residual = ResidualNet(obs_dim, base.action_shape, hidden=config.hidden, depth=config.depth)

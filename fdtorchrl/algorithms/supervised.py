@@ -1,4 +1,5 @@
 """What the supervised baselines share: a chunk buffer, an optimiser over some parameters, a loss."""
+
 from __future__ import annotations
 
 from abc import abstractmethod
@@ -71,7 +72,9 @@ class SupervisedAdapter(Adapter):
     def __init__(self, params: list[torch.nn.Parameter], config: SupervisedConfig, storage_dir: Path | None = None):
         c = config
         if c.lr <= 0 or c.batch_size < 1 or c.updates_per_episode < 0 or not 1 <= c.capacity <= c.max_capacity:
-            raise ValueError(f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, 1 <= capacity <= max_capacity; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}, {c.max_capacity}")
+            raise ValueError(
+                f"need lr > 0, batch_size >= 1, updates_per_episode >= 0, 1 <= capacity <= max_capacity; got {c.lr}, {c.batch_size}, {c.updates_per_episode}, {c.capacity}, {c.max_capacity}"
+            )
         self.optimizer = make_adam(list(params), lr=c.lr)
         self.buffer = TensorDictReplayBuffer(storage=make_storage(c.capacity, None if storage_dir is None else storage_dir / "chunks", grow=True), batch_size=c.batch_size)
         self.updates_per_episode, self.max_capacity = c.updates_per_episode, c.max_capacity

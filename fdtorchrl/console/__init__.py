@@ -5,6 +5,7 @@ serves its page on 127.0.0.1 (the URL, with the session's token, is printed at s
 :mod:`fdtorchrl.console.app` (the console and its session), :mod:`fdtorchrl.console.server`
 (the web server and the token) and :mod:`fdtorchrl.console.live` (device, env hook, renderer).
 """
+
 from typing import TYPE_CHECKING
 
 from fdtorchrl.console.config import ConsoleConfig

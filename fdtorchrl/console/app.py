@@ -9,6 +9,7 @@ it, runs at ``control_hz`` and is shown on the page. :func:`create_session` and
 console back. The session itself is unchanged: corrections are recorded raw and checkpointed
 after every episode, and a killed server loses at most the episode in progress.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -153,9 +154,9 @@ class Console:
     def bind(self, handles) -> None:
         if self._renderer is not None:
             self._renderer.close()
-        self._renderer = None if handles is None else FrameRenderer(
-            handles[0], self._send_frame, size=self.config.render_size, camera=self.config.camera, quality=self.config.jpeg_quality,
-            upside_down=handles[2])
+        self._renderer = (
+            None if handles is None else FrameRenderer(handles[0], self._send_frame, size=self.config.render_size, camera=self.config.camera, quality=self.config.jpeg_quality, upside_down=handles[2])
+        )
         self._handles = handles
 
     def close(self, phase: str = "done") -> None:
@@ -180,9 +181,19 @@ class Console:
     # --- the page ----------------------------------------------------------------
     def _hello(self) -> dict[str, Any]:
         self.page_seen.set()
-        return {"type": "hello", **self.info, "action_dim": self.action_dim, "keymap": self.keymap, "defaults": self.defaults,
-                "control_hz": self.config.control_hz, "render_size": self.config.render_size, "deadman_s": self.config.deadman_s,
-                "on_deadman": self.config.on_deadman, "state": self._state_message(), "policy_view": self.policy_view.last}
+        return {
+            "type": "hello",
+            **self.info,
+            "action_dim": self.action_dim,
+            "keymap": self.keymap,
+            "defaults": self.defaults,
+            "control_hz": self.config.control_hz,
+            "render_size": self.config.render_size,
+            "deadman_s": self.config.deadman_s,
+            "on_deadman": self.config.on_deadman,
+            "state": self._state_message(),
+            "policy_view": self.policy_view.last,
+        }
 
     def _on_message(self, msg: dict[str, Any]) -> str | None:
         if msg["type"] == "pause":
@@ -208,15 +219,26 @@ class Console:
         totals = dict(s.totals) if s is not None else {}
         evals = [[e["episode"], e["success_rate"]] for e in s.evals] if s is not None else []
         return {
-            "type": "state", **self._state, "phase": "paused" if self._paused.is_set() else self.phase,
-            "episode": (s.episode + 1) if s is not None else 0, "episodes": s.cfg.episodes if s is not None else 0,
-            "in_control": self.operator.in_control, "episode_intervened_steps": self._episode_intervened,
+            "type": "state",
+            **self._state,
+            "phase": "paused" if self._paused.is_set() else self.phase,
+            "episode": (s.episode + 1) if s is not None else 0,
+            "episodes": s.cfg.episodes if s is not None else 0,
+            "in_control": self.operator.in_control,
+            "episode_intervened_steps": self._episode_intervened,
             "intervened_steps": totals.get("intervened_steps", 0) + self._episode_intervened,
             "intervened_episodes": totals.get("intervened_episodes", 0) + int(self._episode_intervened > 0),
-            "evals": evals, "ack": self._acked,
-            "counters": {"events": self.operator.num_events, "dropped": self.operator.num_dropped + self.device.discarded, "deadman": self.operator.num_deadman,
-                         "refused": self.server.refused, "frames": self.frames_rendered, "render_ms": self.render_ms,
-                         "policy_views": self.policy_view.sent},
+            "evals": evals,
+            "ack": self._acked,
+            "counters": {
+                "events": self.operator.num_events,
+                "dropped": self.operator.num_dropped + self.device.discarded,
+                "deadman": self.operator.num_deadman,
+                "refused": self.server.refused,
+                "frames": self.frames_rendered,
+                "render_ms": self.render_ms,
+                "policy_views": self.policy_view.sent,
+            },
         }
 
     def _publish(self) -> None:
@@ -255,9 +277,13 @@ class Console:
         intervened = bool(_first(td, keys.INTERVENED, False))
         self._episode_intervened += int(intervened)
         self._state = {
-            "step": int(_first(td, keys.STEP_COUNT, 0)), "intervened": intervened,
-            "action": _list(td, keys.ACTION), "proposed": _list(td, keys.PROPOSED_ACTION),
-            "chunk": _list(td, keys.ACTION_CHUNK), "chunk_offset": int(_first(td, keys.CHUNK_OFFSET, 0)), "period_ms": period_ms,
+            "step": int(_first(td, keys.STEP_COUNT, 0)),
+            "intervened": intervened,
+            "action": _list(td, keys.ACTION),
+            "proposed": _list(td, keys.PROPOSED_ACTION),
+            "chunk": _list(td, keys.ACTION_CHUNK),
+            "chunk_offset": int(_first(td, keys.CHUNK_OFFSET, 0)),
+            "period_ms": period_ms,
         }
         self._publish()
 

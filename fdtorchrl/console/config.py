@@ -1,4 +1,5 @@
 """The console's own settings (no server imports: recipes read them without the ``console`` extra)."""
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -57,7 +58,7 @@ def split_console_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
         if not token.startswith("--console."):
             rest.append(token)
             continue
-        console.append("--" + token[len("--console."):])
+        console.append("--" + token[len("--console.") :])
         if "=" not in token and tokens and not tokens[0].startswith("--"):
             console.append(tokens.pop(0))
     return rest, console

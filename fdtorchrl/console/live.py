@@ -13,6 +13,7 @@
   dict observation (:func:`policy_images`), PNG-encoded in its own thread, at their own
   resolution, only where they are fresh (the console decides: a decision point or a reset).
 """
+
 from __future__ import annotations
 
 import base64
@@ -128,8 +129,7 @@ class FrameRenderer:
         rendered: frames rendered. seconds: time spent rendering and encoding.
     """
 
-    def __init__(self, model, send: Callable[[bytes], None], *, size: int, camera: str | None = None, quality: int = 80,
-                 upside_down: tuple[str, ...] = ()):
+    def __init__(self, model, send: Callable[[bytes], None], *, size: int, camera: str | None = None, quality: int = 80, upside_down: tuple[str, ...] = ()):
         import mujoco  # noqa: F401 - unused here: a missing mujoco fails in the caller, not in the render thread (which __init__ waits on)
 
         names = [model.camera(i).name for i in range(model.ncam)]
@@ -207,10 +207,11 @@ def policy_images(td: TensorDictBase) -> dict[str, np.ndarray]:
     """
     images = td.get((keys.OBS, keys.IMAGES), None) if isinstance(td.get(keys.OBS, None), TensorDictBase) else None
     out: dict[str, np.ndarray] = {}
-    for name, image in ({} if images is None else images.items()):
+    for name, image in {} if images is None else images.items():
         if not (isinstance(image, torch.Tensor) and image.dtype == torch.uint8 and image.ndim >= 3 and image.shape[-3] == 3):
-            _warn_once(name, f"the console shows no image of camera {name!r}: expected uint8 [*B, 3, H, W], got "
-                             f"{getattr(image, 'dtype', type(image).__name__)} of shape {list(getattr(image, 'shape', []))}")
+            _warn_once(
+                name, f"the console shows no image of camera {name!r}: expected uint8 [*B, 3, H, W], got {getattr(image, 'dtype', type(image).__name__)} of shape {list(getattr(image, 'shape', []))}"
+            )
             continue
         first = image.reshape(-1, *image.shape[-3:])[0]
         out[str(name)] = first.permute(1, 2, 0).contiguous().cpu().numpy()  # a copy: the env writes its next frame elsewhere
@@ -281,8 +282,7 @@ class PolicyView:
         for name, pixels in images.items():
             buf = io.BytesIO()
             Image.fromarray(pixels).save(buf, format="PNG", compress_level=1)
-            cameras.append({"name": name, "width": int(pixels.shape[1]), "height": int(pixels.shape[0]),
-                            "png": base64.b64encode(buf.getvalue()).decode("ascii")})
+            cameras.append({"name": name, "width": int(pixels.shape[1]), "height": int(pixels.shape[0]), "png": base64.b64encode(buf.getvalue()).decode("ascii")})
         return {"type": "policy_view", "step": step, "cameras": cameras}
 
     def _run(self) -> None:

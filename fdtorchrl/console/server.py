@@ -14,6 +14,7 @@ object, without the right token or of an unknown type is refused (answered
 passes goes to ``on_message`` (called in the server's thread); what the session publishes
 (:meth:`ConsoleServer.send_json`, :meth:`ConsoleServer.send_frame`) is broadcast to every page.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -43,7 +44,7 @@ def _websockets():
     try:
         import websockets.asyncio.server as ws_server
     except ImportError as err:
-        raise ImportError('the console needs the package \'websockets\' (>=13): pip install -e ".[console]"') from err
+        raise ImportError("the console needs the package 'websockets' (>=13): pip install -e \".[console]\"") from err
     return ws_server
 
 
@@ -60,8 +61,7 @@ class ConsoleServer:
         token: the session's secret (default: ``secrets.token_urlsafe(16)``).
     """
 
-    def __init__(self, on_message: Callable[[dict[str, Any]], str | None], *, host: str = "127.0.0.1", port: int = 8765,
-                 hello: Callable[[], dict[str, Any]] | None = None, token: str | None = None):
+    def __init__(self, on_message: Callable[[dict[str, Any]], str | None], *, host: str = "127.0.0.1", port: int = 8765, hello: Callable[[], dict[str, Any]] | None = None, token: str | None = None):
         self.on_message, self.host, self.port, self.hello = on_message, host, port, hello
         self.token = token or secrets.token_urlsafe(16)
         self.refused = 0
@@ -91,8 +91,7 @@ class ConsoleServer:
             nonlocal ready
             self._stop = asyncio.get_running_loop().create_future()
             try:
-                server = await ws_server.serve(self._handler, self.host, self.port, process_request=self._process_request,
-                                               max_size=_MAX_MESSAGE, compression=None)
+                server = await ws_server.serve(self._handler, self.host, self.port, process_request=self._process_request, max_size=_MAX_MESSAGE, compression=None)
             except BaseException as err:  # noqa: BLE001 - handed to the starting thread
                 error.append(err)
                 started.set()

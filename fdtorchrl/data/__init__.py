@@ -1,4 +1,5 @@
 """Rollouts into chunks, the two replay buffers, their storage on disk, and the raw corrections."""
+
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.data.chunks import autonomous_chunks, chunk_transitions, correction_chunks, episode_segments
 from fdtorchrl.data.corrections import export_corrections, load_corrections

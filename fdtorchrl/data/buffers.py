@@ -1,4 +1,5 @@
 """The two replay buffers of FlowDAgger, sampled 50/50."""
+
 from __future__ import annotations
 
 import warnings
@@ -217,7 +218,7 @@ class DualReplayBuffer:
         priority = torch.as_tensor(priority)
         if priority.ndim and priority.shape != index.batch_size:
             raise ValueError(f"priority must hold one value per sampled row, of shape {tuple(index.batch_size)}, got {tuple(priority.shape)}")
-        ids, rows = ids.reshape(-1), index.get("index").reshape(ids.numel(), *index.get("index").shape[index.ndim:])
+        ids, rows = ids.reshape(-1), index.get("index").reshape(ids.numel(), *index.get("index").shape[index.ndim :])
         priority = priority.expand(index.batch_size).reshape(-1)
         for b, rb in enumerate(self._buffers):
             mine = ids == b

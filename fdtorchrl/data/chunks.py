@@ -8,6 +8,7 @@ a chunk starts and the H actions that followed, all under the operator's
 control in one episode. Autonomous chunks are the noise the policy used for
 each chunk it executed on its own in an episode that ended in success.
 """
+
 from __future__ import annotations
 
 import torch

@@ -17,6 +17,7 @@ SHA-256 (an export), and refused with :class:`~fdtorchrl.io.RunDirError`, one
 line naming the file, when they do not match. ``info.json`` records the
 SHA-256 of the rows; exports written before it existed are read without it.
 """
+
 from __future__ import annotations
 
 import json
@@ -75,7 +76,9 @@ def _check_raw_layout(directory: Path, layout: Layout, *, extra: tuple[str, ...]
         if got_dtype != dtype or len(shape) != ndim:
             raise RunDirError(directory / f"{key}.memmap", f"is {got_dtype} {list(shape)}, expected {dtype} with {ndim} dims")
     if layout[keys.PROPOSED_ACTION][1] != layout[keys.EXPERT_CHUNK][1]:
-        raise RunDirError(directory / f"{keys.PROPOSED_ACTION}.memmap", f"has shape {list(layout[keys.PROPOSED_ACTION][1])}, expected that of {keys.EXPERT_CHUNK!r}, {list(layout[keys.EXPERT_CHUNK][1])}")
+        raise RunDirError(
+            directory / f"{keys.PROPOSED_ACTION}.memmap", f"has shape {list(layout[keys.PROPOSED_ACTION][1])}, expected that of {keys.EXPERT_CHUNK!r}, {list(layout[keys.EXPERT_CHUNK][1])}"
+        )
 
 
 def _session(run_dir: Path) -> tuple[dict[str, Any], dict[str, Any]]:

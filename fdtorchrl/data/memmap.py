@@ -22,6 +22,7 @@ Examples:
     >>> read_rows(path, layout, 2)["x"].tolist()
     [[0.0, 1.0], [2.0, 3.0]]
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -39,10 +40,7 @@ META = "meta.json"
 _LEGACY = "storage_metadata.json"  # written by TorchRL's ``dumps`` in run directories of earlier versions; never read
 _TD_TYPE, _TD_CLASS = "<class 'tensordict._td.TensorDict'>", "tensordict:TensorDict"
 NAME = re.compile(r"[A-Za-z0-9_]+\Z")  # a key that is its own file name: no dots, slashes or encodings
-DTYPES = {
-    str(d): d
-    for d in (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)
-}
+DTYPES = {str(d): d for d in (torch.float16, torch.bfloat16, torch.float32, torch.float64, torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64, torch.bool)}
 
 #: ``{key: (dtype, shape)}``; nested keys are joined with ``"/"`` (``"next/observation"``).
 Layout = dict[str, tuple[torch.dtype, tuple[int, ...]]]

@@ -39,6 +39,7 @@ checkpoint file, so a kill between the two would leave them out of step. Checkpo
 before 2026-12-23 hold TorchRL's private ``ReplayBuffer.state_dict()`` layout instead;
 :func:`_from_torchrl_layout` reads them.
 """
+
 from __future__ import annotations
 
 import logging

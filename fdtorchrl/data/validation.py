@@ -17,6 +17,7 @@ A batch of correction chunks is checked whole before anything is stored:
 
 Nothing already stored changes in either case.
 """
+
 from __future__ import annotations
 
 import logging
@@ -121,5 +122,12 @@ def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, action_bo
     if dropped:
         rows = (~ok).nonzero().flatten().tolist()
         bad = [name for name, fine in ((keys.OBS, finite_rows(td.get(keys.OBS))), (keys.EXPERT_CHUNK, torch.isfinite(td.get(keys.EXPERT_CHUNK).flatten(1)).all(1))) if not bool(fine[~ok].all())]
-        log.warning("dropped %d of %d correction chunks with NaN/inf values in %s (after conversion to float32) or actions outside +-%s (rows %s)", dropped, ok.numel(), bad or "no field", action_bound, rows[:10])
+        log.warning(
+            "dropped %d of %d correction chunks with NaN/inf values in %s (after conversion to float32) or actions outside +-%s (rows %s)",
+            dropped,
+            ok.numel(),
+            bad or "no field",
+            action_bound,
+            rows[:10],
+        )
     return td[ok], dropped

@@ -1,4 +1,5 @@
 """Environments by task name: MetaWorld v3 tasks (``"assembly-v3"``, ...) and robosuite's ``"Lift"``."""
+
 from __future__ import annotations
 
 from fdtorchrl.envs.noise_space import NoiseSpaceGym, NoiseToChunk, make_noise_space_env

@@ -29,6 +29,7 @@ factory, not the env), with fast visuals: no shadows, no reflections, no offscre
 Measured on 2 shared cores (Mesa EGL), MetaWorld ``assembly-v3``, one 64x64 camera:
 4.5 frames/s with MuJoCo's defaults, 29 frames/s with these settings.
 """
+
 from __future__ import annotations
 
 import atexit
@@ -71,9 +72,7 @@ def fast_renderer(model, height: int, width: int):
     try:
         renderer = mujoco.Renderer(model, height, width)
     except Exception as err:  # no GL context here
-        raise RuntimeError(
-            f"cannot render the task's cameras ({type(err).__name__}: {err}); without a display run with MUJOCO_GL=egl, set before mujoco is imported"
-        ) from err
+        raise RuntimeError(f"cannot render the task's cameras ({type(err).__name__}: {err}); without a display run with MUJOCO_GL=egl, set before mujoco is imported") from err
     finally:
         quality.offsamples, quality.shadowsize = saved
     renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
@@ -191,7 +190,8 @@ class RenderCameras(Transform):
         s = self.image_size
         images = Composite(
             {c: Bounded(0, 255, shape=(*batch, s, s, 3), dtype=torch.uint8, device=vector.device) for c in self.cameras},
-            shape=batch, device=vector.device,
+            shape=batch,
+            device=vector.device,  # pyright: ignore[reportArgumentType]  (a spec's device, a torch.device here)
         )
         state = Unbounded(shape=(*batch, self.state_dim), dtype=vector.dtype, device=vector.device)
         observation_spec[keys.PRIVILEGED] = vector.clone()

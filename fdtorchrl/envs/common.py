@@ -7,6 +7,7 @@ an episode's initial state is a function of its seed alone. :func:`wrap_tasks`
 puts one or a batch of copies under TorchRL's :class:`~torchrl.envs.GymWrapper`
 with ``"success"`` read from ``info`` and a step counter.
 """
+
 from __future__ import annotations
 
 import importlib
@@ -46,7 +47,7 @@ def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int |
     observation of copies that were done on the previous rollout's last step.
     """
     if num_envs is None:
-        gym_env: gym.Env = make()
+        gym_env: Any = make()  # one env, or the vector env of copies below
         batch: tuple[int, ...] = ()
     else:
         if num_envs < 1:
@@ -103,7 +104,7 @@ def seed_episodes(env, seed: int) -> bool:
     except TypeError:
         return False
     for i, task in enumerate(copies):
-        task._episodes = np.random.default_rng(seed + i)
+        task._episodes = np.random.default_rng(seed + i)  # pyright: ignore[reportAttributeAccessIssue]  (the task classes' own generator)
         task._episodes.integers(2**31 - 1)  # the episode the seeding reset would have played
     return True
 
@@ -114,4 +115,4 @@ def set_episode_rng_state(env, states: list[dict]) -> None:
     if len(states) != len(copies):
         raise ValueError(f"{len(states)} saved episode generators for an env with {len(copies)} copies")
     for task, state in zip(copies, states):
-        task._episodes.bit_generator.state = state
+        task._episodes.bit_generator.state = state  # pyright: ignore[reportAttributeAccessIssue]  (the task classes' own generator)

@@ -7,6 +7,7 @@ fixed vector (a task one-hot of a :class:`TaskSet`, or any vector of the user's)
 its family. :data:`TASK_SETS` names the task sets a base can be pretrained on
 (``PretrainConfig(tasks="mt17")``), each task with its demo count and role.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -22,8 +23,18 @@ __all__ = ["ADAPT_TASKS", "HELD_OUT_TASKS", "TASK_SETS", "AppendConditioning", "
 
 #: the paper's twelve adaptation tasks (Table 1)
 ADAPT_TASKS = (
-    "assembly-v3", "bin-picking-v3", "box-close-v3", "coffee-pull-v3", "dial-turn-v3", "door-lock-v3",
-    "hammer-v3", "hand-insert-v3", "lever-pull-v3", "pick-place-v3", "soccer-v3", "stick-push-v3",
+    "assembly-v3",
+    "bin-picking-v3",
+    "box-close-v3",
+    "coffee-pull-v3",
+    "dial-turn-v3",
+    "door-lock-v3",
+    "hammer-v3",
+    "hand-insert-v3",
+    "lever-pull-v3",
+    "pick-place-v3",
+    "soccer-v3",
+    "stick-push-v3",
 )
 #: the paper's five held-out tasks (Table 5)
 HELD_OUT_TASKS = ("door-open-v3", "drawer-close-v3", "faucet-open-v3", "plate-slide-v3", "push-v3")
@@ -114,8 +125,18 @@ class TaskSet:
 # Demo counts chosen on the base's own SR (benchmarks/generalist_base.py) so that most adaptation
 # tasks leave room to adapt and the held-out tasks are nearly saturated: sharing data lifts every task.
 _MT17_DEMOS = {
-    "assembly-v3": 5, "bin-picking-v3": 3, "box-close-v3": 5, "coffee-pull-v3": 2, "dial-turn-v3": 5, "door-lock-v3": 2,
-    "hammer-v3": 2, "hand-insert-v3": 5, "lever-pull-v3": 5, "pick-place-v3": 5, "soccer-v3": 5, "stick-push-v3": 2,
+    "assembly-v3": 5,
+    "bin-picking-v3": 3,
+    "box-close-v3": 5,
+    "coffee-pull-v3": 2,
+    "dial-turn-v3": 5,
+    "door-lock-v3": 2,
+    "hammer-v3": 2,
+    "hand-insert-v3": 5,
+    "lever-pull-v3": 5,
+    "pick-place-v3": 5,
+    "soccer-v3": 5,
+    "stick-push-v3": 2,
     **dict.fromkeys(HELD_OUT_TASKS, 20),
 }
 TASK_SETS: dict[str, TaskSet] = {"mt17": TaskSet("mt17", _MT17_DEMOS, held_out=HELD_OUT_TASKS)}

@@ -13,6 +13,7 @@ A user's env enters through :func:`check_env` (its specs against the base), :fun
 :class:`DeploymentEnv` (a picklable factory that batches copies of it and adds the
 transforms), which is what the session hands to TorchRL's collectors.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -74,8 +75,10 @@ def check_env_keys(env: EnvBase, *, name: str = "env") -> int | None:
         raise ValueError(f"{name} reports no {keys.SUCCESS!r} (a bool per step, in its observation or done spec): success rates and successful chunks need it")
     success = _spec(env, keys.SUCCESS)
     if success.dtype != torch.bool or success.shape[env.batch_dims :].numel() != 1:
-        raise ValueError(f"{name}'s {keys.SUCCESS!r} spec is {_what(success)}, expected {_SUCCESS}: declare it so, "
-                         f"e.g. default_info_dict_reader([{keys.SUCCESS!r}], spec=[Categorical(2, shape=(1,), dtype=torch.bool)])")
+        raise ValueError(
+            f"{name}'s {keys.SUCCESS!r} spec is {_what(success)}, expected {_SUCCESS}: declare it so, "
+            f"e.g. default_info_dict_reader([{keys.SUCCESS!r}], spec=[Categorical(2, shape=(1,), dtype=torch.bool)])"
+        )
     return obs_dim
 
 
@@ -155,7 +158,6 @@ def check_env(env: EnvBase, base: GenerativePolicy, *, name: str = "env") -> int
     return obs_dim
 
 
-
 class DeploymentEnv:
     """A picklable env factory: ``num_envs`` copies of the user's env, ready for a deployed policy.
 
@@ -197,4 +199,3 @@ class DeploymentEnv:
 
             set_episode_rng_state(env, self.episode_rng_state)
         return env
-

@@ -7,6 +7,7 @@ the wrapper: it builds the goal-observable task class directly and draws the
 object and goal positions from a generator it owns, so an episode's initial
 state is a function of its seed alone.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence

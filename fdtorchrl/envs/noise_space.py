@@ -14,6 +14,7 @@ TorchRL transforms, outermost first on the action path:
 One step of this env is one chunk of the action-space env, the same chunk
 :class:`~fdtorchrl.policies.steered.ChunkExecutor` executes there.
 """
+
 from __future__ import annotations
 
 import gymnasium as gym
@@ -108,8 +109,9 @@ class NoiseSpaceGym(gym.Env):
 
     metadata: dict = {"render_modes": []}
 
-    def __init__(self, task: str, base: GenerativePolicy, *, execute_steps: int = 4, bound: float = 1.5, reward: str = "success", max_episode_steps: int = 300,
-                 normalize_obs: bool = False, conditioning=None):
+    def __init__(
+        self, task: str, base: GenerativePolicy, *, execute_steps: int = 4, bound: float = 1.5, reward: str = "success", max_episode_steps: int = 300, normalize_obs: bool = False, conditioning=None
+    ):
         from fdtorchrl.envs.metaworld import MetaWorldTask
 
         if reward not in ("success", "dense"):

@@ -31,6 +31,7 @@ proprioception (``0:5`` above) plus images, rendered by
 :class:`~fdtorchrl.envs.cameras.RenderCameras` from the sim's own model and data
 (robosuite's offscreen renderer stays off); the 17 numbers become ``"privileged_state"``.
 """
+
 from __future__ import annotations
 
 import logging
@@ -82,8 +83,17 @@ class RobosuiteLift(gym.Env):
         self.max_episode_steps = max_episode_steps
         self.terminate_on_success = terminate_on_success
         self._env = suite.make(
-            "Lift", robots="Panda", controller_configs=_controller_config(), has_renderer=False, has_offscreen_renderer=False,
-            use_camera_obs=False, reward_shaping=False, horizon=max_episode_steps + 1, ignore_done=True, hard_reset=False, seed=0,
+            "Lift",
+            robots="Panda",
+            controller_configs=_controller_config(),
+            has_renderer=False,
+            has_offscreen_renderer=False,
+            use_camera_obs=False,
+            reward_shaping=False,
+            horizon=max_episode_steps + 1,
+            ignore_done=True,
+            hard_reset=False,
+            seed=0,
         )
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)

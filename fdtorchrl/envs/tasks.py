@@ -13,6 +13,7 @@ for them); ``num_envs`` copies are a :class:`~torchrl.envs.SerialEnv` of it, unl
 with ``batched=True`` (then it takes ``num_envs`` itself). ``expert`` is a zero-argument callable
 (an :class:`~fdtorchrl.operators.base.Operator` class) or its ``"module:attribute"`` name.
 """
+
 from __future__ import annotations
 
 import functools

@@ -1,4 +1,5 @@
 """Inverters (pure tensor functions, by name in :data:`INVERTERS`) and the ``ActionInversion`` transform."""
+
 from fdtorchrl.inversion.common import InversionResult
 from fdtorchrl.inversion.joint import joint_inversion
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point

@@ -1,4 +1,5 @@
 """What every inverter returns, and the checks every inverter runs first."""
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -50,8 +51,7 @@ def check_invertible(policy: GenerativePolicy, actions: torch.Tensor) -> None:
     """Raise if ``policy`` cannot be inverted or ``actions`` do not fit its noise shape."""
     if not policy.deterministic:
         raise NonInvertibleSamplerError(
-            f"{type(policy).__name__} draws fresh noise at each step; its sample is not a function of its "
-            "initial noise, so it cannot be inverted. Use its deterministic sampler (e.g. DDIM, eta=0)."
+            f"{type(policy).__name__} draws fresh noise at each step; its sample is not a function of its initial noise, so it cannot be inverted. Use its deterministic sampler (e.g. DDIM, eta=0)."
         )
     if actions.ndim != 3 or tuple(actions.shape[-2:]) != tuple(policy.noise_shape):
         raise ValueError(f"action chunks have shape {tuple(actions.shape)}, expected [N, {policy.noise_shape[0]}, {policy.noise_shape[1]}]")

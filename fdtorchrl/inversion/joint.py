@@ -11,6 +11,7 @@ inverts the steps before it with a per-step solver (fixed point, by default).
 the action frames of the noise alone, through the whole chained sampler, with the
 other frames held at the reference. It is here to be measured against.
 """
+
 from __future__ import annotations
 
 import torch
@@ -22,7 +23,9 @@ from fdtorchrl.policies.base import GenerativePolicy
 _INNER = {"fixed_point": fixed_point, "anderson": anderson}
 
 
-def solve_terminal(policy: GenerativePolicy, cond: torch.Tensor, target: torch.Tensor, anchor: torch.Tensor, *, num_iters: int, lr: float, tol: float | None) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def solve_terminal(
+    policy: GenerativePolicy, cond: torch.Tensor, target: torch.Tensor, anchor: torch.Tensor, *, num_iters: int, lr: float, tol: float | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Adam on ``||scale x + gain v(x, t_{K-1}) - target||^2`` from ``x = anchor``; per row ``(x, max-abs residual, iterations)``.
 
     Rows stop once their max-abs residual is at most ``tol`` (each row's loss is its own,
@@ -93,9 +96,7 @@ def joint_inversion(
     return InversionResult(result.noise, result.step_residual, result.contraction, result.nfe + policy.num_steps - 1 + iters, result.converged & terminal_ok)
 
 
-def action_slice_optimize(
-    policy, cond: torch.Tensor, chunks: torch.Tensor, *, num_iters: int = 100, lr: float = 0.05
-) -> tuple[torch.Tensor, torch.Tensor]:
+def action_slice_optimize(policy, cond: torch.Tensor, chunks: torch.Tensor, *, num_iters: int = 100, lr: float = 0.05) -> tuple[torch.Tensor, torch.Tensor]:
     """Appendix A.2's action-only variant: Adam on the action frames of the noise, through the chained sampler.
 
     The other frames are held at the policy's reference noise; the loss is the action

@@ -28,6 +28,7 @@ Cost is counted honestly in :class:`~fdtorchrl.inversion.common.InversionResult`
 ``jacobian_evals`` every per-chunk ``[H*A, H*A]`` velocity Jacobian (reverse mode:
 about ``H*A`` vector-Jacobian products each).
 """
+
 from __future__ import annotations
 
 import torch
@@ -211,9 +212,7 @@ def newton(
     solved = [actions]  # x_{k+1}, x_{k+2}, ... newest first
     for k in reversed(range(steps)):
         x0 = _extrapolate(grid, k, solved[: warm_start + 1]) if warm_start else solved[0]
-        x, residual[:, k], contraction[:, k] = _newton_step(
-            policy, cond, solved[0], x0, scale[k], gain[k], grid[k], counts, tol=tol, max_iters=num_iters, max_backtracks=max_backtracks
-        )
+        x, residual[:, k], contraction[:, k] = _newton_step(policy, cond, solved[0], x0, scale[k], gain[k], grid[k], counts, tol=tol, max_iters=num_iters, max_backtracks=max_backtracks)
         solved = [x, *solved[:3]]
     noise, converged = solved[0], (residual <= tol).all(1)
     if refine_iters and not converged.all():

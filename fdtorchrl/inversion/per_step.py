@@ -20,6 +20,7 @@ Both stop each chunk once its residual ``max|g_k(x) - x|`` is at most ``tol``
 (when given), evaluate the velocity only on chunks still iterating, and flag
 chunks that never met ``tol`` in :attr:`InversionResult.converged`.
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable
@@ -253,9 +254,7 @@ def fixed_point(
     num_iters = DEFAULT_MAX_ITERS if num_iters is None else num_iters
     _check_iters(num_iters, tol)
     _check_warm(warm_start)
-    return _solve_steps(
-        policy, cond, actions, lambda g, x0, s: _picard(g, x0, s, max_iters=num_iters, tol=tol, safeguard=safeguard), warm_start=warm_start, tol=tol, upto=upto
-    )
+    return _solve_steps(policy, cond, actions, lambda g, x0, s: _picard(g, x0, s, max_iters=num_iters, tol=tol, safeguard=safeguard), warm_start=warm_start, tol=tol, upto=upto)
 
 
 @torch.no_grad()
@@ -290,6 +289,4 @@ def anderson(
     _check_warm(warm_start)
     if memory < 1:
         raise ValueError(f"memory must be >= 1, got {memory}")
-    return _solve_steps(
-        policy, cond, actions, lambda g, x0, s: _anderson(g, x0, s, max_iters=num_iters, tol=tol, memory=memory, reg=reg), warm_start=warm_start, tol=tol, upto=upto
-    )
+    return _solve_steps(policy, cond, actions, lambda g, x0, s: _anderson(g, x0, s, max_iters=num_iters, tol=tol, memory=memory, reg=reg), warm_start=warm_start, tol=tol, upto=upto)

@@ -22,6 +22,7 @@ Two solves for chunks the per-step equations do not settle, both second order
 Both count forward velocity evaluations (``nfe``) and ``[d, d]`` velocity Jacobians
 (``jacobian_evals``; reverse mode, about ``d`` vector-Jacobian products each).
 """
+
 from __future__ import annotations
 
 import torch

@@ -25,6 +25,7 @@ name                       what it does                                        b
 ``joint`` is the world-action model's inverter (:mod:`fdtorchrl.inversion.joint`): its target
 is the whole joint latent the family's ``inversion_target`` builds.
 """
+
 from __future__ import annotations
 
 import functools
@@ -57,4 +58,17 @@ def get_inverter(name: str) -> Inverter:
     return INVERTERS[name]
 
 
-__all__ = ["INVERTERS", "InversionResult", "Inverter", "anderson", "check_invertible", "euler_reverse", "fixed_point", "get_inverter", "joint_inversion", "newton", "optimize", "trajectory_fixed_point"]
+__all__ = [
+    "INVERTERS",
+    "InversionResult",
+    "Inverter",
+    "anderson",
+    "check_invertible",
+    "euler_reverse",
+    "fixed_point",
+    "get_inverter",
+    "joint_inversion",
+    "newton",
+    "optimize",
+    "trajectory_fixed_point",
+]

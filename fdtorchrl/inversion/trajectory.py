@@ -11,6 +11,7 @@ attribute to any single step.
   with an optional Gaussian prior term ``prior_weight * ||w||^2 / d``: the
   prior-regularised (MAP) variant that trades reconstruction for typical noise.
 """
+
 from __future__ import annotations
 
 import torch

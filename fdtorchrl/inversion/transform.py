@@ -1,4 +1,5 @@
 """``ActionInversion``: the TorchRL transform that turns expert chunks into noise targets."""
+
 from __future__ import annotations
 
 import inspect

@@ -5,6 +5,7 @@ plain MLP velocity network, one wrapper class: ``y = W x + b + (alpha / r) B A x
 with ``A`` random, ``B`` zero (so the wrapped network starts out identical)
 and ``W``, ``b`` frozen.
 """
+
 from __future__ import annotations
 
 import math

@@ -1,4 +1,5 @@
 """Noise sources for the frozen base: the N(0, I) draw and the learned noise policy."""
+
 from __future__ import annotations
 
 import torch

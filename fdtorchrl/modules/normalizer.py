@@ -4,6 +4,7 @@
 transforms: a base or noise policy is saved and deployed on its own, on the env's raw observations
 (a LeRobot-style checkpoint), so its statistics travel inside the module.
 """
+
 from __future__ import annotations
 
 import torch

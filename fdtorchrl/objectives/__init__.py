@@ -1,4 +1,5 @@
 """Losses (TorchRL ``LossModule``\\ s), their registry by name, and how a learner sums their terms."""
+
 from fdtorchrl.objectives.flowdagger import FlowDAggerLoss
 from fdtorchrl.objectives.registry import LOSSES, check_loss_name, register_loss
 from fdtorchrl.objectives.supervised import GenerativeLoss, ResidualLoss

@@ -1,4 +1,5 @@
 """The FlowDAgger regression loss (paper eq. 5)."""
+
 from __future__ import annotations
 
 import copy

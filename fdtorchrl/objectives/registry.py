@@ -1,4 +1,5 @@
 """Noise-policy losses by name, so the loss FlowDAgger trains is a (JSON-serialisable) config choice."""
+
 from __future__ import annotations
 
 from collections.abc import Callable

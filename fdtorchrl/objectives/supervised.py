@@ -7,6 +7,7 @@ TensorDict of ``loss_*`` terms, summed and trained by the adapter
 The trained module is held as it is (not in TorchRL's functional form): its parameters are the
 adapter's optimiser's, and a checkpoint saves the module.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass

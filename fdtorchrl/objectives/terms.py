@@ -1,4 +1,5 @@
 """What every learner does with a loss's output: sum its ``loss_*`` terms, log each one."""
+
 from __future__ import annotations
 
 import operator

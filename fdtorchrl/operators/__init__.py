@@ -1,4 +1,5 @@
 """Who corrects the robot and when: operators, gates, the intervention wrapper; scripted, replay, teleop."""
+
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.imperfect import ActionModel, BiasedOperator, ImperfectControl, NoisyOperator, SloppyOperator, apply_operator_model

@@ -5,6 +5,7 @@ scripted expert, a teleop device, a replayed log). A :class:`Gate` decides,
 step by step, whether the operator takes control. A teleop device is both: its
 own takeover signal is its gate.
 """
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod

@@ -1,4 +1,5 @@
 """Gating rules: when a scripted operator takes over."""
+
 from __future__ import annotations
 
 import torch

@@ -37,11 +37,13 @@ Since the composed object is the operator, a session checkpoints and restores al
 :func:`apply_operator_model` builds them from ``ExperimentConfig.operator_model`` (a dict such as
 ``{"noise": 0.2, "lag": 3, "seed": 0}``); :func:`check_operator_model` validates that dict.
 """
+
 from __future__ import annotations
 
 import math
 import numbers
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -143,8 +145,7 @@ class SloppyOperator(ActionModel):
         bound: see :class:`ActionModel`.
     """
 
-    def __init__(self, operator: Operator, *, scale: float | Sequence[float] = 1.0, wobble: float | Sequence[float] = 0.0, period: float = 40.0,
-                 generator: torch.Generator, bound: float | None = 1.0):
+    def __init__(self, operator: Operator, *, scale: float | Sequence[float] = 1.0, wobble: float | Sequence[float] = 0.0, period: float = 40.0, generator: torch.Generator, bound: float | None = 1.0):
         super().__init__(operator, bound=bound, generator=generator)
         if not period > 0:
             raise ValueError(f"period must be > 0 steps, got {period}")
@@ -161,16 +162,16 @@ class SloppyOperator(ActionModel):
 
     def change(self, action: torch.Tensor) -> torch.Tensor:
         b, a = action.shape
-        if self._t is None or self._t.shape[0] != b or self._phase.shape[1] != a:
-            self._t = torch.zeros(b, dtype=torch.long)
-            self._phase = torch.zeros(b, a)
+        t, phase = self._t, self._phase
+        if t is None or phase is None or t.shape[0] != b or phase.shape[1] != a:
+            t, phase = self._t, self._phase = torch.zeros(b, dtype=torch.long), torch.zeros(b, a)
             self._redraw = torch.ones(b, dtype=torch.bool)
         if self._redraw is not None and self._redraw.any():
             fresh = torch.rand(int(self._redraw.sum()), a, generator=self.generator) * (2 * math.pi)
-            self._phase[self._redraw] = fresh
+            phase[self._redraw] = fresh
         self._redraw = None
-        wave = torch.sin(2 * math.pi * self._t[:, None].to(action.dtype) / self.period + self._phase.to(action.dtype))
-        self._t += 1
+        wave = torch.sin(2 * math.pi * t[:, None].to(action.dtype) / self.period + phase.to(action.dtype))
+        t += 1
         return _per_dim(self.scale, action) * action + _per_dim(self.wobble, action) * wave
 
 
@@ -195,15 +196,16 @@ class ImperfectControl(Operator, Gate):
         generator: the attention draws (needed when ``attention < 1``).
     """
 
-    def __init__(self, operator: Operator, gate: Gate, takeover_steps: int | None, *, lag: int = 0, hand_back: float = 1.0, attention: float = 1.0,
-                 generator: torch.Generator | None = None):
+    def __init__(self, operator: Operator, gate: Gate, takeover_steps: int | None, *, lag: int = 0, hand_back: float = 1.0, attention: float = 1.0, generator: torch.Generator | None = None):
         if not (isinstance(lag, int) and not isinstance(lag, bool) and lag >= 0):
             raise ValueError(f"lag must be an integer >= 0 (steps), got {cut(lag)}")
         if not 0 < hand_back <= 1:
             raise ValueError(f"hand_back must be a fraction in (0, 1] of takeover_steps, got {cut(hand_back)}")
         if hand_back < 1 and takeover_steps is None:
-            raise ValueError(f"hand_back={hand_back} is a fraction of takeover_steps, but this operator holds control until it hands back itself "
-                             "(takeover_steps=None: a device, a replay, or takeover_steps unset): set takeover_steps, or drop hand_back")
+            raise ValueError(
+                f"hand_back={hand_back} is a fraction of takeover_steps, but this operator holds control until it hands back itself "
+                "(takeover_steps=None: a device, a replay, or takeover_steps unset): set takeover_steps, or drop hand_back"
+            )
         if not 0 <= attention <= 1:
             raise ValueError(f"attention must be a probability in [0, 1], got {cut(attention)}")
         if attention < 1 and generator is None:
@@ -211,7 +213,8 @@ class ImperfectControl(Operator, Gate):
         self.operator, self.gate, self.takeover_steps = operator, gate, takeover_steps
         self.lag, self.hand_back, self.attention, self.generator = lag, hand_back, attention, generator
         self.control_steps = None if takeover_steps is None else max(1, round(hand_back * takeover_steps))
-        self._left = self._pending = None  # per env: control steps left; steps to a latched takeover (-1: none)
+        self._left: torch.Tensor | None = None  # per env: control steps left
+        self._pending: torch.Tensor | None = None  # per env: steps to a latched takeover (-1: none)
         self._decision: torch.Tensor | None = None
         #: counters: firings the gate made while the operator was idle, and those noticed
         self.firings = self.noticed = 0
@@ -225,7 +228,7 @@ class ImperfectControl(Operator, Gate):
         self.operator.reset(mask)
         if not _wraps(self.operator, self.gate):  # a replay or a device is both: reset it once
             self.gate.reset(mask)
-        if self._left is not None and self._left.shape == mask.shape:
+        if self._left is not None and self._pending is not None and self._left.shape == mask.shape:
             self._left[mask], self._pending[mask] = 0, -1
 
     def generators(self) -> list[torch.Generator]:
@@ -244,7 +247,7 @@ class ImperfectControl(Operator, Gate):
         if self._decision is not None:
             return self._decision
         n = td.batch_size[0]
-        if self._left is None or self._left.shape[0] != n:
+        if self._left is None or self._pending is None or self._left.shape[0] != n:
             self._left, self._pending = torch.zeros(n, dtype=torch.long), torch.full((n,), -1, dtype=torch.long)
         started = td.get(keys.STEP_COUNT).reshape(n) == 0
         self._left[started], self._pending[started] = 0, -1
@@ -358,11 +361,11 @@ def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, t
     if "bias" in spec:
         op = BiasedOperator(op, spec["bias"])
     if any(k in spec for k in ("sloppy", "wobble")):
-        op = SloppyOperator(op, scale=spec.get("sloppy", 1.0), wobble=spec.get("wobble", 0.0), period=spec.get("wobble_period", 40.0),
-                            generator=torch.Generator().manual_seed(seed + 1))
+        op = SloppyOperator(op, scale=spec.get("sloppy", 1.0), wobble=spec.get("wobble", 0.0), period=spec.get("wobble_period", 40.0), generator=torch.Generator().manual_seed(seed + 1))
     if "noise" in spec:
         op = NoisyOperator(op, spec["noise"], generator=torch.Generator().manual_seed(seed))
     attention = spec.get("attention", 1.0)
-    control = ImperfectControl(op, gate, takeover_steps, lag=spec.get("lag", 0), hand_back=spec.get("hand_back", 1.0), attention=attention,
-                               generator=torch.Generator().manual_seed(seed + 2) if attention < 1 else None)
+    control = ImperfectControl(
+        op, gate, takeover_steps, lag=spec.get("lag", 0), hand_back=spec.get("hand_back", 1.0), attention=attention, generator=torch.Generator().manual_seed(seed + 2) if attention < 1 else None
+    )
     return control, control, None

@@ -1,4 +1,5 @@
 """The policy that runs during adaptation: the deployed policy with an operator who may take over."""
+
 from __future__ import annotations
 
 import time

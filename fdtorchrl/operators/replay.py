@@ -1,4 +1,5 @@
 """Play back a recorded session's corrections: the operator acts, takes over and hands back where it did."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """Scripted experts: MetaWorld ships one hand-written policy per task; robosuite's Lift gets one here."""
+
 from __future__ import annotations
 
 import importlib

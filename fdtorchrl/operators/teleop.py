@@ -16,6 +16,7 @@ raises out of the poll: one that fails in any other way is dropped and counted t
 :class:`KeyboardDevice` feeds it from a keyboard through ``pynput``
 (``pip install pynput``); tests drive :class:`QueueDevice` with synthetic events.
 """
+
 from __future__ import annotations
 
 import logging

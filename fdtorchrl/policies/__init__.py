@@ -1,4 +1,5 @@
 """Base policies: the contract, the families by name (``--base.family``), and steering."""
+
 from __future__ import annotations
 
 from fdtorchrl.checkpoints import load_policy_file
@@ -24,6 +25,7 @@ __all__ = [
     "own_family",
     "load_policy",
 ]
+
 
 def _check_family(name: str, cls) -> None:
     if not (isinstance(cls, type) and issubclass(cls, GenerativePolicy)):

@@ -19,6 +19,7 @@ model: one joint latent with action, future-state and value slices) declares
 ``x_K`` in :meth:`decode`, and says in :meth:`inversion_target` which final
 state an expert chunk should be inverted from.
 """
+
 from __future__ import annotations
 
 from abc import ABC, abstractmethod

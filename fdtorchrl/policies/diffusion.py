@@ -25,6 +25,7 @@ chunk is not a function of its initial noise, ``deterministic`` is False and
 inversion refuses it. No clamping of ``x0_hat`` is offered, so no step leaves
 the invertible form.
 """
+
 from __future__ import annotations
 
 import math

@@ -1,4 +1,5 @@
 """A flow-matching action head: an observation-conditioned velocity field over action chunks."""
+
 from __future__ import annotations
 
 import math

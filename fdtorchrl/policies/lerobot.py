@@ -58,6 +58,7 @@ What is converted (LeRobot -> the :class:`~fdtorchrl.policies.base.GenerativePol
   The noise is the whole ``horizon``; only LeRobot's executed window
   ``[n_obs_steps - 1, n_obs_steps - 1 + n_action_steps)`` is the action chunk.
 """
+
 from __future__ import annotations
 
 import math
@@ -201,7 +202,8 @@ class LeRobotPolicy(GenerativePolicy):
         if obs.ndim != 2 or obs.shape[-1] != self.obs_dim:
             raise ValueError(
                 f"observation has shape {tuple(obs.shape)}, expected [B, {self.obs_dim}] ({self.n_obs_steps} frame(s) of {self.frame_dim}: "
-                + ", ".join(f"{k} {list(s)}" for k, s in self.layout) + f"), or a TensorDict {self._spec_words()}"
+                + ", ".join(f"{k} {list(s)}" for k, s in self.layout)
+                + f"), or a TensorDict {self._spec_words()}"
             )
         return obs.shape[0]
 
@@ -243,7 +245,9 @@ class LeRobotPolicy(GenerativePolicy):
             if not (isinstance(tasks, list) and len(tasks) == n and all(isinstance(t, str) for t in tasks)):
                 raise ValueError(f"observation['task'] is {type(task).__name__} {tasks!r:.80}, expected one str per sample ({n})")
             if not self.tokenizes:
-                raise ValueError("observation['task'] is given but this adapter's preprocessor has no tokenizer step: pass LeRobot's preprocessor (e.g. make_pre_post_processors), or language_tokens for one fixed instruction")
+                raise ValueError(
+                    "observation['task'] is given but this adapter's preprocessor has no tokenizer step: pass LeRobot's preprocessor (e.g. make_pre_post_processors), or language_tokens for one fixed instruction"
+                )
             batch["task"] = tasks
         elif self.needs_task:
             raise ValueError("observation['task'] is missing, expected one instruction (str) per sample: the preprocessor tokenises it")
@@ -481,7 +485,9 @@ class LeRobotDiffusionPolicy(LeRobotPolicy):
     def __init__(self, policy, *, clip_sample: str = "refuse", **kwargs):
         name = getattr(policy, "name", type(policy).__name__)
         if name != "diffusion":
-            raise ValueError(f"LeRobotDiffusionPolicy adapts LeRobot's 'diffusion' policy, got a {name!r} policy" + (" (pi0, pi05, smolvla: LeRobotFlowPolicy)" if name in ("pi0", "pi05", "smolvla") else ""))
+            raise ValueError(
+                f"LeRobotDiffusionPolicy adapts LeRobot's 'diffusion' policy, got a {name!r} policy" + (" (pi0, pi05, smolvla: LeRobotFlowPolicy)" if name in ("pi0", "pi05", "smolvla") else "")
+            )
         cfg = policy.config
         if cfg.noise_scheduler_type != "DDIM":
             raise ValueError(

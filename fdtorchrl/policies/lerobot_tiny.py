@@ -13,6 +13,7 @@ given cameras, a ResNet-18 image encoder of random weights). ``cameras`` names t
 normalisation) with a tiny character-level tokenizer in place of the hub's. Random weights; same
 code paths as a pretrained checkpoint. Needs the ``[lerobot]`` extra.
 """
+
 from __future__ import annotations
 
 import os
@@ -55,8 +56,13 @@ def _tiny_pi(module, policy_cls, config_cls, *, chunk_size: int, seed: int, came
 
     inputs, outputs = _features(state=STATE_DIM, action=ACTION_DIM, cameras=cameras, image=image)
     cfg = config_cls(
-        input_features=inputs, output_features=outputs, image_resolution=IMAGE[1:], chunk_size=chunk_size,
-        n_action_steps=chunk_size, device="cpu", **overrides,
+        input_features=inputs,
+        output_features=outputs,
+        image_resolution=IMAGE[1:],
+        chunk_size=chunk_size,
+        n_action_steps=chunk_size,
+        device="cpu",
+        **overrides,
     )
     torch.manual_seed(seed)
     with mock.patch.object(module, "get_gemma_config", gemma), mock.patch.object(module, "CONFIG_MAPPING", {"paligemma": paligemma, "gemma": CONFIG_MAPPING["gemma"]}):
@@ -97,20 +103,34 @@ def tiny_smolvla(*, chunk_size: int = 8, seed: int = 0, cameras: tuple[str, ...]
     processor = SimpleNamespace(tokenizer=SimpleNamespace(fake_image_token_id=1000, global_image_token_id=1001))
     inputs, outputs = _features(state=STATE_DIM, action=ACTION_DIM, cameras=cameras, image=image)
     cfg = SmolVLAConfig(
-        input_features=inputs, output_features=outputs, chunk_size=chunk_size, n_action_steps=chunk_size, resize_imgs_with_padding=IMAGE[1:],
-        load_vlm_weights=False, num_vlm_layers=4, device="cpu", **overrides,
+        input_features=inputs,
+        output_features=outputs,
+        chunk_size=chunk_size,
+        n_action_steps=chunk_size,
+        resize_imgs_with_padding=IMAGE[1:],
+        load_vlm_weights=False,
+        num_vlm_layers=4,
+        device="cpu",
+        **overrides,
     )
     torch.manual_seed(seed)
-    with mock.patch.object(smolvlm_with_expert.AutoConfig, "from_pretrained", lambda *a, **k: vlm), mock.patch.object(
-        smolvlm_with_expert.AutoProcessor, "from_pretrained", lambda *a, **k: processor
-    ):
+    with mock.patch.object(smolvlm_with_expert.AutoConfig, "from_pretrained", lambda *a, **k: vlm), mock.patch.object(smolvlm_with_expert.AutoProcessor, "from_pretrained", lambda *a, **k: processor):
         policy = SmolVLAPolicy(cfg)
     return policy.eval()
 
 
 def tiny_diffusion(
-    *, state: int = 4, env_state: int | None = 35, action: int = 4, n_obs_steps: int = 2, horizon: int = 8, n_action_steps: int = 4, seed: int = 0,
-    cameras: tuple[str, ...] = (), image: tuple[int, int, int] = (3, 32, 32), **overrides,
+    *,
+    state: int = 4,
+    env_state: int | None = 35,
+    action: int = 4,
+    n_obs_steps: int = 2,
+    horizon: int = 8,
+    n_action_steps: int = 4,
+    seed: int = 0,
+    cameras: tuple[str, ...] = (),
+    image: tuple[int, int, int] = (3, 32, 32),
+    **overrides,
 ):
     """A random LeRobot ``DiffusionPolicy`` (DDIM, clipping off unless overridden): state-only and MetaWorld-shaped by
     default, or with ``cameras`` (a shared ResNet-18 encoder of random weights, no crop)."""
@@ -119,9 +139,18 @@ def tiny_diffusion(
 
     inputs, outputs = _features(state=state, action=action, image=image if cameras else None, env_state=env_state, cameras=cameras)
     settings = dict(
-        n_obs_steps=n_obs_steps, horizon=horizon, n_action_steps=n_action_steps, drop_n_last_frames=horizon - n_action_steps - n_obs_steps + 1,
-        down_dims=(32, 64), diffusion_step_embed_dim=16, noise_scheduler_type="DDIM", num_inference_steps=10, clip_sample=False,
-        pretrained_backbone_weights=None, use_group_norm=True, device="cpu",  # group norm: LeRobot's choice without pretrained weights
+        n_obs_steps=n_obs_steps,
+        horizon=horizon,
+        n_action_steps=n_action_steps,
+        drop_n_last_frames=horizon - n_action_steps - n_obs_steps + 1,
+        down_dims=(32, 64),
+        diffusion_step_embed_dim=16,
+        noise_scheduler_type="DDIM",
+        num_inference_steps=10,
+        clip_sample=False,
+        pretrained_backbone_weights=None,
+        use_group_norm=True,
+        device="cpu",  # group norm: LeRobot's choice without pretrained weights
     )
     cfg = DiffusionConfig(input_features=inputs, output_features=outputs, **{**settings, **overrides})
     torch.manual_seed(seed)

@@ -8,6 +8,7 @@ them and a one-layer MLP gives the conditioning ``cond`` ``[*B, cond_dim]``. The
 network and the sampler are :class:`~fdtorchrl.policies.flow_matching.FlowMatchingPolicy`'s.
 Training shifts each image by up to ``shift`` pixels (DrQ's pad-and-crop, edges replicated).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -131,7 +132,8 @@ class PixelFlowMatchingPolicy(FlowMatchingPolicy):
         self.convs = nn.ModuleList(
             nn.Sequential(
                 ConvNet(in_features=3, num_cells=list(CHANNELS), kernel_sizes=3, strides=2, paddings=1, activation_class=nn.ReLU),
-                nn.Linear(flat_conv, config.image_features), nn.LayerNorm(config.image_features),
+                nn.Linear(flat_conv, config.image_features),
+                nn.LayerNorm(config.image_features),
             )
             for _ in self.cameras
         )
@@ -160,8 +162,7 @@ class PixelFlowMatchingPolicy(FlowMatchingPolicy):
     def check_observation(self, obs) -> None:
         """Raise a one-line ``ValueError`` naming the entry when ``obs`` is not what :attr:`observation_spec` says."""
         if not isinstance(obs, TensorDictBase):
-            raise ValueError(f"observation is a {type(obs).__name__}; {self.family} reads a TensorDict with {keys.STATE!r} and "
-                             f"({keys.IMAGES!r}, camera) for cameras {list(self.cameras)}")
+            raise ValueError(f"observation is a {type(obs).__name__}; {self.family} reads a TensorDict with {keys.STATE!r} and ({keys.IMAGES!r}, camera) for cameras {list(self.cameras)}")
         size, where = self.config.image_size, keys.OBS
         state = obs.get(keys.STATE, None)
         if not isinstance(state, torch.Tensor):

@@ -1,4 +1,5 @@
 """Deployment modules: a noise source steering the frozen base, executed chunk by chunk."""
+
 from __future__ import annotations
 
 import torch

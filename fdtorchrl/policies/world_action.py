@@ -36,6 +36,7 @@ inverse map ``y <- (y_K - gain F(y)) / scale`` does not contract (``scale`` is
 small): :func:`~fdtorchrl.inversion.joint.joint_inversion` solves it with a short Adam
 solve instead, anchored at the base's own pre-terminal state (paper appendix A.1).
 """
+
 from __future__ import annotations
 
 import math
@@ -119,8 +120,14 @@ class WorldActionModel(FlowMatchingPolicy):
         fa, fs, fv = config.frames()
         super().__init__(
             FlowMatchingConfig(
-                obs_dim=config.obs_dim, action_dim=config.channels, horizon=fa + fs + fv, num_steps=config.num_steps,
-                cond_dim=config.cond_dim, hidden=config.hidden, depth=config.depth, time_features=config.time_features,
+                obs_dim=config.obs_dim,
+                action_dim=config.channels,
+                horizon=fa + fs + fv,
+                num_steps=config.num_steps,
+                cond_dim=config.cond_dim,
+                hidden=config.hidden,
+                depth=config.depth,
+                time_features=config.time_features,
             )
         )
         self.config = config
