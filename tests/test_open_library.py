@@ -131,3 +131,10 @@ def test_dsrl_is_evaluated_untrained_as_its_own_starting_point(tmp_path):
     flow = Session.create(point_config(tmp_path, run_dir=str(tmp_path / "fd")), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv,
                           operator=GoalOperator()).run()
     assert "start_sr" not in flow  # FlowDAgger deploys N(0, I) until its first update: it starts from the base
+
+
+def test_dsrl_runs_on_an_env_that_reports_only_done(tmp_path):
+    """A user's env whose done spec holds "done" alone (no "terminated" / "truncated"): DSRL reads done as terminal."""
+    cfg = point_config(tmp_path, algorithm="dsrl", algo={"hidden": 16, "learning_starts": 4}, updates_per_episode=2, batch_size=4, episodes=2, eval_every=2, eval_episodes=1)
+    metrics = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv).run()
+    assert metrics["totals"]["autonomous"] > 0 and metrics["totals"]["updates"] > 0

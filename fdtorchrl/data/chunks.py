@@ -148,7 +148,12 @@ def chunk_transitions(rollout: TensorDictBase, *, reward: str = "success") -> Te
     else:
         rew = nxt.get(keys.REWARD).reshape(shape)
         r = torch.stack([rew[b, t:e].sum() for b, t, e in spans]) if spans else torch.zeros(0)
-    flags = {k: nxt.get(k).reshape(shape)[spans_b, last][:, None] for k in (keys.TERMINATED, keys.TRUNCATED, keys.DONE)}
+    done = nxt.get(keys.DONE).reshape(shape)
+    # an env that reports only "done" (no "terminated" / "truncated" in its done spec): TorchRL's reading, done is terminal
+    given = {k: nxt.get(k, None) for k in (keys.TERMINATED, keys.TRUNCATED)}
+    ends = {keys.DONE: done, keys.TERMINATED: done, keys.TRUNCATED: torch.zeros_like(done)}
+    ends.update({k: v.reshape(shape) for k, v in given.items() if v is not None})
+    flags = {k: v[spans_b, last][:, None] for k, v in ends.items()}
     n = len(spans)
     return TensorDict(
         {
