@@ -111,6 +111,7 @@ def test_bad_input_is_refused():
     env.close()
 
 
+@pytest.mark.slow  # with the robosuite test below, what kept this module's fast tests past the guard's 20 s of CPU on a clean clone
 def test_task_env_pickles_and_batches():
     factory = pickle.loads(pickle.dumps(TaskEnv(TASK, max_episode_steps=STEPS, cameras=("gripperPOV",), image_size=SIZE)))
     assert "cameras=('gripperPOV',)" in repr(factory)
@@ -125,6 +126,7 @@ def test_task_env_pickles_and_batches():
     conditioned.close()
 
 
+@pytest.mark.slow
 def test_robosuite_lift_cameras():
     pytest.importorskip("robosuite")
     env = make_env("Lift", cameras=("agentview", "robot0_eye_in_hand"), image_size=SIZE, max_episode_steps=10, seed=0)
