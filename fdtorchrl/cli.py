@@ -324,12 +324,12 @@ def _algorithm(argv: Sequence[str], default: str) -> str:
 
 def _refuse_others_settings(argv: Sequence[str], name: str) -> None:
     """Raise :class:`CLIError` for an ``--algo.NAME`` that is no setting of algorithm ``name`` but one of others'."""
-    from fdtorchrl.algorithms import ALGORITHMS
+    from fdtorchrl.algorithms import owners_of, settings_of
 
-    settings = {n: {f.name for f in dataclasses.fields(e.config_cls)} for n, e in ALGORITHMS.items()}
+    own = settings_of(name)
     for field in filter(None, (_flag_name(t, "algo.") for t in argv)):
-        owners = [n for n in sorted(settings) if field in settings[n]]
-        if owners and field not in settings[name]:
+        owners = owners_of(field)
+        if owners and field not in own:
             raise CLIError(f"--algo.{field} is a setting of {', '.join(owners)}, not of {name}: pick --algorithm {owners[0]}, or see --algorithm {name} --help for {name}'s settings")
 
 

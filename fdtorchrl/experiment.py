@@ -19,7 +19,7 @@ from typing import Any
 
 import torch
 
-from fdtorchrl.algorithms import ALGORITHMS, make_config
+from fdtorchrl.algorithms import ALGORITHMS, make_config, owners_of, settings_of
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.envs import TaskEnv, task_names
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
@@ -222,8 +222,8 @@ class ExperimentConfig:
 
     def algo_config(self) -> Any:
         """The algorithm's config dataclass: its defaults, ``algo``, and the budget fields it has."""
-        cls = ALGORITHMS[self.algorithm].config_cls
-        budget = {name: getattr(self, name) for name in BUDGET if name in {f.name for f in dataclasses.fields(cls)}}
+        own = settings_of(self.algorithm)
+        budget = {name: getattr(self, name) for name in BUDGET if name in own}
         return make_config(self.algorithm, **{**self.algo, **budget})
 
     def base_conditioning(self) -> torch.Tensor | None:
@@ -299,10 +299,10 @@ def _algo_settings(cfg: ExperimentConfig) -> dict[str, Any]:
             if ours != defaults[name] and ours != value:
                 raise ValueError(f"{name} is given twice, {ours} and algo.{name}={cut(value)}: give it once, as ExperimentConfig.{name} (--{name})")
             setattr(cfg, name, value)
-    own = {f.name for f in dataclasses.fields(cls)}
+    own = settings_of(cfg.algorithm)
     for name in algo:
         if name not in own:
-            owners = [n for n in ALGORITHMS if name in {f.name for f in dataclasses.fields(ALGORITHMS[n].config_cls)}]
+            owners = owners_of(name)
             whose = f"a setting of {', '.join(owners)}" if owners else "no algorithm's setting"
             raise ValueError(f"algo.{str(name)[:80]} is {whose}, not of {cfg.algorithm} (its settings: {sorted(own - set(BUDGET))})")
     return algo

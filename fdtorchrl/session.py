@@ -113,7 +113,7 @@ class Session:
         self.pretrain = pretrain  # where the base came from and the seconds spent making it ({"origin", "s"}; None: not recorded)
         torch.set_num_threads(cfg.torch_threads)
         self.device = check_device(cfg.device)
-        self.base = (base.freeze() if base is not None else make_base(cfg)[0]).to(self.device)
+        self.base = make_base(cfg, base)[0].to(self.device)
         self.base_fingerprint = self.base.fingerprint()  # the base is frozen: hashed once
         warn_undeclared(operator, self.base)  # a user's generator that would be neither reseeded per worker nor restored
         if state is not None and state["base_fingerprint"] != self.base_fingerprint:
@@ -384,8 +384,7 @@ class Session:
     # --- evaluations ---------------------------------------------------------
     def _evaluation(self) -> Evaluation | BackgroundEvaluation:
         """In a worker process beside the loop when ``cfg.eval_in_background`` allows it, else in this process."""
-        cfg = self.cfg
-        settings = dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        cfg, settings = self.cfg, self._eval_settings()
         script = unguarded_main() if cfg.eval_in_background else None
         if script is not None:
             log.warning(
@@ -398,11 +397,16 @@ class Session:
                 log.info("evaluating in this process: the env factory or the base cannot be sent to a worker (%s)", err)
         return Evaluation(self.env_fn, self.base, **settings, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address)
 
+    def _eval_settings(self) -> dict[str, Any]:
+        """What every evaluation of this session runs: its episodes, their initial states, the chunking and the horizon."""
+        cfg = self.cfg
+        return dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+
     def _evaluate_start(self) -> dict[str, Any]:
         """The untrained actor's success on the evaluation episodes, in this process, before any update
         (its generators and torch's global one put back afterwards)."""
-        cfg, actor = self.cfg, self.adapter.actor
-        evaluation = Evaluation(self.env_fn, self.base, episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        actor = self.adapter.actor
+        evaluation = Evaluation(self.env_fn, self.base, **self._eval_settings())
         try:
             with generators_kept(actor):
                 res = evaluation.run(on_device(actor, self.device))

@@ -1,6 +1,6 @@
 """Algorithms, each a config dataclass plus a builder, in one registry."""
 
-from fdtorchrl.algorithms.base import ALGORITHMS, COLLECTS, Adapter, build, make_config, register
+from fdtorchrl.algorithms.base import ALGORITHMS, COLLECTS, Adapter, build, make_config, owners_of, register, settings_of
 from fdtorchrl.algorithms.dsrl import DSRLConfig
 from fdtorchrl.algorithms.finetune import LoRADAggerConfig, SFTConfig
 from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
@@ -19,5 +19,7 @@ __all__ = [
     "SFTConfig",
     "build",
     "make_config",
+    "owners_of",
     "register",
+    "settings_of",
 ]

@@ -247,6 +247,16 @@ def _entry(name: str) -> _Entry:
     return ALGORITHMS[name]
 
 
+def settings_of(name: str) -> set[str]:
+    """The field names of algorithm ``name``'s config dataclass."""
+    return {f.name for f in fields(_entry(name).config_cls)}
+
+
+def owners_of(setting: str) -> list[str]:
+    """The registered algorithms, by name, whose config has a field ``setting``."""
+    return sorted(n for n in ALGORITHMS if setting in settings_of(n))
+
+
 def make_config(name: str, **overrides) -> Any:
     """The config dataclass of algorithm ``name`` with ``overrides`` applied (unknown fields raise)."""
     cls = _entry(name).config_cls
