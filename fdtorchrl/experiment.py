@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from fdtorchrl.algorithms import ALGORITHMS, make_config, owners_of, settings_of
+from fdtorchrl.algorithms.flowdagger import steer_gate_for
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.envs import TaskEnv, task_names
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
@@ -205,9 +206,13 @@ class ExperimentConfig:
             raise ValueError(f"a person at the keyboard operates in this process: operator='keyboard' needs backend='direct', got {self.backend!r}")
         if self.frames_per_batch is not None and (self.frames_per_batch < 1 or self.frames_per_batch % self.workers):
             raise ValueError(f"frames_per_batch must be a positive multiple of workers={self.workers} or None, got {self.frames_per_batch}")
-        gate = self.algo.get("steer_gate", "always")
-        if gate != "always" and self.backend != "direct":  # the gate is refit from this process's corrections, not synced as weights
-            raise ValueError(f"steer_gate={gate!r} is refit in this process and worker processes would steer with a closed gate: it needs backend='direct', got {self.backend!r}")
+        gate = self.steer_gate()
+        if gate not in (None, "always") and self.backend != "direct":  # the gate is refit from this process's corrections, not synced as weights
+            how = f"steer_gate='auto' picks {gate!r} for the generalist base {self.base.tasks!r}; " if self.algo.get("steer_gate", "auto") == "auto" else ""
+            raise ValueError(
+                f"{how}steer_gate={gate!r} is refit in this process and worker processes would steer with a closed gate: it needs backend='direct', got {self.backend!r}"
+                + (" (or --algo.steer_gate always: ungated)" if how else "")
+            )
         if self.operator not in OPERATORS:
             raise ValueError(OPERATORS.unknown(self.operator))
         if self.operator == "console" and self.backend != "direct":
@@ -221,10 +226,31 @@ class ExperimentConfig:
             self.base_conditioning()  # the adapted task must be one of the generalist's
 
     def algo_config(self) -> Any:
-        """The algorithm's config dataclass: its defaults, ``algo``, and the budget fields it has."""
+        """The algorithm's config dataclass: its defaults, ``algo``, and the budget fields it has; a
+        ``steer_gate`` of ``"auto"`` resolved for this base (:meth:`steer_gate`)."""
         own = settings_of(self.algorithm)
         budget = {name: getattr(self, name) for name in BUDGET if name in own}
-        return make_config(self.algorithm, **{**self.algo, **budget})
+        gate = {} if self.steer_gate() is None else {"steer_gate": self.steer_gate()}
+        return make_config(self.algorithm, **{**self.algo, **budget, **gate})
+
+    def steer_gate(self) -> str | None:
+        """Where the algorithm's noise policy steers (``None``: it has no ``steer_gate`` setting).
+
+        ``"auto"``, the default, is resolved here, the one place that knows the base: the density gate
+        for a task-conditioned generalist (``base.tasks``), ungated (``"always"``) for any other base
+        (:func:`~fdtorchrl.algorithms.flowdagger.steer_gate_for`). A session records the resolved name in
+        its ``config.json``, so a run reloads with the gate it was trained with.
+        """
+        if "steer_gate" not in settings_of(self.algorithm):
+            return None
+        return steer_gate_for(self.algo.get("steer_gate", "auto"), conditioned=bool(self.base.tasks))
+
+    def resolved(self) -> ExperimentConfig:
+        """This config with the settings a session records resolved: ``algo``'s ``steer_gate`` (:meth:`steer_gate`)."""
+        gate = self.steer_gate()
+        if gate is None or self.algo.get("steer_gate") == gate:
+            return self
+        return dataclasses.replace(self, algo={**self.algo, "steer_gate": gate})
 
     def base_conditioning(self) -> torch.Tensor | None:
         """What the env appends to the observation for the base: ``task``'s one-hot for a generalist base, else ``None``."""
@@ -266,6 +292,8 @@ def load_config_json(path: str | Path) -> dict[str, Any]:
     entry = None if problem else ALGORITHMS.get(d["algorithm"])  # an algorithm registered elsewhere is left to its builder
     if entry is not None:
         problem = dataclass_problem(entry.config_cls, d["algo"], "algo.", partial=True)
+    if not problem and isinstance(d["algo"], dict) and "steer_gate" in settings_of(d["algorithm"]) and "steer_gate" not in d["algo"]:
+        d = {**d, "algo": {**d["algo"], "steer_gate": "always"}}  # written before sessions recorded it, when the default was ungated
     if problem:
         raise RunDirError(path, problem)
     missing = [p for p in d["plugins"] if p not in load_plugins()]

@@ -194,6 +194,7 @@ class Session:
         if cfg.base_path is not None and not Path(cfg.base_path).is_file():
             raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
         check_parts(cfg, env_fn=env_fn, operator=operator)  # every setting, before any work
+        cfg = cfg.resolved()  # config.json records what "auto" chose, so the run reloads as it ran
         with closing((env_fn or task_env(cfg))()) as probe:
             env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
             check_env_keys(probe, name=env_name)

@@ -125,7 +125,7 @@ def test_algo_takes_the_algorithms_config_dataclass():
 
     cfg = ExperimentConfig(algo=FlowDAggerConfig(lr=3e-4, batch_size=64))
     assert cfg.batch_size == 64 and cfg.algo["lr"] == 3e-4 and "batch_size" not in cfg.algo
-    assert cfg.algo_config() == FlowDAggerConfig(lr=3e-4, batch_size=64)
+    assert cfg.algo_config() == FlowDAggerConfig(lr=3e-4, batch_size=64, steer_gate="always")  # "auto" resolved: a single-task base
     with pytest.raises(ValueError, match="ExperimentConfig.algo is a DSRLConfig, but algorithm 'flowdagger' takes a FlowDAggerConfig"):
         ExperimentConfig(algo=DSRLConfig())
 

@@ -1,4 +1,5 @@
 """The generalist base: task conditioning, pretraining on a task set, held-out evaluation, prior-preserving steering."""
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -269,3 +270,51 @@ def test_a_steering_gate_refuses_worker_backends():
     ExperimentConfig(algo={"steer_gate": "task", "gate_cond_dim": 17})  # the direct backend: fine
     with pytest.raises(ValueError, match="steer_gate='task'.*needs backend='direct', got 'process'"):
         ExperimentConfig(backend="process", workers=2, algo={"steer_gate": "task", "gate_cond_dim": 17})
+
+
+def test_the_default_steer_gate_is_the_density_gate_for_a_generalist_and_ungated_otherwise():
+    assert make_config("flowdagger").steer_gate == "auto"
+    assert ExperimentConfig().algo_config().steer_gate == "always"  # a single-task base: no prior to keep
+    generalist = ExperimentConfig(task="push-v3", base=tiny_generalist())
+    assert generalist.algo_config().steer_gate == "density"
+    assert generalist.resolved().algo == {"steer_gate": "density"}  # what config.json records
+    ungated = ExperimentConfig(task="push-v3", base=tiny_generalist(), algo={"steer_gate": "always"})
+    assert ungated.algo_config().steer_gate == "always" and ungated.resolved() is ungated  # the ungated method stays available by name
+    assert ExperimentConfig(task="push-v3", base=tiny_generalist(), algorithm="sft").resolved().algo == {}  # an algorithm without the setting
+    with pytest.raises(ValueError, match=r"steer_gate='auto' picks 'density' for the generalist base .*needs backend='direct'.*--algo.steer_gate always"):
+        ExperimentConfig(task="push-v3", base=tiny_generalist(), backend="process", workers=2)
+    ExperimentConfig(task="push-v3", base=tiny_generalist(), backend="process", workers=2, algo={"steer_gate": "always"})  # ungated: any backend
+
+
+def test_a_config_json_written_before_the_auto_default_reads_as_ungated(tmp_path):
+    import dataclasses
+    import json
+
+    from fdtorchrl.experiment import load_config_json
+
+    old = dataclasses.asdict(ExperimentConfig(task="push-v3", base=tiny_generalist()))  # algo {}: the default was "always" then
+    (tmp_path / "config.json").write_text(json.dumps(old))
+    assert load_config_json(tmp_path / "config.json")["algo"] == {"steer_gate": "always"}
+    new = dataclasses.asdict(ExperimentConfig(task="push-v3", base=tiny_generalist()).resolved())
+    (tmp_path / "config.json").write_text(json.dumps(new))
+    assert load_config_json(tmp_path / "config.json")["algo"] == {"steer_gate": "density"}
+
+
+@pytest.mark.slow
+def test_a_run_saved_with_the_default_gate_reloads_with_it(cache, tmp_path):
+    import json
+
+    from fdtorchrl.runs import load_run
+    from fdtorchrl.session import Session
+
+    cfg = ExperimentConfig(
+        task="push-v3", base=tiny_generalist(), episodes=2, eval_every=2, eval_episodes=1, max_episode_steps=40, random_takeover=(0, 5), gate="random",
+        takeover_steps=20, updates_per_episode=2, batch_size=8, cache_dir=str(cache), run_dir=str(tmp_path / "run"), progress=False,
+        algo={"max_recon_error": None, "hidden": 16},
+    )  # fmt: skip
+    metrics = Session.create(cfg).run()
+    assert metrics["totals"]["updates"] > 0 and metrics["totals"]["kept"] > 0  # it learned from corrections
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["algo"]["steer_gate"] == "density"
+    assert metrics["algo_config"]["steer_gate"] == "density"
+    _, noise_policy, steered = load_run(tmp_path / "run")
+    assert isinstance(steered.noise_source, GatedNoise) and isinstance(steered.noise_source.gate, DensityGate)

@@ -77,7 +77,10 @@ class FlowDAggerConfig:
             (:class:`~fdtorchrl.data.storage.BufferFull`) before anything is written.
         seed: seeds the N(0, I) draws used before the noise policy has been trained.
         steer_gate: where the trained noise policy steers (prior-preserving steering):
-            ``"always"`` (everywhere it is deployed, the paper's method), ``"task"``
+            ``"auto"`` (the default: ``"density"`` for a task-conditioned generalist base, which an
+            :class:`~fdtorchrl.experiment.ExperimentConfig` with ``base.tasks`` names, ``"always"``
+            for any other; :func:`steer_gate_for`), ``"always"`` (everywhere it is deployed, the
+            paper's method, ungated), ``"task"``
             (:class:`~fdtorchrl.modules.noise_policy.ConditioningGate`: only where the observation's
             last ``gate_cond_dim`` entries, its task conditioning, equal a correction's) or
             ``"density"`` (:class:`~fdtorchrl.modules.noise_policy.DensityGate`: within
@@ -116,7 +119,7 @@ class FlowDAggerConfig:
     capacity: int = 20_000
     max_capacity: int = 1_000_000
     seed: int = 0
-    steer_gate: str = "always"
+    steer_gate: str = "auto"
     gate_cond_dim: int = 0
     gate_radius: float = 0.5
     encoder: str = "auto"
@@ -153,8 +156,8 @@ class FlowDAggerConfig:
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         check_loss_name(self.loss)
-        if self.steer_gate not in ("always", "task", "density"):
-            raise ValueError(f"steer_gate must be 'always', 'task' or 'density', got {self.steer_gate!r}")
+        if self.steer_gate not in STEER_GATES:
+            raise ValueError(f"steer_gate must be one of {list(STEER_GATES)}, got {cut(self.steer_gate)}")
         if self.steer_gate == "task" and self.gate_cond_dim < 1:
             raise ValueError(f"steer_gate='task' needs gate_cond_dim >= 1 (the task conditioning's size), got {self.gate_cond_dim}")
         if self.capacity < 1 or self.max_capacity < self.capacity:
@@ -354,6 +357,29 @@ class FlowDAgger(Adapter):
         }
 
 
+#: the names ``FlowDAggerConfig.steer_gate`` takes
+STEER_GATES = ("auto", "always", "task", "density")
+
+
+def steer_gate_for(steer_gate: str, *, conditioned: bool) -> str:
+    """The gate ``steer_gate`` names for a base that is (``conditioned``) or is not task-conditioned.
+
+    ``"auto"`` resolves to ``"density"`` for a task-conditioned (generalist) base, whose other tasks
+    the noise policy would otherwise steer away from (``prior_preservation.md``: held-out change
+    -0.87 ungated, +0.00 with the density gate, the same in-distribution gain), and to ``"always"``
+    for a single-task base, where there is no prior to keep. Any other name is returned as is.
+
+    Examples:
+        >>> steer_gate_for("auto", conditioned=True), steer_gate_for("auto", conditioned=False)
+        ('density', 'always')
+        >>> steer_gate_for("always", conditioned=True)
+        'always'
+    """
+    if steer_gate != "auto":
+        return steer_gate
+    return "density" if conditioned else "always"
+
+
 def resolve_encoder(config: FlowDAggerConfig, obs_dim: int | None, obs_spec) -> str:
     """The noise policy's encoder for an observation of size ``obs_dim`` (``None``: the dict ``obs_spec``); one-line errors for a misfit."""
     encoder = config.encoder if config.encoder != "auto" else ("state_mlp" if obs_dim is not None else "base_features")
@@ -361,13 +387,15 @@ def resolve_encoder(config: FlowDAggerConfig, obs_dim: int | None, obs_spec) -> 
         raise ValueError(f"encoder 'state_mlp' reads a vector observation, but this one is a dict {describe(obs_spec)}: use 'base_features' or 'own_conv' (--algo.encoder)")
     if obs_dim is not None and encoder == "own_conv":
         raise ValueError(f"encoder 'own_conv' reads camera images, but this observation is a vector of {obs_dim}: use 'state_mlp' or 'base_features' (--algo.encoder)")
-    if obs_dim is None and config.steer_gate != "always":
+    if obs_dim is None and config.steer_gate not in ("auto", "always"):
         raise ValueError(f"steer_gate {config.steer_gate!r} measures vector observations; this one is a dict {describe(obs_spec)}: use steer_gate 'always'")
     return encoder
 
 
 def make_gate(config: FlowDAggerConfig, obs_norm: torch.nn.Module) -> torch.nn.Module | None:
-    """The steering gate ``config.steer_gate`` names (``None`` for ``"always"``)."""
+    """The steering gate ``config.steer_gate`` names (``None`` for ``"always"``, and for ``"auto"``,
+    which reaches an adapter unresolved only where no :class:`~fdtorchrl.experiment.ExperimentConfig`
+    said the base is conditioned)."""
     if config.steer_gate == "task":
         return ConditioningGate(config.gate_cond_dim)
     if config.steer_gate == "density":
