@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import json
 import os
 import re
 import sys
@@ -42,7 +43,20 @@ class CLIError(ValueError):
 
 # --- value spellings ------------------------------------------------------------------
 def literal(text: str) -> Any:
-    """``text`` as the int, float, bool, ``None`` or string it spells (a free dict's values)."""
+    """``text`` as the int, float, bool, ``None``, list of numbers (``[0.1,0,0,0]``, JSON) or string it
+    spells (a free dict's values, e.g. ``--operator_model bias [0.1,0,0,0]``).
+
+    Examples:
+        >>> literal("3"), literal("1e-5"), literal("none"), literal("[0.1, 0, -2]"), literal("fp")
+        (3, 1e-05, None, [0.1, 0, -2], 'fp')
+    """
+    if text.startswith("[") and text.endswith("]"):
+        try:
+            value = json.loads(text)  # data, never code
+        except ValueError:
+            value = None
+        if isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+            return value
     for cast in (int, float):
         try:
             return cast(text)

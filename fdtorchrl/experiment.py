@@ -27,7 +27,7 @@ from fdtorchrl.io import RunDirError, dataclass_problem, read_json
 from fdtorchrl.limits import BATCH, COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
-from fdtorchrl.operators.imperfect import apply_operator_model, check_operator_model
+from fdtorchrl.operators.imperfect import action_model, apply_operator_model, check_operator_model
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import scripted_expert
 from fdtorchrl.policies import load_policy
@@ -118,7 +118,9 @@ class ExperimentConfig:
         operator_model: an imperfect operator, on top of any (:mod:`fdtorchrl.operators.imperfect`): e.g.
             ``{"noise": 0.2, "lag": 3, "seed": 0}``; keys ``noise``, ``bias``, ``sloppy``, ``wobble``,
             ``wobble_period`` (what it does), ``lag``, ``hand_back``, ``attention`` (when it holds control) and
-            ``seed`` (of its draws; default ``seed + 3``). ``{}``: the operator as it is.
+            ``seed`` (of its draws; default ``seed + 3``). ``{}``: the operator as it is. An algorithm
+            that learns from demonstrations (SFT) gets them from the operator with the action models
+            alone (:func:`~fdtorchrl.operators.imperfect.action_model`): a demonstrator drives every step.
 
     Ranges (checked when the config is built, a resumed session's ``config.json`` included; see
     :mod:`fdtorchrl.limits`): seeds in ``[0, 2**31 - 1]``; ``episodes`` in ``[0, 10**6]``, ``eval_every``
@@ -525,9 +527,10 @@ def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs
     if adapter.collects == "intervention":
         operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate")) if operator is None else gated(cfg, operator, rngs.get("gate"))
         return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
-    if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
+    if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels), by the imperfect operator where one is set
         gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)
-        return NoisyExpertPolicy(operator or scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
+        demonstrator = action_model(cfg.operator_model, operator or scripted_expert(cfg.task), seed=cfg.seed + 3)
+        return NoisyExpertPolicy(demonstrator, noise_std=cfg.base.action_noise, generator=gen)
     return executor
 
 

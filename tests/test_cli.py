@@ -195,3 +195,12 @@ def test_public_api_resolves_and_import_stays_light():
         assert all(hasattr(module, name) for name in module.__all__), package
     proc = subprocess.run([sys.executable, "-c", "import sys, fdtorchrl; print(sorted(m for m in ('torch', 'torchrl', 'robosuite') if m in sys.modules))"], capture_output=True, text=True, cwd=ROOT, timeout=60)
     assert proc.stdout.strip() == "[]", proc.stderr
+
+
+def test_an_operator_model_takes_a_per_dim_list_from_the_command_line():
+    from fdtorchrl.experiment import ExperimentConfig
+
+    cfg = apply_overrides(ExperimentConfig(), ["--operator_model", "bias", "[0.1,0,0,-0.2]", "noise", "0.2"])
+    assert cfg.operator_model == {"bias": [0.1, 0, 0, -0.2], "noise": 0.2}
+    with pytest.raises(CLIError, match=r"operator_model\['bias'\] = '\[0.1,x\]': expected"):
+        apply_overrides(ExperimentConfig(), ["--operator_model", "bias", "[0.1,x]"])  # not a list of numbers: the string, refused by name

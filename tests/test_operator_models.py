@@ -219,6 +219,22 @@ def test_the_config_applies_the_models_with_a_seed_from_its_own():
     assert type(plain[0]) is Const and plain[2] == 16  # no model: the operator as it is
 
 
+def test_sfts_demonstrations_come_from_the_imperfect_operator_without_its_control_models():
+    from types import SimpleNamespace
+
+    from fdtorchrl.experiment import make_behaviour
+    from fdtorchrl.pretrain import NoisyExpertPolicy
+
+    adapter = SimpleNamespace(collects="demonstration")  # what make_behaviour reads of SFT's adapter
+    cfg = ExperimentConfig(algorithm="sft", operator_model={"bias": 0.25, "lag": 3, "attention": 0.5}, takeover_steps=16)
+    behaviour = make_behaviour(cfg, adapter, ZeroExecutor(), operator=Const())
+    assert isinstance(behaviour, NoisyExpertPolicy) and isinstance(behaviour.operator, BiasedOperator)  # bias: what it does
+    assert not isinstance(behaviour.operator, ImperfectControl)  # lag / attention decide takeovers; a demonstrator drives every step
+    assert torch.equal(behaviour.operator.act(torch.zeros(2, 4)), torch.full((2, 4), 0.25))
+    plain = make_behaviour(ExperimentConfig(algorithm="sft"), adapter, ZeroExecutor(), operator=Const())
+    assert type(plain.operator) is Const
+
+
 @pytest.mark.parametrize(("spec", "message"), [
     ({"nosie": 0.1}, r"^operator_model has no setting 'nosie'; did you mean 'noise'\?"),
     ({"noise": -0.1}, r"^operator_model\['noise'\] = -0.1: expected sigma of Gaussian action noise"),

@@ -338,6 +338,26 @@ def check_operator_model(spec: Any, takeover_steps: int | None = 16) -> None:
         raise ValueError(f"operator_model['hand_back'] = {spec['hand_back']} is a fraction of takeover_steps, but takeover_steps is None: set takeover_steps")
 
 
+def action_model(spec: dict[str, Any], operator: Operator, *, seed: int) -> Operator:
+    """``operator`` with the action models ``spec`` names (bias, then sloppy, then noise outermost), and
+    none of the control models (lag, hand-back, attention): how a demonstrator who drives whole
+    episodes is imperfect (SFT's demonstrations). ``operator`` itself where ``spec`` names none.
+
+    Keyword Args:
+        seed: noise draws from ``seed``, sloppy's phases from ``seed + 1`` (``spec["seed"]`` wins when given).
+    """
+    check_operator_model(spec)
+    seed = spec.get("seed", seed)
+    op = operator
+    if "bias" in spec:
+        op = BiasedOperator(op, spec["bias"])
+    if any(k in spec for k in ("sloppy", "wobble")):
+        op = SloppyOperator(op, scale=spec.get("sloppy", 1.0), wobble=spec.get("wobble", 0.0), period=spec.get("wobble_period", 40.0), generator=torch.Generator().manual_seed(seed + 1))
+    if "noise" in spec:
+        op = NoisyOperator(op, spec["noise"], generator=torch.Generator().manual_seed(seed))
+    return op
+
+
 def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, takeover_steps: int | None, *, seed: int) -> tuple[Operator, Gate, int | None]:
     """``(operator, gate, takeover_steps)`` with the models ``spec`` names (unchanged if it names none).
 
@@ -357,13 +377,7 @@ def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, t
     if not any(k != "seed" for k in spec):
         return operator, gate, takeover_steps
     seed = spec.get("seed", seed)
-    op = operator
-    if "bias" in spec:
-        op = BiasedOperator(op, spec["bias"])
-    if any(k in spec for k in ("sloppy", "wobble")):
-        op = SloppyOperator(op, scale=spec.get("sloppy", 1.0), wobble=spec.get("wobble", 0.0), period=spec.get("wobble_period", 40.0), generator=torch.Generator().manual_seed(seed + 1))
-    if "noise" in spec:
-        op = NoisyOperator(op, spec["noise"], generator=torch.Generator().manual_seed(seed))
+    op = action_model(spec, operator, seed=seed)
     attention = spec.get("attention", 1.0)
     control = ImperfectControl(
         op, gate, takeover_steps, lag=spec.get("lag", 0), hand_back=spec.get("hand_back", 1.0), attention=attention, generator=torch.Generator().manual_seed(seed + 2) if attention < 1 else None
