@@ -111,6 +111,7 @@ class Session:
     ):
         self.cfg, self.run_dir, self.lock = cfg, run_dir, lock
         self.pretrain = pretrain  # where the base came from and the seconds spent making it ({"origin", "s"}; None: not recorded)
+        self._caller_threads = torch.get_num_threads()  # given back by close()
         torch.set_num_threads(cfg.torch_threads)
         self.device = check_device(cfg.device)
         self.base = make_base(cfg, base)[0].to(self.device)
@@ -577,10 +578,11 @@ class Session:
         return metrics
 
     def close(self) -> None:
-        """Close the evaluation envs and release the run directory's lock."""
+        """Close the evaluation envs, release the run directory's lock and give torch back the caller's thread count."""
         self.evaluation.close()
         if self.lock is not None:
             self.lock.release()
+        torch.set_num_threads(self._caller_threads)
 
 
 def run(cfg: ExperimentConfig) -> dict[str, Any]:

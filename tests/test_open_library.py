@@ -42,6 +42,18 @@ def test_a_users_own_base_env_and_operator_adapt_end_to_end(tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(before, base.parameters()))  # the base is frozen, bit for bit
 
 
+def test_a_session_gives_the_callers_torch_thread_count_back_when_it_closes(tmp_path):
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        session = Session.create(point_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1, torch_threads=1), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv, operator=GoalOperator())
+        assert torch.get_num_threads() == 1  # the session's own setting while it runs
+        session.close()
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_the_session_checks_a_users_env_before_any_work(tmp_path):
     from torchrl.envs import RenameTransform, TransformedEnv
 
