@@ -106,6 +106,7 @@ def make_collector(
     sync_model_id: str | None = None,
     ray_address: str | None = None,
     worker_seed: int = 0,
+    postproc: Callable[[TensorDictBase], TensorDictBase] | None = None,
 ) -> Collector:
     """A TorchRL collector of ``policy`` on the envs of ``env_fns`` (one factory per worker).
 
@@ -124,6 +125,8 @@ def make_collector(
         ray_address: an existing Ray cluster to join (``"ray"`` backend; ``None``: start a local one).
         worker_seed: worker ``i > 0`` reseeds its generators from ``worker_seed + 1000 * i``; worker 0
             continues the caller's, so one worker replays what the in-process backend draws.
+        postproc: applied to every collected batch (TorchRL's ``postproc``, e.g. a
+            :class:`~torchrl.envs.Transform`; ``None``: none).
     """
     common: dict[str, Any] = dict(
         frames_per_batch=frames_per_batch,
@@ -134,6 +137,7 @@ def make_collector(
         # no pre-allocated buffers: building them calls the policy once on a made-up step, which
         # would draw from its generators and start an episode of a stateful operator
         use_buffers=False,
+        postproc=postproc,
     )
     if trajs_per_batch is not None and backend != "ray":  # the Ray collector takes no layout option
         common["traj_format"] = "padded"  # one episode per row, as episodes() reads them

@@ -25,6 +25,7 @@ from fdtorchrl.envs import TaskEnv, task_names
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
 from fdtorchrl.limits import BATCH, COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
+from fdtorchrl.operators.env_reported import EnvInterventionPolicy, EnvOperator
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.imperfect import apply_operator_model, check_operator_model
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -87,7 +88,11 @@ class ExperimentConfig:
             after every episode, so the session can be resumed (see :mod:`fdtorchrl.session`).
         operator: who corrects: ``"scripted"`` (the task's scripted expert), ``"replay"`` (a recorded
             session, ``replay_from``), ``"keyboard"`` (teleoperation; needs ``pynput``) or ``"console"``
-            (a person at the browser console, :mod:`fdtorchrl.console`, started by ``recipes/console.py``).
+            (a person at the browser console, :mod:`fdtorchrl.console`, started by ``recipes/console.py``);
+            ``"env"``: the env reports its interventions per step (gym-hil's keyboard or gamepad wrappers,
+            a user's teleop: :mod:`fdtorchrl.operators.env_reported`; no policy-side gate), or
+            ``"env_scripted"``: the task's scripted expert under ``gate`` inside the training env, reporting
+            the same way (benchmarks and tests).
         replay_from: session directory or exported corrections played back by ``operator="replay"``.
         base_path: a saved base policy (a run's ``base.pt``, or any checkpoint
             :func:`fdtorchrl.policies.load_policy` reads) to adapt instead of pretraining one. A
@@ -216,6 +221,8 @@ class ExperimentConfig:
             raise ValueError(f"logger must be one of {sorted(_LOGGER_PACKAGES)} or '', got {self.logger!r}")
         if self.gate not in GATES:
             raise ValueError(GATES.unknown(self.gate))
+        if self.operator in ("env", "env_scripted") and self.operator_model:
+            raise ValueError(f"operator={self.operator!r} is the env's own person: operator_model {cut(self.operator_model)} models a policy-side operator; set operator_model={{}}")
         check_operator_model(self.operator_model, self.takeover_steps)
         if self.base.tasks:
             self.base_conditioning()  # the adapted task must be one of the generalist's
@@ -368,7 +375,7 @@ def check_parts(cfg: ExperimentConfig, *, env_fn=None, operator: Operator | None
             f"task {cut(cfg.task)} is none of fdtorchrl's: for your own env, pass {how} to Session.create; "
             "or register it (fdtorchrl.envs.ENVS); " + closest(cfg.task, task_names(), listed_by="fdtorchrl.envs.task_names()")
         )
-    if operator is None and cfg.operator == "scripted" and env_fn is None:
+    if operator is None and cfg.operator in ("scripted", "env_scripted") and env_fn is None:
         scripted_expert(cfg.task)  # a task without a scripted expert is refused before any work
     if operator is None and cfg.operator == "replay" and (cfg.replay_from is None or not Path(cfg.replay_from).exists()):
         raise FileNotFoundError(f"operator='replay' plays back replay_from, a session directory or exported corrections; got {cfg.replay_from!r}")
@@ -466,6 +473,22 @@ def keyboard_operator(cfg: ExperimentConfig) -> Operator:
     return TeleopOperator(KeyboardDevice().start(), action_dim=4)
 
 
+@OPERATORS.register("env")
+def env_operator(cfg: ExperimentConfig) -> Operator:
+    """The env itself: it reports per step ``info["is_intervention"]`` and ``info["teleop_action"]`` (gym-hil's
+    keyboard and gamepad wrappers, a user's teleop), read as :mod:`fdtorchrl.operators.env_reported` says; its
+    gate is the env's (``cfg.gate`` and ``cfg.takeover_steps`` are not used)."""
+    return EnvOperator()
+
+
+@OPERATORS.register("env_scripted")
+def env_scripted_operator(cfg: ExperimentConfig) -> Operator:
+    """A scripted person inside the training env: the task's scripted expert under ``cfg.gate`` for
+    ``cfg.takeover_steps``, reporting through the env's keys (:class:`~fdtorchrl.operators.env_reported.ScriptedTakeover`);
+    the evaluation episodes run without it. Its gate draws from a generator of its own, seeded by ``cfg.seed + 1``."""
+    return EnvOperator.scripted(scripted_expert(cfg.task), make_gate(cfg), takeover_steps=cfg.takeover_steps)
+
+
 @OPERATORS.register("console")
 def console_operator(cfg: ExperimentConfig) -> Operator:
     """A person at the browser console: built by ``recipes/console.py``, never from the config alone."""
@@ -495,7 +518,10 @@ def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs
     """
     rngs = rngs or {}
     if adapter.collects == "intervention":
-        operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate")) if operator is None else gated(cfg, operator, rngs.get("gate"))
+        operator = OPERATORS[cfg.operator](cfg) if operator is None else operator
+        if isinstance(operator, EnvOperator):  # the env reports its interventions: no policy-side operator or gate
+            return EnvInterventionPolicy(executor, operator)
+        operator, gate, takeover_steps = gated(cfg, operator, rngs.get("gate"))
         return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
     if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
         gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)

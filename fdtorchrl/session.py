@@ -55,7 +55,7 @@ from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.envs.common import episode_rng_state
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
-from fdtorchrl.experiment import ExperimentConfig, check_parts, load_config_json, make_base, make_behaviour, make_logger, plot_success, task_env
+from fdtorchrl.experiment import OPERATORS, ExperimentConfig, check_parts, load_config_json, make_base, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
     CHECKPOINT,
     CONFIG,
@@ -71,6 +71,7 @@ from fdtorchrl.io import (
 from fdtorchrl.limits import cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
+from fdtorchrl.operators.env_reported import EnvInterventionPolicy, EnvOperator
 from fdtorchrl.policies import load_policy, own_family
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
@@ -198,6 +199,9 @@ class Session:
             env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
             check_env_keys(probe, name=env_name)
             check_env_step(probe, name=env_name)  # one real reset and step: what the collectors will read
+            env_operator = operator if isinstance(operator, EnvOperator) else OPERATORS[cfg.operator](cfg) if operator is None and cfg.operator == "env" else None
+            if env_operator is not None:
+                env_operator.check_env(probe, name=env_name)  # an env that is the operator reports its interventions
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             leftovers = []
             if (run_dir / CHECKPOINT).exists():
@@ -348,7 +352,9 @@ class Session:
         """The TorchRL collector of the adaptation episodes on ``cfg.backend``."""
         cfg = self.cfg
         workers = cfg.workers if cfg.backend != "direct" else 1
-        fns = [DeploymentEnv(self.env_fn, self.base, num_envs=1, seed=cfg.seed + 1000 * i, episode_rng_state=self._env_rng if i == 0 else None) for i in range(workers)]
+        env_reported = self.behaviour if isinstance(self.behaviour, EnvInterventionPolicy) else None  # the env is the operator: its report is checked and mapped
+        extra = env_reported.env_transforms if env_reported is not None else None
+        fns = [DeploymentEnv(self.env_fn, self.base, num_envs=1, seed=cfg.seed + 1000 * i, episode_rng_state=self._env_rng if i == 0 else None, transforms=extra) for i in range(workers)]
         frames = cfg.frames_per_batch or (1 if cfg.backend == "direct" else 32 * workers)
         return make_collector(
             fns[0] if cfg.backend == "direct" else fns,
@@ -358,6 +364,7 @@ class Session:
             sync_model_id=self.sync_model_id,
             ray_address=cfg.ray_address,
             worker_seed=cfg.seed,
+            postproc=env_reported.operator.report() if env_reported is not None else None,
         )
 
     def _episode(self, rollout: TensorDictBase, *, last: bool = False) -> dict[str, float]:

@@ -16,11 +16,11 @@ transforms), which is what the session hands to TorchRL's collectors.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import torch
 from torchrl.data import Composite, Unbounded
-from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, TensorDictPrimer, TransformedEnv
+from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, TensorDictPrimer, Transform, TransformedEnv
 
 from fdtorchrl import keys
 from fdtorchrl.limits import cut
@@ -177,12 +177,24 @@ class DeploymentEnv:
         episode_rng_state: then restore the built-in task envs' episode generators to this
             (:func:`~fdtorchrl.envs.common.episode_rng_state`), so the first episode is the one a
             checkpointed session would have run next.
+        transforms: returns further transforms to append, new ones for each env built (``None``: none);
+            e.g. :meth:`~fdtorchrl.operators.env_reported.EnvOperator.env_transforms`.
     """
 
-    def __init__(self, env_fn: EnvFn, base: GenerativePolicy, *, num_envs: int = 1, seed: int | None = None, episode_rng_state: list | None = None):
+    def __init__(
+        self,
+        env_fn: EnvFn,
+        base: GenerativePolicy,
+        *,
+        num_envs: int = 1,
+        seed: int | None = None,
+        episode_rng_state: list | None = None,
+        transforms: Callable[[], Sequence[Transform]] | None = None,
+    ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.env_fn, self.num_envs, self.seed, self.episode_rng_state = env_fn, num_envs, seed, episode_rng_state
+        self.transforms = transforms
         self.action_shape, self.noise_shape = tuple(base.action_shape), tuple(base.noise_shape)
 
     def __call__(self) -> TransformedEnv:
@@ -191,7 +203,8 @@ class DeploymentEnv:
         if env.batch_size != torch.Size([self.num_envs]):
             raise ValueError(f"the env factory built an env of batch size {list(env.batch_size)}, expected [{self.num_envs}]: env_fn must return one unbatched env")
         transforms = [] if _has(env.full_observation_spec, keys.STEP_COUNT) else [StepCounter()]
-        env = env.append_transform(Compose(*transforms, deployment_primer(self.action_shape, self.noise_shape)))  # in place if the factory built a TransformedEnv
+        extra = list(self.transforms()) if self.transforms is not None else []
+        env = env.append_transform(Compose(*transforms, deployment_primer(self.action_shape, self.noise_shape), *extra))  # in place if the factory built a TransformedEnv
         if self.seed is not None:
             env.set_seed(self.seed)
         if self.episode_rng_state is not None:

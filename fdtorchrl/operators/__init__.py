@@ -1,6 +1,7 @@
-"""Who corrects the robot and when: operators, gates, the intervention wrapper; scripted, replay, teleop."""
+"""Who corrects the robot and when: operators, gates, the intervention wrapper; scripted, replay, teleop, env-reported."""
 
 from fdtorchrl.operators.base import Gate, Operator
+from fdtorchrl.operators.env_reported import EnvInterventionPolicy, EnvOperator, InterventionInfoReader, InterventionReport, ScriptedTakeover, read_interventions
 from fdtorchrl.operators.gating import AnyGate, DisagreementGate, RandomStepGate
 from fdtorchrl.operators.imperfect import ActionModel, BiasedOperator, ImperfectControl, NoisyOperator, SloppyOperator, apply_operator_model
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -15,9 +16,13 @@ __all__ = [
     "DeviceEvent",
     "DeviceStream",
     "DisagreementGate",
+    "EnvInterventionPolicy",
+    "EnvOperator",
     "Gate",
     "ImperfectControl",
+    "InterventionInfoReader",
     "InterventionPolicy",
+    "InterventionReport",
     "KeyboardDevice",
     "LiftExpert",
     "MetaWorldExpert",
@@ -26,8 +31,10 @@ __all__ = [
     "QueueDevice",
     "RandomStepGate",
     "ReplayOperator",
+    "ScriptedTakeover",
     "SloppyOperator",
     "TeleopOperator",
     "apply_operator_model",
+    "read_interventions",
     "scripted_expert",
 ]

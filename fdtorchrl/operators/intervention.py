@@ -80,11 +80,7 @@ class InterventionPolicy(TensorDictModuleBase):
         td.set(keys.PROPOSED_ACTION, proposed)
         td.set(keys.EXPERT_ACTION, expert)
         td.set(keys.TIMESTAMP, torch.full((n,), self.clock(), dtype=torch.float64))
-        left = torch.where(self.gate.release(td) & (left > 0), 0, left)
-        take = self.gate(td) & (left == 0)
-        left = torch.where(take, self.takeover_steps if self.takeover_steps is not None else torch.iinfo(torch.long).max, left)
-        intervened = left > 0
-        left = left - intervened.long()
+        intervened, left = control_step(self.gate, td, left, self.takeover_steps)
         self.executor.replan(td, intervened)  # hand-back (or takeover) restarts the policy from the current state
         td.set(keys.ACTION, torch.where(intervened[:, None], expert, proposed))
         td.set(keys.INTERVENED, intervened[:, None])
@@ -92,15 +88,35 @@ class InterventionPolicy(TensorDictModuleBase):
         return td
 
     def _check(self, expert: torch.Tensor, proposed: torch.Tensor) -> None:
-        name = type(self.operator).__name__
-        if not isinstance(expert, torch.Tensor) or expert.shape != proposed.shape:
-            shape = list(expert.shape) if isinstance(expert, torch.Tensor) else type(expert).__name__
-            raise ValueError(f"{name}.act returned {shape}, expected a tensor of shape [B, A] = {list(proposed.shape)}")
-        if not expert.is_floating_point():
-            raise ValueError(f"{name}.act returned dtype {expert.dtype}, expected a floating dtype")
-        bad = ~torch.isfinite(expert).all(-1)
-        if self.action_bound is not None:
-            bad |= (expert.abs() > self.action_bound).any(-1)
-        if bad.any():
-            b = int(bad.nonzero()[0, 0])
-            raise ValueError(f"{name}.act returned {expert[b].tolist()} for env {b}, expected finite actions in [-{self.action_bound}, {self.action_bound}]")
+        check_operator_actions(type(self.operator).__name__, expert, proposed, self.action_bound)
+
+
+def control_step(gate: Gate, td: TensorDictBase, left: torch.Tensor, takeover_steps: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """One step of who holds control: ``(intervened [B], steps left after this one [B])``.
+
+    ``left`` ``[B]`` is how many steps the operator still holds control for (0: the policy has it).
+    Where the operator holds it, the gate's :meth:`~fdtorchrl.operators.base.Gate.release` hands it back
+    now; where the policy holds it, the gate may take over, for ``takeover_steps`` steps (``None``:
+    until a release or the episode's end). ``td`` is what the gate reads (see :class:`Gate`).
+    """
+    left = torch.where(gate.release(td) & (left > 0), 0, left)
+    take = gate(td) & (left == 0)
+    left = torch.where(take, takeover_steps if takeover_steps is not None else torch.iinfo(torch.long).max, left)
+    intervened = left > 0
+    return intervened, left - intervened.long()
+
+
+def check_operator_actions(name: str, expert, proposed: torch.Tensor, action_bound: float | None) -> None:
+    """Raise a one-line ``ValueError`` unless ``expert`` is a float tensor of ``proposed``'s shape ``[B, A]``,
+    finite and (``action_bound`` not ``None``) within ``[-action_bound, action_bound]``; ``name`` says whose it is."""
+    if not isinstance(expert, torch.Tensor) or expert.shape != proposed.shape:
+        shape = list(expert.shape) if isinstance(expert, torch.Tensor) else type(expert).__name__
+        raise ValueError(f"{name}.act returned {shape}, expected a tensor of shape [B, A] = {list(proposed.shape)}")
+    if not expert.is_floating_point():
+        raise ValueError(f"{name}.act returned dtype {expert.dtype}, expected a floating dtype")
+    bad = ~torch.isfinite(expert).all(-1)
+    if action_bound is not None:
+        bad |= (expert.abs() > action_bound).any(-1)
+    if bad.any():
+        b = int(bad.nonzero()[0, 0])
+        raise ValueError(f"{name}.act returned {expert[b].tolist()} for env {b}, expected finite actions in [-{action_bound}, {action_bound}]")
