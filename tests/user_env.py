@@ -140,3 +140,83 @@ class PrivilegedGoalOperator(Operator):
 
     def act(self, obs):
         return ((obs[..., 2:] - obs[..., :2]) * 10).clamp(-1, 1)
+
+
+class TeleopPointEnv(PointEnv):
+    """:class:`PointEnv` with its operator inside, as a user's teleop env would be: on the steps of ``spans``
+    (``(start, stop)`` pairs of episode steps) it drives the point toward the goal itself instead of the
+    policy's action, and reports each step ``"is_intervention"`` and ``"teleop_action"`` (gym-hil's keys).
+
+    ``bad`` (``{episode: (step, action)}``, episodes counted from 1 by resets) makes it report ``action`` at
+    that step of that episode instead, with the flag set: a glitching device.
+    """
+
+    def __init__(self, horizon: int = 30, still: bool = False, spans=((3, 12),), bad=None):
+        super().__init__(horizon=horizon, still=still)
+        self.spans, self.bad, self.episode = tuple(spans), dict(bad or {}), 0
+        self.observation_spec["is_intervention"] = Categorical(2, shape=(1,), dtype=torch.bool)
+        self.observation_spec["teleop_action"] = Unbounded(shape=(2,))
+
+    def _reset(self, td):
+        self.episode += 1
+        out = super()._reset(td)
+        out.set("is_intervention", torch.zeros(1, dtype=torch.bool))
+        out.set("teleop_action", torch.zeros(2))
+        return out
+
+    def _step(self, td):
+        t = int(td.get("t"))
+        driven = any(a <= t < b for a, b in self.spans)
+        action = GoalOperator().act(td.get(keys.OBS)) if driven else td.get(keys.ACTION)
+        out = super()._step(td.clone().set(keys.ACTION, action))
+        report = self.bad.get(self.episode)
+        if report is not None and report[0] == t:
+            driven, action = True, torch.as_tensor(report[1], dtype=torch.float32)
+        out.set("is_intervention", torch.tensor([driven]))
+        out.set("teleop_action", action)
+        return out
+
+
+class PointGym:
+    """:class:`PointEnv` as a gymnasium env whose keyboard "person" takes over on the steps of ``spans``,
+    reporting ``info["is_intervention"]`` and ``info["teleop_action"]`` as gym-hil's wrappers do (the executed
+    action, every step), and ``info["success"]``. Built lazily so that importing this module needs no gymnasium."""
+
+    @staticmethod
+    def make(horizon: int = 30, spans=((3, 12),)):
+        import gymnasium as gym
+        import numpy as np
+
+        class _PointGym(gym.Env):
+            observation_space = gym.spaces.Box(-np.inf, np.inf, (4,), np.float32)
+            action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+            def reset(self, *, seed=None, options=None):
+                super().reset(seed=seed)
+                self.t = 0
+                self.state = self.np_random.uniform(-1, 1, 4).astype(np.float32)
+                return self.state.copy(), {}
+
+            def step(self, action):
+                driven = any(a <= self.t < b for a, b in spans)
+                if driven:
+                    action = np.clip((self.state[2:] - self.state[:2]) * 10, -1, 1).astype(np.float32)
+                self.state[:2] += 0.1 * np.clip(action, -1, 1)
+                self.t += 1
+                success = bool(np.linalg.norm(self.state[:2] - self.state[2:]) < 0.1)
+                info = {"is_intervention": driven, "teleop_action": np.asarray(action, dtype=np.float32), "success": np.array([success])}
+                return self.state.copy(), -float(np.linalg.norm(self.state[:2] - self.state[2:])), success, self.t >= horizon, info
+
+        return _PointGym()
+
+
+def point_gym_env(horizon: int = 30, spans=((3, 12),)):
+    """The TorchRL env of :class:`PointGym`: ``GymWrapper``, its intervention report read by
+    :func:`fdtorchrl.operators.env_reported.read_interventions`, ``"success"`` by TorchRL's default reader."""
+    from torchrl.envs import GymWrapper, default_info_dict_reader
+
+    from fdtorchrl.operators.env_reported import read_interventions
+
+    env = GymWrapper(PointGym.make(horizon, spans))
+    env.set_info_dict_reader(default_info_dict_reader([keys.SUCCESS], spec=[Categorical(2, shape=(1,), dtype=torch.bool)]))
+    return read_interventions(env)

@@ -62,7 +62,6 @@ a flag that is not a bool, an action of the wrong size, a NaN or inf, an action 
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -178,6 +177,17 @@ class InterventionReport(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         check_report(next_tensordict, self._action_spec(), flag_key=self.flag_key, action_key=self.action_key)
         return next_tensordict
+
+    def transform_observation_spec(self, observation_spec: TensorSpec) -> TensorSpec:
+        """Declares the report where the env's specs do not (TorchRL carries only declared keys from step to step)."""
+        action = self._action_spec()
+        if isinstance(observation_spec, Composite) and action is not None:
+            declared = set(observation_spec.keys(True, True))
+            if self.flag_key not in declared:
+                observation_spec[self.flag_key] = _flag_spec(tuple(observation_spec.shape))
+            if self.action_key not in declared:
+                observation_spec[self.action_key] = Unbounded(shape=action.shape, dtype=torch.float32, device=action.device)
+        return observation_spec
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         nxt = tensordict.get(keys.NEXT)
@@ -408,10 +418,6 @@ class EnvInterventionPolicy(TensorDictModuleBase):
     def generators(self) -> list[torch.Generator]:
         """The executor's generators, then the operator's."""
         return generators(self.executor, self.operator)
-
-    def env_transforms(self) -> Sequence[Transform]:
-        """What the training env needs appended (:meth:`EnvOperator.env_transforms`)."""
-        return self.operator.env_transforms()
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         n = td.batch_size[0]

@@ -1,0 +1,284 @@
+"""Interventions reported by the env (gym-hil's info keys): the mapping onto the library's keys, the chunk rules,
+bad reports, and a session whose operator is the env."""
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import torch
+from conftest import LinearFieldPolicy
+from tensordict import TensorDict
+from test_open_library import point_config
+from torchrl.envs import StepCounter, TransformedEnv
+from user_env import GoalOperator, PointEnv, TeleopPointEnv, point_gym_env
+
+from fdtorchrl import keys
+from fdtorchrl.collection import episodes, make_collector
+from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
+from fdtorchrl.data.corrections import session_corrections
+from fdtorchrl.envs.deployment import DeploymentEnv
+from fdtorchrl.experiment import ExperimentConfig
+from fdtorchrl.io import safe_torch_load
+from fdtorchrl.modules.noise_policy import StandardNormalNoise
+from fdtorchrl.operators.base import Gate
+from fdtorchrl.operators.env_reported import EnvInterventionPolicy, EnvOperator, InterventionInfoReader, InterventionReport, ScriptedTakeover, check_report
+from fdtorchrl.operators.gating import DisagreementGate, RandomStepGate
+from fdtorchrl.operators.intervention import InterventionPolicy
+from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
+from fdtorchrl.session import Session
+
+H = 4  # the test base's horizon
+BASE = LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2).freeze()
+
+
+class SpansGate(Gate):
+    """Takes over at each span's first step and hands back at its stop (``(start, stop)`` episode steps)."""
+
+    def __init__(self, *spans):
+        self.spans = spans
+
+    def __call__(self, td):
+        step = td.get(keys.STEP_COUNT).reshape(td.batch_size)
+        return torch.stack([step == a for a, _ in self.spans]).any(0)
+
+    def release(self, td):
+        step = td.get(keys.STEP_COUNT).reshape(td.batch_size)
+        return torch.stack([step == b for _, b in self.spans]).any(0)
+
+
+def collect(side, gate, *, episodes_n=1, execute_steps=H, takeover_steps=None, env_fn=PointEnv):
+    """``episodes_n`` episodes of the base (noise from seed 5) with ``GoalOperator`` under ``gate``: taken over by
+    the policy-side ``InterventionPolicy`` (``side="policy"``) or by a ``ScriptedTakeover`` in the env, read back
+    through the env's report (``side="env"``)."""
+    executor = ChunkExecutor(SteeredPolicy(BASE, StandardNormalNoise(BASE.noise_shape, generator=torch.Generator().manual_seed(5))), execute_steps=execute_steps)
+    if side == "policy":
+        policy, env, post = InterventionPolicy(executor, GoalOperator(), gate, takeover_steps=takeover_steps), DeploymentEnv(env_fn, BASE, seed=0), None
+    else:
+        op = EnvOperator.scripted(GoalOperator(), gate, takeover_steps=takeover_steps)
+        policy, env, post = EnvInterventionPolicy(executor, op), DeploymentEnv(env_fn, BASE, seed=0, transforms=op.env_transforms), op.report()
+    collector = make_collector(env, policy, postproc=post)
+    try:
+        return [ep for _, ep in zip(range(episodes_n), episodes(collector))]
+    finally:
+        collector.shutdown()
+
+
+def still():
+    return PointEnv(still=True)  # never succeeds: every episode is 30 steps
+
+
+def chunk_starts(chunks):
+    return chunks[keys.STEP].tolist()
+
+
+def assert_same_chunks(a, b):
+    ca, cb = correction_chunks(a, H), correction_chunks(b, H)
+    assert ca.batch_size == cb.batch_size
+    for k in (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.STEP, keys.EPISODE):
+        assert torch.equal(ca[k], cb[k]), k
+    aa, ab = autonomous_chunks(a, successful_only=False), autonomous_chunks(b, successful_only=False)
+    assert torch.equal(aa[keys.OBS], ab[keys.OBS]) and torch.equal(aa[keys.NOISE_TARGET], ab[keys.NOISE_TARGET])
+
+
+def one_episode(*spans, execute_steps=H):
+    """The env side's episode (PointEnv held still) with takeovers on ``spans``, checked equal to the policy side's."""
+    env_ep = collect("env", SpansGate(*spans), env_fn=still, execute_steps=execute_steps)[0]
+    policy_ep = collect("policy", SpansGate(*spans), env_fn=still, execute_steps=execute_steps)[0]
+    assert_same_chunks(env_ep, policy_ep)
+    return env_ep
+
+
+def intervened_steps(ep):
+    return ep[keys.INTERVENED].reshape(-1).nonzero().flatten().tolist()
+
+
+def autonomous_starts(ep):
+    """The steps the autonomous chunks of ``ep`` start on (each chunk's noise is its own draw: found by it)."""
+    noise = ep[keys.NOISE][0]
+    starts = ep[keys.CHUNK_START].reshape(-1).nonzero().flatten().tolist()
+    return [t for t in starts if any(torch.equal(noise[t], w) for w in autonomous_chunks(ep, successful_only=False)[keys.NOISE_TARGET])]
+
+
+# --- the mapping: the same corrections as the policy-side operator ---------------------------------------
+@pytest.mark.parametrize("gate", ["random", "disagreement"])
+def test_env_reported_interventions_give_the_policy_side_operators_correction_chunks(gate):
+    make = {"random": lambda: RandomStepGate(low=3, high=12, generator=torch.Generator().manual_seed(7)), "disagreement": lambda: DisagreementGate(threshold=0.8)}[gate]
+    env_eps = collect("env", make(), episodes_n=3, execute_steps=2, takeover_steps=6)
+    policy_eps = collect("policy", make(), episodes_n=3, execute_steps=2, takeover_steps=6)
+    assert sum(int(e[keys.INTERVENED].sum()) for e in env_eps) > 0
+    for e, p in zip(env_eps, policy_eps, strict=True):
+        for k in (keys.OBS, keys.ACTION, keys.PROPOSED_ACTION, keys.INTERVENED, keys.CHUNK_START, keys.NOISE):
+            assert torch.equal(e[k], p[k]), k
+        assert torch.equal(e[keys.EXPERT_ACTION][e[keys.INTERVENED].squeeze(-1)], p[keys.EXPERT_ACTION][p[keys.INTERVENED].squeeze(-1)])
+        assert_same_chunks(e, p)
+    assert sum(correction_chunks(e, H).batch_size[0] for e in env_eps) > 0
+
+
+def test_the_report_maps_each_step_onto_the_librarys_keys():
+    ep = one_episode((5, 11))
+    iv = ep[keys.INTERVENED].reshape(-1)
+    assert intervened_steps(ep) == list(range(5, 11))
+    executed, proposed = ep[keys.ACTION][0], ep[keys.PROPOSED_ACTION][0]
+    assert torch.equal(executed[~iv], proposed[~iv])  # the policy's own steps: executed what it asked for
+    assert torch.equal(executed[iv], GoalOperator().act(ep[keys.OBS][0][iv]))  # the person's: their action
+    assert torch.equal(ep[keys.EXPERT_ACTION][0], executed)
+    assert not torch.equal(executed[iv], proposed[iv])  # and the proposal is kept beside it
+    assert torch.equal(InterventionReport()(ep.clone())[keys.PROPOSED_ACTION], ep[keys.PROPOSED_ACTION])  # applied twice: no change
+
+
+# --- partial chunks: one test per rule -----------------------------------------------------------------
+def test_a_takeover_starting_mid_chunk_keeps_its_windows_and_drops_the_cut_chunk():
+    ep = one_episode((2, 10))  # the policy's chunks start at 0, 4, 8: the person takes over inside the first
+    assert chunk_starts(correction_chunks(ep, H)) == [2, 3, 4, 5, 6]  # every H-window of the 8 operator steps
+    assert chunk_starts(correction_chunks(ep, H, stride=4)) == [2, 6]  # from the takeover's first step, not the policy's boundary
+    assert autonomous_starts(ep)[0] == 10  # the policy's chunk at 0, cut at 2, is no autonomous chunk; it replans at the hand-back
+
+
+def test_a_takeover_ending_mid_chunk_keeps_whole_windows_and_the_policy_replans_at_the_hand_back():
+    ep = one_episode((4, 10))  # 6 operator steps
+    assert chunk_starts(correction_chunks(ep, H)) == [4, 5, 6]
+    assert chunk_starts(correction_chunks(ep, H, stride=4)) == [4]  # steps 8, 9: (6 - 4) % 4 = 2 left over, in no chunk
+    start = ep[keys.CHUNK_START].reshape(-1)
+    assert bool(start[10]) and not start[11:14].any() and bool(start[14])  # a new chunk at the hand-back, then every H
+    assert autonomous_starts(ep)[:2] == [0, 10]  # the chunk played out before the takeover counts
+
+
+def test_a_takeover_shorter_than_a_chunk_gives_no_correction_chunk():
+    ep = one_episode((5, 7))  # 2 operator steps, H = 4
+    assert intervened_steps(ep) == [5, 6]
+    assert correction_chunks(ep, H).batch_size[0] == 0  # inversion needs a whole chunk of H actions
+    assert autonomous_starts(ep)[:2] == [0, 7]  # the chunk it cut (from 4) is dropped too
+
+
+def test_autonomous_and_operator_steps_alternate_inside_one_episode():
+    ep = one_episode((3, 9), (12, 20), (24, 26), execute_steps=2)
+    assert intervened_steps(ep) == [*range(3, 9), *range(12, 20), 24, 25]
+    corr = correction_chunks(ep, H)
+    assert chunk_starts(corr) == [3, 4, 5, 12, 13, 14, 15, 16]  # each takeover cut on its own; the 2-step one gives none
+    iv = ep[keys.INTERVENED].reshape(-1)
+    assert all(iv[s : s + H].all() for s in chunk_starts(corr))  # no correction chunk spans a policy step
+    start = ep[keys.CHUNK_START].reshape(-1)
+    assert all(bool(start[t]) for t in (9, 20, 26))  # the policy replans at every hand-back
+    auto = autonomous_starts(ep)
+    assert auto and all(not iv[t : t + 2].any() for t in auto)  # no autonomous chunk holds an operator step
+
+
+# --- bad reports: one line each, raised in the step -------------------------------------------------------
+def reader_call(info, dim=2):
+    return InterventionInfoReader(dim)(info, TensorDict({}, []))
+
+
+def test_the_info_reader_reads_gym_hils_keys_and_refuses_malformed_ones():
+    out = reader_call({"is_intervention": True, "teleop_action": np.array([0.5, -0.5], dtype=np.float32)})
+    assert out["is_intervention"].tolist() == [True] and out["teleop_action"].tolist() == [0.5, -0.5]
+    quiet = reader_call({"teleop_action": "not read without the flag"})  # a reset's info: no report at all
+    assert quiet["is_intervention"].tolist() == [False] and quiet["teleop_action"].tolist() == [0.0, 0.0]
+    with pytest.raises(ValueError, match="info\\['is_intervention'\\] is True but info has no 'teleop_action'"):
+        reader_call({"is_intervention": True})
+    with pytest.raises(ValueError, match="has 3 values, expected 2"):
+        reader_call({"is_intervention": np.array([True]), "teleop_action": [0.1, 0.2, 0.3]})
+    with pytest.raises(ValueError, match="is 'yes', expected a bool"):
+        reader_call({"is_intervention": "yes", "teleop_action": [0.1, 0.2]})
+    reader = InterventionInfoReader(2, flag_key="human", action_key="action_intervention")  # LeRobot's name
+    assert reader({"human": True, "action_intervention": [1.0, 0.0]}, TensorDict({}, []))["action_intervention"].tolist() == [1.0, 0.0]
+
+
+@pytest.mark.parametrize(
+    "action, message",
+    [
+        ([float("nan"), 0.0], "expected finite"),
+        ([float("inf"), 0.0], "expected finite"),
+        ([1.5, 0.0], r"within the env's action spec \[-1, 1\]"),
+        ([0.1, 0.2, 0.3], "expected float actions of 2 values per env"),
+    ],
+)
+def test_a_bad_reported_action_is_one_line_raised_in_the_step(action, message):
+    env = TransformedEnv(TeleopPointEnv(still=True, spans=(), bad={1: (2, action)}), StepCounter())
+    env.append_transform(InterventionReport())
+    with pytest.raises(ValueError, match=message) as err:
+        env.rollout(10)
+    assert "\n" not in str(err.value)
+
+
+def test_a_flag_without_an_action_and_an_env_without_a_report_are_refused():
+    env = TransformedEnv(TeleopPointEnv(still=True, spans=((1, 3),)), StepCounter())
+    env.append_transform(InterventionReport())
+    td = env.rollout(4)
+    assert td["next", "is_intervention"].reshape(-1).tolist() == [False, True, True, False]
+    nxt = td[1]["next"].exclude("teleop_action")
+    with pytest.raises(ValueError, match="'is_intervention' True but no 'teleop_action'"):
+        check_report(nxt)
+    with pytest.raises(ValueError, match="reported no 'is_intervention'"):
+        check_report(nxt.exclude("is_intervention"))
+    with pytest.raises(ValueError, match="operator 'env' needs env to report \\['is_intervention', 'teleop_action'\\]"):
+        EnvOperator().check_env(PointEnv())
+    with pytest.raises(ValueError, match="operator='env' is the env's own person"):
+        ExperimentConfig(operator="env", operator_model={"noise": 0.1})
+
+
+def test_a_scripted_experts_bad_action_is_refused_before_the_step():
+    class Wrong(GoalOperator):
+        def act(self, obs):
+            return torch.zeros(obs.shape[0], 3)
+
+    env = TransformedEnv(PointEnv(), StepCounter())
+    env.append_transform(ScriptedTakeover(Wrong(), SpansGate((0, 2)), takeover_steps=None))
+    with pytest.raises(ValueError, match=r"Wrong.act returned \[1, 3\], expected a tensor of shape \[B, A\] = \[1, 2\]"):
+        env.rollout(3)
+
+
+# --- sessions whose operator is the env ------------------------------------------------------------------
+def env_config(tmp_path, **overrides):
+    return point_config(tmp_path, operator="env", eval_in_background=False, **overrides)
+
+
+@pytest.mark.slow
+def test_a_session_with_operator_env_learns_from_a_gym_envs_reported_interventions(tmp_path):
+    cfg = env_config(tmp_path)
+    metrics = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2), env_fn=point_gym_env).run()
+    t = metrics["totals"]
+    assert t["updates"] == 9 and t["intervened_steps"] > 0 and t["kept"] > 0  # learning steps ran on the person's corrections
+    weights = safe_torch_load(tmp_path / "run" / "noise_policy.pt")["state_dict"]
+    assert [v for k, v in weights.items() if k.startswith("mlp.") and k.endswith("weight")][-1].abs().sum() > 0
+    raw = session_corrections(tmp_path / "run")  # the raw corrections under buffers/, as for any operator
+    assert raw.batch_size[0] == t["corrections"] - t["rejected"] > 0
+    session = Session.open(tmp_path / "run", env_fn=point_gym_env, base=LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2))
+    assert session.reinvert()["kept"] == t["kept"]  # re-inverted later from what was recorded
+    session.close()
+
+
+@pytest.mark.slow
+def test_a_bad_report_mid_session_writes_nothing_of_its_episode(tmp_path):
+    env_fn = lambda: TeleopPointEnv(spans=((2, 10),), bad={2: (4, [float("nan"), 0.0])})  # noqa: E731  (the train env's 2nd episode)
+    with pytest.raises(ValueError, match="expected finite"):
+        Session.create(env_config(tmp_path), base=LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2), env_fn=env_fn).run()
+    state = safe_torch_load(tmp_path / "run" / "session.pt")
+    assert state["episode"] == 1
+    lines = (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()
+    assert [json.loads(ln)["episode"] for ln in lines] == [1]
+    assert session_corrections(tmp_path / "run").batch_size[0] == json.loads(lines[0])["totals"]["corrections"]
+
+
+def point_task(*, max_episode_steps=30, **_):
+    return PointEnv(horizon=max_episode_steps)
+
+
+@pytest.mark.slow
+def test_operator_env_scripted_drives_the_train_env_only(tmp_path):
+    """``operator="env_scripted"`` on a registered env: its scripted expert takes over in the training episodes
+    (through the env's report: the config names no policy-side operator) and never in the evaluations."""
+    from fdtorchrl.envs.tasks import ENVS
+
+    ENVS.register("point-v0", point_task, expert=GoalOperator)
+    try:
+        cfg = dataclasses.replace(env_config(tmp_path), task="point-v0", operator="env_scripted", gate="random", random_takeover=(2, 6))
+        session = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2))
+        assert isinstance(session.behaviour, EnvInterventionPolicy)
+        eval_env = session.env_fn()  # what the evaluations build: no scripted person in it
+        assert "is_intervention" not in eval_env.observation_spec.keys()
+        eval_env.close()
+        metrics = session.run()
+    finally:
+        ENVS.unregister("point-v0")
+    t = metrics["totals"]
+    assert t["intervened_episodes"] == 3 and t["updates"] == 9 and t["kept"] > 0
