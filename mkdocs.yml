@@ -70,6 +70,7 @@ nav:
       - Your own base and env: how-to/own-base-and-env.md
       - LeRobot policies: how-to/lerobot.md
       - The operator console: how-to/console.md
+      - Interventions reported by the env (gym-hil): how-to/env-interventions.md
       - Cameras and multi-modal observations: how-to/observations.md
       - A generalist base: how-to/generalist.md
       - Scale out (workers, Ray): how-to/scale-out.md

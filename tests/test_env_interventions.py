@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import LinearFieldPolicy
+from docs_blocks import doc_block
 from tensordict import TensorDict
 from test_open_library import point_config
 from torchrl.envs import StepCounter, TransformedEnv
@@ -282,3 +283,14 @@ def test_operator_env_scripted_drives_the_train_env_only(tmp_path):
         ENVS.unregister("point-v0")
     t = metrics["totals"]
     assert t["intervened_episodes"] == 3 and t["updates"] == 9 and t["kept"] > 0
+
+
+@pytest.mark.slow
+def test_the_how_to_recipe_runs_as_written(tmp_path, monkeypatch):
+    block = doc_block("how-to/env-interventions.md", "env-recipe")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {"__name__": "__main__"}  # as a script runs it
+    exec(compile(block, "docs/how-to/env-interventions.md", "exec"), scope)  # noqa: S102  (our own docs)
+    t = scope["metrics"]["totals"]
+    assert scope["metrics"]["settings"]["operator"] == "env"
+    assert t["intervened_steps"] > 0 and t["corrections"] > 0 and t["updates"] == 10  # the env's person corrected; 2 x 5 steps
