@@ -294,3 +294,44 @@ def test_the_how_to_recipe_runs_as_written(tmp_path, monkeypatch):
     t = scope["metrics"]["totals"]
     assert scope["metrics"]["settings"]["operator"] == "env"
     assert t["intervened_steps"] > 0 and t["corrections"] > 0 and t["updates"] == 10  # the env's person corrected; 2 x 5 steps
+
+
+def test_the_command_line_chooses_the_env_as_operator():
+    from fdtorchrl.cli import apply_overrides
+
+    assert apply_overrides(ExperimentConfig(), ["--operator", "env"]).operator == "env"
+    assert apply_overrides(ExperimentConfig(), ["--operator", "env_scripted", "--gate", "random"]).operator == "env_scripted"
+
+
+def still_point_task(*, max_episode_steps=30, **_):
+    return PointEnv(horizon=max_episode_steps, still=True)
+
+
+@pytest.mark.slow
+def test_a_killed_env_scripted_session_resumes_to_the_same_corrections(tmp_path):
+    """The scripted person's gate draws are checkpointed with the session (the operator's generators): a session
+    killed after its 3rd episode's data resumes to the takeover steps of one never killed (the env held still,
+    so the initial states are the same whatever its own generator does)."""
+    from fdtorchrl.envs.tasks import ENVS
+    from tiny import crash_on_update
+
+    def cfg(name):
+        settings = env_config(tmp_path, episodes=4, eval_every=2, run_dir=str(tmp_path / name))
+        return dataclasses.replace(settings, task="still-point-v0", operator="env_scripted", gate="random", random_takeover=(2, 12))
+
+    base = lambda: LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2)  # noqa: E731
+    ENVS.register("still-point-v0", still_point_task, expert=GoalOperator)
+    try:
+        whole = Session.create(cfg("whole"), base=base()).run()
+        killed = Session.create(cfg("killed"), base=base())
+        crash_on_update(killed, 3)
+        with pytest.raises(KeyboardInterrupt):
+            killed.run()
+        resumed = Session.open(tmp_path / "killed", base=base()).run()
+    finally:
+        ENVS.unregister("still-point-v0")
+    assert resumed["totals"] == whole["totals"]
+    a, b = session_corrections(tmp_path / "whole"), session_corrections(tmp_path / "killed")
+    assert torch.equal(a[keys.STEP], b[keys.STEP]) and torch.equal(a[keys.EPISODE], b[keys.EPISODE])
+    firsts = [int(a[keys.STEP][a[keys.EPISODE] == e].min()) for e in a[keys.EPISODE].unique()]
+    assert len(set(firsts)) > 1  # the takeover step was drawn anew in each episode
