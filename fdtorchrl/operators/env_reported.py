@@ -39,13 +39,15 @@ The mapping, per step ``t`` (the env's report of step ``t`` is in ``("next", fla
 
 Everything downstream is the library's, unchanged: :func:`~fdtorchrl.data.chunks.correction_chunks`
 cuts the operator's steps into correction chunks, inversion, the buffers, the raw corrections under
-``buffers/`` (so :meth:`~fdtorchrl.session.Session.reinvert` re-inverts them later), export and the console.
+``buffers/`` (so :meth:`~fdtorchrl.session.Session.reinvert` re-inverts them later), export and the totals.
 So the chunk rules are those of a policy-side takeover (``docs/how-to/env-interventions.md`` has the
 worked cases). A correction chunk is ``H`` (the base's horizon) consecutive operator steps of one episode,
 starting on an operator step: the first starts on the takeover's first step, and each next one is the first
 full window at least ``chunk_stride`` steps (FlowDAgger's setting, default 1: every window) after the last.
 A takeover of ``L >= H`` steps gives ``1 + (L - H) // chunk_stride`` chunks (with the default, ``L - H + 1``,
-overlapping, every operator step in one); its last ``(L - H) % chunk_stride`` steps are in none. The chunks
+overlapping, every operator step in one); its last ``(L - H) % chunk_stride`` steps are in none. (A takeover
+that follows the episode's previous one by fewer than ``chunk_stride`` steps from that one's last chunk start
+starts its first chunk that many steps later: the stride counts within the episode.) The chunks
 follow the takeover, not the policy's chunk boundaries: a takeover that starts or ends inside one of the
 policy's executed chunks keeps all its windows, the policy's chunk it cut short is no autonomous chunk (it
 was not played out), and the policy starts a new chunk at the hand-back. A takeover shorter than ``H`` gives
