@@ -335,3 +335,55 @@ def test_a_killed_env_scripted_session_resumes_to_the_same_corrections(tmp_path)
     assert torch.equal(a[keys.STEP], b[keys.STEP]) and torch.equal(a[keys.EPISODE], b[keys.EPISODE])
     firsts = [int(a[keys.STEP][a[keys.EPISODE] == e].min()) for e in a[keys.EPISODE].unique()]
     assert len(set(firsts)) > 1  # the takeover step was drawn anew in each episode
+
+
+def test_gym_hils_own_intervention_wrapper_is_read_as_its_report():
+    """gym-hil's ``InputsControlWrapper.step`` (its keyboard and gamepad wrapper) with a stand-in controller
+    instead of a device: what it reports is read by ``read_interventions`` and mapped onto the library's keys."""
+    pytest.importorskip("gym_hil")
+    import gymnasium as gym
+    from gym_hil.wrappers.hil_wrappers import InputsControlWrapper
+    from torchrl.envs import GymWrapper
+
+    from fdtorchrl.operators.env_reported import read_interventions
+
+    class Cube(gym.Env):
+        observation_space = gym.spaces.Box(-10.0, 10.0, (3,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            self.x = np.zeros(3, np.float32)
+            return self.x.copy(), {}
+
+        def step(self, action):
+            self.x += 0.1 * np.asarray(action, np.float32)
+            return self.x.copy(), 0.0, False, False, {}
+
+    class Controller:  # the person: holds the button on steps 2-4, pushing +x
+        t = 0
+
+        def update(self):
+            self.t += 1
+
+        def should_intervene(self):
+            return 3 <= self.t <= 5
+
+        def get_deltas(self):
+            return 1.0, 0.0, 0.0
+
+        def get_episode_end_status(self):
+            return None
+
+        def reset(self):
+            self.t = 0
+
+    hil = InputsControlWrapper.__new__(InputsControlWrapper)  # its __init__ starts a real keyboard listener
+    gym.Wrapper.__init__(hil, Cube())
+    hil.controller, hil.auto_reset, hil.use_gripper = Controller(), False, False
+    env = TransformedEnv(read_interventions(GymWrapper(hil)), StepCounter())
+    env.append_transform(InterventionReport())
+    policy = lambda td: td.set(keys.ACTION, torch.full((3,), -0.5))  # noqa: E731  the policy pushes -x
+    ep = InterventionReport()(env.rollout(7, policy))
+    assert ep[keys.INTERVENED].reshape(-1).tolist() == [False, False, True, True, True, False, False]
+    assert ep[keys.ACTION][2:5].tolist() == [[1.0, 0.0, 0.0]] * 3 and ep[keys.ACTION][5].tolist() == [-0.5] * 3
+    assert ep[keys.PROPOSED_ACTION].tolist() == [[-0.5] * 3] * 7
