@@ -185,8 +185,10 @@ class Session:
             env_fn: returns one unbatched TorchRL env (a callable or an ``EnvCreator``; picklable
                 for the ``"process"`` and ``"ray"`` backends). Default: the task's env.
             operator: who corrects (default: the one ``cfg.operator`` names); an
-                :class:`~fdtorchrl.operators.base.Operator` under ``cfg.gate``, or one that is
-                also a :class:`~fdtorchrl.operators.base.Gate`.
+                :class:`~fdtorchrl.operators.base.Operator` under ``cfg.gate``, one that is
+                also a :class:`~fdtorchrl.operators.base.Gate`, or an
+                :class:`~fdtorchrl.operators.env_reported.EnvOperator` (the env reports its interventions:
+                its specs must declare the report, checked here).
         """
         if isinstance(base, (str, Path)):
             cfg, base = dataclasses.replace(cfg, base_path=str(base)), None
