@@ -387,3 +387,23 @@ def test_gym_hils_own_intervention_wrapper_is_read_as_its_report():
     assert ep[keys.INTERVENED].reshape(-1).tolist() == [False, False, True, True, True, False, False]
     assert ep[keys.ACTION][2:5].tolist() == [[1.0, 0.0, 0.0]] * 3 and ep[keys.ACTION][5].tolist() == [-0.5] * 3
     assert ep[keys.PROPOSED_ACTION].tolist() == [[-0.5] * 3] * 7
+
+
+@pytest.mark.slow
+def test_on_metaworld_env_scripted_runs_the_scripted_operators_session(tmp_path):
+    """The same session twice on MetaWorld: the scripted expert as the policy-side operator (``operator="scripted"``)
+    and as a person inside the env (``operator="env_scripted"``), same gate draws and seeds: the same corrections,
+    the same learning, the same evaluations."""
+    pytest.importorskip("metaworld")
+    from tiny import tiny_config
+
+    runs = {}
+    for operator in ("scripted", "env_scripted"):
+        cfg = tiny_config(tmp_path, operator=operator, run_dir=str(tmp_path / operator), eval_in_background=False, logger="")
+        runs[operator] = Session.create(cfg).run()
+    policy_side, env_side = runs["scripted"], runs["env_scripted"]
+    assert env_side["totals"] == policy_side["totals"] and env_side["totals"]["kept"] > 0 and env_side["totals"]["updates"] > 0
+    assert [e["success_rate"] for e in env_side["evaluations"]] == [e["success_rate"] for e in policy_side["evaluations"]]
+    a, b = session_corrections(tmp_path / "scripted"), session_corrections(tmp_path / "env_scripted")
+    for k in (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP):
+        assert torch.equal(a[k], b[k]), k
