@@ -227,6 +227,15 @@ def test_a_scripted_experts_bad_action_is_refused_before_the_step():
     with pytest.raises(ValueError, match=r"Wrong.act returned \[1, 3\], expected a tensor of shape \[B, A\] = \[1, 2\]"):
         env.rollout(3)
 
+    class TooFar(GoalOperator):
+        def act(self, obs):
+            return torch.full((obs.shape[0], 2), 1.5)
+
+    env = TransformedEnv(PointEnv(), StepCounter())
+    env.append_transform(ScriptedTakeover(TooFar(), SpansGate((0, 2)), takeover_steps=None))
+    with pytest.raises(ValueError, match=r"TooFar.act returned \[1.5, 1.5\] for env 0, expected finite and within the env's action spec \[-1, 1\]"):
+        env.rollout(3)
+
 
 # --- sessions whose operator is the env ------------------------------------------------------------------
 def env_config(tmp_path, **overrides):

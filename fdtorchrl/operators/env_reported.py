@@ -224,15 +224,22 @@ def check_report(next_td: TensorDictBase, action_spec=None, *, flag_key: str = F
         found = f"{action.dtype} of shape {list(action.shape)}" if isinstance(action, torch.Tensor) else type(action).__name__
         raise ValueError(f"the env's {action_key!r} is {found}, expected float actions of {dim} values per env")
     act = action.reshape(n, dim)
-    bad = on & ~torch.isfinite(act).all(-1)
-    what = "finite"
-    if isinstance(action_spec, Bounded):
-        low, high = action_spec.low.reshape(-1, dim)[0], action_spec.high.reshape(-1, dim)[0]
-        bad |= on & ((act < low) | (act > high)).any(-1)
-        what = f"finite and within the env's action spec [{low.min().item():g}, {high.max().item():g}]"
+    bad, what = outside_spec(act, action_spec)
+    bad &= on
     if bad.any():
         b = int(bad.nonzero()[0, 0])
         raise ValueError(f"the env's {action_key!r} for env {b} is {act[b].tolist()}, expected {what}")
+
+
+def outside_spec(actions: torch.Tensor, action_spec=None) -> tuple[torch.Tensor, str]:
+    """``(bad [B], what is expected)`` for actions ``[B, A]``: not finite, or outside ``action_spec`` where it is
+    :class:`~torchrl.data.Bounded` (any other spec, or ``None``: finiteness only)."""
+    bad = ~torch.isfinite(actions).all(-1)
+    if not isinstance(action_spec, Bounded):
+        return bad, "finite"
+    dim = actions.shape[-1]
+    low, high = action_spec.low.reshape(-1, dim)[0].to(actions), action_spec.high.reshape(-1, dim)[0].to(actions)
+    return bad | ((actions < low) | (actions > high)).any(-1), f"finite and within the env's action spec [{low.min().item():g}, {high.max().item():g}]"
 
 
 class ScriptedTakeover(Transform):
@@ -254,7 +261,8 @@ class ScriptedTakeover(Transform):
     Keyword Args:
         takeover_steps: steps the expert keeps control (``None``: until the gate's release or the episode's end).
         flag_key, action_key: the report's keys (defaults: gym-hil's).
-        action_bound: the expert's actions must lie in ``[-action_bound, action_bound]`` (``None``: no check).
+        action_bound: the expert's actions must lie in ``[-action_bound, action_bound]`` (``None``: inside the env's
+            action spec where it is :class:`~torchrl.data.Bounded`, as gym-hil's gripper range may differ from the arm's).
 
     Examples:
         >>> from torchrl.envs import StepCounter, TransformedEnv
@@ -263,7 +271,7 @@ class ScriptedTakeover(Transform):
         >>> env.append_transform(ScriptedTakeover(my_expert, RandomStepGate(low=5, high=10), takeover_steps=8))  # doctest: +SKIP
     """
 
-    def __init__(self, expert: Operator, gate: Gate, *, takeover_steps: int | None, flag_key: str = FLAG_KEY, action_key: str = ACTION_KEY, action_bound: float | None = 1.0):
+    def __init__(self, expert: Operator, gate: Gate, *, takeover_steps: int | None, flag_key: str = FLAG_KEY, action_key: str = ACTION_KEY, action_bound: float | None = None):
         super().__init__(in_keys=[], out_keys=[])
         if takeover_steps is not None and takeover_steps < 1:
             raise ValueError(f"takeover_steps must be >= 1 or None, got {takeover_steps}")
@@ -293,7 +301,12 @@ class ScriptedTakeover(Transform):
                 self.gate.reset(started)
         proposed = flat.get(keys.ACTION)
         expert = self.expert.act(operator_view(flat))
-        check_operator_actions(type(self.expert).__name__, expert, proposed, self.action_bound)
+        name = type(self.expert).__name__
+        check_operator_actions(name, expert, proposed, self.action_bound)
+        bad, what = outside_spec(expert, self._parent_action() if self.action_bound is None else None)
+        if bad.any():
+            b = int(bad.nonzero()[0, 0])
+            raise ValueError(f"{name}.act returned {expert[b].tolist()} for env {b}, expected {what}")
         expert = expert.to(proposed)
         view = TensorDict({keys.OBS: flat.get(keys.OBS), keys.STEP_COUNT: step.reshape(n, 1), keys.PROPOSED_ACTION: proposed, keys.EXPERT_ACTION: expert}, [n])
         if self._at is not None:
