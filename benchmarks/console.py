@@ -46,7 +46,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 
-from _common import RESULTS, machine, quiet, write
+from harness import RESULTS, machine, quiet, write
 
 CELLS = RESULTS / "console_cells"
 ROOT = Path(__file__).resolve().parents[1]

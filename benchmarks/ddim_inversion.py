@@ -1,4 +1,4 @@
-"""DDIM inversion on MetaWorld and robosuite Lift: per-step solvers against the one-step-lag inverse (issues 5 and 16).
+"""DDIM inversion on MetaWorld and robosuite Lift: per-step solvers against the one-step-lag inverse.
 
     python benchmarks/ddim_inversion.py                  # assembly, hammer, dial-turn, Lift (~8 min on 2 busy cores)
 
@@ -16,15 +16,12 @@ Jacobians per chunk. Writes benchmarks/results/ddim_inversion.{md,json}.
 """
 from __future__ import annotations
 
-import argparse
 import time
 
 import torch
 
-from _common import expert_chunk_set, quiet, task_base, write
+import harness
 from fdtorchrl.inversion.solvers import anderson, euler_reverse, fixed_point, newton
-from fdtorchrl.policies.diffusion import DDIMPolicy
-from fdtorchrl.pretrain import load_or_pretrain
 
 METHODS = {
     "one-step-lag inverse (DDIMInverseScheduler form)": lambda p, c, a: euler_reverse(p, c, a),
@@ -38,52 +35,29 @@ METHODS = {
     "Newton tol 1e-5, typical target (‖w‖²/d ≤ 3)": lambda p, c, a: newton(p, c, a, tol=1e-5, max_noise_sq_norm=3.0),
 }
 WHOLE_SAMPLER = ("Newton tol 1e-5, stalled chunks LM-refined (20)", "Newton tol 1e-5, typical target (‖w‖²/d ≤ 3)")  # rows that also solve on the whole sampler
-BAR = 5.0  # issue 16: the best per-step solver's action MSE at least 5x below the one-step-lag inverse's
+BAR = 5.0  # the bar: the best per-step solver's action MSE at least 5x below the one-step-lag inverse's
 
 
 def _fraction(mask) -> float | None:
     return None if mask is None else mask.double().mean().item()
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--tasks", nargs="+", default=["assembly-v3", "hammer-v3", "dial-turn-v3", "Lift"])
-    p.add_argument("--chunks", type=int, default=256)
-    p.add_argument("--seed", type=int, default=123)
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    payload, summary, lines = {}, {}, []
-    for task in args.tasks:
-        base = load_or_pretrain(task_base(task), progress=False, family=DDIMPolicy)
-        obs, actions = expert_chunk_set(task, base.noise_shape[0], chunks=args.chunks, seed=args.seed)
-        with torch.no_grad():
-            cond = base.encode(obs)
-            rows = {}
-            for name, fn in METHODS.items():
-                t0 = time.perf_counter()
-                res = fn(base, cond, actions)
-                ms = (time.perf_counter() - t0) * 1e3 / obs.shape[0]
-                mse = (base.sample_from_cond(cond, res.noise) - actions).pow(2).mean().item()
-                sq = res.noise.flatten(1).pow(2).mean(1)
-                rows[name] = {
-                    "action_mse": mse, "nfe_per_chunk": res.mean_nfe, "ms_per_chunk": ms, "noise_sq_norm_mean": sq.mean().item(),
-                    "max_contraction": res.contraction.nan_to_num(0).max().item(), "noise_sq_norm_median": sq.median().item(),
-                    "jacobian_evals_per_chunk": None if res.jacobian_evals is None else res.jacobian_evals.double().mean().item(),
-                    "converged_fraction": _fraction(res.converged), "atypical_fraction": _fraction(res.atypical),
-                    "converged_atypical_fraction": None if res.atypical is None else _fraction(res.converged & res.atypical),
-                }
-        lag = rows[next(iter(METHODS))]["action_mse"]
-        best = min(rows, key=lambda k: rows[k]["action_mse"])
-        best_step = min((k for k in list(rows)[1:] if k not in WHOLE_SAMPLER), key=lambda k: rows[k]["action_mse"])
-        summary[task] = {
-            "one_step_lag_mse": lag, "best": best, "best_mse": rows[best]["action_mse"], "ratio": lag / rows[best]["action_mse"], "meets_bar": lag / rows[best]["action_mse"] >= BAR,
-            "best_per_step_only": best_step, "best_per_step_only_ratio": lag / rows[best_step]["action_mse"],
-        }
-        payload[task] = rows
-        fmt = lambda v, spec: "—" if v is None else format(v, spec)  # noqa: E731
+def summary(rows: dict) -> dict:
+    """The one-step-lag inverse's MSE, the best inverter and the best per-step-only one, with their ratios."""
+    lag = rows[next(iter(METHODS))]["action_mse"]
+    best = min(rows, key=lambda k: rows[k]["action_mse"])
+    step = min((k for k in list(rows)[1:] if k not in WHOLE_SAMPLER), key=lambda k: rows[k]["action_mse"])
+    return {"one_step_lag_mse": lag, "best": best, "best_mse": rows[best]["action_mse"], "ratio": lag / rows[best]["action_mse"], "meets_bar": lag / rows[best]["action_mse"] >= BAR,
+            "best_per_step_only": step, "best_per_step_only_ratio": lag / rows[step]["action_mse"]}
+
+
+def table(d: dict) -> str:
+    fmt = lambda v, spec: "—" if v is None else format(v, spec)  # noqa: E731
+    lines = []
+    for task, rows in d["tasks"].items():
+        b, lag = d["bases"][task], summary(rows)["one_step_lag_mse"]
         lines += [
-            f"### `{task}`: {obs.shape[0]} scripted-expert chunks, DDIM base from {task_base(task).num_demos} demos (H={base.noise_shape[0]}, A={base.noise_shape[1]}, K={base.num_steps})",
+            f"### `{task}`: {d['args']['chunks']} scripted-expert chunks, DDIM base from {b['demos']} demos (H={b['H']}, A={b['A']}, K={b['K']})",
             "",
             "| inverter | action MSE | one-step-lag MSE ÷ this | velocity evals / chunk | Jacobians / chunk | ms / chunk (batched) | mean ‖w‖²/d | median ‖w‖²/d | max contraction | converged | atypical (of which converged) |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
@@ -102,7 +76,7 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|",
         *[
             f"| `{t}` | {s['one_step_lag_mse']:.2e} | {s['best']} | {s['best_mse']:.2e} | {s['ratio']:.3g}x | {'yes' if s['meets_bar'] else 'no'} | {s['best_per_step_only']} | {s['best_per_step_only_ratio']:.3g}x |"
-            for t, s in summary.items()
+            for t, s in ((t, summary(rows)) for t, rows in d["tasks"].items())
         ],
         "",
         "Velocity evals count every forward pass (one inside each Jacobian); a Jacobian is one `[H·A, H·A]` reverse-mode",
@@ -111,7 +85,40 @@ def main() -> None:
         "`atypical`: the solve's ‖w‖²/d exceeded 3 and the target is the best typical one instead; in parentheses, those whose",
         "per-step solve had converged (the chunk inverts, but only from noise the base never sees).",
     ]
-    write("ddim_inversion", {"args": vars(args), "tasks": payload, "summary": summary}, "\n".join(lines))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    from fdtorchrl.policies.diffusion import DDIMPolicy
+    from fdtorchrl.pretrain import load_or_pretrain
+
+    p = harness.parser(__doc__, "ddim-inversion")
+    p.add_argument("--tasks", nargs="+", default=["assembly-v3", "hammer-v3", "dial-turn-v3", "Lift"])
+    p.add_argument("--chunks", type=int, default=256)
+    p.add_argument("--seed", type=int, default=123)
+    args = harness.parse(p, smoke={"tasks": ["assembly-v3"], "chunks": 8})
+    tasks, bases = {}, {}
+    for task in args.tasks:
+        base_cfg = harness.smoke_base(harness.task_base(task)) if args.smoke else harness.task_base(task)
+        base = load_or_pretrain(base_cfg, progress=False, family=DDIMPolicy, cache_dir="runs/smoke/cache" if args.smoke else None)
+        obs, actions = harness.expert_chunk_set(task, base.noise_shape[0], chunks=args.chunks, seed=args.seed, demos=1 if args.smoke else 8)
+        bases[task] = {"demos": base_cfg.num_demos, "H": base.noise_shape[0], "A": base.noise_shape[1], "K": base.num_steps}
+        rows = tasks[task] = {}
+        with torch.no_grad():
+            cond = base.encode(obs)
+            for name, fn in METHODS.items():
+                t0 = time.perf_counter()
+                res = fn(base, cond, actions)
+                ms = (time.perf_counter() - t0) * 1e3 / obs.shape[0]
+                sq = res.noise.flatten(1).pow(2).mean(1)
+                rows[name] = {
+                    "action_mse": (base.sample_from_cond(cond, res.noise) - actions).pow(2).mean().item(), "nfe_per_chunk": res.mean_nfe, "ms_per_chunk": ms,
+                    "noise_sq_norm_mean": sq.mean().item(), "max_contraction": res.contraction.nan_to_num(0).max().item(), "noise_sq_norm_median": sq.median().item(),
+                    "jacobian_evals_per_chunk": None if res.jacobian_evals is None else res.jacobian_evals.double().mean().item(),
+                    "converged_fraction": _fraction(res.converged), "atypical_fraction": _fraction(res.atypical),
+                    "converged_atypical_fraction": None if res.atypical is None else _fraction(res.converged & res.atypical),
+                }
+    harness.write("ddim_inversion", {"args": vars(args), "tasks": tasks, "summary": {t: summary(r) for t, r in tasks.items()}, "bases": bases})
 
 
 if __name__ == "__main__":

@@ -9,13 +9,12 @@ chunk for the whole batch).
 """
 from __future__ import annotations
 
-import argparse
 import time
 
 import numpy as np
 import torch
 
-from _common import quiet, write
+import harness
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.metaworld import MetaWorldTask
 from fdtorchrl.evaluation import Evaluation
@@ -35,28 +34,33 @@ def raw_steps_per_second(task: str, steps: int) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def table(d: dict) -> str:
+    a, raw, ev = d["args"], d["raw_steps_per_s"], d["eval_steps_per_s"]
+    return "\n".join([
+        f"`{a['task']}`: {a['envs']} evaluation episodes of up to {a['steps']} steps, default base, 4 actions per chunk.",
+        "",
+        "| what | env steps / s | ratio to raw |",
+        "|---|---|---|",
+        f"| raw MetaWorld step (1 env, no TorchRL, no policy) | {raw:.0f} | 1.00 |",
+        f"| `evaluate` (batched TorchRL env + policy) | {ev:.0f} | {ev / raw:.2f} |",
+    ])
+
+
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "eval-throughput")
     p.add_argument("--task", default="assembly-v3")
     p.add_argument("--envs", type=int, default=25)
     p.add_argument("--steps", type=int, default=300)
-    args = p.parse_args()
-    quiet()
-    base = load_or_pretrain(PretrainConfig(task=args.task), progress=False)
+    args = harness.parse(p, smoke={"envs": 2, "steps": 20})
+    base_cfg = PretrainConfig(task=args.task)
+    base = load_or_pretrain(harness.smoke_base(base_cfg) if args.smoke else base_cfg, progress=False, cache_dir="runs/smoke/cache" if args.smoke else None)
     evaluation = Evaluation(TaskEnv(args.task, max_episode_steps=args.steps), base, episodes=args.envs, seed=10_000, execute_steps=4, max_steps=args.steps)
     policy = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0)))
     evaluation.run(policy)  # warm-up
     raw = raw_steps_per_second(args.task, 3000)
     res = evaluation.run(policy)
-    lines = [
-        f"`{args.task}`: {args.envs} evaluation episodes of up to {args.steps} steps, default base, 4 actions per chunk.",
-        "",
-        "| what | env steps / s | ratio to raw |",
-        "|---|---|---|",
-        f"| raw MetaWorld step (1 env, no TorchRL, no policy) | {raw:.0f} | 1.00 |",
-        f"| `evaluate` (batched TorchRL env + policy) | {res.steps_per_second:.0f} | {res.steps_per_second / raw:.2f} |",
-    ]
-    write(f"eval_throughput_{args.task}", {"args": vars(args), "raw_steps_per_s": raw, "eval_steps_per_s": res.steps_per_second, "eval_env_steps": res.env_steps}, "\n".join(lines))
+    args_out = {k: v for k, v in vars(args).items() if k not in ("runs", "smoke")}
+    harness.write(f"eval_throughput_{args.task}", {"args": args_out, "raw_steps_per_s": raw, "eval_steps_per_s": res.steps_per_second, "eval_env_steps": res.env_steps})
 
 
 if __name__ == "__main__":

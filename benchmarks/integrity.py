@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import quiet, write  # noqa: E402
+from harness import quiet, write  # noqa: E402
 from fdtorchrl.testing import PayloadMarker, plant_pickle  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -17,14 +17,13 @@ benchmarks/results/inversion_methods.{md,json}.
 """
 from __future__ import annotations
 
-import argparse
 import statistics
 import time
 from typing import Callable
 
 import torch
 
-from _common import expert_chunk_set, quiet, task_base, write
+import harness
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.inversion.solvers import INVERTERS, anderson, euler_reverse, fixed_point, optimize, trajectory_fixed_point
@@ -35,7 +34,6 @@ from fdtorchrl.operators.scripted import MetaWorldExpert
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.deployment import DeploymentEnv
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
-from fdtorchrl.pretrain import load_or_pretrain
 
 TOLERANCES = (3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7)
 
@@ -91,33 +89,16 @@ def correction_set(task, base, *, episodes: int, seed: int):
     return correction_chunks(rollout, base.noise_shape[0])
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--tasks", nargs="+", default=["assembly-v3", "hammer-v3", "dial-turn-v3"])
-    p.add_argument("--chunks", type=int, default=256)
-    p.add_argument("--repeats", type=int, default=5)
-    p.add_argument("--singles", type=int, default=32)
-    p.add_argument("--correction-episodes", type=int, default=16)
-    p.add_argument("--seed", type=int, default=123)
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    out, lines = {}, []
-    for task in args.tasks:
-        base = load_or_pretrain(task_base(task), progress=False)
-        obs, actions = expert_chunk_set(task, base.noise_shape[0], chunks=args.chunks, seed=args.seed)
-        with torch.no_grad():
-            cond = base.encode(obs)
-        kw = {"repeats": args.repeats, "singles": args.singles}
-        rows = {name: measure(fn, base, cond, actions, **kw) for name, fn in methods().items()}
-        sweep = {tol: measure(lambda p_, c, a, tol=tol: anderson(p_, c, a, tol=tol, num_iters=20), base, cond, actions, repeats=1, singles=1) for tol in TOLERANCES}
-        for ref in ("fixed_point_M5", "fixed_point_M10"):
-            ok = [tol for tol in TOLERANCES if sweep[tol]["action_mse"] <= rows[ref]["action_mse"]]
-            tol = max(ok) if ok else min(TOLERANCES)
-            rows[f"anderson_tol{tol:.0e} (~{ref[-3:]})"] = measure(lambda p_, c, a, tol=tol: anderson(p_, c, a, tol=tol, num_iters=20), base, cond, actions, **kw)
-        ref = rows["fixed_point_M5"]
+HEADER = ("Same chunks for every method, torch on 1 thread; wall time is the median over repeats (batched: per chunk of the whole set; single: one chunk at a time). "
+          "Velocity evals count forward passes; Adam and MAP spend as many backward passes again.\n")
+
+
+def table(d: dict) -> str:
+    lines = []
+    for task, t in d["tasks"].items():
+        rows, b, ref = t["expert_chunks"], d["bases"][task], t["expert_chunks"]["fixed_point_M5"]
         lines += [
-            f"### `{task}`: {obs.shape[0]} scripted-expert chunks (H={base.noise_shape[0]}, A={base.noise_shape[1]}, K={base.num_steps}), base from {task_base(task).num_demos} demos",
+            f"### `{task}`: {d['args']['chunks']} scripted-expert chunks (H={b['H']}, A={b['A']}, K={b['K']}), base from {b['demos']} demos",
             "",
             "| method | action MSE | ÷ FP M5 | velocity evals / chunk | ÷ FP M5 | ms / chunk batched | ÷ FP M5 | ms / chunk single | ÷ FP M5 | mean ‖w‖²/d (p90) | converged | max contraction |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
@@ -128,34 +109,59 @@ def main() -> None:
                 f"{r['ms_per_chunk_batched']:.3f} | {r['ms_per_chunk_batched'] / ref['ms_per_chunk_batched']:.2f} | {r['ms_per_chunk_single']:.2f} | {r['ms_per_chunk_single'] / ref['ms_per_chunk_single']:.2f} | "
                 f"{r['noise_sq_norm_mean']:.2f} ({r['noise_sq_norm_p90']:.2f}) | {r['converged']:.2f} | {r['max_contraction']:.2f} |"
             )
-        fast = [k for k in rows if k.startswith("anderson") and k.endswith("M10)")][0]
-        m10 = rows["fixed_point_M10"]
+        fast, m10, tfp, adam = next(k for k in rows if k.startswith("anderson") and k.endswith("M10)")), rows["fixed_point_M10"], rows["trajectory_fp_k5"], rows["adam_20_lr1e-2"]
+        f = rows[fast]
         lines += [
             "",
-            f"FP M5 MSE is **{rows['euler_reverse']['action_mse'] / ref['action_mse']:.3g}x** below Euler reverse and **{rows['trajectory_fp_k5']['action_mse'] / ref['action_mse']:.3g}x** below trajectory FP k=5; "
-            f"per chunk (batched / single) it takes {ref['ms_per_chunk_batched'] / rows['trajectory_fp_k5']['ms_per_chunk_batched']:.2f}x / {ref['ms_per_chunk_single'] / rows['trajectory_fp_k5']['ms_per_chunk_single']:.2f}x the time of trajectory FP k=5 "
-            f"and {ref['ms_per_chunk_batched'] / rows['adam_20_lr1e-2']['ms_per_chunk_batched']:.2f}x / {ref['ms_per_chunk_single'] / rows['adam_20_lr1e-2']['ms_per_chunk_single']:.2f}x that of Adam-20. "
-            f"`{fast}` reaches MSE {rows[fast]['action_mse']:.2e} (FP M10: {m10['action_mse']:.2e}) with **{rows[fast]['nfe_per_chunk'] / m10['nfe_per_chunk']:.0%}** of FP M10's velocity evaluations "
-            f"and {rows[fast]['ms_per_chunk_batched'] / m10['ms_per_chunk_batched']:.2f}x / {rows[fast]['ms_per_chunk_single'] / m10['ms_per_chunk_single']:.2f}x its time (batched / single).",
+            f"FP M5 MSE is **{rows['euler_reverse']['action_mse'] / ref['action_mse']:.3g}x** below Euler reverse and **{tfp['action_mse'] / ref['action_mse']:.3g}x** below trajectory FP k=5; "
+            f"per chunk (batched / single) it takes {ref['ms_per_chunk_batched'] / tfp['ms_per_chunk_batched']:.2f}x / {ref['ms_per_chunk_single'] / tfp['ms_per_chunk_single']:.2f}x the time of trajectory FP k=5 "
+            f"and {ref['ms_per_chunk_batched'] / adam['ms_per_chunk_batched']:.2f}x / {ref['ms_per_chunk_single'] / adam['ms_per_chunk_single']:.2f}x that of Adam-20. "
+            f"`{fast}` reaches MSE {f['action_mse']:.2e} (FP M10: {m10['action_mse']:.2e}) with **{f['nfe_per_chunk'] / m10['nfe_per_chunk']:.0%}** of FP M10's velocity evaluations "
+            f"and {f['ms_per_chunk_batched'] / m10['ms_per_chunk_batched']:.2f}x / {f['ms_per_chunk_single'] / m10['ms_per_chunk_single']:.2f}x its time (batched / single).",
+            "",
+            f"Correction chunks from the frozen base's own interventions ({t['num_corrections']} chunks, {d['args']['correction_episodes']} episodes, disagreement gate 0.5, 16-step takeovers):",
+            "",
+            "| method | action MSE | mean ‖w‖²/d (p90) | share with ‖w‖²/d > 3 (dropped by the default filter) |",
+            "|---|---|---|---|",
+            *(f"| {name} | {r['action_mse']:.2e} | {r['noise_sq_norm_mean']:.2f} ({r['noise_sq_norm_p90']:.2f}) | {r['frac_sq_norm_above_3']:.2f} |" for name, r in t["correction_chunks"].items()),
             "",
         ]
+    return HEADER + "\n" + "\n".join(lines)
+
+
+def main() -> None:
+    from fdtorchrl.pretrain import load_or_pretrain
+
+    p = harness.parser(__doc__, "inversion-methods")
+    p.add_argument("--tasks", nargs="+", default=["assembly-v3", "hammer-v3", "dial-turn-v3"])
+    p.add_argument("--chunks", type=int, default=256)
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--singles", type=int, default=32)
+    p.add_argument("--correction-episodes", type=int, default=16)
+    p.add_argument("--seed", type=int, default=123)
+    args = harness.parse(p, smoke={"tasks": ["assembly-v3"], "chunks": 8, "repeats": 1, "singles": 1, "correction_episodes": 2})
+    out, bases = {}, {}
+    for task in args.tasks:
+        base_cfg = harness.smoke_base(harness.task_base(task)) if args.smoke else harness.task_base(task)
+        base = load_or_pretrain(base_cfg, progress=False, cache_dir="runs/smoke/cache" if args.smoke else None)
+        bases[task] = {"demos": base_cfg.num_demos, "H": base.noise_shape[0], "A": base.noise_shape[1], "K": base.num_steps}
+        obs, actions = harness.expert_chunk_set(task, base.noise_shape[0], chunks=args.chunks, seed=args.seed, demos=1 if args.smoke else 8)
+        with torch.no_grad():
+            cond = base.encode(obs)
+        kw = {"repeats": args.repeats, "singles": args.singles}
+        rows = {name: measure(fn, base, cond, actions, **kw) for name, fn in methods().items()}
+        anderson_at = lambda tol: lambda p_, c, a: anderson(p_, c, a, tol=tol, num_iters=20)  # noqa: E731
+        sweep = {tol: measure(anderson_at(tol), base, cond, actions, repeats=1, singles=1) for tol in TOLERANCES}
+        for ref in ("fixed_point_M5", "fixed_point_M10"):  # the loosest tolerance whose MSE is at most the reference's
+            tol = max((tol for tol in TOLERANCES if sweep[tol]["action_mse"] <= rows[ref]["action_mse"]), default=min(TOLERANCES))
+            rows[f"anderson_tol{tol:.0e} (~{ref[-3:]})"] = measure(anderson_at(tol), base, cond, actions, **kw)
         corr = correction_set(task, base, episodes=args.correction_episodes, seed=args.seed)
         c_obs, c_act = corr.get(keys.OBS), corr.get(keys.EXPERT_CHUNK)
         with torch.no_grad():
             c_cond = base.encode(c_obs)
         c_rows = {name: measure(fn, base, c_cond, c_act, repeats=1, singles=1) for name, fn in methods().items() if not name.startswith("trajectory_fp_k20")}
-        lines += [
-            f"Correction chunks from the frozen base's own interventions ({c_obs.shape[0]} chunks, {args.correction_episodes} episodes, disagreement gate 0.5, 16-step takeovers):",
-            "",
-            "| method | action MSE | mean ‖w‖²/d (p90) | share with ‖w‖²/d > 3 (dropped by the default filter) |",
-            "|---|---|---|---|",
-        ]
-        lines += [f"| {name} | {r['action_mse']:.2e} | {r['noise_sq_norm_mean']:.2f} ({r['noise_sq_norm_p90']:.2f}) | {r['frac_sq_norm_above_3']:.2f} |" for name, r in c_rows.items()]
-        lines.append("")
         out[task] = {"expert_chunks": rows, "anderson_sweep": {str(k): v for k, v in sweep.items()}, "correction_chunks": c_rows, "num_corrections": c_obs.shape[0]}
-        print("\n".join(lines[-12:]), flush=True)
-    header = "Same chunks for every method, torch on 1 thread; wall time is the median over repeats (batched: per chunk of the whole set; single: one chunk at a time). Velocity evals count forward passes; Adam and MAP spend as many backward passes again.\n"
-    write("inversion_methods", {"args": vars(args), "tasks": out}, header + "\n" + "\n".join(lines))
+    harness.write("inversion_methods", {"args": vars(args), "tasks": out, "bases": bases})
 
 
 if __name__ == "__main__":

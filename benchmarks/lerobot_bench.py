@@ -23,7 +23,7 @@ from pathlib import Path
 
 import torch
 
-from _common import quiet, write
+from harness import quiet, write
 
 RESULTS = Path(__file__).parent / "results"
 TASKS = ["hammer-v3", "dial-turn-v3"]

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 
-from _common import ZeroNoise
+from harness import ZeroNoise
 from fdtorchrl import keys
 
 
@@ -124,7 +124,7 @@ def main() -> None:
     p.add_argument("--fixed-noise", action="store_true")
     args = p.parse_args()
     torch.set_num_threads(1)
-    from _common import quiet
+    from harness import quiet
 
     quiet()
     for r in args.runs:

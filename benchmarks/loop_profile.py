@@ -52,7 +52,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 
-from _common import machine, quiet, write
+from harness import machine, quiet, write
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import make_adam
 from fdtorchrl.algorithms.flowdagger import FlowDAgger, FlowDAggerConfig

@@ -18,11 +18,10 @@ benchmarks/results/memory.{md,json}.
 """
 from __future__ import annotations
 
-import argparse
 import multiprocessing as mp
 from pathlib import Path
 
-from _common import quiet, task_base, write
+import harness
 
 METHODS = ["flowdagger", "sft", "lora_dagger", "residual_dagger", "dsrl"]
 
@@ -64,7 +63,7 @@ def synthetic_rollout(obs_mean, obs_std, action_dim: int, noise_shape, *, steps:
     )
 
 
-def _measure(method: str, task: str, batch: int, calls: int, episodes: int, queue) -> None:
+def _measure(method: str, task: str, batch: int, calls: int, episodes: int, smoke: bool, queue) -> None:
     import torch
     from tensordict import TensorDict
 
@@ -76,7 +75,7 @@ def _measure(method: str, task: str, batch: int, calls: int, episodes: int, queu
     from fdtorchrl.pretrain import load_or_pretrain
 
     torch.set_num_threads(1)
-    base = load_or_pretrain(task_base(task), progress=False)
+    base = load_or_pretrain(harness.smoke_base(harness.task_base(task)) if smoke else harness.task_base(task), progress=False, cache_dir="runs/smoke/cache" if smoke else None)
     mean, std = base.obs_norm.mean, base.obs_norm.std
     obs = mean + std * torch.randn(batch, mean.numel())
     if method == "deployment":
@@ -111,38 +110,40 @@ def _measure(method: str, task: str, batch: int, calls: int, episodes: int, queu
                    "store_growth_mb": (store_peak - before) / 1024, "step_growth_mb": (step_peak - stored) / 1024})
 
 
+def table(d: dict) -> str:
+    a, rows = d["args"], d["rows"]
+    dep = rows["deployment"]
+    return "\n".join([
+        f"Peak resident memory on `{a['task']}`'s base, a fresh process per row (libraries imported and base loaded first: "
+        f"{dep['rss_before_mb']:.0f} MB). Deployment: chunk sampling for {a['batch']} observations x {a['calls']}. "
+        f"Adaptation: `observe` {a['episodes']} synthetic 300-step rollouts (storing: buffers, inversion), then one `update()` round at the method's defaults (training step).",
+        "",
+        "| phase | total peak (MB) | ÷ deployment | growth while storing (MB) | growth during the training step (MB) | training-step growth ÷ deployment growth |",
+        "|---|---|---|---|---|---|",
+        *(f"| {m} | {r['total_peak_mb']:.0f} | {r['total_peak_mb'] / dep['total_peak_mb']:.3f} | {r['store_growth_mb']:.1f} | {r['step_growth_mb']:.1f} | {r['step_growth_mb'] / max(dep['step_growth_mb'], 1e-9):.2f} |"
+          for m, r in rows.items()),
+    ])
+
+
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "memory")
     p.add_argument("--task", default="assembly-v3")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--calls", type=int, default=20)
     p.add_argument("--episodes", type=int, default=10)
-    args = p.parse_args()
-    quiet()
+    args = harness.parse(p, smoke={"calls": 2, "episodes": 1})
     ctx = mp.get_context("spawn")
     rows = {}
     for method in ["deployment", *METHODS]:
         q = ctx.Queue()
-        proc = ctx.Process(target=_measure, args=(method, args.task, args.batch, args.calls, args.episodes, q))
+        proc = ctx.Process(target=_measure, args=(method, args.task, args.batch, args.calls, args.episodes, args.smoke, q))
         proc.start()
-        proc.join()
+        proc.join(timeout=1800)
         if proc.exitcode != 0:
+            proc.kill()
             raise RuntimeError(f"the {method} measurement failed (exit code {proc.exitcode}); see its traceback above")
-        rows[method] = q.get()
-    dep = rows["deployment"]
-    lines = [
-        f"Peak resident memory on `{args.task}`'s base, a fresh process per row (libraries imported and base loaded first: "
-        f"{dep['rss_before_mb']:.0f} MB). Deployment: chunk sampling for {args.batch} observations x {args.calls}. "
-        f"Adaptation: `observe` {args.episodes} synthetic 300-step rollouts (storing: buffers, inversion), then one `update()` round at the method's defaults (training step).",
-        "",
-        "| phase | total peak (MB) | ÷ deployment | growth while storing (MB) | growth during the training step (MB) | training-step growth ÷ deployment growth |",
-        "|---|---|---|---|---|---|",
-    ]
-    lines += [
-        f"| {m} | {r['total_peak_mb']:.0f} | {r['total_peak_mb'] / dep['total_peak_mb']:.3f} | {r['store_growth_mb']:.1f} | {r['step_growth_mb']:.1f} | {r['step_growth_mb'] / max(dep['step_growth_mb'], 1e-9):.2f} |"
-        for m, r in rows.items()
-    ]
-    write("memory", {"args": vars(args), "rows": rows}, "\n".join(lines))
+        rows[method] = q.get(timeout=60)
+    harness.write("memory", {"args": {k: v for k, v in vars(args).items() if k not in ("runs", "smoke")}, "rows": rows})
 
 
 if __name__ == "__main__":

@@ -1,30 +1,26 @@
-"""Which noise target makes FlowDAgger learn fastest (issue 16 item 2), and the default typicality filter (issue 14 item 5).
+"""Which noise target makes FlowDAgger learn fastest, on tasks the default filter was not chosen on.
 
     python benchmarks/noise_targets.py                                   # 2 tasks x 4 targets x seeds 0-2
     python benchmarks/noise_targets.py --seeds 0 --tasks soccer-v3       # one cell row
 
-Every (task, target, seed) cell is one main-job run (50 episodes, 25 evaluation episodes, an
-evaluation every 5 episodes for the learning curve) with only the target settings changed, on
-MetaWorld tasks the old default (drop at ``||w*||^2/d > 3``) was *not* chosen on:
-``inversion_downstream`` used assembly and hammer, ``method_comparison`` assembly, hammer,
-dial-turn, lever-pull, box-close and stick-push. Each task's flow-matching base is the main
-job's (20 demos). The targets:
+A cell per (task, target, seed): one main-job session (50 episodes, 25 evaluation episodes, an evaluation
+every 5 for the learning curve) with only the target settings changed, on MetaWorld tasks that neither
+``inversion_downstream`` (assembly, hammer) nor ``method_comparison`` (its six tasks) uses; 20-demo bases.
 
-* ``drop3``: per-step FP M = 5, drop ``||w*||^2/d > 3`` and action MSE > 1e-2 (the default until 2026-12-17);
-* ``no_filter``: the same, no typicality filter (the recon-error filter stays; the default since);
+* ``drop3``: per-step FP M = 5, drop ``||w*||^2/d > 3`` and action MSE > 1e-2;
+* ``no_filter``: the same without the typicality filter (the library's default);
 * ``project3``: targets above 3 scaled back onto ``||w||^2/d = 3``, every one kept;
-* ``typical``: the constrained solve (``newton_typical``: Newton per step, then where
-  ``||w*||^2/d > 3`` the least reconstruction error with ``||w||^2/d <= 3`` exactly), every one kept.
+* ``typical``: ``newton_typical`` (Newton per step, then where ``||w*||^2/d > 3`` the least
+  reconstruction error with ``||w||^2/d <= 3`` exactly), every one kept.
 
-Cells are resumable (a finished run is read back). Writes results/noise_targets.{md,json}.
+Writes results/noise_targets.{md,json}.
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 from statistics import mean
 
-from _common import quiet, run_cell, task_base, write
+import harness
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["soccer-v3", "pick-place-v3"]
@@ -37,59 +33,50 @@ TARGETS = {
 POINTS = (10, 25, 50)
 
 
-def sr_at(m: dict, episode: int) -> float:
-    return next(e["success_rate"] for e in m["evaluations"] if e["episode"] == episode)
+def summary(cells: list[dict]) -> dict[str, dict]:
+    """target -> task -> SR at each of ``POINTS``, the curve's mean (points 5-50), gain and base SR, means over seeds."""
+    out: dict[str, dict] = {}
+    for c in cells:
+        ms = c["runs"]
+        row = {f"sr_{p}": mean(next((e["success_rate"] for e in m["evaluations"] if e["episode"] == p), float("nan")) for m in ms) for p in POINTS}
+        row |= {"curve": mean(mean(e["success_rate"] for e in m["evaluations"][1:]) for m in ms), "gain": mean(m["gain"] for m in ms), "base_sr": mean(m["base_sr"] for m in ms)}
+        out.setdefault(c["target"], {})[c["task"]] = row
+    return out
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--tasks", nargs="+", default=TASKS)
-    p.add_argument("--targets", nargs="+", default=list(TARGETS), choices=list(TARGETS))
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--runs", default="runs/benchmark-noise-targets")
-    args = p.parse_args()
-    quiet()
-    cells: dict[tuple[str, str], list[dict]] = {}
-    for seed in args.seeds:
-        for task in args.tasks:
-            for target in args.targets:
-                cfg = ExperimentConfig(
-                    task=task, seed=seed, episodes=50, eval_every=5, algo=TARGETS[target], base=task_base(task), progress=False, logger="",
-                    run_dir=str(Path(args.runs) / f"{task}-{target}-s{seed}"),
-                )
-                cells.setdefault((task, target), []).append(run_cell(cfg, log_line=f"{task} {target} seed {seed}: "))
+def table(d: dict) -> str:
+    a, s = d["args"], summary(d["cells"])
     lines = [
         f"FlowDAgger with each noise target: main-job settings (50 episodes, 25 fixed evaluation episodes, an evaluation every 5), "
-        f"seeds {args.seeds}, tasks the default filter was not chosen on ({', '.join(args.tasks)}; 20-demo flow-matching bases). "
+        f"seeds {a['seeds']}, tasks the default filter was not chosen on ({', '.join(a['tasks'])}; 20-demo flow-matching bases). "
         "SR after 10 / 25 / 50 episodes is the learning speed; `curve` is the mean SR over the 10 evaluation points (5-50).",
         "",
         "| task | target | base SR | SR@10 | SR@25 | SR@50 | curve | gain (per seed) | kept / dropped (mean) |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
-    summary: dict[str, dict] = {}
-    for (task, target), ms in cells.items():
-        row = {f"sr_{e}": mean(sr_at(m, e) for m in ms) for e in POINTS}
-        row["curve"] = mean(mean(e["success_rate"] for e in m["evaluations"][1:]) for m in ms)
-        row["gain"] = mean(m["gain"] for m in ms)
-        row["base_sr"] = mean(m["base_sr"] for m in ms)
-        summary.setdefault(target, {})[task] = row
+    for c in d["cells"]:
+        r, ms = s[c["target"]][c["task"]], c["runs"]
         per_seed = " ".join(f"{m['gain']:+.2f}" for m in ms)
-        kept = mean(m["totals"]["kept"] for m in ms)
-        dropped = mean(m["totals"]["dropped"] for m in ms)
-        lines.append(
-            f"| {task} | {target} | {row['base_sr']:.2f} | {row['sr_10']:.2f} | {row['sr_25']:.2f} | {row['sr_50']:.2f} | {row['curve']:.2f} | "
-            f"**{row['gain']:+.2f}** ({per_seed}) | {kept:.0f} / {dropped:.0f} |"
-        )
+        lines.append(f"| {c['task']} | {c['target']} | {r['base_sr']:.2f} | {r['sr_10']:.2f} | {r['sr_25']:.2f} | {r['sr_50']:.2f} | {r['curve']:.2f} | "
+                     f"**{r['gain']:+.2f}** ({per_seed}) | {mean(m['totals']['kept'] for m in ms):.0f} / {mean(m['totals']['dropped'] for m in ms):.0f} |")
     lines += ["", "| target | mean SR@10 | mean SR@25 | mean SR@50 | mean curve | mean gain |", "|---|---|---|---|---|---|"]
-    for target, per_task in summary.items():
-        lines.append(
-            f"| {target} | " + " | ".join(f"{mean(r[k] for r in per_task.values()):.2f}" for k in ("sr_10", "sr_25", "sr_50", "curve", "gain")) + " |"
-        )
-    payload = {
-        "args": vars(args), "targets": TARGETS, "summary": summary,
-        "cells": [{"task": t, "target": k, "runs": [{x: m[x] for x in ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")} for m in ms]} for (t, k), ms in cells.items()],
-    }
-    write("noise_targets", payload, "\n".join(lines))
+    for target, per_task in s.items():
+        lines.append(f"| {target} | " + " | ".join(f"{mean(r[k] for r in per_task.values()):.2f}" for k in ("sr_10", "sr_25", "sr_50", "curve", "gain")) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = harness.parser(__doc__, "noise-targets")
+    p.add_argument("--tasks", nargs="+", default=TASKS)
+    p.add_argument("--targets", nargs="+", default=list(TARGETS), choices=list(TARGETS))
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    args = harness.parse(p, smoke={"tasks": TASKS[:1], "targets": ["no_filter"], "seeds": [0]})
+    grid = [((task, target, seed), ExperimentConfig(task=task, seed=seed, episodes=50, eval_every=5, algo=TARGETS[target], base=harness.task_base(task), progress=False,
+                                                   logger="", run_dir=str(Path(args.runs) / f"{task}-{target}-s{seed}")))
+            for seed in args.seeds for task in args.tasks for target in args.targets]
+    runs, _ = harness.sessions(grid)
+    cells = [{"task": t, "target": k, "runs": [harness.kept(m) for m in ms]} for (t, k), ms in runs.items()]
+    harness.write("noise_targets", {"args": vars(args), "targets": TARGETS, "summary": summary(cells), "cells": cells})
 
 
 if __name__ == "__main__":

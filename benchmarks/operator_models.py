@@ -29,7 +29,7 @@ import torch
 from tensordict import TensorDict
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _common import quiet, write  # noqa: E402
+from harness import quiet, write  # noqa: E402
 
 from fdtorchrl import keys  # noqa: E402
 from fdtorchrl.envs.metaworld import MetaWorldTask  # noqa: E402

@@ -6,7 +6,7 @@
 Pretrains (or loads from the cache) the pixel base of ``task`` with the given ``PretrainConfig``
 settings (camera ``corner`` unless ``cameras`` is given) and evaluates the frozen base on 25 initial
 states of seed 20000, apart from the sessions' evaluation episodes (seed 10000), so choosing
-:data:`_common.PIXEL_BASES` never looks at the episodes a result is measured on. Prints one JSON line.
+:data:`harness.PIXEL_BASES` never looks at the episodes a result is measured on. Prints one JSON line.
 """
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ HELD_OUT_SEED = 20_000
 
 
 def main() -> None:
-    from _common import quiet
+    from harness import quiet
 
     from fdtorchrl.evaluation import Evaluation
     from fdtorchrl.experiment import ExperimentConfig, task_env

@@ -12,7 +12,6 @@ Writes ``results/pretrain_threads.{md,json}``.
 """
 from __future__ import annotations
 
-import argparse
 import os
 import signal
 import subprocess
@@ -22,7 +21,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from _common import write
+import harness
 from fdtorchrl import keys
 from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
 from fdtorchrl.pretrain import PretrainConfig, train_flow_matching, torch_threads
@@ -42,12 +41,26 @@ def steps_per_second(policy: FlowMatchingPolicy, data: TensorDict, cfg: Pretrain
         return done / (time.perf_counter() - start), done
 
 
+def table(d: dict) -> str:
+    a, cfg = d["args"], PretrainConfig()
+    lines = [
+        f"Main-job base (hidden {cfg.hidden}, depth {cfg.depth}, batch {cfg.batch_size}), up to {a['steps']} training steps or {a['seconds']:.0f} s per setting after 10 warm-up steps; "
+        f"'busy' processes spin `while True: pass` beside it. Ratio: against 1 thread under the same load.",
+        "",
+        "| busy processes | load (1 min) before | torch threads | steps timed | steps/s | ratio to 1 thread | time for 3000 steps |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in d["cells"]:
+        lines.append(f"| {c['busy']} | {c['load_1min_before']:.2f} | {c['threads']} | {c['steps']} | {c['steps_per_s']:.1f} | {c['ratio_to_1_thread']:.2f} | {3000 / c['steps_per_s']:.0f} s |")
+    return "\n".join(lines)
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--busy", type=int, default=3, help="busy processes of the loaded setting")
-    parser.add_argument("--seconds", type=float, default=20, help="at most this long per setting (fewer steps where it is slow)")
-    args = parser.parse_args()
+    p = harness.parser(__doc__, "pretrain-threads")
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--busy", type=int, default=3, help="busy processes of the loaded setting")
+    p.add_argument("--seconds", type=float, default=20, help="at most this long per setting (fewer steps where it is slow)")
+    args = harness.parse(p, smoke={"steps": 10, "busy": 1, "seconds": 2})
     cfg = PretrainConfig()
     g = torch.Generator().manual_seed(0)
     data = TensorDict({keys.OBS: torch.randn(5000, 39, generator=g), keys.EXPERT_CHUNK: torch.rand(5000, cfg.horizon, 4, generator=g) * 2 - 1}, [5000])
@@ -64,21 +77,12 @@ def main() -> None:
                 cells.append({"busy": busy, "threads": threads, "load_1min_before": round(load, 2), "steps": done, "steps_per_s": round(rate, 1)})
                 print(cells[-1], flush=True)
         finally:
-            for p in procs:  # timeout and its child: one process group each
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
-    lines = [
-        f"Main-job base (hidden {cfg.hidden}, depth {cfg.depth}, batch {cfg.batch_size}), up to {args.steps} training steps or {args.seconds:.0f} s per setting after 10 warm-up steps; "
-        f"'busy' processes spin `while True: pass` beside it. Ratio: against 1 thread under the same load.",
-        "",
-        "| busy processes | load (1 min) before | torch threads | steps timed | steps/s | ratio to 1 thread | time for 3000 steps |",
-        "|---|---|---|---|---|---|---|",
-    ]
+            for proc in procs:  # timeout and its child: one process group each
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
     for c in cells:
-        one = next(x for x in cells if x["busy"] == c["busy"] and x["threads"] == 1)
-        c["ratio_to_1_thread"] = round(c["steps_per_s"] / one["steps_per_s"], 2)
-        lines.append(f"| {c['busy']} | {c['load_1min_before']:.2f} | {c['threads']} | {c['steps']} | {c['steps_per_s']:.1f} | {c['ratio_to_1_thread']:.2f} | {3000 / c['steps_per_s']:.0f} s |")
-    write("pretrain_threads", {"args": vars(args), "cells": cells}, "\n".join(lines), threads="1 and 2")  # type: ignore[arg-type]  (per row)
+        c["ratio_to_1_thread"] = round(c["steps_per_s"] / next(x for x in cells if x["busy"] == c["busy"] and x["threads"] == 1)["steps_per_s"], 2)
+    harness.write("pretrain_threads", {"args": {k: v for k, v in vars(args).items() if k not in ("runs", "smoke")}, "cells": cells}, threads="1 and 2")
 
 
 if __name__ == "__main__":

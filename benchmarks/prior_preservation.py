@@ -1,4 +1,4 @@
-"""Prior preservation on the generalist base (paper Table 5; issue 14, items 3-4).
+"""Prior preservation on the generalist base (paper Table 5).
 
     python benchmarks/prior_preservation.py                                  # every method x 3 seeds, then the table
     python benchmarks/prior_preservation.py --methods flowdagger sft --seeds 0   # some cells (run two of these at once)
@@ -22,7 +22,6 @@ cells kept and their date.
 """
 from __future__ import annotations
 
-import argparse
 import gc
 import json
 import statistics
@@ -30,7 +29,8 @@ from pathlib import Path
 
 import torch
 
-from _common import ZeroNoise, quiet, run_cell, write
+import harness
+from harness import ZeroNoise
 from fdtorchrl import keys
 from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
 from fdtorchrl.envs.conditioning import HELD_OUT_TASKS
@@ -78,7 +78,7 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
             res[t] = json.loads(f.read_text())["successes"] if f.is_file() else evaluate_tasks(cfg, base, [t])[t]
         in_dist, held, extra = res.pop(TASK), res, {}
     else:
-        metrics = run_cell(cfg, log_line=f"{method} seed {seed}: ")
+        metrics = harness.session(cfg, log_line=f"{method} seed {seed}: ")
         held = held_out(cfg)
         in_dist = metrics["evaluations"][-1]["successes"]
         extra = {"base_sr": metrics["base_sr"], "wall_time_s": metrics["wall_time_s"], "totals": metrics["totals"]}
@@ -176,8 +176,13 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
             saved = json.loads(cell.read_text())
             for task in tasks:
                 rows[seed][task]["sr"] = saved["in_dist_sr"] if task == TASK else saved["held_out"][task]
+    harness.write("prior_preservation_noise", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "seeds": rows, "episodes": episodes, "eval_episodes": n_eval})
+
+
+def noise_table(d: dict) -> str:
+    tasks, rows = [TASK, *HELD_OUT_TASKS], d["seeds"]
     lines = [
-        f"`flowdagger`'s noise policy after {episodes} episodes on {TASK}, at the {n_eval} evaluation initial states of each task: "
+        f"`flowdagger`'s noise policy after {d['episodes']} episodes on {TASK}, at the {d['eval_episodes']} evaluation initial states of each task: "
         "median ||pi(s)||^2/d (d: the noise's dimension, H x A; N(0, I) draws give 1, and 3 is the old typicality filter's bound), in brackets the "
         "share above 3, then the run's success rate on that task (`prior_preservation.md`'s cell). The gated variants train this same network on "
         "the same corrections; their gate decides where it is used.",
@@ -193,7 +198,7 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
         *(f"| {seed} | {names[k]} | " + " | ".join(f"{c[t]:.2f}" if t in c else "-" for t in tasks) + f" | {statistics.mean(c[t] for t in HELD_OUT_TASKS):.2f} |"
           for seed, r in rows.items() for k, c in r["controls"].items()),
     ]
-    write("prior_preservation_noise", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "seeds": rows}, "\n".join(lines))
+    return "\n".join(lines)
 
 
 class FedConditioning(torch.nn.Module):
@@ -220,11 +225,26 @@ def controls(cfg: ExperimentConfig, base, noise_policy) -> dict[str, dict[str, f
     return {name: {t: sum(v) / len(v) for t, v in res.items()} for name, res in (("zero_noise", zero), ("fed_task_conditioning", fed))}
 
 
-def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
+def summary_rows(cells: dict, methods: list[str], seeds: list[int]) -> list[dict]:
+    """Per method with a finished cell: its seeds, in-distribution SR and gain, held-out SR per task, mean and Δ vs the frozen base (same seed)."""
     mean = statistics.mean
-    cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := cell_path(runs, m, s)).is_file()}
     frozen = {s: cells[("frozen", s)] for s in seeds if ("frozen", s) in cells}
-    rows, lines = [], [
+    rows = []
+    for m in methods:
+        done = [s for s in seeds if (m, s) in cells and s in frozen]
+        if done:
+            c = [cells[(m, s)] for s in done]
+            rows.append({"method": m, "seeds": done, "in_dist_sr": mean(x["in_dist_sr"] for x in c), "in_dist_gain": mean(cells[(m, s)]["in_dist_sr"] - frozen[s]["in_dist_sr"] for s in done),
+                         "held_out": {t: mean(x["held_out"][t] for x in c) for t in HELD_OUT_TASKS}, "held_out_mean": mean(mean(x["held_out"].values()) for x in c),
+                         "delta_vs_base": mean(mean(cells[(m, s)]["held_out"].values()) - mean(frozen[s]["held_out"].values()) for s in done)})
+    return rows
+
+
+def table(d: dict) -> str:
+    episodes, seeds = d["episodes"], d["seeds"]
+    cells = {(c["method"], c["seed"]): c for c in d["cells"]}
+    rows = {r["method"]: r for r in summary_rows(cells, METHODS, seeds)}
+    lines = [
         f"Each method adapts the mt17 generalist base (its seed = the run's seed) on `{TASK}` for {episodes} episodes "
         f"(SFT: {episodes} scripted demos), then is evaluated on {TASK} and on the 5 held-out tasks, 25 fixed episodes each "
         "(the frozen base's initial states); means over the seeds that finished. In-dist SR (Δ): the SR on the adapted task and its change from "
@@ -236,20 +256,14 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
         "| method | seeds | in-dist SR (Δ) | " + " | ".join(t.removesuffix("-v3") for t in HELD_OUT_TASKS) + " | held-out mean | Δ vs base |",
         "|---|---|---|" + "---|" * len(HELD_OUT_TASKS) + "---|---|",
     ]
-    for m in methods:
-        done = [s for s in seeds if (m, s) in cells and s in frozen]
-        if not done:
+    for m in METHODS:
+        r = rows.get(m)
+        if r is None:
             lines.append(f"| {m} | 0 of {len(seeds)} | not run |" + " |" * (len(HELD_OUT_TASKS) + 2))
-            continue
-        c = [cells[(m, s)] for s in done]
-        held = {t: mean(x["held_out"][t] for x in c) for t in HELD_OUT_TASKS}
-        held_mean = mean(mean(x["held_out"].values()) for x in c)
-        delta = mean(mean(cells[(m, s)]["held_out"].values()) - mean(frozen[s]["held_out"].values()) for s in done)
-        in_dist = mean(x["in_dist_sr"] for x in c)
-        in_gain = mean(cells[(m, s)]["in_dist_sr"] - frozen[s]["in_dist_sr"] for s in done)
-        rows.append({"method": m, "seeds": done, "in_dist_sr": in_dist, "in_dist_gain": in_gain, "held_out": held, "held_out_mean": held_mean, "delta_vs_base": delta})
-        lines.append(f"| {m} | {len(done)} of {len(seeds)} | {in_dist:.2f} ({in_gain:+.2f}) | " + " | ".join(f"{v:.2f}" for v in held.values()) + f" | {held_mean:.2f} | {delta:+.2f} |")
-    both = [r["method"] for r in rows if r["method"] != "frozen" and r["in_dist_gain"] >= 0.20 and r["delta_vs_base"] >= -0.10]
+        else:
+            lines.append(f"| {m} | {len(r['seeds'])} of {len(seeds)} | {r['in_dist_sr']:.2f} ({r['in_dist_gain']:+.2f}) | " + " | ".join(f"{v:.2f}" for v in r["held_out"].values())
+                         + f" | {r['held_out_mean']:.2f} | {r['delta_vs_base']:+.2f} |")
+    both = [r["method"] for r in rows.values() if r["method"] != "frozen" and r["in_dist_gain"] >= 0.20 and r["delta_vs_base"] >= -0.10]
     lines += ["", f"Methods with both an in-distribution gain >= +0.20 and a held-out Δ >= -0.10: {', '.join(both) or 'none'}."]
     kept = sorted({(c["method"], c["kept_from"]) for c in cells.values() if "kept_from" in c})
     if kept:
@@ -262,27 +276,34 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
     else:
         lines.append("Every held-out evaluation seeds the policy's generators per task as the frozen base's are seeded, so where a gate is closed "
                      "it draws exactly the frozen row's noise.")
-    n_done, n_all = len(cells), len(methods) * len(seeds)
+    n_done, n_all = len(cells), len(METHODS) * len(seeds)
     if n_done < n_all:
         lines.append(f"**Coverage: {n_done} of {n_all} (method, seed) cells finished**; the rest did not run before the deadline.")
-    write("prior_preservation", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "episodes": episodes, "seeds": seeds, "rows": rows,
-                                 "cells": list(cells.values())}, "\n".join(lines))
+    return "\n".join(lines)
+
+
+def collect(runs: Path, episodes: int) -> None:
+    """The table of the finished cells under ``runs``."""
+    seeds = [0, 1, 2]
+    cells = {(m, s): json.loads(p.read_text()) for m in METHODS for s in seeds if (p := cell_path(runs, m, s)).is_file()}
+    harness.write("prior_preservation", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "episodes": episodes, "seeds": seeds,
+                                         "rows": summary_rows(cells, METHODS, seeds), "cells": list(cells.values())})
+
+
+TABLES = {"prior_preservation": table, "prior_preservation_noise": noise_table}
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "prior-preservation")
     p.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--runs", default="runs/benchmark-prior-preservation")
     p.add_argument("--table-only", action="store_true")
     p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task, and two controls (prior_preservation_noise.md)")
     p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
     p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
     p.add_argument("--reevaluate", action="store_true", help="evaluate the held-out tasks again where a finished cell predates per-task seeding")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
+    args = harness.parse(p, smoke={"methods": ["frozen", "flowdagger"], "seeds": [0]})
     runs = Path(args.runs)
     if args.noise_norms:
         return noise_norms(runs, args.seeds, args.episodes)
@@ -294,7 +315,7 @@ def main() -> None:
         for seed in args.seeds:
             for method in args.methods:
                 run_one(method, seed, runs, args.episodes)
-    table(runs, METHODS, [0, 1, 2], args.episodes)
+    collect(runs, args.episodes)
 
 
 if __name__ == "__main__":

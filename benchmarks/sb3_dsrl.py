@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from _common import finished_run
+from harness import finished_run
 from fdtorchrl import keys
 from fdtorchrl.envs.noise_space import NoiseSpaceGym
 from fdtorchrl.evaluation import Evaluation

@@ -27,7 +27,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from _common import quiet, write
+from harness import quiet, write
 from eval_throughput import raw_steps_per_second
 from fdtorchrl.algorithms import build
 from fdtorchrl.collection import make_collector

@@ -19,17 +19,15 @@ Writes benchmarks/results/wam_inversion.{md,json}.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import time
 
 import torch
 
-from _common import expert_chunk_set, quiet, task_base, write
+import harness
 from cross_family import TASKS
 from fdtorchrl.inversion.joint import action_slice_optimize, joint_inversion
 from fdtorchrl.inversion.per_step import euler_reverse, fixed_point
-from fdtorchrl.pretrain import load_or_pretrain
 
 LATENT = {
     "joint (terminal Adam + FP M5)": lambda p, c, t: joint_inversion(p, c, t),
@@ -58,37 +56,45 @@ def score(base, cond, chunks) -> dict:
     return rows
 
 
+def table(d: dict) -> str:
+    lines = []
+    for task, b in d["bases"].items():
+        (h, n), own, expert = b["noise"], d[task]["own"], d[task]["expert"]
+        lines += [
+            f"### `{task}`: world-action base from {b['demos']} demos (noise {h}x{n} = {h * n} dims, action slice {b['action'][0] * b['action'][1]}; K={b['K']}: "
+            f"{b['K'] - 1} Euler steps sigma {b['sigma_max']:g} -> {b['sigma_min']:g}, terminal denoise)",
+            "",
+            "| method | action MSE, base's own actions | action MSE, expert chunks (mean / median) | expert chunks under FlowDAgger's 1e-2 | network evals / chunk | ms / chunk (expert) | mean ‖w*‖²/d (expert) |",
+            "|---|---|---|---|---|---|---|",
+            *(f"| {name} | {own[name]['action_mse']:.2e} | {e['action_mse']:.2e} / {e['median_mse']:.2e} | {e['kept_1e-2']:.0%} | {e['nfe_per_chunk']:.0f} | {e['ms_per_chunk']:.2f} | {e['noise_sq_norm_mean']:.2f} |"
+              for name, e in expert.items()),
+        ]
+        j, a = expert["joint (terminal Adam + FP M5)"]["action_mse"], expert["action-slice Adam, 100 steps"]["action_mse"]
+        lines += ["", f"Joint vs action-slice (100 steps) on expert chunks: {a / max(j, 1e-30):.0f}x lower error; terminal step's fixed-point contraction (median): "
+                  f"{expert['per-step FP M5, all steps']['terminal_contraction_median']:.2f}.", ""]
+    return "\n".join(lines)
+
+
 def main() -> None:
-    p = argparse.ArgumentParser()
+    from fdtorchrl.pretrain import load_or_pretrain
+
+    p = harness.parser(__doc__, "wam-inversion")
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--chunks", type=int, default=256)
     p.add_argument("--seed", type=int, default=123)
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    payload, lines = {}, []
+    args = harness.parse(p, smoke={"tasks": TASKS[:1], "chunks": 8})
+    payload, bases = {}, {}
     for task in args.tasks:
-        base = load_or_pretrain(dataclasses.replace(task_base(task), family="wam"), progress=False)
-        obs, expert = expert_chunk_set(task, base.action_shape[0], chunks=args.chunks, seed=args.seed)
+        base_cfg = dataclasses.replace(harness.task_base(task), family="wam")
+        base = load_or_pretrain(harness.smoke_base(base_cfg) if args.smoke else base_cfg, progress=False, cache_dir="runs/smoke/cache" if args.smoke else None)
+        obs, expert = harness.expert_chunk_set(task, base.action_shape[0], chunks=args.chunks, seed=args.seed, demos=1 if args.smoke else 8)
         with torch.no_grad():
             own = base.sample(obs, torch.randn(obs.shape[0], *base.noise_shape, generator=torch.Generator().manual_seed(args.seed)))
         cond = base.encode(obs).detach()
         payload[task] = {"own": score(base, cond, own), "expert": score(base, cond, expert)}
-        lines += [
-            f"### `{task}`: world-action base from {task_base(task).num_demos} demos (noise {base.noise_shape[0]}x{base.noise_shape[1]} = "
-            f"{base.noise_shape[0] * base.noise_shape[1]} dims, action slice {base.action_shape[0] * base.action_shape[1]}; K={base.num_steps}: "
-            f"{base.num_steps - 1} Euler steps sigma {base.config.sigma_max:g} -> {base.config.sigma_min:g}, terminal denoise)",
-            "",
-            "| method | action MSE, base's own actions | action MSE, expert chunks (mean / median) | expert chunks under FlowDAgger's 1e-2 | network evals / chunk | ms / chunk (expert) | mean ‖w*‖²/d (expert) |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for name in payload[task]["own"]:
-            o, e = payload[task]["own"][name], payload[task]["expert"][name]
-            lines.append(f"| {name} | {o['action_mse']:.2e} | {e['action_mse']:.2e} / {e['median_mse']:.2e} | {e['kept_1e-2']:.0%} | {e['nfe_per_chunk']:.0f} | {e['ms_per_chunk']:.2f} | {e['noise_sq_norm_mean']:.2f} |")
-        j, a = payload[task]["expert"]["joint (terminal Adam + FP M5)"]["action_mse"], payload[task]["expert"]["action-slice Adam, 100 steps"]["action_mse"]
-        lines += ["", f"Joint vs action-slice (100 steps) on expert chunks: {a / max(j, 1e-30):.0f}x lower error; terminal step's fixed-point contraction (median): "
-                  f"{payload[task]['expert']['per-step FP M5, all steps']['terminal_contraction_median']:.2f}.", ""]
-    write("wam_inversion", payload, "\n".join(lines))
+        bases[task] = {"demos": base_cfg.num_demos, "noise": list(base.noise_shape), "action": list(base.action_shape), "K": base.num_steps,
+                       "sigma_max": base.config.sigma_max, "sigma_min": base.config.sigma_min}
+    harness.write("wam_inversion", {**payload, "bases": bases})
 
 
 if __name__ == "__main__":
