@@ -17,11 +17,11 @@ same run:
   (the server's clock, sent with each step's state), as error ``|period - 1/10 s| / (1/10 s)``.
 
 Each cell's result is written to ``results/console_cells/<size>.json`` when it is done and read
-back on a rerun; ``results/console.{md,json}`` pool the cells (json: the issue's fields only).
+back on a rerun; ``results/console.{md,json}`` pool the cells (json: the summary fields only).
 
     python benchmarks/console.py --soak 600 [--soak_rate 110]
 
-The soak (issue 29): a console session (tiny base, assembly-v3, 150-step episodes at 10 Hz)
+The soak: a console session (tiny base, assembly-v3, 150-step episodes at 10 Hz)
 while two ``websockets`` clients on 127.0.0.1 send mixed traffic for SECONDS, each at
 ``--soak_rate`` messages per second (bounded: a deadline and a message cap): half valid device
 events (random in-bounds commands, takeover mostly on), half malformed (every kind in
@@ -324,7 +324,7 @@ def main() -> None:
     soak_path = CELLS / "soak.json"
     result, md = report(cells, json.loads(soak_path.read_text()) if soak_path.is_file() else None)
     write("console", result, md)
-    (RESULTS / "console.json").write_text(json.dumps(result, indent=2))  # the issue's fields only
+    (RESULTS / "console.json").write_text(json.dumps(result, indent=2))  # the summary fields only
 
 
 def report(cells: dict, soak: dict | None) -> tuple[dict, str]:

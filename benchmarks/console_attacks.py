@@ -1,4 +1,4 @@
-"""Hostile traffic against the operator console over a real socket on 127.0.0.1 (issue 29).
+"""Hostile traffic against the operator console over a real socket on 127.0.0.1.
 
     python benchmarks/console_attacks.py NAME [CACHE NEW_RUN]     # one attack; prints HANDLED when the console withstood it
 

@@ -52,7 +52,7 @@ def table(d: dict) -> str:
                      f"{mean(m['totals']['updates'] for m in runs):.0f} | {mean(m['wall_time_s'] for m in runs):.0f} |")
     if "wam" in summary:
         gain = mean(summary["wam"]["adapted"]) - mean(summary["wam"]["base"])
-        lines += ["", f"Issue bar (FlowDAgger improves the world-action base on the mean of the tasks): **{'met' if gain > 0 else 'not met'}** ({gain:+.2f})."]
+        lines += ["", f"Bar (FlowDAgger improves the world-action base on the mean of the tasks): **{'met' if gain > 0 else 'not met'}** ({gain:+.2f})."]
     return "\n".join(lines)
 
 

@@ -1,4 +1,4 @@
-"""Integrity: tamper with a run directory and an export, then run the user's commands on them (issue 13).
+"""Integrity: tamper with a run directory and an export, then run the user's commands on them.
 
     python benchmarks/integrity.py            # every case (~5 min on 2 cores)
     python benchmarks/integrity.py --only export   # the cases whose name contains "export"

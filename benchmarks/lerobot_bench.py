@@ -1,4 +1,4 @@
-"""LeRobot bases (issue 15): the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
+"""LeRobot bases: the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
 FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
 
     python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
@@ -294,7 +294,7 @@ def save(out: dict, episodes: int) -> None:
         out[part] = out[part] or committed.get(part, {})
     if not out["cells"]:
         out["cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end", [])}
-    lines = ["LeRobot bases (issue 15). Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
+    lines = ["LeRobot bases. Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
              f"expert width 64, one 28x28 camera, {LANG_TOKENS} language tokens), batch 8, one thread; inversion = per-step FP, M = 5, on the model's own chunks; "
              "'prefix per step' recomputes `encode` inside every velocity call. Timings shared the 2 cores with other processes (best of 3).", ""]
     if out["adapters"]:
@@ -309,7 +309,7 @@ def save(out: dict, episodes: int) -> None:
             if "chunk_change_live_resampled" in r:
                 lines.append(f"| {name} | {r['chunk_change_live_resampled']:.2e} | {r['chunk_change_padded_resampled']:.2e} |")
     if out["adapters_images"]:
-        lines += ["", "On the observation dict (issue 28; `python benchmarks/lerobot_bench.py images`): the same tiny policies with two uint8 cameras "
+        lines += ["", "On the observation dict (`python benchmarks/lerobot_bench.py images`): the same tiny policies with two uint8 cameras "
                   f"`{list(tiny_cameras())}` of {'x'.join(map(str, tiny_image()[1:]))} (the VLAs resize them to 28x28 themselves), batch 3 with a different instruction per sample "
                   "tokenised by the policy's own LeRobot preprocessor (a character-level tokenizer stands in for the hub's), through the adapter vs LeRobot's "
                   "`predict_action_chunk` with the same noise; inversion = per-step FP with its default tolerance (1e-6, at most 50 iterations per step) "
@@ -345,7 +345,7 @@ def save(out: dict, episodes: int) -> None:
         walls = [c["wall_time_s"] for c in cells] or [0.0]
         trains = [b["train_s"] for b in out["bases"].values()] or [0.0]
         lines += ["", f"Coverage: {len(cells)} of {expected} cells ({len(TASKS)} tasks x {len(SEEDS)} seeds x {len(ALGOS)} algorithms). "
-                  f"The issue's bar (FlowDAgger gain >= +0.20, mean over 2 tasks x 3 seeds): {verdict}. "
+                  f"The bar (FlowDAgger gain >= +0.20, mean over 2 tasks x 3 seeds): {verdict}. "
                   f"A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time, a base {min(trains) / 60:.0f}-{max(trains) / 60:.0f} min to train, two cells or bases at a time on the 2 cores beside other benchmarks "
                   "(not a speed claim); `python benchmarks/lerobot_bench.py e2e` continues where a run stopped."]
     lines += ["", "Cost of a SmolVLA or π0 trained from scratch here (not run): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "

@@ -51,7 +51,7 @@ def table(d: dict) -> str:
         lines.append(f"| {method} | {len(r['runs'])} | {mean(x['base_sr'] for x in r['runs']):.2f} | {mean(x['adapted_sr'] for x in r['runs']):.2f} | **{r['gain_mean']:+.2f}** | {r['curve_mean']:.2f} |")
     if "flowdagger" in results:
         fd = results["flowdagger"]
-        lines += ["", f"Issue bar (FlowDAgger's mean gain over the frozen DDIM base >= +0.20 within {episodes} episodes, {len(fd['runs'])} seeds): "
+        lines += ["", f"Bar (FlowDAgger's mean gain over the frozen DDIM base >= +0.20 within {episodes} episodes, {len(fd['runs'])} seeds): "
                   f"**{'met' if fd['gain_mean'] >= 0.2 else 'not met'}** ({fd['gain_mean']:+.2f})."]
     if d.get("missing"):
         lines += ["", f"**Partial table**: not finished when it was written: {', '.join(d['missing'])}."]

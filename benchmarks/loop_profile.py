@@ -10,7 +10,7 @@ then measures on one torch thread, each against its baseline in the same run:
 
 * ms per sample: ``DualReplayBuffer.sample()`` (one storage read per buffer) against
   TorchRL's ``ReplayBufferEnsemble(..., sample_from_all=True).sample()`` over the
-  same two buffers (the sampler before 2026-12-15);
+  same two buffers;
 * ms per sample also as ``DualReplayBuffer.batches`` reads an update's batches (in blocks,
   one storage read per buffer per block);
 * ms per update: ``FlowDAgger.update`` of the default configuration on those buffers
@@ -24,7 +24,7 @@ machine falls on the baseline and the new path alike. Writes benchmarks/results/
 
     python benchmarks/loop_profile.py --session [--episodes 50] [--session-only]
 
-also breaks one main-job session's wall time down by phase (issue 18): ``ExperimentConfig()``
+also breaks one main-job session's wall time down by phase: ``ExperimentConfig()``
 (FlowDAgger on assembly-v3, 50 episodes), the base pretrained or loaded from cache first
 (pretraining excluded), one torch thread, no logger, no progress bar, a temporary run dir.
 Every phase's callables are wrapped with accumulating timers for the duration of the run
@@ -34,7 +34,6 @@ skips it, and leaves them out).
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import os
@@ -52,7 +51,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 
-from harness import machine, quiet, write
+import harness
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import make_adam
 from fdtorchrl.algorithms.flowdagger import FlowDAgger, FlowDAggerConfig
@@ -301,7 +300,7 @@ class PhaseClock:
         return (self.inclusive_s if inclusive else self.self_s).get((scope, phase), 0.0)
 
 
-# Issue 18's phases, in its order; "other" is the session's wall time minus their sum.
+# The phases; "other" is the session's wall time minus their sum.
 PHASES = ("simulate", "policy", "operator", "invert", "buffer_write", "buffer_sample", "train", "evaluate", "checkpoint")
 # Timed only to say what "other" holds; each one's self time excludes every phase above.
 OTHER_PARTS = {
@@ -478,7 +477,7 @@ def session_report(r: dict, sampling: dict | None) -> str:
         "Wall time from `Session.create` to the end of `run()`; each phase's callables are wrapped with accumulating timers (`PhaseClock` in the script), nothing else changes. "
         "Nested timers do not double count: each phase's time excludes the timed phases called inside it, except `evaluate`, which holds everything it calls.",
         "",
-        f"**Session {session:.1f} s ÷ simulator {r['simulate_s']:.1f} s = {r['ratio_session_to_simulate']:.2f}** (issue 18's bar: ≤ 2.0). "
+        f"**Session {session:.1f} s ÷ simulator {r['simulate_s']:.1f} s = {r['ratio_session_to_simulate']:.2f}** (bar: ≤ 2.0). "
         f"`simulate_s` is every `MetaWorldTask.step` of the run: {tr['simulate_s']:.1f} s in training episodes, {ev['simulate_s']:.1f} s in evaluations.",
         "",
         f"Training alone (session minus `evaluate`): {tr['wall_s']:.1f} s, of which {tr['simulate_s']:.1f} s in the simulator "
@@ -494,7 +493,7 @@ def session_report(r: dict, sampling: dict | None) -> str:
         ),
         "",
         f"An update inside this session (`train` + `buffer_sample` over {r['updates']} updates, on the session's own buffers): "
-        f"**{r['ms_per_update_in_session']:.2f} ms** (issue 18's bar for one full update: ≤ 3 ms; the microbenchmark's `ms_per_update` below times it on two 5000-row buffers).",
+        f"**{r['ms_per_update_in_session']:.2f} ms** (bar for one full update: ≤ 3 ms; the microbenchmark's `ms_per_update` below times it on two 5000-row buffers).",
         "",
         "| phase | s | share of session | definition |",
         "|---|---|---|---|",
@@ -523,7 +522,7 @@ def session_report(r: dict, sampling: dict | None) -> str:
         lines += ["", f"Same run, `benchmarks/results/loop_profile_sampling.md`'s microbenchmark: {sampling['ms_per_sample']:.3f} ms per sample ({sampling['ms_per_sample_in_blocks']:.3f} ms a batch in blocks, as updates read them), {sampling['ms_per_update']:.3f} ms per update (`FlowDAgger.update`; the network's own step, plain PyTorch: {sampling['ms_per_update_bare_torch']:.3f} ms, so {sampling['ms_per_update'] / sampling['ms_per_update_bare_torch']:.2f}x that floor)."]
     lines += [
         "",
-        f"One-minute load average when the run started: {r.get('load_avg_start', float('nan')):.1f} on {machine()['cores']} cores. "
+        f"One-minute load average when the run started: {r.get('load_avg_start', float('nan')):.1f} on {r.get('machine_details', r['machine'])['cores']} cores. "
         "Absolute seconds move with the machine and its load; "
         "the ratios within one run are what to compare. "
         f"The timers themselves add a few microseconds per timed call ({sum(r['calls'].values())} calls in all, counted in the json), booked to the phase they wrap "
@@ -536,21 +535,19 @@ def run_sampling(args) -> dict[str, float]:
     """The sampling microbenchmark; writes benchmarks/results/loop_profile_sampling.{md,json}."""
     pre, config = PretrainConfig(), FlowDAggerConfig()
     noise_shape = (pre.horizon, ACTION_DIM)
-    settings = {"cores": machine()["cores"], "load_average": os.getloadavg()[0], "rows": args.rows, "batch_size": args.batch, "calls": args.calls, "repeats": args.repeats, "noise_shape": list(noise_shape), "hidden": config.hidden, "depth": config.depth}
+    settings = {"cores": os.cpu_count(), "load_average": os.getloadavg()[0], "rows": args.rows, "batch_size": args.batch, "calls": args.calls, "repeats": args.repeats, "noise_shape": list(noise_shape), "hidden": config.hidden, "depth": config.depth}
     with tempfile.TemporaryDirectory() as directory:
         buffers = fill_buffers(directory, rows=args.rows, batch_size=args.batch, noise_shape=noise_shape)
         results = {**profile_sampling(buffers, calls=args.calls, repeats=args.repeats), **profile_update(buffers, noise_shape, calls=args.calls, repeats=args.repeats)}
-    write("loop_profile_sampling", {**results, "machine": _summary(), "machine_details": machine(), "settings": settings}, report(results, settings))
+    harness.write("loop_profile_sampling", {**results, "settings": settings})
     return results
 
 
-def _summary() -> str:
-    m = machine()
-    return f"{m['cores']} cores ({m['cpu']}), torch {m['torch']}, {m['torch_threads']} thread(s), {m['platform']}"
+TABLES = {"loop_profile_sampling": lambda d: report(d, d["settings"]), "loop_profile": lambda d: session_report(d, d.get("sampling"))}
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = harness.parser(__doc__, "loop-profile")
     parser.add_argument("--rows", type=int, default=5000)
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--calls", type=int, default=500)
@@ -559,11 +556,9 @@ def main() -> None:
     parser.add_argument("--session-only", action="store_true", help="the session profile without the sampling microbenchmark")
     parser.add_argument("--episodes", type=int, default=50, help="adaptation episodes of the profiled session (the main job: 50)")
     parser.add_argument("--baseline", action="store_true", help="then the same session with in-process evaluation, in the same run, for comparison")
-    args = parser.parse_args()
+    args = harness.parse(parser, smoke={"rows": 300, "batch": 32, "calls": 5, "repeats": 1, "episodes": 1})
     if args.episodes < 1:
         parser.error(f"--episodes must be >= 1, got {args.episodes}")
-    quiet()
-    torch.set_num_threads(1)
     torch.manual_seed(0)
     sampling = None if args.session_only else run_sampling(args)
     if not (args.session or args.session_only):
@@ -576,7 +571,7 @@ def main() -> None:
         r["inline_eval_baseline"]["evaluate_s"] = b["phases_s"]["evaluate"]
     if sampling is not None:
         r.update(ms_per_sample=sampling["ms_per_sample"], ms_per_update=sampling["ms_per_update"])
-    write("loop_profile", {**r, "machine": _summary(), "machine_details": machine()}, session_report(r, sampling))
+    harness.write("loop_profile", {**r, "sampling": sampling})
 
 
 if __name__ == "__main__":

@@ -159,8 +159,8 @@ def generalist_table(d: dict) -> str:
         f"Every method adapts the same frozen `{a['base']}` generalist base (base seed = run seed) on each task from {episodes} episodes "
         f"(SFT: {episodes} scripted demos), {a['eval_episodes']} fixed evaluation episodes; success rate after adaptation, mean over the seeds that finished "
         f"(in brackets when fewer than {len(seeds)}). `base`: the frozen base's SR, mean over the seeds that ran. `flowdagger` is the library's "
-        "default (every inverted target kept, `max_noise_sq_norm=None`); `flowdagger_drop3` drops targets with ||w*||^2/d > 3, the default before "
-        "2026-12-17; `flowdagger_density` is the default with the density gate (`steer_gate=\"density\"`: steers only near corrected states, "
+        "default (every inverted target kept, `max_noise_sq_norm=None`); `flowdagger_drop3` drops targets with ||w*||^2/d > 3 (the typicality filter); "
+        "`flowdagger_density` is the default with the density gate (`steer_gate=\"density\"`: steers only near corrected states, "
         "else N(0, I); `prior_preservation.md`). Per-seed values: the json's `cells[].runs`.",
         "",
         f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {n_all // max(len(tasks) * len(seeds), 1)} methods x seeds {seeds}); `-`: not run."

@@ -1,6 +1,6 @@
 """The scripted expert's own success rate under each operator model (fdtorchrl.operators.imperfect).
 
-Levels are chosen so each model alone leaves the expert's SR in [0.5, 0.95] (issue 32, item 1).
+Levels are chosen so each model alone leaves the expert's SR in [0.5, 0.95].
 
 Setups (MetaWorld v3, 300-step episodes ending on success, initial states from seeds 0..N-1):
 
@@ -20,21 +20,16 @@ Run: ``python benchmarks/operator_models.py [--episodes 20] [--tasks ...]`` (a f
 """
 from __future__ import annotations
 
-import argparse
-import sys
 import time
-from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 
-sys.path.insert(0, str(Path(__file__).parent))
-from harness import quiet, write  # noqa: E402
-
-from fdtorchrl import keys  # noqa: E402
-from fdtorchrl.envs.metaworld import MetaWorldTask  # noqa: E402
-from fdtorchrl.operators import DisagreementGate, InterventionPolicy, RandomStepGate, scripted_expert  # noqa: E402
-from fdtorchrl.operators.imperfect import apply_operator_model  # noqa: E402
+import harness
+from fdtorchrl import keys
+from fdtorchrl.envs.metaworld import MetaWorldTask
+from fdtorchrl.operators import DisagreementGate, InterventionPolicy, RandomStepGate, scripted_expert
+from fdtorchrl.operators.imperfect import apply_operator_model
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]  # method_comparison's
 HORIZON = 300
@@ -120,28 +115,28 @@ def measure(task: str, spec: dict, setup: str, episodes: int, seed: int = 0) -> 
     return wins / episodes
 
 
+def table(d: dict) -> str:
+    tasks, out = d["tasks"], d["operators"]
+    rows = ["| model | params | setup | expert SR | " + " | ".join(t.removesuffix("-v3") for t in tasks) + " |", "|---|---|---|---|" + "---|" * len(tasks)]
+    rows += [f"| {name} | `{r['params']}` | {r['setup']} | {r['expert_sr']:.2f} | " + " | ".join(f"{v:.2f}" for v in r["per_task"].values()) + " |" for name, r in out.items()]
+    doc = __doc__.split("\n\n", 1)[1].rsplit("\n\nRun:", 1)[0]
+    return (f"# The scripted expert's success rate under each operator model\n\n{d['episodes']} episodes per task, {len(tasks)} tasks, "
+            f"{d['seconds']:.0f} s.\n\n{doc}\n\n" + "\n".join(rows) + f"\n\n{NOTES}")
+
+
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p = harness.parser(__doc__, "operator-models")
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--tasks", nargs="*", default=TASKS)
     p.add_argument("--models", nargs="*", default=list(MODELS))
-    args = p.parse_args(argv)
-    quiet()
-    torch.set_num_threads(1)
+    args = harness.parse(p, smoke={"episodes": 1, "tasks": TASKS[:1], "models": ["expert", "lag"]}, argv=argv)
     out, start = {}, time.time()
     for name in args.models:
         spec, setup = MODELS[name]
         per_task = {t: measure(t, spec, setup, args.episodes) for t in args.tasks}
         out[name] = {"params": spec, "setup": setup, "expert_sr": sum(per_task.values()) / len(per_task), "per_task": per_task}
         print(f"{name:10s} {out[name]['expert_sr']:.2f} {per_task} ({time.time() - start:.0f} s)", flush=True)
-    rows = ["| model | params | setup | expert SR | " + " | ".join(t.removesuffix("-v3") for t in args.tasks) + " |",
-            "|---|---|---|---|" + "---|" * len(args.tasks)]
-    for name, r in out.items():
-        rows.append(f"| {name} | `{r['params']}` | {r['setup']} | {r['expert_sr']:.2f} | " + " | ".join(f"{v:.2f}" for v in r["per_task"].values()) + " |")
-    doc = __doc__.split("\n\n", 1)[1].rsplit("\n\nRun:", 1)[0]
-    md = (f"# The scripted expert's success rate under each operator model\n\n{args.episodes} episodes per task, {len(args.tasks)} tasks, "
-          f"{time.time() - start:.0f} s.\n\n{doc}\n\n" + "\n".join(rows) + f"\n\n{NOTES}")
-    write("operator_models", {"episodes": args.episodes, "tasks": args.tasks, "horizon": HORIZON, "operators": out}, md)
+    harness.write("operator_models", {"episodes": args.episodes, "tasks": args.tasks, "horizon": HORIZON, "operators": out, "seconds": time.time() - start})
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""FlowDAgger on an image-conditioned base: cameras plus proprioception, no object state (issue 28).
+"""FlowDAgger on an image-conditioned base: cameras plus proprioception, no object state.
 
     python benchmarks/pixels.py                                  # every task x encoder x seed below
     python benchmarks/pixels.py --tasks hammer-v3 --seeds 0 --encoders base_features
@@ -19,16 +19,15 @@ Writes benchmarks/results/pixels.{md,json}.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import statistics
 import time
 from pathlib import Path
 
-from _common import finished_run, pixel_base, quiet, run_cell, task_base, write
+import harness
 
 ENCODERS = ("base_features", "own_conv", "state_mlp")
-DEFAULT_TASKS = ("hammer-v3", "dial-turn-v3", "lever-pull-v3")  # the tasks whose pixel base leaves room (_common.PIXEL_BASES)
+DEFAULT_TASKS = ("hammer-v3", "dial-turn-v3", "lever-pull-v3")  # the tasks whose pixel base leaves room (harness.PIXEL_BASES)
 
 
 class Timers:
@@ -88,14 +87,14 @@ def _numel(shape) -> int:
 def cell_config(task: str, encoder: str, seed: int, args):
     from fdtorchrl.experiment import ExperimentConfig
 
-    base = task_base(task) if encoder == "state_mlp" else pixel_base(task, cameras=args.cameras, image_size=args.image_size)
+    base = harness.task_base(task) if encoder == "state_mlp" else harness.pixel_base(task, cameras=args.cameras, image_size=args.image_size)
     run_dir = Path(args.runs) / f"{task}-{encoder}-s{seed}"
     return ExperimentConfig(task=task, seed=seed, base_seed=0, episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes,
                             base=base, algo={"encoder": encoder}, eval_in_background=False, run_dir=str(run_dir), progress=False, logger="")
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "pixels")
     p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
     p.add_argument("--encoders", nargs="+", default=list(ENCODERS), choices=ENCODERS)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -103,10 +102,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=25)
     p.add_argument("--cameras", default="corner")
     p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--runs", default="runs/benchmark-pixels")
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
-    args = p.parse_args()
-    quiet()
+    args = harness.parse(p, smoke={"tasks": ["hammer-v3"], "encoders": ["base_features"], "seeds": [0]})
     timers = Timers()
     cells, timing = [], []
     for task in args.tasks:
@@ -114,10 +111,10 @@ def main() -> None:
             for seed in args.seeds:
                 cfg = cell_config(task, encoder, seed, args)
                 side = Path(cfg.run_dir).with_suffix(".timing.json")  # beside the run directory, which holds the session's files alone
-                if args.finished_only and (finished_run(cfg) is None or not side.is_file()):
+                if args.finished_only and (harness.finished_run(cfg) is None or not side.is_file()):
                     continue  # a table of what has run: its coverage line counts the cells left out
                 before = timers.read()
-                m = run_cell(cfg, log_line=f"{task} {encoder} seed {seed}: ")
+                m = harness.session(cfg, log_line=f"{task} {encoder} seed {seed}: ")
                 if not side.is_file():  # a cell run now: its timers (a finished cell read back keeps the ones it saved)
                     after = timers.read()
                     side.write_text(json.dumps({k: after[k] - before[k] for k in after} | {"session_s": m["wall_time_s"]}))
@@ -146,12 +143,20 @@ def report(cells: list[dict], args) -> None:
         "bytes_per_chunk": first["bytes_per_chunk"] if first else None, "raw_bytes_per_chunk": first["raw_bytes_per_chunk"] if first else None,
         "cells_detail": cells, "args": {k: v for k, v in vars(args).items() if k != "runs"},  # where the runs lie is this machine's business
     }
+    harness.write("pixels", payload)
+
+
+def table(d: dict) -> str:
+    args, cells, default = argparse.Namespace(**d["args"]), d["cells_detail"], d["default_encoder"]
+    pixel = [c for c in cells if c["encoder"] == default]
+    session_s, simulate_s, render_s, renders = d["session_s"], d["simulate_s"], d["render_s"], sum(c["renders"] for c in pixel)
+    first, payload = next((c for c in cells if c["encoder"] == default and "bytes_per_chunk" in c), None), d
     lines = [
         f"FlowDAgger on the image-conditioned base: camera(s) `{args.cameras}` at {args.image_size}x{args.image_size} plus proprioception (hand position, gripper), "
         f"no object state; {args.episodes} adaptation episodes, {args.eval_episodes} fixed evaluation episodes per point; one pixel base per task (base seed 0), "
         "adaptation seeds as listed. `state_mlp` runs on the state-only base of the same task (the reference). Command: `python benchmarks/pixels.py`.",
         "",
-        f"Coverage: {len(cells)} of {len(args.tasks) * len(args.encoders) * len(args.seeds)} cells.",
+        f"{harness.coverage(len(cells), len(args.tasks) * len(args.encoders) * len(args.seeds))}.",
         "",
         "| task | encoder | seed | base SR | adapted SR | gain | session (s) | simulate (s) | render (s) | renders |",
         "|---|---|---|---|---|---|---|---|---|---|",
@@ -182,7 +187,7 @@ def report(cells: list[dict], args) -> None:
     if first:
         lines.append(f"Bytes per stored correction chunk (every buffer holding it): {first['bytes_per_chunk']}; its images plus state: {first['raw_bytes_per_chunk']} "
                      f"(ratio **{first['bytes_per_chunk'] / first['raw_bytes_per_chunk']:.3f}**, bar ≤ 1.1); an autonomous chunk: {first['autonomous_bytes_per_row']} bytes (the base's features, no images).")
-    write("pixels", payload, "\n".join(lines))
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

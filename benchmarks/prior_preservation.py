@@ -40,8 +40,8 @@ from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
 
 TASK = "hammer-v3"
 GENERALIST_RUNS = "runs/benchmark-generalist-base"  # generalist_base.py's cells
-# how an adapted policy's held-out evaluation draws its noise (fdtorchrl.generalist.evaluate_tasks): since 2026-12-17 its generators
-# are seeded per task like the frozen base's, so a closed gate reproduces the frozen row's draws; before, they ran on from task to task
+# how an adapted policy's held-out evaluation draws its noise (fdtorchrl.generalist.evaluate_tasks): its generators are seeded per
+# task like the frozen base's, so a closed gate reproduces the frozen row's draws; a cell that records another seeding is named in the table
 SEEDING = "per task, as the frozen base"
 METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "flowdagger", "flowdagger_task", "flowdagger_density"]
 VARIANTS = {

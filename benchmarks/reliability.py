@@ -18,7 +18,6 @@ dropped, with the stored bytes unchanged.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -32,16 +31,15 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from harness import quiet, write  # noqa: E402
+import harness
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def session_config(run_dir: Path):
+def session_config(run_dir: Path, episodes: int = 40):
     from fdtorchrl.experiment import ExperimentConfig
 
-    return ExperimentConfig(episodes=40, eval_every=10, eval_episodes=5, max_episode_steps=150, algo={"updates_per_episode": 50}, run_dir=str(run_dir), progress=False, logger="")
+    return ExperimentConfig(episodes=episodes, eval_every=min(10, episodes), eval_episodes=5, max_episode_steps=150, algo={"updates_per_episode": 50}, run_dir=str(run_dir), progress=False, logger="")
 
 
 def _journal(run_dir: Path) -> list[dict]:
@@ -55,18 +53,18 @@ def _journal(run_dir: Path) -> list[dict]:
     return out
 
 
-def crash_test(kills: int, seed: int) -> dict:
+def crash_test(kills: int, seed: int, episodes: int = 40) -> dict:
     from fdtorchrl.io import atomic_json_dump, safe_torch_load
     from fdtorchrl.session import CHECKPOINT, CONFIG, Session
 
     rng = random.Random(seed)
     work = Path(tempfile.mkdtemp(prefix="fdtorchrl-crash-"))
     t0 = time.perf_counter()
-    reference = Session.create(session_config(work / "reference")).run()
+    reference = Session.create(session_config(work / "reference", episodes)).run()
     ref_time = time.perf_counter() - t0
     run_dir = work / "killed"
     run_dir.mkdir()
-    atomic_json_dump(dataclasses.asdict(session_config(run_dir)), run_dir / CONFIG)
+    atomic_json_dump(dataclasses.asdict(session_config(run_dir, episodes)), run_dir / CONFIG)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "fdtorchrl.session", "resume", str(run_dir)]
     rows = []
@@ -144,18 +142,8 @@ def fuzz_test(examples: int) -> dict:
     return {"by_defect": by_kind, "tried": sum(sum(v.values()) for v in by_kind.values())}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--kills", type=int, default=20)
-    p.add_argument("--examples", type=int, default=2000)
-    p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    print(f"crash test: {args.kills} kills")
-    crash = crash_test(args.kills, args.seed)
-    print(f"bad-input test: {args.examples} hypothesis examples")
-    fuzz = fuzz_test(args.examples)
+def table(d: dict) -> str:
+    crash, fuzz = d["crash"], d["fuzz"]
     rows = crash["kills"]
     loaded = [r for r in rows if r["checkpoint_loads"] is not None]
     lost = [r.get("corrections_lost_beyond_episode_in_progress", 0) for r in loaded]
@@ -182,7 +170,20 @@ def main() -> None:
         "|---|---|---|",
         *[f"| {k} | {v['raised']} | {v['dropped']} |" for k, v in sorted(fuzz["by_defect"].items())],
     ]
-    write("reliability", {"settings": vars(args), "crash": crash, "fuzz": fuzz}, "\n".join(md))
+    return "\n".join(md)
+
+
+def main() -> None:
+    p = harness.parser(__doc__, "reliability")
+    p.add_argument("--kills", type=int, default=20)
+    p.add_argument("--examples", type=int, default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    args = harness.parse(p, smoke={"kills": 1, "examples": 20})
+    print(f"crash test: {args.kills} kills")
+    crash = crash_test(args.kills, args.seed, 3 if args.smoke else 40)
+    print(f"bad-input test: {args.examples} hypothesis examples")
+    fuzz = fuzz_test(args.examples)
+    harness.write("reliability", {"settings": {k: v for k, v in vars(args).items() if k not in ("runs", "smoke")}, "crash": crash, "fuzz": fuzz})
 
 
 if __name__ == "__main__":

@@ -27,7 +27,7 @@ import time
 import torch
 from tensordict import TensorDict
 
-from harness import quiet, write
+import harness
 from eval_throughput import raw_steps_per_second
 from fdtorchrl.algorithms import build
 from fdtorchrl.collection import make_collector
@@ -156,36 +156,11 @@ def sync_sizes(base) -> dict[str, int]:
     }
 
 
-def main() -> None:
-    p = argparse.ArgumentParser()
-    p.add_argument("--task", default="assembly-v3")
-    p.add_argument("--episodes", type=int, default=24)
-    p.add_argument("--steps", type=int, default=300)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--backends", nargs="+", default=["replay:1", "evaluation:1", "rollout:1", "collector:1", "process:1", "process:2", "ray:2"],
-                   help="rows: replay (the simulator alone on the evaluation's episodes), evaluation, rollout, collector (in-process, "
-                        "see in_process), direct/process/ray:WORKERS (a collector built once)")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    base = load_or_pretrain(PretrainConfig(task=args.task), progress=False).freeze()
-    raw = statistics.median(raw_steps_per_second(args.task, 3000) for _ in range(3))
-    hows = [spec.split(":")[0] for spec in args.backends if spec.split(":")[0] in IN_PROCESS]
-    rows = in_process_rows(base, args.task, hows, args.episodes, args.steps, args.repeats) if hows else []
-    for r in rows:
-        print(r, flush=True)
-    for spec in args.backends:
-        backend, workers = spec.split(":")
-        if backend in IN_PROCESS:
-            continue
-        rates = steps_per_second(base, args.task, backend, int(workers), args.episodes, args.steps, args.repeats)
-        rows.append({"backend": backend, "workers": int(workers), "env_steps_per_s": statistics.median(rates), "repeats": [round(r) for r in rates]})
-        print(rows[-1], flush=True)
-    raw_after = statistics.median(raw_steps_per_second(args.task, 3000) for _ in range(3))  # the machine's load may have changed
-    sizes = sync_sizes(base)
+def table(d: dict) -> str:
+    a, raw, raw_after, rows, sizes = argparse.Namespace(**d["args"]), d["raw_steps_per_s"], d["raw_steps_per_s_after"], d["rows"], d["sync_bytes"]
     one = next((r["env_steps_per_s"] for r in rows if r["backend"] == "process" and r["workers"] == 1), None)
     lines = [
-        f"`{args.task}`: evaluation of {args.episodes} episodes x {args.steps} steps, default base, 4 actions per chunk; median of {args.repeats} timed evaluations after a warm-up one, one torch thread per process.",
+        f"`{a.task}`: evaluation of {a.episodes} episodes x {a.steps} steps, default base, 4 actions per chunk; median of {a.repeats} timed evaluations after a warm-up one, one torch thread per process.",
         "",
         "| backend | workers | env steps / s | ratio to raw | ratio to raw beside (paired) | s / evaluation | ratio to 1 process worker |",
         "|---|---|---|---|---|---|---|",
@@ -202,7 +177,7 @@ def main() -> None:
         "In-process rows: `evaluation` is the session's (`Evaluation.run`: TorchRL's `Evaluator`, `episode_sampling=\"per_env\"`: each copy plays its "
         "first episode, then is left alone until all have finished; env steps are those episodes' steps); `rollout` the same episodes through "
         "`env.rollout(break_when_all_done=True)` without the `Evaluator`; `collector` the path before this one (a collector runs every copy "
-        f"{args.steps} steps and resets finished ones; every step counts). The other rows: a collector built once, every copy {args.steps} steps. "
+        f"{a.steps} steps and resets finished ones; every step counts). The other rows: a collector built once, every copy {a.steps} steps. "
         "Ratio to raw beside: the median over the timed evaluations of each one's rate over a raw measurement taken just before it; "
         "the in-process rows' runs are interleaved, one of each per round (the machine is shared with other jobs, so raw rates move; their range in brackets).",
     ]
@@ -218,13 +193,41 @@ def main() -> None:
         lines.append(f"Seconds per evaluation, `evaluation` / `collector` (before): {by['evaluation']['seconds_per_evaluation'] / by['collector']['seconds_per_evaluation']:.2f}.")
     lines += [
         "",
-        f"Raw rate measured again after the rows: {raw_after:.0f} steps/s. Rows run: {', '.join(args.backends)}.",
+        f"Raw rate measured again after the rows: {raw_after:.0f} steps/s. Rows run: {', '.join(a.backends)}.",
         "",
         "Weight sync per update and worker (FlowDAgger, default settings):",
         f"noise policy {sizes['noise_policy'] / 1e3:.0f} kB (what worker processes receive), whole collection policy {sizes['whole_policy'] / 1e3:.0f} kB (what Ray actors receive), of which the frozen base {sizes['base'] / 1e3:.0f} kB.",
     ]
-    payload = {"args": vars(args), "raw_steps_per_s": raw, "raw_steps_per_s_after": raw_after, "rows": rows, "sync_bytes": sizes}
-    write("scaling", payload, "\n".join(lines))
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = harness.parser(__doc__, "scaling")
+    p.add_argument("--task", default="assembly-v3")
+    p.add_argument("--episodes", type=int, default=24)
+    p.add_argument("--steps", type=int, default=300)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--backends", nargs="+", default=["replay:1", "evaluation:1", "rollout:1", "collector:1", "process:1", "process:2", "ray:2"],
+                   help="rows: replay (the simulator alone on the evaluation's episodes), evaluation, rollout, collector (in-process, "
+                        "see in_process), direct/process/ray:WORKERS (a collector built once)")
+    args = harness.parse(p, smoke={"episodes": 2, "steps": 20, "repeats": 1, "backends": ["evaluation:1", "process:1"]})
+    base = load_or_pretrain(PretrainConfig(task=args.task), progress=False).freeze()
+    raw = statistics.median(raw_steps_per_second(args.task, 3000) for _ in range(3))
+    hows = [spec.split(":")[0] for spec in args.backends if spec.split(":")[0] in IN_PROCESS]
+    rows = in_process_rows(base, args.task, hows, args.episodes, args.steps, args.repeats) if hows else []
+    for r in rows:
+        print(r, flush=True)
+    for spec in args.backends:
+        backend, workers = spec.split(":")
+        if backend in IN_PROCESS:
+            continue
+        rates = steps_per_second(base, args.task, backend, int(workers), args.episodes, args.steps, args.repeats)
+        rows.append({"backend": backend, "workers": int(workers), "env_steps_per_s": statistics.median(rates), "repeats": [round(r) for r in rates]})
+        print(rows[-1], flush=True)
+    raw_after = statistics.median(raw_steps_per_second(args.task, 3000) for _ in range(3))  # the machine's load may have changed
+    sizes = sync_sizes(base)
+    payload = {"args": {k: v for k, v in vars(args).items() if k not in ("runs", "smoke")}, "raw_steps_per_s": raw, "raw_steps_per_s_after": raw_after, "rows": rows, "sync_bytes": sizes}
+    harness.write("scaling", payload)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,87 @@
+"""The benchmarks' harness (benchmarks/harness.py): every committed table renders from its json, cells resume,
+coverage and provenance are stated. Nothing here runs a benchmark's compute."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+import harness  # noqa: E402
+
+# results whose md their script builds from more than the json (live measurements, attack-suite logs): not rendered
+NOT_FROM_JSON = {"console", "integrity", "lerobot"}
+RENDERED = sorted(p.stem for p in (BENCH / "results").glob("*.json") if p.stem not in NOT_FROM_JSON)
+
+
+@pytest.mark.parametrize("name", RENDERED)
+def test_committed_md_is_rendered_from_its_json(name):
+    payload = json.loads((BENCH / "results" / f"{name}.json").read_text())
+    assert harness.render(name, payload) == (BENCH / "results" / f"{name}.md").read_text()
+
+
+def test_every_result_has_a_producer():
+    for path in (BENCH / "results").glob("*.json"):
+        module = harness.PRODUCERS.get(path.stem) or max((p.stem for p in BENCH.glob("*.py") if path.stem.startswith(p.stem)), key=len, default=None)
+        assert module is not None and (BENCH / f"{module}.py").is_file(), path.name
+
+
+def test_a_finished_cell_is_read_back_not_run_again(tmp_path):
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"value": len(calls)}
+
+    path = tmp_path / "cells" / "a-s0.json"
+    assert harness.cell(path, compute) == {"value": 1}
+    assert harness.cell(path, compute) == {"value": 1} and len(calls) == 1
+    assert not list(path.parent.glob("*.tmp"))  # written whole, then moved into place
+
+
+def test_coverage_line_counts_the_missing_cells():
+    assert harness.coverage(25, 27) == "**Coverage: 25 of 27 cells**"
+    assert harness.coverage(3, 3, "base seeds") == "Coverage: 3 of 3 base seeds"
+
+
+def test_provenance_names_machine_commit_and_date():
+    m = harness.machine()
+    assert {"cpu", "cores", "torch_threads", "python", "torch", "platform", "date", "commit"} <= set(m)
+    assert m["commit"] == "unknown" or len(m["commit"].removesuffix("+dirty")) >= 7
+    assert harness.header(m).endswith(f"commit {m['commit']}.")
+
+
+def test_a_table_of_cells_from_several_sources_says_so_in_its_first_line():
+    one = {"cells": [{"origin": "finished 2026-01-01 10:00 UTC"}, {"origin": "finished 2026-01-01 11:00 UTC"}]}
+    assert harness.sources(one) == ["2 cells finished 2026-01-01 10:00 UTC to 2026-01-01 11:00 UTC"]
+    two = {"cells": [*one["cells"], {"origin": "committed table of 2025-12-31 09:00 UTC"}]}
+    assert harness.sources(two) == ["2 cells finished 2026-01-01 10:00 UTC to 2026-01-01 11:00 UTC", "1 cells committed table of 2025-12-31 09:00 UTC"]
+    payload = json.loads((BENCH / "results" / "method_comparison.json").read_text())
+    assert harness.render("method_comparison", payload).splitlines()[0].endswith("library commit 2207abb).")
+
+
+def test_smoke_writes_under_runs_smoke_and_leaves_the_committed_results(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(harness, "OUT", harness.OUT)
+    monkeypatch.setattr(harness, "SMOKE", harness.SMOKE)
+    p = harness.parser("A benchmark.", "x")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    args = harness.parse(p, smoke={"seeds": [0]}, argv=["--smoke"])
+    assert args.seeds == [0] and args.runs == "runs/smoke/benchmark-x" and harness.OUT == Path("runs/smoke/results") and harness.SMOKE
+
+
+def test_a_session_cell_with_no_finished_run_is_missing_when_only_finished_ones_are_read(tmp_path):
+    from fdtorchrl.experiment import ExperimentConfig
+
+    cfg = ExperimentConfig(run_dir=str(tmp_path / "run"), progress=False)
+    assert harness.session(cfg, finished_only=True) is None
+    (tmp_path / "run").mkdir()
+    settings = json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
+    (tmp_path / "run" / "metrics.json").write_text(json.dumps({"settings": settings, "gain": 0.5}))
+    assert harness.finished_run(cfg)["gain"] == 0.5  # finished with these settings: read back, not run
+    (tmp_path / "run" / "metrics.json").write_text(json.dumps({"settings": {**settings, "episodes": 7}, "gain": 0.5}))
+    assert harness.finished_run(cfg) is None  # finished with other settings: not this cell
