@@ -15,7 +15,6 @@ lerobot package on sys.path.)
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
@@ -23,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from harness import quiet, write
+import harness
 
 RESULTS = Path(__file__).parent / "results"
 TASKS = ["hammer-v3", "dial-turn-v3"]
@@ -294,6 +293,13 @@ def save(out: dict, episodes: int) -> None:
         out[part] = out[part] or committed.get(part, {})
     if not out["cells"]:
         out["cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end", [])}
+    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere (e.g. end_to_end_pixels) are kept
+    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": list(out["cells"].values()), "bases": out["bases"], "episodes": episodes})
+    harness.write("lerobot", payload)
+
+
+def table(d: dict) -> str:
+    out, cells, episodes = d, d["end_to_end"], d["episodes"]
     lines = ["LeRobot bases. Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
              f"expert width 64, one 28x28 camera, {LANG_TOKENS} language tokens), batch 8, one thread; inversion = per-step FP, M = 5, on the model's own chunks; "
              "'prefix per step' recomputes `encode` inside every velocity call. Timings shared the 2 cores with other processes (best of 3).", ""]
@@ -319,7 +325,6 @@ def save(out: dict, episodes: int) -> None:
         for name, r in out["adapters_images"].items():
             lines.append(f"| {name} | {', '.join(r['cameras'])} | {'yes' if r['per_sample_task'] else 'no (no language)'} | {r['max_abs_diff']:.1e} | {r['fp_mse']:.1e} | "
                          f"{r['reverse_mse']:.1e} | {r['fp_iters']:.1f}, {r['fp_iters_max_chunk']:.1f} | {r['num_steps']} |")
-    cells = list(out["cells"].values())
     if cells or out["bases"]:
         lines += ["", f"End to end: a LeRobot `DiffusionPolicy` (state-only MetaWorld observation, DDIM, 10 steps, horizon 8, 4 executed) trained with LeRobot's own model, "
                   f"loss, optimiser and LR schedule on {DEMOS} scripted demos (σ = {DEMO_NOISE}, executed actions as labels), {TRAIN_STEPS} steps at batch {BATCH}; "
@@ -353,9 +358,7 @@ def save(out: dict, episodes: int) -> None:
               "so a tiny SmolVLA would cost about what a diffusion base above costs per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
               "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
               "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
-    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere (e.g. end_to_end_pixels) are kept
-    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": cells, "bases": out["bases"]})
-    write("lerobot", payload, "\n".join(lines))
+    return "\n".join(lines)
 
 
 def tiny_cameras():
@@ -392,15 +395,12 @@ def load_cells(runs: Path) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "lerobot")
     p.add_argument("part", choices=["adapters", "images", "e2e", "report"])
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--seeds", type=int, nargs="+", default=SEEDS)
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--runs", default="runs/benchmark-lerobot")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
+    args = harness.parse(p)
     runs = Path(args.runs)
     out = load_cells(runs)
     if args.part == "adapters":

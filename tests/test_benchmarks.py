@@ -14,7 +14,7 @@ sys.path.insert(0, str(BENCH))
 import harness  # noqa: E402
 
 # results whose md their script builds from more than the json (live measurements, attack-suite logs): not rendered
-NOT_FROM_JSON = {"console", "integrity", "lerobot"}
+NOT_FROM_JSON = {"console", "integrity"}
 RENDERED = sorted(p.stem for p in (BENCH / "results").glob("*.json") if p.stem not in NOT_FROM_JSON)
 
 
