@@ -310,7 +310,7 @@ def smoke_session(cfg):
 # Seed-0 base SR over the 25 evaluation episodes (20 demos / 5 demos): assembly 0.20 / -, hammer 0.96 / 0.64,
 # dial-turn 0.88 / 0.68, lever-pull 0.92 / 0.56, box-close 0.68 / 0.28, stick-push 0.76 / 0.24.
 TASK_DEMOS = {"hammer-v3": 5, "dial-turn-v3": 5, "lever-pull-v3": 5, "stick-push-v3": 5}
-# The pixel base of each task (camera "corner" at 64x64, plus proprioception), chosen (pixel_bases.py) on 25 held-out
+# The pixel base of each task (camera "corner" at 64x64, plus proprioception), chosen (pixels.py --held-out) on 25 held-out
 # initial states (seed 20000, not the evaluation episodes' 10000), 20 demos each: hammer 0.40 (3000 steps); dial-turn 0.28,
 # lever-pull 0.36 (2000 steps); no room: assembly 0.00, button-press-topdown 1.00 (and 0.96 from 4 demos), all at 3000 steps.
 PIXEL_BASES: dict[str, dict] = {

@@ -11,6 +11,11 @@ budget and fixed evaluation episodes. ``flowdagger`` is the Lift recipe's defaul
 base's noise space on Lift's sparse success reward. ``--finished-only`` tabulates the finished cells (a partial
 table), ``--keep-committed`` adds the committed json's runs of the seeds not run here (each with its ``origin``).
 Writes results/lift_ddim[_quick].{md,json,png}.
+
+    python benchmarks/lift_ddim.py --diagnose RUN_DIR [RUN_DIR ...] [--fixed-noise]
+
+prints, per finished cell, what its takeovers, corrections, targets and noise policy look like (:func:`diagnose`;
+``--fixed-noise``: also the frozen base's SR with w = 0).
 """
 from __future__ import annotations
 
@@ -18,7 +23,11 @@ import json
 from pathlib import Path
 from statistics import mean
 
+import torch
+from tensordict import TensorDict
+
 import harness
+from fdtorchrl import keys
 from fdtorchrl.experiment import lift_config
 
 METHODS = {  # column -> (algorithm, overrides of lift_config's algo settings)
@@ -79,6 +88,101 @@ def plot(results: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def q(x: torch.Tensor) -> str:
+    x = x.double().flatten()
+    if x.numel() == 0:
+        return "-"
+    qs = torch.quantile(x, torch.tensor([0.1, 0.5, 0.9], dtype=torch.float64)).tolist()
+    return f"p10 {qs[0]:.3g} / p50 {qs[1]:.3g} / p90 {qs[2]:.3g}"
+
+
+@torch.no_grad()
+def diagnose(run_dir: Path, *, fixed_noise: bool) -> dict:
+    """What a finished session's takeovers, corrections, targets and noise policy look like (``--diagnose``; reads, writes nothing).
+
+    Where the takeovers start (episode step, which action dimension made the gap); how the stored corrections invert
+    (reconstruction error, ``||w*||^2 / d``, which the filters drop, by phase and step); per action dimension how far
+    the projected typical target lands from the expert chunk; what the noise policy outputs on the states the policy
+    visited by itself, against N(0, I) draws. Training episodes only, never evaluation seeds.
+    """
+    from fdtorchrl.operators.scripted import LiftExpert
+    from fdtorchrl.session import Session
+
+    session = Session.open(run_dir, progress=False)
+    try:
+        ad, base = session.adapter, session.base
+        out: dict = {"run": run_dir.name}
+        raw = ad.corrections[:]
+        obs, chunks, proposed = raw.get(keys.OBS), raw.get(keys.EXPERT_CHUNK), raw.get(keys.PROPOSED_ACTION)
+        ep, step = raw.get(keys.EPISODE), raw.get(keys.STEP)
+        n = chunks.shape[0]
+        out["corrections"] = n
+        # takeover starts: the first chunk of each episode starts at the gate's step
+        first = torch.tensor([int((ep == e).nonzero()[0]) for e in ep.unique()])
+        gap = (proposed[first, 0] - chunks[first, 0]).abs()
+        out["takeover_step"] = q(step[first].float())
+        out["takeover_gap_arm_l2"] = q(gap[:, :3].norm(dim=-1))
+        out["takeover_gap_gripper"] = q(gap[:, 3])
+        out["takeover_gripper_share"] = float((gap[:, 3] ** 2 / gap.pow(2).sum(-1).clamp_min(1e-12)).mean())
+        out["takeover_gripper_flip"] = float((gap[:, 3] > 1.0).float().mean())
+        # invert every correction with the run's inversion, nothing dropped
+        td = raw.clone()
+        ad.inversion.invert(td)
+        err, sq, conv = td.get(keys.RECON_ERROR), td.get(keys.NOISE_SQ_NORM), td.get(keys.INV_CONVERGED)
+        cfg = ad.config
+        drop_sq = sq > cfg.max_noise_sq_norm if cfg.max_noise_sq_norm is not None else torch.zeros(n, dtype=torch.bool)
+        drop_err = err > cfg.max_recon_error if cfg.max_recon_error is not None else torch.zeros(n, dtype=torch.bool)
+        out["recon_error"] = q(err)
+        out["noise_sq_norm"] = q(sq)
+        out["converged"] = float(conv.float().mean())
+        out["atypical_frac"] = float((sq > 3).float().mean())
+        out["dropped_frac"] = float((drop_sq | drop_err).float().mean())
+        out["dropped_recon_only_frac"] = float((drop_err & ~drop_sq).float().mean())
+        grip = chunks[..., 3]
+        phases = {"gripper open (approach)": (grip < 0).all(-1), "gripper switches": (grip < 0).any(-1) & (grip > 0).any(-1), "gripper closed (grasp/lift)": (grip > 0).all(-1)}
+        out["by_phase"] = {k: {"n": int(m.sum()), "atypical": float((sq[m] > 3).float().mean()) if m.any() else None, "sq_norm_p50": float(sq[m].median()) if m.any() else None} for k, m in phases.items()}
+        edges = [0, 10, 20, 30, 40, 60, 80]
+        out["by_step"] = {f"{a}-{b}": {"n": int(((step >= a) & (step < b)).sum()), "atypical": float((sq[(step >= a) & (step < b)] > 3).float().mean()) if ((step >= a) & (step < b)).any() else None} for a, b in zip(edges[:-1], edges[1:])}
+        # per dimension: where the typical (radially projected to ||w||^2/d = 3) target lands
+        w = td.get(keys.NOISE_TARGET)
+        proj = w * (3.0 / sq.clamp_min(1e-30)).clamp(max=1.0).sqrt()[:, None, None]
+        recon = base.sample(obs, proj.float())
+        dim_err = (recon - chunks).pow(2).mean(1)  # [N, A]
+        out["projected_dim_mse"] = {name: float(dim_err[sq > 3, i].mean()) if (sq > 3).any() else None for i, name in enumerate(["x", "y", "z", "gripper"])}
+        # what the base proposes from N(0, I) at the correction states, per dimension
+        g = torch.Generator().manual_seed(123)
+        rand = base.sample(obs, torch.randn(chunks.shape, generator=g))
+        out["random_noise_dim_mse_at_corrections"] = {name: float((rand - chunks)[..., i].pow(2).mean()) for i, name in enumerate(["x", "y", "z", "gripper"])}
+        # the noise policy on the states the policy visited by itself
+        auto = ad.buffers.autonomous[: len(ad.buffers.autonomous)] if len(ad.buffers.autonomous) else None
+        expert = LiftExpert()
+        for name, states in (("autonomous states", None if auto is None else auto.get(keys.OBS)), ("correction states", obs)):
+            if states is None:
+                continue
+            pi = ad.deployed(TensorDict({keys.OBS: states}, batch_size=[states.shape[0]])).get(keys.NOISE)
+            d = pi[0].numel()
+            a_pi = base.sample(states, pi)
+            a_rand = base.sample(states, torch.randn(pi.shape, generator=g))
+            e = expert.act(states)
+            out[f"pi_on_{name}"] = {
+                "n": int(states.shape[0]),
+                "pi_sq_norm": q(pi.flatten(1).pow(2).sum(1) / d),
+                "gap_to_expert_first_action_pi": q((a_pi[:, 0] - e).norm(dim=-1)),
+                "gap_to_expert_first_action_randn": q((a_rand[:, 0] - e).norm(dim=-1)),
+                "gripper_wrong_sign_pi": float(((a_pi[:, 0, 3] > 0) != (e[:, 3] > 0)).float().mean()),
+                "gripper_wrong_sign_randn": float(((a_rand[:, 0, 3] > 0) != (e[:, 3] > 0)).float().mean()),
+            }
+        if fixed_noise:
+            from fdtorchrl.policies.steered import SteeredPolicy
+
+            out["base_sr_zero_noise"] = session.evaluation.run(SteeredPolicy(base, harness.ZeroNoise(base.noise_shape))).success_rate
+        episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines() if line.strip()]
+        out["kept_dropped_per_episode"] = [(e.get("kept"), e.get("dropped")) for e in episodes[:10]]
+        return out
+    finally:
+        session.close()
+
+
 def main() -> None:
     p = harness.parser(__doc__, "lift")
     p.add_argument("--quick", action="store_true", help="10 episodes, 10 evaluation rollouts, seed 0")
@@ -86,7 +190,13 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--finished-only", action="store_true", help="tabulate the finished cells, run none (a partial table)")
     p.add_argument("--keep-committed", action="store_true", help="also tabulate the committed json's runs of the seeds not run here")
+    p.add_argument("--diagnose", nargs="+", metavar="RUN_DIR", help="print what these finished cells' corrections and noise policies look like; run nothing")
+    p.add_argument("--fixed-noise", action="store_true", help="with --diagnose: also the frozen base's SR with w = 0")
     args = harness.parse(p, smoke={"quick": True, "methods": ["flowdagger"]})
+    if args.diagnose:
+        for r in args.diagnose:
+            print(json.dumps(diagnose(Path(r), fixed_noise=args.fixed_noise), indent=1, default=str), flush=True)
+        return
     episodes, eval_every, eval_episodes = (10, 5, 10) if args.quick else (50, 5, 15)
     seeds = [0] if args.quick else args.seeds
 

@@ -15,6 +15,12 @@ sessions' wall time. ``bytes_per_chunk``: the bytes every buffer of a session sp
 correction chunk; ``raw_bytes_per_chunk``: its images (uint8) plus its state. A finished cell is
 read back from its run directory (with its timers, ``<run>.timing.json`` beside it), so an interrupted run resumes.
 Writes benchmarks/results/pixels.{md,json}.
+
+    python benchmarks/pixels.py --held-out hammer-v3 '{"batch_size": 128}'
+
+chooses a task's pixel base (:data:`harness.PIXEL_BASES`): pretrains (or loads) it with those ``PretrainConfig``
+settings and prints the frozen base's SR on 25 initial states of seed 20000, apart from the sessions' evaluation
+episodes (seed 10000), so choosing a base never looks at the episodes a result is measured on.
 """
 from __future__ import annotations
 
@@ -84,6 +90,29 @@ def _numel(shape) -> int:
     return n
 
 
+HELD_OUT_SEED = 20_000
+
+
+def held_out(task: str, settings: dict) -> dict:
+    """The frozen pixel base's SR on 25 held-out initial states (``--held-out``), with its pretraining and evaluation seconds."""
+    import torch
+
+    from fdtorchrl.evaluation import Evaluation
+    from fdtorchrl.experiment import ExperimentConfig, task_env
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.steered import SteeredPolicy
+    from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
+
+    base_cfg = PretrainConfig(task=task, **{"cameras": "corner", **settings})
+    t0 = time.perf_counter()
+    base = load_or_pretrain(base_cfg, threads=1)
+    t1 = time.perf_counter()
+    cfg = ExperimentConfig(task=task, base=base_cfg)
+    evaluation = Evaluation(task_env(cfg), base, episodes=25, seed=HELD_OUT_SEED, execute_steps=base_cfg.horizon, max_steps=cfg.max_episode_steps)
+    result = evaluation.run(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(HELD_OUT_SEED))))
+    return {"task": task, "settings": settings, "held_out_sr": result.success_rate, "pretrain_s": t1 - t0, "eval_s": time.perf_counter() - t1}
+
+
 def cell_config(task: str, encoder: str, seed: int, args):
     from fdtorchrl.experiment import ExperimentConfig
 
@@ -103,7 +132,12 @@ def main() -> None:
     p.add_argument("--cameras", default="corner")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
+    p.add_argument("--held-out", nargs="+", metavar=("TASK", "SETTINGS"), help="a pixel base's SR on held-out initial states (TASK, its PretrainConfig settings as json); runs no cell")
     args = harness.parse(p, smoke={"tasks": ["hammer-v3"], "encoders": ["base_features"], "seeds": [0]})
+    if args.held_out:
+        if len(args.held_out) > 2:
+            p.error(f"--held-out takes TASK and at most one json of settings, got {args.held_out}")
+        return print(json.dumps(held_out(args.held_out[0], json.loads(args.held_out[1]) if len(args.held_out) == 2 else {})))
     timers = Timers()
     cells, timing = [], []
     for task in args.tasks:
