@@ -39,7 +39,7 @@ ExperimentConfigLike = Any  # fdtorchrl.experiment.ExperimentConfig, imported wh
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
-OUT = RESULTS  # where write() puts results: runs/smoke/results under --smoke
+OUT = Path(os.environ.get("FDTORCHRL_BENCH_RESULTS", RESULTS))  # where write() puts results: runs/smoke/results under --smoke
 SMOKE = False  # --smoke: every session is shrunk by smoke_session()
 NOT_RESULT_SETTINGS = ("run_dir", "progress", "logger", "persist")  # settings a finished run may differ in and still count
 PRODUCERS = {"lerobot": "lerobot_bench"}  # results whose name does not start with their script's
@@ -47,11 +47,11 @@ PRODUCERS = {"lerobot": "lerobot_bench"}  # results whose name does not start wi
 
 # --- provenance ------------------------------------------------------------------------------------
 def commit() -> str:
-    """The checkout's commit (``+dirty`` when ``fdtorchrl/`` has uncommitted changes), or ``unknown``."""
+    """The checkout's commit (``+dirty`` when ``fdtorchrl/`` or a benchmark script has uncommitted changes), or ``unknown``."""
     git = ["git", "-C", str(ROOT)]
     try:
         sha = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True, timeout=30).stdout.strip()
-        dirty = subprocess.run([*git, "status", "--porcelain", "--", "fdtorchrl"], capture_output=True, text=True, check=True, timeout=30).stdout.strip()
+        dirty = subprocess.run([*git, "status", "--porcelain", "--", "fdtorchrl", "benchmarks/*.py"], capture_output=True, text=True, check=True, timeout=30).stdout.strip()
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return sha + ("+dirty" if dirty else "")
@@ -216,7 +216,7 @@ def session(cfg, *, log_line: str = "", finished_only: bool = False) -> dict | N
         cfg = smoke_session(cfg)
     saved = finished_run(cfg)
     if saved is not None or finished_only:
-        return saved
+        return saved if saved is None else {**saved, "run_dir": str(cfg.run_dir)}  # where it is now
     if cfg.algorithm == "dsrl_sb3":
         from sb3_dsrl import run_sb3_cell
 
@@ -229,7 +229,7 @@ def session(cfg, *, log_line: str = "", finished_only: bool = False) -> dict | N
         shutil.rmtree(run_dir, ignore_errors=True)
         m = Session.create(cfg).run()
     print(f"{log_line}base {m['base_sr']:.2f} -> adapted {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
-    return m
+    return {**m, "run_dir": str(run_dir)}
 
 
 RUN_FIELDS = ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")  # what a results json keeps of a session
@@ -263,17 +263,25 @@ def eval_episodes(run: dict) -> int:
 
 # --- command line ----------------------------------------------------------------------------------
 def parser(doc: str, runs: str) -> argparse.ArgumentParser:
-    """A benchmark's argument parser: its docstring's first paragraph, ``--runs`` (where its cells live) and ``--smoke``."""
+    """A benchmark's argument parser: its docstring's first paragraph, ``--runs`` (where its cells live), ``--smoke`` and ``--commit``."""
     p = argparse.ArgumentParser(description=doc.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", default=f"runs/benchmark-{runs}", help="where the cells (run directories, cell files) live")
     p.add_argument("--smoke", action="store_true", help="the smallest settings end to end; results under runs/smoke/, the committed ones untouched")
+    p.add_argument("--commit", default=None, help="run this benchmark's code and the library of this commit (a git worktree under runs/worktrees/), "
+                   "its cells under --runs and its results here: every cell of the table from one commit")
     return p
 
 
 def parse(p: argparse.ArgumentParser, smoke: dict | None = None, argv=None) -> argparse.Namespace:
-    """Parse, quiet the logs, one torch thread; with ``--smoke`` apply ``smoke`` and write under ``runs/smoke/``."""
+    """Parse, quiet the logs, one torch thread; with ``--smoke`` apply ``smoke`` and write under ``runs/smoke/``;
+    with ``--commit`` run the same command in a worktree of that commit instead (and exit with its status)."""
     global OUT, SMOKE
     args = p.parse_args(argv)
+    if args.commit:
+        tree, cmd, env = at_commit(args.commit, sys.argv[1:] if argv is None else list(argv), args.runs)
+        if not tree.exists():
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), args.commit], check=True, timeout=300)
+        raise SystemExit(subprocess.run(cmd, env=env).returncode)
     SMOKE = args.smoke
     if args.smoke:
         for k, v in (smoke or {}).items():
@@ -283,6 +291,28 @@ def parse(p: argparse.ArgumentParser, smoke: dict | None = None, argv=None) -> a
     quiet()
     torch.set_num_threads(1)
     return args
+
+
+def at_commit(sha: str, argv: list[str], runs: str, script: str | None = None) -> tuple[Path, list[str], dict]:
+    """``(worktree, command, env)`` that rerun this benchmark's ``argv`` (``--commit`` dropped) from a worktree of ``sha``,
+    with this checkout's ``--runs`` and results directory, so its cells resume and its results land here."""
+    full = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--verify", f"{sha}^{{commit}}"], capture_output=True, text=True, timeout=30)
+    if full.returncode:
+        raise SystemExit(f"--commit: {sha!r} is not a commit of {ROOT}")
+    sha = full.stdout.strip()
+    rest, skip = [], False
+    for a in argv:  # every argument but --commit's, and --runs given as an absolute path below
+        if skip or a.startswith(("--commit=", "--runs=")):
+            skip = False
+            continue
+        if a in ("--commit", "--runs"):
+            skip = True
+            continue
+        rest.append(a)
+    tree = ROOT / "runs" / "worktrees" / sha[:12]
+    cmd = [sys.executable, str(tree / "benchmarks" / (script or Path(sys.argv[0]).name)), *rest, "--runs", str(Path(runs).resolve())]
+    env = {**os.environ, "PYTHONPATH": str(tree), "FDTORCHRL_BENCH_RESULTS": str(OUT.resolve())}
+    return tree, cmd, env
 
 
 def quiet() -> None:
@@ -300,7 +330,7 @@ def smoke_base(cfg):
 
 
 def smoke_session(cfg):
-    """A session of the least work: a 2-demo base of 20 steps, 1 episode of 40 steps, 2 evaluation episodes."""
+    """A session of the least work: a 2-demo base of 20 steps (a task set keeps its demos), 1 episode of 40 steps, 2 evaluation episodes."""
     return dataclasses.replace(cfg, base=smoke_base(cfg.base_config()), episodes=1, max_episode_steps=40, eval_episodes=2, eval_every=1, updates_per_episode=2,
                                cache_dir="runs/smoke/cache")
 

@@ -69,8 +69,9 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
         return json.loads(cell.read_text())
     cfg = cell_config(method, seed, runs, episodes)
     if method == "frozen":  # the generalist_base benchmark's cells where they exist: the very same evaluations
+        cfg = harness.smoke_session(cfg) if harness.SMOKE else cfg
         base_cfg = cfg.base_config()
-        base = load_or_pretrain(base_cfg, progress=False)
+        base = load_or_pretrain(base_cfg, progress=False, cache_dir=cfg.cache_dir)
         shared = Path(GENERALIST_RUNS) / f"{base_cfg.name}-{base_cfg.digest()}-e{cfg.eval_episodes}-es{cfg.eval_seed}"
         res = {}
         for t in [TASK, *HELD_OUT_TASKS]:

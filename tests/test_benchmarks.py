@@ -85,3 +85,15 @@ def test_a_session_cell_with_no_finished_run_is_missing_when_only_finished_ones_
     assert harness.finished_run(cfg)["gain"] == 0.5  # finished with these settings: read back, not run
     (tmp_path / "run" / "metrics.json").write_text(json.dumps({"settings": {**settings, "episodes": 7}, "gain": 0.5}))
     assert harness.finished_run(cfg) is None  # finished with other settings: not this cell
+
+
+def test_a_benchmark_at_a_commit_reruns_its_command_from_that_commits_worktree():
+    import subprocess
+
+    head = subprocess.run(["git", "-C", str(BENCH.parent), "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    tree, cmd, env = harness.at_commit("HEAD", ["--seeds", "0", "--commit", "HEAD", "--runs", "cells", "--smoke"], "cells", script="noise_targets.py")
+    assert tree == harness.ROOT / "runs" / "worktrees" / head[:12]
+    assert cmd[1:] == [str(tree / "benchmarks" / "noise_targets.py"), "--seeds", "0", "--smoke", "--runs", str(Path("cells").resolve())]
+    assert env["PYTHONPATH"] == str(tree) and Path(env["FDTORCHRL_BENCH_RESULTS"]) == harness.OUT.resolve()
+    with pytest.raises(SystemExit, match="is not a commit"):
+        harness.at_commit("no-such-commit-x", [], "cells")
