@@ -77,20 +77,22 @@ def header(m: dict) -> str:
 
 
 def sources(payload) -> list[str]:
-    """Where the cells anywhere in ``payload`` came from, by their ``origin`` (a cell kept from another run says where it came
-    from): one entry per source with its cell count; cells that say only when they finished are one source, this table's runs."""
+    """Where the cells anywhere in ``payload`` came from, with their counts: a cell kept from another run says so (its
+    ``origin``, or the date it was ``kept_from``); beside such cells, a cell that records neither ran for this table, and
+    cells that record only when they finished (``origin`` "finished DATE") count as one source."""
     found: dict[str, list[str]] = {}
 
     def walk(x):
         if isinstance(x, dict):
-            o = x.get("origin")
-            if isinstance(o, str):
-                finished = o.startswith("finished ")
-                found.setdefault("finished" if finished else o, []).append(o.removeprefix("finished "))
             for k, v in x.items():
                 if k != "machine":
                     walk(v)
         elif isinstance(x, list):
+            cells = [c for c in x if isinstance(c, dict)]
+            if any("origin" in c or "kept_from" in c for c in cells):
+                for c in cells:
+                    o = c.get("origin") or (f"kept from {c['kept_from']}" if "kept_from" in c else "run for this table")
+                    found.setdefault("finished" if o.startswith("finished ") else o, []).append(o.removeprefix("finished "))
             for v in x:
                 walk(v)
 

@@ -175,7 +175,15 @@ def diagnose(run_dir: Path, *, fixed_noise: bool) -> dict:
         if fixed_noise:
             from fdtorchrl.policies.steered import SteeredPolicy
 
-            out["base_sr_zero_noise"] = session.evaluation.run(SteeredPolicy(base, harness.ZeroNoise(base.noise_shape))).success_rate
+            from fdtorchrl.evaluation import Evaluation
+            from fdtorchrl.experiment import task_env
+
+            c = session.cfg  # the session's own evaluation episodes, in this process
+            evaluation = Evaluation(task_env(c), base, episodes=c.eval_episodes, seed=c.eval_seed, execute_steps=c.execute_steps, max_steps=c.max_episode_steps)
+            try:
+                out["base_sr_zero_noise"] = evaluation.run(SteeredPolicy(base, harness.ZeroNoise(base.noise_shape))).success_rate
+            finally:
+                evaluation.close()
         episodes = [json.loads(line) for line in (run_dir / "episodes.jsonl").read_text().splitlines() if line.strip()]
         out["kept_dropped_per_episode"] = [(e.get("kept"), e.get("dropped")) for e in episodes[:10]]
         return out

@@ -60,6 +60,8 @@ def test_a_table_of_cells_from_several_sources_says_so_in_its_first_line():
     assert harness.sources(one) == ["2 cells finished 2026-01-01 10:00 UTC to 2026-01-01 11:00 UTC"]
     two = {"cells": [*one["cells"], {"origin": "committed table of 2025-12-31 09:00 UTC"}]}
     assert harness.sources(two) == ["2 cells finished 2026-01-01 10:00 UTC to 2026-01-01 11:00 UTC", "1 cells committed table of 2025-12-31 09:00 UTC"]
+    assert harness.sources({"cells": [{"kept_from": "2025-12-30"}, {"seed": 1}]}) == ["1 cells kept from 2025-12-30", "1 cells run for this table"]
+    assert harness.sources({"cells": [{"seed": 0}, {"seed": 1}]}) == []
     payload = json.loads((BENCH / "results" / "method_comparison.json").read_text())
     assert harness.render("method_comparison", payload).splitlines()[0].endswith("library commit 2207abb).")
 
