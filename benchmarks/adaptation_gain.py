@@ -12,6 +12,7 @@ import statistics
 from pathlib import Path
 
 import harness
+
 from fdtorchrl.cli import apply_overrides
 from fdtorchrl.experiment import ExperimentConfig
 

@@ -45,7 +45,6 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
-
 from harness import RESULTS, machine, quiet, write
 
 CELLS = RESULTS / "console_cells"
@@ -344,7 +343,7 @@ def cells_report(cells: dict) -> tuple[dict, str]:
         "fps_page": {str(s): round(c["fps_page"], 3) for s, c in cells.items()},
         "fps_renderer": {str(s): round(c["fps_renderer"], 3) for s, c in cells.items()},
         "latency_ms": {"median": round(statistics.median(page_lat), 1), "p95": round(percentile(page_lat, 0.95), 1)},
-        "control_hz": HZ if HZ != int(HZ) else int(HZ),
+        "control_hz": HZ if int(HZ) != HZ else int(HZ),
         "control_period_error": {"mean": round(statistics.mean(errs), 4), "max": round(max(errs), 4)},
     }
     rows = "\n".join(

@@ -18,6 +18,7 @@ from pathlib import Path
 from statistics import mean
 
 import harness
+
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3"]

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import time
 
+import harness
 import torch
 
-import harness
 from fdtorchrl.inversion.solvers import anderson, euler_reverse, fixed_point, newton
 
 METHODS = {

@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import time
 
+import harness
 import numpy as np
 import torch
 
-import harness
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.metaworld import MetaWorldTask
 from fdtorchrl.evaluation import Evaluation

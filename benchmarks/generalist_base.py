@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 import harness
+
 from fdtorchrl.experiment import ExperimentConfig
 from fdtorchrl.policies import FAMILIES
 

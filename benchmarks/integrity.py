@@ -25,7 +25,6 @@ marker file: ``payload_ran`` is whether the marker exists afterwards.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import hashlib
 import json
@@ -42,7 +41,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from harness import quiet, write  # noqa: E402
+import harness  # noqa: E402
+
 from fdtorchrl.testing import PayloadMarker, plant_pickle  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -896,34 +896,14 @@ def display(argv: list[str], s: Scratch) -> str:
     return text[:cut] + " [tiny settings]" if cut > 0 else text
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--only", default="", help="run only the cases whose name contains this")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    work = Path(tempfile.mkdtemp(prefix="fdtorchrl-integrity-"))
-    t0 = time.perf_counter()
-    try:
-        pristine = record(work / "pristine")
-        print(f"recorded the session and its export in {time.perf_counter() - t0:.0f} s", flush=True)
-        rows = []
-        for i, case in enumerate(c for c in _cases() if args.only in c.name):
-            rows.append(run_case(i, case, pristine, work))
-            r = rows[-1]
-            print(f"  {r['outcome']:9s} {r['name']} ({r['wall_s']} s): {r['message'][:140]}", flush=True)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    total = time.perf_counter() - t0
-    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback", "hang")}
-    payloads = sum(r["payload_ran"] for r in rows)
-    refused_changed = sum(r["bytes_changed"] for r in rows if r["outcome"] == "refused")
-    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks, 0 hangs (a case not back within {TIMEOUT_S} s). "
-            f"Measured: **{payloads} payloads run, {counts['silent']} silent, {refused_changed} refused commands that changed bytes, {counts['traceback']} tracebacks, "
+def table(d: dict) -> str:
+    rows, counts, total = d["cases"], d["totals"], d["wall_s"]
+    goal = (f"Goal: 0 payloads run, 0 silent acceptances, 0 bytes changed by a refused command, 0 raw tracebacks, 0 hangs (a case not back within {d['timeout_s']} s). "
+            f"Measured: **{d['payloads_run']} payloads run, {counts['silent']} silent, {d['refused_with_bytes_changed']} refused commands that changed bytes, {counts['traceback']} tracebacks, "
             f"{counts['hang']} hangs** over {len(rows)} cases ({total / 60:.1f} min).")
     esc = lambda t: str(t).replace("|", "\\|")  # noqa: E731
     esc_message = lambda t: esc(t).replace("][", "]\\[")  # noqa: E731  (a["k"]["j"] is no reference link, in any renderer)
-    md = [
+    return "\n".join([
         f"## Integrity attack suite ({len(rows)} cases)",
         "",
         goal,
@@ -936,11 +916,32 @@ def main() -> None:
         "",
         "| # | case | command | outcome | message (first line) | bytes changed | payload ran |",
         "|---|---|---|---|---|---|---|",
-        *[f"| {i + 1} | {esc(r['name'])} | `{esc(r['command'])}` | **{r['outcome']}** | {esc_message(r['message'][:220])} | {r['bytes_changed']}{' (' + esc(', '.join(r['files_changed'])) + ')' if r['files_changed'] else ''} | {r['payload_ran']} |"
-          for i, r in enumerate(rows)],
-    ]
-    write("integrity" if not args.only else "integrity_partial", {"settings": vars(args), "totals": counts, "payloads_run": payloads, "refused_with_bytes_changed": refused_changed,
-                                                                  "hangs": counts["hang"], "timeout_s": TIMEOUT_S, "wall_s": total, "cases": rows}, "\n".join(md))
+        *[f"| {i + 1} | {esc(r['name'])} | `{esc(r['command'])}` | **{r['outcome']}** | {esc_message(r['message'][:220])} | "
+          f"{r['bytes_changed']}{' (' + esc(', '.join(r['files_changed'])) + ')' if r['files_changed'] else ''} | {r['payload_ran']} |" for i, r in enumerate(rows)],
+    ])
+
+
+def main() -> None:
+    p = harness.parser(__doc__, "integrity")
+    p.add_argument("--only", default="", help="run only the cases whose name contains this")
+    args = harness.parse(p, smoke={"only": "garbage line appended"})
+    work = Path(tempfile.mkdtemp(prefix="fdtorchrl-integrity-"))
+    t0 = time.perf_counter()
+    try:
+        pristine = record(work / "pristine")
+        print(f"recorded the session and its export in {time.perf_counter() - t0:.0f} s", flush=True)
+        rows = []
+        for i, case in enumerate(c for c in _cases() if args.only in c.name):
+            rows.append(run_case(i, case, pristine, work))
+            r = rows[-1]
+            print(f"  {r['outcome']:9s} {r['name']} ({r['wall_s']} s): {r['message'][:140]}", flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    counts = {k: sum(r["outcome"] == k for r in rows) for k in ("refused", "handled", "silent", "traceback", "hang")}
+    payload = {"settings": {"only": args.only}, "totals": counts, "payloads_run": sum(r["payload_ran"] for r in rows),
+               "refused_with_bytes_changed": sum(r["bytes_changed"] for r in rows if r["outcome"] == "refused"), "hangs": counts["hang"], "timeout_s": TIMEOUT_S,
+               "wall_s": time.perf_counter() - t0, "cases": rows}
+    harness.write("integrity" if not args.only else "integrity_partial", payload)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ import statistics
 from pathlib import Path
 
 import harness
+
 from fdtorchrl.experiment import ExperimentConfig
 
 # method -> overrides of FlowDAggerConfig; the typicality filter (drop ||w*||^2/d > 3) stays on unless a row says otherwise

@@ -21,18 +21,18 @@ import statistics
 import time
 from typing import Callable
 
+import harness
 import torch
 
-import harness
 from fdtorchrl import keys
 from fdtorchrl.data.chunks import correction_chunks
+from fdtorchrl.envs import TaskEnv
+from fdtorchrl.envs.deployment import DeploymentEnv
 from fdtorchrl.inversion.solvers import INVERTERS, anderson, euler_reverse, fixed_point, optimize, trajectory_fixed_point
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.gating import DisagreementGate
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.scripted import MetaWorldExpert
-from fdtorchrl.envs import TaskEnv
-from fdtorchrl.envs.deployment import DeploymentEnv
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 
 TOLERANCES = (3e-3, 1e-3, 3e-4, 1e-4, 3e-5, 1e-5, 3e-6, 1e-6, 3e-7)

@@ -20,9 +20,8 @@ import statistics
 import time
 from pathlib import Path
 
-import torch
-
 import harness
+import torch
 
 RESULTS = Path(__file__).parent / "results"
 TASKS = ["hammer-v3", "dial-turn-v3"]

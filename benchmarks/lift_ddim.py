@@ -23,10 +23,10 @@ import json
 from pathlib import Path
 from statistics import mean
 
+import harness
 import torch
 from tensordict import TensorDict
 
-import harness
 from fdtorchrl import keys
 from fdtorchrl.experiment import lift_config
 
@@ -173,10 +173,9 @@ def diagnose(run_dir: Path, *, fixed_noise: bool) -> dict:
                 "gripper_wrong_sign_randn": float(((a_rand[:, 0, 3] > 0) != (e[:, 3] > 0)).float().mean()),
             }
         if fixed_noise:
-            from fdtorchrl.policies.steered import SteeredPolicy
-
             from fdtorchrl.evaluation import Evaluation
             from fdtorchrl.experiment import task_env
+            from fdtorchrl.policies.steered import SteeredPolicy
 
             c = session.cfg  # the session's own evaluation episodes, in this process
             evaluation = Evaluation(task_env(c), base, episodes=c.eval_episodes, seed=c.eval_seed, execute_steps=c.execute_steps, max_steps=c.max_episode_steps)

@@ -47,11 +47,11 @@ from contextlib import ExitStack
 from pathlib import Path
 from unittest import mock
 
+import harness
 import torch
 from tensordict import TensorDict
 from torchrl.data import ReplayBufferEnsemble, TensorDictReplayBuffer
 
-import harness
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import make_adam
 from fdtorchrl.algorithms.flowdagger import FlowDAgger, FlowDAggerConfig

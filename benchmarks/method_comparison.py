@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 import harness
+
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]

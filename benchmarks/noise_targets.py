@@ -21,6 +21,7 @@ from pathlib import Path
 from statistics import mean
 
 import harness
+
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["soccer-v3", "pick-place-v3"]

@@ -22,10 +22,10 @@ from __future__ import annotations
 
 import time
 
+import harness
 import torch
 from tensordict import TensorDict
 
-import harness
 from fdtorchrl import keys
 from fdtorchrl.envs.metaworld import MetaWorldTask
 from fdtorchrl.operators import DisagreementGate, InterventionPolicy, RandomStepGate, scripted_expert

@@ -18,13 +18,13 @@ import subprocess
 import sys
 import time
 
+import harness
 import torch
 from tensordict import TensorDict
 
-import harness
 from fdtorchrl import keys
 from fdtorchrl.policies.flow_matching import FlowMatchingPolicy
-from fdtorchrl.pretrain import PretrainConfig, train_flow_matching, torch_threads
+from fdtorchrl.pretrain import PretrainConfig, torch_threads, train_flow_matching
 
 
 def steps_per_second(policy: FlowMatchingPolicy, data: TensorDict, cfg: PretrainConfig, steps: int, threads: int, seconds: float) -> tuple[float, int]:

@@ -27,10 +27,10 @@ import json
 import statistics
 from pathlib import Path
 
-import torch
-
 import harness
+import torch
 from harness import ZeroNoise
+
 from fdtorchrl import keys
 from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
 from fdtorchrl.envs.conditioning import HELD_OUT_TASKS

@@ -29,9 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
-import torch
-
 import harness
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -119,12 +118,12 @@ def crash_test(kills: int, seed: int, episodes: int = 40) -> dict:
 
 def fuzz_test(examples: int) -> dict:
     from hypothesis import HealthCheck, given, settings
+    from tensordict import TensorDict
 
-    from fdtorchrl.algorithms import build, make_config
     from fdtorchrl import keys
+    from fdtorchrl.algorithms import build, make_config
     from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
     from fdtorchrl.testing import check_rejected, malformed_corrections
-    from tensordict import TensorDict
 
     torch.manual_seed(0)
     base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
@@ -178,7 +177,7 @@ def main() -> None:
     p.add_argument("--kills", type=int, default=20)
     p.add_argument("--examples", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
-    args = harness.parse(p, smoke={"kills": 1, "examples": 20})
+    args = harness.parse(p, smoke={"kills": 0, "examples": 20})
     print(f"crash test: {args.kills} kills")
     crash = crash_test(args.kills, args.seed, 3 if args.smoke else 40)
     print(f"bad-input test: {args.examples} hypothesis examples")

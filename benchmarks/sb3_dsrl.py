@@ -18,10 +18,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from harness import finished_run
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from harness import finished_run
 from fdtorchrl import keys
 from fdtorchrl.envs.noise_space import NoiseSpaceGym
 from fdtorchrl.evaluation import Evaluation

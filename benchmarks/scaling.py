@@ -24,23 +24,22 @@ import argparse
 import statistics
 import time
 
-import torch
-from tensordict import TensorDict
-
 import harness
+import torch
 from eval_throughput import raw_steps_per_second
+from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
 from fdtorchrl.algorithms import build
 from fdtorchrl.collection import make_collector
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.common import seed_episodes
-from fdtorchrl.envs.metaworld import MetaWorldTask
 from fdtorchrl.envs.deployment import DeploymentEnv
+from fdtorchrl.envs.metaworld import MetaWorldTask
+from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
 from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
-from fdtorchrl.evaluation import Evaluation
-from torchrl.envs.utils import ExplorationType, set_exploration_type
-
 
 IN_PROCESS = ("replay", "evaluation", "rollout", "collector")
 

@@ -22,10 +22,10 @@ from __future__ import annotations
 import dataclasses
 import time
 
-import torch
-
 import harness
+import torch
 from cross_family import TASKS
+
 from fdtorchrl.inversion.joint import action_slice_optimize, joint_inversion
 from fdtorchrl.inversion.per_step import euler_reverse, fixed_point
 

@@ -14,7 +14,7 @@ sys.path.insert(0, str(BENCH))
 import harness  # noqa: E402
 
 # results whose md their script builds from more than the json (live measurements, attack-suite logs): not rendered
-NOT_FROM_JSON = {"console", "integrity"}
+NOT_FROM_JSON = {"console"}
 RENDERED = sorted(p.stem for p in (BENCH / "results").glob("*.json") if p.stem not in NOT_FROM_JSON)
 
 
@@ -73,7 +73,7 @@ def test_smoke_writes_under_runs_smoke_and_leaves_the_committed_results(tmp_path
     p = harness.parser("A benchmark.", "x")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     args = harness.parse(p, smoke={"seeds": [0]}, argv=["--smoke"])
-    assert args.seeds == [0] and args.runs == "runs/smoke/benchmark-x" and harness.OUT == Path("runs/smoke/results") and harness.SMOKE
+    assert args.seeds == [0] and args.runs == "runs/smoke/benchmark-x" and Path("runs/smoke/results") == harness.OUT and harness.SMOKE
 
 
 def test_a_session_cell_with_no_finished_run_is_missing_when_only_finished_ones_are_read(tmp_path):
