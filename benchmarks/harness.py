@@ -14,7 +14,8 @@ A benchmark describes its cells and its table; this module does the rest:
   ``python benchmarks/harness.py check`` renders every one whose producer has a table and diffs it.
 * **coverage**: :func:`coverage` is the line a partial table carries.
 * ``--smoke`` (:func:`parse`): the benchmark's smallest settings, results under ``runs/smoke/``
-  (the committed results stay as they are).
+  (the committed results stay as they are); ``--commit SHA``: the same command run from a git worktree
+  of that commit (:func:`at_commit`), its cells and results in this checkout.
 """
 from __future__ import annotations
 
