@@ -5,7 +5,6 @@
     python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
     python benchmarks/prior_preservation.py --keep-committed --rerun flowdagger   # keep the committed cells but flowdagger's
     python benchmarks/prior_preservation.py --noise-norms                     # what the noise policy outputs on each task, and two controls
-    python benchmarks/prior_preservation.py --reevaluate                      # held-out columns of older cells, seeded per task
 
 Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
 episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
@@ -104,30 +103,6 @@ def held_out(cfg: ExperimentConfig) -> dict[str, list[bool]]:
         session.close()
         del session
         gc.collect()  # the session's evaluation envs (see fdtorchrl.generalist.evaluate_tasks)
-
-
-def reevaluate(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
-    """Evaluate the held-out tasks again for finished cells evaluated before ``SEEDING`` (a cell whose run
-    directory is gone, kept from committed results, is run again whole); the in-distribution result stays."""
-    for seed in seeds:
-        for method in methods:
-            cell = cell_path(runs, method, seed)
-            if method == "frozen" or not cell.is_file():
-                continue
-            saved = json.loads(cell.read_text())
-            if saved.get("held_out_seeding") == SEEDING:
-                continue
-            cfg = cell_config(method, seed, runs, episodes)
-            if not (Path(cfg.run_dir) / "metrics.json").is_file():
-                cell.unlink()
-                run_one(method, seed, runs, episodes)
-                continue
-            held = held_out(cfg)
-            saved.update(held_out={t: sum(v) / len(v) for t, v in held.items()}, held_out_successes=held, held_out_seeding=SEEDING,
-                         held_out_before={"held_out": saved["held_out"], "seeding": saved.get("held_out_seeding", "the actor's own generators, carried from task to task")})
-            cell.write_text(json.dumps(saved))
-            print(f"{method} seed {seed}: held-out {statistics.mean(saved['held_out'].values()):.2f} "
-                  f"(was {statistics.mean(saved['held_out_before']['held_out'].values()):.2f})", flush=True)
 
 
 def keep_committed(runs: Path, rerun: list[str]) -> None:
@@ -303,16 +278,13 @@ def main() -> None:
     p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task, and two controls (prior_preservation_noise.md)")
     p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
     p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
-    p.add_argument("--reevaluate", action="store_true", help="evaluate the held-out tasks again where a finished cell predates per-task seeding")
     args = harness.parse(p, smoke={"methods": ["frozen", "flowdagger"], "seeds": [0]})
     runs = Path(args.runs)
     if args.noise_norms:
         return noise_norms(runs, args.seeds, args.episodes)
     if args.keep_committed:
         keep_committed(runs, args.rerun)
-    if args.reevaluate:
-        reevaluate(runs, args.methods, args.seeds, args.episodes)
-    elif not args.table_only:
+    if not args.table_only:
         for seed in args.seeds:
             for method in args.methods:
                 run_one(method, seed, runs, args.episodes)
