@@ -18,7 +18,6 @@ dropped, with the stored bytes unchanged.
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import random
@@ -53,8 +52,8 @@ def _journal(run_dir: Path) -> list[dict]:
 
 
 def crash_test(kills: int, seed: int, episodes: int = 40) -> dict:
-    from fdtorchrl.io import atomic_json_dump, safe_torch_load
-    from fdtorchrl.session import CHECKPOINT, CONFIG, Session
+    from fdtorchrl.io import safe_torch_load
+    from fdtorchrl.session import CHECKPOINT, Session
 
     rng = random.Random(seed)
     work = Path(tempfile.mkdtemp(prefix="fdtorchrl-crash-"))
@@ -62,8 +61,7 @@ def crash_test(kills: int, seed: int, episodes: int = 40) -> dict:
     reference = Session.create(session_config(work / "reference", episodes)).run()
     ref_time = time.perf_counter() - t0
     run_dir = work / "killed"
-    run_dir.mkdir()
-    atomic_json_dump(dataclasses.asdict(session_config(run_dir, episodes)), run_dir / CONFIG)
+    Session.create(session_config(run_dir, episodes)).close()  # the run directory and its own base; every life after this is a resume
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "fdtorchrl.session", "resume", str(run_dir)]
     rows = []
@@ -177,7 +175,7 @@ def main() -> None:
     p.add_argument("--kills", type=int, default=20)
     p.add_argument("--examples", type=int, default=2000)
     p.add_argument("--seed", type=int, default=0)
-    args = harness.parse(p, smoke={"kills": 0, "examples": 20})
+    args = harness.parse(p, smoke={"kills": 1, "examples": 20})
     print(f"crash test: {args.kills} kills")
     crash = crash_test(args.kills, args.seed, 3 if args.smoke else 40)
     print(f"bad-input test: {args.examples} hypothesis examples")
