@@ -31,11 +31,8 @@ import sys
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
 
 import torch
-
-ExperimentConfigLike = Any  # fdtorchrl.experiment.ExperimentConfig, imported where it is used
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -206,10 +203,11 @@ def finished_run(cfg) -> dict | None:
     return saved if same else None
 
 
-def session(cfg, *, log_line: str = "", finished_only: bool = False) -> dict | None:
-    """Run the session ``cfg`` (``dsrl_sb3``: SB3's SAC) or read back its finished run; a killed one continues from its checkpoint.
+def session(cfg, *, log_line: str = "", finished_only: bool = False, run: Callable | None = None) -> dict | None:
+    """Run the session ``cfg`` or read back its finished run; a killed one continues from its checkpoint.
 
-    ``finished_only``: read back only, ``None`` where the cell has not finished.
+    ``finished_only``: read back only, ``None`` where the cell has not finished. ``run``: what runs the cell
+    instead of a ``Session`` (``run(cfg, log_line=...)``, e.g. :func:`sb3_dsrl.run_sb3_cell`).
     """
     import shutil
 
@@ -220,10 +218,8 @@ def session(cfg, *, log_line: str = "", finished_only: bool = False) -> dict | N
     saved = finished_run(cfg)
     if saved is not None or finished_only:
         return saved if saved is None else {**saved, "run_dir": str(cfg.run_dir)}  # where it is now
-    if cfg.algorithm == "dsrl_sb3":
-        from sb3_dsrl import run_sb3_cell
-
-        return run_sb3_cell(cfg, log_line=log_line)
+    if run is not None:
+        return {**run(cfg, log_line=log_line), "run_dir": str(cfg.run_dir)}
     run_dir = Path(cfg.run_dir)
     started = run_dir / CONFIG
     if (run_dir / CHECKPOINT).exists() and started.is_file() and config_from_dict(json.loads(started.read_text())) == dataclasses.replace(cfg, run_dir=str(run_dir)):
@@ -242,16 +238,16 @@ def kept(m: dict, fields=RUN_FIELDS) -> dict:
     return {k: m[k] for k in fields if k in m}
 
 
-def sessions(grid: Iterable[tuple[tuple, ExperimentConfigLike]], *, finished_only: bool = False) -> tuple[dict[tuple, list[dict]], list[tuple]]:
-    """Run (or read back) each ``(key, cfg)`` of ``grid``: ``({key[:-1]: [metrics per seed]}, keys not finished)``.
-
-    A key's last entry is the seed; the cells of one ``key[:-1]`` are pooled over seeds.
+def sessions(grid: Iterable[tuple], *, finished_only: bool = False) -> tuple[dict[tuple, list[dict]], list[tuple]]:
+    """Run (or read back) each ``(key, cfg)`` or ``(key, cfg, run)`` of ``grid`` (``run``: as :func:`session` takes it):
+    ``({key[:-1]: [metrics per seed]}, keys not finished)``. A key's last entry is the seed; the cells of one
+    ``key[:-1]`` are pooled over seeds.
     """
     grid = list(grid)
     out: dict[tuple, list[dict]] = {}
     missing = []
-    for n, (key, cfg) in enumerate(grid, 1):
-        m = session(cfg, log_line=f"[{n}/{len(grid)}] {' '.join(map(str, key))}: ", finished_only=finished_only)
+    for n, (key, cfg, *run) in enumerate(grid, 1):
+        m = session(cfg, log_line=f"[{n}/{len(grid)}] {' '.join(map(str, key))}: ", finished_only=finished_only, run=run[0] if run else None)
         if m is None:
             missing.append(key)
         else:

@@ -29,6 +29,7 @@ from fdtorchrl.experiment import ExperimentConfig
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
 METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_density"]
 VARIANTS = {  # columns that run a registered algorithm with other settings: name -> (algorithm, overrides)
+    "dsrl_sb3": ("dsrl", {}),  # DSRL's settings, run by stable-baselines3's SAC (sb3_dsrl.run_sb3_cell)
     "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
     "flowdagger_drop3": ("flowdagger", {"max_noise_sq_norm": 3.0}),  # the typicality filter: drop ||w*||^2/d > 3
     "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),  # steers only near corrected states
@@ -206,6 +207,15 @@ def config(task: str, method: str, seed: int, *, episodes: int, eval_every: int,
                             base=base, progress=False, run_dir=str(run_dir))
 
 
+def runner(method: str):
+    """What runs a cell of ``method`` other than a ``Session``: SB3's SAC for ``dsrl_sb3``."""
+    if method != "dsrl_sb3":
+        return None
+    from sb3_dsrl import run_sb3_cell
+
+    return run_sb3_cell
+
+
 def finished_at(m: dict) -> str:
     return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime((Path(m["run_dir"]) / "metrics.json").stat().st_mtime))
 
@@ -231,7 +241,7 @@ def main() -> None:
     eval_every, eval_episodes = (5, 10) if args.quick else (args.eval_every, args.eval_episodes)
     name = "method_comparison" + ("_quick" if args.quick else "")
     grid = [((t, m, s), config(t, m, s, episodes=episodes, eval_every=eval_every, eval_episodes=eval_episodes, base=harness.task_base(t),
-                               run_dir=Path(args.runs) / f"{t}-{m}-e{episodes}-n{eval_episodes}-s{s}")) for t in tasks for s in seeds for m in args.methods]
+                               run_dir=Path(args.runs) / f"{t}-{m}-e{episodes}-n{eval_episodes}-s{s}"), runner(m)) for t in tasks for s in seeds for m in args.methods]
     cells, missing = harness.sessions(grid, finished_only=args.finished_only)
     if missing:
         raise SystemExit(f"--finished-only: not finished: {missing}")
@@ -270,7 +280,7 @@ def generalist(args) -> None:
                 cfg = config(task, method, seed, episodes=episodes, eval_every=args.eval_every, eval_episodes=args.eval_episodes, base=PretrainConfig(tasks=args.base),
                              run_dir=Path(args.runs) / f"{ts.name}-{task}-{method}-e{episodes}-n{args.eval_episodes}-s{seed}")
                 run_now = not args.available and seed in seeds and method in args.methods and (task, method, seed) not in kept
-                m = harness.session(cfg, log_line=f"{task} {method} seed {seed}: ", finished_only=not run_now)
+                m = harness.session(cfg, log_line=f"{task} {method} seed {seed}: ", finished_only=not run_now, run=runner(method))
                 if m is not None:
                     m = {**harness.kept(m), "torch_threads": m["settings"]["torch_threads"], "origin": f"finished {finished_at(m)}"}
                 m = m or kept.get((task, method, seed))
