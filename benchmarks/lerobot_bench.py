@@ -1,4 +1,4 @@
-"""LeRobot bases (issue 15): the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
+"""LeRobot bases: the adapters on tiny random π0, π0.5, SmolVLA and diffusion policies, and
 FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with LeRobot's own model and loss.
 
     python benchmarks/lerobot_bench.py adapters       # ~2 min: exactness, inversion MSE, ms per chunk
@@ -15,15 +15,13 @@ lerobot package on sys.path.)
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import time
 from pathlib import Path
 
+import harness
 import torch
-
-from _common import quiet, write
 
 RESULTS = Path(__file__).parent / "results"
 TASKS = ["hammer-v3", "dial-turn-v3"]
@@ -294,7 +292,14 @@ def save(out: dict, episodes: int) -> None:
         out[part] = out[part] or committed.get(part, {})
     if not out["cells"]:
         out["cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end", [])}
-    lines = ["LeRobot bases (issue 15). Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
+    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere (e.g. end_to_end_pixels) are kept
+    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": list(out["cells"].values()), "bases": out["bases"], "episodes": episodes})
+    harness.write("lerobot", payload)
+
+
+def table(d: dict) -> str:
+    out, cells, episodes = d, d["end_to_end"], d["episodes"]
+    lines = ["LeRobot bases. Adapters: tiny random instances built offline (`fdtorchrl.policies.lerobot_tiny`: 2-layer Gemmas, VLM width 128, "
              f"expert width 64, one 28x28 camera, {LANG_TOKENS} language tokens), batch 8, one thread; inversion = per-step FP, M = 5, on the model's own chunks; "
              "'prefix per step' recomputes `encode` inside every velocity call. Timings shared the 2 cores with other processes (best of 3).", ""]
     if out["adapters"]:
@@ -309,7 +314,7 @@ def save(out: dict, episodes: int) -> None:
             if "chunk_change_live_resampled" in r:
                 lines.append(f"| {name} | {r['chunk_change_live_resampled']:.2e} | {r['chunk_change_padded_resampled']:.2e} |")
     if out["adapters_images"]:
-        lines += ["", "On the observation dict (issue 28; `python benchmarks/lerobot_bench.py images`): the same tiny policies with two uint8 cameras "
+        lines += ["", "On the observation dict (`python benchmarks/lerobot_bench.py images`): the same tiny policies with two uint8 cameras "
                   f"`{list(tiny_cameras())}` of {'x'.join(map(str, tiny_image()[1:]))} (the VLAs resize them to 28x28 themselves), batch 3 with a different instruction per sample "
                   "tokenised by the policy's own LeRobot preprocessor (a character-level tokenizer stands in for the hub's), through the adapter vs LeRobot's "
                   "`predict_action_chunk` with the same noise; inversion = per-step FP with its default tolerance (1e-6, at most 50 iterations per step) "
@@ -319,7 +324,6 @@ def save(out: dict, episodes: int) -> None:
         for name, r in out["adapters_images"].items():
             lines.append(f"| {name} | {', '.join(r['cameras'])} | {'yes' if r['per_sample_task'] else 'no (no language)'} | {r['max_abs_diff']:.1e} | {r['fp_mse']:.1e} | "
                          f"{r['reverse_mse']:.1e} | {r['fp_iters']:.1f}, {r['fp_iters_max_chunk']:.1f} | {r['num_steps']} |")
-    cells = list(out["cells"].values())
     if cells or out["bases"]:
         lines += ["", f"End to end: a LeRobot `DiffusionPolicy` (state-only MetaWorld observation, DDIM, 10 steps, horizon 8, 4 executed) trained with LeRobot's own model, "
                   f"loss, optimiser and LR schedule on {DEMOS} scripted demos (σ = {DEMO_NOISE}, executed actions as labels), {TRAIN_STEPS} steps at batch {BATCH}; "
@@ -345,7 +349,7 @@ def save(out: dict, episodes: int) -> None:
         walls = [c["wall_time_s"] for c in cells] or [0.0]
         trains = [b["train_s"] for b in out["bases"].values()] or [0.0]
         lines += ["", f"Coverage: {len(cells)} of {expected} cells ({len(TASKS)} tasks x {len(SEEDS)} seeds x {len(ALGOS)} algorithms). "
-                  f"The issue's bar (FlowDAgger gain >= +0.20, mean over 2 tasks x 3 seeds): {verdict}. "
+                  f"The bar (FlowDAgger gain >= +0.20, mean over 2 tasks x 3 seeds): {verdict}. "
                   f"A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time, a base {min(trains) / 60:.0f}-{max(trains) / 60:.0f} min to train, two cells or bases at a time on the 2 cores beside other benchmarks "
                   "(not a speed claim); `python benchmarks/lerobot_bench.py e2e` continues where a run stopped."]
     lines += ["", "Cost of a SmolVLA or π0 trained from scratch here (not run): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "
@@ -353,9 +357,7 @@ def save(out: dict, episodes: int) -> None:
               "so a tiny SmolVLA would cost about what a diffusion base above costs per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
               "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
               "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
-    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere (e.g. end_to_end_pixels) are kept
-    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": cells, "bases": out["bases"]})
-    write("lerobot", payload, "\n".join(lines))
+    return "\n".join(lines)
 
 
 def tiny_cameras():
@@ -392,15 +394,12 @@ def load_cells(runs: Path) -> dict:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "lerobot")
     p.add_argument("part", choices=["adapters", "images", "e2e", "report"])
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--seeds", type=int, nargs="+", default=SEEDS)
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--runs", default="runs/benchmark-lerobot")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
+    args = harness.parse(p)
     runs = Path(args.runs)
     out = load_cells(runs)
     if args.part == "adapters":

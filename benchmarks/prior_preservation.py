@@ -1,11 +1,10 @@
-"""Prior preservation on the generalist base (paper Table 5; issue 14, items 3-4).
+"""Prior preservation on the generalist base (paper Table 5).
 
     python benchmarks/prior_preservation.py                                  # every method x 3 seeds, then the table
     python benchmarks/prior_preservation.py --methods flowdagger sft --seeds 0   # some cells (run two of these at once)
     python benchmarks/prior_preservation.py --table-only                      # the table from the finished cells
     python benchmarks/prior_preservation.py --keep-committed --rerun flowdagger   # keep the committed cells but flowdagger's
     python benchmarks/prior_preservation.py --noise-norms                     # what the noise policy outputs on each task, and two controls
-    python benchmarks/prior_preservation.py --reevaluate                      # held-out columns of older cells, seeded per task
 
 Each method adapts the mt17 generalist base (seed = the run's seed) on hammer for 50
 episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
@@ -22,15 +21,15 @@ cells kept and their date.
 """
 from __future__ import annotations
 
-import argparse
 import gc
 import json
 import statistics
 from pathlib import Path
 
+import harness
 import torch
+from harness import ZeroNoise
 
-from _common import ZeroNoise, quiet, run_cell, write
 from fdtorchrl import keys
 from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
 from fdtorchrl.envs.conditioning import HELD_OUT_TASKS
@@ -40,8 +39,8 @@ from fdtorchrl.pretrain import PretrainConfig, load_or_pretrain
 
 TASK = "hammer-v3"
 GENERALIST_RUNS = "runs/benchmark-generalist-base"  # generalist_base.py's cells
-# how an adapted policy's held-out evaluation draws its noise (fdtorchrl.generalist.evaluate_tasks): since 2026-12-17 its generators
-# are seeded per task like the frozen base's, so a closed gate reproduces the frozen row's draws; before, they ran on from task to task
+# how an adapted policy's held-out evaluation draws its noise (fdtorchrl.generalist.evaluate_tasks): its generators are seeded per
+# task like the frozen base's, so a closed gate reproduces the frozen row's draws; a cell that records another seeding is named in the table
 SEEDING = "per task, as the frozen base"
 METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "flowdagger", "flowdagger_task", "flowdagger_density"]
 VARIANTS = {
@@ -69,8 +68,9 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
         return json.loads(cell.read_text())
     cfg = cell_config(method, seed, runs, episodes)
     if method == "frozen":  # the generalist_base benchmark's cells where they exist: the very same evaluations
+        cfg = harness.smoke_session(cfg) if harness.SMOKE else cfg
         base_cfg = cfg.base_config()
-        base = load_or_pretrain(base_cfg, progress=False)
+        base = load_or_pretrain(base_cfg, progress=False, cache_dir=cfg.cache_dir)
         shared = Path(GENERALIST_RUNS) / f"{base_cfg.name}-{base_cfg.digest()}-e{cfg.eval_episodes}-es{cfg.eval_seed}"
         res = {}
         for t in [TASK, *HELD_OUT_TASKS]:
@@ -78,7 +78,7 @@ def run_one(method: str, seed: int, runs: Path, episodes: int) -> dict:
             res[t] = json.loads(f.read_text())["successes"] if f.is_file() else evaluate_tasks(cfg, base, [t])[t]
         in_dist, held, extra = res.pop(TASK), res, {}
     else:
-        metrics = run_cell(cfg, log_line=f"{method} seed {seed}: ")
+        metrics = harness.session(cfg, log_line=f"{method} seed {seed}: ")
         held = held_out(cfg)
         in_dist = metrics["evaluations"][-1]["successes"]
         extra = {"base_sr": metrics["base_sr"], "wall_time_s": metrics["wall_time_s"], "totals": metrics["totals"]}
@@ -103,30 +103,6 @@ def held_out(cfg: ExperimentConfig) -> dict[str, list[bool]]:
         session.close()
         del session
         gc.collect()  # the session's evaluation envs (see fdtorchrl.generalist.evaluate_tasks)
-
-
-def reevaluate(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
-    """Evaluate the held-out tasks again for finished cells evaluated before ``SEEDING`` (a cell whose run
-    directory is gone, kept from committed results, is run again whole); the in-distribution result stays."""
-    for seed in seeds:
-        for method in methods:
-            cell = cell_path(runs, method, seed)
-            if method == "frozen" or not cell.is_file():
-                continue
-            saved = json.loads(cell.read_text())
-            if saved.get("held_out_seeding") == SEEDING:
-                continue
-            cfg = cell_config(method, seed, runs, episodes)
-            if not (Path(cfg.run_dir) / "metrics.json").is_file():
-                cell.unlink()
-                run_one(method, seed, runs, episodes)
-                continue
-            held = held_out(cfg)
-            saved.update(held_out={t: sum(v) / len(v) for t, v in held.items()}, held_out_successes=held, held_out_seeding=SEEDING,
-                         held_out_before={"held_out": saved["held_out"], "seeding": saved.get("held_out_seeding", "the actor's own generators, carried from task to task")})
-            cell.write_text(json.dumps(saved))
-            print(f"{method} seed {seed}: held-out {statistics.mean(saved['held_out'].values()):.2f} "
-                  f"(was {statistics.mean(saved['held_out_before']['held_out'].values()):.2f})", flush=True)
 
 
 def keep_committed(runs: Path, rerun: list[str]) -> None:
@@ -176,8 +152,13 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
             saved = json.loads(cell.read_text())
             for task in tasks:
                 rows[seed][task]["sr"] = saved["in_dist_sr"] if task == TASK else saved["held_out"][task]
+    harness.write("prior_preservation_noise", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "seeds": rows, "episodes": episodes, "eval_episodes": n_eval})
+
+
+def noise_table(d: dict) -> str:
+    tasks, rows = [TASK, *HELD_OUT_TASKS], d["seeds"]
     lines = [
-        f"`flowdagger`'s noise policy after {episodes} episodes on {TASK}, at the {n_eval} evaluation initial states of each task: "
+        f"`flowdagger`'s noise policy after {d['episodes']} episodes on {TASK}, at the {d['eval_episodes']} evaluation initial states of each task: "
         "median ||pi(s)||^2/d (d: the noise's dimension, H x A; N(0, I) draws give 1, and 3 is the old typicality filter's bound), in brackets the "
         "share above 3, then the run's success rate on that task (`prior_preservation.md`'s cell). The gated variants train this same network on "
         "the same corrections; their gate decides where it is used.",
@@ -193,7 +174,7 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
         *(f"| {seed} | {names[k]} | " + " | ".join(f"{c[t]:.2f}" if t in c else "-" for t in tasks) + f" | {statistics.mean(c[t] for t in HELD_OUT_TASKS):.2f} |"
           for seed, r in rows.items() for k, c in r["controls"].items()),
     ]
-    write("prior_preservation_noise", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "seeds": rows}, "\n".join(lines))
+    return "\n".join(lines)
 
 
 class FedConditioning(torch.nn.Module):
@@ -220,11 +201,26 @@ def controls(cfg: ExperimentConfig, base, noise_policy) -> dict[str, dict[str, f
     return {name: {t: sum(v) / len(v) for t, v in res.items()} for name, res in (("zero_noise", zero), ("fed_task_conditioning", fed))}
 
 
-def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> None:
+def summary_rows(cells: dict, methods: list[str], seeds: list[int]) -> list[dict]:
+    """Per method with a finished cell: its seeds, in-distribution SR and gain, held-out SR per task, mean and Δ vs the frozen base (same seed)."""
     mean = statistics.mean
-    cells = {(m, s): json.loads(p.read_text()) for m in methods for s in seeds if (p := cell_path(runs, m, s)).is_file()}
     frozen = {s: cells[("frozen", s)] for s in seeds if ("frozen", s) in cells}
-    rows, lines = [], [
+    rows = []
+    for m in methods:
+        done = [s for s in seeds if (m, s) in cells and s in frozen]
+        if done:
+            c = [cells[(m, s)] for s in done]
+            rows.append({"method": m, "seeds": done, "in_dist_sr": mean(x["in_dist_sr"] for x in c), "in_dist_gain": mean(cells[(m, s)]["in_dist_sr"] - frozen[s]["in_dist_sr"] for s in done),
+                         "held_out": {t: mean(x["held_out"][t] for x in c) for t in HELD_OUT_TASKS}, "held_out_mean": mean(mean(x["held_out"].values()) for x in c),
+                         "delta_vs_base": mean(mean(cells[(m, s)]["held_out"].values()) - mean(frozen[s]["held_out"].values()) for s in done)})
+    return rows
+
+
+def table(d: dict) -> str:
+    episodes, seeds = d["episodes"], d["seeds"]
+    cells = {(c["method"], c["seed"]): c for c in d["cells"]}
+    rows = {r["method"]: r for r in summary_rows(cells, METHODS, seeds)}
+    lines = [
         f"Each method adapts the mt17 generalist base (its seed = the run's seed) on `{TASK}` for {episodes} episodes "
         f"(SFT: {episodes} scripted demos), then is evaluated on {TASK} and on the 5 held-out tasks, 25 fixed episodes each "
         "(the frozen base's initial states); means over the seeds that finished. In-dist SR (Δ): the SR on the adapted task and its change from "
@@ -236,20 +232,14 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
         "| method | seeds | in-dist SR (Δ) | " + " | ".join(t.removesuffix("-v3") for t in HELD_OUT_TASKS) + " | held-out mean | Δ vs base |",
         "|---|---|---|" + "---|" * len(HELD_OUT_TASKS) + "---|---|",
     ]
-    for m in methods:
-        done = [s for s in seeds if (m, s) in cells and s in frozen]
-        if not done:
+    for m in METHODS:
+        r = rows.get(m)
+        if r is None:
             lines.append(f"| {m} | 0 of {len(seeds)} | not run |" + " |" * (len(HELD_OUT_TASKS) + 2))
-            continue
-        c = [cells[(m, s)] for s in done]
-        held = {t: mean(x["held_out"][t] for x in c) for t in HELD_OUT_TASKS}
-        held_mean = mean(mean(x["held_out"].values()) for x in c)
-        delta = mean(mean(cells[(m, s)]["held_out"].values()) - mean(frozen[s]["held_out"].values()) for s in done)
-        in_dist = mean(x["in_dist_sr"] for x in c)
-        in_gain = mean(cells[(m, s)]["in_dist_sr"] - frozen[s]["in_dist_sr"] for s in done)
-        rows.append({"method": m, "seeds": done, "in_dist_sr": in_dist, "in_dist_gain": in_gain, "held_out": held, "held_out_mean": held_mean, "delta_vs_base": delta})
-        lines.append(f"| {m} | {len(done)} of {len(seeds)} | {in_dist:.2f} ({in_gain:+.2f}) | " + " | ".join(f"{v:.2f}" for v in held.values()) + f" | {held_mean:.2f} | {delta:+.2f} |")
-    both = [r["method"] for r in rows if r["method"] != "frozen" and r["in_dist_gain"] >= 0.20 and r["delta_vs_base"] >= -0.10]
+        else:
+            lines.append(f"| {m} | {len(r['seeds'])} of {len(seeds)} | {r['in_dist_sr']:.2f} ({r['in_dist_gain']:+.2f}) | " + " | ".join(f"{v:.2f}" for v in r["held_out"].values())
+                         + f" | {r['held_out_mean']:.2f} | {r['delta_vs_base']:+.2f} |")
+    both = [r["method"] for r in rows.values() if r["method"] != "frozen" and r["in_dist_gain"] >= 0.20 and r["delta_vs_base"] >= -0.10]
     lines += ["", f"Methods with both an in-distribution gain >= +0.20 and a held-out Δ >= -0.10: {', '.join(both) or 'none'}."]
     kept = sorted({(c["method"], c["kept_from"]) for c in cells.values() if "kept_from" in c})
     if kept:
@@ -262,39 +252,43 @@ def table(runs: Path, methods: list[str], seeds: list[int], episodes: int) -> No
     else:
         lines.append("Every held-out evaluation seeds the policy's generators per task as the frozen base's are seeded, so where a gate is closed "
                      "it draws exactly the frozen row's noise.")
-    n_done, n_all = len(cells), len(methods) * len(seeds)
+    n_done, n_all = len(cells), len(METHODS) * len(seeds)
     if n_done < n_all:
         lines.append(f"**Coverage: {n_done} of {n_all} (method, seed) cells finished**; the rest did not run before the deadline.")
-    write("prior_preservation", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "episodes": episodes, "seeds": seeds, "rows": rows,
-                                 "cells": list(cells.values())}, "\n".join(lines))
+    return "\n".join(lines)
+
+
+def collect(runs: Path, episodes: int) -> None:
+    """The table of the finished cells under ``runs``."""
+    seeds = [0, 1, 2]
+    cells = {(m, s): json.loads(p.read_text()) for m in METHODS for s in seeds if (p := cell_path(runs, m, s)).is_file()}
+    harness.write("prior_preservation", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "episodes": episodes, "seeds": seeds,
+                                         "rows": summary_rows(cells, METHODS, seeds), "cells": list(cells.values())})
+
+
+TABLES = {"prior_preservation": table, "prior_preservation_noise": noise_table}
 
 
 def main() -> None:
-    p = argparse.ArgumentParser()
+    p = harness.parser(__doc__, "prior-preservation")
     p.add_argument("--methods", nargs="+", default=METHODS, choices=METHODS)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--runs", default="runs/benchmark-prior-preservation")
     p.add_argument("--table-only", action="store_true")
     p.add_argument("--noise-norms", action="store_true", help="only: the noise policy's ||pi(s)||^2/d on each task, and two controls (prior_preservation_noise.md)")
     p.add_argument("--keep-committed", action="store_true", help="take the committed results json's cells (but --rerun's) instead of running them")
     p.add_argument("--rerun", nargs="+", default=[], choices=METHODS, help="with --keep-committed: methods whose committed cells are dropped")
-    p.add_argument("--reevaluate", action="store_true", help="evaluate the held-out tasks again where a finished cell predates per-task seeding")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
+    args = harness.parse(p, smoke={"methods": ["frozen", "flowdagger"], "seeds": [0]})
     runs = Path(args.runs)
     if args.noise_norms:
         return noise_norms(runs, args.seeds, args.episodes)
     if args.keep_committed:
         keep_committed(runs, args.rerun)
-    if args.reevaluate:
-        reevaluate(runs, args.methods, args.seeds, args.episodes)
-    elif not args.table_only:
+    if not args.table_only:
         for seed in args.seeds:
             for method in args.methods:
                 run_one(method, seed, runs, args.episodes)
-    table(runs, METHODS, [0, 1, 2], args.episodes)
+    collect(runs, args.episodes)
 
 
 if __name__ == "__main__":
