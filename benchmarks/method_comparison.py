@@ -27,15 +27,17 @@ import harness
 from fdtorchrl.experiment import ExperimentConfig
 
 TASKS = ["assembly-v3", "hammer-v3", "dial-turn-v3", "lever-pull-v3", "box-close-v3", "stick-push-v3"]
-METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_density"]
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "dsrl_sb3", "flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_ungated", "flowdagger_density"]
 VARIANTS = {  # columns that run a registered algorithm with other settings: name -> (algorithm, overrides)
     "dsrl_sb3": ("dsrl", {}),  # DSRL's settings, run by stable-baselines3's SAC (sb3_dsrl.run_sb3_cell)
-    "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None}),
-    "flowdagger_drop3": ("flowdagger", {"max_noise_sq_norm": 3.0}),  # the typicality filter: drop ||w*||^2/d > 3
-    "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),  # steers only near corrected states
+    # "flowdagger" is the library's default: steer_gate "auto" is ungated on a single-task base, the density gate on a generalist
+    "flowdagger_nofilter": ("flowdagger", {"max_noise_sq_norm": None, "steer_gate": "always"}),
+    "flowdagger_drop3": ("flowdagger", {"max_noise_sq_norm": 3.0, "steer_gate": "always"}),  # the typicality filter: drop ||w*||^2/d > 3
+    "flowdagger_ungated": ("flowdagger", {"steer_gate": "always"}),  # steers wherever it is deployed (the paper's method)
+    "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),  # steers only near corrected states, on any base
 }
 DEFAULT_METHODS = METHODS[:7]
-CURVES = ["flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_density", "residual_dagger", "dsrl", "dsrl_sb3"]
+CURVES = ["flowdagger", "flowdagger_nofilter", "flowdagger_drop3", "flowdagger_ungated", "flowdagger_density", "residual_dagger", "dsrl", "dsrl_sb3"]
 mean = statistics.mean
 
 
@@ -161,9 +163,9 @@ def generalist_table(d: dict) -> str:
         f"Every method adapts the same frozen `{a['base']}` generalist base (base seed = run seed) on each task from {episodes} episodes "
         f"(SFT: {episodes} scripted demos), {a['eval_episodes']} fixed evaluation episodes; success rate after adaptation, mean over the seeds that finished "
         f"(in brackets when fewer than {len(seeds)}). `base`: the frozen base's SR, mean over the seeds that ran. `flowdagger` is the library's "
-        "default (every inverted target kept, `max_noise_sq_norm=None`); `flowdagger_drop3` drops targets with ||w*||^2/d > 3 (the typicality filter); "
-        "`flowdagger_density` is the default with the density gate (`steer_gate=\"density\"`: steers only near corrected states, "
-        "else N(0, I); `prior_preservation.md`). Per-seed values: the json's `cells[].runs`.",
+        "default (every inverted target kept, `max_noise_sq_norm=None`; `steer_gate=\"auto\"`, on this conditioned base the density gate: steers only "
+        "near corrected states, else N(0, I); `prior_preservation.md`); `flowdagger_ungated` steers everywhere (`steer_gate=\"always\"`, the paper's "
+        "method); `flowdagger_drop3` is ungated and drops targets with ||w*||^2/d > 3 (the typicality filter). Per-seed values: the json's `cells[].runs`.",
         "",
         f"**Coverage: {n_cells} of {n_all} (task, method, seed) cells** ({len(tasks)} tasks x {n_all // max(len(tasks) * len(seeds), 1)} methods x seeds {seeds}); `-`: not run."
         + (f" {n_kept} cells are the committed results' (their run directories were not on the machine that wrote this table; each names its source in the json's `origin`)." if n_kept else ""),
@@ -198,6 +200,8 @@ def generalist_table(d: dict) -> str:
                       "| baseline | paired cells | flowdagger gain | baseline gain | difference | flowdagger above / equal / below |", "|---|---|---|---|---|---|", *pairs]
     if covered:
         lines += ["", "Learning curves: `method_comparison_generalist_curves.png` (mean over the seeds that finished, min/max shaded)."]
+    if d.get("renamed"):
+        lines += ["", "Columns named after the settings they ran with, not re-run: " + "; ".join(f"`{m}` {how}" for m, how in d["renamed"].items()) + "."]
     return "\n".join(lines)
 
 

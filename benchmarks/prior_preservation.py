@@ -10,9 +10,10 @@ Each method adapts the mt17 generalist base (seed = the run's seed) on hammer fo
 episodes (SFT: 50 scripted demos, its own number of gradient steps per episode as in every
 other benchmark), then the adapted policy is evaluated in-distribution (hammer, 25 fixed
 episodes) and on the five held-out tasks (25 fixed episodes each, the same initial states
-as the frozen base's row). FlowDAgger's noise policy is deployed on the held-out tasks too;
-its ``_task`` and ``_density`` variants gate it (``steer_gate``) so it steers only on the
-corrected task's conditioning or near the corrected states. Δ is the held-out mean minus
+as the frozen base's row). FlowDAgger's noise policy is deployed on the held-out tasks too:
+``flowdagger`` is the library's default (``steer_gate="auto"``: the density gate on this
+conditioned base, steering only near the corrected states), ``flowdagger_ungated`` steers
+everywhere (the paper's method) and ``flowdagger_task`` only on the corrected task's conditioning. Δ is the held-out mean minus
 the frozen base's, per seed, then averaged. A finished (method, seed) cell is one json file
 under ``--runs``/cells and is read back on a rerun. ``--keep-committed`` takes the committed
 ``results/prior_preservation.json``'s cells (a machine without their run directories) but
@@ -42,10 +43,10 @@ GENERALIST_RUNS = "runs/benchmark-generalist-base"  # generalist_base.py's cells
 # how an adapted policy's held-out evaluation draws its noise (fdtorchrl.generalist.evaluate_tasks): its generators are seeded per
 # task like the frozen base's, so a closed gate reproduces the frozen row's draws; a cell that records another seeding is named in the table
 SEEDING = "per task, as the frozen base"
-METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "flowdagger", "flowdagger_task", "flowdagger_density"]
-VARIANTS = {
+METHODS = ["frozen", "sft", "lora_dagger", "residual_dagger", "dsrl", "flowdagger", "flowdagger_ungated", "flowdagger_task"]
+VARIANTS = {  # "flowdagger" is the library's default: steer_gate "auto", the density gate on this conditioned base
+    "flowdagger_ungated": ("flowdagger", {"steer_gate": "always"}),  # the paper's method: steers wherever it is deployed
     "flowdagger_task": ("flowdagger", {"steer_gate": "task", "gate_cond_dim": 17}),
-    "flowdagger_density": ("flowdagger", {"steer_gate": "density"}),
 }
 
 
@@ -127,9 +128,9 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
     from fdtorchrl.generalist import task_evaluation
     from fdtorchrl.runs import load_run
 
-    tasks, rows, n_eval = [TASK, *HELD_OUT_TASKS], {}, cell_config("flowdagger", 0, runs, episodes).eval_episodes
+    tasks, rows, n_eval = [TASK, *HELD_OUT_TASKS], {}, cell_config("flowdagger_ungated", 0, runs, episodes).eval_episodes
     for seed in seeds:
-        cfg = cell_config("flowdagger", seed, runs, episodes)
+        cfg = cell_config("flowdagger_ungated", seed, runs, episodes)
         run = Path(cfg.run_dir)
         if not (run / "noise_policy.pt").is_file():
             continue
@@ -147,7 +148,7 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
             norms = w.flatten(1).pow(2).mean(1)
             rows[seed][task] = {"median": norms.median().item(), "max": norms.max().item(), "atypical": (norms > 3).double().mean().item()}
         rows[seed]["controls"] = controls(cfg, base, policy)
-        cell = cell_path(runs, "flowdagger", seed)
+        cell = cell_path(runs, "flowdagger_ungated", seed)
         if cell.is_file():  # the same run's success rates beside them
             saved = json.loads(cell.read_text())
             for task in tasks:
@@ -158,7 +159,7 @@ def noise_norms(runs: Path, seeds: list[int], episodes: int) -> None:
 def noise_table(d: dict) -> str:
     tasks, rows = [TASK, *HELD_OUT_TASKS], d["seeds"]
     lines = [
-        f"`flowdagger`'s noise policy after {d['episodes']} episodes on {TASK}, at the {d['eval_episodes']} evaluation initial states of each task: "
+        f"`flowdagger_ungated`'s noise policy after {d['episodes']} episodes on {TASK}, at the {d['eval_episodes']} evaluation initial states of each task: "
         "median ||pi(s)||^2/d (d: the noise's dimension, H x A; N(0, I) draws give 1, and 3 is the old typicality filter's bound), in brackets the "
         "share above 3, then the run's success rate on that task (`prior_preservation.md`'s cell). The gated variants train this same network on "
         "the same corrections; their gate decides where it is used.",
@@ -225,9 +226,10 @@ def table(d: dict) -> str:
         f"(SFT: {episodes} scripted demos), then is evaluated on {TASK} and on the 5 held-out tasks, 25 fixed episodes each "
         "(the frozen base's initial states); means over the seeds that finished. In-dist SR (Δ): the SR on the adapted task and its change from "
         "the frozen base's, same seed; Δ vs base: held-out mean minus the frozen base's, same seed. "
-        "FlowDAgger's noise policy is deployed on the held-out tasks too; `_task` and `_density` gate it (prior-preserving steering): `_task` steers only "
-        f"where the observation's 17-d task one-hot is a corrected task's, `_density` only within {FlowDAggerConfig().gate_radius} RMS standard deviations "
-        "(of the base's observation statistics) of a corrected state, blending back to N(0, I) by twice that.",
+        "FlowDAgger's noise policy is deployed on the held-out tasks too. `flowdagger` is the library's default, `steer_gate=\"auto\"`, which on this "
+        f"task-conditioned base is the density gate (prior-preserving steering): it steers only within {FlowDAggerConfig().gate_radius} RMS standard deviations "
+        "(of the base's observation statistics) of a corrected state, blending back to N(0, I) by twice that; `flowdagger_ungated` (`steer_gate=\"always\"`, "
+        "the paper's method) steers everywhere; `flowdagger_task` steers only where the observation's 17-d task one-hot is a corrected task's.",
         "",
         "| method | seeds | in-dist SR (Δ) | " + " | ".join(t.removesuffix("-v3") for t in HELD_OUT_TASKS) + " | held-out mean | Δ vs base |",
         "|---|---|---|" + "---|" * len(HELD_OUT_TASKS) + "---|---|",
@@ -255,6 +257,8 @@ def table(d: dict) -> str:
     n_done, n_all = len(cells), len(METHODS) * len(seeds)
     if n_done < n_all:
         lines.append(f"**Coverage: {n_done} of {n_all} (method, seed) cells finished**; the rest did not run before the deadline.")
+    if d.get("renamed"):
+        lines.append("Rows named after the settings they ran with, not re-run: " + "; ".join(f"`{m}` {how}" for m, how in d["renamed"].items()) + ".")
     return "\n".join(lines)
 
 
