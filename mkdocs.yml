@@ -115,6 +115,7 @@ nav:
       - Where each piece lives: reference/index.md
       - fdtorchrl: reference/fdtorchrl.md
       - fdtorchrl.algorithms: reference/algorithms.md
+      - fdtorchrl.bounds: reference/bounds.md
       - fdtorchrl.checkpoints: reference/checkpoints.md
       - fdtorchrl.cli: reference/cli.md
       - fdtorchrl.collection: reference/collection.md

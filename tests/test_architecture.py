@@ -15,7 +15,7 @@ PACKAGE = ROOT / "fdtorchrl"
 
 #: floor -> the modules on it, by dotted prefix (a package's prefix covers its submodules).
 FLOORS = {
-    0: ("fdtorchrl", "fdtorchrl.keys", "fdtorchrl.limits", "fdtorchrl.io", "fdtorchrl.registry", "fdtorchrl.randomness", "fdtorchrl.devices", "fdtorchrl.logs",
+    0: ("fdtorchrl", "fdtorchrl.keys", "fdtorchrl.limits", "fdtorchrl.bounds", "fdtorchrl.io", "fdtorchrl.registry", "fdtorchrl.randomness", "fdtorchrl.devices", "fdtorchrl.logs",
         "fdtorchrl.workers"),
     1: ("fdtorchrl.modules", "fdtorchrl.objectives", "fdtorchrl.observations", "fdtorchrl.checkpoints", "fdtorchrl.data.chunks", "fdtorchrl.data.memmap",
         "fdtorchrl.data.storage", "fdtorchrl.data.validation", "fdtorchrl.data.corrections"),
