@@ -57,10 +57,11 @@ class Harness:
     """A :class:`Console` on 127.0.0.1 port 0 (a page already seen), stepped by hand: no session, no env."""
 
     def __init__(self):
+        from fdtorchrl.bounds import ActionBounds
         from fdtorchrl.console.app import Console
         from fdtorchrl.console.config import ConsoleConfig
 
-        self.console = Console(ConsoleConfig(port=0, deadman_s=60), action_dim=4, info={"task": "t", "algorithm": "a", "episodes": 1}).start()
+        self.console = Console(ConsoleConfig(port=0, deadman_s=60), bounds=ActionBounds.box(-1.0, 1.0, 4), info={"task": "t", "algorithm": "a", "episodes": 1}).start()
         self.console.page_seen.set()
         self.server = self.console.server
         self.port, self.token = self.server.port, self.server.token

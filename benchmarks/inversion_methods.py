@@ -26,6 +26,7 @@ import torch
 
 from _common import expert_chunk_set, quiet, task_base, write
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.inversion.solvers import INVERTERS, anderson, euler_reverse, fixed_point, optimize, trajectory_fixed_point
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
@@ -84,7 +85,7 @@ def measure(fn, base, cond, actions, *, repeats: int, singles: int) -> dict:
 def correction_set(task, base, *, episodes: int, seed: int):
     env = DeploymentEnv(TaskEnv(task), base, num_envs=episodes, seed=seed)()  # carries the deployed policy's per-env state
     actor = ChunkExecutor(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed))), execute_steps=4)
-    behaviour = InterventionPolicy(actor, MetaWorldExpert(task), DisagreementGate(threshold=0.5), takeover_steps=16)
+    behaviour = InterventionPolicy(actor, MetaWorldExpert(task), DisagreementGate(threshold=0.5), takeover_steps=16, bounds=ActionBounds.of_env(env))
     with torch.no_grad():
         rollout = env.rollout(300, behaviour, break_when_any_done=False)
     env.close()

@@ -32,6 +32,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _common import quiet, write  # noqa: E402
 
 from fdtorchrl import keys  # noqa: E402
+from fdtorchrl.bounds import ActionBounds  # noqa: E402
 from fdtorchrl.envs.metaworld import MetaWorldTask  # noqa: E402
 from fdtorchrl.operators import DisagreementGate, InterventionPolicy, RandomStepGate, scripted_expert  # noqa: E402
 from fdtorchrl.operators.imperfect import apply_operator_model  # noqa: E402
@@ -104,16 +105,17 @@ def episode(env, policy, operator, seed: int) -> tuple[bool, int]:
 
 def measure(task: str, spec: dict, setup: str, episodes: int, seed: int = 0) -> float:
     env = MetaWorldTask(task, max_episode_steps=HORIZON)
+    bounds = ActionBounds(torch.from_numpy(env.action_space.low), torch.from_numpy(env.action_space.high))  # the env's: the models clamp to them
     wins = 0
     for i in range(episodes):
         expert = scripted_expert(task)
         if setup == "expert":
-            op, _, _ = apply_operator_model(spec, expert, DisagreementGate(threshold=0.0), None, seed=seed + 3)
+            op, _, _ = apply_operator_model(spec, expert, DisagreementGate(threshold=0.0), None, seed=seed + 3, bounds=bounds)
             policy = None
         else:
             gate = DisagreementGate(threshold=0.5) if setup == "refire" else RandomStepGate(low=0, high=1, generator=torch.Generator().manual_seed(1))
-            op, gate, steps = apply_operator_model(spec, expert, gate, SETUPS[setup], seed=seed + 3 + 7919 * i)
-            policy = InterventionPolicy(RandomPolicy(seed=seed + i), op, gate, takeover_steps=steps)
+            op, gate, steps = apply_operator_model(spec, expert, gate, SETUPS[setup], seed=seed + 3 + 7919 * i, bounds=bounds)
+            policy = InterventionPolicy(RandomPolicy(seed=seed + i), op, gate, takeover_steps=steps, bounds=bounds)
         success, _ = episode(env, policy, op, seed=seed + i)
         wins += success
     env.close()

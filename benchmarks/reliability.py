@@ -123,6 +123,7 @@ def fuzz_test(examples: int) -> dict:
     from hypothesis import HealthCheck, given, settings
 
     from fdtorchrl.algorithms import build, make_config
+    from fdtorchrl.bounds import ActionBounds
     from fdtorchrl import keys
     from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPolicy
     from fdtorchrl.testing import check_rejected, malformed_corrections
@@ -130,12 +131,12 @@ def fuzz_test(examples: int) -> dict:
 
     torch.manual_seed(0)
     base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=39, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
-    adapter = build("flowdagger", base, obs_dim=39, config=make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None), storage_dir=Path(tempfile.mkdtemp()))
+    adapter = build("flowdagger", base, obs_dim=39, config=make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None), storage_dir=Path(tempfile.mkdtemp()), bounds=ActionBounds.box(-1.0, 1.0, 4))
     adapter.observe_corrections(TensorDict({keys.OBS: torch.randn(16, 39), keys.EXPERT_CHUNK: torch.rand(16, 4, 4) * 2 - 1}, [16]))
     by_kind: dict[str, dict[str, int]] = {}
 
     @settings(max_examples=examples, deadline=None, suppress_health_check=list(HealthCheck))
-    @given(case=malformed_corrections(39, (4, 4)))
+    @given(case=malformed_corrections(39, (4, 4), bounds=adapter.bounds))
     def prop(case):
         outcome = check_rejected(adapter, *case)  # raises if an input got through or changed a byte
         by_kind.setdefault(case[0], {"raised": 0, "dropped": 0})[outcome] += 1

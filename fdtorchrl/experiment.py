@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from fdtorchrl.algorithms import ALGORITHMS, make_config, owners_of, settings_of
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.envs import TaskEnv, task_names
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
@@ -412,7 +413,9 @@ def make_logger(cfg: ExperimentConfig, run_dir: Path):
 GATES: Registry = Registry("gate", name="GATES")
 #: operators by name (``ExperimentConfig.operator``): ``@OPERATORS.register(name)`` on ``factory(cfg) -> Operator``.
 #: An operator that is also a :class:`Gate` decides itself when to take over and hand back; any
-#: other takes over where ``cfg.gate`` fires, for ``cfg.takeover_steps``.
+#: other takes over where ``cfg.gate`` fires, for ``cfg.takeover_steps``. The env's action bounds
+#: reach the operator through :meth:`Operator.set_bounds <fdtorchrl.operators.base.Operator.set_bounds>`
+#: (:func:`make_behaviour`), so a factory needs only the config.
 OPERATORS: Registry = Registry("operator", name="OPERATORS")
 
 
@@ -459,11 +462,11 @@ def replay_operator(cfg: ExperimentConfig) -> Operator:
 
 @OPERATORS.register("keyboard")
 def keyboard_operator(cfg: ExperimentConfig) -> Operator:
-    """A person at the keyboard (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`; ``t`` takes over
-    and hands back, a deadman rule hands back after a second without input)."""
+    """A person at the keyboard (:class:`~fdtorchrl.operators.teleop.KeyboardDevice`, mapped onto the env's
+    action and its bounds; ``t`` takes over and hands back, a deadman rule hands back after a second without input)."""
     from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator
 
-    return TeleopOperator(KeyboardDevice().start(), action_dim=4)
+    return TeleopOperator(KeyboardDevice().start())
 
 
 @OPERATORS.register("console")
@@ -486,20 +489,24 @@ def gated(cfg: ExperimentConfig, operator: Operator, generator: torch.Generator 
     return apply_operator_model(cfg.operator_model, *parts, seed=cfg.seed + 3)
 
 
-def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None, operator: Operator | None = None):
+def make_behaviour(cfg: ExperimentConfig, adapter, executor: ChunkExecutor, rngs: dict[str, torch.Generator] | None = None, operator: Operator | None = None, bounds: ActionBounds | None = None):
     """What runs the adaptation episodes, as the adapter asks (see ``Adapter.collects``).
 
     ``rngs`` (``"gate"``, ``"demos"``) are the generators a resumed session restores.
     ``operator`` replaces the one ``cfg.operator`` names: a user's :class:`Operator`, under
     ``cfg.gate``, or one that is also a :class:`Gate` (a device deciding itself when to take over).
+    ``bounds`` (the env's action bounds) go to the operator (:meth:`~fdtorchrl.operators.base.Operator.set_bounds`),
+    to the intervention wrapper, which refuses an operator's action outside them, and to the demonstrations' clamp.
     """
     rngs = rngs or {}
     if adapter.collects == "intervention":
         operator, gate, takeover_steps = make_operator(cfg, rngs.get("gate")) if operator is None else gated(cfg, operator, rngs.get("gate"))
-        return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps)
+        if bounds is not None:
+            operator.set_bounds(bounds)
+        return InterventionPolicy(executor, operator, gate, takeover_steps=takeover_steps, bounds=bounds)
     if adapter.collects == "demonstration":  # demos collected like the base's own (same noise, same labels)
         gen = rngs.get("demos") or torch.Generator().manual_seed(cfg.seed + 2)
-        return NoisyExpertPolicy(operator or scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen)
+        return NoisyExpertPolicy(operator or scripted_expert(cfg.task), noise_std=cfg.base.action_noise, generator=gen, bounds=bounds)
     return executor
 
 

@@ -33,6 +33,7 @@ from torchrl.envs.utils import ExplorationType
 from tqdm.auto import tqdm
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.collection import make_collector
 from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.envs import make_env
@@ -214,12 +215,15 @@ class NoisyExpertPolicy(TensorDictModuleBase):
     The operator reads ``"privileged_state"`` where the env gives it (a scripted teacher of a
     camera env), else ``"observation"``. With ``render_every``, it writes ``"render"``: True
     where the next observation's step count is a multiple of ``render_every`` (a camera env
-    renders only there).
+    renders only there). The executed action is clamped into ``bounds``, the env's action bounds
+    (:class:`~fdtorchrl.bounds.ActionBounds`; ``None``: not clamped), which the operator is also given.
     """
 
-    def __init__(self, operator: Operator, *, noise_std: float, generator: torch.Generator | None = None, render_every: int | None = None):
+    def __init__(self, operator: Operator, *, noise_std: float, generator: torch.Generator | None = None, render_every: int | None = None, bounds: ActionBounds | None = None):
         super().__init__()
-        self.operator = operator
+        self.operator, self.bounds = operator, bounds
+        if bounds is not None:
+            operator.set_bounds(bounds)
         self.noise_std = noise_std
         self.generator = generator
         self.render_every = render_every
@@ -241,7 +245,7 @@ class NoisyExpertPolicy(TensorDictModuleBase):
         expert = self.operator.act(td.get(keys.PRIVILEGED) if keys.PRIVILEGED in td.keys() else td.get(keys.OBS))
         noise = torch.randn(expert.shape, generator=self.generator) * self.noise_std
         td.set(keys.EXPERT_ACTION, expert)
-        td.set(keys.ACTION, (expert + noise).clamp(-1.0, 1.0))
+        td.set(keys.ACTION, expert + noise if self.bounds is None else self.bounds.clamp(expert + noise))
         if self.render_every and keys.STEP_COUNT in td.keys():  # without a step count the env renders every step
             td.set(keys.RENDER, (td.get(keys.STEP_COUNT) + 1) % self.render_every == 0)
         return td
@@ -254,7 +258,7 @@ def collect_demos(operator: Operator, env, *, max_steps: int, noise_std: float, 
     episode is meaningful (``render_every``: see :class:`NoisyExpertPolicy`). The same steps as
     ``env.rollout(max_steps, policy, break_when_any_done=False)``."""
     env.set_seed(seed)
-    policy = NoisyExpertPolicy(operator, noise_std=noise_std, generator=torch.Generator().manual_seed(seed), render_every=render_every)
+    policy = NoisyExpertPolicy(operator, noise_std=noise_std, generator=torch.Generator().manual_seed(seed), render_every=render_every, bounds=ActionBounds.of_env(env))
     frames = env.batch_size.numel() * max_steps
     # no frame budget: a collector that reaches its total_frames closes the env, which is the caller's; one batch is taken
     collector = make_collector(env, policy, frames_per_batch=frames, trajs_per_batch=None, total_frames=-1, exploration_type=ExplorationType.RANDOM)

@@ -53,7 +53,7 @@ from fdtorchrl.collection import episodes, generators, generators_kept, make_col
 from fdtorchrl.data.storage import check_buffers, prune_buffers
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.envs.common import episode_rng_state
-from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step
+from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step, env_bounds
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.experiment import ExperimentConfig, check_parts, load_config_json, make_base, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
@@ -124,6 +124,7 @@ class Session:
         self.env_fn = env_fn if env_fn is not None else task_env(cfg)
         with closing(self.env_fn()) as probe:
             obs_dim = check_env(probe, self.base)
+            self.bounds = env_bounds(probe)  # the env's action bounds: every part that checks, clamps or scales an action gets them
         self.evaluation = self._evaluation()
         self.evals: list[dict[str, Any]] = []  # finished evaluations, by episode
         self.pending_evals: dict[int, dict[str, Any]] = {}  # submitted, not finished: what resume needs to run them again
@@ -131,12 +132,12 @@ class Session:
             self._submit_eval(self._base_actor(), 0)
         torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
         storage = run_dir / "buffers" if cfg.persist else None
-        self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=cfg.algo_config(), storage_dir=storage)
+        self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=cfg.algo_config(), storage_dir=storage, bounds=self.bounds)
         self.adapter.to(self.device)
         self.start_eval: dict[str, Any] | None = None  # the untrained actor's evaluation (an adapter that does not start from the base)
         self.rngs = {"gate": torch.Generator().manual_seed(cfg.seed + 1), "demos": torch.Generator().manual_seed(cfg.seed + 2)}
         executor = ChunkExecutor(on_device(self.adapter.actor, self.device), execute_steps=cfg.execute_steps)
-        self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator)
+        self.behaviour = make_behaviour(cfg, self.adapter, executor, self.rngs, operator=operator, bounds=self.bounds)
         self.sync_model_id = model_path(self.behaviour, self.adapter.actor, self.adapter.trained_part)
         self.episode = 0
         self.run_id = secrets.token_hex(8) if state is None else state.get("run_id")  # this run's files carry it (None: a run from before run ids)
@@ -172,7 +173,12 @@ class Session:
         failure a one-line error naming the value: the algorithm and its settings, the task
         or the env's specs (``"observation"``, an ``"action"`` of the base's action size, a
         ``"success"`` flag) and one real reset and step against them, what the algorithm calls on
-        the base (:func:`~fdtorchrl.algorithms.base.check_base`), the operator.
+        the base (:func:`~fdtorchrl.algorithms.base.check_base`), the operator (its action size).
+
+        The env's action bounds are read from its ``"action"`` spec (:func:`~fdtorchrl.envs.deployment.env_bounds`:
+        ``Bounded`` per dim, ``Unbounded`` none) and handed to every part that checks, clamps or scales an
+        action: the adapter (:attr:`Adapter.bounds <fdtorchrl.algorithms.base.Adapter.bounds>`), the operator
+        (:meth:`~fdtorchrl.operators.base.Operator.set_bounds`) and the intervention wrapper.
 
         Args:
             cfg: the settings.
@@ -197,6 +203,9 @@ class Session:
         with closing((env_fn or task_env(cfg))()) as probe:
             env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
             check_env_keys(probe, name=env_name)
+            bounds = env_bounds(probe, name=env_name)
+            if operator is not None:
+                operator.set_bounds(bounds)  # an operator of another action size is refused here, before anything is written
             check_env_step(probe, name=env_name)  # one real reset and step: what the collectors will read
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             leftovers = []

@@ -1,15 +1,15 @@
 """Fuzz the path corrections take into a session: malformed chunks and observations (needs ``hypothesis``).
 
-``malformed_corrections(obs_dim, noise_shape)`` is a hypothesis strategy of
-``(kind, TensorDict)`` pairs: a well-formed batch of correction chunks with one
-defect applied to every row. :func:`check_rejected` feeds one into an adapter's
+``malformed_corrections(obs_dim, noise_shape, bounds=...)`` is a hypothesis strategy of
+``(kind, TensorDict)`` pairs: a well-formed batch of correction chunks within the env's action
+bounds (:class:`~fdtorchrl.bounds.ActionBounds`) with one defect applied to every row. :func:`check_rejected` feeds one into an adapter's
 ``observe_corrections`` and checks the contract of :mod:`fdtorchrl.data.validation`:
 a layout defect raises a ``ValueError``, a value defect is dropped and counted,
 and in both cases the bytes of every stored buffer are unchanged. Use them to
 test your own operator or adapter::
 
     from hypothesis import given
-    @given(malformed_corrections(39, (4, 4)))
+    @given(malformed_corrections(39, (4, 4), bounds=my_adapter.bounds))
     def test_my_adapter(case):
         check_rejected(my_adapter, *case)
 """
@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 
 LAYOUT_DEFECTS = ("chunk_horizon", "chunk_action_dim", "obs_dim", "int_dtype", "half_dtype", "unbatched", "missing_obs")
 VALUE_DEFECTS = ("nan_chunk", "inf_chunk", "nan_obs", "out_of_bounds")
@@ -42,20 +43,33 @@ def wait_until(predicate, timeout: float = 10.0, poll_s: float = 0.02) -> bool:
     return False
 
 
-def malformed_corrections(obs_dim: int, noise_shape: tuple[int, int], *, action_bound: float = 1.0):
-    """A strategy of ``(defect, corrections)`` with every row of ``corrections`` defective."""
+def malformed_corrections(obs_dim: int, noise_shape: tuple[int, int], *, bounds: ActionBounds):
+    """A strategy of ``(defect, corrections)`` with every row of ``corrections`` defective.
+
+    The good values are drawn within ``bounds`` (within 1 of rest on an unbounded side); an
+    ``"out_of_bounds"`` action lies past a finite side by up to 10**6 half-ranges (an env without
+    bounds gets none).
+    """
     from hypothesis import strategies as st
 
     h, a = noise_shape
+    if bounds.dim != a:
+        raise ValueError(f"bounds of {bounds.dim} dims ({bounds}) for chunks of {a}-dim actions")
+    rest = bounds.rest
+    low = torch.where(torch.isfinite(bounds.low), bounds.low, rest - 1).float()
+    high = torch.where(torch.isfinite(bounds.high), bounds.high, rest + 1).float()
+    half = torch.where(high > low, (high - low) / 2, torch.ones_like(low))
+    sides = [(d, 1.0) for d in range(a) if torch.isfinite(bounds.high[d])] + [(d, -1.0) for d in range(a) if torch.isfinite(bounds.low[d])]
+    kinds = LAYOUT_DEFECTS + tuple(k for k in VALUE_DEFECTS if sides or k != "out_of_bounds")
 
     @st.composite
     def build(draw):
         n = draw(st.integers(1, 6))
         seed = draw(st.integers(0, 2**31 - 1))
         gen = torch.Generator().manual_seed(seed)
-        chunks = torch.rand(n, h, a, generator=gen) * 2 * action_bound - action_bound
+        chunks = low + torch.rand(n, h, a, generator=gen) * (high - low)
         obs = torch.randn(n, obs_dim, generator=gen)
-        kind = draw(st.sampled_from(LAYOUT_DEFECTS + VALUE_DEFECTS))
+        kind = draw(st.sampled_from(kinds))
         rows = torch.arange(n)
         where = (rows, torch.randint(h, (n,), generator=gen), torch.randint(a, (n,), generator=gen))
         if kind == "nan_chunk":
@@ -65,7 +79,9 @@ def malformed_corrections(obs_dim: int, noise_shape: tuple[int, int], *, action_
         elif kind == "nan_obs":
             obs[rows, torch.randint(obs_dim, (n,), generator=gen)] = float("nan")
         elif kind == "out_of_bounds":
-            chunks[where] = draw(st.floats(1.0001, 1e6)) * action_bound * draw(st.sampled_from([1.0, -1.0]))
+            d, sign = draw(st.sampled_from(sides))
+            side = high[d] if sign > 0 else low[d]
+            chunks[rows, where[1], d] = side + sign * (draw(st.floats(1.0001, 1e6)) - 1) * half[d]
         elif kind == "chunk_horizon":
             chunks = torch.zeros(n, h + draw(st.sampled_from([-1, 1])), a)
         elif kind == "chunk_action_dim":

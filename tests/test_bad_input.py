@@ -6,6 +6,7 @@ from tensordict import TensorDict
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms import build, make_config
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.operators.base import Operator
 from fdtorchrl.operators.gating import RandomStepGate
 from fdtorchrl.operators.intervention import InterventionPolicy
@@ -14,6 +15,7 @@ from fdtorchrl.testing import LAYOUT_DEFECTS, VALUE_DEFECTS, check_rejected, mal
 from tiny import ZeroExecutor
 
 OBS_DIM, NOISE_SHAPE = 39, (4, 4)
+BOUNDS = ActionBounds.box(-1.0, 1.0, 4)  # MetaWorld's, as a session reads them from its env
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +23,7 @@ def adapter(tmp_path_factory):
     torch.manual_seed(0)
     base = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=OBS_DIM, action_dim=4, horizon=4, hidden=16, cond_dim=8, depth=1)).freeze()
     config = make_config("flowdagger", max_recon_error=None, max_noise_sq_norm=None)
-    fd = build("flowdagger", base, obs_dim=OBS_DIM, config=config, storage_dir=tmp_path_factory.mktemp("buffers"))
+    fd = build("flowdagger", base, obs_dim=OBS_DIM, config=config, storage_dir=tmp_path_factory.mktemp("buffers"), bounds=BOUNDS)
     good = TensorDict({keys.OBS: torch.randn(8, OBS_DIM), keys.EXPERT_CHUNK: torch.rand(8, *NOISE_SHAPE) * 2 - 1}, [8])
     assert fd.observe_corrections(good)["kept"] == 8  # something stored that must not change
     return fd
@@ -31,7 +33,7 @@ def test_malformed_corrections_raise_or_are_dropped_and_stored_bytes_do_not_chan
     counts = {"raised": 0, "dropped": 0}
 
     @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-    @given(case=malformed_corrections(OBS_DIM, NOISE_SHAPE))
+    @given(case=malformed_corrections(OBS_DIM, NOISE_SHAPE, bounds=BOUNDS))
     def feed(case):
         counts[check_rejected(adapter, *case)] += 1  # raises if an input got through or changed a stored byte
 
@@ -69,14 +71,14 @@ class BadOperator(Operator):
 @pytest.mark.parametrize(
     "action, match",
     [
-        (torch.tensor([0.1, float("nan"), 0.0, 0.0]), r"returned \[0.1.*nan.*for env 0, expected finite actions in \[-1.0, 1.0\]"),
-        (torch.tensor([0.0, 0.0, 3.5, 0.0]), r"3.5.*expected finite actions in \[-1.0, 1.0\]"),
+        (torch.tensor([0.1, float("nan"), 0.0, 0.0]), r"returned \[0.1.*nan.*for env 0 \(dim 1 is nan\), expected finite actions in \[-1, 1\] in each of its 4 dims$"),
+        (torch.tensor([0.0, 0.0, 3.5, 0.0]), r"3.5.*\(dim 2 = 3.5 is outside \[-1, 1\]\), expected finite actions in \[-1, 1\]"),
         (torch.zeros(3), r"returned \[2, 3\], expected a tensor of shape \[B, A\] = \[2, 4\]"),
         (torch.zeros(4, dtype=torch.long), "dtype torch.int64, expected a floating dtype"),
     ],
 )
 def test_an_operator_action_is_checked_where_it_enters(action, match):
-    policy = InterventionPolicy(ZeroExecutor(), BadOperator(action), RandomStepGate(low=0, high=1), takeover_steps=2)
+    policy = InterventionPolicy(ZeroExecutor(), BadOperator(action), RandomStepGate(low=0, high=1), takeover_steps=2, bounds=BOUNDS)
     td = TensorDict({keys.OBS: torch.zeros(2, OBS_DIM), keys.STEP_COUNT: torch.zeros(2, 1, dtype=torch.long)}, [2])
     with pytest.raises(ValueError, match=match):
         policy(td)

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 
 from fdtorchrl.testing import wait_until
+from fdtorchrl.bounds import ActionBounds
 
 pytest.importorskip("websockets")
 
@@ -36,7 +37,7 @@ W_ACTION = [1, 0, 0, -1]  # key "w" held, gripper open
 # --- the server alone ---------------------------------------------------------------
 @pytest.fixture
 def console():
-    c = Console(ConsoleConfig(port=0), action_dim=4, info={"task": "t", "algorithm": "a", "episodes": 1}).start()
+    c = Console(ConsoleConfig(port=0), bounds=ActionBounds.box(-1.0, 1.0, 4), info={"task": "t", "algorithm": "a", "episodes": 1}).start()
     yield c
     c.close()
 
@@ -93,9 +94,9 @@ def test_control_messages_are_checked_where_they_enter(console):
 
 
 def test_keymap_covers_each_dimension():
-    mapping, defaults = keymap(4, 0.5)
+    mapping, defaults = keymap(ActionBounds.box(-1.0, 1.0, 4), 0.5)
     assert mapping["w"] == [0, 0.5] and mapping["f"] == [2, -0.5] and mapping["g"] == [3, 1.0] and defaults == [0, 0, 0, -1]
-    mapping, defaults = keymap(7, 1.0)
+    mapping, defaults = keymap(ActionBounds.box(-1.0, 1.0, 7), 1.0)
     assert {d for d, _ in mapping.values()} == set(range(7)) and defaults == [0.0] * 7
 
 

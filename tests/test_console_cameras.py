@@ -20,6 +20,7 @@ import pytest
 import torch
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.testing import wait_until
 
 pytest.importorskip("websockets")
@@ -39,7 +40,7 @@ IMAGES = (keys.OBS, keys.IMAGES)
 
 
 def _console_env(cameras):
-    console = Console(ConsoleConfig(port=0, control_hz=200, render_size=32), action_dim=4, info={"task": TASK, "algorithm": "a", "episodes": 1}).start()
+    console = Console(ConsoleConfig(port=0, control_hz=200, render_size=32), bounds=ActionBounds.box(-1.0, 1.0, 4), info={"task": TASK, "algorithm": "a", "episodes": 1}).start()
     console.attach(None)  # the next batched env is the console's
     env = console.env_fn(TaskEnv(TASK, max_episode_steps=20, cameras=cameras, image_size=SIZE)).batched(1)
     return console, env

@@ -17,6 +17,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.operators.teleop import DeviceEvent, QueueDevice, TeleopOperator
 
 pytest.importorskip("websockets")
@@ -55,7 +56,7 @@ def test_an_action_that_does_not_fit_float32_is_dropped_and_counted(action, capl
 # --- defect 2: a seq far past the page's count ------------------------------------------------
 @pytest.mark.parametrize("seq", [10**18, MAX_SEQ])
 def test_a_huge_seq_costs_the_training_step_a_bounded_amount_of_work(seq):
-    console = Console(ConsoleConfig(port=0), action_dim=4)  # not started: publishing goes nowhere
+    console = Console(ConsoleConfig(port=0), bounds=ActionBounds.box(-1.0, 1.0, 4))  # not started: publishing goes nowhere
     console.page_seen.set()
     assert console._on_message({"type": "device", "action": GOOD, "takeover": True, "seq": 3}) is None
     assert console._on_message({"type": "device", "action": GOOD, "seq": seq}) is None
@@ -75,7 +76,7 @@ def test_the_end_of_an_episode_collects_garbage_and_freezes_what_survives():
     """Full collections scanned the whole heap mid-episode (170-300 ms every ~100 s in the soak); now they run between episodes."""
     import gc
 
-    console = Console(ConsoleConfig(port=0), action_dim=4)
+    console = Console(ConsoleConfig(port=0), bounds=ActionBounds.box(-1.0, 1.0, 4))
     gc.unfreeze()
     try:
         console.after_step(TensorDict({"done": torch.ones(1, 1, dtype=torch.bool)}, [1]))
@@ -140,7 +141,7 @@ def test_the_websocket_and_the_page_accept_only_this_servers_host_and_origin(ser
 def test_hostile_messages_over_the_socket_are_refused_and_the_connection_survives():
     from websockets.sync.client import connect
 
-    console = Console(ConsoleConfig(port=0), action_dim=4).start()
+    console = Console(ConsoleConfig(port=0), bounds=ActionBounds.box(-1.0, 1.0, 4)).start()
     try:
         token, port = console.server.token, console.server.port
         with connect(f"ws://127.0.0.1:{port}/ws?token={token}", open_timeout=10, close_timeout=5) as ws:

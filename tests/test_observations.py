@@ -213,13 +213,14 @@ def test_a_metaworld_camera_session_runs_from_its_config(tmp_path):
 
 
 def test_screening_dict_corrections_drops_the_nan_row_and_takes_an_episode_without_any():
+    from fdtorchrl.bounds import ActionBounds
     from fdtorchrl.data.validation import screen_chunks
 
     obs = TensorDict({"state": torch.zeros(3, 4), "images": {"top": torch.full((3, 3, 8, 8), 7, dtype=torch.uint8)}}, [3])
     obs["state"][1, 0] = float("nan")
     td = TensorDict({keys.OBS: obs, keys.EXPERT_CHUNK: torch.zeros(3, 4, 2)}, [3])
-    kept, dropped = screen_chunks(td, (4, 2), action_bound=1.0)
+    kept, dropped = screen_chunks(td, (4, 2), bounds=ActionBounds.box(-1.0, 1.0, 2))
     assert dropped == 1 and kept.batch_size == (2,) and kept[keys.OBS, "images", "top"].dtype == torch.uint8
     assert bool((kept[keys.OBS, "images", "top"] == 7).all())
-    kept, dropped = screen_chunks(td[:0], (4, 2), action_bound=1.0)  # an episode the operator never corrected
+    kept, dropped = screen_chunks(td[:0], (4, 2), bounds=ActionBounds.box(-1.0, 1.0, 2))  # an episode the operator never corrected
     assert dropped == 0 and kept.batch_size == (0,)

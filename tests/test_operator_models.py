@@ -8,6 +8,7 @@ from tensordict import TensorDict
 
 from conftest import LinearFieldPolicy
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.experiment import ExperimentConfig, gated, load_config_json
 from fdtorchrl.operators import Gate, InterventionPolicy, Operator
 from fdtorchrl.operators.imperfect import BiasedOperator, ImperfectControl, NoisyOperator, SloppyOperator, apply_operator_model
@@ -95,9 +96,12 @@ def test_noise_has_mean_zero_and_std_sigma_per_dim():
 
 def test_bias_is_added_exactly_and_clamped_to_the_bound():
     inner = Const((0.1, -0.2, 0.3, 0.9))
-    out = BiasedOperator(inner, [0.25, 0.5, -0.125, 0.5]).act(torch.zeros(3, 4))
+    out = BiasedOperator(inner, [0.25, 0.5, -0.125, 0.5], bounds=ActionBounds.box(-1.0, 1.0, 4)).act(torch.zeros(3, 4))
     assert torch.equal(out, (inner.value + torch.tensor([0.25, 0.5, -0.125, 0.5])).clamp(-1, 1).expand(3, -1))
     assert out[0, 3] == 1.0  # 0.9 + 0.5 at the bound
+    asymmetric = BiasedOperator(inner, [0.25, 0.5, -0.125, 0.5], bounds=ActionBounds([0.0, 0.0, 0.2, 0.0], [0.3, 1.0, 1.0, 255.0])).act(torch.zeros(1, 4))
+    assert asymmetric[0].tolist() == pytest.approx([0.3, 0.3, 0.2, 1.4])  # clamped per dim to the env's bounds, whatever they are
+    assert BiasedOperator(inner, 5.0).act(torch.zeros(1, 4))[0].tolist() == pytest.approx([5.1, 4.8, 5.3, 5.9])  # no bounds given: not clamped
     assert torch.equal(BiasedOperator(inner, 0.0).act(torch.zeros(1, 4))[0], inner.value)  # nothing else changes
     with pytest.raises(ValueError, match=r"got 3 values per dim \[.*\], expected one number or 4"):
         BiasedOperator(inner, [0.1, 0.1, 0.1]).act(torch.zeros(1, 4))

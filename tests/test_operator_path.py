@@ -7,6 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.corrections import RAW_KEYS, export_corrections, load_corrections, session_corrections
 from fdtorchrl.operators.intervention import InterventionPolicy
 from fdtorchrl.operators.teleop import DeviceEvent, KeyboardDevice, QueueDevice, TeleopOperator
@@ -108,7 +109,7 @@ def test_teleop_takeover_handback_and_deadman_on_synthetic_events(on_deadman):
 
 
 def test_keyboard_device_maps_keys_and_names_a_missing_pynput(monkeypatch):
-    kb = KeyboardDevice(speed=0.5)
+    kb = KeyboardDevice(speed=0.5, bounds=ActionBounds.box(-1.0, 1.0, 4))
     kb.on_key("t", True)
     kb.on_key("w", True)
     kb.on_key("g", True)

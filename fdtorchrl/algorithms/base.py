@@ -30,6 +30,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import ReplayBuffer
 
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.checkpoints import cut, mapping, state_problem, tensor
 from fdtorchrl.data.storage import buffer_state, load_buffer_state
 from fdtorchrl.policies.base import GenerativePolicy
@@ -66,6 +67,9 @@ class Adapter(ABC):
     trained_part: str | None = ""
     #: where the adapter's networks run and its batches are trained (:meth:`to`); data stays on the CPU.
     device: torch.device = torch.device("cpu")
+    #: the env's action bounds (:class:`~fdtorchrl.bounds.ActionBounds`, from its action spec): :func:`build`
+    #: sets them from its ``bounds`` (the session passes its env's), before any data is observed; ``None``: not known.
+    bounds: ActionBounds | None = None
 
     def to(self, device: torch.device | str) -> Adapter:
         """Move every network the adapter holds (the actor with its base, the trained modules, the losses) to ``device``.
@@ -267,11 +271,14 @@ def make_config(name: str, **overrides) -> Any:
     return cls(**overrides)
 
 
-def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None = None, storage_dir: str | Path | None = None) -> Adapter:
+def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None = None, storage_dir: str | Path | None = None, bounds: ActionBounds | None = None) -> Adapter:
     """Build algorithm ``name`` around the frozen ``base`` (``config`` defaults to its dataclass defaults).
 
     With ``storage_dir`` the adapter's replay buffers live on disk under it (memory-mapped).
+    ``bounds`` (the env's action bounds, of the base's action size) become :attr:`Adapter.bounds`.
     """
+    if bounds is not None and bounds.dim != base.action_shape[1]:
+        raise ValueError(f"the action bounds have {bounds.dim} dims ({bounds}), but the base's actions have {base.action_shape[1]}")
     entry = _entry(name)
     check_base(name, base)
     config = entry.config_cls() if config is None else config
@@ -280,4 +287,6 @@ def build(name: str, base: GenerativePolicy, *, obs_dim: int, config: Any | None
     adapter = entry.builder(config, base, obs_dim=obs_dim, storage_dir=None if storage_dir is None else Path(storage_dir))
     if adapter.collects not in COLLECTS:
         raise ValueError(f"algorithm {name!r} collects {adapter.collects!r}; expected one of {COLLECTS}")
+    if bounds is not None:
+        adapter.bounds = bounds
     return adapter

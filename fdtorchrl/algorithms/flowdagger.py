@@ -16,6 +16,7 @@ from torchrl.objectives import SoftUpdate
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import ALGORITHMS, Adapter, make_adam
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.buffers import DualReplayBuffer
 from fdtorchrl.data.chunks import autonomous_chunks, correction_chunks
 from fdtorchrl.data.storage import check_room, make_room, make_storage
@@ -50,8 +51,10 @@ class FlowDAggerConfig:
             inverter keeps its own bound of 3 (the best typical target, every chunk kept).
         project_noise_sq_norm: targets with a larger ``||w*||^2 / d`` are scaled back onto that
             sphere before the filters (``None``: no projection).
-        action_bound: correction chunks with an action outside ``[-action_bound, action_bound]``
-            (or a NaN / inf) are dropped before anything is stored, and counted (``None``: no bound).
+        action_bound: an extra, tighter screen: correction chunks with an action outside
+            ``[-action_bound, action_bound]`` are dropped too (``None``, the default: none). Every
+            chunk with an action outside the env's action bounds (:attr:`Adapter.bounds`, from its
+            action spec) or a NaN / inf is dropped before anything is stored, and counted, whatever this is.
         chunk_stride: one correction chunk every this many steps of a takeover.
         successful_only: the autonomous buffer takes chunks of successful episodes only.
         batch_size: samples per update, half from each buffer.
@@ -100,7 +103,7 @@ class FlowDAggerConfig:
     max_recon_error: float | None = 1e-2
     max_noise_sq_norm: float | None = None
     project_noise_sq_norm: float | None = None
-    action_bound: float | None = 1.0
+    action_bound: float | None = None
     chunk_stride: int = 1
     successful_only: bool = True
     batch_size: int = 256
@@ -257,7 +260,7 @@ class FlowDAgger(Adapter):
         if not isinstance(corrections, TensorDictBase):
             raise TypeError(f"corrections should be a TensorDict of correction chunks, got {type(corrections).__name__}")
         n = corrections.batch_size[0] if corrections.batch_dims else 0
-        corrections, rejected = screen_chunks(corrections, self.base.action_shape, action_bound=self.config.action_bound, obs_dim=self.obs_dim, obs_spec=self.obs_spec)
+        corrections, rejected = screen_chunks(corrections, self.base.action_shape, bounds=self.screen_bounds(), obs_dim=self.obs_dim, obs_spec=self.obs_spec)
         self.num_rejected += rejected
         if corrections.batch_size[0] == 0:
             return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0}
@@ -268,6 +271,13 @@ class FlowDAgger(Adapter):
         dropped_before = self.inversion.num_dropped
         kept = self.buffers.extend_interventions(raw)
         return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before}
+
+    def screen_bounds(self) -> ActionBounds | None:
+        """What a correction's actions must lie in: the env's bounds (:attr:`bounds`), within ``config.action_bound`` when set."""
+        limit = self.config.action_bound
+        if limit is None:
+            return self.bounds
+        return (self.bounds if self.bounds is not None else ActionBounds.unbounded(self.base.action_shape[1])).narrowed(limit)
 
     def check_room(self, rows: int) -> None:
         check_room([self.corrections, self.buffers.interventions], rows, limit=self.config.max_capacity, what="raw corrections")

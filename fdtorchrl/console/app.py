@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import gc
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -27,36 +28,27 @@ from tensordict import TensorDictBase
 from torchrl.envs import SerialEnv
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.console.config import ConsoleConfig
 from fdtorchrl.console.live import ConsoleTransform, FrameRenderer, PageDevice, PageEvent, PolicyView, mujoco_handles, policy_images
 from fdtorchrl.console.server import ConsoleServer
 from fdtorchrl.envs.common import tasks
-from fdtorchrl.operators.teleop import KeyboardDevice, TeleopOperator, short_repr
+from fdtorchrl.operators.teleop import TeleopOperator, keymap, short_repr
 
 log = logging.getLogger(__name__)
 
 MAX_SEQ = 2**53 - 1  # the page's seq is a JavaScript number: larger ones are not the page's
-_EXTRA_KEYS = ("yh", "uj", "ik", "ol", "zx", "cv", "bn")  # key pairs (+, -) of dimensions past the first three
 
 
-def keymap(action_dim: int, speed: float) -> tuple[dict[str, list[float]], list[float]]:
-    """``({key: [dim, value]}, defaults)``: the page's keyboard mapping onto an action of ``action_dim``.
+def page_bounds(bounds: ActionBounds) -> dict[str, list]:
+    """What the page needs of the env's action bounds, JSON-safe: ``low`` and ``high`` (``None`` on an
+    unbounded side), ``rest`` and ``reach`` (``[down, up]``, how far a full stick moves each dim from rest)."""
+    down, up = bounds.reach(unbounded=1.0)
+    return {"low": _finite(bounds.low), "high": _finite(bounds.high), "rest": bounds.rest.tolist(), "reach": [down.tolist(), up.tolist()]}
 
-    The first three dimensions take :class:`~fdtorchrl.operators.teleop.KeyboardDevice`'s keys
-    (``w``/``s``, ``a``/``d``, ``r``/``f``); a 4-d action's last is MetaWorld's and robosuite's
-    gripper (``g`` held: close, +1; else open, -1); further dimensions take ``y``/``h``, ``u``/``j``, ...
-    """
-    out: dict[str, list[float]] = {}
-    defaults = [0.0] * action_dim
-    for key, (dim, sign) in KeyboardDevice.AXES.items():
-        if dim < min(3, action_dim):
-            out[key] = [dim, sign * speed]
-    if action_dim == 4:
-        out["g"], defaults[3] = [3, 1.0], -1.0
-    else:
-        for dim, (plus, minus) in zip(range(3, action_dim), _EXTRA_KEYS):
-            out[plus], out[minus] = [dim, speed], [dim, -speed]
-    return out, defaults
+
+def _finite(values: torch.Tensor) -> list[float | None]:
+    return [v if math.isfinite(v) else None for v in values.tolist()]
 
 
 class ConsoleEnv:
@@ -93,7 +85,8 @@ class Console:
         config: the console's settings.
 
     Keyword Args:
-        action_dim: the env's action size.
+        bounds: the env's action bounds (:meth:`ActionBounds.of_env <fdtorchrl.bounds.ActionBounds.of_env>`): its size,
+            what the page's keys and gamepad command (:func:`~fdtorchrl.operators.teleop.keymap`), what the operator accepts.
         info: shown on the page (task, algorithm, episodes).
         token: the session's secret (default: a fresh ``secrets.token_urlsafe``).
 
@@ -103,12 +96,14 @@ class Console:
         step_latency: seconds from the server receiving a page event to its action reaching ``env.step``.
     """
 
-    def __init__(self, config: ConsoleConfig, *, action_dim: int, info: dict[str, Any] | None = None, token: str | None = None):
-        self.config, self.action_dim, self.info = config, action_dim, dict(info or {})
+    def __init__(self, config: ConsoleConfig, *, bounds: ActionBounds, info: dict[str, Any] | None = None, token: str | None = None):
+        if not isinstance(bounds, ActionBounds):
+            raise TypeError(f"Console needs the env's ActionBounds (ActionBounds.of_env(env)), got {type(bounds).__name__}")
+        self.config, self.bounds, self.action_dim, self.info = config, bounds, bounds.dim, dict(info or {})
         self.device = PageDevice()
-        self.operator = TeleopOperator(self.device, action_dim=action_dim, deadman_s=config.deadman_s, on_deadman=config.on_deadman)
+        self.operator = TeleopOperator(self.device, bounds=bounds, deadman_s=config.deadman_s, on_deadman=config.on_deadman)
         self.server = ConsoleServer(self._on_message, host=config.host, port=config.port, hello=self._hello, token=token)
-        self.keymap, self.defaults = keymap(action_dim, config.speed)
+        self.keymap, self.defaults = keymap(bounds, config.speed)
         self.period = 1.0 / config.control_hz
         self.periods: list[float] = []
         self.step_latency: list[float] = []
@@ -185,6 +180,7 @@ class Console:
             "type": "hello",
             **self.info,
             "action_dim": self.action_dim,
+            "bounds": page_bounds(self.bounds),
             "keymap": self.keymap,
             "defaults": self.defaults,
             "control_hz": self.config.control_hz,
@@ -347,9 +343,9 @@ def _console_for(cfg, config: ConsoleConfig, env_fn, token: str | None) -> Conso
     if cfg.backend != "direct":
         raise ValueError(f"the console steps the env in this process: it needs backend='direct', got {cfg.backend!r}")
     with closing(env_fn()) as probe:
-        action_dim = int(probe.full_action_spec[keys.ACTION].shape[-1])
+        bounds = ActionBounds.of_env(probe)
     info = {"task": cfg.task, "algorithm": cfg.algorithm, "episodes": cfg.episodes}
-    return Console(config, action_dim=action_dim, info=info, token=token).start()
+    return Console(config, bounds=bounds, info=info, token=token).start()
 
 
 def create_session(cfg, config: ConsoleConfig, *, token: str | None = None, announce=print):

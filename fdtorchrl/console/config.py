@@ -19,7 +19,8 @@ class ConsoleConfig:
             robosuite's ``frontview``, else the free camera).
         deadman_s: seconds without input, while the person is in control, before the deadman rule applies.
         on_deadman: ``"hand_back"`` (the policy resumes) or ``"pause"`` (keep control, command zero motion).
-        speed: magnitude of a key's command on its action dimension.
+        speed: the fraction of its action dim's range, from rest to the bound, a key commands
+            (:func:`~fdtorchrl.operators.teleop.keymap`).
         jpeg_quality: quality of the frames sent to the page (1-95).
     """
 
@@ -45,7 +46,7 @@ class ConsoleConfig:
         if not self.deadman_s > 0:
             raise ValueError(f"console deadman_s must be > 0, got {self.deadman_s}")
         if not 0 < self.speed <= 1:
-            raise ValueError(f"console speed must be in (0, 1] (actions are bounded by 1), got {self.speed}")
+            raise ValueError(f"console speed must be in (0, 1] (a fraction of each action dim's range), got {self.speed}")
         if not 1 <= self.jpeg_quality <= 95:
             raise ValueError(f"console jpeg_quality must be in 1..95, got {self.jpeg_quality}")
 

@@ -10,7 +10,8 @@ A batch of correction chunks is checked whole before anything is stored:
   observations, int64 counters, float64 timestamps), so a float64 batch is stored, not refused;
 - **values** (a glitch in the data; dropped row by row and counted, so a session goes on):
   a NaN or inf in the observation or the expert chunk after conversion (a float64 ``1e300``
-  becomes inf in float32), an action outside the bounds; the warning names the field;
+  becomes inf in float32), an action outside the env's action bounds (:class:`~fdtorchrl.bounds.ActionBounds`);
+  the warning names the field;
 - **program-written values** (a bug in the caller; raises a ``ValueError`` naming the field and
   the row): a NaN or inf ``"proposed_action"`` or ``"timestamp"``, before anything is stored (a
   stored NaN proposed chunk means only "not given", see ``raw_record``).
@@ -26,6 +27,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.observations import check_observation, finite_rows, is_dict, stored
 
 log = logging.getLogger(__name__)
@@ -99,35 +101,39 @@ def check_finite_metadata(td: TensorDictBase) -> None:
             raise ValueError(f"{name!r} holds a NaN or inf at row {row} ({str(value[row].flatten()[:4].tolist())[:80]}); expected finite values: nothing was stored")
 
 
-def valid_rows(td: TensorDictBase, *, action_bound: float | None) -> torch.Tensor:
-    """``[N]`` bool: observation and chunk finite, and every action within ``[-action_bound, action_bound]``."""
+def valid_rows(td: TensorDictBase, *, bounds: ActionBounds | None) -> torch.Tensor:
+    """``[N]`` bool: observation and chunk finite, and every action of the chunk within ``bounds`` (``None``: any finite one)."""
     chunks, obs = td.get(keys.EXPERT_CHUNK), td.get(keys.OBS)
     ok = torch.isfinite(chunks.flatten(1)).all(1) & finite_rows(obs)
-    if action_bound is not None:
-        ok &= (chunks.flatten(1).abs() <= action_bound).all(1)
+    if bounds is not None:
+        ok &= bounds.contains(chunks).all(1)
     return ok
 
 
-def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, action_bound: float | None, obs_dim: int | None = None, obs_spec=None) -> tuple[TensorDictBase, int]:
+def screen_chunks(td: TensorDictBase, noise_shape: tuple[int, int], *, bounds: ActionBounds | None, obs_dim: int | None = None, obs_spec=None) -> tuple[TensorDictBase, int]:
     """``(rows that pass, number dropped)``; a layout error raises (see :func:`check_chunk_layout`).
+
+    ``bounds``: the env's action bounds, of the chunks' action size (``None``: only NaN / inf is screened).
 
     The rows come back as :func:`stored_fields` makes them: detached, float32 (float64 is
     converted first, and a value float32 cannot hold is dropped as inf).
     """
     check_chunk_layout(td, noise_shape, obs_dim, obs_spec)
+    if bounds is not None and bounds.dim != noise_shape[1]:
+        raise ValueError(f"the action bounds have {bounds.dim} dims ({bounds}), but the chunks' actions have {noise_shape[1]}")
     td = stored_fields(td)
     check_finite_metadata(td)
-    ok = valid_rows(td, action_bound=action_bound)
+    ok = valid_rows(td, bounds=bounds)
     dropped = int((~ok).sum())
     if dropped:
         rows = (~ok).nonzero().flatten().tolist()
         bad = [name for name, fine in ((keys.OBS, finite_rows(td.get(keys.OBS))), (keys.EXPERT_CHUNK, torch.isfinite(td.get(keys.EXPERT_CHUNK).flatten(1)).all(1))) if not bool(fine[~ok].all())]
         log.warning(
-            "dropped %d of %d correction chunks with NaN/inf values in %s (after conversion to float32) or actions outside +-%s (rows %s)",
+            "dropped %d of %d correction chunks with NaN/inf values in %s (after conversion to float32) or actions outside %s (rows %s)",
             dropped,
             ok.numel(),
             bad or "no field",
-            action_bound,
+            "no bounds" if bounds is None else bounds,
             rows[:10],
         )
     return td[ok], dropped

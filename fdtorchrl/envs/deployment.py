@@ -8,8 +8,8 @@ far into it the env is, and how long the operator still holds control.
 :class:`~torchrl.envs.TensorDictPrimer`), so the env resets it with each episode and
 carries it from one step to the next in any collector, worker or Ray actor.
 
-A user's env enters through :func:`check_env` (its specs against the base), :func:`check_env_step`
-(one real reset and step against those specs) and
+A user's env enters through :func:`check_env` (its specs against the base), :func:`env_bounds`
+(its action bounds, from its action spec), :func:`check_env_step` (one real reset and step against those specs) and
 :class:`DeploymentEnv` (a picklable factory that batches copies of it and adds the
 transforms), which is what the session hands to TorchRL's collectors.
 """
@@ -23,6 +23,7 @@ from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, SerialEnv, StepCounter, TensorDictPrimer, TransformedEnv
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.limits import cut
 from fdtorchrl.observations import check_observation, describe
 from fdtorchrl.policies.base import GenerativePolicy
@@ -80,6 +81,15 @@ def check_env_keys(env: EnvBase, *, name: str = "env") -> int | None:
             f"e.g. default_info_dict_reader([{keys.SUCCESS!r}], spec=[Categorical(2, shape=(1,), dtype=torch.bool)])"
         )
     return obs_dim
+
+
+def env_bounds(env: EnvBase, *, name: str = "env") -> ActionBounds:
+    """``env``'s action bounds (:class:`~fdtorchrl.bounds.ActionBounds`: its ``"action"`` spec's ``Bounded``
+    low and high, or none for ``Unbounded``); any other spec, or bounds that are no box, is one ``ValueError`` naming ``name``."""
+    try:
+        return ActionBounds.of_env(env)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: {err}") from None
 
 
 #: what a session reads as ``"success"``: one flag per step, like ``"done"``

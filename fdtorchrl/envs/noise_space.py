@@ -5,7 +5,8 @@ TorchRL transforms, outermost first on the action path:
 
 1. :class:`NoiseToChunk`: the policy's action ``w`` (``[H * A]``, in
    ``[-bound, bound]``) becomes the chunk ``base.sample(s, w)``, of which the
-   first ``execute_steps`` actions are kept;
+   first ``execute_steps`` actions are kept, clamped into the env's action bounds
+   (:class:`~fdtorchrl.bounds.ActionBounds`, read from the action spec it replaces);
 2. TorchRL's ``MultiAction``: plays those actions one env step each, stops at a
    done, and sums the rewards of the executed steps;
 3. TorchRL's ``SuccessReward`` (``reward="success"``, DSRL's sparse task
@@ -26,6 +27,7 @@ from torchrl.envs import Compose, MultiAction, TransformedEnv
 from torchrl.envs.transforms import SuccessReward, Transform
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.envs.tasks import make_env
 from fdtorchrl.policies.base import GenerativePolicy
 
@@ -33,27 +35,38 @@ from fdtorchrl.policies.base import GenerativePolicy
 class NoiseToChunk(Transform):
     """Inverse-path transform: ``"action"`` noise ``[*B, H * A]`` -> ``"action"`` chunk ``[*B, E, A]``.
 
+    The executed actions are clamped into the env's action bounds: ``action_bounds``, else those of
+    the action spec this transform replaces (its parent env's, read at the first call).
+
     Args:
         base: the frozen base policy.
         execute_steps: actions ``E`` of each chunk passed on to the env.
         bound: the noise action spec is ``[-bound, bound]^(H * A)``.
+        action_bounds: the env's action bounds (``None``: its parent's action spec's).
     """
 
-    def __init__(self, base: GenerativePolicy, *, execute_steps: int, bound: float = 1.5):
+    def __init__(self, base: GenerativePolicy, *, execute_steps: int, bound: float = 1.5, action_bounds: ActionBounds | None = None):
         super().__init__(in_keys_inv=[keys.ACTION], out_keys_inv=[keys.ACTION])
         h, a = base.noise_shape
         if not 1 <= execute_steps <= h:
             raise ValueError(f"execute_steps must be in [1, H={h}], got {execute_steps}")
         if not bound > 0:
             raise ValueError(f"bound must be > 0, got {bound}")
-        self.base, self.execute_steps, self.bound = base, execute_steps, bound
+        self.base, self.execute_steps, self.bound, self.action_bounds = base, execute_steps, bound, action_bounds
+
+    def _bounds(self) -> ActionBounds:
+        if self.action_bounds is None:
+            if self.parent is None:
+                raise RuntimeError("NoiseToChunk clamps to the env's action bounds: append it to an env, or pass action_bounds=")
+            self.action_bounds = ActionBounds.of_env(self.parent)  # the action spec as this transform receives it
+        return self.action_bounds
 
     @torch.no_grad()
     def _inv_call(self, td: TensorDictBase) -> TensorDictBase:
         noise = td.get(keys.ACTION)
         shape = (*noise.shape[:-1], *self.base.noise_shape)
         chunk = self.base.sample(td.get(keys.OBS), noise.reshape(shape))
-        td.set(keys.ACTION, chunk[..., : self.execute_steps, :].clamp(-1.0, 1.0))
+        td.set(keys.ACTION, self._bounds().clamp(chunk[..., : self.execute_steps, :]))
         return td
 
     def transform_input_spec(self, input_spec):
@@ -125,6 +138,9 @@ class NoiseSpaceGym(gym.Env):
             space = gym.spaces.Box(np.concatenate([space.low, self.conditioning]), np.concatenate([space.high, self.conditioning]), dtype=space.dtype)
         self.observation_space = space
         self.action_space = gym.spaces.Box(-bound, bound, (d,), np.float32)
+        box = self.task.action_space
+        assert isinstance(box, gym.spaces.Box)
+        self.action_bounds = ActionBounds(torch.from_numpy(box.low), torch.from_numpy(box.high))  # the task's own
         self._obs: np.ndarray | None = None
         self.env_steps = 0  # env steps executed so far
 
@@ -146,7 +162,7 @@ class NoiseSpaceGym(gym.Env):
     @torch.no_grad()
     def step(self, action):
         noise = torch.as_tensor(np.asarray(action, dtype=np.float32)).reshape(1, *self.base.noise_shape)
-        chunk = self.base.sample(torch.from_numpy(self._obs)[None], noise)[0, : self.execute_steps].clamp(-1.0, 1.0).numpy()
+        chunk = self.action_bounds.clamp(self.base.sample(torch.from_numpy(self._obs)[None], noise)[0, : self.execute_steps]).numpy()
         total, terminated, truncated, info = 0.0, False, False, {}
         for a in chunk:
             obs, r, terminated, truncated, info = self.task.step(a)

@@ -4,6 +4,9 @@ An :class:`Operator` proposes an expert action for every env of a batch (a
 scripted expert, a teleop device, a replayed log). A :class:`Gate` decides,
 step by step, whether the operator takes control. A teleop device is both: its
 own takeover signal is its gate.
+
+The env's action bounds (:class:`~fdtorchrl.bounds.ActionBounds`, from its action spec) reach an
+operator through :meth:`Operator.set_bounds`, called by the session before the first episode.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from abc import ABC, abstractmethod
 
 import torch
 from tensordict import TensorDictBase
+
+from fdtorchrl.bounds import ActionBounds
 
 
 class Operator(ABC):
@@ -30,6 +35,15 @@ class Operator(ABC):
 
     def reset(self, mask: torch.Tensor) -> None:  # noqa: B027 - an optional hook, not abstract: a stateless operator has nothing to reset
         """Called with the envs that just started an episode (override if the operator has state)."""
+
+    def set_bounds(self, bounds: ActionBounds) -> None:  # noqa: B027 - an optional hook, not abstract: most operators need no bounds
+        """Called once, before the first episode, with the env's action bounds (its action spec's).
+
+        Default: nothing; an action outside them is refused where it enters
+        (:class:`~fdtorchrl.operators.intervention.InterventionPolicy`). Override to clamp or scale
+        to them (a scripted expert, a keyboard), or to refuse an env of another action size (one
+        line, before anything is written); a wrapper passes them on to the operator it wraps.
+        """
 
     def generators(self) -> list[torch.Generator]:
         """The generators this operator draws from (default: none; override if it has one)."""

@@ -7,8 +7,9 @@ expert, a :class:`~fdtorchrl.operators.replay.ReplayOperator`, a teleop or conso
   :class:`Operator` wrapping an :class:`Operator` (stack them by nesting):
   :class:`NoisyOperator` (Gaussian noise, ``sigma`` per dim), :class:`BiasedOperator` (a constant
   offset per dim) and :class:`SloppyOperator` (slower, wobblier: actions scaled down plus a
-  low-frequency sinusoidal wobble of random phase). Their output is clamped to
-  ``[-bound, bound]`` (the range :class:`~fdtorchrl.operators.intervention.InterventionPolicy` accepts).
+  low-frequency sinusoidal wobble of random phase). Their output is clamped to the env's action
+  bounds (:class:`~fdtorchrl.bounds.ActionBounds`, which :class:`~fdtorchrl.operators.intervention.InterventionPolicy`
+  accepts; the session passes them through :meth:`~fdtorchrl.operators.base.Operator.set_bounds`).
 * **Control models** change when the operator holds control, and nothing else:
   :class:`ImperfectControl` wraps ``(operator, gate, takeover_steps)`` into one object that is both
   the operator and its own gate (deploy it with ``takeover_steps=None``, as any self-gating operator;
@@ -49,6 +50,7 @@ import torch
 from tensordict import TensorDictBase
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.limits import closest, cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.randomness import generators
@@ -69,14 +71,14 @@ class ActionModel(Operator):
         operator: the operator it wraps.
 
     Keyword Args:
-        bound: the output is clamped to ``[-bound, bound]`` (``None``: not clamped).
+        bounds: the output is clamped into these (``None``: not clamped until :meth:`set_bounds`).
         generator: the model's draws (``None``: a model that draws none).
     """
 
-    def __init__(self, operator: Operator, *, bound: float | None = 1.0, generator: torch.Generator | None = None):
+    def __init__(self, operator: Operator, *, bounds: ActionBounds | None = None, generator: torch.Generator | None = None):
         if not isinstance(operator, Operator):
             raise TypeError(f"{type(self).__name__} wraps an Operator, got {type(operator).__name__}")
-        self.operator, self.bound, self.generator = operator, bound, generator
+        self.operator, self.bounds, self.generator = operator, bounds, generator
 
     def change(self, action: torch.Tensor) -> torch.Tensor:
         """The changed action ``[B, A]`` (override)."""
@@ -84,10 +86,15 @@ class ActionModel(Operator):
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         out = self.change(self.operator.act(obs))
-        return out if self.bound is None else out.clamp(-self.bound, self.bound)
+        return out if self.bounds is None else self.bounds.clamp(out)
 
     def reset(self, mask: torch.Tensor) -> None:
         self.operator.reset(mask)
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        """Clamp to ``bounds`` from now on, and pass them on to the wrapped operator."""
+        self.bounds = bounds
+        self.operator.set_bounds(bounds)
 
     def generators(self) -> list[torch.Generator]:
         """Its own generator (if any), then the wrapped operator's."""
@@ -103,11 +110,11 @@ class NoisyOperator(ActionModel):
 
     Keyword Args:
         generator: where the noise is drawn from.
-        bound: see :class:`ActionModel`.
+        bounds: see :class:`ActionModel`.
     """
 
-    def __init__(self, operator: Operator, sigma: float | Sequence[float], *, generator: torch.Generator, bound: float | None = 1.0):
-        super().__init__(operator, bound=bound, generator=generator)
+    def __init__(self, operator: Operator, sigma: float | Sequence[float], *, generator: torch.Generator, bounds: ActionBounds | None = None):
+        super().__init__(operator, bounds=bounds, generator=generator)
         self.sigma = sigma
 
     def change(self, action: torch.Tensor) -> torch.Tensor:
@@ -118,8 +125,8 @@ class NoisyOperator(ActionModel):
 class BiasedOperator(ActionModel):
     """Adds a constant ``bias`` (one number or one per action dim) to every action (no draws)."""
 
-    def __init__(self, operator: Operator, bias: float | Sequence[float], *, bound: float | None = 1.0):
-        super().__init__(operator, bound=bound)
+    def __init__(self, operator: Operator, bias: float | Sequence[float], *, bounds: ActionBounds | None = None):
+        super().__init__(operator, bounds=bounds)
         self.bias = bias
 
     def change(self, action: torch.Tensor) -> torch.Tensor:
@@ -142,11 +149,13 @@ class SloppyOperator(ActionModel):
         wobble: wobble amplitude, one number or one per dim.
         period: wobble period in steps.
         generator: where the phases are drawn from.
-        bound: see :class:`ActionModel`.
+        bounds: see :class:`ActionModel`.
     """
 
-    def __init__(self, operator: Operator, *, scale: float | Sequence[float] = 1.0, wobble: float | Sequence[float] = 0.0, period: float = 40.0, generator: torch.Generator, bound: float | None = 1.0):
-        super().__init__(operator, bound=bound, generator=generator)
+    def __init__(
+        self, operator: Operator, *, scale: float | Sequence[float] = 1.0, wobble: float | Sequence[float] = 0.0, period: float = 40.0, generator: torch.Generator, bounds: ActionBounds | None = None
+    ):
+        super().__init__(operator, bounds=bounds, generator=generator)
         if not period > 0:
             raise ValueError(f"period must be > 0 steps, got {period}")
         self.scale, self.wobble, self.period = scale, wobble, period
@@ -230,6 +239,9 @@ class ImperfectControl(Operator, Gate):
             self.gate.reset(mask)
         if self._left is not None and self._pending is not None and self._left.shape == mask.shape:
             self._left[mask], self._pending[mask] = 0, -1
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        self.operator.set_bounds(bounds)
 
     def generators(self) -> list[torch.Generator]:
         """Its own generator (attention), then the operator's, then the gate's."""
@@ -338,7 +350,7 @@ def check_operator_model(spec: Any, takeover_steps: int | None = 16) -> None:
         raise ValueError(f"operator_model['hand_back'] = {spec['hand_back']} is a fraction of takeover_steps, but takeover_steps is None: set takeover_steps")
 
 
-def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, takeover_steps: int | None, *, seed: int) -> tuple[Operator, Gate, int | None]:
+def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, takeover_steps: int | None, *, seed: int, bounds: ActionBounds | None = None) -> tuple[Operator, Gate, int | None]:
     """``(operator, gate, takeover_steps)`` with the models ``spec`` names (unchanged if it names none).
 
     The action models wrap ``operator`` (noise outermost: bias, then sloppy, then noise); the result
@@ -352,6 +364,8 @@ def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, t
 
     Keyword Args:
         seed: the default seed (``ExperimentConfig.seed + 3``).
+        bounds: the env's action bounds, which the action models clamp to (``None``: set later
+            through :meth:`~fdtorchrl.operators.base.Operator.set_bounds`, as the session does).
     """
     check_operator_model(spec, takeover_steps)
     if not any(k != "seed" for k in spec):
@@ -359,11 +373,11 @@ def apply_operator_model(spec: dict[str, Any], operator: Operator, gate: Gate, t
     seed = spec.get("seed", seed)
     op = operator
     if "bias" in spec:
-        op = BiasedOperator(op, spec["bias"])
+        op = BiasedOperator(op, spec["bias"], bounds=bounds)
     if any(k in spec for k in ("sloppy", "wobble")):
-        op = SloppyOperator(op, scale=spec.get("sloppy", 1.0), wobble=spec.get("wobble", 0.0), period=spec.get("wobble_period", 40.0), generator=torch.Generator().manual_seed(seed + 1))
+        op = SloppyOperator(op, scale=spec.get("sloppy", 1.0), wobble=spec.get("wobble", 0.0), period=spec.get("wobble_period", 40.0), generator=torch.Generator().manual_seed(seed + 1), bounds=bounds)
     if "noise" in spec:
-        op = NoisyOperator(op, spec["noise"], generator=torch.Generator().manual_seed(seed))
+        op = NoisyOperator(op, spec["noise"], generator=torch.Generator().manual_seed(seed), bounds=bounds)
     attention = spec.get("attention", 1.0)
     control = ImperfectControl(
         op, gate, takeover_steps, lag=spec.get("lag", 0), hand_back=spec.get("hand_back", 1.0), attention=attention, generator=torch.Generator().manual_seed(seed + 2) if attention < 1 else None

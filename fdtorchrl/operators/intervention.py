@@ -9,6 +9,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.policies.steered import ChunkExecutor
 from fdtorchrl.randomness import generators
@@ -28,8 +29,8 @@ class InterventionPolicy(TensorDictModuleBase):
     (the operator's), ``"intervened"`` and ``"timestamp"``; ``"action"`` is the expert's where
     intervened. The steps the operator still holds control for are per-env state in the
     tensordict (``"takeover_left"``), like the executor's. The operator's actions are checked here, where they enter: a wrong
-    shape, a NaN / inf or an action outside ``action_bound`` raises a ``ValueError``
-    naming the env and the value, before the step runs. When the operator hands back, the executor replans from the
+    shape, a NaN / inf or an action outside ``bounds`` raises a ``ValueError``
+    naming the env, the value and the dim, before the step runs. When the operator hands back, the executor replans from the
     current state.
 
     Args:
@@ -40,11 +41,12 @@ class InterventionPolicy(TensorDictModuleBase):
     Keyword Args:
         takeover_steps: steps the operator keeps control (``None``: until the gate's
             :meth:`~fdtorchrl.operators.base.Gate.release` or the episode's end).
-        action_bound: the operator's actions must lie in ``[-action_bound, action_bound]`` (``None``: no check).
+        bounds: the operator's actions must lie in these (:class:`~fdtorchrl.bounds.ActionBounds`, the env's action
+            spec's: the session passes them; ``None``: only finite values are checked).
         clock: wall-clock source of ``"timestamp"``.
     """
 
-    def __init__(self, executor: ChunkExecutor, operator: Operator, gate: Gate, *, takeover_steps: int | None, action_bound: float | None = 1.0, clock=time.time):
+    def __init__(self, executor: ChunkExecutor, operator: Operator, gate: Gate, *, takeover_steps: int | None, bounds: ActionBounds | None = None, clock=time.time):
         super().__init__()
         if takeover_steps is not None and takeover_steps < 1:
             raise ValueError(f"takeover_steps must be >= 1 or None, got {takeover_steps}")
@@ -52,7 +54,7 @@ class InterventionPolicy(TensorDictModuleBase):
         self.operator = operator
         self.gate = gate
         self.takeover_steps = takeover_steps
-        self.action_bound = action_bound
+        self.bounds = bounds
         self.clock = clock
         self.in_keys = [*executor.in_keys, keys.TAKEOVER_LEFT]
         self.out_keys = [*executor.out_keys, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED, keys.TIMESTAMP, keys.TAKEOVER_LEFT]
@@ -98,9 +100,10 @@ class InterventionPolicy(TensorDictModuleBase):
             raise ValueError(f"{name}.act returned {shape}, expected a tensor of shape [B, A] = {list(proposed.shape)}")
         if not expert.is_floating_point():
             raise ValueError(f"{name}.act returned dtype {expert.dtype}, expected a floating dtype")
-        bad = ~torch.isfinite(expert).all(-1)
-        if self.action_bound is not None:
-            bad |= (expert.abs() > self.action_bound).any(-1)
+        bounds = self.bounds if self.bounds is not None else ActionBounds.unbounded(proposed.shape[-1])
+        if expert.shape[-1] != bounds.dim:
+            raise ValueError(f"{name}.act returned actions of {expert.shape[-1]} dims, expected {bounds.dim}: the env's bounds are {bounds}")
+        bad = ~bounds.contains(expert)
         if bad.any():
             b = int(bad.nonzero()[0, 0])
-            raise ValueError(f"{name}.act returned {expert[b].tolist()} for env {b}, expected finite actions in [-{self.action_bound}, {self.action_bound}]")
+            raise ValueError(f"{name}.act returned {expert[b].tolist()} for env {b} ({bounds.problem(expert[b])}), expected finite actions in {bounds}")

@@ -8,6 +8,7 @@ import torch
 from tensordict import TensorDictBase
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.corrections import check_rows, load_corrections
 from fdtorchrl.operators.base import Gate, Operator
 
@@ -21,7 +22,9 @@ class ReplayOperator(Operator, Gate):
     ``takeover_steps=None``). Deployed with the same seeds and settings, it
     reproduces the recorded session's corrections (tested). Takeovers shorter
     than the chunk horizon hold no full chunk and are not recorded, so they are
-    not replayed. Episodes are numbered in the order envs start them.
+    not replayed. Episodes are numbered in the order envs start them. Where nothing was recorded
+    (the policy acts) it proposes the env's action of no motion (:attr:`ActionBounds.rest
+    <fdtorchrl.bounds.ActionBounds.rest>`, zeros where the bounds hold 0; :meth:`set_bounds`).
 
     Args:
         corrections: rows with ``"episode"``, ``"step"`` and ``"expert_chunk"``.
@@ -36,6 +39,7 @@ class ReplayOperator(Operator, Gate):
             ep, t = int(corrections.get(keys.EPISODE)[i]), int(corrections.get(keys.STEP)[i])
             for j, a in enumerate(corrections.get(keys.EXPERT_CHUNK)[i]):
                 self.actions.setdefault(ep, {})[t + j] = a.clone()
+        self.bounds: ActionBounds | None = None
         self._next_episode = 0
         self._episode: torch.Tensor | None = None
         self._step: torch.Tensor | None = None
@@ -48,6 +52,11 @@ class ReplayOperator(Operator, Gate):
         file raises :class:`~fdtorchrl.io.RunDirError` naming it); nothing under ``path`` is written.
         """
         return cls(load_corrections(path)[0])
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        if self.action_dim is not None and bounds.dim != self.action_dim:
+            raise ValueError(f"the recorded corrections have {self.action_dim}-dim actions, but the env's action has {bounds.dim} ({bounds})")
+        self.bounds = bounds
 
     def reset(self, mask: torch.Tensor) -> None:
         if self._episode is None or self._episode.shape != mask.shape:
@@ -64,7 +73,11 @@ class ReplayOperator(Operator, Gate):
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         if self._episode is None:
             raise RuntimeError("ReplayOperator.reset must run before act (InterventionPolicy does this)")
-        out = torch.zeros(obs.shape[0], self.action_dim or 4)
+        dim = self.action_dim if self.action_dim is not None else None if self.bounds is None else self.bounds.dim
+        if dim is None:
+            raise RuntimeError("an empty recording does not know the action's size: set_bounds(the env's bounds) first (the session does)")
+        rest = torch.zeros(dim) if self.bounds is None else self.bounds.rest.float()
+        out = rest.expand(obs.shape[0], dim).clone()
         for b in range(obs.shape[0]):
             a = self._recorded(b, int(self._step[b]))
             if a is not None:

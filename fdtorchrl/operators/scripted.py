@@ -7,16 +7,26 @@ import importlib
 import numpy as np
 import torch
 
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.limits import closest, cut
 from fdtorchrl.operators.base import Operator
+
+#: the action space MetaWorld's envs and :class:`~fdtorchrl.envs.robosuite.RobosuiteLift` declare (the
+#: experts' own, until :meth:`~fdtorchrl.operators.base.Operator.set_bounds` passes the env's): (dx, dy, dz, gripper) in [-1, 1]
+NATIVE_BOUNDS = ActionBounds.box(-1.0, 1.0, 4)
 
 
 class MetaWorldExpert(Operator):
     """MetaWorld's scripted policy for ``task`` as an operator (batched over envs).
 
+    Its actions are clamped to the env's action bounds (:meth:`set_bounds`; MetaWorld's own,
+    :data:`NATIVE_BOUNDS`, until then).
+
     Args:
         task: MetaWorld v3 task name, e.g. ``"assembly-v3"``.
     """
+
+    bounds = NATIVE_BOUNDS
 
     def __init__(self, task: str):
         try:
@@ -35,7 +45,12 @@ class MetaWorldExpert(Operator):
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         flat = obs.reshape(-1, obs.shape[-1])[:, : self.obs_dim].detach().cpu().double().numpy()
         actions = np.stack([self._policy.get_action(o) for o in flat]).astype(np.float32)
-        return torch.from_numpy(actions).reshape(*obs.shape[:-1], -1).clamp(-1.0, 1.0)
+        return self.bounds.clamp(torch.from_numpy(actions).reshape(*obs.shape[:-1], -1))
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        if bounds.dim != NATIVE_BOUNDS.dim:
+            raise ValueError(f"MetaWorld's expert for {self.task!r} commands {NATIVE_BOUNDS.dim} dims; the env's action has {bounds.dim} ({bounds})")
+        self.bounds = bounds
 
 
 class LiftExpert(Operator):
@@ -44,7 +59,9 @@ class LiftExpert(Operator):
     Stateless (a function of the observation alone, so it can label any state):
     above the cube with the gripper open, descend, close on the cube, and lift once
     the fingers have stopped closing. Succeeds in every one of 30 seeded episodes
-    here, in ~40 steps (``tests/test_envs.py`` checks a few).
+    here, in ~40 steps (``tests/test_envs.py`` checks a few). Its motion saturates at the env's
+    action bounds (:meth:`set_bounds`; :data:`NATIVE_BOUNDS` until then), the gripper commands are
+    its last dim's ends (closed: ``high``, open: ``low``), and lifting is the top of dim 2.
 
     Keyword Args:
         gain: proportional gain from position error (m) to action (the controller maps 1 to 5 cm).
@@ -52,8 +69,15 @@ class LiftExpert(Operator):
         hover: height (m) above the cube at which the gripper approaches.
     """
 
+    bounds = NATIVE_BOUNDS
+
     def __init__(self, *, gain: float = 10.0, tolerance: float = 0.01, hover: float = 0.05):
         self.gain, self.tolerance, self.hover = gain, tolerance, hover
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        if bounds.dim != 4:
+            raise ValueError(f"LiftExpert commands (dx, dy, dz, gripper), 4 dims; the env's action has {bounds.dim} ({bounds})")
+        self.bounds = bounds
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         flat = obs.reshape(-1, obs.shape[-1])
@@ -66,10 +90,11 @@ class LiftExpert(Operator):
         descend = ~at_cube & ((xy < self.tolerance) | ((xy < 2 * self.tolerance) & (d[:, 2] > -0.03)))
         target = d.clone()
         target[:, 2] = torch.where(descend | at_cube, d[:, 2], d[:, 2] + self.hover)
-        move = (self.gain * target).clamp(-1.0, 1.0)
-        move[:, 2] = torch.where(holding, torch.ones_like(move[:, 2]), move[:, 2])
-        grip = torch.where(at_cube, 1.0, -1.0)
-        action = torch.cat([move, grip[:, None]], dim=-1).clamp(-1.0, 1.0)
+        low, high = self.bounds.low.to(flat.dtype), self.bounds.high.to(flat.dtype)
+        move = (self.gain * target).clamp(low[:3], high[:3])
+        move[:, 2] = torch.where(holding, high[2].expand_as(move[:, 2]), move[:, 2])
+        grip = torch.where(at_cube, high[3], low[3])
+        action = self.bounds.clamp(torch.cat([move, grip[:, None]], dim=-1))
         return action.reshape(*obs.shape[:-1], 4)
 
 

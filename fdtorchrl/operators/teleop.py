@@ -9,12 +9,14 @@ they signal hand-back, and applies the deadman rule when no input arrives for
 motion). Malformed events are dropped whole and counted, and the last good
 command stays in force: anything but a :class:`DeviceEvent`, a command that is
 not a sequence (or tensor / array) of ``action_dim`` numbers, finite in float32
-and within the bounds (a generator, a string, a NaN, a bool, a 4,000-digit
+and within the env's action bounds (a generator, a string, a NaN, a bool, a 4,000-digit
 integer, a nested list), a ``takeover`` that is not a bool or ``None``. No event
 raises out of the poll: one that fails in any other way is dropped and counted too.
 
 :class:`KeyboardDevice` feeds it from a keyboard through ``pynput``
-(``pip install pynput``); tests drive :class:`QueueDevice` with synthetic events.
+(``pip install pynput``); tests drive :class:`QueueDevice` with synthetic events. :func:`keymap` is
+the keyboard's mapping onto an action of any size and bounds (the console's page uses it too): a key
+moves its dim a fraction ``speed`` of the way from rest to that dim's bound.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.operators.base import Gate, Operator
 
 log = logging.getLogger(__name__)
@@ -72,6 +75,9 @@ class DeviceStream(ABC):
     def poll(self) -> list[DeviceEvent]:
         """The events since the last poll, oldest first (never blocks)."""
 
+    def set_bounds(self, bounds: ActionBounds) -> None:  # noqa: B027 - an optional hook: most devices send commands as they are
+        """The env's action bounds, from :meth:`TeleopOperator.set_bounds` (a device that maps input onto the action overrides it)."""
+
 
 class QueueDevice(DeviceStream):
     """A thread-safe event queue: a device thread (or a test) calls :meth:`push`."""
@@ -91,25 +97,71 @@ class QueueDevice(DeviceStream):
                 return out
 
 
+#: key pairs (+, -) of the dims past the first three (MetaWorld's and robosuite's gripper, dim 3 of a 4-d action, is ``g``)
+EXTRA_KEYS = ("yh", "uj", "ik", "ol", "zx", "cv", "bn")
+
+
+def keymap(bounds: ActionBounds, speed: float) -> tuple[dict[str, list[float]], list[float]]:
+    """``({key: [dim, value]}, rest)``: the keyboard's mapping onto an action within ``bounds``.
+
+    With no key held every dim is at rest (:attr:`ActionBounds.rest <fdtorchrl.bounds.ActionBounds.rest>`:
+    0 where the range holds it). A key moves its dim a fraction ``speed`` of the way from rest to
+    that dim's bound (an unbounded side: ``speed`` itself). The first three dims take ``w``/``s``,
+    ``a``/``d``, ``r``/``f`` (+/-); a 4-d action's last is MetaWorld's and robosuite's gripper: ``g``
+    held closes it (its ``high``), released it is open (its ``low``); further dims take ``y``/``h``,
+    ``u``/``j``, ``i``/``k``, ``o``/``l``, ``z``/``x``, ``c``/``v``, ``b``/``n`` (a dim past the tenth has no key).
+
+    Examples:
+        >>> keymap(ActionBounds.box(-1.0, 1.0, 4), 0.5)[0]["w"], keymap(ActionBounds.box(-1.0, 1.0, 4), 0.5)[1]
+        ([0, 0.5], [0.0, 0.0, 0.0, -1.0])
+        >>> m, rest = keymap(ActionBounds([-0.05] * 6 + [0.0], [0.05] * 6 + [255.0]), 1.0)
+        >>> m["w"], m["s"], m["o"], m["l"], rest
+        ([0, 0.05], [0, -0.05], [6, 255.0], [6, 0.0], [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    """
+    rest = bounds.rest
+    down, up = bounds.reach(unbounded=1.0)
+    dims = [float(v) for v in rest]
+
+    def pair(d: int) -> tuple[list[float], list[float]]:
+        return [d, float(rest[d] + speed * up[d])], [d, float(rest[d] - speed * down[d])]
+
+    out: dict[str, list[float]] = {}
+    for d, (plus, minus) in enumerate(("ws", "ad", "rf")[: bounds.dim]):
+        out[plus], out[minus] = pair(d)
+    if bounds.dim == 4:
+        out["g"], dims[3] = [3, float(rest[3] + up[3])], float(rest[3] - down[3])
+    else:
+        for d, (plus, minus) in zip(range(3, bounds.dim), EXTRA_KEYS):
+            out[plus], out[minus] = pair(d)
+    return out, dims
+
+
 class KeyboardDevice(QueueDevice):
-    """Keyboard teleoperation for MetaWorld's 4-d action (end-effector dx, dy, dz, gripper).
+    """Keyboard teleoperation onto the env's action (:func:`keymap`: ``w`` / ``s``, ``a`` / ``d``, ``r`` / ``f``
+    the first three dims, ``g`` a 4-d action's gripper, ``y`` / ``h`` ... the rest); ``t`` toggles takeover.
 
-    ``w`` / ``s``: +x / -x, ``a`` / ``d``: +y / -y, ``r`` / ``f``: +z / -z, ``g``: close the
-    gripper while held; ``t`` toggles takeover. Each key press or release is an event (the
-    OS's key repeat keeps the deadman alive while a key is held).
+    Each key press or release is an event (the OS's key repeat keeps the deadman alive while a key is
+    held). The mapping needs the env's bounds: ``bounds=``, or :meth:`set_bounds` (which
+    :class:`TeleopOperator` calls with the session's); until then only ``t`` is read.
 
-    Args:
-        speed: command magnitude per axis.
+    Keyword Args:
+        speed: the fraction of each dim's range, from rest to its bound, a key commands.
+        bounds: the env's action bounds.
     """
 
-    AXES = {"w": (0, 1.0), "s": (0, -1.0), "a": (1, 1.0), "d": (1, -1.0), "r": (2, 1.0), "f": (2, -1.0), "g": (3, 1.0)}
-
-    def __init__(self, *, speed: float = 1.0):
+    def __init__(self, *, speed: float = 1.0, bounds: ActionBounds | None = None):
         super().__init__()
         self.speed = speed
+        self.keys: dict[str, list[float]] = {}
+        self.rest: list[float] = []
         self._held: set[str] = set()
         self._takeover = False
         self._listener = None
+        if bounds is not None:
+            self.set_bounds(bounds)
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        self.keys, self.rest = keymap(bounds, self.speed)
 
     def start(self) -> KeyboardDevice:
         """Start listening to the keyboard (needs ``pynput`` and a display)."""
@@ -130,18 +182,19 @@ class KeyboardDevice(QueueDevice):
         if char == "t":
             if pressed:
                 self._takeover = not self._takeover
-                self.push(DeviceEvent(action=self.command(), takeover=self._takeover))
+                self.push(DeviceEvent(action=self.command() if self.rest else None, takeover=self._takeover))
             return
-        if char not in self.AXES:
+        if char not in self.keys:
             return
         (self._held.add if pressed else self._held.discard)(char)
         self.push(DeviceEvent(action=self.command()))
 
     def command(self) -> list[float]:
-        out = [0.0, 0.0, 0.0, -1.0]  # gripper open unless "g" is held
-        for c in self._held:
-            axis, sign = self.AXES[c]
-            out[axis] = sign * self.speed if axis < 3 else 1.0
+        """The action the held keys command (rest where none is held)."""
+        out = list(self.rest)
+        for c in sorted(self._held):
+            dim, value = self.keys[c]
+            out[int(dim)] = value
         return out
 
 
@@ -156,10 +209,13 @@ class TeleopOperator(Operator, Gate):
         device: where the events come from.
 
     Keyword Args:
-        action_dim: length of a command.
+        action_dim: length of a command (``None``: the size of ``bounds``, or of the env's bounds that
+            the session passes to :meth:`set_bounds`).
         deadman_s: seconds without any event, while in control, after which the deadman rule applies.
-        on_deadman: ``"hand_back"`` (the policy resumes) or ``"pause"`` (keep control, command zeros).
-        action_bound: commands outside ``[-action_bound, action_bound]`` are dropped.
+        on_deadman: ``"hand_back"`` (the policy resumes) or ``"pause"`` (keep control, command no motion:
+            :attr:`ActionBounds.rest <fdtorchrl.bounds.ActionBounds.rest>`, zeros where the bounds hold 0).
+        bounds: commands outside these are dropped (the env's action bounds; ``None``: only finite values
+            are checked until :meth:`set_bounds`, which the session calls). The command before the first is rest.
         clock: monotonic seconds (injectable for tests).
 
     Attributes:
@@ -167,14 +223,29 @@ class TeleopOperator(Operator, Gate):
         num_deadman: times the deadman rule fired.
     """
 
-    def __init__(self, device: DeviceStream, *, action_dim: int, deadman_s: float = 1.0, on_deadman: str = "hand_back", action_bound: float | None = 1.0, clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        device: DeviceStream,
+        *,
+        action_dim: int | None = None,
+        deadman_s: float = 1.0,
+        on_deadman: str = "hand_back",
+        bounds: ActionBounds | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ):
         if on_deadman not in ("hand_back", "pause"):
             raise ValueError(f"on_deadman must be 'hand_back' or 'pause', got {on_deadman!r}")
         if not deadman_s > 0:
             raise ValueError(f"deadman_s must be > 0, got {deadman_s}")
+        if action_dim is not None and not (isinstance(action_dim, int) and action_dim >= 1):
+            raise ValueError(f"action_dim must be an integer >= 1 or None, got {short_repr(action_dim)}")
         self.device, self.action_dim, self.deadman_s, self.on_deadman = device, action_dim, deadman_s, on_deadman
-        self.action_bound, self.clock = action_bound, clock
-        self._action = torch.zeros(action_dim)
+        self.bounds: ActionBounds | None = None
+        self.clock = clock
+        self._action: torch.Tensor | None = None if action_dim is None else torch.zeros(action_dim)
+        self._commanded = False  # a command arrived: the rest command no longer applies
+        if bounds is not None:
+            self.set_bounds(bounds)
         self._held = False
         self._last_input = clock()
         self._dead = False
@@ -192,9 +263,27 @@ class TeleopOperator(Operator, Gate):
         a = self._command(ev.action)
         return a if isinstance(a, str) else (a, takeover)
 
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        """Check commands against ``bounds`` (the env's) and pass them to the device; an ``action_dim``
+        of another size is refused (one line)."""
+        if self.action_dim is not None and bounds.dim != self.action_dim:
+            raise ValueError(f"TeleopOperator was built for {self.action_dim}-dim commands, but the env's action has {bounds.dim} dims ({bounds})")
+        self.bounds, self.action_dim = bounds, bounds.dim
+        if not self._commanded:
+            self._action = self._rest()
+        self.device.set_bounds(bounds)
+
+    def _rest(self) -> torch.Tensor:
+        """The command of no motion."""
+        if self.action_dim is None:
+            raise RuntimeError("TeleopOperator does not know the action's size: pass action_dim= or bounds=, or set_bounds (the session does)")
+        return torch.zeros(self.action_dim) if self.bounds is None else self.bounds.rest.float()
+
     def _command(self, action) -> torch.Tensor | str:
         """The command as float32, checked before it is converted (its size first), else what is wrong with it."""
-        expected = f"expected {self.action_dim} numbers, finite in float32" + ("" if self.action_bound is None else f" and within +-{self.action_bound}")
+        if self.action_dim is None:
+            return "a command before the action's size is known (action_dim, bounds or set_bounds)"
+        expected = f"expected {self.action_dim} numbers, finite in float32" + ("" if self.bounds is None else f" and within {self.bounds}")
         if isinstance(action, (torch.Tensor, np.ndarray)):
             real = action.dtype.kind in "iuf" if isinstance(action, np.ndarray) else not (action.dtype == torch.bool or action.is_complex())
             if tuple(action.shape) != (self.action_dim,) or not real:
@@ -214,8 +303,9 @@ class TeleopOperator(Operator, Gate):
                 return f"command {short_repr(action)}: {expected}"
         else:
             return f"command {type(action).__name__} {short_repr(action)}: {expected}"
-        if not torch.isfinite(a).all() or (self.action_bound is not None and (a.abs() > self.action_bound).any()):
-            return f"command {short_repr(action)}: {expected}"
+        if not torch.isfinite(a).all() or (self.bounds is not None and not self.bounds.contains(a)):
+            why = "" if self.bounds is None else f" ({self.bounds.problem(a)})"
+            return f"command {short_repr(action)}{why}: {expected}"
         return a
 
     def _poll(self) -> None:
@@ -234,7 +324,7 @@ class TeleopOperator(Operator, Gate):
             self._last_input = self.clock()
             self._dead = False
             if action is not None:
-                self._action = action
+                self._action, self._commanded = action, True
             if takeover is not None:
                 self._held = takeover
         if self._held and not self._dead and self.clock() - self._last_input > self.deadman_s:
@@ -250,7 +340,7 @@ class TeleopOperator(Operator, Gate):
 
     def act(self, obs: torch.Tensor) -> torch.Tensor:
         self._poll()
-        a = torch.zeros(self.action_dim) if (self._dead and self.on_deadman == "pause") else self._action
+        a = self._rest() if (self._dead and self.on_deadman == "pause") or self._action is None else self._action
         return a.expand(obs.shape[0], -1).clone()
 
     def __call__(self, td: TensorDictBase) -> torch.Tensor:

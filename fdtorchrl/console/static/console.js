@@ -157,9 +157,14 @@
       const y = !!(p.buttons[3] && p.buttons[3].pressed);
       if (y && !padTakeover) setControl(!inControl());
       padTakeover = y;
-      const cmd = command(), axes = [-dz(p.axes[1] || 0), -dz(p.axes[0] || 0), -dz(p.axes[3] || 0)];
-      for (let d = 0; d < Math.min(3, n); d++) if (axes[d]) cmd[d] = Math.max(-1, Math.min(1, axes[d]));
-      if (n > 3 && p.buttons[0] && p.buttons[0].pressed) cmd[3] = 1;
+      // a full stick moves a dim from rest to its bound (hello.bounds: rest, reach [down, up], low / high or null)
+      const b = record.hello.bounds, cmd = command(), axes = [-dz(p.axes[1] || 0), -dz(p.axes[0] || 0), -dz(p.axes[3] || 0)];
+      const within = (d, v) => Math.max(b.low[d] === null ? -Infinity : b.low[d], Math.min(b.high[d] === null ? Infinity : b.high[d], v));
+      for (let d = 0; d < Math.min(3, n); d++) {
+        const a = Math.max(-1, Math.min(1, axes[d]));
+        if (a) cmd[d] = within(d, b.rest[d] + a * (a > 0 ? b.reach[1][d] : b.reach[0][d]));
+      }
+      if (n > 3 && p.buttons[0] && p.buttons[0].pressed) cmd[3] = within(3, b.rest[3] + b.reach[1][3]);
       const active = axes.some((a) => a) || (p.buttons[0] && p.buttons[0].pressed);
       const now = performance.now();
       if ((active || padWasActive) && now - padLast > 50) { device({ action: cmd }); padLast = now; padWasActive = active; }
