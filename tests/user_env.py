@@ -140,3 +140,39 @@ class PrivilegedGoalOperator(Operator):
 
     def act(self, obs):
         return ((obs[..., 2:] - obs[..., :2]) * 10).clamp(-1, 1)
+
+
+#: an arm's action: six end-effector deltas in [-0.05, 0.05] and a gripper in [0, 255] (asymmetric, 7 dims)
+ARM_LOW, ARM_HIGH = [-0.05] * 6 + [0.0], [0.05] * 6 + [255.0]
+
+
+class ArmPointEnv(PointEnv):
+    """:class:`PointEnv` driven by a 7-d arm action (:data:`ARM_LOW`, :data:`ARM_HIGH`): dims 0-1 move the
+    point (by 2 per unit, so 0.1 at the bound, as PointEnv's 1), dims 2-6 are read by nothing. The
+    observation is 7-d: position, goal and three zeros (a linear-field base reads as many dims as it acts)."""
+
+    def __init__(self, horizon: int = 30):
+        super().__init__(horizon)
+        self.observation_spec[keys.OBS] = Unbounded(shape=(7,))
+        self.action_spec = Bounded(torch.tensor(ARM_LOW), torch.tensor(ARM_HIGH), shape=(7,))
+
+    def _reset(self, td):
+        out = super()._reset(td)
+        out.set(keys.OBS, torch.cat([out.get(keys.OBS), torch.zeros(3)]))
+        return out
+
+    def _step(self, td):
+        inner = TensorDict({keys.OBS: td.get(keys.OBS)[:4], "t": td.get("t"), keys.ACTION: td.get(keys.ACTION)[:2] * 20}, [])
+        out = super()._step(inner)
+        out.set(keys.OBS, torch.cat([out.get(keys.OBS), torch.zeros(3)]))
+        return out
+
+
+class ArmGoalOperator(Operator):
+    """Heads for the goal at full speed (the deltas' bound, ``0.05``), the gripper closed (``255``) near it, else open (``0``)."""
+
+    def act(self, obs):
+        gap = obs[..., 2:4] - obs[..., :2]
+        move = (gap * 10).clamp(-1, 1) * 0.05
+        grip = torch.where(gap.norm(dim=-1, keepdim=True) < 0.3, 255.0, 0.0)
+        return torch.cat([move, torch.zeros(*obs.shape[:-1], 4), grip], dim=-1)
