@@ -55,6 +55,7 @@ def test_checkpoint_round_trip_is_exact_and_safe(tmp_path):
 
 def test_demonstrations_come_through_the_collector_and_equal_a_plain_rollout():
     """Pretraining's demos run through fdtorchrl.collection's TorchRL collector, step for step what ``env.rollout`` gives."""
+    from fdtorchrl.bounds import ActionBounds
     from fdtorchrl.envs import make_env
     from fdtorchrl.operators.scripted import scripted_expert
     from fdtorchrl.pretrain import NoisyExpertPolicy, collect_demos
@@ -62,7 +63,8 @@ def test_demonstrations_come_through_the_collector_and_equal_a_plain_rollout():
     got = collect_demos(scripted_expert("reach-v3"), make_env("reach-v3", num_envs=2, max_episode_steps=20), max_steps=20, noise_std=0.3, seed=5)
     env = make_env("reach-v3", num_envs=2, max_episode_steps=20)
     env.set_seed(5)
-    want = env.rollout(20, NoisyExpertPolicy(scripted_expert("reach-v3"), noise_std=0.3, generator=torch.Generator().manual_seed(5)), break_when_any_done=False)
+    policy = NoisyExpertPolicy(scripted_expert("reach-v3"), noise_std=0.3, generator=torch.Generator().manual_seed(5), bounds=ActionBounds.of_env(env))  # the env's, as collect_demos reads them
+    want = env.rollout(20, policy, break_when_any_done=False)
     assert got.batch_size == want.batch_size == torch.Size([2, 20])
     assert set(got.keys(True, True)) == set(want.keys(True, True))
     for key in want.keys(True, True):
