@@ -25,6 +25,7 @@ import harness
 import torch
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.chunks import correction_chunks
 from fdtorchrl.envs import TaskEnv
 from fdtorchrl.envs.deployment import DeploymentEnv
@@ -82,7 +83,7 @@ def measure(fn, base, cond, actions, *, repeats: int, singles: int) -> dict:
 def correction_set(task, base, *, episodes: int, seed: int):
     env = DeploymentEnv(TaskEnv(task), base, num_envs=episodes, seed=seed)()  # carries the deployed policy's per-env state
     actor = ChunkExecutor(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(seed))), execute_steps=4)
-    behaviour = InterventionPolicy(actor, MetaWorldExpert(task), DisagreementGate(threshold=0.5), takeover_steps=16)
+    behaviour = InterventionPolicy(actor, MetaWorldExpert(task), DisagreementGate(threshold=0.5), takeover_steps=16, bounds=ActionBounds.of_env(env))
     with torch.no_grad():
         rollout = env.rollout(300, behaviour, break_when_any_done=False)
     env.close()

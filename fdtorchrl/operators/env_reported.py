@@ -75,6 +75,7 @@ from torchrl.envs import EnvBase, Transform
 from torchrl.envs.gym_like import BaseInfoDictReader
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.limits import cut
 from fdtorchrl.operators.base import Gate, Operator
 from fdtorchrl.operators.intervention import check_operator_actions, control_step, operator_view
@@ -302,7 +303,7 @@ class ScriptedTakeover(Transform):
         proposed = flat.get(keys.ACTION)
         expert = self.expert.act(operator_view(flat))
         name = type(self.expert).__name__
-        check_operator_actions(name, expert, proposed, self.action_bound)
+        check_operator_actions(name, expert, proposed, None if self.action_bound is None else ActionBounds.box(-self.action_bound, self.action_bound, proposed.shape[-1]))
         bad, what = outside_spec(expert, self._parent_action() if self.action_bound is None else None)
         if bad.any():
             b = int(bad.nonzero()[0, 0])
