@@ -107,6 +107,7 @@ nav:
           - Pretraining threads: benchmarks/results/pretrain_threads.md
           - Prior preservation: benchmarks/results/prior_preservation.md
           - Prior preservation (noise): benchmarks/results/prior_preservation_noise.md
+          - Held-out erasure (ungated): benchmarks/results/erasure.md
           - Reliability: benchmarks/results/reliability.md
           - Scaling: benchmarks/results/scaling.md
           - World-action inversion: benchmarks/results/wam_inversion.md
