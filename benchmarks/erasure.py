@@ -37,7 +37,7 @@ TASK, TASKS = "hammer-v3", ["hammer-v3", *HELD_OUT_TASKS]
 # run name: (the base's demo action noise, FlowDAgger's overrides); every run is ungated
 RUNS = {"ungated": (0.2, {}), "ungated_target_projection": (0.2, {"project_noise_sq_norm": 1.0}), "ungated_low_noise_base": (0.05, {})}
 # deployment name: how the trained noise policy's output is changed before the base samples with it
-DEPLOYMENTS = {"ungated": ["as_is", "frozen", "projected", "random_direction"], "ungated_target_projection": ["as_is"], "ungated_low_noise_base": ["as_is", "frozen"]}
+DEPLOYMENTS = {"ungated": ["as_is", "frozen", "projected", "random_direction"], "ungated_target_projection": ["as_is"], "ungated_low_noise_base": ["as_is", "frozen", "projected"]}
 STATES = 500  # visited states per task the mechanism is measured on
 
 
@@ -171,6 +171,9 @@ def table(cells: list[dict]) -> None:
             cos = torch.nn.functional.cosine_similarity(torch.tensor(m["mean_w"]), torch.tensor(mech[TASK]["mean_w"]), dim=0).item() if TASK in mech else float("nan")
             lines.append(f"| {c['run']} s{c['seed']} | {t.removesuffix('-v3')} | {m['sq_norm_per_dim']:.2f} ({m['atypical']:.0%}) | {m['gain_at_w']:.3f} | "
                          f"{m['gain_at_gaussian']:.3f} | {m['shift_from_zero']:.3f} | {m['onehot_share']:.2f} | {cos:.2f} |")
+    walls = sorted({round(c["wall_time_s"]) for c in cells if "wall_time_s" in c})
+    lines += ["", f"Seeds: {sorted({c['seed'] for c in cells})}; each adaptation session took {', '.join(f'{w} s' for w in walls)} on shared cores under load "
+              "(other jobs beside it), so no timing here is a speed claim."]
     write("erasure", {"task": TASK, "held_out_tasks": list(HELD_OUT_TASKS), "cells": cells}, "\n".join(lines))
 
 

@@ -6,7 +6,9 @@ is nearly affine with gain sigma in every direction, out to atypical noise. Stee
 by ``w = pi(s)`` is then an action residual ``sigma * pi(s)``, and there is no narrower set of
 actions for a wrong ``w`` to stay on; a correction ``delta`` away from ``mu`` inverts to a noise
 of size ``|delta| / sigma``, so a base with less demo noise only needs a larger ``w`` for the
-same residual. These tests check that premise on a tiny base trained here with the base's own loss.
+same residual. These tests check that premise on a tiny base trained here with the base's own loss;
+``benchmarks/results/erasure.md`` measures it on the mt17 base (gain 0.11-0.19 per unit of noise at
+N(0, I) draws, 0.18-0.25 at the noise policy's atypical output on the held-out tasks).
 """
 
 import pytest
@@ -53,6 +55,7 @@ def test_demo_noise_sets_the_gain_and_the_map_is_an_action_residual():
                 # nearly affine: the shift is sigma * w up to a fraction, out to atypical noise
                 assert (shift - gain * w).norm() / shift.norm() < 0.5, (sigma, q)
                 gains[(sigma, q)] = gain
+            assert gains[(sigma, 9.0)] > 0.7 * gains[(sigma, 1.0)], sigma  # nothing compresses atypical noise back towards the typical actions
         # one action correction (0.1 on every entry away from the w = 0 chunk) inverts to a noise of size ~ 0.1 / sigma
         target = fixed_point(base, base.encode(s), a0 + 0.1, num_iters=10).noise
         target_norms[sigma] = target.flatten(1).pow(2).mean(1).sqrt().median().item()
