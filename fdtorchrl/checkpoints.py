@@ -236,6 +236,7 @@ def _session_schema() -> Spec:
             "pretrain": maybe(record({"origin": of(str), "s": number(0)})),
             "not_updated": count(),
             "start": maybe(record({"success_rate": number(0, 1), "successes": items(of(bool))})),
+            "steps": of(dict),
         },
     )
 

@@ -5,10 +5,12 @@ continues a killed one. After every episode the session writes, in this order:
 
 1. the episode's data into the adapter's replay buffers, memory-mapped under
    ``buffers/`` (TorchRL :class:`~torchrl.data.LazyMemmapStorage`), including the
-   raw corrections, independent of their inverted targets;
+   raw corrections, independent of their inverted targets, and its every step
+   (observation, executed action, ``intervened``, reward, success) under ``steps/``
+   (:mod:`fdtorchrl.data.steps`, what :func:`~fdtorchrl.data.lerobot.export_lerobot` exports);
 2. one line of metrics to ``episodes.jsonl``;
 3. ``session.pt``, atomically (temporary file, fsync, rename): the adapter's
-   weights, optimiser and generator states and buffer lengths, the counters,
+   weights, optimiser and generator states and buffer lengths (the step stream's too), the counters,
    every random generator of the loop (torch's, the gate's, the env's episode
    generator), the evaluations so far (and the snapshots of those still running
    in the background evaluator) and the base's fingerprint.
@@ -50,6 +52,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, check_base
 from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
+from fdtorchrl.data.steps import STEPS, StepRecorder, check_steps
 from fdtorchrl.data.storage import check_buffers, prune_buffers
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.envs.common import episode_rng_state
@@ -133,6 +136,7 @@ class Session:
             self._submit_eval(self._base_actor(), 0)
         torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
         storage = run_dir / "buffers" if cfg.persist else None
+        self.steps = StepRecorder(run_dir / STEPS) if cfg.persist else None  # the per-step stream (a LeRobotDataset's frames)
         self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=cfg.algo_config(), storage_dir=storage)
         self.adapter.to(self.device)
         self.start_eval: dict[str, Any] | None = None  # the untrained actor's evaluation (an adapter that does not start from the base)
@@ -279,7 +283,7 @@ class Session:
             raise FileNotFoundError(f"{run_dir} holds no session: {CONFIG} is missing")
         refuse_if_in_use(run_dir)  # reads only: a refused command changes no byte
         checkpointed = (run_dir / CHECKPOINT).exists()
-        leftovers = [] if checkpointed else [p for p in (run_dir / EPISODES, run_dir / "buffers") if p.exists()]
+        leftovers = [] if checkpointed else [p for p in (run_dir / EPISODES, run_dir / "buffers", run_dir / STEPS) if p.exists()]
         covered = [] if checkpointed or restart else _uncheckpointed(run_dir, leftovers)
         if covered:
             raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(covered)}: refusing to start over (restart on purpose with --restart)")
@@ -297,6 +301,8 @@ class Session:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
             check_buffers(run_dir / "buffers", state["adapter"])  # reads only: nothing is written for a damaged run
+            if "steps" in state:  # a checkpoint from before the step stream holds none
+                check_steps(run_dir / STEPS, state["steps"])
         lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
         try:
             for p in leftovers:  # restart=True, or what a kill inside create() left before the first checkpoint
@@ -378,6 +384,8 @@ class Session:
             self.totals["intervened_steps"] += steps
             self.totals["intervened_episodes"] += int(steps > 0)
         self.totals["successful_episodes"] += int(rollout.get((keys.NEXT, keys.SUCCESS)).any())
+        if self.steps is not None:
+            self.steps.record(rollout, episode=self.episode + 1)
         step_metrics = {**self.adapter.observe(rollout), **self._update(last)}
         for k, v in step_metrics.items():
             if k in self.totals:
@@ -502,9 +510,12 @@ class Session:
             "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng, "operator": [g.get_state() for g in generators(self._operator())]},
             "adapter": to_cpu(self.adapter.state_dict()),
             "start": self.start_eval,
+            **({} if self.steps is None else {"steps": self.steps.state_dict()}),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
         prune_buffers(self.run_dir / "buffers", state["adapter"])  # a buffer that grew: its old directory is no longer named
+        if self.steps is not None:
+            self.steps.prune(state["steps"])
 
     def _restore(self, state: dict[str, Any]) -> None:
         if state["algorithm"] != self.cfg.algorithm:
@@ -521,6 +532,8 @@ class Session:
         self.wall_time_s = state["wall_time_s"]
         self.pretrain = state.get("pretrain")  # the first process's: a resumed one reads its base back
         self.start_eval = state.get("start")
+        if self.steps is not None and "steps" in state:  # rows past it (the episode in progress) are overwritten
+            self.steps.load_state_dict(state["steps"])
         torch.set_rng_state(state["rng"]["torch"])
         for k, g in self.rngs.items():
             g.set_state(state["rng"][k])
@@ -649,7 +662,7 @@ def _unstarted(run_dir: Path) -> list[Path] | None:
         return None
     if state["episode"] != 0 or (run_dir / "metrics.json").exists():
         return None
-    return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers") if p.exists()]
+    return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers", run_dir / STEPS) if p.exists()]
 
 
 def own_base(run_dir: Path, base_path: str | None) -> Path:

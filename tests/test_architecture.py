@@ -18,7 +18,7 @@ FLOORS = {
     0: ("fdtorchrl", "fdtorchrl.keys", "fdtorchrl.limits", "fdtorchrl.io", "fdtorchrl.registry", "fdtorchrl.randomness", "fdtorchrl.devices", "fdtorchrl.logs",
         "fdtorchrl.workers"),
     1: ("fdtorchrl.modules", "fdtorchrl.objectives", "fdtorchrl.observations", "fdtorchrl.checkpoints", "fdtorchrl.data.chunks", "fdtorchrl.data.memmap",
-        "fdtorchrl.data.storage", "fdtorchrl.data.validation", "fdtorchrl.data.corrections"),
+        "fdtorchrl.data.storage", "fdtorchrl.data.validation", "fdtorchrl.data.corrections", "fdtorchrl.data.steps"),
     2: ("fdtorchrl.policies", "fdtorchrl.inversion", "fdtorchrl.data", "fdtorchrl.envs", "fdtorchrl.operators"),
     3: ("fdtorchrl.algorithms", "fdtorchrl.pretrain", "fdtorchrl.collection", "fdtorchrl.evaluation", "fdtorchrl.testing"),
     4: ("fdtorchrl.experiment", "fdtorchrl.generalist"),

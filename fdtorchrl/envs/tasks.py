@@ -35,7 +35,10 @@ def _robosuite(task: str, **kwargs) -> TransformedEnv:
 
 
 for _task in ROBOSUITE_TASKS:
-    ENVS.register(_task, functools.partial(_robosuite, _task), expert="fdtorchrl.operators.scripted:LiftExpert", batched=True)
+    ENVS.register(_task, functools.partial(_robosuite, _task), expert="fdtorchrl.operators.scripted:LiftExpert", batched=True, fps=20)
+
+#: MetaWorld v3's control rate: 5 MuJoCo steps of 2.5 ms per env step
+METAWORLD_FPS = 80
 
 
 def make_env(task: str, **kwargs) -> TransformedEnv:
@@ -53,6 +56,14 @@ def make_env(task: str, **kwargs) -> TransformedEnv:
     from fdtorchrl.envs.metaworld import make_metaworld_env
 
     return make_metaworld_env(task, **kwargs)
+
+
+def task_fps(task: str) -> int | None:
+    """Env steps per second of ``task`` (what a LeRobotDataset records as ``fps``): the ``fps`` it was registered
+    with (robosuite's tasks: 20, their ``control_freq``), MetaWorld's 80; ``None`` for a registered env that gives none."""
+    if task in ENVS:
+        return ENVS.meta(task).get("fps")
+    return METAWORLD_FPS
 
 
 def task_names() -> list[str]:
