@@ -87,6 +87,14 @@ class PretrainConfig:
         image_size: a pixel base's image height and width.
         demo_stride: a pixel base's demos are rendered, and give a chunk, every ``demo_stride``
             steps (``0``: every ``horizon`` steps, at the chunk boundaries).
+        demos_from: ``""`` (scripted demos) or a local LeRobotDataset directory whose episodes are the
+            demos instead (:func:`fdtorchrl.data.lerobot.read_demos`; needs the ``lerobot`` extra):
+            ``observation.state`` (the env's observation vector, or a pixel base's state),
+            ``observation.images.<camera>`` for each of ``cameras``, ``action``, and ``next.success``
+            where it has one (else every episode counts as a success). ``num_demos``,
+            ``action_noise`` and ``labels`` then play no part; the cache name holds the dataset's SHA-256.
+        demos_fps: the fps ``demos_from`` must record (``0``: the task's control rate,
+            :func:`~fdtorchrl.envs.tasks.task_fps`).
 
     ``train_steps=None`` is 3000 for one task, the task set's own count for a generalist.
 
@@ -115,9 +123,11 @@ class PretrainConfig:
     cameras: str = ""
     image_size: int = 64
     demo_stride: int = 0
+    demos_from: str = ""
+    demos_fps: int = 0
 
     def __post_init__(self):
-        check_lengths(self, ("task", "labels", "family", "tasks", "cameras"))
+        check_lengths(self, ("task", "labels", "family", "tasks", "cameras", "demos_from"))
         check_ranges(
             self,
             {
@@ -134,6 +144,7 @@ class PretrainConfig:
                 "seed": SEED,
                 "image_size": (8, 1024),
                 "demo_stride": (0, 1024),
+                "demos_fps": (0, 10**5),
             },
         )
         if self.cameras and self.family == "flow_matching":
@@ -152,6 +163,8 @@ class PretrainConfig:
             raise ValueError(f"cameras={self.cameras!r} with family={self.family!r}: a pixel base needs both cameras and family {PIXEL_FAMILY!r}, a state base neither")
         if self.cameras and self.tasks:
             raise ValueError(f"cameras={self.cameras!r} with tasks={self.tasks!r}: a pixel base is for one task")
+        if self.demos_from and self.tasks:
+            raise ValueError(f"demos_from={self.demos_from!r} with tasks={self.tasks!r}: a dataset's demos are for one task")
 
     @property
     def stride(self) -> int:
@@ -190,6 +203,12 @@ class PretrainConfig:
         if not self.cameras:
             for name in ("cameras", "image_size", "demo_stride"):
                 del payload[name]
+        if payload.pop("demos_from"):  # the dataset's content, not its path, names the base
+            from fdtorchrl.data.lerobot import dataset_digest
+
+            payload["dataset"] = dataset_digest(self.demos_from) if Path(self.demos_from).is_dir() else self.demos_from
+        else:
+            del payload["demos_fps"]
         if payload.pop("tasks"):
             del payload["task"], payload["num_demos"]
             payload["demos"] = self.task_set.demos
@@ -204,6 +223,8 @@ class PretrainConfig:
             what = f"{self.task} (camera(s) {self.cameras} at {self.image_size}x{self.image_size}, {self.num_demos} scripted demos rendered every {self.stride} steps)"
         else:
             what = f"{self.task} ({self.num_demos} scripted demos)"
+        if self.demos_from:
+            what = f"{self.task}{' (camera(s) ' + self.cameras + ')' if self.cameras else ''} (the demos of the LeRobotDataset {self.demos_from})"
         size = f"hidden {self.hidden}, depth {self.depth}, H={self.horizon}, K={self.num_steps}"
         return f"{family or self.family} base ({size}) for {what}, {self.steps} training steps"
 
@@ -346,6 +367,25 @@ def task_demo_chunks(cfg: PretrainConfig, task: str, num_demos: int) -> TensorDi
     return demo_chunks(rollout, cfg.horizon, labels=cfg.labels, stride=stride or 1)
 
 
+def dataset_demo_chunks(cfg: PretrainConfig) -> TensorDict:
+    """:func:`demo_chunks` of the episodes of the LeRobotDataset ``cfg.demos_from``, checked against the task env's
+    observation and action (and its fps) before any frame is read."""
+    from fdtorchrl.data.lerobot import expected_features, read_demos
+    from fdtorchrl.envs.tasks import task_fps
+
+    cameras = tuple(cfg.cameras.split(",")) if cfg.cameras else ()
+    env = make_env(cfg.task, num_envs=1, max_episode_steps=cfg.max_episode_steps, **({"cameras": cameras, "image_size": cfg.image_size} if cameras else {}))
+    try:
+        obs_spec, action_dim = env.observation_spec[keys.OBS], int(env.action_spec.shape[-1])
+    finally:
+        env.close()
+    state_dim = int((obs_spec[keys.STATE] if cameras else obs_spec).shape[-1])
+    expected = expected_features(state_dim=state_dim, action_dim=action_dim, cameras=cameras, image_size=cfg.image_size)
+    what = f"the base for {cfg.task!r}" + (f" (camera(s) {cfg.cameras} at {cfg.image_size}x{cfg.image_size})" if cameras else "")
+    rollout = read_demos(cfg.demos_from, expected, fps=cfg.demos_fps or task_fps(cfg.task), what=what)
+    return demo_chunks(rollout, cfg.horizon, labels="executed", stride=cfg.stride if cameras else 1)
+
+
 def generalist_demo_chunks(cfg: PretrainConfig) -> tuple[TensorDict, torch.Tensor]:
     """Every task's demo chunks, the task's one-hot appended to ``"observation"`` (and
     ``"future_observation"``); with per-chunk sampling weights that draw every task equally."""
@@ -366,14 +406,17 @@ def generalist_demo_chunks(cfg: PretrainConfig) -> tuple[TensorDict, torch.Tenso
 
 def pretrain_base(cfg: PretrainConfig, *, progress: bool = True, family: type | None = None) -> FlowMatchingPolicy:
     """Collect ``cfg.num_demos`` scripted demos and train a base of ``family`` on them (its ``demo_loss``);
-    for a generalist (``cfg.tasks``), every task's demos (:func:`generalist_demo_chunks`).
+    for a generalist (``cfg.tasks``), every task's demos (:func:`generalist_demo_chunks`); with
+    ``cfg.demos_from``, a LeRobotDataset's episodes (:func:`dataset_demo_chunks`).
 
     ``family``: a policy class (default: the one ``cfg.family`` names), :class:`FlowMatchingPolicy`
     or a head built on its networks, e.g. :class:`~fdtorchrl.policies.diffusion.DDIMPolicy`.
     """
     family = family or get_family(cfg.family)
     torch.manual_seed(cfg.seed)
-    if cfg.tasks:
+    if cfg.demos_from:
+        data, weights = dataset_demo_chunks(cfg), None
+    elif cfg.tasks:
         data, weights = generalist_demo_chunks(cfg)
     else:
         data, weights = task_demo_chunks(cfg, cfg.task, cfg.num_demos), None

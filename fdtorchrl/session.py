@@ -221,8 +221,9 @@ class Session:
             if run_dir.is_dir():
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
             base, pretrain = make_base(cfg, base)  # pretrains (or loads from cache) when no base is given
-            check_env(probe, base, name=env_name)
+            obs_dim = check_env(probe, base, name=env_name)
             check_base(cfg.algorithm, base)  # what the algorithm calls on the base, before its first update
+            _check_demos(cfg, obs_dim, base, env_name)
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
         if own_family(base.family):  # resume loads the very same base back from the run directory, wherever it moves
@@ -663,6 +664,20 @@ def _unstarted(run_dir: Path) -> list[Path] | None:
     if state["episode"] != 0 or (run_dir / "metrics.json").exists():
         return None
     return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers", run_dir / STEPS) if p.exists()]
+
+
+def _check_demos(cfg: ExperimentConfig, obs_dim: int, base: GenerativePolicy, env_name: str) -> None:
+    """Refuse, before anything is written, a LeRobotDataset of demos (an algorithm's ``demos_from``) without what the env gives."""
+    algo = cfg.algo_config()
+    root = getattr(algo, "demos_from", "")
+    if root:
+        from fdtorchrl.data.lerobot import check_dataset, expected_features
+        from fdtorchrl.envs.tasks import task_fps
+
+        if obs_dim is None:
+            raise ValueError(f"algo.demos_from reads vector observations (observation.state); {env_name} observes a dict")
+        expected = expected_features(state_dim=obs_dim, action_dim=base.action_shape[-1])
+        check_dataset(root, expected, fps=getattr(algo, "demos_fps", 0) or task_fps(cfg.task), what=f"{env_name} (algo.demos_from)")
 
 
 def own_base(run_dir: Path, base_path: str | None) -> Path:

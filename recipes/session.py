@@ -3,6 +3,7 @@
     python recipes/session.py resume RUN_DIR                 # continue a killed session (--progress false, --logger "")
     python recipes/session.py reinvert RUN_DIR --inverter anderson --inverter_kwargs.tol 1e-5
     python recipes/session.py export RUN_DIR OUT_DIR         # the raw corrections as a dataset
+    python recipes/session.py export-lerobot RUN_DIR OUT_DIR # every step as a LeRobotDataset (Python >= 3.12, the lerobot extra)
 
 A session started with ``--plugin MODULE`` resumes with the same ``--plugin MODULE`` (a run
 directory names its plugins but never imports them itself).
@@ -54,10 +55,23 @@ class Export:
     out_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="OUT_DIR", help="a new directory")]
 
 
+@dataclass
+class ExportLeRobot:
+    """Write the session's every step to OUT_DIR (a new or empty directory) as a LeRobotDataset (v3.0, images, no hub)."""
+
+    run_dir: RunDir
+    out_dir: Annotated[str, tyro.conf.Positional, tyro.conf.arg(metavar="OUT_DIR", help="a new or empty directory")]
+    fps: int | None = None
+    """the env's steps per second (default: the task's)"""
+    task: str | None = None
+    """the frames' task string (default: the session's task name)"""
+
+
 Command = Union[
     Annotated[Resume, tyro.conf.subcommand("resume")],
     Annotated[Reinvert, tyro.conf.subcommand("reinvert")],
     Annotated[Export, tyro.conf.subcommand("export")],
+    Annotated[ExportLeRobot, tyro.conf.subcommand("export-lerobot")],
 ]
 
 
@@ -74,6 +88,12 @@ def main(argv: list[str]) -> None:
     if isinstance(command, Export):
         with exit_on_error(OSError):  # no session there, or OUT_DIR exists
             print(f"wrote {export_corrections(command.run_dir, command.out_dir)}")
+        return
+    if isinstance(command, ExportLeRobot):
+        from fdtorchrl.data.lerobot import export_lerobot
+
+        with exit_on_error(OSError, ImportError):  # no session there, OUT_DIR not empty, no lerobot
+            print(f"wrote {export_lerobot(command.run_dir, command.out_dir, fps=command.fps, task=command.task)}")
         return
     if isinstance(command, Resume) and is_console_session(command.run_dir):  # a person at the browser console: serve it again
         from fdtorchrl.console import app

@@ -5,7 +5,9 @@ both deploy the copy with the N(0, I) draw.
 
 * **SFT** fine-tunes every weight of the copy on offline scripted
   demonstrations, one per adaptation episode (the matched budget is offline
-  demos, as in the paper), collected like the base's own demos.
+  demos, as in the paper), collected like the base's own demos; with
+  ``demos_from``, the episodes of a LeRobotDataset instead, one per adaptation
+  episode in the dataset's order (each adaptation episode then deploys the copy).
 * **LoRA-DAgger** trains low-rank adapters on the copy's velocity network
   (its original weights frozen) on the same human-gated correction chunks
   FlowDAgger inverts.
@@ -49,25 +51,54 @@ def demonstration_chunks(rollout: TensorDictBase, horizon: int) -> TensorDict:
 
 @dataclass
 class SFTConfig(SupervisedConfig):
-    """SFT's settings (see :class:`SupervisedConfig`); ``lr`` applies to every weight of the copy."""
+    """SFT's settings (see :class:`SupervisedConfig`); ``lr`` applies to every weight of the copy.
+
+    Attributes:
+        demos_from: ``""`` (scripted demos, collected in each adaptation episode) or a local
+            LeRobotDataset directory (``observation.state`` of the env's observation size, ``action``;
+            :func:`fdtorchrl.data.lerobot.read_demos`): adaptation episode ``k`` trains on its
+            episode ``k`` (none once they run out) and deploys the copy. Needs the ``lerobot`` extra.
+        demos_fps: the fps ``demos_from`` must record (``0``: the task's control rate).
+    """
 
     lr: float = 3e-4
     capacity: int = 50_000
+    demos_from: str = ""
+    demos_fps: int = 0
+
+    LIMITS = {"demos_fps": (0, 10**5)}
 
 
 class SFT(SupervisedAdapter):
     collects = "demonstration"
+    counters = ("num_updates", "demos_used")
     reports = ("corrections", "updates")  # demonstrations: no takeovers
 
-    def __init__(self, config: SFTConfig, base: GenerativePolicy, storage_dir: Path | None = None):
+    def __init__(self, config: SFTConfig, base: GenerativePolicy, storage_dir: Path | None = None, *, obs_dim: int | None = None):
         self.policy = copy.deepcopy(base).requires_grad_(True).eval()
         super().__init__(list(self.policy.parameters()), config, storage_dir)
         self.horizon = base.action_shape[0]
         self.actor = SteeredPolicy(self.policy, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(config.seed)))
         self.loss = GenerativeLoss(self.policy)
+        self.demos: list[TensorDict] | None = None  # a LeRobotDataset's demos, one per adaptation episode
+        self.demos_used = 0
+        if config.demos_from:
+            from fdtorchrl.data.lerobot import expected_features, read_demos
+
+            if obs_dim is None:
+                raise ValueError("SFT with demos_from needs the env's observation size (obs_dim)")
+            expected = expected_features(state_dim=obs_dim, action_dim=base.action_shape[-1])
+            rollout = read_demos(config.demos_from, expected, fps=config.demos_fps or None, what="the SFT baseline")
+            self.demos = [demonstration_chunks(rollout[j : j + 1], self.horizon) for j in range(rollout.batch_size[0])]
+            self.collects = "autonomous"  # the adaptation episodes deploy the copy; the dataset's episodes are the demos
 
     def chunks(self, rollout: TensorDictBase) -> TensorDictBase:
-        return demonstration_chunks(rollout, self.horizon)
+        if self.demos is None:
+            return demonstration_chunks(rollout, self.horizon)
+        self.demos_used += 1
+        if self.demos_used <= len(self.demos):
+            return self.demos[self.demos_used - 1]
+        return self.demos[0][:0]  # every episode of the dataset is used
 
     def stateful(self) -> dict[str, Any]:
         return {**super().stateful(), "policy": self.policy}
@@ -78,7 +109,7 @@ class SFT(SupervisedAdapter):
 
 @ALGORITHMS.register("sft", config=SFTConfig, requires={"training_loss": "training_loss(obs, actions), the loss it fine-tunes every weight with", "checkpoint": "how it saves the fine-tuned copy"})
 def build_sft(config: SFTConfig, base: GenerativePolicy, *, obs_dim: int, storage_dir: Path | None = None) -> SFT:
-    return SFT(config, base, storage_dir)
+    return SFT(config, base, storage_dir, obs_dim=obs_dim)
 
 
 @dataclass

@@ -60,10 +60,10 @@ def make_env(task: str, **kwargs) -> TransformedEnv:
 
 def task_fps(task: str) -> int | None:
     """Env steps per second of ``task`` (what a LeRobotDataset records as ``fps``): the ``fps`` it was registered
-    with (robosuite's tasks: 20, their ``control_freq``), MetaWorld's 80; ``None`` for a registered env that gives none."""
+    with (robosuite's tasks: 20, their ``control_freq``), MetaWorld's 80; ``None`` for an env that gives none."""
     if task in ENVS:
         return ENVS.meta(task).get("fps")
-    return METAWORLD_FPS
+    return METAWORLD_FPS if task in task_names() else None
 
 
 def task_names() -> list[str]:
