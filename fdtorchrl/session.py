@@ -666,7 +666,7 @@ def _unstarted(run_dir: Path) -> list[Path] | None:
     return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers", run_dir / STEPS) if p.exists()]
 
 
-def _check_demos(cfg: ExperimentConfig, obs_dim: int, base: GenerativePolicy, env_name: str) -> None:
+def _check_demos(cfg: ExperimentConfig, obs_dim: int | None, base: GenerativePolicy, env_name: str) -> None:
     """Refuse, before anything is written, a LeRobotDataset of demos (an algorithm's ``demos_from``) without what the env gives."""
     algo = cfg.algo_config()
     root = getattr(algo, "demos_from", "")

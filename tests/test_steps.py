@@ -40,7 +40,7 @@ def rollout(t: int, seed: int, *, render_every: int = 3, cameras=("front",)) -> 
 
 
 def frames_of(rec: StepRecorder) -> TensorDict:
-    return rec.frames.storage.get(slice(0, len(rec.frames)))
+    return rec.rows()[0]
 
 
 def test_images_round_trip_bit_for_bit_and_are_stored_only_where_rendered(tmp_path):

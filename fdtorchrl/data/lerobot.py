@@ -1,3 +1,4 @@
+# pyright: reportMissingImports=false
 """LeRobotDatasets out and in: a session's steps as a LeRobotDataset, a LeRobotDataset's episodes as demonstrations.
 
 Out: :func:`export_lerobot` writes the per-step stream a session recorded (:mod:`fdtorchrl.data.steps`)
@@ -176,7 +177,7 @@ def export_lerobot(run_dir: str | Path, out: str | Path, *, fps: int | None = No
     return write_lerobot(frames, images, out, fps=fps, task=task or cfg["task"], repo_id=repo_id)
 
 
-def rollout_frames(rollout: TensorDictBase) -> tuple[TensorDict, TensorDict]:
+def rollout_frames(rollout: TensorDictBase) -> tuple[TensorDict, TensorDict | None]:
     """``(frames, images)`` of the first episode of each env of a ``[B, T]`` rollout (pretraining's demos), as a session records them."""
     from fdtorchrl.data.chunks import episode_segments
 
@@ -185,7 +186,7 @@ def rollout_frames(rollout: TensorDictBase) -> tuple[TensorDict, TensorDict]:
         if b not in seen:
             seen.add(b)
             rec.record(rollout[b, start:stop], episode=len(seen) - 1)
-    return rec.frames.storage.get(slice(0, len(rec.frames))), rec.images.storage.get(slice(0, len(rec.images))) if len(rec.images) else None
+    return rec.rows()
 
 
 # --- in ----------------------------------------------------------------------------------

@@ -114,6 +114,11 @@ class StepRecorder:
         make_room([self.frames], n, limit=LIMIT, what="step")
         self.frames.extend(frame)
 
+    def rows(self) -> tuple[TensorDict, TensorDict | None]:
+        """``(frames, images)``: every row recorded so far (``images`` ``None`` where none was rendered)."""
+        n, m = len(self.frames), len(self.images)
+        return self.frames.storage[:n], self.images.storage[:m] if m else None
+
     def state_dict(self) -> dict[str, Any]:
         """Each buffer's checkpoint state (:func:`~fdtorchrl.data.storage.buffer_state`)."""
         return {FRAMES: buffer_state(self.frames), IMAGES: buffer_state(self.images)}
