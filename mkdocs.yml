@@ -95,6 +95,7 @@ nav:
           - Inversion downstream: benchmarks/results/inversion_downstream.md
           - Inversion methods: benchmarks/results/inversion_methods.md
           - LeRobot bases: benchmarks/results/lerobot.md
+          - LeRobotDatasets out and in: benchmarks/results/lerobot_dataset.md
           - Lift DDIM: benchmarks/results/lift_ddim.md
           - Loop profile: benchmarks/results/loop_profile.md
           - Loop profile (sampling): benchmarks/results/loop_profile_sampling.md
