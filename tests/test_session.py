@@ -148,7 +148,7 @@ def test_one_process_at_a_time_and_a_missing_checkpoint_is_refused_not_restarted
         first.close()
     (run_dir / CHECKPOINT).unlink()
     before = _snapshot(run_dir)
-    with pytest.raises(RunDirError, match="session.pt: missing, beside episodes.jsonl, buffers: refusing to start over"):
+    with pytest.raises(RunDirError, match="session.pt: missing, beside episodes.jsonl, buffers, steps: refusing to start over"):
         Session.open(run_dir)
     assert _snapshot(run_dir) == before  # a refused resume changes no byte
     restarted = Session.open(run_dir, restart=True)
