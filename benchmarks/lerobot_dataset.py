@@ -41,7 +41,7 @@ import torch
 
 from _common import quiet, write
 
-TASK, STATE_TASK = "hammer-v3", "hammer-v3"
+TASK, STATE_TASK = "hammer-v3", "assembly-v3"  # the camera session; the state base (the main job's task: its base is far from SR 1)
 
 
 def nbytes(td) -> int:
