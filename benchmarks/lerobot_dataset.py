@@ -197,7 +197,7 @@ def report(r: dict) -> str:
         f"{r['in_settings']['train_steps']} training steps), once from the demos directly and once from a LeRobotDataset holding them "
         f"(`PretrainConfig(demos_from=...)`, {r['demo_episodes']} episodes, {r['demo_frames']} frames); SR on {r['in_settings']['eval_episodes']} fixed initial states:",
         "",
-        "| base | SR | pretraining (s) |",
+        "| base | SR | pretraining (s; direct: collecting the demos in the simulator included, dataset: reading them) |",
         "|---|---|---|",
         f"| pretrained from the demos directly | {r['pretrained_direct_sr']:.2f} | {r['pretrain_s']['direct']:.0f} |",
         f"| pretrained from the LeRobotDataset | {r['pretrained_from_dataset_sr']:.2f} | {r['pretrain_s']['dataset']:.0f} |",
@@ -205,7 +205,8 @@ def report(r: dict) -> str:
         f"Largest weight difference between the two bases: {r['pretrained_weights_max_abs_diff']:.3g} (the dataset holds the demos' float32 "
         "observations and actions exactly, so the same chunks in the same order train the same base).",
         "",
-        "A frame between two decision points carries the last image the policy saw (rendered at the decision point); only rendered images are stored in `steps/`.",
+        "A frame between two decision points carries the last image the policy saw (rendered at the decision point); only rendered images are stored in `steps/`. "
+        "The JSON's `image_psnr` is null where the images are identical (infinite PSNR).",
         "",
         f"LeRobot's training command: `{r['lerobot_train_command']}`.",
     ]
