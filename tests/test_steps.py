@@ -1,7 +1,10 @@
 """The per-step stream a session records under ``steps/`` (fdtorchrl.data.steps): what a LeRobotDataset export reads."""
 import dataclasses
 import json
+import os
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported: headless rendering
 
 import pytest
 import torch
@@ -121,3 +124,19 @@ def test_a_session_records_every_step_and_a_resume_replays_the_killed_episode(tm
     with pytest.raises(RunDirError, match="SHA-256"):
         Session.open(tmp_path / "crashed")
 
+
+
+def test_a_camera_envs_rollout_is_rebuilt_from_its_rendered_images_alone(tmp_path):
+    pytest.importorskip("metaworld")
+    from fdtorchrl.envs import make_env
+    from tiny import render_every
+
+    env = make_env("reach-v3", cameras=("corner",), image_size=16, max_episode_steps=20, seed=0)
+    td = env.rollout(20, render_every(env, 4))
+    env.close()
+    rec = StepRecorder(tmp_path / STEPS)
+    rec.record(td, episode=1)
+    rows = check_steps(tmp_path / STEPS, rec.state_dict())
+    shown = td.get((keys.OBS, keys.IMAGES, "corner"))  # what the policy was handed at each step
+    assert rows[IMAGES].batch_size[0] == 1 + int(td.get(keys.RENDER)[:-1].sum()) < 20  # the reset's image and each rendered one
+    assert torch.equal(rows[IMAGES].get((keys.IMAGES, "corner"))[rows[FRAMES].get(IMAGE_ROW)], shown)
