@@ -1,7 +1,8 @@
 """LeRobotDatasets out and in: a session's steps exported and read back by LeRobot, trained on by
 LeRobot's own ``lerobot-train``, and a base pretrained from a LeRobotDataset of scripted demos.
 
-    python benchmarks/lerobot_dataset.py            # ~10-15 min on 2 shared cores
+    python benchmarks/lerobot_dataset.py            # ~15-20 min on 2 shared cores (not resumable: one pass)
+    python benchmarks/lerobot_dataset.py --smoke    # a few minutes, under runs/smoke/
 
 Runs in the ``[lerobot]`` environment (Python 3.12, ``lerobot[dataset]``). Three parts:
 
@@ -22,16 +23,13 @@ Writes benchmarks/results/lerobot_dataset.{md,json}.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import json
 import math
 import os
 import re
 import shutil
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -39,7 +37,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch
 
-from _common import quiet, write
+import harness
 
 TASK, STATE_TASK = "hammer-v3", "assembly-v3"  # the camera session; the state base (the main job's task: its base is far from SR 1)
 
@@ -174,6 +172,11 @@ KEYS = ("episodes", "frames", "actions_equal", "state_equal", "flags_equal", "im
         "lerobot_train_steps", "pretrained_from_dataset_sr", "pretrained_direct_sr")
 
 
+def table(payload: dict) -> str:
+    """The md of ``results/lerobot_dataset.json``."""
+    return report({**payload["details"], **{k: payload[k] for k in KEYS}})
+
+
 def report(r: dict) -> str:
     psnr = "inf (identical)" if r["image_psnr"] is None else f"{r['image_psnr']:.1f} dB"
     s = r["settings"]
@@ -214,27 +217,20 @@ def report(r: dict) -> str:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p = harness.parser(__doc__, "lerobot-dataset")
     p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--demos", type=int, default=20)
     p.add_argument("--train_steps", type=int, default=3000)
     p.add_argument("--eval_episodes", type=int, default=25)
-    p.add_argument("--work", default=None, help="where the runs go (default: a temporary directory, removed after)")
-    args = p.parse_args()
-    quiet()
-    torch.set_num_threads(1)
-    work = Path(args.work or tempfile.mkdtemp(prefix="lerobot_dataset-"))
-    work.mkdir(parents=True, exist_ok=True)
-    try:
-        out = part_out(work, args.episodes)
-        out.update(part_train(work))
-        out.update(part_in(work, args.demos, args.train_steps, args.eval_episodes))
-    finally:
-        if args.work is None:
-            shutil.rmtree(work, ignore_errors=True)
+    args = harness.parse(p, smoke={"episodes": 1, "demos": 3, "train_steps": 20, "eval_episodes": 2})
+    work = Path(args.runs)  # one pass: what an earlier pass left there is started over
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    out = part_out(work, args.episodes)
+    out.update(part_train(work))
+    out.update(part_in(work, args.demos, args.train_steps, args.eval_episodes))
     payload = {**{k: out[k] for k in KEYS}, "details": {k: v for k, v in out.items() if k not in KEYS}}
-    json.dumps(payload)
-    write("lerobot_dataset", payload, report(out), threads=1)
+    harness.write("lerobot_dataset", payload, threads=1)
 
 
 if __name__ == "__main__":
