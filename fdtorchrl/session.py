@@ -5,10 +5,12 @@ continues a killed one. After every episode the session writes, in this order:
 
 1. the episode's data into the adapter's replay buffers, memory-mapped under
    ``buffers/`` (TorchRL :class:`~torchrl.data.LazyMemmapStorage`), including the
-   raw corrections, independent of their inverted targets;
+   raw corrections, independent of their inverted targets, and its every step
+   (observation, executed action, ``intervened``, reward, success) under ``steps/``
+   (:mod:`fdtorchrl.data.steps`, what :func:`~fdtorchrl.data.lerobot.export_lerobot` exports);
 2. one line of metrics to ``episodes.jsonl``;
 3. ``session.pt``, atomically (temporary file, fsync, rename): the adapter's
-   weights, optimiser and generator states and buffer lengths, the counters,
+   weights, optimiser and generator states and buffer lengths (the step stream's too), the counters,
    every random generator of the loop (torch's, the gate's, the env's episode
    generator), the evaluations so far (and the snapshots of those still running
    in the background evaluator) and the base's fingerprint.
@@ -50,6 +52,7 @@ from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, check_base
 from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
+from fdtorchrl.data.steps import STEPS, StepRecorder, check_steps
 from fdtorchrl.data.storage import check_buffers, prune_buffers
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.envs.common import episode_rng_state
@@ -134,6 +137,7 @@ class Session:
             self._submit_eval(self._base_actor(), 0)
         torch.manual_seed(cfg.seed)  # after the base: a cached and a fresh base give the same run
         storage = run_dir / "buffers" if cfg.persist else None
+        self.steps = StepRecorder(run_dir / STEPS) if cfg.persist else None  # the per-step stream (a LeRobotDataset's frames)
         self.adapter: Adapter = build(cfg.algorithm, self.base, obs_dim=obs_dim, config=cfg.algo_config(), storage_dir=storage, bounds=self.bounds)
         self.adapter.to(self.device)
         self.start_eval: dict[str, Any] | None = None  # the untrained actor's evaluation (an adapter that does not start from the base)
@@ -226,8 +230,9 @@ class Session:
             if run_dir.is_dir():
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
             base, pretrain = make_base(cfg, base)  # pretrains (or loads from cache) when no base is given
-            check_env(probe, base, name=env_name)
+            obs_dim = check_env(probe, base, name=env_name)
             check_base(cfg.algorithm, base)  # what the algorithm calls on the base, before its first update
+            _check_demos(cfg, obs_dim, base, env_name)
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
         run_dir.mkdir(parents=True, exist_ok=True)
         if own_family(base.family):  # resume loads the very same base back from the run directory, wherever it moves
@@ -288,7 +293,7 @@ class Session:
             raise FileNotFoundError(f"{run_dir} holds no session: {CONFIG} is missing")
         refuse_if_in_use(run_dir)  # reads only: a refused command changes no byte
         checkpointed = (run_dir / CHECKPOINT).exists()
-        leftovers = [] if checkpointed else [p for p in (run_dir / EPISODES, run_dir / "buffers") if p.exists()]
+        leftovers = [] if checkpointed else [p for p in (run_dir / EPISODES, run_dir / "buffers", run_dir / STEPS) if p.exists()]
         covered = [] if checkpointed or restart else _uncheckpointed(run_dir, leftovers)
         if covered:
             raise RunDirError(run_dir / CHECKPOINT, f"missing, beside {', '.join(covered)}: refusing to start over (restart on purpose with --restart)")
@@ -306,6 +311,8 @@ class Session:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
             check_buffers(run_dir / "buffers", state["adapter"])  # reads only: nothing is written for a damaged run
+            if "steps" in state:  # a checkpoint from before the step stream holds none
+                check_steps(run_dir / STEPS, state["steps"])
         lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
         try:
             for p in leftovers:  # restart=True, or what a kill inside create() left before the first checkpoint
@@ -387,6 +394,8 @@ class Session:
             self.totals["intervened_steps"] += steps
             self.totals["intervened_episodes"] += int(steps > 0)
         self.totals["successful_episodes"] += int(rollout.get((keys.NEXT, keys.SUCCESS)).any())
+        if self.steps is not None:
+            self.steps.record(rollout, episode=self.episode + 1)
         step_metrics = {**self.adapter.observe(rollout), **self._update(last)}
         for k, v in step_metrics.items():
             if k in self.totals:
@@ -511,9 +520,12 @@ class Session:
             "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng, "operator": [g.get_state() for g in generators(self._operator())]},
             "adapter": to_cpu(self.adapter.state_dict()),
             "start": self.start_eval,
+            **({} if self.steps is None else {"steps": self.steps.state_dict()}),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
         prune_buffers(self.run_dir / "buffers", state["adapter"])  # a buffer that grew: its old directory is no longer named
+        if self.steps is not None:
+            self.steps.prune(state["steps"])
 
     def _restore(self, state: dict[str, Any]) -> None:
         if state["algorithm"] != self.cfg.algorithm:
@@ -530,6 +542,8 @@ class Session:
         self.wall_time_s = state["wall_time_s"]
         self.pretrain = state.get("pretrain")  # the first process's: a resumed one reads its base back
         self.start_eval = state.get("start")
+        if self.steps is not None and "steps" in state:  # rows past it (the episode in progress) are overwritten
+            self.steps.load_state_dict(state["steps"])
         torch.set_rng_state(state["rng"]["torch"])
         for k, g in self.rngs.items():
             g.set_state(state["rng"][k])
@@ -658,7 +672,21 @@ def _unstarted(run_dir: Path) -> list[Path] | None:
         return None
     if state["episode"] != 0 or (run_dir / "metrics.json").exists():
         return None
-    return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers") if p.exists()]
+    return [p for p in (run_dir / CHECKPOINT, run_dir / EPISODES, run_dir / "buffers", run_dir / STEPS) if p.exists()]
+
+
+def _check_demos(cfg: ExperimentConfig, obs_dim: int | None, base: GenerativePolicy, env_name: str) -> None:
+    """Refuse, before anything is written, a LeRobotDataset of demos (an algorithm's ``demos_from``) without what the env gives."""
+    algo = cfg.algo_config()
+    root = getattr(algo, "demos_from", "")
+    if root:
+        from fdtorchrl.data.lerobot import check_dataset, expected_features
+        from fdtorchrl.envs.tasks import task_fps
+
+        if obs_dim is None:
+            raise ValueError(f"algo.demos_from reads vector observations (observation.state); {env_name} observes a dict")
+        expected = expected_features(state_dim=obs_dim, action_dim=base.action_shape[-1])
+        check_dataset(root, expected, fps=getattr(algo, "demos_fps", 0) or task_fps(cfg.task), what=f"{env_name} (algo.demos_from)")
 
 
 def own_base(run_dir: Path, base_path: str | None) -> Path:
