@@ -9,6 +9,10 @@ from fdtorchrl.policies.flow_matching import FlowMatchingConfig, FlowMatchingPol
 
 pytest_plugins = ["fast_tier"]  # `-m "not slow"` fails when a module's unmarked tests take over 20 s CPU (tests/fast_tier.py)
 
+# One intra-op thread, as a session runs by default (ExperimentConfig.torch_threads): the tests' models are tiny, so a
+# second thread only spins, and since a session gives the caller's count back on close, every module starts alike.
+torch.set_num_threads(1)
+
 
 class LinearFieldPolicy(GenerativePolicy):
     """``v(x, t, s) = rate * x + s`` broadcast over the chunk: each Euler step is affine.
