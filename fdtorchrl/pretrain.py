@@ -61,7 +61,7 @@ class PretrainConfig:
     """How the base policy is made.
 
     Attributes:
-        task: a MetaWorld v3 task or robosuite's ``"Lift"`` (:func:`fdtorchrl.envs.make_env`).
+        task: a MetaWorld v3 task, robosuite's ``"Lift"`` or a gym-hil task (:func:`fdtorchrl.envs.make_env`).
         num_demos: scripted demonstrations (successful ones are kept).
         action_noise: std of Gaussian noise added to the executed expert action.
         labels: ``"executed"`` (the noisy actions that were executed: the base learns an
@@ -398,7 +398,7 @@ def cache_path(cfg: PretrainConfig, cache_dir: str | Path | None = None, family:
     """Where :func:`load_or_pretrain` caches the base of ``family`` (default: ``cfg.family``) for ``cfg``."""
     family = family or get_family(cfg.family)
     prefix = "base" if family is FlowMatchingPolicy else f"base-{family.family}"
-    return Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.name}-{cfg.digest()}.pt"
+    return Path(cache_dir or default_cache_dir()) / f"{prefix}-{cfg.name.replace('/', '_')}-{cfg.digest()}.pt"  # gym-hil's ids hold a slash
 
 
 @contextmanager

@@ -198,7 +198,7 @@ class Session:
             env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
             check_env_keys(probe, name=env_name)
             check_env_step(probe, name=env_name)  # one real reset and step: what the collectors will read
-            run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+            run_dir = Path(cfg.run_dir or f"runs/{cfg.task.replace('/', '_')}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             leftovers = []
             if (run_dir / CHECKPOINT).exists():
                 refuse_links(run_dir)

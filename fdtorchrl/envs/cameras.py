@@ -36,7 +36,7 @@ import atexit
 import os
 import time
 import weakref
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -94,13 +94,15 @@ class RenderCameras(Transform):
     Keyword Args:
         upside_down: cameras whose frames look upside down; their images are turned by 180 degrees
             (MetaWorld's ``corner`` camera's up axis points down: a vertical flip alone would mirror it).
+        scene_names: the scene's name of a camera whose observation name differs (gym-hil's
+            ``"wrist"`` is its scene's ``"handcam_rgb"``); the others are rendered by their own names.
 
     Attributes:
         renders: int64 numpy array ``[copies]``, renders of each copy so far (each draws every camera).
         render_s: seconds spent rendering (all copies).
     """
 
-    def __init__(self, cameras: Sequence[str], image_size: int, state_dim: int, *, upside_down: Sequence[str] = ()):
+    def __init__(self, cameras: Sequence[str], image_size: int, state_dim: int, *, upside_down: Sequence[str] = (), scene_names: Mapping[str, str] | None = None):
         cameras = tuple(cameras)
         if not cameras or not all(isinstance(c, str) and c for c in cameras) or len(set(cameras)) != len(cameras):
             raise ValueError(f"cameras must be distinct non-empty names, got {cameras!r}")
@@ -109,6 +111,7 @@ class RenderCameras(Transform):
         super().__init__(in_keys=[keys.OBS], out_keys=[keys.OBS, keys.PRIVILEGED])
         self.cameras, self.image_size, self.state_dim = cameras, image_size, int(state_dim)
         self.upside_down = tuple(c for c in cameras if c in set(upside_down))
+        self.scene_names = {c: str(n) for c, n in (scene_names or {}).items() if c in cameras}
         self.renders = np.zeros(0, dtype=np.int64)
         self.render_s = 0.0
         self._tasks: list | None = None  # built lazily in the stepping process
@@ -149,7 +152,7 @@ class RenderCameras(Transform):
                     _HOOKED.append(atexit.register(_close_all))
             renderer = self._renderers[i]
             for cam in self.cameras:
-                renderer.update_scene(data, camera=cam)
+                renderer.update_scene(data, camera=self.scene_names.get(cam, cam))
                 pixels = renderer.render()
                 self._frames[cam][i] = pixels[::-1, ::-1] if cam in self.upside_down else pixels
             self.renders[i] += 1
@@ -212,19 +215,21 @@ def add_cameras(env: TransformedEnv, cameras: Sequence[str], image_size: int) ->
     """Append :class:`RenderCameras` and TorchRL's ``ToTensorImage`` to a :func:`~fdtorchrl.envs.common.wrap_tasks` env.
 
     The task class says what the proprioception is (``proprio_dim``: the vector's leading
-    entries) and which cameras are upside down (``upside_down_cameras``). ``ToTensorImage``
+    entries), which cameras are upside down (``upside_down_cameras``) and, optionally, observation
+    names of scene cameras (``camera_aliases``, name -> the scene's name). ``ToTensorImage``
     makes the images CHW and keeps them uint8 (``from_int=False, dtype=torch.uint8``: a
     permuted view, no copy).
     """
     from fdtorchrl.envs.common import tasks
 
     task = tasks(env)[0]
-    names = _camera_names(task.mujoco_model_data()[0])
+    aliases = dict(getattr(task, "camera_aliases", {}))
+    names = [*aliases, *_camera_names(task.mujoco_model_data()[0])]  # pyright: ignore[reportAttributeAccessIssue]  (the task classes' own method)
     cameras = tuple(cameras)
     missing = [c for c in cameras if c not in names]
     if missing:
         raise ValueError(f"cameras {missing} are not in the scene of {type(task).__name__}; expected some of {names}")
-    render = RenderCameras(cameras, image_size, task.proprio_dim, upside_down=getattr(task, "upside_down_cameras", ()))
+    render = RenderCameras(cameras, image_size, task.proprio_dim, upside_down=getattr(task, "upside_down_cameras", ()), scene_names=aliases)
     env.append_transform(render)
     env.append_transform(ToTensorImage(from_int=False, dtype=torch.uint8, in_keys=render.image_keys()))
     return env

@@ -1,6 +1,6 @@
 """The envs of task names: :data:`ENVS`, :func:`make_env`, :func:`task_names`, :class:`TaskEnv`.
 
-A task is a name in :data:`ENVS` (robosuite's tasks, and a user's or a plugin's), or else one of
+A task is a name in :data:`ENVS` (robosuite's and gym-hil's tasks, and a user's or a plugin's), or else one of
 MetaWorld v3's, the default suite. Register an env of your own with its scripted expert (what the
 ``"scripted"`` operator and pretraining's demos use)::
 
@@ -21,6 +21,7 @@ import functools
 from torchrl.envs import SerialEnv, TransformedEnv
 
 from fdtorchrl import keys
+from fdtorchrl.envs.hil import GYM_HIL_TASKS
 from fdtorchrl.envs.robosuite import ROBOSUITE_TASKS
 from fdtorchrl.registry import Registry
 
@@ -38,9 +39,21 @@ for _task in ROBOSUITE_TASKS:
     ENVS.register(_task, functools.partial(_robosuite, _task), expert="fdtorchrl.operators.scripted:LiftExpert", batched=True)
 
 
+def _gym_hil(task: str, **kwargs) -> TransformedEnv:
+    from fdtorchrl.envs.hil import make_gym_hil_env
+
+    return make_gym_hil_env(task, **kwargs)
+
+
+_GYM_HIL_EXPERTS = {"gym_hil/PandaPickCubeBase-v0": "PickCubeExpert", "gym_hil/PandaArrangeBoxesBase-v0": "ArrangeBoxesExpert"}
+for _task in GYM_HIL_TASKS:
+    ENVS.register(_task, functools.partial(_gym_hil, _task), expert=f"fdtorchrl.operators.scripted:{_GYM_HIL_EXPERTS[_task]}", batched=True)
+
+
 def make_env(task: str, **kwargs) -> TransformedEnv:
     """The TorchRL env of ``task``: its factory in :data:`ENVS` (robosuite's
-    :func:`~fdtorchrl.envs.robosuite.make_robosuite_env` for its tasks), else
+    :func:`~fdtorchrl.envs.robosuite.make_robosuite_env` for its tasks, gym-hil's
+    :func:`~fdtorchrl.envs.hil.make_gym_hil_env`), else
     :func:`~fdtorchrl.envs.metaworld.make_metaworld_env`; ``kwargs`` are theirs (``num_envs``, ``seed``,
     ``max_episode_steps``, ``terminate_on_success``, and ``cameras``, ``image_size`` for a camera
     observation: :mod:`fdtorchrl.envs.cameras`)."""

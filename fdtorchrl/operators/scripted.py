@@ -1,4 +1,4 @@
-"""Scripted experts: MetaWorld ships one hand-written policy per task; robosuite's Lift gets one here."""
+"""Scripted experts: MetaWorld ships one hand-written policy per task; robosuite's Lift and gym-hil's tasks get one here."""
 
 from __future__ import annotations
 
@@ -71,6 +71,105 @@ class LiftExpert(Operator):
         grip = torch.where(at_cube, 1.0, -1.0)
         action = torch.cat([move, grip[:, None]], dim=-1).clamp(-1.0, 1.0)
         return action.reshape(*obs.shape[:-1], 4)
+
+
+#: gym-hil's vector (:mod:`fdtorchrl.envs.hil`): gripper command (0..255), pinch point, first box
+_HIL_GRIP, _HIL_TCP, _HIL_BOXES = 14, slice(15, 18), 18
+#: gym-hil's end-effector step (m per unit of action, :data:`fdtorchrl.envs.hil.EE_STEP`)
+_HIL_STEP = 0.025
+
+
+def _hil_move(target: torch.Tensor, gain: float) -> torch.Tensor:
+    """The action that moves the end-effector by ``target`` (m), a step at most."""
+    return (gain * target / _HIL_STEP).clamp(-1.0, 1.0)
+
+
+class PickCubeExpert(Operator):
+    """A scripted approach-grasp-lift policy for gym-hil's ``PandaPickCubeBase-v0`` (:mod:`fdtorchrl.envs.hil`).
+
+    Stateless (a function of the vector observation alone): above the cube with the gripper
+    open, descend until the pinch point is at the cube, close, and lift once the gripper
+    command is closed. It reads the cube's position: the state observation holds it, a camera
+    env's ``"privileged_state"`` too.
+
+    Keyword Args:
+        gain: fraction of the remaining distance moved per step (at most one step, 2.5 cm).
+        tolerance: how close (m) the pinch point must be to the cube, in xy and in z, to grasp.
+        hover: height (m) above the cube at which the gripper approaches.
+    """
+
+    def __init__(self, *, gain: float = 0.8, tolerance: float = 0.01, hover: float = 0.04):
+        self.gain, self.tolerance, self.hover = gain, tolerance, hover
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        flat = obs.reshape(-1, obs.shape[-1])
+        d = flat[:, _HIL_BOXES : _HIL_BOXES + 3] - flat[:, _HIL_TCP]  # cube minus pinch point
+        closed = flat[:, _HIL_GRIP] / 255.0 > 0.5
+        xy, dz = d[:, :2].norm(dim=-1), d[:, 2]
+        at_cube = (xy < self.tolerance) & (dz.abs() < self.tolerance)
+        holding = closed & (xy < 2 * self.tolerance) & (dz.abs() < 2 * self.tolerance)
+        above = xy < self.tolerance
+        target = d.clone()
+        target[:, 2] = torch.where(above | at_cube, dz, dz + self.hover)
+        target = torch.where(at_cube[:, None] & ~holding[:, None], torch.zeros_like(target), target)  # close in place
+        move = _hil_move(target, self.gain)
+        move[:, 2] = torch.where(holding, torch.ones_like(dz), move[:, 2])
+        grip = torch.where(at_cube | holding, 1.0, -1.0)
+        return torch.cat([move, grip[:, None]], dim=-1).reshape(*obs.shape[:-1], 4)
+
+
+class ArrangeBoxesExpert(Operator):
+    """A scripted pick-and-place policy for gym-hil's ``PandaArrangeBoxesBase-v0`` (:mod:`fdtorchrl.envs.hil`).
+
+    Stateless: the box it works on is the first of the five not yet on its pad; it lifts out of
+    the row, goes above that box, descends, closes, lifts to a carrying height, moves above the
+    box's pad, lowers it and opens. Five boxes take about 150 steps (gym-hil's episodes are 100:
+    build the env with ``max_episode_steps=300``).
+
+    Keyword Args:
+        gain: fraction of the remaining distance moved per step (at most one step, 2.5 cm).
+        tolerance: how close (m) the pinch point must be to a box to grasp it.
+        placed: how close (m, in xy) a box must be to its pad's centre to count as placed.
+        carry: the pinch point's height (m) while carrying a box or travelling between boxes.
+    """
+
+    #: the pads' centres in gym-hil's scene (``target1`` .. ``target5``), in the boxes' order
+    pads = torch.tensor([[0.5, -0.3], [0.5, -0.15], [0.5, 0.0], [0.5, 0.15], [0.5, 0.3]])
+
+    def __init__(self, *, gain: float = 0.8, tolerance: float = 0.01, placed: float = 0.012, carry: float = 0.08):
+        self.gain, self.tolerance, self.placed, self.carry = gain, tolerance, placed, carry
+
+    def act(self, obs: torch.Tensor) -> torch.Tensor:
+        flat = obs.reshape(-1, obs.shape[-1])
+        n, rows = len(self.pads), torch.arange(flat.shape[0])
+        boxes = flat[:, _HIL_BOXES : _HIL_BOXES + 3 * n].reshape(-1, n, 3)
+        pads = self.pads.to(flat)
+        on_pad = ((boxes[..., :2] - pads).norm(dim=-1) < self.placed) & (boxes[..., 2] < 0.03)
+        current = (~on_pad).int().argmax(-1)  # the first box not placed (0 when all are: then nothing moves it)
+        box, pad, tcp = boxes[rows, current], pads[current], flat[:, _HIL_TCP]
+        closed = flat[:, _HIL_GRIP] / 255.0 > 0.5
+        d = box - tcp
+        xy, dz = d[:, :2].norm(dim=-1), d[:, 2]
+        holding = closed & (xy < 2 * self.tolerance) & (dz.abs() < 2 * self.tolerance)
+        at_box = (xy < self.tolerance) & (dz.abs() < self.tolerance)
+        low = tcp[:, 2] < self.carry - 0.02
+        # not holding: rise first, then above the box, then down to it, then close in place
+        reach = d.clone()
+        reach[:, :2] = torch.where((low & (xy >= self.tolerance))[:, None], torch.zeros_like(d[:, :2]), d[:, :2])
+        reach[:, 2] = torch.where(xy < self.tolerance, dz, self.carry - tcp[:, 2])
+        reach = torch.where(at_box[:, None], torch.zeros_like(reach), reach)
+        # holding: rise to the carrying height, then above the pad, then down until the box rests
+        e = pad - box[:, :2]
+        over = e.norm(dim=-1) < 0.5 * self.placed
+        carry = torch.zeros_like(d)
+        carry[:, :2] = torch.where((low & ~over)[:, None], torch.zeros_like(e), e)
+        carry[:, 2] = torch.where(over, 0.02 - box[:, 2], self.carry - tcp[:, 2])
+        release = holding & over & (box[:, 2] < 0.025)
+        target = torch.where(holding[:, None], carry, reach)
+        grip = torch.where((holding & ~release) | (at_box & ~closed), 1.0, -1.0)
+        grip = torch.where(on_pad.all(-1), -1.0, grip)
+        target = torch.where(on_pad.all(-1)[:, None], torch.zeros_like(target), target)
+        return torch.cat([_hil_move(target, self.gain), grip[:, None]], dim=-1).reshape(*obs.shape[:-1], 4)
 
 
 def scripted_expert(task: str) -> Operator:
