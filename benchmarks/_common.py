@@ -112,11 +112,19 @@ def run_cell(cfg, *, log_line: str = "") -> dict:
 TASK_DEMOS = {"hammer-v3": 5, "dial-turn-v3": 5, "lever-pull-v3": 5, "stick-push-v3": 5}
 
 
+# gym-hil's pick-cube task and its state base (benchmarks/hil.py), chosen by benchmarks/hil_bases.py on 25 held-out
+# initial states (seed 20000) so that the frozen base leaves room (SR 0.15-0.85).
+HIL_TASK = "gym_hil/PandaPickCubeBase-v0"
+HIL_BASE = {"task": HIL_TASK, "max_episode_steps": 100, "num_demos": 10, "action_noise": 0.3}
+
+
 def task_base(task: str):
     """The shared base every benchmark uses on ``task``: the default 20-demo base unless it leaves no room
     (robosuite's Lift: :func:`fdtorchrl.experiment.lift_config`'s DDIM base)."""
     from fdtorchrl.pretrain import PretrainConfig
 
+    if task == HIL_TASK:
+        return PretrainConfig(**HIL_BASE)
     if task == "Lift":
         from fdtorchrl.experiment import lift_config
 

@@ -1,0 +1,100 @@
+"""FlowDAgger, DSRL and SFT on gym-hil's PandaPickCube, the operator inside the env (the info-key protocol).
+
+    python benchmarks/hil.py                                       # 3 algorithms x 3 seeds
+    python benchmarks/hil.py --algorithms flowdagger --seeds 0     # one cell
+    python benchmarks/hil.py --finished-only                       # the table of the cells run so far
+
+Each cell is one session on ``gym_hil/PandaPickCubeBase-v0`` (:mod:`fdtorchrl.envs.hil`, state observation):
+the shared state base (:data:`_common.HIL_BASE`: flow matching from noisy scripted demos, chosen on held-out
+initial states by ``benchmarks/hil_bases.py`` so that it leaves room; cached, the same base for every cell),
+50 adaptation episodes, 25 fixed evaluation episodes (seed 10000) before and after. The operator is
+``--operator`` (default ``env_scripted``: the scripted expert inside the training env, gated by the session's
+gate, reporting ``info["is_intervention"]`` / ``info["teleop_action"]`` as gym-hil's HIL wrappers do, read
+back through the env-reported operator; the evaluation episodes run without it). SFT trains on one scripted
+demonstration per episode and DSRL on its own rollouts, so the operator enters FlowDAgger's cells alone;
+``operator_steps`` counts the steps the operator drove. A finished cell is read back from its run directory
+and a killed one resumes from its checkpoint. Writes benchmarks/results/hil.{md,json}.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+from _common import HIL_TASK, cell_threads, finished_run, quiet, run_cell, task_base, write
+
+ALGORITHMS = ("flowdagger", "dsrl", "sft")
+BAR = 0.25  # FlowDAgger's mean gain over the seeds, with the base in room (SR 0.15-0.85)
+
+
+def cell_config(algorithm: str, seed: int, args):
+    from fdtorchrl.experiment import ExperimentConfig
+
+    base = task_base(HIL_TASK)
+    run_dir = Path(args.runs) / f"{algorithm}-{args.operator}-e{args.episodes}-n{args.eval_episodes}-s{seed}"
+    return ExperimentConfig(task=HIL_TASK, algorithm=algorithm, seed=seed, base_seed=0, episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes,
+                            max_episode_steps=base.max_episode_steps, base=base, operator=args.operator, eval_in_background=False, run_dir=str(run_dir),
+                            progress=False, logger="", torch_threads=1)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--algorithms", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--eval-episodes", type=int, default=25)
+    p.add_argument("--operator", default="env_scripted", help="the session's operator (env_scripted: the scripted expert inside the env, the info-key protocol)")
+    p.add_argument("--runs", default="runs/benchmark-hil")
+    p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
+    args = p.parse_args()
+    quiet()
+    cells, runs = [], []
+    total = len(args.algorithms) * len(args.seeds)
+    for seed in args.seeds:
+        for algorithm in args.algorithms:
+            cfg = cell_config(algorithm, seed, args)
+            if args.finished_only and finished_run(cfg) is None:
+                continue
+            m = run_cell(cfg, log_line=f"[{len(cells) + 1}/{total}] {algorithm} seed {seed}: ")
+            runs.append(m)
+            cells.append({"algorithm": algorithm, "seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                          "operator_steps": m["totals"].get("intervened_steps", 0), "session_s": m["wall_time_s"]})
+            report(cells, runs, args, total)
+
+
+def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
+    base_cfg = task_base(HIL_TASK)
+    payload = {"cells": cells, "task": HIL_TASK, "operator": args.operator, "base": vars(base_cfg) | {"family": base_cfg.family},
+               "args": {k: v for k, v in vars(args).items() if k != "runs"}}  # where the runs lie is this machine's business
+    lines = [
+        f"Coverage: {len(cells)} of {total} cells (algorithms {', '.join(args.algorithms)}; seeds {', '.join(map(str, args.seeds))}).",
+        "",
+        f"FlowDAgger, DSRL and SFT on gym-hil's `{HIL_TASK}` (state observation, 21 numbers), operator `{args.operator}`; "
+        f"{args.episodes} adaptation episodes, {args.eval_episodes} fixed evaluation episodes (seed 10000) per point; one shared base "
+        f"(flow matching, {base_cfg.num_demos} noisy scripted demos, action noise {base_cfg.action_noise}, base seed 0). "
+        "`operator_steps`: the steps the operator drove. Command: `python benchmarks/hil.py`. Timings were taken on a shared, loaded machine.",
+        "",
+        "| algorithm | seed | base SR | adapted SR | gain | operator steps | session (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        lines.append(f"| {c['algorithm']} | {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} | {c['session_s']:.0f} |")
+    lines += ["", "| algorithm | cells | mean base SR | mean adapted SR | mean gain | spread (sd) |", "|---|---|---|---|---|---|"]
+    for alg in args.algorithms:
+        mine = [c for c in cells if c["algorithm"] == alg]
+        if mine:
+            gains = [c["gain"] for c in mine]
+            sd = statistics.stdev(gains) if len(gains) > 1 else 0.0
+            lines.append(f"| {alg} | {len(mine)} | {statistics.mean(c['base_sr'] for c in mine):.2f} | {statistics.mean(c['adapted_sr'] for c in mine):.2f} | **{statistics.mean(gains):+.2f}** | {sd:.2f} |")
+    fd = [c for c in cells if c["algorithm"] == "flowdagger"]
+    if fd:
+        gain, base = statistics.mean(c["gain"] for c in fd), statistics.mean(c["base_sr"] for c in fd)
+        in_room = 0.15 <= base <= 0.85
+        met = gain >= BAR and in_room
+        lines += ["", f"Bar: FlowDAgger's mean gain ≥ +{BAR:.2f} with the base in room (0.15-0.85): gain {gain:+.2f}, base {base:.2f}: **{'met' if met else 'not met'}**"
+                  + (f" ({len(fd)} of {len(args.seeds)} seeds)." if len(fd) < len(args.seeds) else ".")]
+    write("hil", payload, "\n".join(lines), threads=cell_threads(runs))
+
+
+if __name__ == "__main__":
+    main()
