@@ -71,6 +71,7 @@ nav:
       - LeRobot policies: how-to/lerobot.md
       - The operator console: how-to/console.md
       - Cameras and multi-modal observations: how-to/observations.md
+      - gym-hil's Panda tasks: how-to/gym-hil.md
       - A generalist base: how-to/generalist.md
       - Scale out (workers, Ray): how-to/scale-out.md
       - On a GPU: how-to/gpu.md
@@ -88,6 +89,7 @@ nav:
           - DDIM inversion: benchmarks/results/ddim_inversion.md
           - Evaluation throughput (assembly-v3): benchmarks/results/eval_throughput_assembly-v3.md
           - Generalist base: benchmarks/results/generalist_base.md
+          - gym-hil pick-cube: benchmarks/results/hil.md
           - Generalist base (DDIM): benchmarks/results/generalist_base_ddim.md
           - Generalist base (tuning): benchmarks/results/generalist_base_tune.md
           - Integrity attack suite: benchmarks/results/integrity.md
