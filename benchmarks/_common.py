@@ -112,8 +112,9 @@ def run_cell(cfg, *, log_line: str = "") -> dict:
 TASK_DEMOS = {"hammer-v3": 5, "dial-turn-v3": 5, "lever-pull-v3": 5, "stick-push-v3": 5}
 
 
-# gym-hil's pick-cube task and its state base (benchmarks/hil.py), chosen by benchmarks/hil_bases.py on 25 held-out
-# initial states (seed 20000) so that the frozen base leaves room (SR 0.15-0.85).
+# gym-hil's pick-cube task and its state base (benchmarks/hil.py), checked by benchmarks/hil_bases.py on 25 held-out
+# initial states (seed 20000) to leave room (SR 0.15-0.85): 10 demos at action noise 0.3 read 0.68 (2026-12-23; the one
+# setting measured: 453 s pretraining and 369 s evaluating on 2 cores shared by about ten processes).
 HIL_TASK = "gym_hil/PandaPickCubeBase-v0"
 HIL_BASE = {"task": HIL_TASK, "max_episode_steps": 100, "num_demos": 10, "action_noise": 0.3}
 

@@ -123,7 +123,7 @@ class ArrangeBoxesExpert(Operator):
 
     Stateless: the box it works on is the first of the five not yet on its pad; it lifts out of
     the row, goes above that box, descends, closes, lifts to a carrying height, moves above the
-    box's pad, lowers it and opens. Five boxes take about 150 steps (gym-hil's episodes are 100:
+    box's pad, lowers it and opens. Five boxes take 198-263 steps (20 seeded episodes) (gym-hil's episodes are 100:
     build the env with ``max_episode_steps=300``).
 
     Keyword Args:
