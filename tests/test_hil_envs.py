@@ -106,7 +106,8 @@ def test_image_obs_is_gym_hils_two_cameras_and_the_expert_lifts_from_privileged_
     rollout = env.rollout(30, policy)
     assert rollout[keys.NEXT, keys.SUCCESS].any()
     steps = rollout.shape[0]
-    assert render_cameras(env).renders.tolist() == [1 + int(rollout[keys.RENDER].sum())] and render_cameras(env).renders[0] < steps
+    renders = render_cameras(env).renders  # the two resets' (this test's and the rollout's) and the flagged steps'
+    assert renders.tolist() == [2 + int(rollout[keys.RENDER].sum())] and renders[0] < steps
     env.close()
 
 
