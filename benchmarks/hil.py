@@ -31,10 +31,12 @@ def cell_config(algorithm: str, seed: int, args):
     from fdtorchrl.experiment import ExperimentConfig
 
     base = task_base(HIL_TASK)
-    run_dir = Path(args.runs) / f"{algorithm}-{args.operator}-e{args.episodes}-n{args.eval_episodes}-s{seed}"
+    threshold = args.disagreement_threshold if algorithm == "flowdagger" else 0.5  # the gate runs in FlowDAgger's sessions alone: the others keep the default
+    gap = "" if threshold == 0.5 else f"-d{threshold:g}"
+    run_dir = Path(args.runs) / f"{algorithm}-{args.operator}{gap}-e{args.episodes}-n{args.eval_episodes}-s{seed}"
     return ExperimentConfig(task=HIL_TASK, algorithm=algorithm, seed=seed, base_seed=0, episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes,
-                            max_episode_steps=base.max_episode_steps, base=base, operator=args.operator, eval_in_background=False, run_dir=str(run_dir),
-                            progress=False, logger="", torch_threads=1)
+                            max_episode_steps=base.max_episode_steps, base=base, operator=args.operator, disagreement_threshold=threshold,
+                            eval_in_background=False, run_dir=str(run_dir), progress=False, logger="", torch_threads=1)
 
 
 def main() -> None:
@@ -44,6 +46,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--eval-episodes", type=int, default=25)
     p.add_argument("--operator", default="env_scripted", help="the session's operator (env_scripted: the scripted expert inside the env, the info-key protocol)")
+    p.add_argument("--disagreement-threshold", type=float, default=1.0,
+                   help="the gate's L2 action gap (1.0, the Lift recipe's: at the main job's 0.5 the operator took over at the first step of every episode)")
     p.add_argument("--runs", default="runs/benchmark-hil")
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
     args = p.parse_args()
@@ -69,7 +73,8 @@ def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
     lines = [
         f"Coverage: {len(cells)} of {total} cells (algorithms {', '.join(args.algorithms)}; seeds {', '.join(map(str, args.seeds))}).",
         "",
-        f"FlowDAgger, DSRL and SFT on gym-hil's `{HIL_TASK}` (state observation, 21 numbers), operator `{args.operator}`; "
+        f"FlowDAgger, DSRL and SFT on gym-hil's `{HIL_TASK}` (state observation, 21 numbers), operator `{args.operator}` "
+        f"(FlowDAgger's disagreement gate at an L2 action gap of {args.disagreement_threshold:.1f}, takeovers of 16 steps); "
         f"{args.episodes} adaptation episodes, {args.eval_episodes} fixed evaluation episodes (seed 10000) per point; one shared base "
         f"(flow matching, {base_cfg.num_demos} noisy scripted demos, action noise {base_cfg.action_noise}, base seed 0). "
         "`operator_steps`: the steps the operator drove. Command: `python benchmarks/hil.py`. Timings were taken on a shared, loaded machine.",
@@ -93,6 +98,21 @@ def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
         met = gain >= BAR and in_room
         lines += ["", f"Bar: FlowDAgger's mean gain ≥ +{BAR:.2f} with the base in room (0.15-0.85): gain {gain:+.2f}, base {base:.2f}: **{'met' if met else 'not met'}**"
                   + (f" ({len(fd)} of {len(args.seeds)} seeds)." if len(fd) < len(args.seeds) else ".")]
+    if args.disagreement_threshold != 0.5:  # FlowDAgger at the main job's gap, where it ran: the setting this one replaced
+        other = argparse.Namespace(**{**vars(args), "disagreement_threshold": 0.5})
+        found = [(seed, finished_run(cell_config("flowdagger", seed, other))) for seed in args.seeds]
+        found = [(seed, m) for seed, m in found if m is not None]
+        if found:
+            payload["flowdagger_gap_0.5"] = [{"seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                                              "operator_steps": m["totals"].get("intervened_steps", 0), "env_steps": m["totals"].get("env_steps", 0),
+                                              "intervened_episodes": m["totals"].get("intervened_episodes", 0), "autonomous": m["totals"].get("autonomous", 0)} for seed, m in found]
+            lines += ["", "FlowDAgger with the main job's gate (L2 gap 0.5), same base and episodes, run first: the gate fired in the adaptation episodes counted "
+                      "below and the operator drove most of their steps (takeovers of 16 steps; an expert episode is 11-20 steps), leaving FlowDAgger few "
+                      "autonomous chunks; the gap above was chosen after these cells:", "",
+                      "| seed | base SR | adapted SR | gain | operator steps / env steps | intervened episodes | autonomous chunks |", "|---|---|---|---|---|---|---|"]
+            for c in payload["flowdagger_gap_0.5"]:
+                lines.append(f"| {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} / {c['env_steps']} | {c['intervened_episodes']} | {c['autonomous']} |")
+            lines.append(f"| mean | | | **{statistics.mean(c['gain'] for c in payload['flowdagger_gap_0.5']):+.2f}** | | | |")
     write("hil", payload, "\n".join(lines), threads=cell_threads(runs))
 
 
