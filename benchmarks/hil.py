@@ -77,7 +77,9 @@ def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
         f"(FlowDAgger's disagreement gate at an L2 action gap of {args.disagreement_threshold:.1f}, takeovers of 16 steps); "
         f"{args.episodes} adaptation episodes, {args.eval_episodes} fixed evaluation episodes (seed 10000) per point; one shared base "
         f"(flow matching, {base_cfg.num_demos} noisy scripted demos, action noise {base_cfg.action_noise}, base seed 0). "
-        "`operator_steps`: the steps the operator drove. Command: `python benchmarks/hil.py`. Timings were taken on a shared, loaded machine.",
+        "`operator_steps`: the steps the operator drove in FlowDAgger's gated episodes (SFT's adaptation episodes are whole scripted "
+        "demonstrations, one per episode, and DSRL's its own rollouts: neither is counted there). Command: `python benchmarks/hil.py`. "
+        "Session times were taken on 2 cores shared by about ten processes.",
         "",
         "| algorithm | seed | base SR | adapted SR | gain | operator steps | session (s) |",
         "|---|---|---|---|---|---|---|",
@@ -113,6 +115,16 @@ def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
             for c in payload["flowdagger_gap_0.5"]:
                 lines.append(f"| {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} / {c['env_steps']} | {c['intervened_episodes']} | {c['autonomous']} |")
             lines.append(f"| mean | | | **{statistics.mean(c['gain'] for c in payload['flowdagger_gap_0.5']):+.2f}** | | | |")
+    if args.operator != "scripted":  # the same FlowDAgger cells with the policy-side scripted operator, where they ran: does the protocol matter?
+        other = argparse.Namespace(**{**vars(args), "operator": "scripted"})
+        found = [(seed, finished_run(cell_config("flowdagger", seed, other))) for seed in args.seeds]
+        found = [(seed, m) for seed, m in found if m is not None]
+        if found:
+            payload["flowdagger_policy_side_operator"] = [{"seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                                                           "operator_steps": m["totals"].get("intervened_steps", 0)} for seed, m in found]
+            lines += ["", "Cross-check, not part of the table: FlowDAgger with the policy-side scripted operator (`--operator scripted`: the same expert and gate, "
+                      "outside the env), same gap:", "", "| seed | base SR | adapted SR | gain | operator steps |", "|---|---|---|---|---|"]
+            lines += [f"| {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} |" for c in payload["flowdagger_policy_side_operator"]]
     write("hil", payload, "\n".join(lines), threads=cell_threads(runs))
 
 
