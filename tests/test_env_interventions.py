@@ -227,6 +227,15 @@ def test_a_scripted_experts_bad_action_is_refused_before_the_step():
     with pytest.raises(ValueError, match=r"Wrong.act returned \[1, 3\], expected a tensor of shape \[B, A\] = \[1, 2\]"):
         env.rollout(3)
 
+    class TooFar(GoalOperator):
+        def act(self, obs):
+            return torch.full((obs.shape[0], 2), 1.5)
+
+    env = TransformedEnv(PointEnv(), StepCounter())
+    env.append_transform(ScriptedTakeover(TooFar(), SpansGate((0, 2)), takeover_steps=None))
+    with pytest.raises(ValueError, match=r"TooFar.act returned \[1.5, 1.5\] for env 0, expected finite and within the env's action spec \[-1, 1\]"):
+        env.rollout(3)
+
 
 # --- sessions whose operator is the env ------------------------------------------------------------------
 def env_config(tmp_path, **overrides):
@@ -294,3 +303,116 @@ def test_the_how_to_recipe_runs_as_written(tmp_path, monkeypatch):
     t = scope["metrics"]["totals"]
     assert scope["metrics"]["settings"]["operator"] == "env"
     assert t["intervened_steps"] > 0 and t["corrections"] > 0 and t["updates"] == 10  # the env's person corrected; 2 x 5 steps
+
+
+def test_the_command_line_chooses_the_env_as_operator():
+    from fdtorchrl.cli import apply_overrides
+
+    assert apply_overrides(ExperimentConfig(), ["--operator", "env"]).operator == "env"
+    assert apply_overrides(ExperimentConfig(), ["--operator", "env_scripted", "--gate", "random"]).operator == "env_scripted"
+
+
+def still_point_task(*, max_episode_steps=30, **_):
+    return PointEnv(horizon=max_episode_steps, still=True)
+
+
+@pytest.mark.slow
+def test_a_killed_env_scripted_session_resumes_to_the_same_corrections(tmp_path):
+    """The scripted person's gate draws are checkpointed with the session (the operator's generators): a session
+    killed after its 3rd episode's data resumes to the takeover steps of one never killed (the env held still,
+    so the initial states are the same whatever its own generator does)."""
+    from fdtorchrl.envs.tasks import ENVS
+    from tiny import crash_on_update
+
+    def cfg(name):
+        settings = env_config(tmp_path, episodes=4, eval_every=2, run_dir=str(tmp_path / name))
+        return dataclasses.replace(settings, task="still-point-v0", operator="env_scripted", gate="random", random_takeover=(2, 12))
+
+    base = lambda: LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2)  # noqa: E731
+    ENVS.register("still-point-v0", still_point_task, expert=GoalOperator)
+    try:
+        whole = Session.create(cfg("whole"), base=base()).run()
+        killed = Session.create(cfg("killed"), base=base())
+        crash_on_update(killed, 3)
+        with pytest.raises(KeyboardInterrupt):
+            killed.run()
+        resumed = Session.open(tmp_path / "killed", base=base()).run()
+    finally:
+        ENVS.unregister("still-point-v0")
+    assert resumed["totals"] == whole["totals"]
+    a, b = session_corrections(tmp_path / "whole"), session_corrections(tmp_path / "killed")
+    assert torch.equal(a[keys.STEP], b[keys.STEP]) and torch.equal(a[keys.EPISODE], b[keys.EPISODE])
+    firsts = [int(a[keys.STEP][a[keys.EPISODE] == e].min()) for e in a[keys.EPISODE].unique()]
+    assert len(set(firsts)) > 1  # the takeover step was drawn anew in each episode
+
+
+def test_gym_hils_own_intervention_wrapper_is_read_as_its_report():
+    """gym-hil's ``InputsControlWrapper.step`` (its keyboard and gamepad wrapper) with a stand-in controller
+    instead of a device: what it reports is read by ``read_interventions`` and mapped onto the library's keys."""
+    pytest.importorskip("gym_hil")
+    import gymnasium as gym
+    from gym_hil.wrappers.hil_wrappers import InputsControlWrapper
+    from torchrl.envs import GymWrapper
+
+    from fdtorchrl.operators.env_reported import read_interventions
+
+    class Cube(gym.Env):
+        observation_space = gym.spaces.Box(-10.0, 10.0, (3,), np.float32)
+        action_space = gym.spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+        def reset(self, *, seed=None, options=None):
+            self.x = np.zeros(3, np.float32)
+            return self.x.copy(), {}
+
+        def step(self, action):
+            self.x += 0.1 * np.asarray(action, np.float32)
+            return self.x.copy(), 0.0, False, False, {}
+
+    class Controller:  # the person: holds the button on steps 2-4, pushing +x
+        t = 0
+
+        def update(self):
+            self.t += 1
+
+        def should_intervene(self):
+            return 3 <= self.t <= 5
+
+        def get_deltas(self):
+            return 1.0, 0.0, 0.0
+
+        def get_episode_end_status(self):
+            return None
+
+        def reset(self):
+            self.t = 0
+
+    hil = InputsControlWrapper.__new__(InputsControlWrapper)  # its __init__ starts a real keyboard listener
+    gym.Wrapper.__init__(hil, Cube())
+    hil.controller, hil.auto_reset, hil.use_gripper = Controller(), False, False
+    env = TransformedEnv(read_interventions(GymWrapper(hil)), StepCounter())
+    env.append_transform(InterventionReport())
+    policy = lambda td: td.set(keys.ACTION, torch.full((3,), -0.5))  # noqa: E731  the policy pushes -x
+    ep = InterventionReport()(env.rollout(7, policy))
+    assert ep[keys.INTERVENED].reshape(-1).tolist() == [False, False, True, True, True, False, False]
+    assert ep[keys.ACTION][2:5].tolist() == [[1.0, 0.0, 0.0]] * 3 and ep[keys.ACTION][5].tolist() == [-0.5] * 3
+    assert ep[keys.PROPOSED_ACTION].tolist() == [[-0.5] * 3] * 7
+
+
+@pytest.mark.slow
+def test_on_metaworld_env_scripted_runs_the_scripted_operators_session(tmp_path):
+    """The same session twice on MetaWorld: the scripted expert as the policy-side operator (``operator="scripted"``)
+    and as a person inside the env (``operator="env_scripted"``), same gate draws and seeds: the same corrections,
+    the same learning, the same evaluations."""
+    pytest.importorskip("metaworld")
+    from tiny import tiny_config
+
+    runs = {}
+    for operator in ("scripted", "env_scripted"):
+        cfg = tiny_config(tmp_path, operator=operator, run_dir=str(tmp_path / operator), eval_in_background=False, logger="")
+        runs[operator] = Session.create(cfg).run()
+    policy_side, env_side = runs["scripted"], runs["env_scripted"]
+    assert env_side["totals"] == policy_side["totals"] and env_side["totals"]["kept"] > 0 and env_side["totals"]["updates"] > 0
+    assert [e["success_rate"] for e in env_side["evaluations"]] == [e["success_rate"] for e in policy_side["evaluations"]]
+    a, b = session_corrections(tmp_path / "scripted"), session_corrections(tmp_path / "env_scripted")
+    for k in (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP):
+        assert torch.equal(a[k], b[k]), k
