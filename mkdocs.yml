@@ -72,6 +72,7 @@ nav:
       - The operator console: how-to/console.md
       - Interventions reported by the env (gym-hil): how-to/env-interventions.md
       - Cameras and multi-modal observations: how-to/observations.md
+      - gym-hil's Panda tasks: how-to/gym-hil.md
       - A generalist base: how-to/generalist.md
       - Scale out (workers, Ray): how-to/scale-out.md
       - On a GPU: how-to/gpu.md
@@ -89,6 +90,7 @@ nav:
           - DDIM inversion: benchmarks/results/ddim_inversion.md
           - Evaluation throughput (assembly-v3): benchmarks/results/eval_throughput_assembly-v3.md
           - Generalist base: benchmarks/results/generalist_base.md
+          - gym-hil pick-cube: benchmarks/results/hil.md
           - Generalist base (DDIM): benchmarks/results/generalist_base_ddim.md
           - Generalist base (tuning): benchmarks/results/generalist_base_tune.md
           - Integrity attack suite: benchmarks/results/integrity.md

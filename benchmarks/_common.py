@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 from harness import (  # noqa: F401
+    HIL_BASE,
+    HIL_TASK,
     NOT_RESULT_SETTINGS,
     PIXEL_BASES,
     RESULTS,

@@ -349,11 +349,19 @@ PIXEL_BASES: dict[str, dict] = {
 }
 
 
+# gym-hil's pick-cube task and its state base (hil.py), checked by hil_bases.py on 25 held-out initial states (seed 20000)
+# to leave room (SR 0.15-0.85): 10 demos at action noise 0.3 read 0.68 (the one setting measured).
+HIL_TASK = "gym_hil/PandaPickCubeBase-v0"
+HIL_BASE = {"task": HIL_TASK, "max_episode_steps": 100, "num_demos": 10, "action_noise": 0.3}
+
+
 def task_base(task: str):
     """The shared base every benchmark uses on ``task``: the default 20-demo base unless it leaves no room
-    (robosuite's Lift: :func:`fdtorchrl.experiment.lift_config`'s DDIM base)."""
+    (robosuite's Lift: :func:`fdtorchrl.experiment.lift_config`'s DDIM base; gym-hil's pick-cube: :data:`HIL_BASE`)."""
     from fdtorchrl.pretrain import PretrainConfig
 
+    if task == HIL_TASK:
+        return PretrainConfig(**HIL_BASE)
     if task == "Lift":
         from fdtorchrl.experiment import lift_config
 

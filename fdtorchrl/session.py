@@ -219,7 +219,7 @@ class Session:
             env_operator = operator if isinstance(operator, EnvOperator) else OPERATORS[cfg.operator](cfg) if operator is None and cfg.operator == "env" else None
             if env_operator is not None:
                 env_operator.check_env(probe, name=env_name)  # an env that is the operator reports its interventions
-            run_dir = Path(cfg.run_dir or f"runs/{cfg.task}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
+            run_dir = Path(cfg.run_dir or f"runs/{cfg.task.replace('/', '_')}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             leftovers = []
             if (run_dir / CHECKPOINT).exists():
                 refuse_links(run_dir)

@@ -1,0 +1,139 @@
+"""FlowDAgger, DSRL and SFT on gym-hil's PandaPickCube, the operator inside the env (the info-key protocol).
+
+    python benchmarks/hil.py                                       # 3 algorithms x 3 seeds
+    python benchmarks/hil.py --algorithms flowdagger --seeds 0     # one cell
+    python benchmarks/hil.py --finished-only                       # the table of the cells run so far
+
+Each cell is one session on ``gym_hil/PandaPickCubeBase-v0`` (:mod:`fdtorchrl.envs.hil`, state observation):
+the shared state base (:data:`_common.HIL_BASE`: flow matching from noisy scripted demos, chosen on held-out
+initial states by ``benchmarks/hil_bases.py`` so that it leaves room; cached, the same base for every cell),
+50 adaptation episodes, 25 fixed evaluation episodes (seed 10000) before and after. The operator is
+``--operator`` (default ``env_scripted``: the scripted expert inside the training env, gated by the session's
+gate, reporting ``info["is_intervention"]`` / ``info["teleop_action"]`` as gym-hil's HIL wrappers do, read
+back through the env-reported operator; the evaluation episodes run without it). SFT trains on one scripted
+demonstration per episode and DSRL on its own rollouts, so the operator enters FlowDAgger's cells alone;
+``operator_steps`` counts the steps the operator drove. A finished cell is read back from its run directory
+and a killed one resumes from its checkpoint. Writes benchmarks/results/hil.{md,json}.
+"""
+from __future__ import annotations
+
+import argparse
+import statistics
+from pathlib import Path
+
+from _common import HIL_TASK, cell_threads, finished_run, quiet, run_cell, task_base, write
+
+ALGORITHMS = ("flowdagger", "dsrl", "sft")
+BAR = 0.25  # FlowDAgger's mean gain over the seeds, with the base in room (SR 0.15-0.85)
+
+
+def cell_config(algorithm: str, seed: int, args):
+    from fdtorchrl.experiment import ExperimentConfig
+
+    base = task_base(HIL_TASK)
+    threshold = args.disagreement_threshold if algorithm == "flowdagger" else 0.5  # the gate runs in FlowDAgger's sessions alone: the others keep the default
+    gap = "" if threshold == 0.5 else f"-d{threshold:g}"
+    run_dir = Path(args.runs) / f"{algorithm}-{args.operator}{gap}-e{args.episodes}-n{args.eval_episodes}-s{seed}"
+    return ExperimentConfig(task=HIL_TASK, algorithm=algorithm, seed=seed, base_seed=0, episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes,
+                            max_episode_steps=base.max_episode_steps, base=base, operator=args.operator, disagreement_threshold=threshold,
+                            eval_in_background=False, run_dir=str(run_dir), progress=False, logger="", torch_threads=1)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser()
+    p.add_argument("--algorithms", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--eval-episodes", type=int, default=25)
+    p.add_argument("--operator", default="env_scripted", help="the session's operator (env_scripted: the scripted expert inside the env, the info-key protocol)")
+    p.add_argument("--disagreement-threshold", type=float, default=1.0,
+                   help="the gate's L2 action gap (1.0, the Lift recipe's: at the main job's 0.5 the operator took over at the first step of every episode)")
+    p.add_argument("--runs", default="runs/benchmark-hil")
+    p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
+    args = p.parse_args()
+    quiet()
+    cells, runs = [], []
+    total = len(args.algorithms) * len(args.seeds)
+    for seed in args.seeds:
+        for algorithm in args.algorithms:
+            cfg = cell_config(algorithm, seed, args)
+            if args.finished_only and finished_run(cfg) is None:
+                continue
+            m = run_cell(cfg, log_line=f"[{len(cells) + 1}/{total}] {algorithm} seed {seed}: ")
+            runs.append(m)
+            cells.append({"algorithm": algorithm, "seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                          "operator_steps": m["totals"].get("intervened_steps", 0), "session_s": m["wall_time_s"]})
+            report(cells, runs, args, total)
+
+
+def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
+    """``hil.{json,md}`` from the finished cells, with FlowDAgger's cells at the main job's gap and with the policy-side operator where they ran."""
+    base_cfg = task_base(HIL_TASK)
+    payload = {"cells": cells, "task": HIL_TASK, "operator": args.operator, "base": vars(base_cfg) | {"family": base_cfg.family},
+               "args": {k: v for k, v in vars(args).items() if k != "runs"}, "total": total}  # where the runs lie is this machine's business
+    if args.disagreement_threshold != 0.5:  # FlowDAgger at the main job's gap, where it ran: the setting this one replaced
+        other = argparse.Namespace(**{**vars(args), "disagreement_threshold": 0.5})
+        found = [(seed, m) for seed in args.seeds if (m := finished_run(cell_config("flowdagger", seed, other))) is not None]
+        if found:
+            payload["flowdagger_gap_0.5"] = [{"seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                                              "operator_steps": m["totals"].get("intervened_steps", 0), "env_steps": m["totals"].get("env_steps", 0),
+                                              "intervened_episodes": m["totals"].get("intervened_episodes", 0), "autonomous": m["totals"].get("autonomous", 0)} for seed, m in found]
+    if args.operator != "scripted":  # the same FlowDAgger cells with the policy-side scripted operator, where they ran: does the protocol matter?
+        other = argparse.Namespace(**{**vars(args), "operator": "scripted"})
+        found = [(seed, m) for seed in args.seeds if (m := finished_run(cell_config("flowdagger", seed, other))) is not None]
+        if found:
+            payload["flowdagger_policy_side_operator"] = [{"seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+                                                           "operator_steps": m["totals"].get("intervened_steps", 0)} for seed, m in found]
+    write("hil", payload, threads=cell_threads(runs))
+
+
+def table(d: dict) -> str:
+    """``hil.md`` from its json (``harness.render``)."""
+    cells, a, base = d["cells"], d["args"], d["base"]
+    total = d.get("total", len(a["algorithms"]) * len(a["seeds"]))
+    lines = [
+        f"Coverage: {len(cells)} of {total} cells (algorithms {', '.join(a['algorithms'])}; seeds {', '.join(map(str, a['seeds']))}).",
+        "",
+        f"FlowDAgger, DSRL and SFT on gym-hil's `{d['task']}` (state observation, 21 numbers), operator `{d['operator']}` "
+        f"(FlowDAgger's disagreement gate at an L2 action gap of {a['disagreement_threshold']:.1f}, takeovers of 16 steps); "
+        f"{a['episodes']} adaptation episodes, {a['eval_episodes']} fixed evaluation episodes (seed 10000) per point; one shared base "
+        f"(flow matching, {base['num_demos']} noisy scripted demos, action noise {base['action_noise']}, base seed 0). "
+        "`operator_steps`: the steps the operator drove in FlowDAgger's gated episodes (SFT's adaptation episodes are whole scripted "
+        "demonstrations, one per episode, and DSRL's its own rollouts: neither is counted there). Command: `python benchmarks/hil.py`. "
+        "Session times were taken on 2 cores shared by about ten processes.",
+        "",
+        "| algorithm | seed | base SR | adapted SR | gain | operator steps | session (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        lines.append(f"| {c['algorithm']} | {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} | {c['session_s']:.0f} |")
+    lines += ["", "| algorithm | cells | mean base SR | mean adapted SR | mean gain | spread (sd) |", "|---|---|---|---|---|---|"]
+    for alg in a["algorithms"]:
+        mine = [c for c in cells if c["algorithm"] == alg]
+        if mine:
+            gains = [c["gain"] for c in mine]
+            sd = statistics.stdev(gains) if len(gains) > 1 else 0.0
+            lines.append(f"| {alg} | {len(mine)} | {statistics.mean(c['base_sr'] for c in mine):.2f} | {statistics.mean(c['adapted_sr'] for c in mine):.2f} | **{statistics.mean(gains):+.2f}** | {sd:.2f} |")
+    fd = [c for c in cells if c["algorithm"] == "flowdagger"]
+    if fd:
+        gain, base_sr = statistics.mean(c["gain"] for c in fd), statistics.mean(c["base_sr"] for c in fd)
+        met = gain >= BAR and 0.15 <= base_sr <= 0.85
+        lines += ["", f"Bar: FlowDAgger's mean gain ≥ +{BAR:.2f} with the base in room (0.15-0.85): gain {gain:+.2f}, base {base_sr:.2f}: **{'met' if met else 'not met'}**"
+                  + (f" ({len(fd)} of {len(a['seeds'])} seeds)." if len(fd) < len(a["seeds"]) else ".")]
+    if d.get("flowdagger_gap_0.5"):
+        lines += ["", "FlowDAgger with the main job's gate (L2 gap 0.5), same base and episodes, run first: the gate fired in the adaptation episodes counted "
+                  "below and the operator drove most of their steps (takeovers of 16 steps; an expert episode is 11-20 steps), leaving FlowDAgger few "
+                  "autonomous chunks; the gap above was chosen after these cells:", "",
+                  "| seed | base SR | adapted SR | gain | operator steps / env steps | intervened episodes | autonomous chunks |", "|---|---|---|---|---|---|---|"]
+        for c in d["flowdagger_gap_0.5"]:
+            lines.append(f"| {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} / {c['env_steps']} | {c['intervened_episodes']} | {c['autonomous']} |")
+        lines.append(f"| mean | | | **{statistics.mean(c['gain'] for c in d['flowdagger_gap_0.5']):+.2f}** | | | |")
+    if d.get("flowdagger_policy_side_operator"):
+        lines += ["", "Cross-check, not part of the table: FlowDAgger with the policy-side scripted operator (`--operator scripted`: the same expert and gate, "
+                  "outside the env), same gap:", "", "| seed | base SR | adapted SR | gain | operator steps |", "|---|---|---|---|---|"]
+        lines += [f"| {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} |" for c in d["flowdagger_policy_side_operator"]]
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()
