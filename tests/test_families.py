@@ -185,8 +185,10 @@ def test_lerobot_sample_equals_lerobots_own_sampling_with_the_same_noise(name):
     obs, noise = _lerobot_chunks(base, seed=1)
     obs = obs * 3 - 1.5
     ours, theirs = base.sample(obs, noise), base.reference_sample(obs, noise)
-    assert (ours - theirs).abs().max() <= 1e-5
     assert ours.abs().max() > 1.0  # unnormalised (the stats' ranges exceed [-1, 1])
+    # float32 rounding grows with the actions' scale: 1e-5 of the largest action (the diffusion policy's max diff
+    # is 1.1e-5 on one torch thread and under 1e-5 on two: the summation order moves it)
+    assert (ours - theirs).abs().max() <= 1e-5 * max(1.0, float(theirs.abs().max()))
 
 
 def test_lerobot_fixed_point_recovers_the_noise_of_its_own_chunks(lerobot_base):
