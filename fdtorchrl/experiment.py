@@ -302,7 +302,7 @@ def load_config_json(path: str | Path) -> dict[str, Any]:
     entry = None if problem else ALGORITHMS.get(d["algorithm"])  # an algorithm registered elsewhere is left to its builder
     if entry is not None:
         problem = dataclass_problem(entry.config_cls, d["algo"], "algo.", partial=True)
-    if not problem and isinstance(d["algo"], dict) and "steer_gate" in settings_of(d["algorithm"]) and "steer_gate" not in d["algo"]:
+    if not problem and entry is not None and "steer_gate" in {f.name for f in dataclasses.fields(entry.config_cls)} and "steer_gate" not in d["algo"]:
         d = {**d, "algo": {**d["algo"], "steer_gate": "always"}}  # written before sessions recorded it, when the default was ungated
     if problem:
         raise RunDirError(path, problem)
