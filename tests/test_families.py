@@ -307,7 +307,7 @@ def test_a_session_adapts_a_tiny_lerobot_diffusion_base_and_its_optimiser_steps_
     assert m["totals"]["kept"] > 0 and m["totals"]["intervened_steps"] > 0
 
 
-# --- LeRobot bases on the observation dict: two cameras, one instruction per sample (issue 28) ----------------
+# --- LeRobot bases on the observation dict: two cameras, one instruction per sample ----------------
 _LEROBOT_IMAGES: dict = {}
 
 

@@ -1,4 +1,4 @@
-"""Run directories and exports that cannot run code or be silently damaged (issue 13).
+"""Run directories and exports that cannot run code or be silently damaged.
 
 One test per case of the issue: a planted pickle (1), a deleted (2) or truncated (3) buffer
 file, float64 corrections (6), wrongly shaped optional fields (7), a damaged ``config.json``

@@ -1,4 +1,4 @@
-"""Full buffers and export loose ends (issue 29, defects 8 and 10).
+"""Full buffers and export loose ends.
 
 Raw corrections are a person's work: past ``capacity`` they grow instead of overwriting, stay
 checksummed, and resume whole; past ``max_capacity`` a batch is refused before anything is
@@ -110,7 +110,7 @@ def test_a_non_finite_proposed_action_or_timestamp_is_refused_naming_the_key(met
         check_rows(b)  # a replayed record is checked the same way
 
 
-# --- issue 30: checkpoints of TorchRL's public pieces; the old layout still resumes -------------------------
+# --- checkpoints of TorchRL's public pieces; the old layout still resumes -------------------------
 def test_a_buffer_checkpoint_holds_torchrls_public_state_only(metaworld_base, tmp_path):
     a = adapter(metaworld_base, tmp_path / "buffers", capacity=16)
     a.observe_corrections(batch(6))

@@ -1,4 +1,4 @@
-"""Crafted checkpoints (issue 29, defects 5 and 13): every base.pt, noise_policy.pt and session.pt is checked
+"""Crafted checkpoints: every base.pt, noise_policy.pt and session.pt is checked
 before anything is built from it, each problem one RunDirError naming the file; load_run takes only this run's files."""
 import dataclasses
 import logging

@@ -1,4 +1,4 @@
-"""An untrusted run directory (issue 29): links, config.json's paths and values, a kill before the first checkpoint, a planted pickle."""
+"""An untrusted run directory: links, config.json's paths and values, a kill before the first checkpoint, a planted pickle."""
 import dataclasses
 import hashlib
 import json

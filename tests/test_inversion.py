@@ -65,7 +65,7 @@ def test_nondeterministic_sampler_refuses_inversion():
 
 def test_unknown_inverter_lists_known_ones():
     with pytest.raises(KeyError, match="euler_reverse.*fixed_point"):
-        get_inverter("bisection")  # "newton" is registered since issue 16
+        get_inverter("bisection")  # "newton" is registered
 
 
 def test_transform_writes_targets_and_drops_bad_reconstructions():

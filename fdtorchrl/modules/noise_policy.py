@@ -215,7 +215,7 @@ ENCODERS = ("base_features", "own_conv", "state_mlp")
 def make_noise_policy(obs_dim: int | None, noise_shape: tuple[int, int], *, head: str = "full", encoder: str = "state_mlp", obs_spec=None, **kwargs) -> TensorDictModule:
     """A noise-policy net as a ``TensorDictModule`` writing ``"noise"``.
 
-    ``encoder`` picks what it reads (issue 28's three observation encoders):
+    ``encoder`` picks what it reads (one of three observation encoders):
 
     * ``"state_mlp"``: ``head`` (``"full"`` :class:`NoisePolicyNet`, ``"pca"`` :class:`PCANoisePolicyNet`)
       on the vector ``"observation"`` of size ``obs_dim``;
