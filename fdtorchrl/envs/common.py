@@ -1,7 +1,7 @@
 """What every fdtorchrl env shares: a gymnasium task class with its own episode generator, wrapped for TorchRL.
 
-A task class (:class:`~fdtorchrl.envs.metaworld.MetaWorldTask`,
-:class:`~fdtorchrl.envs.robosuite.RobosuiteLift`) owns ``_episodes``, a numpy
+A task class (:class:`SimTask`: :class:`~fdtorchrl.envs.metaworld.MetaWorldTask`,
+:class:`~fdtorchrl.envs.robosuite.RobosuiteLift`, :class:`~fdtorchrl.envs.hil.GymHilTask`) owns ``_episodes``, a numpy
 generator that ``reset(seed=s)`` restarts and every later reset draws from, so
 an episode's initial state is a function of its seed alone. :func:`wrap_tasks`
 puts one or a batch of copies under TorchRL's :class:`~torchrl.envs.GymWrapper`
@@ -36,6 +36,45 @@ def require(package: str, extra: str | None = None) -> Any:
 
 #: the task objects under each env :func:`wrap_tasks` built (TorchRL's wrapper keeps them private)
 _TASKS: weakref.WeakKeyDictionary[GymWrapper, list[gym.Env]] = weakref.WeakKeyDictionary()
+
+
+class SimTask(gym.Env):
+    """What the simulators' task classes share: the episode generator and the end of an episode.
+
+    A subclass builds ``self._env`` (the simulator's own env), sets ``max_episode_steps`` and
+    ``terminate_on_success``, calls :meth:`_start_episode` first in ``reset`` and ends ``step`` with
+    :meth:`_end_step`; a finished episode's ``step`` returns ``self._ended`` (its last step, reward 0)
+    without simulating, so a batched evaluation leaves finished envs alone.
+    """
+
+    _env: Any
+    max_episode_steps: int
+    terminate_on_success: bool
+    _episodes: np.random.Generator  # each instance's own, made in its __init__
+    _t: int = 0
+    _ended: tuple | None = None  # what step returns once the episode is over
+
+    def _start_episode(self, seed: int | None) -> int:
+        """Restart the episode generator at ``seed`` (if given), record where this episode is drawn from
+        (``reset_rng_state``) and return the seed of this episode's initial state, drawn from it."""
+        super().reset(seed=seed)
+        if seed is not None:
+            self._episodes = np.random.default_rng(seed)
+        self.reset_rng_state = self._episodes.bit_generator.state
+        self._t, self._ended = 0, None
+        return int(self._episodes.integers(2**31 - 1))
+
+    def _end_step(self, obs: np.ndarray, reward: float, success: bool, terminated: bool) -> tuple:
+        """The step's gymnasium tuple: one more step counted, truncated at ``max_episode_steps`` unless terminated."""
+        self._t += 1
+        truncated = self._t >= self.max_episode_steps and not terminated
+        out = obs, float(reward), terminated, truncated, {"success": np.array([success])}
+        if terminated or truncated:
+            self._ended = (obs, 0.0, terminated, truncated, out[4])
+        return out
+
+    def close(self):
+        self._env.close()
 
 
 def wrap_tasks(make: Callable[[], gym.Env], *, num_envs: int | None, seed: int | None) -> TransformedEnv:

@@ -48,7 +48,7 @@ import gymnasium as gym
 import numpy as np
 from torchrl.envs import TransformedEnv
 
-from fdtorchrl.envs.common import require, wrap_tasks
+from fdtorchrl.envs.common import SimTask, require, wrap_tasks
 
 __all__ = ["GYM_HIL_TASKS", "EE_STEP", "GymHilTask", "make_gym_hil_env"]
 
@@ -62,7 +62,7 @@ CUBE_BOUNDS = np.array([[0.3, -0.15], [0.5, 0.15]])
 AGENT_DIM = 18
 
 
-class GymHilTask(gym.Env):
+class GymHilTask(SimTask):
     """One gym-hil Panda task, flattened to a vector observation and a 4-d action, with reproducible seeding.
 
     Args:
@@ -100,7 +100,6 @@ class GymHilTask(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (4,), np.float32)
         self._episodes = np.random.default_rng(0)
-        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
 
     def _vector(self, obs: dict) -> np.ndarray:
         boxes = [self._env.data.sensor(f"{b}_pos").data for b in self._blocks]
@@ -118,18 +117,13 @@ class GymHilTask(gym.Env):
         require("mujoco").mj_forward(self._env.model, data)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._episodes = np.random.default_rng(seed)
-        self.reset_rng_state = self._episodes.bit_generator.state  # where this episode is drawn from
-        rng = np.random.default_rng(int(self._episodes.integers(2**31 - 1)))
+        rng = np.random.default_rng(self._start_episode(seed))
         saved = np.random.get_state()  # gym-hil shuffles the boxes with numpy's global generator: leave it as it was
         try:
             obs, _ = self._env.reset()
         finally:
             np.random.set_state(saved)
         self._place(rng)
-        self._t, self._ended = 0, None
         return self._vector(self._env._compute_observation()), {"success": np.zeros(1, dtype=bool)}
 
     def step(self, action):
@@ -137,21 +131,12 @@ class GymHilTask(gym.Env):
             return self._ended
         a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         obs, reward, out_of_bounds, _, info = self._env.step(np.concatenate([a[:3] * EE_STEP, np.zeros(3), a[3:]]))
-        self._t += 1
         success = bool(info["succeed"])
-        terminated = (success and self.terminate_on_success) or (out_of_bounds and not success)
-        truncated = self._t >= self.max_episode_steps and not terminated
-        out = self._vector(obs), float(reward), terminated, truncated, {"success": np.array([success])}
-        if terminated or truncated:
-            self._ended = (out[0], 0.0, *out[2:])
-        return out
+        return self._end_step(self._vector(obs), reward, success, (success and self.terminate_on_success) or (out_of_bounds and not success))
 
     def mujoco_model_data(self):
         """``(MjModel, MjData)`` of the scene, for offscreen rendering (cameras, the console's frames)."""
         return self._env.model, self._env.data
-
-    def close(self):
-        self._env.close()
 
 
 def make_gym_hil_env(

@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 from torchrl.envs import TransformedEnv
 
-from fdtorchrl.envs.common import episode_rng_state, require, set_episode_rng_state, wrap_tasks
+from fdtorchrl.envs.common import SimTask, episode_rng_state, require, set_episode_rng_state, wrap_tasks
 from fdtorchrl.limits import closest, cut
 
 __all__ = ["MetaWorldTask", "make_metaworld_env", "metaworld_task_names", "episode_rng_state", "set_episode_rng_state"]
@@ -32,7 +32,7 @@ def metaworld_task_names() -> list[str]:
     return sorted(env_dict.ALL_V3_ENVIRONMENTS)
 
 
-class MetaWorldTask(gym.Env):
+class MetaWorldTask(SimTask):
     """One MetaWorld v3 task, goal observable, with reproducible seeding.
 
     ``reset(seed=s)`` restarts the episode generator: the episode that follows,
@@ -73,16 +73,10 @@ class MetaWorldTask(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (_OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (_ACT_DIM,), np.float32)
         self._episodes = np.random.default_rng(0)
-        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._episodes = np.random.default_rng(seed)
-        self.reset_rng_state = self._episodes.bit_generator.state  # where this episode is drawn from
-        self._env.seed(int(self._episodes.integers(2**31 - 1)))
+        self._env.seed(self._start_episode(seed))
         obs, info = self._env.reset()
-        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
         return obs.astype(np.float32), {"success": np.zeros(1, dtype=bool)}
 
     def step(self, action):
@@ -90,21 +84,12 @@ class MetaWorldTask(gym.Env):
             return self._ended
         action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
         obs, reward, _, _, info = self._env.step(action)
-        self._t += 1
         success = bool(info["success"] > 0)
-        terminated = success and self.terminate_on_success
-        truncated = self._t >= self.max_episode_steps and not terminated
-        out = obs.astype(np.float32), float(reward), terminated, truncated, {"success": np.array([success])}
-        if terminated or truncated:
-            self._ended = (out[0], 0.0, *out[2:])
-        return out
+        return self._end_step(obs.astype(np.float32), reward, success, success and self.terminate_on_success)
 
     def mujoco_model_data(self):
         """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""
         return self._env.model, self._env.data
-
-    def close(self):
-        self._env.close()
 
 
 def make_metaworld_env(

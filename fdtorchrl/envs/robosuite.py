@@ -42,7 +42,7 @@ import gymnasium as gym
 import numpy as np
 from torchrl.envs import TransformedEnv
 
-from fdtorchrl.envs.common import require, wrap_tasks
+from fdtorchrl.envs.common import SimTask, require, wrap_tasks
 
 OBS_DIM = 17
 ACT_DIM = 4
@@ -61,7 +61,7 @@ def _controller_config() -> dict:
     return cfg
 
 
-class RobosuiteLift(gym.Env):
+class RobosuiteLift(SimTask):
     """robosuite's Lift with a Panda arm, as a gymnasium env with reproducible seeding.
 
     Keyword Args:
@@ -98,22 +98,16 @@ class RobosuiteLift(gym.Env):
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (OBS_DIM,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (ACT_DIM,), np.float32)
         self._episodes = np.random.default_rng(0)
-        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
 
     @staticmethod
     def _flat(obs: dict) -> np.ndarray:
         return np.concatenate([np.asarray(obs[k], dtype=np.float32).ravel() for k in OBSERVABLES])
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if seed is not None:
-            self._episodes = np.random.default_rng(seed)
-        self.reset_rng_state = self._episodes.bit_generator.state  # where this episode is drawn from
-        rng = np.random.default_rng(int(self._episodes.integers(2**31 - 1)))
+        rng = np.random.default_rng(self._start_episode(seed))
         self._env.rng = rng  # the arm's initial-joint noise
         self._env.placement_initializer.rng = rng  # the cube's position and yaw
         obs = self._env.reset()
-        self._t, self._ended = 0, None  # _ended: what step returns once the episode is over
         return self._flat(obs), {"success": np.zeros(1, dtype=bool)}
 
     def step(self, action):
@@ -121,21 +115,12 @@ class RobosuiteLift(gym.Env):
             return self._ended
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         obs, reward, _, _ = self._env.step(action)
-        self._t += 1
         success = bool(self._env._check_success())
-        terminated = success and self.terminate_on_success
-        truncated = self._t >= self.max_episode_steps and not terminated
-        out = self._flat(obs), float(reward), terminated, truncated, {"success": np.array([success])}
-        if terminated or truncated:
-            self._ended = (out[0], 0.0, *out[2:])
-        return out
+        return self._end_step(self._flat(obs), reward, success, success and self.terminate_on_success)
 
     def mujoco_model_data(self):
         """``(MjModel, MjData)`` of the scene, for offscreen rendering (the console's frames)."""
         return self._env.sim.model._model, self._env.sim.data._data
-
-    def close(self):
-        self._env.close()
 
 
 def make_robosuite_env(
