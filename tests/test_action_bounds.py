@@ -9,6 +9,7 @@ from hypothesis import HealthCheck, given, settings
 from tensordict import TensorDict
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import TransformedEnv
+from tiny import ZeroExecutor
 from user_env import ARM_HIGH, ARM_LOW, ArmGoalOperator, ArmPointEnv
 
 from fdtorchrl import keys
@@ -92,28 +93,12 @@ class Fixed(Operator):
         return self.action.expand(obs.shape[0], -1).clone()
 
 
-class Executor7(torch.nn.Module):
-    """Proposes the rest action of a 7-d arm (H = 4)."""
-
-    in_keys, out_keys = [keys.OBS], [keys.ACTION, keys.NOISE, keys.CHUNK_START]
-
-    def replan(self, td, mask):
-        pass
-
-    def forward(self, td):
-        n = td.batch_size[0]
-        td.set(keys.ACTION, torch.zeros(n, 7))
-        td.set(keys.NOISE, torch.zeros(n, 4, 7))
-        td.set(keys.CHUNK_START, torch.ones(n, 1, dtype=torch.bool))
-        return td
-
-
 def _step(policy, n=2):
     return policy(TensorDict({keys.OBS: torch.zeros(n, 7), keys.STEP_COUNT: torch.zeros(n, 1, dtype=torch.long)}, [n]))
 
 
 def test_the_intervention_wrapper_keeps_an_action_at_the_bounds_and_refuses_one_past_them():
-    td = _step(InterventionPolicy(Executor7(), Fixed(AT_BOUNDS), RandomStepGate(low=0, high=1), takeover_steps=2, bounds=ARM))
+    td = _step(InterventionPolicy(ZeroExecutor(action_dim=7), Fixed(AT_BOUNDS), RandomStepGate(low=0, high=1), takeover_steps=2, bounds=ARM))
     assert td.get(keys.INTERVENED).all() and td.get(keys.ACTION)[0].tolist() == torch.tensor(AT_BOUNDS).tolist()
 
 
@@ -128,7 +113,7 @@ def test_the_intervention_wrapper_keeps_an_action_at_the_bounds_and_refuses_one_
     ],
 )
 def test_an_operator_action_outside_the_env_bounds_is_refused_naming_it(action, match):
-    policy = InterventionPolicy(Executor7(), Fixed(action), RandomStepGate(low=0, high=1), takeover_steps=2, bounds=ARM)
+    policy = InterventionPolicy(ZeroExecutor(action_dim=7), Fixed(action), RandomStepGate(low=0, high=1), takeover_steps=2, bounds=ARM)
     with pytest.raises(ValueError, match=match) as err:
         _step(policy)
     assert "\n" not in str(err.value)

@@ -24,17 +24,21 @@ def render_every(env, n: int):
 
 
 class ZeroExecutor(torch.nn.Module):
-    """A stand-in deployed policy for operator tests: always proposes zeros (A = 4, H = 4)."""
+    """A stand-in deployed policy for operator tests: always proposes zeros (A = ``action_dim``, 4 by default; H = 4)."""
 
     in_keys, out_keys = [keys.OBS], [keys.ACTION, keys.NOISE, keys.CHUNK_START]
+
+    def __init__(self, action_dim: int = 4):
+        super().__init__()
+        self.action_dim = action_dim
 
     def replan(self, td, mask):
         pass
 
     def forward(self, td):
         n = td.batch_size[0]
-        td.set(keys.ACTION, torch.zeros(n, 4))
-        td.set(keys.NOISE, torch.zeros(n, 4, 4))
+        td.set(keys.ACTION, torch.zeros(n, self.action_dim))
+        td.set(keys.NOISE, torch.zeros(n, 4, self.action_dim))
         td.set(keys.CHUNK_START, torch.ones(n, 1, dtype=torch.bool))
         return td
 
