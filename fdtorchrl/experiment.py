@@ -240,8 +240,8 @@ class ExperimentConfig:
         ``steer_gate`` of ``"auto"`` resolved for this base (:meth:`steer_gate`)."""
         own = settings_of(self.algorithm)
         budget = {name: getattr(self, name) for name in BUDGET if name in own}
-        gate = {} if self.steer_gate() is None else {"steer_gate": self.steer_gate()}
-        return make_config(self.algorithm, **{**self.algo, **budget, **gate})
+        gate = self.steer_gate()
+        return make_config(self.algorithm, **{**self.algo, **budget, **({} if gate is None else {"steer_gate": gate})})
 
     def steer_gate(self) -> str | None:
         """Where the algorithm's noise policy steers (``None``: it has no ``steer_gate`` setting).
