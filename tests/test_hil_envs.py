@@ -51,6 +51,7 @@ def test_state_env_specs_seeding_and_one_episode(task, dim):
     env.close()
 
 
+@pytest.mark.slow
 def test_pick_cube_expert_lifts_and_success_ends_the_episode():
     env = make_env(PICK, num_envs=3, max_episode_steps=40, seed=0)
     rollout = env.rollout(40, _expert_policy(scripted_expert(PICK)), break_when_any_done=False)
@@ -72,6 +73,7 @@ def test_arrange_boxes_expert_places_every_box():
     assert rollout[keys.NEXT, keys.SUCCESS].reshape(2, -1).any(1).all()  # 20 / 20 over seeds 0-19 in 300 steps
 
 
+@pytest.mark.slow
 def test_cameras_render_only_where_the_flag_asks():
     env = make_env(PICK, image_obs=True, image_size=32, max_episode_steps=12, seed=0, num_envs=2)
     check_env_specs(env)
