@@ -224,3 +224,26 @@ def test_screening_dict_corrections_drops_the_nan_row_and_takes_an_episode_witho
     assert bool((kept[keys.OBS, "images", "top"] == 7).all())
     kept, dropped = screen_chunks(td[:0], (4, 2), bounds=ActionBounds.box(-1.0, 1.0, 2))  # an episode the operator never corrected
     assert dropped == 0 and kept.batch_size == (0,)
+
+
+def test_the_base_features_encoder_normalises_the_features_stored_before_its_first_update():
+    from fdtorchrl.algorithms import build
+    from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
+
+    base = camera_base()
+    adapter = build("flowdagger", base, obs_dim=None, config=FlowDAggerConfig(updates_per_episode=2, batch_size=8))
+    g = torch.Generator().manual_seed(0)
+    features = 0.3 + 0.2 * torch.randn(40, base.feature_dim, generator=g)
+    features[:, 0] = 0.5  # an entry that never moves: floored, not divided by ~0
+    rows = lambda f: TensorDict({keys.BASE_FEATURES: f, keys.NOISE_TARGET: torch.randn(f.shape[0], *base.noise_shape, generator=g)}, [f.shape[0]])
+    adapter.buffers.extend_autonomous(rows(features))
+    norm = adapter.noise_policy.module.obs_norm
+    assert torch.equal(norm.mean, torch.zeros_like(norm.mean))  # nothing fitted before an update
+    assert adapter.update()["updates"] == 2
+    spread = features.std(0)
+    assert torch.allclose(norm.mean, features.mean(0)) and torch.allclose(norm.std[1:], spread[1:])
+    assert float(norm.std[0]) == pytest.approx(0.1 * float(torch.cat([torch.full((1,), 1e-3), spread[1:]]).median()), rel=1e-5)
+    fitted = norm.state_dict()
+    adapter.buffers.extend_autonomous(rows(5.0 + features))
+    adapter.update()
+    assert all(torch.equal(v, norm.state_dict()[k]) for k, v in fitted.items())  # fit once: later rows do not move it
