@@ -108,6 +108,7 @@ nav:
           - Noise targets: benchmarks/results/noise_targets.md
           - Operator models: benchmarks/results/operator_models.md
           - Pixel bases: benchmarks/results/pixels.md
+          - Pixel bases (what their features see): benchmarks/results/pixels_probe.md
           - Pretraining threads: benchmarks/results/pretrain_threads.md
           - Prior preservation: benchmarks/results/prior_preservation.md
           - Prior preservation (noise): benchmarks/results/prior_preservation_noise.md

@@ -21,6 +21,14 @@ Writes benchmarks/results/pixels.{md,json}.
 chooses a task's pixel base (:data:`harness.PIXEL_BASES`): pretrains (or loads) it with those ``PretrainConfig``
 settings and prints the frozen base's SR on 25 initial states of seed 20000, apart from the sessions' evaluation
 episodes (seed 10000), so choosing a base never looks at the episodes a result is measured on.
+
+    python benchmarks/pixels.py --probe
+
+asks what the ``base_features`` encoder can see: on each task, the frozen pixel base (N(0, I) noise) plays 12
+episodes of 300 steps (seed 777); at every decision, the object's position (privileged state, entries 4:7) is
+regressed (ridge, standardised inputs) from the hand alone (position and gripper), from the base's features, and
+from the features of an untrained base of the same architecture (torch seed 0); fit on 8 episodes, R² on the other 4.
+Writes benchmarks/results/pixels_probe.{md,json}.
 """
 from __future__ import annotations
 
@@ -31,6 +39,7 @@ import time
 from pathlib import Path
 
 import harness
+import torch
 
 ENCODERS = ("base_features", "own_conv", "state_mlp")
 DEFAULT_TASKS = ("hammer-v3", "dial-turn-v3", "lever-pull-v3")  # the tasks whose pixel base leaves room (harness.PIXEL_BASES)
@@ -113,6 +122,55 @@ def held_out(task: str, settings: dict) -> dict:
     return {"task": task, "settings": settings, "held_out_sr": result.success_rate, "pretrain_s": t1 - t0, "eval_s": time.perf_counter() - t1}
 
 
+def ridge_r2(x: torch.Tensor, y: torch.Tensor, train: torch.Tensor, lam: float = 1e-2) -> float:
+    """R² on the rows not in ``train`` of a ridge regression of ``y`` on ``x`` fit on ``train``, averaged over the varying columns of ``y``."""
+    mu, sd = x[train].mean(0), x[train].std(0).clamp_min(1e-6)
+    x = torch.cat([(x - mu) / sd, torch.ones(len(x), 1)], 1).double()
+    a, b, y = x[train], x[~train], y.double()
+    w = torch.linalg.solve(a.T @ a + lam * len(a) * torch.eye(a.shape[1], dtype=a.dtype), a.T @ y[train])
+    residual, total = ((b @ w - y[~train]) ** 2).sum(0), ((y[~train] - y[~train].mean(0)) ** 2).sum(0)
+    return float((1 - residual / total)[y[~train].std(0) > 1e-4].mean())
+
+
+def probe(task: str) -> dict:
+    """What a linear read-out recovers of the object's position at the base's decisions (see the module's docstring)."""
+    from fdtorchrl import keys
+    from fdtorchrl.envs.deployment import DeploymentEnv
+    from fdtorchrl.experiment import ExperimentConfig, task_env
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
+    from fdtorchrl.pretrain import load_or_pretrain
+
+    cfg = harness.pixel_base(task)
+    base = load_or_pretrain(cfg, threads=1)
+    env = DeploymentEnv(task_env(ExperimentConfig(task=task, base=cfg)), base, num_envs=12, seed=777)()
+    actor = SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0)))
+    with torch.no_grad():
+        td = env.rollout(300, ChunkExecutor(actor, execute_steps=cfg.horizon), break_when_any_done=False, auto_reset=True)
+        env.close()
+        rows = td.get(keys.CHUNK_START).squeeze(-1).nonzero()
+        obs, state = td.get(keys.OBS)[rows[:, 0], rows[:, 1]], td.get(keys.PRIVILEGED)[rows[:, 0], rows[:, 1]]
+        torch.manual_seed(0)  # the untrained base's draws
+        untrained = type(base)(base.config)
+        inputs = {"hand": state[:, :4], "base_features": base.features(base.encode(obs)), "untrained_base_features": untrained.features(untrained.encode(obs))}
+    train = rows[:, 0] < 8
+    return {"task": task, "decisions": len(rows), "r2": {name: ridge_r2(x.float(), state[:, 4:7], train) for name, x in inputs.items()}}
+
+
+def probe_table(d: dict) -> str:
+    lines = ["What the default encoder (`base_features`) can see: R² of a ridge read-out of the object's position at the frozen pixel base's decisions "
+             "(12 episodes of 300 steps, seed 777, fit on 8, scored on 4), from the hand alone (position, gripper), from the base's features, and from an "
+             "untrained base's features (same architecture). Command: `python benchmarks/pixels.py --probe`.", "",
+             "| task | decisions | hand | base features | untrained base's features | base_features gain (pixels.md) |", "|---|---|---|---|---|---|"]
+    for c in d["cells"]:
+        r = c["r2"]
+        lines.append(f"| {c['task']} | {c['decisions']} | {r['hand']:.2f} | {r['base_features']:.2f} | {r['untrained_base_features']:.2f} | {c['gain']} |")
+    return "\n".join(lines)
+
+
+TABLES = {"pixels_probe": probe_table}
+
+
 def cell_config(task: str, encoder: str, seed: int, args):
     from fdtorchrl.experiment import ExperimentConfig
 
@@ -132,12 +190,18 @@ def main() -> None:
     p.add_argument("--cameras", default="corner")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
+    p.add_argument("--probe", action="store_true", help="what the base's features say of the object (pixels_probe.md); runs no session")
     p.add_argument("--held-out", nargs="+", metavar=("TASK", "SETTINGS"), help="a pixel base's SR on held-out initial states (TASK, its PretrainConfig settings as json); runs no cell")
     args = harness.parse(p, smoke={"tasks": ["hammer-v3"], "encoders": ["base_features"], "seeds": [0]})
     if args.held_out:
         if len(args.held_out) > 2:
             p.error(f"--held-out takes TASK and at most one json of settings, got {args.held_out}")
         return print(json.dumps(held_out(args.held_out[0], json.loads(args.held_out[1]) if len(args.held_out) == 2 else {})))
+    if args.probe:
+        committed = json.loads((harness.RESULTS / "pixels.json").read_text())["cells"] if (harness.RESULTS / "pixels.json").is_file() else []
+        gains = {t: [c["gain"] for c in committed if c["task"] == t and c["encoder"] == "base_features"] for t in args.tasks}
+        cells = [probe(t) | {"gain": f"{statistics.mean(gains[t]):+.2f}" if gains[t] else "-"} for t in args.tasks]
+        return harness.write("pixels_probe", {"cells": cells})
     timers = Timers()
     cells, timing = [], []
     for task in args.tasks:
