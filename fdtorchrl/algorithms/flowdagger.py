@@ -45,8 +45,7 @@ class FlowDAggerConfig:
         max_recon_error: inverted chunks with a larger action MSE are dropped (counted).
         max_noise_sq_norm: inverted chunks with a larger ``||w*||^2 / d`` are dropped (counted):
             corrections the base reaches only from atypical noise (``None``, the default: none is
-            dropped for it). The default was 3 until 2026-12-17; on tasks it was not chosen on,
-            keeping every target learned faster (``benchmarks/results/method_comparison_generalist.md``,
+            dropped for it). On tasks a bound of 3 was not chosen on, keeping every target learned faster (``benchmarks/results/method_comparison_generalist.md``,
             ``method_comparison.md``'s ``flowdagger_nofilter``), and DDIM's ``newton_typical``
             inverter keeps its own bound of 3 (the best typical target, every chunk kept).
         project_noise_sq_norm: targets with a larger ``||w*||^2 / d`` are scaled back onto that
