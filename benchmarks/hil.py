@@ -18,23 +18,27 @@ and a killed one resumes from its checkpoint. Writes benchmarks/results/hil.{md,
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 from pathlib import Path
 
-from _common import HIL_TASK, cell_threads, finished_run, quiet, run_cell, task_base, write
+from _common import HIL_TASK, RESULTS, cell_threads, finished_run, quiet, run_cell, task_base, write
 
 ALGORITHMS = ("flowdagger", "dsrl", "sft")
+#: FlowDAgger with its inverted targets kept typical (``--variants``): projected onto ``||w*||^2 / d`` = 3, or dropped above it
+VARIANTS = {"project3": {"project_noise_sq_norm": 3.0, "max_recon_error": None}, "drop3": {"max_noise_sq_norm": 3.0}}
 BAR = 0.25  # FlowDAgger's mean gain over the seeds, with the base in room (SR 0.15-0.85)
 
 
-def cell_config(algorithm: str, seed: int, args):
+def cell_config(algorithm: str, seed: int, args, variant: str | None = None):
     from fdtorchrl.experiment import ExperimentConfig
 
     base = task_base(HIL_TASK)
     threshold = args.disagreement_threshold if algorithm == "flowdagger" else 0.5  # the gate runs in FlowDAgger's sessions alone: the others keep the default
     gap = "" if threshold == 0.5 else f"-d{threshold:g}"
-    run_dir = Path(args.runs) / f"{algorithm}-{args.operator}{gap}-e{args.episodes}-n{args.eval_episodes}-s{seed}"
+    run_dir = Path(args.runs) / f"{algorithm}-{args.operator}{gap}-e{args.episodes}-n{args.eval_episodes}-s{seed}{'-' + variant if variant else ''}"
     return ExperimentConfig(task=HIL_TASK, algorithm=algorithm, seed=seed, base_seed=0, episodes=args.episodes, eval_every=args.episodes, eval_episodes=args.eval_episodes,
+                            algo=VARIANTS[variant] if variant else {},
                             max_episode_steps=base.max_episode_steps, base=base, operator=args.operator, disagreement_threshold=threshold,
                             eval_in_background=False, run_dir=str(run_dir), progress=False, logger="", torch_threads=1)
 
@@ -48,12 +52,13 @@ def main() -> None:
     p.add_argument("--operator", default="env_scripted", help="the session's operator (env_scripted: the scripted expert inside the env, the info-key protocol)")
     p.add_argument("--disagreement-threshold", type=float, default=1.0,
                    help="the gate's L2 action gap (1.0, the Lift recipe's: at the main job's 0.5 the operator took over at the first step of every episode)")
+    p.add_argument("--variants", nargs="*", default=[], choices=sorted(VARIANTS), help="FlowDAgger with typical targets too, on the same seeds")
     p.add_argument("--runs", default="runs/benchmark-hil")
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
     args = p.parse_args()
     quiet()
     cells, runs = [], []
-    total = len(args.algorithms) * len(args.seeds)
+    total = (len(ALGORITHMS) + len(args.variants)) * len(args.seeds)
     for seed in args.seeds:
         for algorithm in args.algorithms:
             cfg = cell_config(algorithm, seed, args)
@@ -61,14 +66,30 @@ def main() -> None:
                 continue
             m = run_cell(cfg, log_line=f"[{len(cells) + 1}/{total}] {algorithm} seed {seed}: ")
             runs.append(m)
-            cells.append({"algorithm": algorithm, "seed": seed, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
-                          "operator_steps": m["totals"].get("intervened_steps", 0), "session_s": m["wall_time_s"]})
+            cells.append(cell_row(m, algorithm=algorithm, seed=seed))
             report(cells, runs, args, total)
+    for variant in args.variants:
+        for seed in args.seeds:
+            m = run_cell(cell_config("flowdagger", seed, args, variant), log_line=f"flowdagger {variant} seed {seed}: ")
+            runs.append(m)
+            cells.append(cell_row(m, algorithm=f"flowdagger_{variant}", seed=seed))
+            report(cells, runs, args, total)
+
+
+def cell_row(m: dict, **ids) -> dict:
+    """A cell of the table from a finished session's metrics: ``off_support``, the kept targets outside N(0, I)'s typical set."""
+    t = m["totals"]
+    return {**ids, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"], "operator_steps": t.get("intervened_steps", 0),
+            "session_s": m["wall_time_s"], "kept": t.get("kept", 0), "dropped": t.get("dropped", 0), "off_support": t.get("off_support", 0)}
 
 
 def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
     """``hil.{json,md}`` from the finished cells, with FlowDAgger's cells at the main job's gap and with the policy-side operator where they ran."""
     base_cfg = task_base(HIL_TASK)
+    committed = json.loads((RESULTS / "hil.json").read_text()).get("cells", []) if (RESULTS / "hil.json").is_file() else []
+    ran = {(c["algorithm"], c["seed"]) for c in cells}
+    kept = [{**c, "origin": c.get("origin", f"kept from {json.loads((RESULTS / 'hil.json').read_text())['machine']['date']}")} for c in committed if (c["algorithm"], c["seed"]) not in ran]
+    cells = sorted(cells + kept, key=lambda c: (c["seed"], c["algorithm"]))
     payload = {"cells": cells, "task": HIL_TASK, "operator": args.operator, "base": vars(base_cfg) | {"family": base_cfg.family},
                "args": {k: v for k, v in vars(args).items() if k != "runs"}, "total": total}  # where the runs lie is this machine's business
     if args.disagreement_threshold != 0.5:  # FlowDAgger at the main job's gap, where it ran: the setting this one replaced
@@ -92,7 +113,7 @@ def table(d: dict) -> str:
     cells, a, base = d["cells"], d["args"], d["base"]
     total = d.get("total", len(a["algorithms"]) * len(a["seeds"]))
     lines = [
-        f"Coverage: {len(cells)} of {total} cells (algorithms {', '.join(a['algorithms'])}; seeds {', '.join(map(str, a['seeds']))}).",
+        f"Coverage: {len(cells)} of {total} cells (algorithms {', '.join(dict.fromkeys(c['algorithm'] for c in cells))}; seeds {', '.join(map(str, a['seeds']))}).",
         "",
         f"FlowDAgger, DSRL and SFT on gym-hil's `{d['task']}` (state observation, 21 numbers), operator `{d['operator']}` "
         f"(FlowDAgger's disagreement gate at an L2 action gap of {a['disagreement_threshold']:.1f}, takeovers of 16 steps); "
@@ -100,15 +121,17 @@ def table(d: dict) -> str:
         f"(flow matching, {base['num_demos']} noisy scripted demos, action noise {base['action_noise']}, base seed 0). "
         "`operator_steps`: the steps the operator drove in FlowDAgger's gated episodes (SFT's adaptation episodes are whole scripted "
         "demonstrations, one per episode, and DSRL's its own rollouts: neither is counted there). Command: `python benchmarks/hil.py`. "
-        "Session times were taken on 2 cores shared by about ten processes.",
+        "Session times were taken on 2 cores shared with other jobs. `kept / off support`: FlowDAgger's inverted corrections kept, and of those the ones "
+        "whose target lies outside N(0, I)'s typical set (||w*||²/d > 3; - where the cell predates the count).",
         "",
-        "| algorithm | seed | base SR | adapted SR | gain | operator steps | session (s) |",
-        "|---|---|---|---|---|---|---|",
+        "| algorithm | seed | base SR | adapted SR | gain | operator steps | kept / off support | session (s) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for c in cells:
-        lines.append(f"| {c['algorithm']} | {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} | {c['session_s']:.0f} |")
+        inverted = f"{c['kept']} / {c['off_support']}" if "off_support" in c and c["algorithm"].startswith("flowdagger") else "-"
+        lines.append(f"| {c['algorithm']} | {c['seed']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['operator_steps']} | {inverted} | {c['session_s']:.0f} |")
     lines += ["", "| algorithm | cells | mean base SR | mean adapted SR | mean gain | spread (sd) |", "|---|---|---|---|---|---|"]
-    for alg in a["algorithms"]:
+    for alg in [*ALGORITHMS, *(f"flowdagger_{v}" for v in VARIANTS)]:
         mine = [c for c in cells if c["algorithm"] == alg]
         if mine:
             gains = [c["gain"] for c in mine]

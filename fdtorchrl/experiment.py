@@ -590,6 +590,7 @@ def plot_success(evals: list[dict], base_sr: float, path: Path, *, title: str) -
 _TOTAL_ROWS = (
     ("interventions (episodes / steps)", ("intervened_episodes", "intervened_steps")),
     ("inverted chunks kept / dropped", ("kept", "dropped")),
+    ("kept targets off N(0, I)'s typical set", ("off_support",)),
     ("autonomous chunks stored", ("autonomous",)),
     ("chunks stored for regression", ("corrections",)),
     ("optimiser steps", ("updates",)),
@@ -614,5 +615,21 @@ def format_summary(m: dict[str, Any]) -> str:
         ("session time", f"{m['wall_time_s']:.0f} s"),
         ("run directory", m["run_dir"]),
     ]
+    rows += off_support_note(t)
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def off_support_note(totals: dict[str, Any]) -> list[tuple[str, str]]:
+    """A ``("note", ...)`` row when most kept corrections invert to noise outside N(0, I)'s typical set, else none."""
+    kept, off = totals.get("kept", 0), totals.get("off_support", 0)
+    if not kept or off <= kept / 2:
+        return []
+    return [
+        (
+            "note",
+            f"{off} of {kept} corrections invert to noise outside N(0, I)'s typical set (||w*||^2/d > 3): the base makes those "
+            "actions at those states only from noise it never saw, and steering toward them leaves its support. An operator who acts "
+            "like the base's demonstrations helps; --algo.project_noise_sq_norm 3 keeps the targets typical; sft changes the base itself.",
+        )
+    ]

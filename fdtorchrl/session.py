@@ -86,7 +86,7 @@ log = logging.getLogger(__name__)
 EPISODES = "episodes.jsonl"
 BASE = "base.pt"
 FORMAT = 1
-_TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "rejected", "corrections", "autonomous", "env_steps", "sync_bytes")
+_TOTALS = ("intervened_episodes", "intervened_steps", "successful_episodes", "updates", "kept", "dropped", "off_support", "rejected", "corrections", "autonomous", "env_steps", "sync_bytes")
 
 
 def config_from_dict(d: dict[str, Any]) -> ExperimentConfig:

@@ -85,6 +85,25 @@ def test_transform_writes_targets_and_drops_bad_reconstructions():
     torch.testing.assert_close(out[keys.NOISE_SQ_NORM], noise.flatten(1).pow(2).mean(1))
 
 
+def test_kept_targets_outside_the_typical_set_are_counted_and_the_summary_warns():
+    from fdtorchrl.experiment import format_summary
+    from fdtorchrl.inversion.transform import TYPICAL_SQ_NORM
+
+    policy = LinearFieldPolicy(rate=-1.0)
+    t = ActionInversion(policy, max_recon_error=1e-4, num_iters=20)
+    obs = torch.randn(8, 3)
+    noise = torch.randn(8, *policy.noise_shape, generator=torch.Generator().manual_seed(0))
+    noise[:3] *= 4.0  # ||w||^2 / d about 16: chunks the base makes only from atypical noise
+    out = t(TensorDict({keys.OBS: obs, keys.EXPERT_CHUNK: policy.sample(obs, noise)}, [8]))
+    off = out[keys.NOISE_SQ_NORM] > TYPICAL_SQ_NORM
+    assert t.num_kept == 8 and off[:3].all() and not off[3:].any() and t.num_off_support == 3
+    metrics = {"base_sr": 0.2, "adapted_sr": 0.3, "gain": 0.1, "wall_time_s": 1.0, "run_dir": "runs/x", "reported": ["kept", "dropped", "off_support"]}
+    quiet = format_summary(metrics | {"totals": {"kept": 8, "dropped": 0, "off_support": 3}})
+    loud = format_summary(metrics | {"totals": {"kept": 8, "dropped": 0, "off_support": 5}})
+    assert "typical set" in quiet and "note" not in quiet  # the row, and no warning while most targets are typical
+    assert "5 of 8 corrections invert to noise outside" in loud and "--algo.project_noise_sq_norm 3" in loud
+
+
 @pytest.mark.parametrize(
     "bad, match",
     [

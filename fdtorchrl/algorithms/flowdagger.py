@@ -182,7 +182,7 @@ class FlowDAgger(Adapter):
     """
 
     trained_part = "noise_source"
-    reports = ("intervened_episodes", "intervened_steps", "kept", "dropped", "autonomous", "updates")
+    reports = ("intervened_episodes", "intervened_steps", "kept", "dropped", "off_support", "autonomous", "updates")
     counters = ("num_updates", "num_rejected", "_episodes", "inversion.num_kept", "inversion.num_dropped", "inversion.num_unconverged")
 
     def __init__(self, config: FlowDAggerConfig, base: GenerativePolicy, *, obs_dim: int | None, storage_dir: Path | None = None):
@@ -265,14 +265,14 @@ class FlowDAgger(Adapter):
         corrections, rejected = screen_chunks(corrections, self.base.action_shape, bounds=self.screen_bounds(), obs_dim=self.obs_dim, obs_spec=self.obs_spec)
         self.num_rejected += rejected
         if corrections.batch_size[0] == 0:
-            return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0}
+            return {"corrections": n, "rejected": rejected, "kept": 0, "dropped": 0, "off_support": 0}
         raw = raw_record(corrections)
         make_room([self.corrections, self.buffers.interventions], raw.batch_size[0], limit=self.config.max_capacity, what="raw corrections")
         self.corrections.extend(raw.clone())  # extend writes an "index" entry into what it is given
         self._fit_gate()
-        dropped_before = self.inversion.num_dropped
+        dropped_before, off_before = self.inversion.num_dropped, self.inversion.num_off_support
         kept = self.buffers.extend_interventions(raw)
-        return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before}
+        return {"corrections": n, "rejected": rejected, "kept": kept, "dropped": self.inversion.num_dropped - dropped_before, "off_support": self.inversion.num_off_support - off_before}
 
     def screen_bounds(self) -> ActionBounds | None:
         """What a correction's actions must lie in: the env's bounds (:attr:`bounds`), within ``config.action_bound`` when set."""

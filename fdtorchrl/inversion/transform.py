@@ -39,6 +39,11 @@ def validate_chunks(obs: torch.Tensor, chunks: torch.Tensor, noise_shape: tuple[
             raise ValueError(f"{name}s contain NaN or inf at rows {rows[:10]} (of {bad.numel()}); expected finite values")
 
 
+#: ``||w||^2 / d`` above which a target is outside N(0, I)'s typical set: for ``d`` of 16 (the default chunk)
+#: the squared norm per entry of a draw concentrates at 1 with a spread of ``sqrt(2 / d)`` = 0.35, so 3 lies ~6 spreads out
+TYPICAL_SQ_NORM = 3.0
+
+
 class ActionInversion(Transform):
     """Invert expert chunks ``a*`` at observations ``s`` into noise targets ``w*``.
 
@@ -53,7 +58,10 @@ class ActionInversion(Transform):
     ``newton_typical``; written as ``"inv_atypical"``) is not judged by its reconstruction
     error: that error is the base's distance from the chunk under the typicality bound,
     not a failed solve. Chunks the
-    filter refuses are counted in :attr:`num_dropped`, the others in :attr:`num_kept`;
+    filter refuses are counted in :attr:`num_dropped`, the others in :attr:`num_kept`, and the kept ones
+    whose target lies outside N(0, I)'s typical set (``||w*||^2 / d >`` :data:`TYPICAL_SQ_NORM`) in
+    :attr:`num_off_support`: the base makes those chunks only from noise it never saw in training, and
+    steering toward them leaves its support;
     chunks whose solver missed its tolerance are counted in :attr:`num_unconverged`
     (and refused only if their reconstruction is too poor). ``encode(obs)`` runs once per chunk;
     with ``features=True`` the base's features of it are written too (``"base_features"``, what the
@@ -144,6 +152,7 @@ class ActionInversion(Transform):
         self.num_kept = 0
         self.num_dropped = 0
         self.num_unconverged = 0
+        self.num_off_support = 0
 
     @torch.no_grad()
     def invert(self, td: TensorDictBase) -> TensorDictBase:
@@ -189,6 +198,7 @@ class ActionInversion(Transform):
         self.num_unconverged += int((~td.get(keys.INV_CONVERGED)).sum())
         self.num_kept += int(keep.sum())
         self.num_dropped += int((~keep).sum())
+        self.num_off_support += int((keep & (td.get(keys.NOISE_SQ_NORM) > TYPICAL_SQ_NORM)).sum())
         if not keep.all():
             noncontracting = int(((td.get(keys.INV_CONTRACTION) >= 1) & ~keep).sum())
             log.info("inversion refused %d of %d chunks (%d with a non-contracting step, dt*L >= 1)", int((~keep).sum()), keep.numel(), noncontracting)
