@@ -102,6 +102,9 @@ def test_kept_targets_outside_the_typical_set_are_counted_and_the_summary_warns(
     loud = format_summary(metrics | {"totals": {"kept": 8, "dropped": 0, "off_support": 5}})
     assert "typical set" in quiet and "note" not in quiet  # the row, and no warning while most targets are typical
     assert "5 of 8 corrections invert to noise outside" in loud and "--algo.project_noise_sq_norm 3" in loud
+    projected = ActionInversion(policy, max_recon_error=None, num_iters=20, project_noise_sq_norm=TYPICAL_SQ_NORM)
+    out = projected(TensorDict({keys.OBS: obs, keys.EXPERT_CHUNK: policy.sample(obs, noise)}, [8]))
+    assert torch.allclose(out[keys.NOISE_SQ_NORM][:3], torch.full((3,), TYPICAL_SQ_NORM)) and projected.num_off_support == 0  # on the bound is typical
 
 
 @pytest.mark.parametrize(

@@ -198,7 +198,7 @@ class ActionInversion(Transform):
         self.num_unconverged += int((~td.get(keys.INV_CONVERGED)).sum())
         self.num_kept += int(keep.sum())
         self.num_dropped += int((~keep).sum())
-        self.num_off_support += int((keep & (td.get(keys.NOISE_SQ_NORM) > TYPICAL_SQ_NORM)).sum())
+        self.num_off_support += int((keep & (td.get(keys.NOISE_SQ_NORM) > TYPICAL_SQ_NORM * (1 + 1e-5))).sum())  # a target projected onto the bound is on it
         if not keep.all():
             noncontracting = int(((td.get(keys.INV_CONTRACTION) >= 1) & ~keep).sum())
             log.info("inversion refused %d of %d chunks (%d with a non-contracting step, dt*L >= 1)", int((~keep).sum()), keep.numel(), noncontracting)
