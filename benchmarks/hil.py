@@ -108,6 +108,11 @@ def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
     write("hil", payload, threads=cell_threads(runs))
 
 
+def signed(x: float) -> str:
+    """``x`` to two decimals with its sign, a mean that rounds to zero as +0.00."""
+    return f"{round(x, 2) + 0.0:+.2f}"
+
+
 def table(d: dict) -> str:
     """``hil.md`` from its json (``harness.render``)."""
     cells, a, base = d["cells"], d["args"], d["base"]
@@ -136,13 +141,23 @@ def table(d: dict) -> str:
         if mine:
             gains = [c["gain"] for c in mine]
             sd = statistics.stdev(gains) if len(gains) > 1 else 0.0
-            lines.append(f"| {alg} | {len(mine)} | {statistics.mean(c['base_sr'] for c in mine):.2f} | {statistics.mean(c['adapted_sr'] for c in mine):.2f} | **{statistics.mean(gains):+.2f}** | {sd:.2f} |")
+            lines.append(f"| {alg} | {len(mine)} | {statistics.mean(c['base_sr'] for c in mine):.2f} | {statistics.mean(c['adapted_sr'] for c in mine):.2f} | **{signed(statistics.mean(gains))}** | {sd:.2f} |")
     fd = [c for c in cells if c["algorithm"] == "flowdagger"]
     if fd:
         gain, base_sr = statistics.mean(c["gain"] for c in fd), statistics.mean(c["base_sr"] for c in fd)
         met = gain >= BAR and 0.15 <= base_sr <= 0.85
         lines += ["", f"Bar: FlowDAgger's mean gain ≥ +{BAR:.2f} with the base in room (0.15-0.85): gain {gain:+.2f}, base {base_sr:.2f}: **{'met' if met else 'not met'}**"
                   + (f" ({len(fd)} of {len(a['seeds'])} seeds)." if len(fd) < len(a["seeds"]) else ".")]
+    counted = [c for c in fd if "off_support" in c]
+    variants = {v: [c["gain"] for c in cells if c["algorithm"] == f"flowdagger_{v}"] for v in VARIANTS}
+    if counted and all(variants.values()):
+        kept, off = sum(c["kept"] for c in counted), sum(c["off_support"] for c in counted)
+        lines += ["", f"Why: {off} of the {kept} corrections FlowDAgger kept invert to noise outside N(0, I)'s typical set (||w*||²/d > 3). The scripted "
+                  "expert's grasp command is ±1 at every step and its lift often saturates: at those states this base, trained on noisy demos, makes such "
+                  "chunks only from noise it never saw, and the noise policy learns to deploy that noise. Keeping the targets typical limits the harm "
+                  f"and gains nothing: projected onto ||w*||²/d = 3 (`flowdagger_project3`) {signed(statistics.mean(variants['project3']))}; dropped above it "
+                  f"(`flowdagger_drop3`: every correction is dropped, and the noise policy trains on its autonomous chunks alone) {signed(statistics.mean(variants['drop3']))}. "
+                  "SFT, which changes the base's weights, gains. Both variants were chosen on adaptation seeds 5 and 6, which are not in this table."]
     if d.get("flowdagger_gap_0.5"):
         lines += ["", "FlowDAgger with the main job's gate (L2 gap 0.5), same base and episodes, run first: the gate fired in the adaptation episodes counted "
                   "below and the operator drove most of their steps (takeovers of 16 steps; an expert episode is 11-20 steps), leaving FlowDAgger few "
