@@ -590,7 +590,7 @@ def plot_success(evals: list[dict], base_sr: float, path: Path, *, title: str) -
 _TOTAL_ROWS = (
     ("interventions (episodes / steps)", ("intervened_episodes", "intervened_steps")),
     ("inverted chunks kept / dropped", ("kept", "dropped")),
-    ("kept targets off N(0, I)'s typical set", ("off_support",)),
+    ("kept off N(0, I)'s typical set", ("off_support",)),
     ("autonomous chunks stored", ("autonomous",)),
     ("chunks stored for regression", ("corrections",)),
     ("optimiser steps", ("updates",)),
