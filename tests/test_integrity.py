@@ -234,7 +234,7 @@ def test_float64_corrections_are_converted_and_a_value_float32_cannot_hold_is_dr
     as64 = corrections_batch(dtype=torch.float64)
     as64[keys.OBS][0, 0] = 1e300  # finite in float64, inf in float32
     out = adapter.observe_corrections(as64)
-    assert out == {"corrections": 4, "rejected": 1, "kept": 3, "dropped": 0}
+    assert out == {"corrections": 4, "rejected": 1, "kept": 3, "dropped": 0, "off_support": 0}
     stored = adapter.corrections[:]
     assert stored[keys.OBS].dtype == torch.float32 and torch.isfinite(stored[keys.OBS]).all()
     assert torch.equal(stored[keys.EXPERT_CHUNK], as32[keys.EXPERT_CHUNK][1:])
