@@ -5,10 +5,12 @@ FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with Le
     python benchmarks/lerobot_bench.py images         # ~2 min: the same on the observation dict (two cameras, a task per sample)
     python benchmarks/lerobot_bench.py e2e            # per task: train the base (6-7 min beside two other processes on the 2 cores, 34 min at load 5-11), then 3 seeds x (FlowDAgger, DSRL)
     python benchmarks/lerobot_bench.py e2e --tasks hammer-v3 --seeds 0
+    python benchmarks/lerobot_bench.py pixels         # per task: a base on a 48x48 camera plus proprioception (~15 min), then 3 seeds x FlowDAgger
 
 Runs in the ``[lerobot]`` environment (Python 3.12). Every cell is resumable: a trained base is a
 LeRobot checkpoint directory under ``--runs`` (reloaded with ``from_pretrained``), a session's
-``metrics.json`` is read back, a killed session continues from its checkpoint. Writes
+``metrics.json`` is read back, a killed session continues from its checkpoint (the pixel part's
+bases and sessions under ``--runs``/pixels). Writes
 benchmarks/results/lerobot.{md,json} from every finished cell (coverage stated in the .md);
 ``report`` only rewrites them. (Not named lerobot.py: a script of that name would shadow the
 lerobot package on sys.path.)
@@ -33,6 +35,13 @@ BASE = dict(
     noise_scheduler_type="DDIM", num_inference_steps=10, pretrained_backbone_weights=None, optimizer_lr=1e-3, scheduler_warmup_steps=100,
 )
 DEMOS, DEMO_NOISE, TRAIN_STEPS, BATCH = 100, 0.3, 2000, 128
+#: the pixel base: the same head on one rendered camera plus proprioception (no object state); LeRobot's ResNet-18
+#: (no pretrained weights, group norm) on small images, sized to train in minutes on one CPU thread
+PIX_CAMERA, PIX_SIZE = "corner", 48
+PIX_BASE = dict(BASE, crop_shape=(44, 44), use_group_norm=True, spatial_softmax_num_keypoints=16)
+PIX_STEPS, PIX_BATCH, PIX_DEMO_BATCH = 1500, 32, 20  # demos are collected PIX_DEMO_BATCH envs (renderers) at a time
+#: per-task training steps where the default left the base's own SR out of room (0.15-0.85 on the 25 evaluation episodes)
+PIX_TASK_STEPS: dict[str, int] = {"hammer-v3": 2500}  # 1500 steps: SR 0.12
 LANG_TOKENS = 48  # the VLAs' tokenizer_max_length: a prefix of realistic length (48 tokens + 4 image patches vs 8 suffix tokens)
 
 
@@ -185,29 +194,39 @@ def train_base(task: str, path: Path, *, seed: int = 0) -> dict:
     pre, post = make_diffusion_pre_post_processors(cfg, dataset_stats=stats)
     norm = pre({"observation.state": state, "observation.environment_state": env_state, "action": chunks})
     s_n, e_n, a_n = norm["observation.state"][:, None], norm["observation.environment_state"][:, None], norm["action"]
+    losses = _fit(policy, cfg, {"observation.state": s_n, "observation.environment_state": e_n, "action": a_n}, steps=TRAIN_STEPS, batch=BATCH, seed=seed)
+    return _save_base(policy, (pre, post), path, {"task": task, "demo_chunks": int(obs.shape[0]), "train_steps": TRAIN_STEPS, "final_loss": statistics.mean(losses[-100:]),
+                                                  "train_s": time.perf_counter() - t0, "clip_sample": cfg.clip_sample})
+
+
+def _fit(policy, cfg, data: dict, *, steps: int, batch: int, seed: int) -> list[float]:
+    """LeRobot's own loss, optimiser and LR schedule on normalised ``data`` (observations ``[N, n_obs_steps, ...]``, ``action`` ``[N, horizon, A]``)."""
     opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
-    sched = cfg.get_scheduler_preset().build(opt, num_training_steps=TRAIN_STEPS)
+    sched = cfg.get_scheduler_preset().build(opt, num_training_steps=steps)
     gen = torch.Generator().manual_seed(seed)
+    n = data["action"].shape[0]
     policy.train()
     losses = []
-    for _ in range(TRAIN_STEPS):
-        idx = torch.randint(0, obs.shape[0], (BATCH,), generator=gen)
-        batch = {"observation.state": s_n[idx], "observation.environment_state": e_n[idx], "action": a_n[idx],
-                 "action_is_pad": torch.zeros(BATCH, BASE["horizon"], dtype=torch.bool)}
-        loss, _ = policy.forward(batch)
+    for _ in range(steps):
+        idx = torch.randint(0, n, (batch,), generator=gen)
+        loss, _ = policy.forward({**{k: v[idx] for k, v in data.items()}, "action_is_pad": torch.zeros(batch, cfg.horizon, dtype=torch.bool)})
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         losses.append(loss.item())
     policy.eval()
+    return losses
+
+
+def _save_base(policy, processors, path: Path, info: dict) -> dict:
+    """``save_pretrained`` of the policy and its processors, then its training record (written last: it marks the base finished)."""
     path.mkdir(parents=True, exist_ok=True)
     policy.save_pretrained(path)
-    pre.save_pretrained(path)
-    post.save_pretrained(path)
-    info = {"task": task, "demo_chunks": int(obs.shape[0]), "train_steps": TRAIN_STEPS, "final_loss": statistics.mean(losses[-100:]),
-            "train_s": time.perf_counter() - t0, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6, "clip_sample": cfg.clip_sample}
-    info_file.write_text(json.dumps(info, indent=2))
+    for proc in processors:
+        proc.save_pretrained(path)
+    info = {**info, "params_M": sum(p.numel() for p in policy.parameters()) / 1e6}
+    (path / "fdtorchrl_train.json").write_text(json.dumps(info, indent=2))
     return info
 
 
@@ -247,7 +266,8 @@ def clip_effect(task: str, path: Path) -> dict:
     return res
 
 
-def session_cell(task: str, algo: str, seed: int, base_path: Path, runs: Path, *, episodes: int) -> dict:
+def session_cell(task: str, algo: str, seed: int, base_path: Path, runs: Path, *, episodes: int, env_base: dict | None = None) -> dict:
+    """One session on the LeRobot base at ``base_path`` (``env_base``: the ``ExperimentConfig.base`` settings that give the env its cameras)."""
     from fdtorchrl.experiment import ExperimentConfig
     from fdtorchrl.policies.lerobot import from_pretrained
     from fdtorchrl.session import CHECKPOINT, Session
@@ -263,7 +283,8 @@ def session_cell(task: str, algo: str, seed: int, base_path: Path, runs: Path, *
 
         shutil.rmtree(run_dir, ignore_errors=True)
         cfg = ExperimentConfig(task=task, algorithm=algo, algo=ALGOS[algo], seed=seed, episodes=episodes, eval_every=episodes, eval_episodes=25,
-                               execute_steps=4, progress=False, run_dir=str(run_dir))
+                               execute_steps=4, progress=False, run_dir=str(run_dir),
+                               **({"base": env_base, "eval_in_background": False} if env_base else {}))  # pixels: one busy process
         session = Session.create(cfg, base=base)
     m = session.run()
     print(f"{task} {algo} seed {seed}: base {m['base_sr']:.2f} -> {m['adapted_sr']:.2f} ({m['gain']:+.2f}) in {m['wall_time_s']:.0f} s", flush=True)
@@ -285,6 +306,93 @@ def e2e_part(out: dict, tasks: list[str], seeds: list[int], runs: Path, episodes
                 save(load_cells(runs), episodes)
 
 
+# --- end to end on pixels: the DiffusionPolicy on a rendered camera plus proprioception ----------------
+def pixel_env_base() -> dict:
+    """``ExperimentConfig.base`` settings that make the session's env render the pixel base's camera (the base itself is given)."""
+    return {"cameras": PIX_CAMERA, "image_size": PIX_SIZE}
+
+
+def train_pixel_base(task: str, path: Path, *, seed: int = 0) -> dict:
+    """Scripted noisy demos of ``task`` on the camera env, rendered at decision points (every ``n_action_steps``), the
+    teacher reading the privileged state -> a LeRobot DiffusionPolicy on ``observation.images.<camera>`` and
+    ``observation.state`` (no object state), trained with its own loss; saved with ``save_pretrained``."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
+
+    from fdtorchrl import keys
+    from fdtorchrl.pretrain import PretrainConfig, task_demo_chunks
+
+    info_file = path / "fdtorchrl_train.json"
+    if info_file.is_file():
+        return json.loads(info_file.read_text())
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    parts = []
+    for k in range(DEMOS // PIX_DEMO_BATCH):  # a batch of envs (and their renderers) at a time, each batch its own seed
+        demo_cfg = PretrainConfig(task=task, num_demos=PIX_DEMO_BATCH, action_noise=DEMO_NOISE, horizon=PIX_BASE["horizon"], cameras=PIX_CAMERA,
+                                  image_size=PIX_SIZE, demo_stride=PIX_BASE["n_action_steps"], seed=1000 * seed + k)
+        parts.append(task_demo_chunks(demo_cfg, task, PIX_DEMO_BATCH))
+    data = torch.cat(parts)
+    demo_s = time.perf_counter() - t0
+    state, images, chunks = data.get((keys.OBS, keys.STATE)), data.get((keys.OBS, keys.IMAGES, PIX_CAMERA)), data.get(keys.EXPERT_CHUNK)
+    image_key = f"observation.images.{PIX_CAMERA}"
+    cfg = DiffusionConfig(
+        input_features={"observation.state": PolicyFeature(FeatureType.STATE, (state.shape[-1],)), image_key: PolicyFeature(FeatureType.VISUAL, tuple(images.shape[1:]))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (chunks.shape[-1],))}, device="cpu", **PIX_BASE,
+    )
+    pixels = images.float() / 255  # LeRobot's image convention: float [0, 1], CHW
+    stats = {"observation.state": _stats(state), image_key: {"mean": pixels.mean((0, 2, 3))[:, None, None], "std": pixels.std((0, 2, 3))[:, None, None]},
+             "action": {"min": -torch.ones(chunks.shape[-1]), "max": torch.ones(chunks.shape[-1])}}
+    policy = DiffusionPolicy(cfg)
+    pre, post = make_diffusion_pre_post_processors(cfg, dataset_stats=stats)
+    norm = pre({"observation.state": state, image_key: pixels, "action": chunks})
+    del pixels
+    train = {"observation.state": norm["observation.state"][:, None], image_key: norm[image_key][:, None], "action": norm["action"]}
+    t1 = time.perf_counter()
+    steps = PIX_TASK_STEPS.get(task, PIX_STEPS)
+    losses = _fit(policy, cfg, train, steps=steps, batch=PIX_BATCH, seed=seed)
+    return _save_base(policy, (pre, post), path, {"task": task, "demo_chunks": int(chunks.shape[0]), "train_steps": steps, "batch": PIX_BATCH,
+                                                  "final_loss": statistics.mean(losses[-100:]), "demo_s": demo_s, "fit_s": time.perf_counter() - t1,
+                                                  "train_s": time.perf_counter() - t0, "clip_sample": cfg.clip_sample})
+
+
+def pixel_base_sr(task: str, path: Path) -> dict:
+    """The pixel base's SR over the 25 fixed evaluation episodes (the sessions' seed), through the adapter (no clipping)."""
+    from fdtorchrl.envs import TaskEnv
+    from fdtorchrl.evaluation import Evaluation
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.lerobot import from_pretrained
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    done = path / "fdtorchrl_sr.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    base = from_pretrained(path, clip_sample="off").freeze()
+    t0 = time.perf_counter()
+    ev = Evaluation(TaskEnv(task, cameras=(PIX_CAMERA,), image_size=PIX_SIZE), base, episodes=25, seed=10_000, execute_steps=4, max_steps=300)
+    sr = ev.run(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(10_000)))).success_rate
+    ev.close()
+    res = {"adapter_no_clip": sr, "eval_s": time.perf_counter() - t0}
+    done.write_text(json.dumps(res, indent=2))
+    return res
+
+
+def pixels_part(tasks: list[str], seeds: list[int], runs: Path, episodes: int) -> None:
+    """Both bases first (trained once, cached), then FlowDAgger seed by seed across the tasks, so a partial table spans both."""
+    root = runs / "pixels"
+    for task in tasks:
+        info = train_pixel_base(task, root / f"base-{task}")
+        print(f"{task}: pixel base trained ({info['demo_chunks']} chunks, loss {info['final_loss']:.3f}, {info['train_s']:.0f} s)", flush=True)
+        print(f"{task}: pixel base SR {pixel_base_sr(task, root / f'base-{task}')}", flush=True)
+        save(load_cells(runs), episodes)
+    for seed in seeds:
+        for task in tasks:
+            session_cell(task, "flowdagger", seed, root / f"base-{task}", root, episodes=episodes, env_base=pixel_env_base())
+            save(load_cells(runs), episodes)
+
+
 def save(out: dict, episodes: int) -> None:
     """Merge with the committed json (cells of the other parts, and fields other scripts write, are kept) and rewrite both files."""
     committed = json.loads((RESULTS / "lerobot.json").read_text()) if (RESULTS / "lerobot.json").is_file() else {}
@@ -292,8 +400,14 @@ def save(out: dict, episodes: int) -> None:
         out[part] = out[part] or committed.get(part, {})
     if not out["cells"]:
         out["cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end", [])}
-    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere (e.g. end_to_end_pixels) are kept
-    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": list(out["cells"].values()), "bases": out["bases"], "episodes": episodes})
+    if not out["pixel_cells"]:
+        out["pixel_cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end_pixels", [])}
+    out["pixel_bases"] = out["pixel_bases"] or committed.get("pixel_bases", {})
+    out["pixel_base_tries"] = out["pixel_base_tries"] or committed.get("pixel_base_tries", [])
+    payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere are kept
+    payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": list(out["cells"].values()), "bases": out["bases"], "episodes": episodes,
+                    "end_to_end_pixels": list(out["pixel_cells"].values()), "pixel_bases": out["pixel_bases"],
+                    "pixel_base_tries": out["pixel_base_tries"]})
     harness.write("lerobot", payload)
 
 
@@ -352,12 +466,47 @@ def table(d: dict) -> str:
                   f"The bar (FlowDAgger gain >= +0.20, mean over 2 tasks x 3 seeds): {verdict}. "
                   f"A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time, a base {min(trains) / 60:.0f}-{max(trains) / 60:.0f} min to train, two cells or bases at a time on the 2 cores beside other benchmarks "
                   "(not a speed claim); `python benchmarks/lerobot_bench.py e2e` continues where a run stopped."]
+    lines += pixel_table(d)
     lines += ["", "Cost of a SmolVLA or π0 trained from scratch here (not run): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "
               "took 0.91 s on one thread of the 2 cores at load 5-11 (2026-12-16), the same order as the diffusion policy's at that load (~1 s with demo collection), "
               "so a tiny SmolVLA would cost about what a diffusion base above costs per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
               "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
               "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
     return "\n".join(lines)
+
+
+def pixel_table(d: dict) -> list[str]:
+    """The pixel section: its bases, its cells, coverage and the bar (FlowDAgger's mean gain >= +0.20 over >= 6 cells)."""
+    cells, bases = d.get("end_to_end_pixels", []), d.get("pixel_bases", {})
+    if not cells and not bases:
+        return []
+    b = PIX_BASE
+    lines = ["", f"End to end on pixels (`python benchmarks/lerobot_bench.py pixels`): the same LeRobot `DiffusionPolicy` head on camera `{PIX_CAMERA}` at {PIX_SIZE}x{PIX_SIZE} "
+             f"(random crop {b['crop_shape'][0]}x{b['crop_shape'][1]} in training, centre crop at inference) plus proprioception (`observation.state`: hand position, gripper), "
+             f"no object state; LeRobot's ResNet-18 without pretrained weights, group norm, {b['spatial_softmax_num_keypoints']} spatial-softmax keypoints; "
+             f"trained on {DEMOS} scripted demos (σ = {DEMO_NOISE}, executed actions as labels, the teacher reading the privileged state) rendered at decision points only "
+             f"(every {b['n_action_steps']} steps), the steps listed at batch {PIX_BATCH}, one thread. Then {d['episodes']} adaptation episodes of FlowDAgger "
+             "(defaults; the noise policy reads the base's own features, `base_features`) through the normal `Session`, the env rendering at decision points, "
+             "25 fixed evaluation episodes before and after.", "",
+             "| task | demo chunks | params (M) | train steps | train s (demos + fit) | final loss | SR, adapter (no clipping) |", "|---|---|---|---|---|---|---|"]
+    for task, r in [*bases.items(), *((f"{r['task']} (tried, set aside on its SR)", r) for r in d.get("pixel_base_tries", []))]:
+        lines.append(f"| {task} | {r['demo_chunks']} | {r['params_M']:.1f} | {r['train_steps']} | {r['train_s']:.0f} ({r['demo_s']:.0f} + {r['fit_s']:.0f}) | {r['final_loss']:.3f} | "
+                     f"{r['sr']['adapter_no_clip']:.2f} |")
+    expected = len(TASKS) * len(SEEDS)
+    fd = [c for c in cells if c["algorithm"] == "flowdagger"]
+    if cells:
+        lines += ["", "| task | seed | algorithm | base SR | adapted SR | gain | wall s |", "|---|---|---|---|---|---|---|"]
+        for c in cells:
+            lines.append(f"| {c['task']} | {c['seed']} | {c['algorithm']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['wall_time_s']:.0f} |")
+    mean_fd = statistics.mean(c["gain"] for c in fd) if fd else float("nan")
+    if len(fd) >= expected:
+        verdict = f"**{'met' if mean_fd >= 0.20 else 'NOT met'}**: FlowDAgger's mean gain {mean_fd:+.2f} over {len(fd)} cells (bar: >= +0.20 over >= {expected})"
+    else:
+        verdict = f"not judged: {len(fd)} of {expected} FlowDAgger cells" + (f", their mean gain so far {mean_fd:+.2f} (bar: >= +0.20)" if fd else "")
+    walls = [c["wall_time_s"] for c in cells]
+    lines += ["", f"{harness.coverage(len(fd), expected, 'FlowDAgger cells')} ({len(TASKS)} tasks x {len(SEEDS)} seeds). The bar: {verdict}."
+              + (f" A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time on one thread beside other benchmarks on the 2 cores (not a speed claim)." if walls else "")]
+    return lines
 
 
 def tiny_cameras():
@@ -374,7 +523,7 @@ def tiny_image():
 
 def load_cells(runs: Path) -> dict:
     """Every finished cell under ``runs``: adapter rows, trained bases, sessions (the tables are rebuilt from them)."""
-    out = {"adapters": {}, "adapters_images": {}, "cells": {}, "bases": {}}
+    out = {"adapters": {}, "adapters_images": {}, "cells": {}, "bases": {}, "pixel_cells": {}, "pixel_bases": {}, "pixel_base_tries": []}
     for f in sorted((runs / "adapters").glob("*.json")):
         out["adapters"][f.stem] = json.loads(f.read_text())
     for f in sorted((runs / "adapters_images").glob("*.json")):
@@ -383,19 +532,27 @@ def load_cells(runs: Path) -> dict:
         base = runs / f"base-{task}"
         if (base / "fdtorchrl_train.json").is_file() and (base / "fdtorchrl_clip.json").is_file():
             out["bases"][task] = {**json.loads((base / "fdtorchrl_train.json").read_text()), "sr": json.loads((base / "fdtorchrl_clip.json").read_text())}
-    for f in sorted(runs.glob("*-e*-s*/metrics.json")):
-        m = json.loads(f.read_text())
-        s = m["settings"]
-        out["cells"][f"{s['task']}|{s['algorithm']}|{s['seed']}"] = {
-            "task": s["task"], "seed": s["seed"], "algorithm": s["algorithm"], "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"],
-            "gain": m["gain"], "wall_time_s": m["wall_time_s"], "updates": m["totals"].get("updates"),
-        }
+    for part, where in (("cells", runs), ("pixel_cells", runs / "pixels")):
+        for f in sorted(where.glob("*-e*-s*/metrics.json")):
+            m = json.loads(f.read_text())
+            s = m["settings"]
+            out[part][f"{s['task']}|{s['algorithm']}|{s['seed']}"] = {
+                "task": s["task"], "seed": s["seed"], "algorithm": s["algorithm"], "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"],
+                "gain": m["gain"], "wall_time_s": m["wall_time_s"], "updates": m["totals"].get("updates"),
+            }
+    for base in sorted((runs / "pixels").glob("*base-*")):  # base-<task>: the one the cells use; tried-base-<task>-<steps>: a setting set aside on its SR
+        if (base / "fdtorchrl_train.json").is_file() and (base / "fdtorchrl_sr.json").is_file():
+            row = {**json.loads((base / "fdtorchrl_train.json").read_text()), "sr": json.loads((base / "fdtorchrl_sr.json").read_text())}
+            if base.name.startswith("base-"):
+                out["pixel_bases"][row["task"]] = row
+            else:
+                out["pixel_base_tries"].append(row)
     return out
 
 
 def main() -> None:
     p = harness.parser(__doc__, "lerobot")
-    p.add_argument("part", choices=["adapters", "images", "e2e", "report"])
+    p.add_argument("part", choices=["adapters", "images", "e2e", "pixels", "report"])
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--seeds", type=int, nargs="+", default=SEEDS)
     p.add_argument("--episodes", type=int, default=50)
@@ -408,6 +565,8 @@ def main() -> None:
         images_part(out, runs)
     elif args.part == "e2e":
         e2e_part(out, args.tasks, args.seeds, runs, args.episodes)
+    elif args.part == "pixels":
+        pixels_part(args.tasks, args.seeds, runs, args.episodes)
     save(load_cells(runs), args.episodes)
 
 
