@@ -488,10 +488,10 @@ def pixel_table(d: dict) -> list[str]:
              f"(every {b['n_action_steps']} steps), the steps listed at batch {PIX_BATCH}, one thread. Then {d['episodes']} adaptation episodes of FlowDAgger "
              "(defaults; the noise policy reads the base's own features, `base_features`) through the normal `Session`, the env rendering at decision points, "
              "25 fixed evaluation episodes before and after.", "",
-             "| task | demo chunks | params (M) | train steps | train s (demos + fit) | final loss | SR, adapter (no clipping) |", "|---|---|---|---|---|---|---|"]
+             "| task | demo chunks | params (M) | train steps | train s (demos + fit) | final loss | SR, adapter (no clipping) | room (0.15-0.85) |", "|---|---|---|---|---|---|---|---|"]
     for task, r in [*bases.items(), *((f"{r['task']} (tried, set aside on its SR)", r) for r in d.get("pixel_base_tries", []))]:
         lines.append(f"| {task} | {r['demo_chunks']} | {r['params_M']:.1f} | {r['train_steps']} | {r['train_s']:.0f} ({r['demo_s']:.0f} + {r['fit_s']:.0f}) | {r['final_loss']:.3f} | "
-                     f"{r['sr']['adapter_no_clip']:.2f} |")
+                     f"{r['sr']['adapter_no_clip']:.2f} | {'yes' if 0.15 <= r['sr']['adapter_no_clip'] <= 0.85 else 'no'} |")
     expected = len(TASKS) * len(SEEDS)
     fd = [c for c in cells if c["algorithm"] == "flowdagger"]
     if cells:
