@@ -538,7 +538,7 @@ def load_cells(runs: Path) -> dict:
             s = m["settings"]
             out[part][f"{s['task']}|{s['algorithm']}|{s['seed']}"] = {
                 "task": s["task"], "seed": s["seed"], "algorithm": s["algorithm"], "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"],
-                "gain": m["gain"], "wall_time_s": m["wall_time_s"], "updates": m["totals"].get("updates"),
+                "gain": m["gain"], "wall_time_s": m["wall_time_s"], **({"updates": m["totals"].get("updates")} if part == "cells" else {}),
             }
     for base in sorted((runs / "pixels").glob("*base-*")):  # base-<task>: the one the cells use; tried-base-<task>-<steps>: a setting set aside on its SR
         if (base / "fdtorchrl_train.json").is_file() and (base / "fdtorchrl_sr.json").is_file():
