@@ -505,7 +505,8 @@ def pixel_table(d: dict) -> list[str]:
         verdict = f"not judged: {len(fd)} of {expected} FlowDAgger cells" + (f", their mean gain so far {mean_fd:+.2f} (bar: >= +0.20)" if fd else "")
     walls = [c["wall_time_s"] for c in cells]
     lines += ["", f"{harness.coverage(len(fd), expected, 'FlowDAgger cells')} ({len(TASKS)} tasks x {len(SEEDS)} seeds). The bar: {verdict}."
-              + (f" A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time on one thread beside other benchmarks on the 2 cores (not a speed claim)." if walls else "")]
+              + (f" A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time on one thread beside other benchmarks on the 2 cores (not a speed claim)." if walls else "")
+              + (f" {d['end_to_end_pixels_library']}" if d.get("end_to_end_pixels_library") else "")]
     return lines
 
 
