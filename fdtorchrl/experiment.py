@@ -24,6 +24,7 @@ from fdtorchrl.algorithms.flowdagger import steer_gate_for
 from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.data.corrections import load_corrections
 from fdtorchrl.envs import TaskEnv, task_names
+from fdtorchrl.inversion.common import TYPICAL_SQ_NORM
 from fdtorchrl.io import RunDirError, dataclass_problem, read_json
 from fdtorchrl.limits import BATCH, COUNT, SEED, STEPS, check_lengths, check_ranges, closest, cut
 from fdtorchrl.operators.base import Gate, Operator
@@ -628,8 +629,8 @@ def off_support_note(totals: dict[str, Any]) -> list[tuple[str, str]]:
     return [
         (
             "note",
-            f"{off} of {kept} corrections invert to noise outside N(0, I)'s typical set (||w*||^2/d > 3): the base makes those "
+            f"{off} of {kept} corrections invert to noise outside N(0, I)'s typical set (||w*||^2/d > {TYPICAL_SQ_NORM:g}): the base makes those "
             "actions at those states only from noise it never saw, and steering toward them leaves its support. An operator who acts "
-            "like the base's demonstrations helps; --algo.project_noise_sq_norm 3 keeps the targets typical; sft changes the base itself.",
+            f"like the base's demonstrations helps; --algo.project_noise_sq_norm {TYPICAL_SQ_NORM:g} keeps the targets typical; sft changes the base itself.",
         )
     ]

@@ -87,7 +87,7 @@ def test_transform_writes_targets_and_drops_bad_reconstructions():
 
 def test_kept_targets_outside_the_typical_set_are_counted_and_the_summary_warns():
     from fdtorchrl.experiment import format_summary
-    from fdtorchrl.inversion.transform import TYPICAL_SQ_NORM
+    from fdtorchrl.inversion.common import TYPICAL_SQ_NORM
 
     policy = LinearFieldPolicy(rate=-1.0)
     t = ActionInversion(policy, max_recon_error=1e-4, num_iters=20)

@@ -8,6 +8,10 @@ import torch
 
 from fdtorchrl.policies.base import GenerativePolicy, NonInvertibleSamplerError
 
+#: ``||w||^2 / d`` above which a target is outside N(0, I)'s typical set: for ``d`` of 16 (the default chunk)
+#: the squared norm per entry of a draw concentrates at 1 with a spread of ``sqrt(2 / d)`` = 0.35, so 3 lies ~6 spreads out
+TYPICAL_SQ_NORM = 3.0
+
 
 @dataclass
 class InversionResult:

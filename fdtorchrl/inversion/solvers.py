@@ -31,7 +31,7 @@ from __future__ import annotations
 import functools
 from collections.abc import Callable
 
-from fdtorchrl.inversion.common import InversionResult, check_invertible
+from fdtorchrl.inversion.common import TYPICAL_SQ_NORM, InversionResult, check_invertible
 from fdtorchrl.inversion.joint import joint_inversion
 from fdtorchrl.inversion.newton import newton
 from fdtorchrl.inversion.per_step import anderson, euler_reverse, fixed_point
@@ -46,7 +46,7 @@ INVERTERS.register("euler_reverse", euler_reverse)
 INVERTERS.register("fixed_point", fixed_point)
 INVERTERS.register("anderson", anderson)
 INVERTERS.register("newton", newton)
-INVERTERS.register("newton_typical", functools.partial(newton, max_noise_sq_norm=3.0))  # 3.0: FlowDAgger's default drop threshold, so every typical target is kept
+INVERTERS.register("newton_typical", functools.partial(newton, max_noise_sq_norm=TYPICAL_SQ_NORM))  # the typical set's bound: every target it gives is typical
 INVERTERS.register("trajectory_fixed_point", trajectory_fixed_point)
 INVERTERS.register("optimize", optimize)
 INVERTERS.register("map", functools.partial(optimize, init="fixed_point", prior_weight=1e-3, num_iters=50, lr=2e-2))

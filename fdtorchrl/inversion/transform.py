@@ -11,6 +11,7 @@ from torchrl.data import Binary, Composite, Unbounded
 from torchrl.envs.transforms import Transform
 
 from fdtorchrl import keys
+from fdtorchrl.inversion.common import TYPICAL_SQ_NORM
 from fdtorchrl.inversion.solvers import get_inverter
 from fdtorchrl.observations import finite_rows, flatten_batch, is_dict
 from fdtorchrl.policies.base import GenerativePolicy
@@ -37,11 +38,6 @@ def validate_chunks(obs: torch.Tensor, chunks: torch.Tensor, noise_shape: tuple[
         if bad.any():
             rows = bad.nonzero().flatten().tolist()
             raise ValueError(f"{name}s contain NaN or inf at rows {rows[:10]} (of {bad.numel()}); expected finite values")
-
-
-#: ``||w||^2 / d`` above which a target is outside N(0, I)'s typical set: for ``d`` of 16 (the default chunk)
-#: the squared norm per entry of a draw concentrates at 1 with a spread of ``sqrt(2 / d)`` = 0.35, so 3 lies ~6 spreads out
-TYPICAL_SQ_NORM = 3.0
 
 
 class ActionInversion(Transform):
