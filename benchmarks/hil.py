@@ -27,6 +27,8 @@ from _common import HIL_TASK, RESULTS, cell_threads, finished_run, quiet, run_ce
 ALGORITHMS = ("flowdagger", "dsrl", "sft")
 #: FlowDAgger with its inverted targets kept typical (``--variants``): projected onto ``||w*||^2 / d`` = 3, or dropped above it
 VARIANTS = {"project3": {"project_noise_sq_norm": 3.0, "max_recon_error": None}, "drop3": {"max_noise_sq_norm": 3.0}}
+#: the fields of ``hil.json``'s ``cells`` (``cells_detail`` holds each cell's session time, inversion counts and origin too)
+CELL_FIELDS = ("algorithm", "seed", "base_sr", "adapted_sr", "gain", "operator_steps")
 BAR = 0.25  # FlowDAgger's mean gain over the seeds, with the base in room (SR 0.15-0.85)
 
 
@@ -86,11 +88,12 @@ def cell_row(m: dict, **ids) -> dict:
 def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
     """``hil.{json,md}`` from the finished cells, with FlowDAgger's cells at the main job's gap and with the policy-side operator where they ran."""
     base_cfg = task_base(HIL_TASK)
-    committed = json.loads((RESULTS / "hil.json").read_text()).get("cells", []) if (RESULTS / "hil.json").is_file() else []
+    committed = json.loads((RESULTS / "hil.json").read_text()) if (RESULTS / "hil.json").is_file() else {}
     ran = {(c["algorithm"], c["seed"]) for c in cells}
-    kept = [{**c, "origin": c.get("origin", f"kept from {json.loads((RESULTS / 'hil.json').read_text())['machine']['date']}")} for c in committed if (c["algorithm"], c["seed"]) not in ran]
+    stamp = f"kept from {committed['machine']['date']}" if committed else ""
+    kept = [{**c, "origin": c.get("origin", stamp)} for c in committed.get("cells_detail", committed.get("cells", [])) if (c["algorithm"], c["seed"]) not in ran]
     cells = sorted(cells + kept, key=lambda c: (c["seed"], c["algorithm"]))
-    payload = {"cells": cells, "task": HIL_TASK, "operator": args.operator, "base": vars(base_cfg) | {"family": base_cfg.family},
+    payload = {"cells": [{k: c[k] for k in CELL_FIELDS} for c in cells], "cells_detail": cells, "task": HIL_TASK, "operator": args.operator, "base": vars(base_cfg) | {"family": base_cfg.family},
                "args": {k: v for k, v in vars(args).items() if k != "runs"}, "total": total}  # where the runs lie is this machine's business
     if args.disagreement_threshold != 0.5:  # FlowDAgger at the main job's gap, where it ran: the setting this one replaced
         other = argparse.Namespace(**{**vars(args), "disagreement_threshold": 0.5})
@@ -115,7 +118,7 @@ def signed(x: float) -> str:
 
 def table(d: dict) -> str:
     """``hil.md`` from its json (``harness.render``)."""
-    cells, a, base = d["cells"], d["args"], d["base"]
+    cells, a, base = d.get("cells_detail", d["cells"]), d["args"], d["base"]
     total = d.get("total", len(a["algorithms"]) * len(a["seeds"]))
     lines = [
         f"Coverage: {len(cells)} of {total} cells (algorithms {', '.join(dict.fromkeys(c['algorithm'] for c in cells))}; seeds {', '.join(map(str, a['seeds']))}).",
