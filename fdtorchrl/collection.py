@@ -4,7 +4,7 @@
 :data:`BACKENDS`; every algorithm's rollouts and every evaluation go through it.
 
 - ``"direct"``: one env in this process. For training it polls one step at a time and
-  yields each episode as soon as it ends (``trajs_per_batch=1``), so the next episode
+  :func:`episodes` yields each episode as soon as it ends, so the next episode
   starts only after the caller's update: each episode is collected with the policy
   trained after the previous one, and a resumed session replays exactly.
 - ``"process"``: ``workers`` processes (TorchRL's multi-process collector).
@@ -33,6 +33,7 @@ from torch import nn
 from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
+from fdtorchrl import keys
 from fdtorchrl.randomness import generators
 
 BACKENDS = ("direct", "process", "ray")
@@ -194,13 +195,34 @@ def sync_weights(collector: Collector, policy: nn.Module, model_id: str | None) 
 
 
 def episodes(collector: Collector) -> Iterator[TensorDictBase]:
-    """Complete episodes ``[1, T]`` from a collector built with ``trajs_per_batch``, padding removed."""
+    """Complete episodes ``[1, T]``: from a collector built with ``trajs_per_batch``, padding removed, or from
+    one that yields steps (``trajs_per_batch=None``: the in-process backend), their steps joined at each episode's end."""
+    if collector.trajs_per_batch is None:
+        yield from _episodes_from_steps(collector)
+        return
     for batch in collector:
         batch = batch.reshape(-1, batch.shape[-1])  # the Ray collector keeps the env's batch dimension
         mask = batch.get(("collector", "mask"), None)
         for i in range(batch.batch_size[0]):
             ep = batch[i : i + 1]
             yield ep if mask is None else ep[:, mask[i]]
+
+
+def _episodes_from_steps(collector: Collector) -> Iterator[TensorDictBase]:
+    """What TorchRL's ``trajs_per_batch=1`` yields, for a collector of one env: a step at a time, kept until its
+    episode's ``("next", "done")``. TorchRL's own assembly sorts and re-indexes every polled batch by its trajectory
+    ids: 1.4 ms a step when a poll is one step (12% of a main-job session's wall time, measured); here a step is kept as it comes."""
+    steps: list[TensorDictBase] = []
+    for batch in collector:
+        batch = batch.reshape(1, -1)  # one env: [1, frames]
+        done = batch.get((keys.NEXT, keys.DONE)).reshape(-1)
+        start = 0
+        for end in (done.nonzero().flatten() + 1).tolist():
+            steps.append(batch[:, start:end])
+            yield steps[0] if len(steps) == 1 else TensorDict.cat(steps, dim=1)
+            steps, start = [], end
+        if start < batch.shape[1]:
+            steps.append(batch[:, start:])
 
 
 def model_path(root: nn.Module, module: nn.Module, part: str | None) -> str | None:

@@ -381,6 +381,9 @@ class Session:
             self.behaviour,
             backend=cfg.backend,
             frames_per_batch=frames,
+            # in this process, episodes() joins the env's steps at each episode's end (TorchRL's assembly re-sorts
+            # every one-step poll); workers assemble their episodes in their own processes
+            trajs_per_batch=None if cfg.backend == "direct" else 1,
             sync_model_id=self.sync_model_id,
             ray_address=cfg.ray_address,
             worker_seed=cfg.seed,

@@ -1,4 +1,5 @@
 """A user's own base, env and operator through ``Session.create(...).run()``, on TorchRL's collectors."""
+
 import dataclasses
 import os
 from pathlib import Path
@@ -21,9 +22,17 @@ from user_env import GoalOperator, PointEnv
 
 def point_config(tmp_path, **overrides) -> ExperimentConfig:
     settings = dict(
-        task="point", episodes=3, eval_every=3, eval_episodes=3, max_episode_steps=30, disagreement_threshold=0.3, takeover_steps=8,
+        task="point",
+        episodes=3,
+        eval_every=3,
+        eval_episodes=3,
+        max_episode_steps=30,
+        disagreement_threshold=0.3,
+        takeover_steps=8,
         algo={"updates_per_episode": 3, "batch_size": 8, "hidden": 16, "successful_only": False, "max_noise_sq_norm": None, "max_recon_error": 1.0},
-        run_dir=str(tmp_path / "run"), progress=False, logger="",
+        run_dir=str(tmp_path / "run"),
+        progress=False,
+        logger="",
     )
     return ExperimentConfig(**{**settings, **overrides})
 
@@ -46,7 +55,9 @@ def test_a_session_gives_the_callers_torch_thread_count_back_when_it_closes(tmp_
     before = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
-        session = Session.create(point_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1, torch_threads=1), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv, operator=GoalOperator())
+        session = Session.create(
+            point_config(tmp_path, episodes=1, eval_every=1, eval_episodes=1, torch_threads=1), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv, operator=GoalOperator()
+        )
         assert torch.get_num_threads() == 1  # the session's own setting while it runs
         session.close()
         assert torch.get_num_threads() == 2
@@ -140,8 +151,7 @@ def test_dsrl_is_evaluated_untrained_as_its_own_starting_point(tmp_path):
     assert metrics["gain_over_start"] == pytest.approx(metrics["adapted_sr"] - metrics["start_sr"])
     assert metrics["adapted_sr"] == metrics["start_sr"]  # no update: the adapted actor is the untrained one, evaluated alike
     assert "untrained actor SR / gain over it" in format_summary(metrics)
-    flow = Session.create(point_config(tmp_path, run_dir=str(tmp_path / "fd")), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv,
-                          operator=GoalOperator()).run()
+    flow = Session.create(point_config(tmp_path, run_dir=str(tmp_path / "fd")), base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv, operator=GoalOperator()).run()
     assert "start_sr" not in flow  # FlowDAgger deploys N(0, I) until its first update: it starts from the base
 
 
@@ -150,3 +160,37 @@ def test_dsrl_runs_on_an_env_that_reports_only_done(tmp_path):
     cfg = point_config(tmp_path, algorithm="dsrl", algo={"hidden": 16, "learning_starts": 4}, updates_per_episode=2, batch_size=4, episodes=2, eval_every=2, eval_episodes=1)
     metrics = Session.create(cfg, base=LinearFieldPolicy(rate=-1.0, action_dim=2), env_fn=PointEnv).run()
     assert metrics["totals"]["autonomous"] > 0 and metrics["totals"]["updates"] > 0
+
+
+@pytest.mark.parametrize("frames_per_batch", [1, 7])
+def test_episodes_joined_from_steps_are_torchrls_own_episodes(frames_per_batch):
+    """The in-process session reads steps and joins them at each episode's end: the same episodes, key for key, as TorchRL's ``trajs_per_batch=1``."""
+    from tensordict import assert_close
+
+    from fdtorchrl.collection import episodes
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.operators.gating import RandomStepGate
+    from fdtorchrl.operators.intervention import InterventionPolicy
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    def first_episodes(trajs_per_batch, n=3):
+        base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
+        env = DeploymentEnv(lambda: PointEnv(horizon=40), base, seed=0)
+        noise = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0))
+        # the operator takes over at a random step and drives to the goal: episodes end on success, at different lengths
+        gate = RandomStepGate(low=0, high=8, generator=torch.Generator().manual_seed(1))
+        policy = InterventionPolicy(ChunkExecutor(SteeredPolicy(base, noise), execute_steps=3), GoalOperator(), gate, takeover_steps=None)
+        collector = make_collector(env, policy, frames_per_batch=frames_per_batch, trajs_per_batch=trajs_per_batch)
+        try:
+            return [ep for _, ep in zip(range(n), episodes(collector))]
+        finally:
+            collector.shutdown()
+
+    joined, torchrl = first_episodes(None), first_episodes(1)
+    assert [ep.batch_size for ep in joined] == [ep.batch_size for ep in torchrl]
+    assert len({ep.shape[1] for ep in joined}) > 1  # episodes of different lengths: some end on success
+    for a, b in zip(joined, torchrl, strict=True):
+        b = b.exclude(("collector", "mask"))
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        assert_close(a, b)
+        assert bool(a.get(("next", "done"))[0, -1]) and not a.get(("next", "done"))[0, :-1].any()
