@@ -69,3 +69,17 @@ def test_demonstrations_come_through_the_collector_and_equal_a_plain_rollout():
     assert set(got.keys(True, True)) == set(want.keys(True, True))
     for key in want.keys(True, True):
         assert torch.equal(got[key], want[key]), key
+
+
+def test_flow_matching_velocity_gives_the_same_numbers_for_one_time_and_for_a_time_per_row():
+    # the sampler asks for the same few times at every step: their features are kept per value, and must be exactly
+    # what a time per row gives (the training loss's path), for any dtype
+    torch.manual_seed(0)
+    policy = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=5, action_dim=3, horizon=4))
+    for dtype in (torch.float32, torch.float64, torch.float32):  # back to float32: the cache keeps each dtype apart
+        policy = policy.to(dtype)
+        x, cond = torch.randn(6, 4, 3, dtype=dtype), policy.encode(torch.randn(6, 5, dtype=dtype))
+        for t in (0.0, 0.3, torch.tensor(0.7, dtype=torch.float64), torch.tensor(0.7, dtype=dtype)):
+            per_row = policy.velocity(x, torch.full((6,), float(t), dtype=dtype), cond)
+            once = policy.velocity(x, t, cond)
+            assert once.dtype == dtype and torch.equal(once, per_row)

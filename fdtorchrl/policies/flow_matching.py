@@ -94,9 +94,23 @@ class FlowMatchingPolicy(GenerativePolicy):
 
     def velocity(self, x: torch.Tensor, t: torch.Tensor | float, cond: torch.Tensor) -> torch.Tensor:
         batch = x.shape[:-2]
-        t = torch.as_tensor(t, dtype=x.dtype, device=x.device).expand(batch)
-        h = torch.cat([x.flatten(-2), time_embedding(t, self.config.time_features, self._freqs), cond], dim=-1)
+        h = torch.cat([x.flatten(-2), self._time_features(t, x).expand(*batch, -1), cond], dim=-1)
         return self.net(h).view(*batch, *self.noise_shape)
+
+    def _time_features(self, t: torch.Tensor | float, x: torch.Tensor) -> torch.Tensor:
+        """:func:`time_embedding` of ``t``: ``[*B, F]`` for per-row times, ``[F]`` for one time, kept per value (the
+        sampler's grid: its ten values are asked for at every step of every decision; the same numbers, bit for bit)."""
+        if isinstance(t, torch.Tensor) and t.ndim > 0:
+            return time_embedding(t.to(dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
+        cache = self.__dict__.setdefault("_time_cache", {})  # here, not in __init__: a subclass may build its own networks
+        key = (float(t), x.dtype, x.device)
+        features = cache.get(key)
+        if features is None:
+            if len(cache) >= 1024:  # times drawn at random (a user's own sampler) do not pile up
+                cache.clear()
+            features = time_embedding(torch.tensor([key[0]], dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)[0]
+            cache[key] = features
+        return features
 
     def flow_matching_loss(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Conditional flow-matching loss on chunks ``actions`` ``[N, H, A]`` at ``obs`` ``[N, obs_dim]``.

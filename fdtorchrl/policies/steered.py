@@ -37,6 +37,8 @@ class SteeredPolicy(TensorDictModuleBase):
         self.noise_source = noise_source
         self.in_keys = [keys.OBS]
         self.out_keys = [keys.NOISE, keys.ACTION_CHUNK]
+        self._spec_of: tuple | None = None  # (base, its observation spec)
+        self._reads_of: tuple | None = None  # (noise source, whether it reads the base's features)
 
     def generators(self) -> list[torch.Generator]:
         """The noise source's generators, then the base's (:mod:`fdtorchrl.randomness`)."""
@@ -58,14 +60,21 @@ class SteeredPolicy(TensorDictModuleBase):
         return td
 
     def _spec(self):
-        """The base's observation spec, or ``None`` for a base that declares none."""
-        try:
-            return self.base.observation_spec
-        except NotImplementedError:
-            return None
+        """The base's observation spec, or ``None`` for a base that declares none (read once per base: a vector
+        base builds its spec on every read, a third of a millisecond a decision)."""
+        if self._spec_of is None or self._spec_of[0] is not self.base:
+            try:
+                spec = self.base.observation_spec
+            except NotImplementedError:
+                spec = None
+            self._spec_of = (self.base, spec)
+        return self._spec_of[1]
 
     def _reads_features(self) -> bool:
-        return any(keys.BASE_FEATURES in getattr(m, "in_keys", ()) for m in self.noise_source.modules())
+        """Whether a module of the noise source lists ``"base_features"`` (found once per noise source)."""
+        if self._reads_of is None or self._reads_of[0] is not self.noise_source:
+            self._reads_of = (self.noise_source, any(keys.BASE_FEATURES in getattr(m, "in_keys", ()) for m in self.noise_source.modules()))
+        return self._reads_of[1]
 
 
 class ChunkExecutor(TensorDictModuleBase):
