@@ -102,7 +102,9 @@ class FlowMatchingPolicy(GenerativePolicy):
         sampler's grid: its ten values are asked for at every step of every decision; the same numbers, bit for bit)."""
         if isinstance(t, torch.Tensor) and t.ndim > 0:
             return time_embedding(t.to(dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
-        cache = self.__dict__.setdefault("_time_cache", {})  # here, not in __init__: a subclass may build its own networks
+        cache: dict | None = getattr(self, "_time_cache", None)  # made here, not in __init__: a subclass may build its own networks
+        if cache is None:
+            cache = self._time_cache = {}
         key = (float(t), x.dtype, x.device)
         features = cache.get(key)
         if features is None:
