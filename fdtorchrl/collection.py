@@ -34,9 +34,11 @@ from torchrl.collectors import Collector
 from torchrl.envs.utils import ExplorationType
 
 from fdtorchrl import keys
-from fdtorchrl.randomness import generators
+from fdtorchrl.randomness import generators, reseed
 
 BACKENDS = ("direct", "process", "ray")
+
+__all__ = ["BACKENDS", "WorkerPolicy", "check_backend", "episodes", "generators_kept", "make_collector", "model_path", "reseed", "sync_weights"]
 
 
 def check_backend(backend: str, workers: int) -> None:
@@ -68,14 +70,6 @@ def generators_kept(obj: Any) -> Iterator[list[torch.Tensor]]:
     finally:
         for g, state in zip(gens, states):
             g.set_state(state)
-
-
-def reseed(obj: Any, seed: int) -> int:
-    """Reseed the generators ``obj`` declares (the ``i``-th from ``seed + 7919 * i``); returns how many."""
-    found = generators(obj)
-    for i, g in enumerate(found):
-        g.manual_seed(seed + 7919 * i)
-    return len(found)
 
 
 class WorkerPolicy:

@@ -48,6 +48,15 @@ def generators(*components: Any) -> list[torch.Generator]:
     return list(found.values())
 
 
+def reseed(obj: Any, seed: int) -> int:
+    """Reseed the generators ``obj`` declares (a component, or a list of them: all theirs, in order; the ``i``-th
+    from ``seed + 7919 * i``); returns how many."""
+    found = generators(*obj) if isinstance(obj, list) else generators(obj)
+    for i, g in enumerate(found):
+        g.manual_seed(seed + 7919 * i)
+    return len(found)
+
+
 def _declared(component: Any) -> list[torch.Generator]:
     if isinstance(component, torch.Generator):  # a generator declares itself
         return [component]

@@ -374,7 +374,18 @@ class Session:
         workers = cfg.workers if cfg.backend != "direct" else 1
         env_reported = self.behaviour if isinstance(self.behaviour, EnvInterventionPolicy) else None  # the env is the operator: its report is checked and mapped
         extra = env_reported.operator.env_transforms if env_reported is not None else None  # new ones in each env (each worker's)
-        fns = [DeploymentEnv(self.env_fn, self.base, num_envs=1, seed=cfg.seed + 1000 * i, episode_rng_state=self._env_rng if i == 0 else None, transforms=extra) for i in range(workers)]
+        fns = [
+            DeploymentEnv(
+                self.env_fn,
+                self.base,
+                num_envs=1,
+                seed=cfg.seed + 1000 * i,
+                episode_rng_state=self._env_rng if i == 0 else None,
+                transforms=extra,
+                transforms_seed=None if i == 0 else cfg.seed + 1000 * i,  # worker 0 continues the caller's draws, as make_collector's policies do
+            )
+            for i in range(workers)
+        ]
         frames = cfg.frames_per_batch or (1 if cfg.backend == "direct" else 32 * workers)
         return make_collector(
             fns[0] if cfg.backend == "direct" else fns,

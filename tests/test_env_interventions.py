@@ -416,3 +416,30 @@ def test_on_metaworld_env_scripted_runs_the_scripted_operators_session(tmp_path)
     a, b = session_corrections(tmp_path / "scripted"), session_corrections(tmp_path / "env_scripted")
     for k in (keys.OBS, keys.EXPERT_CHUNK, keys.PROPOSED_ACTION, keys.EPISODE, keys.STEP):
         assert torch.equal(a[k], b[k]), k
+
+
+@pytest.mark.slow
+def test_a_scripted_person_inside_the_env_draws_apart_in_each_process_worker(monkeypatch):
+    """The env-side gate is built from a copy in each worker: worker 0 continues the caller's draws, worker 1 its own seed's."""
+    import os
+    from functools import partial
+    from pathlib import Path
+
+    here = Path(__file__).parent
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join([str(here), str(here.parent), os.environ.get("PYTHONPATH", "")]))  # the workers import these modules
+    gate = RandomStepGate(low=0, high=35, generator=torch.Generator().manual_seed(3))
+    op = EnvOperator.scripted(GoalOperator(), gate, takeover_steps=2)
+    executor = ChunkExecutor(SteeredPolicy(BASE, StandardNormalNoise(BASE.noise_shape, generator=torch.Generator().manual_seed(5))), execute_steps=H)
+    fns = [
+        DeploymentEnv(partial(PointEnv, horizon=40, still=True), BASE, seed=1000 * i, transforms=op.env_transforms, transforms_seed=None if i == 0 else 1000 * i)
+        for i in range(2)
+    ]
+    collector = make_collector(fns, EnvInterventionPolicy(executor, op), backend="process", frames_per_batch=8, worker_seed=0, postproc=op.report())
+    try:
+        stream = episodes(collector)
+        takeovers = [intervened_steps(next(stream))[0] for _ in range(4)]  # each episode's takeover step: the gate's draw
+    finally:
+        collector.shutdown()
+    caller = torch.randint(0, 35, (1,), generator=torch.Generator().manual_seed(3)).item()
+    assert caller in takeovers  # worker 0: the caller's own first draw
+    assert len(set(takeovers)) == len(takeovers)  # the workers do not replay each other's takeovers

@@ -27,6 +27,7 @@ from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.limits import cut
 from fdtorchrl.observations import check_observation, describe
 from fdtorchrl.policies.base import GenerativePolicy
+from fdtorchrl.randomness import reseed
 
 EnvFn = Callable[[], EnvBase]
 
@@ -189,6 +190,10 @@ class DeploymentEnv:
             checkpointed session would have run next.
         transforms: returns further transforms to append, new ones for each env built (``None``: none);
             e.g. :meth:`~fdtorchrl.operators.env_reported.EnvOperator.env_transforms`.
+        transforms_seed: reseed the generators those transforms declare (:func:`~fdtorchrl.randomness.reseed`;
+            ``None``: they keep their states). A scripted person inside the env (its gate's draws) is built from a
+            copy in each collector worker: the session gives worker ``i > 0`` its own seed, as it does the policy's
+            generators, so workers do not replay each other's takeovers.
     """
 
     def __init__(
@@ -200,11 +205,12 @@ class DeploymentEnv:
         seed: int | None = None,
         episode_rng_state: list | None = None,
         transforms: Callable[[], Sequence[Transform]] | None = None,
+        transforms_seed: int | None = None,
     ):
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
         self.env_fn, self.num_envs, self.seed, self.episode_rng_state = env_fn, num_envs, seed, episode_rng_state
-        self.transforms = transforms
+        self.transforms, self.transforms_seed = transforms, transforms_seed
         self.action_shape, self.noise_shape = tuple(base.action_shape), tuple(base.noise_shape)
 
     def __call__(self) -> TransformedEnv:
@@ -214,6 +220,8 @@ class DeploymentEnv:
             raise ValueError(f"the env factory built an env of batch size {list(env.batch_size)}, expected [{self.num_envs}]: env_fn must return one unbatched env")
         transforms = [] if _has(env.full_observation_spec, keys.STEP_COUNT) else [StepCounter()]
         extra = list(self.transforms()) if self.transforms is not None else []
+        if self.transforms_seed is not None:
+            reseed(extra, self.transforms_seed)
         env = env.append_transform(Compose(*transforms, deployment_primer(self.action_shape, self.noise_shape), *extra))  # in place if the factory built a TransformedEnv
         if self.seed is not None:
             env.set_seed(self.seed)
