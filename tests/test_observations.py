@@ -226,6 +226,34 @@ def test_screening_dict_corrections_drops_the_nan_row_and_takes_an_episode_witho
     assert dropped == 0 and kept.batch_size == (0,)
 
 
+def test_the_own_conv_encoder_normalises_the_state_stored_before_its_first_update():
+    """The proprioception beside own_conv's cameras comes in the robot's units: fit once, from both buffers' rows."""
+    from fdtorchrl.algorithms import build
+    from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig
+
+    base = camera_base()
+    adapter = build("flowdagger", base, obs_dim=None, config=FlowDAggerConfig(encoder="own_conv", updates_per_episode=2, batch_size=8, hidden=16))
+    g = torch.Generator().manual_seed(0)
+
+    def rows(shift):
+        state = shift + 0.05 * torch.randn(40, 2, generator=g)  # hand positions: offsets of 0.5 and 2, spreads of 0.05
+        images = TensorDict({"top": torch.randint(0, 256, (40, 3, 8, 8), dtype=torch.uint8, generator=g)}, [40])
+        obs = TensorDict({keys.STATE: state, keys.IMAGES: images}, [40])
+        return TensorDict({keys.OBS: obs, keys.NOISE_TARGET: torch.randn(40, *base.noise_shape, generator=g)}, [40])
+
+    first = rows(torch.tensor([0.5, 2.0]))
+    adapter.buffers.extend_autonomous(first)
+    norm = adapter.noise_policy.module.obs_norm
+    assert torch.equal(norm.mean, torch.zeros_like(norm.mean))  # nothing fitted before an update
+    assert adapter.update()["updates"] == 2
+    state = first.get((keys.OBS, keys.STATE))
+    assert torch.allclose(norm.mean, state.mean(0)) and torch.allclose(norm.std, state.std(0))
+    fitted = norm.state_dict()
+    adapter.buffers.extend_autonomous(rows(torch.full((2,), 5.0)))
+    adapter.update()
+    assert all(torch.equal(v, norm.state_dict()[k]) for k, v in fitted.items())  # fit once: later rows do not move it
+
+
 def test_the_base_features_encoder_normalises_the_features_stored_before_its_first_update():
     from fdtorchrl.algorithms import build
     from fdtorchrl.algorithms.flowdagger import FlowDAggerConfig

@@ -318,8 +318,8 @@ class FlowDAgger(Adapter):
             return {"updates": 0}
         if self.config.head == "pca" and not self._fit_basis():
             return {"updates": 0}
-        if self.encoder == "base_features" and self.num_updates == 0:
-            self._fit_feature_norm()
+        if self.encoder != "state_mlp" and self.num_updates == 0:
+            self._fit_input_norm()
         rounds = []
         self.noise_policy.train()
         for batch in self.buffers.batches(self.config.updates_per_episode * episodes):  # one read per block of batches: nothing is stored in between
@@ -335,15 +335,20 @@ class FlowDAgger(Adapter):
         self.steering.use_policy.fill_(True)  # deterministic pi_w(s) from the first update on
         return {"updates": len(rounds), **mean_terms(rounds)}
 
-    def _fit_feature_norm(self) -> None:
-        """Set the noise policy's normaliser from the base features stored before its first update.
+    def _fit_input_norm(self) -> None:
+        """Set the noise policy's normaliser from what it reads, as stored before its first update.
 
-        A vector observation is normalised with the base's own statistics (``state_mlp``); the base's
-        features have none, and their scale is the base's business (a pixel base's conditioning has
-        per-entry spreads of about 0.1-0.5 around offsets of the same size). Fit once, on every stored
-        row of both buffers, with a floor of a tenth of the median spread; the statistics are part of the noise policy's state, so a resumed run keeps them.
+        A vector observation is normalised with the base's own statistics (``state_mlp``). The base's
+        features (``base_features``) have none, and their scale is the base's business (a pixel base's
+        conditioning has per-entry spreads of about 0.1-0.5 around offsets of the same size); nor has the
+        proprioception beside ``own_conv``'s cameras (``"state"``, in the robot's units). Fit once, on every
+        stored row of both buffers, with a floor of a tenth of the median spread; the statistics are part of
+        the noise policy's state, so a resumed run keeps them.
         """
-        parts = [buffer[: len(buffer)].get(keys.BASE_FEATURES) for buffer in (self.buffers.interventions, self.buffers.autonomous) if len(buffer)]
+        if self.encoder == "own_conv" and not self.noise_policy.module.has_state:  # pyright: ignore[reportAttributeAccessIssue, reportFunctionMemberAccess]  (a ConvNoisePolicyNet)
+            return
+        key = keys.BASE_FEATURES if self.encoder == "base_features" else (keys.OBS, keys.STATE)
+        parts = [buffer[: len(buffer)].get(key) for buffer in (self.buffers.interventions, self.buffers.autonomous) if len(buffer)]
         if parts:
             norm = self.noise_policy.module.obs_norm  # pyright: ignore[reportAttributeAccessIssue, reportFunctionMemberAccess]  (a NoisePolicyNet: TensorDictModule.module is typed as any callable)
             norm.fit(torch.cat(parts))
