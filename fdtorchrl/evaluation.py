@@ -31,6 +31,7 @@ from fdtorchrl.collection import make_collector
 from fdtorchrl.data.chunks import episode_segments
 from fdtorchrl.envs.common import seed_episodes
 from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn
+from fdtorchrl.operators.env_reported import FLAG_KEY
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor
 from fdtorchrl.workers import WorkerDied
@@ -39,13 +40,15 @@ from fdtorchrl.workers import WorkerDied
 @dataclass
 class EvalResult:
     """Attributes: success_rate, successes and returns (one per episode, in seed order; returns: the
-    summed rewards, empty for an env without one), env_steps, seconds."""
+    summed rewards, empty for an env without one), intervened (one per episode: the env reported a person
+    in control at some step; empty for an env that reports none), env_steps, seconds."""
 
     success_rate: float
     successes: list[bool] = field(default_factory=list)
     returns: list[float] = field(default_factory=list)
     env_steps: int = 0
     seconds: float = 0.0
+    intervened: list[bool] = field(default_factory=list)
 
     @property
     def steps_per_second(self) -> float:
@@ -76,6 +79,9 @@ class Evaluation:
         execute_steps: actions played per chunk.
         max_steps: episode horizon.
         backend, workers, ray_address: where the envs run (see :mod:`fdtorchrl.collection`).
+        intervention_key: the step flag an env whose person can take over reports (gym-hil's
+            ``"is_intervention"``, read under ``"next"``): the episodes it marks are counted in
+            :attr:`EvalResult.intervened`, since their success is not the policy's alone.
     """
 
     def __init__(
@@ -90,12 +96,13 @@ class Evaluation:
         backend: str = "direct",
         workers: int = 1,
         ray_address: str | None = None,
+        intervention_key: str | None = FLAG_KEY,
     ):
         if episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {episodes}")
         self.base = base
         self.episodes, self.seed, self.execute_steps, self.max_steps = episodes, seed, execute_steps, max_steps
-        self.backend, self.workers, self.ray_address = backend, workers, ray_address
+        self.backend, self.workers, self.ray_address, self.intervention_key = backend, workers, ray_address, intervention_key
         self.per_worker = math.ceil(episodes / workers)
         self.env_fns = [DeploymentEnv(env_fn, base, num_envs=self.per_worker, seed=seed + i * self.per_worker) for i in range(workers)]
         self.env = self.env_fns[0]() if backend == "direct" else None
@@ -104,7 +111,17 @@ class Evaluation:
     def run(self, chunk_policy: TensorDictModuleBase) -> EvalResult:
         """Evaluate ``chunk_policy`` (writes ``"action_chunk"`` and ``"noise"``, e.g. a ``SteeredPolicy``)."""
         envs = self.env if self.env is not None else self.env_fns
-        return evaluate(chunk_policy, envs, seed=self.seed, execute_steps=self.execute_steps, max_steps=self.max_steps, episodes=self.episodes, backend=self.backend, ray_address=self.ray_address)
+        return evaluate(
+            chunk_policy,
+            envs,
+            seed=self.seed,
+            execute_steps=self.execute_steps,
+            max_steps=self.max_steps,
+            episodes=self.episodes,
+            backend=self.backend,
+            ray_address=self.ray_address,
+            intervention_key=self.intervention_key,
+        )
 
     # the interface :class:`BackgroundEvaluation` shares: here each evaluation runs at submit
     def submit(self, chunk_policy: TensorDictModuleBase, tag: Any) -> None:
@@ -136,6 +153,7 @@ def evaluate(
     episodes: int | None = None,
     backend: str = "direct",
     ray_address: str | None = None,
+    intervention_key: str | None = None,
 ) -> EvalResult:
     """Each copy's first episode of a batched env, up to ``max_steps`` steps.
 
@@ -144,6 +162,7 @@ def evaluate(
     backends, one env factory per worker, each seeded itself (see :class:`Evaluation`), run for
     ``max_steps`` steps of every copy by a collector. ``episodes`` keeps the first that many copies.
     ``env_steps`` counts the steps of the episodes that count in-process, every step with workers.
+    ``intervention_key``: see :class:`Evaluation`.
     """
     executor = ChunkExecutor(chunk_policy, execute_steps=execute_steps)
     start = time.perf_counter()
@@ -153,7 +172,7 @@ def evaluate(
         if not seed_episodes(env, seed):  # the same initial states at every evaluation (built-in tasks: without a reset's simulation)
             env.set_seed(seed)
         rollout = _first_episodes(executor, env, max_steps, episodes or env.batch_size.numel())
-        return _result(rollout, rollout.get(_MASK), time.perf_counter() - start)
+        return _result(rollout, rollout.get(_MASK), time.perf_counter() - start, intervention_key)
     frames = sum(fn.num_envs for fn in env) * max_steps
     collector = make_collector(
         env,
@@ -170,7 +189,7 @@ def evaluate(
     finally:
         collector.shutdown()
     rollout = rollout.reshape(-1, rollout.shape[-1])[:episodes]
-    return _result(rollout, None, time.perf_counter() - start)
+    return _result(rollout, None, time.perf_counter() - start, intervention_key)
 
 
 _MASK = ("collector", "mask")  # where TorchRL's Evaluator marks the steps of each copy's episode
@@ -203,7 +222,7 @@ def _first_episodes(executor: ChunkExecutor, env, max_steps: int, episodes: int)
     return batches[0]
 
 
-def _result(rollout, mask: torch.Tensor | None, seconds: float) -> EvalResult:
+def _result(rollout, mask: torch.Tensor | None, seconds: float, intervention_key: str | None = None) -> EvalResult:
     """Each row's first episode (where ``mask`` marks it, else as :func:`episode_segments` finds it)."""
     if mask is not None:
         mask = mask.reshape(rollout.shape)
@@ -219,7 +238,9 @@ def _result(rollout, mask: torch.Tensor | None, seconds: float) -> EvalResult:
         steps = rollout.numel()
     reward = rollout.get((keys.NEXT, "reward"), None)
     returns = [] if reward is None else [float(reward[b, start:stop].sum()) for b, start, stop in rows]
-    return EvalResult(sum(successes) / len(successes), successes, returns, steps, seconds)
+    flag = None if intervention_key is None else rollout.get((keys.NEXT, intervention_key), None)
+    intervened = [] if flag is None else [bool(flag.reshape(*rollout.shape, -1)[b, start:stop].any()) for b, start, stop in rows]
+    return EvalResult(sum(successes) / len(successes), successes, returns, steps, seconds, intervened)
 
 
 class BackgroundEvaluation:

@@ -616,9 +616,26 @@ def format_summary(m: dict[str, Any]) -> str:
         ("session time", f"{m['wall_time_s']:.0f} s"),
         ("run directory", m["run_dir"]),
     ]
-    rows += off_support_note(t)
+    rows += off_support_note(t) + eval_intervention_note(m.get("evaluations", []))
     width = max(len(r[0]) for r in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
+
+
+def eval_intervention_note(evaluations: list[dict[str, Any]]) -> list[tuple[str, str]]:
+    """A ``("note", ...)`` row when the evaluation env reported a person in control in some evaluation episode, else none."""
+    counted = [e for e in evaluations if "intervened_episodes" in e]
+    taken = sum(e["intervened_episodes"] for e in counted)
+    if not taken:
+        return []
+    episodes = sum(len(e["successes"]) for e in counted)
+    return [
+        (
+            "note",
+            f"the env reported a person in control in {taken} of {episodes} evaluation episodes (base {evaluations[0].get('intervened_episodes', 0)}, "
+            f"last {evaluations[-1].get('intervened_episodes', 0)}): those success rates are not the policy's alone; "
+            "Session.create(..., eval_env_fn=...) evaluates on an env without the person.",
+        )
+    ]
 
 
 def off_support_note(totals: dict[str, Any]) -> list[tuple[str, str]]:

@@ -74,7 +74,7 @@ from fdtorchrl.io import (
 from fdtorchrl.limits import cut
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.operators.base import Operator
-from fdtorchrl.operators.env_reported import EnvInterventionPolicy, EnvOperator
+from fdtorchrl.operators.env_reported import FLAG_KEY, EnvInterventionPolicy, EnvOperator
 from fdtorchrl.policies import load_policy, own_family
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import ChunkExecutor, SteeredPolicy
@@ -112,6 +112,7 @@ class Session:
         operator: Operator | None = None,
         lock: RunLock | None = None,
         pretrain: dict[str, Any] | None = None,
+        eval_env_fn: EnvFn | None = None,
     ):
         self.cfg, self.run_dir, self.lock = cfg, run_dir, lock
         self.pretrain = pretrain  # where the base came from and the seconds spent making it ({"origin", "s"}; None: not recorded)
@@ -130,6 +131,9 @@ class Session:
         with closing(self.env_fn()) as probe:
             obs_dim = check_env(probe, self.base)
             self.bounds = env_bounds(probe)  # the env's action bounds: every part that checks, clamps or scales an action gets them
+        self.eval_env_fn = self.env_fn if eval_env_fn is None else eval_env_fn
+        # an env whose person can take over reports it; in an evaluation, their episodes are counted apart
+        self.intervention_key = operator.flag_key if isinstance(operator, EnvOperator) else FLAG_KEY
         self.evaluation = self._evaluation()
         self.evals: list[dict[str, Any]] = []  # finished evaluations, by episode
         self.pending_evals: dict[int, dict[str, Any]] = {}  # submitted, not finished: what resume needs to run them again
@@ -171,6 +175,7 @@ class Session:
         base: GenerativePolicy | str | Path | None = None,
         env_fn: EnvFn | None = None,
         operator: Operator | None = None,
+        eval_env_fn: EnvFn | None = None,
     ) -> Session:
         """A new session; its directory must not hold another session's checkpoint, but for one that ran no
         episode (a start killed before its first, e.g. a console whose page never connected): it starts over there.
@@ -200,6 +205,9 @@ class Session:
                 also a :class:`~fdtorchrl.operators.base.Gate`, or an
                 :class:`~fdtorchrl.operators.env_reported.EnvOperator` (the env reports its interventions:
                 its specs must declare the report, checked here).
+            eval_env_fn: the env the evaluations run on (default: ``env_fn``). Where a person inside the env can
+                take over (``operator="env"``), an env without them: evaluation episodes the env reports
+                interventions in are counted (``"intervened_episodes"`` of each evaluation), and the summary says so.
         """
         if isinstance(base, (str, Path)):
             cfg, base = dataclasses.replace(cfg, base_path=str(base)), None
@@ -219,6 +227,10 @@ class Session:
             env_operator = operator if isinstance(operator, EnvOperator) else OPERATORS[cfg.operator](cfg) if operator is None and cfg.operator == "env" else None
             if env_operator is not None:
                 env_operator.check_env(probe, name=env_name)  # an env that is the operator reports its interventions
+            if eval_env_fn is not None:
+                with closing(eval_env_fn()) as probe_eval:
+                    check_env_keys(probe_eval, name="the env of eval_env_fn")
+                    check_env_step(probe_eval, name="the env of eval_env_fn")
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task.replace('/', '_')}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             leftovers = []
             if (run_dir / CHECKPOINT).exists():
@@ -243,7 +255,7 @@ class Session:
             for p in leftovers:  # of a start killed before its first episode: this session starts over in its place
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
             atomic_json_dump(dataclasses.asdict(cfg), run_dir / CONFIG)
-            return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator, lock=lock, pretrain=pretrain)
+            return cls(cfg, run_dir, base=base, env_fn=env_fn, operator=operator, lock=lock, pretrain=pretrain, eval_env_fn=eval_env_fn)
         except BaseException:
             lock.release()
             raise
@@ -258,6 +270,7 @@ class Session:
         base: GenerativePolicy | None = None,
         env_fn: EnvFn | None = None,
         operator: Operator | None = None,
+        eval_env_fn: EnvFn | None = None,
         restart: bool = False,
         device: str | None = None,
         logger: str | None = None,
@@ -268,7 +281,7 @@ class Session:
         inverter or its filters, then :meth:`reinvert`); ``device`` moves the networks elsewhere
         (a session started on a GPU continues on the CPU, or the other way round); ``progress`` and
         ``logger`` replace the stored ones (they change nothing that is stored). A session created with a user's env
-        or operator needs them again (``env_fn``, ``operator``); its base is read back from
+        or operator needs them again (``env_fn``, ``operator``, ``eval_env_fn``); its base is read back from
         ``config.json``'s ``base_path`` unless ``base`` is given.
 
         One process at a time: the run directory is locked (:class:`~fdtorchrl.io.RunLock`)
@@ -317,7 +330,7 @@ class Session:
         try:
             for p in leftovers:  # restart=True, or what a kill inside create() left before the first checkpoint
                 shutil.rmtree(p) if p.is_dir() else p.unlink()
-            return cls(cfg, run_dir, state, base=base, env_fn=env_fn, operator=operator, lock=lock)
+            return cls(cfg, run_dir, state, base=base, env_fn=env_fn, operator=operator, lock=lock, eval_env_fn=eval_env_fn)
         except BaseException:
             lock.release()
             raise
@@ -435,27 +448,27 @@ class Session:
             )
         elif cfg.eval_in_background and cfg.backend == "direct" and self.device.type == "cpu":
             try:
-                return BackgroundEvaluation(self.env_fn, self.base, **settings)  # pickles what the worker will build from
+                return BackgroundEvaluation(self.eval_env_fn, self.base, **settings)  # pickles what the worker will build from
             except Exception as err:  # a lambda env factory, a class defined in a notebook, ...
                 log.info("evaluating in this process: the env factory or the base cannot be sent to a worker (%s)", err)
-        return Evaluation(self.env_fn, self.base, **settings, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address)
+        return Evaluation(self.eval_env_fn, self.base, **settings, backend=cfg.backend, workers=cfg.workers, ray_address=cfg.ray_address)
 
     def _eval_settings(self) -> dict[str, Any]:
         """What every evaluation of this session runs: its episodes, their initial states, the chunking and the horizon."""
         cfg = self.cfg
-        return dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps)
+        return dict(episodes=cfg.eval_episodes, seed=cfg.eval_seed, execute_steps=cfg.execute_steps, max_steps=cfg.max_episode_steps, intervention_key=self.intervention_key)
 
     def _evaluate_start(self) -> dict[str, Any]:
         """The untrained actor's success on the evaluation episodes, in this process, before any update
         (its generators and torch's global one put back afterwards)."""
         actor = self.adapter.actor
-        evaluation = Evaluation(self.env_fn, self.base, **self._eval_settings())
+        evaluation = Evaluation(self.eval_env_fn, self.base, **self._eval_settings())
         try:
             with generators_kept(actor):
                 res = evaluation.run(on_device(actor, self.device))
         finally:
             evaluation.close()
-        return {"success_rate": res.success_rate, "successes": res.successes}
+        return {"success_rate": res.success_rate, "successes": res.successes, **_intervened(res)}
 
     def _base_actor(self) -> SteeredPolicy:
         """The frozen base as evaluated at episode 0: N(0, I) noise from the evaluation seed."""
@@ -510,6 +523,7 @@ class Session:
             self.pending_evals.pop(episode, None)
             self.evals.append(
                 {"episode": episode, "success_rate": res.success_rate, "successes": res.successes, "returns": res.returns, "env_steps": res.env_steps, "steps_per_second": res.steps_per_second}
+                | _intervened(res)
             )
             self.evals.sort(key=lambda e: e["episode"])
             if logger is not None:
@@ -635,6 +649,11 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run the experiment as a new :class:`Session`; returns (and writes to ``<run_dir>/metrics.json``)
     its metrics. A killed run continues with :func:`resume`."""
     return Session.create(cfg).run()
+
+
+def _intervened(res) -> dict[str, int]:
+    """``{"intervened_episodes": n}`` for an evaluation env that reports a person taking over, else nothing."""
+    return {"intervened_episodes": sum(res.intervened)} if res.intervened else {}
 
 
 def resume(run_dir: str | Path) -> dict[str, Any]:

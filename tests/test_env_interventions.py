@@ -10,7 +10,7 @@ from conftest import LinearFieldPolicy
 from docs_blocks import doc_block
 from tensordict import TensorDict
 from test_open_library import point_config
-from torchrl.envs import StepCounter, TransformedEnv
+from torchrl.envs import RenameTransform, StepCounter, TransformedEnv
 from user_env import GoalOperator, PointEnv, TeleopPointEnv, point_gym_env
 
 from fdtorchrl import keys
@@ -443,3 +443,21 @@ def test_a_scripted_person_inside_the_env_draws_apart_in_each_process_worker(mon
     caller = torch.randint(0, 35, (1,), generator=torch.Generator().manual_seed(3)).item()
     assert caller in takeovers  # worker 0: the caller's own first draw
     assert len(set(takeovers)) == len(takeovers)  # the workers do not replay each other's takeovers
+
+
+@pytest.mark.slow
+def test_evaluation_episodes_the_env_reports_a_person_in_are_counted_and_an_eval_env_fn_leaves_them_out(tmp_path):
+    """The person of ``TeleopPointEnv`` drives steps 3-12 of every episode, evaluations included when they run on its
+    env_fn: each evaluation counts those episodes, and the summary says the success rates are not the policy's alone."""
+    from fdtorchrl.experiment import format_summary
+
+    base = LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2)
+    helped = Session.create(env_config(tmp_path, run_dir=str(tmp_path / "helped")), base=base, env_fn=TeleopPointEnv).run()
+    assert [e["intervened_episodes"] for e in helped["evaluations"]] == [3, 3]  # every evaluation episode, base and last
+    assert "the env reported a person in control in 6 of 6 evaluation episodes (base 3, last 3)" in format_summary(helped)
+    alone = Session.create(env_config(tmp_path, run_dir=str(tmp_path / "alone")), base=base, env_fn=TeleopPointEnv, eval_env_fn=PointEnv).run()
+    assert alone["totals"]["intervened_episodes"] == 3  # the person still corrects every training episode
+    assert all("intervened_episodes" not in e for e in alone["evaluations"]) and "person in control" not in format_summary(alone)
+    with pytest.raises(ValueError, match="the env of eval_env_fn"):  # checked like env_fn, before anything is written
+        Session.create(env_config(tmp_path, run_dir=str(tmp_path / "bad")), base=base, env_fn=TeleopPointEnv, eval_env_fn=lambda: TransformedEnv(PointEnv(), StepCounter()).append_transform(RenameTransform([keys.OBS], ["obs"])))
+    assert not (tmp_path / "bad").exists()
