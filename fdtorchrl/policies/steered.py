@@ -127,8 +127,9 @@ class ChunkExecutor(TensorDictModuleBase):
         offset = td.get(keys.CHUNK_OFFSET, None)
         offset = torch.full((n,), self.execute_steps, dtype=torch.long) if offset is None else offset.reshape(n).long()
         fresh = offset >= self.execute_steps
-        if keys.STEP_COUNT in td.keys():
-            fresh = fresh | (td.get(keys.STEP_COUNT).reshape(n) == 0)
+        step = td.get(keys.STEP_COUNT, None)
+        if step is not None:
+            fresh = fresh | (step.reshape(n) == 0)
         # TorchRL's partial steps (``rollout(break_when_all_done=True)``): an env whose episode ended is not
         # stepped again; it samples no chunk and its state stays as it was
         active = td.get("_step", None)
@@ -136,8 +137,9 @@ class ChunkExecutor(TensorDictModuleBase):
         fresh = fresh & active
         chunk, noise = td.get(keys.ACTION_CHUNK, None), td.get(keys.NOISE, None)
         if fresh.any():
-            sub = self.chunk_policy(td.select(keys.OBS)[fresh])
-            if bool(fresh.all()):
+            every = bool(fresh.all())
+            sub = self.chunk_policy(td.select(keys.OBS) if every else td.select(keys.OBS)[fresh])
+            if every:
                 chunk, noise = sub.get(keys.ACTION_CHUNK), sub.get(keys.NOISE)
             elif chunk is None or noise is None:
                 raise RuntimeError("ChunkExecutor: some envs continue a chunk the tensordict does not carry; add deployment_primer to the env")
