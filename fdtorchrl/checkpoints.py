@@ -223,7 +223,7 @@ def _session_schema() -> Spec:
             "episode": count(),
             "wall_time_s": number(0),
             "totals": mapping(number(0)),
-            "evals": items(record({"episode": count(), "success_rate": number(0, 1)}, partial=True)),
+            "evals": items(record({"episode": count(), "success_rate": number(0, 1)}, {"intervened_episodes": count()}, partial=True)),
             "pending_evals": mapping(record({"state": mapping(tensor()), "generators": items(tensor(torch.uint8))}), key=count()),
             "base_fingerprint": of(str),
             "noise_shape": items(count(1)),
@@ -235,8 +235,9 @@ def _session_schema() -> Spec:
             "run_id": maybe(of(str)),
             "pretrain": maybe(record({"origin": of(str), "s": number(0)})),
             "not_updated": count(),
-            "start": maybe(record({"success_rate": number(0, 1), "successes": items(of(bool))})),
+            "start": maybe(record({"success_rate": number(0, 1), "successes": items(of(bool))}, {"intervened_episodes": count()})),
             "steps": of(dict),
+            "eval_env": of(bool),
         },
     )
 

@@ -191,7 +191,7 @@ def sync_weights(collector: Collector, policy: nn.Module, model_id: str | None) 
 def episodes(collector: Collector) -> Iterator[TensorDictBase]:
     """Complete episodes ``[1, T]``: from a collector built with ``trajs_per_batch``, padding removed, or from
     one that yields steps (``trajs_per_batch=None``: the in-process backend), their steps joined at each episode's end."""
-    if collector.trajs_per_batch is None:
+    if type(collector) is Collector and collector.trajs_per_batch is None:  # the Ray collector has no such setting
         yield from _episodes_from_steps(collector)
         return
     for batch in collector:
@@ -208,6 +208,9 @@ def _episodes_from_steps(collector: Collector) -> Iterator[TensorDictBase]:
     ids: 1.4 ms a step when a poll is one step (12% of a main-job session's wall time, measured); here a step is kept as it comes."""
     steps: list[TensorDictBase] = []
     for batch in collector:
+        envs = batch.batch_size[0] if batch.batch_dims > 1 else 1
+        if envs != 1:
+            raise ValueError(f"episodes() joins the steps of one env, but this collector's env runs {envs} copies: build it with trajs_per_batch=1")
         batch = batch.reshape(1, -1)  # one env: [1, frames]
         done = batch.get((keys.NEXT, keys.DONE)).reshape(-1)
         start = 0

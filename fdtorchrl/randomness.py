@@ -49,9 +49,9 @@ def generators(*components: Any) -> list[torch.Generator]:
 
 
 def reseed(obj: Any, seed: int) -> int:
-    """Reseed the generators ``obj`` declares (a component, or a list of them: all theirs, in order; the ``i``-th
+    """Reseed the generators ``obj`` declares (a component, or a list or tuple of them: all theirs, in order; the ``i``-th
     from ``seed + 7919 * i``); returns how many."""
-    found = generators(*obj) if isinstance(obj, list) else generators(obj)
+    found = generators(*obj) if isinstance(obj, (list, tuple)) else generators(obj)
     for i, g in enumerate(found):
         g.manual_seed(seed + 7919 * i)
     return len(found)

@@ -50,6 +50,7 @@ from tqdm.auto import tqdm
 
 from fdtorchrl import keys
 from fdtorchrl.algorithms.base import Adapter, build, check_base
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.checkpoints import check_session
 from fdtorchrl.collection import episodes, generators, generators_kept, make_collector, model_path, sync_weights
 from fdtorchrl.data.steps import STEPS, StepRecorder, check_steps
@@ -132,6 +133,8 @@ class Session:
             obs_dim = check_env(probe, self.base)
             self.bounds = env_bounds(probe)  # the env's action bounds: every part that checks, clamps or scales an action gets them
         self.eval_env_fn = self.env_fn if eval_env_fn is None else eval_env_fn
+        if eval_env_fn is not None:
+            check_eval_env(eval_env_fn, self.base, self.bounds)
         # an env whose person can take over reports it; in an evaluation, their episodes are counted apart
         self.intervention_key = operator.flag_key if isinstance(operator, EnvOperator) else FLAG_KEY
         self.evaluation = self._evaluation()
@@ -227,10 +230,6 @@ class Session:
             env_operator = operator if isinstance(operator, EnvOperator) else OPERATORS[cfg.operator](cfg) if operator is None and cfg.operator == "env" else None
             if env_operator is not None:
                 env_operator.check_env(probe, name=env_name)  # an env that is the operator reports its interventions
-            if eval_env_fn is not None:
-                with closing(eval_env_fn()) as probe_eval:
-                    check_env_keys(probe_eval, name="the env of eval_env_fn")
-                    check_env_step(probe_eval, name="the env of eval_env_fn")
             run_dir = Path(cfg.run_dir or f"runs/{cfg.task.replace('/', '_')}-{cfg.algorithm}-s{cfg.seed}-{time.strftime('%Y%m%d-%H%M%S')}")
             leftovers = []
             if (run_dir / CHECKPOINT).exists():
@@ -243,6 +242,8 @@ class Session:
                 refuse_links(run_dir)  # nothing is written through a link out of the run directory
             base, pretrain = make_base(cfg, base)  # pretrains (or loads from cache) when no base is given
             obs_dim = check_env(probe, base, name=env_name)
+            if eval_env_fn is not None:
+                check_eval_env(eval_env_fn, base, bounds)
             check_base(cfg.algorithm, base)  # what the algorithm calls on the base, before its first update
             _check_demos(cfg, obs_dim, base, env_name)
         cfg = dataclasses.replace(cfg, run_dir=str(run_dir))
@@ -319,13 +320,18 @@ class Session:
         state = safe_torch_load(run_dir / CHECKPOINT) if checkpointed else None
         check_session(run_dir / CHECKPOINT, state, FORMAT, cfg.episodes)  # its keys, types and counters, before anything is built from it
         if base is None:
-            base = load_policy(own_base(run_dir, cfg.base_path))
+            loaded: GenerativePolicy = load_policy(own_base(run_dir, cfg.base_path))
+            base = loaded
         if state is not None and state.get("format") != FORMAT:
             raise ValueError(f"{run_dir / CHECKPOINT} has format {state.get('format')!r}, expected {FORMAT}")
         if state is not None and cfg.persist:
             check_buffers(run_dir / "buffers", state["adapter"])  # reads only: nothing is written for a damaged run
             if "steps" in state:  # a checkpoint from before the step stream holds none
                 check_steps(run_dir / STEPS, state["steps"])
+        if state is not None and state.get("eval_env") and eval_env_fn is None:
+            raise ValueError(f"{run_dir} was created with an eval_env_fn (its evaluations run without the person in the env): pass it again, Session.open(..., eval_env_fn=...)")
+        if eval_env_fn is not None:
+            check_eval_env(eval_env_fn, base, None)
         lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
         try:
             for p in leftovers:  # restart=True, or what a kill inside create() left before the first checkpoint
@@ -395,7 +401,8 @@ class Session:
                 seed=cfg.seed + 1000 * i,
                 episode_rng_state=self._env_rng if i == 0 else None,
                 transforms=extra,
-                transforms_seed=None if i == 0 else cfg.seed + 1000 * i,  # worker 0 continues the caller's draws, as make_collector's policies do
+                # worker 0 continues the caller's draws, as make_collector's policies do; apart from the policy's own seed
+                transforms_seed=None if i == 0 else cfg.seed + 1000 * i + 500,
             )
             for i in range(workers)
         ]
@@ -548,6 +555,7 @@ class Session:
             "rng": {"torch": torch.get_rng_state(), **{k: g.get_state() for k, g in self.rngs.items()}, "train_env": self._env_rng, "operator": [g.get_state() for g in generators(self._operator())]},
             "adapter": to_cpu(self.adapter.state_dict()),
             "start": self.start_eval,
+            "eval_env": self.eval_env_fn is not self.env_fn,  # created with an eval_env_fn: a resume needs it again
             **({} if self.steps is None else {"steps": self.steps.state_dict()}),
         }
         atomic_torch_save(state, self.run_dir / CHECKPOINT)
@@ -649,6 +657,18 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     """Run the experiment as a new :class:`Session`; returns (and writes to ``<run_dir>/metrics.json``)
     its metrics. A killed run continues with :func:`resume`."""
     return Session.create(cfg).run()
+
+
+def check_eval_env(eval_env_fn: EnvFn, base: GenerativePolicy, bounds: ActionBounds | None) -> None:
+    """Raise one ``ValueError`` unless ``eval_env_fn``'s env is one ``base`` acts in (as :func:`check_env` checks
+    ``env_fn``'s, and one real reset and step) with the training env's action ``bounds`` (``None``: not compared)."""
+    name = "the env of eval_env_fn"
+    with closing(eval_env_fn()) as probe:
+        check_env(probe, base, name=name)
+        check_env_step(probe, name=name)
+        theirs = env_bounds(probe, name=name)
+    if bounds is not None and theirs != bounds:
+        raise ValueError(f"{name} has action bounds {theirs}, the training env {bounds}: the evaluations would act in another action space")
 
 
 def _intervened(res) -> dict[str, int]:

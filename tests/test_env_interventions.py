@@ -461,3 +461,64 @@ def test_evaluation_episodes_the_env_reports_a_person_in_are_counted_and_an_eval
     with pytest.raises(ValueError, match="the env of eval_env_fn"):  # checked like env_fn, before anything is written
         Session.create(env_config(tmp_path, run_dir=str(tmp_path / "bad")), base=base, env_fn=TeleopPointEnv, eval_env_fn=lambda: TransformedEnv(PointEnv(), StepCounter()).append_transform(RenameTransform([keys.OBS], ["obs"])))
     assert not (tmp_path / "bad").exists()
+
+
+def test_in_a_worker_the_env_side_person_and_the_policy_draw_from_different_seeds():
+    """Worker i > 0 reseeds the policy from ``seed + 1000 i`` (make_collector) and the env's scripted person from its
+    own seed beside it: the person's takeover draws are not the bits of the policy's noise draws."""
+    import pickle
+
+    from fdtorchrl.randomness import generators, reseed
+
+    op = EnvOperator.scripted(GoalOperator(), RandomStepGate(low=0, high=35, generator=torch.Generator().manual_seed(3)), takeover_steps=2)
+    policy = EnvInterventionPolicy(ChunkExecutor(SteeredPolicy(BASE, StandardNormalNoise(BASE.noise_shape, generator=torch.Generator().manual_seed(5))), execute_steps=H), op)
+    worker_policy, worker_op = pickle.loads(pickle.dumps(policy)), pickle.loads(pickle.dumps(op))  # worker 1's own copies
+    reseed(worker_policy, 1000)  # WorkerPolicy's seed for worker 1 of a cfg.seed 0 session
+    transforms = list(worker_op.env_transforms())
+    reseed(transforms, 1000 + 500)  # DeploymentEnv(transforms_seed=...) as the session sets it for worker 1
+    assert not torch.equal(generators(worker_policy)[0].get_state(), generators(*transforms)[0].get_state())
+
+
+@pytest.mark.slow
+def test_a_session_created_with_an_eval_env_fn_is_not_resumed_without_it(tmp_path):
+    base = LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2)
+    cfg = point_config(tmp_path, operator="env", eval_in_background=False, episodes=4, eval_every=2)
+    session = Session.create(cfg, base=base, env_fn=TeleopPointEnv, eval_env_fn=PointEnv)
+    update, calls = session.adapter.update, {"n": 0}
+
+    def crashing(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt("simulated crash")
+        return update(*args, **kwargs)
+
+    session.adapter.update = crashing
+    with pytest.raises(KeyboardInterrupt):
+        session.run()
+    checkpoint = (tmp_path / "run" / "session.pt").read_bytes()
+    with pytest.raises(ValueError, match=r"was created with an eval_env_fn .*: pass it again, Session.open\(\.\.\., eval_env_fn=\.\.\.\)$"):
+        Session.open(tmp_path / "run", base=base, env_fn=TeleopPointEnv)
+    assert (tmp_path / "run" / "session.pt").read_bytes() == checkpoint  # refused: nothing written
+    metrics = Session.open(tmp_path / "run", base=base, env_fn=TeleopPointEnv, eval_env_fn=PointEnv).run()
+    assert len(metrics["evaluations"]) == 3 and all("intervened_episodes" not in e for e in metrics["evaluations"])
+
+
+def test_an_eval_env_the_base_cannot_act_in_is_refused_before_anything_is_written(tmp_path):
+    from torchrl.data import Bounded
+
+    class WideAction(PointEnv):  # the same task in another action space
+        def __init__(self):
+            super().__init__()
+            self.action_spec = Bounded(-5.0, 5.0, shape=(2,))
+
+    class ThreeActions(PointEnv):
+        def __init__(self):
+            super().__init__()
+            self.action_spec = Bounded(-1.0, 1.0, shape=(3,))
+
+    base = LinearFieldPolicy(rate=-1.0, horizon=H, action_dim=2)
+    with pytest.raises(ValueError, match=r"^the env of eval_env_fn's 'action' has 3 dims, but the base's chunks have 2"):
+        Session.create(env_config(tmp_path), base=base, env_fn=TeleopPointEnv, eval_env_fn=ThreeActions)
+    with pytest.raises(ValueError, match=r"^the env of eval_env_fn has action bounds .*, the training env .*: the evaluations would act in another action space$"):
+        Session.create(env_config(tmp_path), base=base, env_fn=TeleopPointEnv, eval_env_fn=WideAction)
+    assert not (tmp_path / "run").exists()

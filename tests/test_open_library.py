@@ -194,3 +194,20 @@ def test_episodes_joined_from_steps_are_torchrls_own_episodes(frames_per_batch):
         assert set(a.keys(True, True)) == set(b.keys(True, True))
         assert_close(a, b)
         assert bool(a.get(("next", "done"))[0, -1]) and not a.get(("next", "done"))[0, :-1].any()
+
+
+def test_episodes_from_steps_refuses_a_batched_env():
+    """Steps of several copies cannot be joined into one episode: one line saying how to collect them instead."""
+    from fdtorchrl.collection import episodes
+    from fdtorchrl.modules.noise_policy import StandardNormalNoise
+    from fdtorchrl.policies.steered import SteeredPolicy
+
+    base = LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=2)
+    env = DeploymentEnv(lambda: PointEnv(horizon=6), base, num_envs=2, seed=0)
+    noise = StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(0))
+    collector = make_collector(env, ChunkExecutor(SteeredPolicy(base, noise), execute_steps=4), frames_per_batch=2, trajs_per_batch=None)
+    try:
+        with pytest.raises(ValueError, match=r"^episodes\(\) joins the steps of one env, but this collector's env runs 2 copies: build it with trajs_per_batch=1$"):
+            next(episodes(collector))
+    finally:
+        collector.shutdown()

@@ -83,3 +83,14 @@ def test_flow_matching_velocity_gives_the_same_numbers_for_one_time_and_for_a_ti
             per_row = policy.velocity(x, torch.full((6,), float(t), dtype=dtype), cond)
             once = policy.velocity(x, t, cond)
             assert once.dtype == dtype and torch.equal(once, per_row)
+
+
+def test_flow_matching_velocity_runs_under_vmap_over_a_scalar_time_and_differentiates_through_it():
+    torch.manual_seed(0)
+    p = FlowMatchingPolicy(FlowMatchingConfig(obs_dim=3, action_dim=2, horizon=4, hidden=16, cond_dim=8, depth=1)).eval()
+    x, cond = torch.randn(5, 4, 2), p.encode(torch.randn(5, 3)).detach()
+    v = torch.func.vmap(lambda t: p.velocity(x, t, cond))(torch.tensor([0.1, 0.2]))
+    assert torch.allclose(v[1], p.velocity(x, 0.2, cond))
+    t = torch.tensor(0.3, requires_grad=True)
+    p.velocity(x, t, cond).sum().backward()
+    assert t.grad is not None and torch.isfinite(t.grad) and float(t.grad) != 0.0

@@ -100,12 +100,17 @@ class FlowMatchingPolicy(GenerativePolicy):
     def _time_features(self, t: torch.Tensor | float, x: torch.Tensor) -> torch.Tensor:
         """:func:`time_embedding` of ``t``: ``[*B, F]`` for per-row times, ``[F]`` for one time, kept per value (the
         sampler's grid: its ten values are asked for at every step of every decision; the same numbers, bit for bit)."""
-        if isinstance(t, torch.Tensor) and t.ndim > 0:
-            return time_embedding(t.to(dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
+        if isinstance(t, torch.Tensor) and (t.ndim > 0 or t.requires_grad or t.device.type != "cpu"):  # a time per row, a time to
+            # differentiate through, or one on an accelerator (reading its value would wait for the device): computed as asked
+            return time_embedding(torch.as_tensor(t, dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
+        try:
+            value = float(t)
+        except RuntimeError:  # a time that torch.func.vmap maps over has no single value
+            return time_embedding(torch.as_tensor(t, dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
         cache: dict | None = getattr(self, "_time_cache", None)  # made here, not in __init__: a subclass may build its own networks
         if cache is None:
             cache = self._time_cache = {}
-        key = (float(t), x.dtype, x.device)
+        key = (value, x.dtype, x.device)
         features = cache.get(key)
         if features is None:
             if len(cache) >= 1024:  # times drawn at random (a user's own sampler) do not pile up
