@@ -132,9 +132,7 @@ class Session:
         with closing(self.env_fn()) as probe:
             obs_dim = check_env(probe, self.base)
             self.bounds = env_bounds(probe)  # the env's action bounds: every part that checks, clamps or scales an action gets them
-        self.eval_env_fn = self.env_fn if eval_env_fn is None else eval_env_fn
-        if eval_env_fn is not None:
-            check_eval_env(eval_env_fn, self.base, self.bounds)
+        self.eval_env_fn = self.env_fn if eval_env_fn is None else eval_env_fn  # checked by create / open, before the lock
         # an env whose person can take over reports it; in an evaluation, their episodes are counted apart
         self.intervention_key = operator.flag_key if isinstance(operator, EnvOperator) else FLAG_KEY
         self.evaluation = self._evaluation()
@@ -331,7 +329,8 @@ class Session:
         if state is not None and state.get("eval_env") and eval_env_fn is None:
             raise ValueError(f"{run_dir} was created with an eval_env_fn (its evaluations run without the person in the env): pass it again, Session.open(..., eval_env_fn=...)")
         if eval_env_fn is not None:
-            check_eval_env(eval_env_fn, base, None)
+            with closing((env_fn or task_env(cfg))()) as probe:
+                check_eval_env(eval_env_fn, base, env_bounds(probe))
         lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
         try:
             for p in leftovers:  # restart=True, or what a kill inside create() left before the first checkpoint
@@ -659,15 +658,15 @@ def run(cfg: ExperimentConfig) -> dict[str, Any]:
     return Session.create(cfg).run()
 
 
-def check_eval_env(eval_env_fn: EnvFn, base: GenerativePolicy, bounds: ActionBounds | None) -> None:
+def check_eval_env(eval_env_fn: EnvFn, base: GenerativePolicy, bounds: ActionBounds) -> None:
     """Raise one ``ValueError`` unless ``eval_env_fn``'s env is one ``base`` acts in (as :func:`check_env` checks
-    ``env_fn``'s, and one real reset and step) with the training env's action ``bounds`` (``None``: not compared)."""
+    ``env_fn``'s, and one real reset and step) with the training env's action ``bounds``."""
     name = "the env of eval_env_fn"
     with closing(eval_env_fn()) as probe:
         check_env(probe, base, name=name)
         check_env_step(probe, name=name)
         theirs = env_bounds(probe, name=name)
-    if bounds is not None and theirs != bounds:
+    if theirs != bounds:
         raise ValueError(f"{name} has action bounds {theirs}, the training env {bounds}: the evaluations would act in another action space")
 
 
