@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -100,12 +101,13 @@ class FlowMatchingPolicy(GenerativePolicy):
     def _time_features(self, t: torch.Tensor | float, x: torch.Tensor) -> torch.Tensor:
         """:func:`time_embedding` of ``t``: ``[*B, F]`` for per-row times, ``[F]`` for one time, kept per value (the
         sampler's grid: its ten values are asked for at every step of every decision; the same numbers, bit for bit)."""
-        if isinstance(t, torch.Tensor) and (t.ndim > 0 or t.requires_grad or t.device.type != "cpu"):  # a time per row, a time to
-            # differentiate through, or one on an accelerator (reading its value would wait for the device): computed as asked
-            return time_embedding(torch.as_tensor(t, dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
-        try:
-            value = float(t)
-        except RuntimeError:  # a time that torch.func.vmap maps over has no single value
+        value = None
+        # a time per row, a time to differentiate through, or one on an accelerator (reading its value would wait for
+        # the device) is computed as asked, as is one that torch.func.vmap maps over (it has no single value)
+        if not (isinstance(t, torch.Tensor) and (t.ndim > 0 or t.requires_grad or t.device.type != "cpu")):
+            with contextlib.suppress(RuntimeError):
+                value = float(t)
+        if value is None:
             return time_embedding(torch.as_tensor(t, dtype=x.dtype, device=x.device), self.config.time_features, self._freqs)
         cache: dict | None = getattr(self, "_time_cache", None)  # made here, not in __init__: a subclass may build its own networks
         if cache is None:
