@@ -38,8 +38,6 @@ from fdtorchrl.randomness import generators, reseed
 
 BACKENDS = ("direct", "process", "ray")
 
-__all__ = ["BACKENDS", "WorkerPolicy", "check_backend", "episodes", "generators_kept", "make_collector", "model_path", "reseed", "sync_weights"]
-
 
 def check_backend(backend: str, workers: int) -> None:
     """Raise a one-line ``ValueError`` for an unknown backend or a worker count it cannot take."""

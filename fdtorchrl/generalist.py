@@ -12,12 +12,13 @@ import gc
 
 import torch
 
-from fdtorchrl.collection import generators_kept, reseed
+from fdtorchrl.collection import generators_kept
 from fdtorchrl.evaluation import Evaluation
 from fdtorchrl.experiment import ExperimentConfig, task_env
 from fdtorchrl.modules.noise_policy import StandardNormalNoise
 from fdtorchrl.policies.base import GenerativePolicy
 from fdtorchrl.policies.steered import SteeredPolicy
+from fdtorchrl.randomness import reseed
 
 __all__ = ["base_actor", "evaluate_tasks", "task_evaluation"]
 
@@ -51,7 +52,7 @@ def evaluate_tasks(
     """Each task's evaluation successes of ``actor`` (default: the frozen base, :func:`base_actor`), one env at a time.
 
     Every task starts from the same random state: the policy's generators
-    (:func:`~fdtorchrl.collection.reseed`, the first one with the evaluation's seed, as the
+    (:func:`~fdtorchrl.randomness.reseed`, the first one with the evaluation's seed, as the
     frozen base's is) and torch's global one are seeded per task, and put back afterwards.
     A task's result therefore does not depend on which tasks were evaluated before it, and
     an actor that leaves the base's N(0, I) draw alone (a closed prior-preserving gate)
