@@ -57,7 +57,7 @@ from fdtorchrl.data.steps import STEPS, StepRecorder, check_steps
 from fdtorchrl.data.storage import check_buffers, prune_buffers
 from fdtorchrl.devices import check_device, on_device, to_cpu
 from fdtorchrl.envs.common import episode_rng_state
-from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, check_env, check_env_keys, check_env_step, env_bounds
+from fdtorchrl.envs.deployment import DeploymentEnv, EnvFn, build_env, check_env, check_env_keys, check_env_step, env_bounds
 from fdtorchrl.evaluation import BackgroundEvaluation, Evaluation
 from fdtorchrl.experiment import OPERATORS, ExperimentConfig, check_parts, load_config_json, make_base, make_behaviour, make_logger, plot_success, task_env
 from fdtorchrl.io import (
@@ -218,7 +218,7 @@ class Session:
             raise FileNotFoundError(f"base_path {cfg.base_path!r} is not a file")
         check_parts(cfg, env_fn=env_fn, operator=operator)  # every setting, before any work
         cfg = cfg.resolved()  # config.json records what "auto" chose, so the run reloads as it ran
-        with closing((env_fn or task_env(cfg))()) as probe:
+        with closing(build_env(env_fn or task_env(cfg))) as probe:
             env_name = "the env of env_fn" if env_fn is not None else f"the env of task {cfg.task!r}"
             check_env_keys(probe, name=env_name)
             bounds = env_bounds(probe, name=env_name)
@@ -329,7 +329,7 @@ class Session:
         if state is not None and state.get("eval_env") and eval_env_fn is None:
             raise ValueError(f"{run_dir} was created with an eval_env_fn (its evaluations run without the person in the env): pass it again, Session.open(..., eval_env_fn=...)")
         if eval_env_fn is not None:
-            with closing((env_fn or task_env(cfg))()) as probe:
+            with closing(build_env(env_fn or task_env(cfg))) as probe:
                 check_eval_env(eval_env_fn, base, env_bounds(probe))
         lock = RunLock(run_dir).acquire()  # everything checked: from here on this process writes
         try:
@@ -662,7 +662,7 @@ def check_eval_env(eval_env_fn: EnvFn, base: GenerativePolicy, bounds: ActionBou
     """Raise one ``ValueError`` unless ``eval_env_fn``'s env is one ``base`` acts in (as :func:`check_env` checks
     ``env_fn``'s, and one real reset and step) with the training env's action ``bounds``."""
     name = "the env of eval_env_fn"
-    with closing(eval_env_fn()) as probe:
+    with closing(build_env(eval_env_fn, name="eval_env_fn")) as probe:
         check_env(probe, base, name=name)
         check_env_step(probe, name=name)
         theirs = env_bounds(probe, name=name)

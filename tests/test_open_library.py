@@ -211,3 +211,16 @@ def test_episodes_from_steps_refuses_a_batched_env():
             next(episodes(collector))
     finally:
         collector.shutdown()
+
+
+def test_an_env_factory_that_is_not_one_is_refused_in_one_line_before_any_work(tmp_path):
+    base = LinearFieldPolicy(rate=-1.0, action_dim=2)
+    with pytest.raises(TypeError, match=r"^env_fn must be a callable that returns a TorchRL env, got int$"):
+        Session.create(point_config(tmp_path), base=base, env_fn=5)
+    with pytest.raises(TypeError, match=r"^env_fn\(\) returned dict, expected a TorchRL env \(torchrl.envs.EnvBase; a gymnasium env: torchrl.envs.GymWrapper\(env\)\)$"):
+        Session.create(point_config(tmp_path), base=base, env_fn=dict)
+    with pytest.raises(TypeError, match=r"^eval_env_fn\(\) returned int, expected a TorchRL env"):
+        Session.create(point_config(tmp_path), base=base, env_fn=PointEnv, operator=GoalOperator(), eval_env_fn=lambda: 5)
+    with pytest.raises(TypeError, match=r"^eval_env_fn must be a callable that returns a TorchRL env, got str$"):
+        Session.create(point_config(tmp_path), base=base, env_fn=PointEnv, operator=GoalOperator(), eval_env_fn="PointEnv")
+    assert not (tmp_path / "run").exists()

@@ -53,6 +53,16 @@ def _has(spec, key) -> bool:
     return key in spec.keys(True, True)
 
 
+def build_env(env_fn, *, name: str = "env_fn") -> EnvBase:
+    """``env_fn()``, once it is a callable that returned a TorchRL env; else one ``TypeError`` naming ``name`` and what it got."""
+    if not callable(env_fn):
+        raise TypeError(f"{name} must be a callable that returns a TorchRL env, got {type(env_fn).__name__}")
+    env = env_fn()
+    if not isinstance(env, EnvBase):
+        raise TypeError(f"{name}() returned {type(env).__name__}, expected a TorchRL env (torchrl.envs.EnvBase; a gymnasium env: torchrl.envs.GymWrapper(env))")
+    return env
+
+
 def check_env_keys(env: EnvBase, *, name: str = "env") -> int | None:
     """Check that ``env`` has what a session reads; returns the observation size (``None`` for a dict observation).
 
