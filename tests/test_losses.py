@@ -184,6 +184,9 @@ def test_the_prediction_uses_the_loss_parameters_whether_or_not_the_module_holds
     first.weight = torch.nn.Parameter(first.weight.detach() + 1.0)  # one tensor replaced on the module alone
     assert not loss._holds_own_params()
     torch.testing.assert_close(loss.predict(batch), direct)
+    loss.double()  # cast: the loss lists its (new) tensors again rather than the float32 ones it listed before
+    assert {t.dtype for t in loss._leaves() if t is not None} == {torch.float64}
+    torch.testing.assert_close(loss.predict(batch.double()), direct.double(), atol=1e-4, rtol=1e-4)  # float64 of the same weights
 
 
 def test_every_algorithms_loss_is_a_torchrl_loss_module_with_set_keys():

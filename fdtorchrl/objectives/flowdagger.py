@@ -74,6 +74,7 @@ class FlowDAggerLoss(LossModule):
         super().__init__()
         self.convert_to_functional(noise_policy, "noise_policy", create_target_params=delay_noise_policy)
         self.delay_noise_policy = delay_noise_policy
+        self._leaves_cache: tuple[TensorDictParams, list[torch.Tensor | None]] | None = None  # see _leaves
         # (owning submodule, attribute, key in noise_policy_params, is a parameter) for every tensor the policy holds
         self._slots = [
             (noise_policy.get_submodule(name.rpartition(".")[0]), name.rpartition(".")[2], tuple(name.split(".")), is_param)
@@ -105,14 +106,15 @@ class FlowDAggerLoss(LossModule):
 
     def _holds_own_params(self) -> bool:
         """True when the noise policy's parameters *are* ``noise_policy_params``' (the same objects) and its
-        buffers share their memory, as :meth:`convert_to_functional` leaves them; False after e.g. ``loss.to(device)``
-        moved the parameters but not the module, where :meth:`predict` swaps them in. Checked on every call
-        (about 30 us on one CPU core for the default policy, against ~0.4 ms for the swap: one read of the parameters, one attribute read per tensor)."""
-        params = dict(self.noise_policy_params.items(include_nested=True, leaves_only=True))
-        if len(params) != len(self._slots):
+        buffers share their memory, as :meth:`convert_to_functional` leaves them; False after e.g. a module's
+        tensor was replaced on the module alone, where :meth:`predict` swaps them in. Checked on every call, one
+        attribute read per tensor (a few us); the loss's own leaves are listed once and again after anything that
+        can replace them (``loss.to(...)`` and the like, ``load_state_dict``, a copy)."""
+        leaves = self._leaves()
+        if len(leaves) != len(self._slots):
             return False
-        for owner, attr, key, is_param in self._slots:
-            mine, theirs = getattr(owner, attr, None), params.get(key)
+        for (owner, attr, _, is_param), theirs in zip(self._slots, leaves):
+            mine = getattr(owner, attr, None)
             if mine is None or theirs is None:
                 return False
             if is_param:
@@ -121,6 +123,29 @@ class FlowDAggerLoss(LossModule):
             elif mine.data_ptr() != theirs.data_ptr() or mine.shape != theirs.shape or mine.device != theirs.device:
                 return False
         return True
+
+    def _leaves(self) -> list[torch.Tensor | None]:
+        """``noise_policy_params``' tensor for each of the policy's slots, in slot order (``None`` where it has none)."""
+        cached = self._leaves_cache
+        if cached is not None and cached[0] is self.noise_policy_params:
+            return cached[1]
+        params = dict(self.noise_policy_params.items(include_nested=True, leaves_only=True))
+        leaves = [params.get(key) for _, _, key, _ in self._slots] if len(params) == len(self._slots) else []
+        self._leaves_cache = (self.noise_policy_params, leaves)
+        return leaves
+
+    def _apply(self, *args, **kwargs):
+        self._leaves_cache = None  # moved or cast: the loss's tensors may be new ones
+        return super()._apply(*args, **kwargs)
+
+    def load_state_dict(self, *args, **kwargs):
+        self._leaves_cache = None  # with assign=True the loaded tensors replace the loss's own
+        return super().load_state_dict(*args, **kwargs)
+
+    def __getstate__(self):
+        state = super().__getstate__()
+        state["_leaves_cache"] = None  # a copy lists its own leaves
+        return state
 
     def loss_terms(self, tensordict: TensorDictBase, prediction: torch.Tensor) -> TensorDict:
         """The ``loss_*`` terms of a batch given its prediction; override to add terms."""
