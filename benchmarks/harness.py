@@ -231,6 +231,11 @@ def session(cfg, *, log_line: str = "", finished_only: bool = False, run: Callab
     return {**m, "run_dir": str(run_dir)}
 
 
+def finished_at(m: dict) -> str:
+    """When the session of ``m`` (its metrics, with ``run_dir``) finished: its ``metrics.json``'s time."""
+    return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime((Path(m["run_dir"]) / "metrics.json").stat().st_mtime))
+
+
 RUN_FIELDS = ("seed", "base_sr", "adapted_sr", "gain", "evaluations", "totals", "wall_time_s")  # what a results json keeps of a session
 
 

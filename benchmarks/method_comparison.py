@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import statistics
-import time
 from pathlib import Path
 
 import harness
@@ -220,10 +219,6 @@ def runner(method: str):
     return run_sb3_cell
 
 
-def finished_at(m: dict) -> str:
-    return time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime((Path(m["run_dir"]) / "metrics.json").stat().st_mtime))
-
-
 def main() -> None:
     p = harness.parser(__doc__, "method-comparison")
     p.add_argument("--tasks", nargs="+", default=None)
@@ -252,7 +247,7 @@ def main() -> None:
     stored = [{"task": t, "method": k, "runs": [harness.kept(m) for m in ms]} for (t, k), ms in cells.items()]
     if args.keep_committed:  # the re-run cells replace their committed ones; every other committed cell stays, each with its origin
         old = json.loads((harness.RESULTS / f"{name}.json").read_text())
-        ends = sorted(finished_at(m) for ms in cells.values() for m in ms)
+        ends = sorted(harness.finished_at(m) for ms in cells.values() for m in ms)
         for c in stored:
             c["origin"] = f"re-run, cells finished {ends[0]} to {ends[-1]}, library commit {harness.commit()}"
         stored += [{**c, "origin": c.get("origin", f"run {old['machine']['date']}")} for c in old["cells"] if (c["task"], c["method"]) not in cells]
@@ -286,7 +281,7 @@ def generalist(args) -> None:
                 run_now = not args.available and seed in seeds and method in args.methods and (task, method, seed) not in kept
                 m = harness.session(cfg, log_line=f"{task} {method} seed {seed}: ", finished_only=not run_now, run=runner(method))
                 if m is not None:
-                    m = {**harness.kept(m), "torch_threads": m["settings"]["torch_threads"], "origin": f"finished {finished_at(m)}"}
+                    m = {**harness.kept(m), "torch_threads": m["settings"]["torch_threads"], "origin": f"finished {harness.finished_at(m)}"}
                 m = m or kept.get((task, method, seed))
                 if m is not None:
                     cells.setdefault((task, method), []).append(m)

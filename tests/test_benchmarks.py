@@ -99,3 +99,13 @@ def test_a_benchmark_at_a_commit_reruns_its_command_from_that_commits_worktree()
     assert env["PYTHONPATH"] == str(tree) and Path(env["FDTORCHRL_BENCH_RESULTS"]) == harness.OUT.resolve()
     with pytest.raises(SystemExit, match="is not a commit"):
         harness.at_commit("no-such-commit-x", [], "cells")
+
+
+def test_operator_burden_counts_a_takeover_where_an_episodes_intervened_flag_turns_on():
+    import torch
+    from operator_robustness import takeover_starts
+
+    on = torch.tensor([0, 1, 1, 0, 1, 1, 1, 0, 1], dtype=torch.bool)
+    episode = torch.tensor([1, 1, 1, 1, 1, 2, 2, 2, 2])  # a takeover running on into the next episode counts again there
+    assert takeover_starts(on, episode) == 4
+    assert takeover_starts(torch.zeros(5, dtype=torch.bool), torch.ones(5)) == 0
