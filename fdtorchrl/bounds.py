@@ -120,6 +120,12 @@ class ActionBounds:
         down, up = rest - self.low, self.high - rest
         return torch.where(torch.isfinite(down), down, unbounded), torch.where(torch.isfinite(up), up, unbounded)
 
+    def half_range(self) -> torch.Tensor:
+        """``[A]`` half of each dim's range, ``(high - low) / 2`` (1 where a side is unbounded): the action's scale,
+        1 in every dim of a ``[-1, 1]`` box."""
+        half = (self.high - self.low) / 2
+        return torch.where(torch.isfinite(half) & (half > 0), half, 1.0)
+
     def clamp(self, x: torch.Tensor) -> torch.Tensor:
         """``x`` ``[..., A]`` clamped into the bounds (in ``x``'s dtype; a NaN stays NaN)."""
         self._check_size(x)

@@ -62,7 +62,8 @@ class ExperimentConfig:
         max_episode_steps: episode horizon.
         execute_steps: actions played per chunk before resampling (receding horizon).
         gate: ``"disagreement"``, ``"random"``, ``"both"``, or a gate registered in :data:`GATES`.
-        disagreement_threshold: L2 action gap above which the operator takes over.
+        disagreement_threshold: action gap above which the operator takes over (L2, each dim in units of its half range in
+            the env's action bounds: on a ``[-1, 1]`` box, the plain L2 distance; :class:`~fdtorchrl.operators.gating.DisagreementGate`).
         random_takeover: ``(low, high)`` step range of the random gate.
         takeover_steps: steps the operator keeps control (``None``: rest of the episode).
         base: how the base policy is made: a :class:`PretrainConfig`, or a dict of its settings

@@ -318,3 +318,65 @@ def test_an_operator_action_past_the_bounds_stops_the_session_and_changes_no_byt
     with pytest.raises(ValueError, match=r"PastTheGripper.act returned .*255.5\] for env 0 \(dim 6 = 255.5 is outside \[0, 255\]\)"):
         session.run()
     assert _files(tmp_path / "run") == before
+
+
+# --- the disagreement gate measures its gap in each dim's half range ------------------------------
+def _gap(proposed, expert):
+    n = len(proposed)
+    return TensorDict({keys.STEP_COUNT: torch.zeros(n, 1, dtype=torch.long), keys.PROPOSED_ACTION: torch.tensor(proposed), keys.EXPERT_ACTION: torch.tensor(expert)}, [n])
+
+
+def test_the_disagreement_gate_reads_its_threshold_in_each_dims_half_range():
+    from fdtorchrl.operators.gating import DisagreementGate
+
+    rest = [0.0] * 6 + [127.5]
+    arm_off = [0.04, 0, 0, 0, 0, 0, 127.5]  # 0.04 m off in x: 80% of that dim's half range (0.05)
+    grip_off = [0.0] * 6 + [137.5]  # 10 off in the gripper: 8% of its half range (127.5)
+    td = _gap([rest, rest], [arm_off, grip_off])
+    raw = DisagreementGate(threshold=0.5)  # before set_bounds: the actions' own units
+    assert raw(td).tolist() == [False, True]
+    gate = DisagreementGate(threshold=0.5)
+    gate.set_bounds(ARM)
+    assert gate(td).tolist() == [True, False]
+    with pytest.raises(ValueError, match="actions of 2 dims, expected 7"):
+        gate(_gap([[0.0, 0.0]], [[0.0, 0.0]]))
+    policy = InterventionPolicy(ZeroExecutor(action_dim=7), ArmGoalOperator(), DisagreementGate(threshold=0.5), takeover_steps=2, bounds=ARM)
+    assert torch.equal(policy.gate.scale, ARM.half_range())  # the wrapper gives its gate the env's bounds
+
+
+def test_on_a_unit_box_the_disagreement_gate_is_the_plain_l2_gap_bit_for_bit():
+    from fdtorchrl.operators.gating import DisagreementGate
+
+    g = torch.Generator().manual_seed(0)
+    proposed, expert = torch.rand(256, 4, generator=g) * 2 - 1, torch.rand(256, 4, generator=g) * 2 - 1
+    td = TensorDict({keys.STEP_COUNT: torch.zeros(256, 1, dtype=torch.long), keys.PROPOSED_ACTION: proposed, keys.EXPERT_ACTION: expert}, [256])
+    plain, boxed = DisagreementGate(threshold=1.0), DisagreementGate(threshold=1.0)
+    boxed.set_bounds(ActionBounds.box(-1.0, 1.0, 4))
+    assert torch.equal(plain(td), boxed(td)) and 0 < int(plain(td).sum()) < 256
+    unbounded = DisagreementGate(threshold=1.0)
+    unbounded.set_bounds(ActionBounds.unbounded(4))  # no range to measure in: the actions' own units
+    assert torch.equal(plain(td), unbounded(td))
+
+
+def test_a_session_gives_its_disagreement_gate_the_envs_bounds(tmp_path):
+    from fdtorchrl.operators.gating import AnyGate, DisagreementGate
+
+    session = Session.create(arm_config(tmp_path, gate="both"), base=LinearFieldPolicy(rate=-1.0, horizon=4, action_dim=7), env_fn=ArmPointEnv, operator=ArmGoalOperator())
+    gate = session.behaviour.gate
+    assert isinstance(gate, AnyGate)
+    (disagreement,) = [g for g in gate.gates if isinstance(g, DisagreementGate)]
+    assert torch.equal(disagreement.scale, ARM.half_range())
+    session.close()
+
+
+def test_an_env_side_scripted_person_gives_its_disagreement_gate_the_envs_bounds():
+    from torchrl.envs import StepCounter
+
+    from fdtorchrl.operators.env_reported import ScriptedTakeover
+    from fdtorchrl.operators.gating import DisagreementGate
+
+    gate = DisagreementGate(threshold=0.5)
+    env = TransformedEnv(ArmPointEnv(), StepCounter())
+    env.append_transform(ScriptedTakeover(ArmGoalOperator(), gate, takeover_steps=2))
+    env.rollout(2)
+    assert torch.equal(gate.scale, ARM.half_range())

@@ -70,6 +70,10 @@ class Gate(ABC):
     def reset(self, mask: torch.Tensor) -> None:  # noqa: B027 - an optional hook, not abstract: a stateless gate has nothing to reset
         """Called with the envs that just started an episode (override if the gate has state)."""
 
+    def set_bounds(self, bounds: ActionBounds) -> None:  # noqa: B027 - an optional hook, not abstract: most gates read no action scale
+        """Called before the first episode with the env's action bounds, as :meth:`Operator.set_bounds` (default: nothing;
+        :class:`~fdtorchrl.operators.gating.DisagreementGate` measures its gap in units of each dim's half range)."""
+
     def generators(self) -> list[torch.Generator]:
         """The generators this gate draws from (default: none; override if it has one, as :class:`Operator`)."""
         return []

@@ -281,6 +281,7 @@ class ScriptedTakeover(Transform):
         self._left: torch.Tensor | None = None  # per env: steps the expert still holds control
         self._at: torch.Tensor | None = None  # per env: a RandomStepGate's drawn step
         self._taken: torch.Tensor | None = None  # per env: whether the expert drove the step in progress
+        self._gate_bounded = False  # the gate has had the env's action bounds (Gate.set_bounds)
 
     def generators(self) -> list[torch.Generator]:
         """The gate's generators, then the expert's (:mod:`fdtorchrl.randomness`)."""
@@ -293,6 +294,9 @@ class ScriptedTakeover(Transform):
         if step is None:
             raise ValueError("ScriptedTakeover reads 'step_count': put a torchrl.envs.StepCounter before it")
         started = step.reshape(n) == 0
+        if not self._gate_bounded and self.gate is not self.expert:  # as InterventionPolicy gives its gate the env's bounds
+            self.gate.set_bounds(ActionBounds.from_spec(self._parent_action()))
+            self._gate_bounded = True
         if self._left is None or self._left.shape[0] != n:
             self._left, self._at, started = torch.zeros(n, dtype=torch.long), None, torch.ones(n, dtype=torch.bool)
         left = torch.where(started, 0, self._left)

@@ -6,15 +6,22 @@ import torch
 from tensordict import TensorDictBase
 
 from fdtorchrl import keys
+from fdtorchrl.bounds import ActionBounds
 from fdtorchrl.operators.base import Gate
 from fdtorchrl.randomness import generators
 
 
 class DisagreementGate(Gate):
-    """Take over when ``||proposed - expert||_2 > threshold`` (a human's "that is wrong").
+    """Take over when ``||(proposed - expert) / scale||_2 > threshold`` (a human's "that is wrong").
+
+    ``scale`` is each dim's half range in the env's action bounds (:meth:`set_bounds`, which the session and
+    :class:`~fdtorchrl.operators.intervention.InterventionPolicy` call; 1 in an unbounded dim), so a threshold
+    means the same share of the range on a ``[-1, 1]`` benchmark and on a robot in raw units (a gripper in
+    ``[0, 255]``, a joint in radians). On a ``[-1, 1]`` box, and before :meth:`set_bounds`, the gap is the plain
+    L2 distance between the two actions.
 
     Keyword Args:
-        threshold: L2 distance in action space.
+        threshold: the gap above which the operator takes over.
         min_step: never before this step of the episode.
     """
 
@@ -23,9 +30,19 @@ class DisagreementGate(Gate):
             raise ValueError(f"threshold must be >= 0, got {threshold}")
         self.threshold = threshold
         self.min_step = min_step
+        self.scale: torch.Tensor | None = None  # [A]; None: the actions' own units
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        half = bounds.half_range()
+        self.scale = None if bool((half == 1).all()) else half
 
     def __call__(self, td: TensorDictBase) -> torch.Tensor:
-        gap = (td.get(keys.PROPOSED_ACTION) - td.get(keys.EXPERT_ACTION)).norm(dim=-1)
+        diff = td.get(keys.PROPOSED_ACTION) - td.get(keys.EXPERT_ACTION)
+        if self.scale is not None:
+            if self.scale.shape[0] != diff.shape[-1]:
+                raise ValueError(f"DisagreementGate: actions of {diff.shape[-1]} dims, expected {self.scale.shape[0]} (the env's bounds it was given)")
+            diff = diff / self.scale.to(diff)
+        gap = diff.norm(dim=-1)
         step = td.get(keys.STEP_COUNT).reshape(gap.shape)
         return (gap > self.threshold) & (step >= self.min_step)
 
@@ -74,6 +91,10 @@ class AnyGate(Gate):
     def reset(self, mask: torch.Tensor) -> None:
         for g in self.gates:
             g.reset(mask)
+
+    def set_bounds(self, bounds: ActionBounds) -> None:
+        for g in self.gates:
+            g.set_bounds(bounds)
 
     def generators(self) -> list[torch.Generator]:
         return generators(*self.gates)

@@ -242,6 +242,8 @@ class ImperfectControl(Operator, Gate):
 
     def set_bounds(self, bounds: ActionBounds) -> None:
         self.operator.set_bounds(bounds)
+        if not _wraps(self.operator, self.gate):  # a replay or a device is both: it has them
+            self.gate.set_bounds(bounds)
 
     def generators(self) -> list[torch.Generator]:
         """Its own generator (attention), then the operator's, then the gate's."""

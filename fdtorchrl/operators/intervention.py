@@ -42,7 +42,8 @@ class InterventionPolicy(TensorDictModuleBase):
         takeover_steps: steps the operator keeps control (``None``: until the gate's
             :meth:`~fdtorchrl.operators.base.Gate.release` or the episode's end).
         bounds: the operator's actions must lie in these (:class:`~fdtorchrl.bounds.ActionBounds`, the env's action
-            spec's: the session passes them; ``None``: only finite values are checked).
+            spec's: the session passes them; ``None``: only finite values are checked); the gate gets them too
+            (:meth:`~fdtorchrl.operators.base.Gate.set_bounds`).
         clock: wall-clock source of ``"timestamp"``.
     """
 
@@ -56,6 +57,8 @@ class InterventionPolicy(TensorDictModuleBase):
         self.takeover_steps = takeover_steps
         self.bounds = bounds
         self.clock = clock
+        if bounds is not None and gate is not operator:  # a device or an imperfect operator is its own gate: its set_bounds had them
+            gate.set_bounds(bounds)
         self.in_keys = [*executor.in_keys, keys.TAKEOVER_LEFT]
         self.out_keys = [*executor.out_keys, keys.PROPOSED_ACTION, keys.EXPERT_ACTION, keys.INTERVENED, keys.TIMESTAMP, keys.TAKEOVER_LEFT]
 
