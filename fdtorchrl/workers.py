@@ -42,11 +42,22 @@ def unguarded_main() -> str | None:
     if not lines:
         return None
     try:
-        tree = ast.parse(Path(path).read_text(encoding="utf-8", errors="replace"))
+        tree = ast.parse(_script_source(str(path)))
     except (OSError, SyntaxError, ValueError):
         return None
     guarded = [range(node.body[0].lineno, (node.body[-1].end_lineno or node.body[-1].lineno) + 1) for node in ast.walk(tree) if isinstance(node, ast.If) and _is_main_test(node.test)]
     return None if all(any(line in span for span in guarded) for line in lines) else str(path)
+
+
+_SOURCES: dict[str, str] = {}
+
+
+def _script_source(path: str) -> str:
+    """The script's text as first read in this process: the stack's line numbers are those of the code that runs,
+    so a script edited while its session goes on is still read as it started."""
+    if path not in _SOURCES:
+        _SOURCES[path] = Path(path).read_text(encoding="utf-8", errors="replace")
+    return _SOURCES[path]
 
 
 def _is_main_test(test: ast.expr) -> bool:

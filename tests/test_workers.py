@@ -87,3 +87,23 @@ def test_an_evaluation_worker_dying_at_start_up_is_one_error_line_and_loses_noth
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     evals = json.loads((run / "metrics.json").read_text())["evaluations"]
     assert [e["episode"] for e in evals] == [0, 2]  # the evaluation the dead worker never returned ran again on resume
+
+
+def test_a_script_edited_while_it_runs_is_read_as_it_started(tmp_path):
+    """The stack's line numbers are those of the running code: lines added above the guard later do not move it."""
+    script = tmp_path / "user_recipe.py"
+    script.write_text(textwrap.dedent("""
+        from pathlib import Path
+        from fdtorchrl.workers import unguarded_main
+
+        def main():
+            print("first", unguarded_main())
+            Path(__file__).write_text("\\n" * 40 + Path(__file__).read_text())  # the user edits the script
+            print("edited", unguarded_main())
+
+        if __name__ == "__main__":
+            main()
+    """))
+    proc = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"}, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split("\n")[:2] == ["first None", "edited None"]
