@@ -6,6 +6,7 @@ FlowDAgger / DSRL on a LeRobot DiffusionPolicy trained here on MetaWorld with Le
     python benchmarks/lerobot_bench.py e2e            # per task: train the base (6-7 min beside two other processes on the 2 cores, 34 min at load 5-11), then 3 seeds x (FlowDAgger, DSRL)
     python benchmarks/lerobot_bench.py e2e --tasks hammer-v3 --seeds 0
     python benchmarks/lerobot_bench.py pixels         # per task: a base on a 48x48 camera plus proprioception (~15 min), then 3 seeds x FlowDAgger
+    python benchmarks/lerobot_bench.py smolvla_pixels --seeds 0   # hammer-v3: a tiny random SmolVLA trained on the same pixel demos, then FlowDAgger
 
 Runs in the ``[lerobot]`` environment (Python 3.12). Every cell is resumable: a trained base is a
 LeRobot checkpoint directory under ``--runs`` (reloaded with ``from_pretrained``), a session's
@@ -199,9 +200,11 @@ def train_base(task: str, path: Path, *, seed: int = 0) -> dict:
                                                   "train_s": time.perf_counter() - t0, "clip_sample": cfg.clip_sample})
 
 
-def _fit(policy, cfg, data: dict, *, steps: int, batch: int, seed: int) -> list[float]:
-    """LeRobot's own loss, optimiser and LR schedule on normalised ``data`` (observations ``[N, n_obs_steps, ...]``, ``action`` ``[N, horizon, A]``)."""
-    opt = cfg.get_optimizer_preset().build(policy.get_optim_params())
+def _fit(policy, cfg, data: dict, *, steps: int, batch: int, seed: int, clip_grad: bool = False) -> list[float]:
+    """LeRobot's own loss, optimiser and LR schedule on normalised ``data`` (observations ``[N, n_obs_steps, ...]`` or ``[N, ...]``,
+    ``action`` ``[N, horizon, A]``); ``clip_grad``: clip the gradient norm at the preset's ``grad_clip_norm``, as LeRobot's training loop does."""
+    preset = cfg.get_optimizer_preset()
+    opt = preset.build(policy.get_optim_params())
     sched = cfg.get_scheduler_preset().build(opt, num_training_steps=steps)
     gen = torch.Generator().manual_seed(seed)
     n = data["action"].shape[0]
@@ -209,9 +212,11 @@ def _fit(policy, cfg, data: dict, *, steps: int, batch: int, seed: int) -> list[
     losses = []
     for _ in range(steps):
         idx = torch.randint(0, n, (batch,), generator=gen)
-        loss, _ = policy.forward({**{k: v[idx] for k, v in data.items()}, "action_is_pad": torch.zeros(batch, cfg.horizon, dtype=torch.bool)})
+        loss, _ = policy.forward({**{k: v[idx] for k, v in data.items()}, "action_is_pad": torch.zeros(batch, data["action"].shape[1], dtype=torch.bool)})
         opt.zero_grad()
         loss.backward()
+        if clip_grad:
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
         opt.step()
         sched.step()
         losses.append(loss.item())
@@ -266,16 +271,22 @@ def clip_effect(task: str, path: Path) -> dict:
     return res
 
 
-def session_cell(task: str, algo: str, seed: int, base_path: Path, runs: Path, *, episodes: int, env_base: dict | None = None) -> dict:
-    """One session on the LeRobot base at ``base_path`` (``env_base``: the ``ExperimentConfig.base`` settings that give the env its cameras)."""
-    from fdtorchrl.experiment import ExperimentConfig
+def load_diffusion(path: Path):
+    """The adapter of a diffusion base trained here (sampled without clipping)."""
     from fdtorchrl.policies.lerobot import from_pretrained
+
+    return from_pretrained(path, clip_sample="off")
+
+
+def session_cell(task: str, algo: str, seed: int, base_path: Path, runs: Path, *, episodes: int, env_base: dict | None = None, load=load_diffusion) -> dict:
+    """One session on the LeRobot base at ``base_path``, loaded by ``load`` (``env_base``: the ``ExperimentConfig.base`` settings that give the env its cameras)."""
+    from fdtorchrl.experiment import ExperimentConfig
     from fdtorchrl.session import CHECKPOINT, Session
 
     run_dir = runs / f"{task}-{algo}-e{episodes}-s{seed}"
     if (run_dir / "metrics.json").is_file():
         return json.loads((run_dir / "metrics.json").read_text())
-    base = from_pretrained(base_path, clip_sample="off")
+    base = load(base_path)
     if (run_dir / CHECKPOINT).exists():
         session = Session.open(run_dir, base=base)
     else:
@@ -312,6 +323,20 @@ def pixel_env_base() -> dict:
     return {"cameras": PIX_CAMERA, "image_size": PIX_SIZE}
 
 
+def pixel_demos(task: str, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The pixel bases' demos: state ``[N, 4]``, uint8 camera ``[N, 3, H, W]`` at decision points, executed chunks ``[N, horizon, 4]``."""
+    from fdtorchrl import keys
+    from fdtorchrl.pretrain import PretrainConfig, task_demo_chunks
+
+    parts = []
+    for k in range(DEMOS // PIX_DEMO_BATCH):  # a batch of envs (and their renderers) at a time, each batch its own seed
+        demo_cfg = PretrainConfig(task=task, num_demos=PIX_DEMO_BATCH, action_noise=DEMO_NOISE, horizon=PIX_BASE["horizon"], cameras=PIX_CAMERA,
+                                  image_size=PIX_SIZE, demo_stride=PIX_BASE["n_action_steps"], seed=1000 * seed + k)
+        parts.append(task_demo_chunks(demo_cfg, task, PIX_DEMO_BATCH))
+    data = torch.cat(parts)
+    return data.get((keys.OBS, keys.STATE)), data.get((keys.OBS, keys.IMAGES, PIX_CAMERA)), data.get(keys.EXPERT_CHUNK)
+
+
 def train_pixel_base(task: str, path: Path, *, seed: int = 0) -> dict:
     """Scripted noisy demos of ``task`` on the camera env, rendered at decision points (every ``n_action_steps``), the
     teacher reading the privileged state -> a LeRobot DiffusionPolicy on ``observation.images.<camera>`` and
@@ -321,22 +346,13 @@ def train_pixel_base(task: str, path: Path, *, seed: int = 0) -> dict:
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.diffusion.processor_diffusion import make_diffusion_pre_post_processors
 
-    from fdtorchrl import keys
-    from fdtorchrl.pretrain import PretrainConfig, task_demo_chunks
-
     info_file = path / "fdtorchrl_train.json"
     if info_file.is_file():
         return json.loads(info_file.read_text())
     t0 = time.perf_counter()
     torch.manual_seed(seed)
-    parts = []
-    for k in range(DEMOS // PIX_DEMO_BATCH):  # a batch of envs (and their renderers) at a time, each batch its own seed
-        demo_cfg = PretrainConfig(task=task, num_demos=PIX_DEMO_BATCH, action_noise=DEMO_NOISE, horizon=PIX_BASE["horizon"], cameras=PIX_CAMERA,
-                                  image_size=PIX_SIZE, demo_stride=PIX_BASE["n_action_steps"], seed=1000 * seed + k)
-        parts.append(task_demo_chunks(demo_cfg, task, PIX_DEMO_BATCH))
-    data = torch.cat(parts)
+    state, images, chunks = pixel_demos(task, seed)
     demo_s = time.perf_counter() - t0
-    state, images, chunks = data.get((keys.OBS, keys.STATE)), data.get((keys.OBS, keys.IMAGES, PIX_CAMERA)), data.get(keys.EXPERT_CHUNK)
     image_key = f"observation.images.{PIX_CAMERA}"
     cfg = DiffusionConfig(
         input_features={"observation.state": PolicyFeature(FeatureType.STATE, (state.shape[-1],)), image_key: PolicyFeature(FeatureType.VISUAL, tuple(images.shape[1:]))},
@@ -358,18 +374,17 @@ def train_pixel_base(task: str, path: Path, *, seed: int = 0) -> dict:
                                                   "train_s": time.perf_counter() - t0, "clip_sample": cfg.clip_sample})
 
 
-def pixel_base_sr(task: str, path: Path) -> dict:
+def pixel_base_sr(task: str, path: Path, load=load_diffusion) -> dict:
     """The pixel base's SR over the 25 fixed evaluation episodes (the sessions' seed), through the adapter (no clipping)."""
     from fdtorchrl.envs import TaskEnv
     from fdtorchrl.evaluation import Evaluation
     from fdtorchrl.modules.noise_policy import StandardNormalNoise
-    from fdtorchrl.policies.lerobot import from_pretrained
     from fdtorchrl.policies.steered import SteeredPolicy
 
     done = path / "fdtorchrl_sr.json"
     if done.is_file():
         return json.loads(done.read_text())
-    base = from_pretrained(path, clip_sample="off").freeze()
+    base = load(path).freeze()
     t0 = time.perf_counter()
     ev = Evaluation(TaskEnv(task, cameras=(PIX_CAMERA,), image_size=PIX_SIZE), base, episodes=25, seed=10_000, execute_steps=4, max_steps=300)
     sr = ev.run(SteeredPolicy(base, StandardNormalNoise(base.noise_shape, generator=torch.Generator().manual_seed(10_000)))).success_rate
@@ -393,6 +408,78 @@ def pixels_part(tasks: list[str], seeds: list[int], runs: Path, episodes: int) -
             save(load_cells(runs), episodes)
 
 
+# --- end to end on pixels: a tiny SmolVLA trained from scratch on the same demos ------------------------
+VLA_TASK, VLA_SEEDS = "hammer-v3", [0, 1, 2]
+VLA_INSTRUCTION = "pick up the hammer and drive the nail into the wall"  # fixed, as token ids of lerobot_tiny's character tokenizer
+#: a random tiny SmolVLA (lerobot_tiny: a 4-layer text model of width 64, a 1-layer vision tower) reading the camera at its
+#: full 48x48 in 8x8 patches (36 image tokens); every part trains (from scratch there is no pretrained VLM to keep frozen)
+VLA = dict(resolution=PIX_SIZE, patch=8, chunk_size=PIX_BASE["horizon"], freeze_vision_encoder=False, train_expert_only=False, optimizer_lr=1e-3)
+VLA_STEPS, VLA_BATCH = 2000, 64
+
+
+def vla_tokens() -> torch.Tensor:
+    from fdtorchrl.policies.lerobot_tiny import tiny_tokenizer
+
+    return torch.tensor(tiny_tokenizer()(VLA_INSTRUCTION)["input_ids"])
+
+
+def load_smolvla(path: Path):
+    """The adapter of a tiny SmolVLA trained here: rebuilt offline on the VLM config it trained with, the fixed instruction's tokens."""
+    from fdtorchrl.policies import lerobot_tiny as tiny
+    from fdtorchrl.policies.lerobot import from_pretrained
+
+    vlm = json.loads((path / "fdtorchrl_train.json").read_text())["vlm"]
+    with tiny.offline_smolvla(tiny.tiny_vlm_config(**vlm)):
+        return from_pretrained(path, language_tokens=vla_tokens())
+
+
+def train_smolvla(task: str, path: Path, *, seed: int = 0) -> dict:
+    """The pixel demos of :func:`train_pixel_base` -> a tiny random SmolVLA on ``observation.images.<camera>``,
+    ``observation.state`` and the fixed instruction, trained with LeRobot's own loss, optimiser and LR schedule;
+    saved with ``save_pretrained`` beside LeRobot's default processors (MEAN_STD state and action, as SmolVLA's own)."""
+    from lerobot.processor.factory import make_default_pre_post_processors
+
+    from fdtorchrl.policies.lerobot_tiny import tiny_smolvla
+
+    info_file = path / "fdtorchrl_train.json"
+    if info_file.is_file():
+        return json.loads(info_file.read_text())
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    state, images, chunks = pixel_demos(task, seed)
+    demo_s = time.perf_counter() - t0
+    policy = tiny_smolvla(cameras=(PIX_CAMERA,), image=tuple(images.shape[1:]), state=state.shape[-1], action=chunks.shape[-1], seed=seed, **VLA)
+    cfg, image_key = policy.config, f"observation.images.{PIX_CAMERA}"
+    flat = chunks.reshape(-1, chunks.shape[-1])
+    stats = {"observation.state": {"mean": state.mean(0), "std": state.std(0).clamp_min(0.01)}, "action": {"mean": flat.mean(0), "std": flat.std(0).clamp_min(0.01)}}
+    pre, post = make_default_pre_post_processors(cfg, stats)
+    pixels = images.float() / 255  # LeRobot's image convention (SmolVLA maps it to [-1, 1] itself)
+    norm = pre({"observation.state": state, image_key: pixels, "action": chunks})
+    tokens = vla_tokens()
+    n = chunks.shape[0]
+    train = {"observation.state": norm["observation.state"], image_key: norm[image_key], "action": norm["action"],
+             "observation.language.tokens": tokens.expand(n, -1), "observation.language.attention_mask": torch.ones(n, tokens.shape[0], dtype=torch.bool)}
+    t1 = time.perf_counter()
+    losses = _fit(policy, cfg, train, steps=VLA_STEPS, batch=VLA_BATCH, seed=seed, clip_grad=True)
+    info = {"task": task, "demo_chunks": int(n), "train_steps": VLA_STEPS, "batch": VLA_BATCH, "final_loss": statistics.mean(losses[-100:]),
+            "first_loss": statistics.mean(losses[:20]), "demo_s": demo_s, "fit_s": time.perf_counter() - t1, "train_s": time.perf_counter() - t0,
+            "vlm": {"resolution": VLA["resolution"], "patch": VLA["patch"]}, "language_tokens": int(tokens.shape[0]), "optimizer_lr": cfg.optimizer_lr,
+            "params": sum(p.numel() for p in policy.parameters()), "trainable": sum(p.numel() for p in policy.parameters() if p.requires_grad)}
+    return _save_base(policy, (pre, post), path, info)
+
+
+def smolvla_part(seeds: list[int], runs: Path, episodes: int) -> None:
+    """The tiny SmolVLA base (trained once, cached), its SR, then FlowDAgger seed by seed through the normal ``Session``."""
+    root, task = runs / "smolvla_pixels", VLA_TASK
+    info = train_smolvla(task, root / f"base-{task}")
+    print(f"{task}: SmolVLA trained ({info['params']} params, {info['train_steps']} steps, loss {info['first_loss']:.3f} -> {info['final_loss']:.3f}, {info['train_s']:.0f} s)", flush=True)
+    print(f"{task}: SmolVLA SR {pixel_base_sr(task, root / f'base-{task}', load=load_smolvla)}", flush=True)
+    save(load_cells(runs), episodes)
+    for seed in seeds:
+        session_cell(task, "flowdagger", seed, root / f"base-{task}", root, episodes=episodes, env_base=pixel_env_base(), load=load_smolvla)
+        save(load_cells(runs), episodes)
+
+
 def save(out: dict, episodes: int) -> None:
     """Merge with the committed json (cells of the other parts, and fields other scripts write, are kept) and rewrite both files."""
     committed = json.loads((RESULTS / "lerobot.json").read_text()) if (RESULTS / "lerobot.json").is_file() else {}
@@ -404,10 +491,13 @@ def save(out: dict, episodes: int) -> None:
         out["pixel_cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end_pixels", [])}
     out["pixel_bases"] = out["pixel_bases"] or committed.get("pixel_bases", {})
     out["pixel_base_tries"] = out["pixel_base_tries"] or committed.get("pixel_base_tries", [])
+    out["smolvla_bases"] = out["smolvla_bases"] or committed.get("smolvla_bases", {})
+    if not out["smolvla_cells"]:
+        out["smolvla_cells"] = {f"{c['task']}|{c['algorithm']}|{c['seed']}": c for c in committed.get("end_to_end_smolvla", [])}
     payload = {k: v for k, v in committed.items() if k != "machine"}  # fields written elsewhere are kept
     payload.update({"adapters": out["adapters"], "adapters_images": out["adapters_images"], "end_to_end": list(out["cells"].values()), "bases": out["bases"], "episodes": episodes,
                     "end_to_end_pixels": list(out["pixel_cells"].values()), "pixel_bases": out["pixel_bases"],
-                    "pixel_base_tries": out["pixel_base_tries"]})
+                    "pixel_base_tries": out["pixel_base_tries"], "smolvla_bases": out["smolvla_bases"], "end_to_end_smolvla": list(out["smolvla_cells"].values())})
     harness.write("lerobot", payload)
 
 
@@ -467,12 +557,44 @@ def table(d: dict) -> str:
                   f"A cell took {min(walls) / 60:.0f}-{max(walls) / 60:.0f} min of wall time, a base {min(trains) / 60:.0f}-{max(trains) / 60:.0f} min to train, two cells or bases at a time on the 2 cores beside other benchmarks "
                   "(not a speed claim); `python benchmarks/lerobot_bench.py e2e` continues where a run stopped."]
     lines += pixel_table(d)
-    lines += ["", "Cost of a SmolVLA or π0 trained from scratch here (not run): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "
+    ran = bool(d.get("smolvla_bases") or d.get("end_to_end_smolvla"))
+    lines += ["", f"Cost of a SmolVLA or π0 trained from scratch here ({'estimated before the SmolVLA run below' if ran else 'not run'}): one optimiser step of the tiny random SmolVLA above (0.5M parameters) at batch 128 "
               "took 0.91 s on one thread of the 2 cores at load 5-11 (2026-12-16), the same order as the diffusion policy's at that load (~1 s with demo collection), "
               "so a tiny SmolVLA would cost about what a diffusion base above costs per task, but it refuses image-free inputs (a camera would have to be rendered or faked). The tiny π0 cannot train at all: "
               "LeRobot 0.7.1's training path hard-codes 8 attention heads (`compute_layer_complete`), so a trainable π0 is at least ~8x the tiny one. Real sizes "
               "(SmolVLA 450M, π0 3.3B parameters) are three to four orders of magnitude beyond 2 CPU cores."]
+    lines += smolvla_table(d)
     return "\n".join(lines)
+
+
+def smolvla_table(d: dict) -> list[str]:
+    """The tiny SmolVLA on pixels: its base (size, training, SR) and its FlowDAgger cells."""
+    bases, cells = d.get("smolvla_bases", {}), d.get("end_to_end_smolvla", [])
+    if not bases and not cells:
+        return []
+    v = VLA
+    lines = ["", f"End to end on pixels with a tiny SmolVLA (`python benchmarks/lerobot_bench.py smolvla_pixels`): LeRobot's `SmolVLAPolicy` of random init, no pretrained weights "
+             f"(`lerobot_tiny.tiny_smolvla`: a 4-layer SmolVLM text model of width 64 and a 1-layer vision tower reading camera `{PIX_CAMERA}` at {v['resolution']}x{v['resolution']} "
+             f"in {v['patch']}x{v['patch']} patches, an action expert of width 48, chunk {v['chunk_size']}, 10 flow steps, noise padded to 32 action dims), plus proprioception, "
+             f"the fixed instruction \"{VLA_INSTRUCTION}\" as token ids (a character tokenizer), every part trained, on the pixel demos above; "
+             "LeRobot's own loss (`policy.forward`), optimiser and cosine LR schedule (warmup and decay scaled to the run by LeRobot), "
+             "peak LR " + f"{v['optimizer_lr']:g}, gradient clipping at the preset's norm, one thread. Then FlowDAgger (defaults) through the normal `Session` "
+             f"with the library's SmolVLA adapter (`from_pretrained`, the KV-cached prefix), {d['episodes']} adaptation episodes, 25 fixed evaluation episodes before and after.", "",
+             "| task | demo chunks | params | train steps | batch | train s (demos + fit) | loss (first 20 -> last 100 steps) | SR, adapter |", "|---|---|---|---|---|---|---|---|"]
+    for task, r in bases.items():
+        lines.append(f"| {task} | {r['demo_chunks']} | {r['params']:,} | {r['train_steps']} | {r['batch']} | {r['train_s']:.0f} ({r['demo_s']:.0f} + {r['fit_s']:.0f}) | "
+                     f"{r['first_loss']:.3f} -> {r['final_loss']:.3f} | {r['sr']['adapter_no_clip']:.2f} |")
+    if cells:
+        lines += ["", "| task | seed | algorithm | base SR | adapted SR | gain | session s |", "|---|---|---|---|---|---|---|"]
+        for c in cells:
+            lines.append(f"| {c['task']} | {c['seed']} | {c['algorithm']} | {c['base_sr']:.2f} | {c['adapted_sr']:.2f} | {c['gain']:+.2f} | {c['session_s']:.0f} |")
+        if len(cells) > 1:
+            lines.append(f"| **mean** | | flowdagger | | | **{statistics.mean(c['gain'] for c in cells):+.2f}** ({len(cells)} cells) | |")
+    lines += ["", f"{harness.coverage(len(cells), len(VLA_SEEDS), 'FlowDAgger cells')} (1 task x {len(VLA_SEEDS)} seeds). No bar: this shows the SmolVLA path "
+              "running end to end (trained here, adapted through the adapter), with the SR it reached. "
+              "Timings on one thread beside two other benchmark processes on the 2 cores (not a speed claim)."]
+    return lines
+
 
 
 def pixel_table(d: dict) -> list[str]:
@@ -524,7 +646,7 @@ def tiny_image():
 
 def load_cells(runs: Path) -> dict:
     """Every finished cell under ``runs``: adapter rows, trained bases, sessions (the tables are rebuilt from them)."""
-    out = {"adapters": {}, "adapters_images": {}, "cells": {}, "bases": {}, "pixel_cells": {}, "pixel_bases": {}, "pixel_base_tries": []}
+    out = {"adapters": {}, "adapters_images": {}, "cells": {}, "bases": {}, "pixel_cells": {}, "pixel_bases": {}, "pixel_base_tries": [], "smolvla_bases": {}, "smolvla_cells": {}}
     for f in sorted((runs / "adapters").glob("*.json")):
         out["adapters"][f.stem] = json.loads(f.read_text())
     for f in sorted((runs / "adapters_images").glob("*.json")):
@@ -548,12 +670,25 @@ def load_cells(runs: Path) -> dict:
                 out["pixel_bases"][row["task"]] = row
             else:
                 out["pixel_base_tries"].append(row)
+    root = runs / "smolvla_pixels"
+    for base in sorted(root.glob("base-*")):
+        if (base / "fdtorchrl_train.json").is_file() and (base / "fdtorchrl_sr.json").is_file():
+            row = {**json.loads((base / "fdtorchrl_train.json").read_text()), "sr": json.loads((base / "fdtorchrl_sr.json").read_text())}
+            out["smolvla_bases"][row["task"]] = row
+    for f in sorted(root.glob("*-e*-s*/metrics.json")):
+        m = json.loads(f.read_text())
+        s = m["settings"]
+        b = json.loads((root / f"base-{s['task']}" / "fdtorchrl_train.json").read_text())
+        out["smolvla_cells"][f"{s['task']}|{s['algorithm']}|{s['seed']}"] = {
+            "algorithm": s["algorithm"], "seed": s["seed"], "task": s["task"], "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"],
+            "train_steps": b["train_steps"], "params": b["params"], "train_s": b["train_s"], "session_s": m["wall_time_s"],
+        }
     return out
 
 
 def main() -> None:
     p = harness.parser(__doc__, "lerobot")
-    p.add_argument("part", choices=["adapters", "images", "e2e", "pixels", "report"])
+    p.add_argument("part", choices=["adapters", "images", "e2e", "pixels", "smolvla_pixels", "report"])
     p.add_argument("--tasks", nargs="+", default=TASKS)
     p.add_argument("--seeds", type=int, nargs="+", default=SEEDS)
     p.add_argument("--episodes", type=int, default=50)
@@ -568,6 +703,8 @@ def main() -> None:
         e2e_part(out, args.tasks, args.seeds, runs, args.episodes)
     elif args.part == "pixels":
         pixels_part(args.tasks, args.seeds, runs, args.episodes)
+    elif args.part == "smolvla_pixels":
+        smolvla_part(args.seeds, runs, args.episodes)
     save(load_cells(runs), args.episodes)
 
 

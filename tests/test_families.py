@@ -293,6 +293,32 @@ def test_lerobot_from_pretrained_loads_a_saved_checkpoint_directory(tmp_path):
         from_pretrained(tmp_path / "missing")
 
 
+def test_a_saved_tiny_smolvla_on_a_48px_camera_reloads_offline_through_from_pretrained(tmp_path):
+    # a SmolVLA checkpoint rebuilds its VLM from the hub's config: offline_smolvla gives it the tiny one it was built on
+    _require_lerobot()
+    from fdtorchrl.policies import lerobot_tiny as tiny
+    from fdtorchrl.policies.lerobot import LeRobotFlowPolicy, from_pretrained
+
+    with pytest.raises(ValueError, match="resolution 48 is not a multiple of patch 14"):
+        tiny.tiny_vlm_config(resolution=48, patch=14)
+    policy = tiny.tiny_smolvla(cameras=("corner",), image=(3, 48, 48), state=4, action=4, resolution=48, patch=8)
+    pre, post = tiny.tiny_processors(policy)
+    tokens = torch.arange(3, 9)
+    base = LeRobotFlowPolicy(policy, preprocessor=pre, postprocessor=post, language_tokens=tokens).freeze()
+    for part in (policy, pre, post):
+        part.save_pretrained(tmp_path)
+    with tiny.offline_smolvla(tiny.tiny_vlm_config(resolution=48, patch=8)):
+        again = from_pretrained(tmp_path, language_tokens=tokens).freeze()
+    assert again.fingerprint() == base.fingerprint()
+    obs = tiny.tiny_observation(base, 3, seed=1).exclude("task")  # the instruction is the fixed tokens
+    assert obs["state"].shape == (3, 4) and obs["images", "corner"].shape == (3, 3, 48, 48)
+    noise = torch.randn(3, *base.noise_shape, generator=torch.Generator().manual_seed(1))
+    chunks = again.sample(obs, noise)
+    assert torch.allclose(chunks, base.sample(obs, noise), atol=1e-6) and torch.allclose(chunks, again.reference_sample(obs, noise), atol=1e-5)
+    # the camera at its full 48x48 in 8x8 patches: 36 image tokens, then the 6 instruction tokens and the state token
+    assert again.encode(obs)["prefix_pad_masks"].shape == (3, 36 + 6 + 1)
+
+
 def test_a_session_adapts_a_tiny_lerobot_diffusion_base_and_its_optimiser_steps_ran(tmp_path):
     _require_lerobot()
     from fdtorchrl.policies.lerobot import LeRobotDiffusionPolicy

@@ -17,6 +17,7 @@ code paths as a pretrained checkpoint. Needs the ``[lerobot]`` extra.
 from __future__ import annotations
 
 import os
+from contextlib import contextmanager
 from types import SimpleNamespace
 from unittest import mock
 
@@ -88,33 +89,55 @@ def tiny_pi05(*, chunk_size: int = 8, seed: int = 0, cameras: tuple[str, ...] = 
     return _tiny_pi(modeling_pi05, modeling_pi05.PI05Policy, PI05Config, chunk_size=chunk_size, seed=seed, cameras=cameras, image=image, **overrides)
 
 
-def tiny_smolvla(*, chunk_size: int = 8, seed: int = 0, cameras: tuple[str, ...] = ("cam",), image: tuple[int, int, int] = IMAGE, **overrides):
-    """A random SmolVLA (``SmolVLAPolicy``) on a tiny ``SmolVLMConfig`` (about 0.5M parameters besides the vocabulary)."""
-    from lerobot.policies.smolvla import smolvlm_with_expert
-    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
-    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+def tiny_vlm_config(*, resolution: int = IMAGE[1], patch: int = 14):
+    """The tiny ``SmolVLMConfig`` of :func:`tiny_smolvla`: a 4-layer text model of width 64 and a 1-layer vision
+    tower on ``resolution`` x ``resolution`` images cut into ``patch`` x ``patch`` patches (one image token per patch)."""
     from transformers import SmolVLMConfig
 
-    vlm = SmolVLMConfig(
+    if resolution % patch:
+        raise ValueError(f"resolution {resolution} is not a multiple of patch {patch}; expected whole patches")
+    return SmolVLMConfig(
         text_config=dict(hidden_size=WIDTH, intermediate_size=2 * WIDTH, num_hidden_layers=4, num_attention_heads=2, num_key_value_heads=1, vocab_size=1024, head_dim=32),
-        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=IMAGE[1], patch_size=14),
+        vision_config=dict(hidden_size=32, intermediate_size=64, num_hidden_layers=1, num_attention_heads=2, image_size=resolution, patch_size=patch),
         scale_factor=1,
     )
+
+
+@contextmanager
+def offline_smolvla(vlm=None):
+    """Build or reload a SmolVLA offline (``SmolVLAPolicy(cfg)``, ``SmolVLAPolicy.from_pretrained(path)``, the adapter's
+    :func:`~fdtorchrl.policies.lerobot.from_pretrained`): ``vlm`` (default :func:`tiny_vlm_config`) and a processor
+    stub stand in for the hub's VLM config and processor; the weights are the policy's own (random or saved)."""
+    from lerobot.policies.smolvla import smolvlm_with_expert
+
+    vlm = tiny_vlm_config() if vlm is None else vlm
     processor = SimpleNamespace(tokenizer=SimpleNamespace(fake_image_token_id=1000, global_image_token_id=1001))
-    inputs, outputs = _features(state=STATE_DIM, action=ACTION_DIM, cameras=cameras, image=image)
-    cfg = SmolVLAConfig(
-        input_features=inputs,
-        output_features=outputs,
-        chunk_size=chunk_size,
-        n_action_steps=chunk_size,
-        resize_imgs_with_padding=IMAGE[1:],
-        load_vlm_weights=False,
-        num_vlm_layers=4,
-        device="cpu",
-        **overrides,
-    )
-    torch.manual_seed(seed)
     with mock.patch.object(smolvlm_with_expert.AutoConfig, "from_pretrained", lambda *a, **k: vlm), mock.patch.object(smolvlm_with_expert.AutoProcessor, "from_pretrained", lambda *a, **k: processor):
+        yield
+
+
+def tiny_smolvla(
+    *,
+    chunk_size: int = 8,
+    seed: int = 0,
+    cameras: tuple[str, ...] = ("cam",),
+    image: tuple[int, int, int] = IMAGE,
+    state: int = STATE_DIM,
+    action: int = ACTION_DIM,
+    resolution: int = IMAGE[1],
+    patch: int = 14,
+    **overrides,
+):
+    """A random SmolVLA (``SmolVLAPolicy``) on :func:`tiny_vlm_config` (about 0.5M parameters besides the vocabulary);
+    its cameras are resized (with padding) to ``resolution``."""
+    from lerobot.policies.smolvla.configuration_smolvla import SmolVLAConfig
+    from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
+
+    inputs, outputs = _features(state=state, action=action, cameras=cameras, image=image)
+    settings = dict(chunk_size=chunk_size, n_action_steps=chunk_size, resize_imgs_with_padding=(resolution, resolution), load_vlm_weights=False, num_vlm_layers=4, device="cpu")
+    cfg = SmolVLAConfig(input_features=inputs, output_features=outputs, **{**settings, **overrides})
+    torch.manual_seed(seed)
+    with offline_smolvla(tiny_vlm_config(resolution=resolution, patch=patch)):
         policy = SmolVLAPolicy(cfg)
     return policy.eval()
 
