@@ -630,6 +630,8 @@ class Session:
             "wall_time_s": self.wall_time_s,
             "pretrain_s": None if self.pretrain is None else self.pretrain["s"],
             "base_origin": None if self.pretrain is None else self.pretrain["origin"],
+            # the base this run adapted, read from it (with a base given, ``settings["base"]`` describes none that ran)
+            "base": {"class": type(self.base).__qualname__, "family": self.base.family, "fingerprint": self.base_fingerprint, "noise_shape": list(self.base.noise_shape)},
             "settings": dataclasses.asdict(cfg),
             "algo_config": dataclasses.asdict(cfg.algo_config()),  # resolved: defaults included
             "run_dir": str(self.run_dir),

@@ -289,6 +289,8 @@ def test_a_session_on_a_7d_asymmetric_arm_keeps_corrections_at_the_bounds(tmp_pa
     metrics = session.run()
     t = metrics["totals"]
     assert t["intervened_steps"] > 0 and t["updates"] == 4 and t["rejected"] == 0
+    # the base given is what metrics.json names, not the default one settings["base"] describes
+    assert metrics["base_origin"] == "given" and metrics["base"] == {"class": "LinearFieldPolicy", "family": base.family, "fingerprint": base.fingerprint(), "noise_shape": [4, 7]}
     if algorithm == "flowdagger":
         assert t["kept"] == t["corrections"] > 0
         chunks = session.adapter.corrections[:][keys.EXPERT_CHUNK]
