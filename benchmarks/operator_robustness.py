@@ -24,7 +24,7 @@ from pathlib import Path
 
 import harness
 import torch
-from operator_models import MODELS
+from operator_models import MODELS, measure
 
 TASKS = ["assembly-v3", "soccer-v3", "hammer-v3", "pick-place-v3", "coffee-pull-v3", "hand-insert-v3"]
 OPERATORS = ["perfect", "noise", "lag", "hand_back"]
@@ -37,6 +37,15 @@ mean = statistics.mean
 
 def params(operator: str) -> dict:
     return {} if operator == "perfect" else MODELS[operator][0]
+
+
+def expert_sr(operator: str, tasks: list[str], *, episodes: int, runs: str) -> dict:
+    """The scripted expert's own SR under ``operator`` on each task, measured as operator_models.py does (its setup for the
+    model: the expert driving alone, or taking over a random policy), a resumable cell per (operator, task)."""
+    spec, setup = MODELS["expert" if operator == "perfect" else operator]
+    per_task = {t: harness.cell(Path(runs) / "expert" / f"{operator}-{t}-e{episodes}.json", lambda t=t: {"sr": measure(t, spec, setup, episodes)})["sr"]
+                for t in tasks}
+    return {"params": spec, "setup": setup, "episodes": episodes, "expert_sr": mean(per_task.values()), "per_task": per_task}
 
 
 def used_model(method: str, operator: str) -> dict:
@@ -91,7 +100,7 @@ def plot(d: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    ops = d["operators"]
+    ops = list(d["operators"])
     fig, axes = plt.subplots(2, len(ops), figsize=(3.2 * len(ops), 5.6), squeeze=False)
     for col, o in enumerate(ops):
         for m in d["methods"]:
@@ -116,14 +125,18 @@ def plot(d: dict, path: Path) -> None:
 
 
 def table(d: dict) -> str:
-    cells, ops, methods = d["cells"], d["operators"], d["methods"]
+    cells, ops, methods = d["cells"], list(d["operators"]), d["methods"]
     at = {(c["method"], c["task"], c["operator"], c["seed"]): c for c in cells}
     total = len(d["tasks"]) * len(ops) * len(methods) * len(d["seeds"])
     lines = [f"# Every method under imperfect operators, on the `{BASE}` generalist base", "", __doc__.split("\n\n", 2)[2].strip(), "",
              f"{harness.coverage(len(cells), total)} ({len(d['tasks'])} tasks x {len(ops)} operators x {len(methods)} methods x seeds {d['seeds']}; "
              f"{d['sessions']} sessions, shared as above).", "",
-             "Operators (`operator_models.md`: the expert's own SR under each, 6 tasks):", ""]
-    lines += [f"- `{o}`: `{d['operator_params'][o]}`" for o in ops]
+             "Operators: each one's parameters, and the scripted expert's own SR under it on these tasks "
+             f"({next(iter(d['operators'].values()))['episodes']} episodes per task, the setups of `operator_models.md`):", "",
+             "| operator | params | setup | expert SR | " + " | ".join(t.removesuffix("-v3") for t in d["tasks"]) + " |",
+             "|---|---|---|---|" + "---|" * len(d["tasks"])]
+    lines += [f"| {o} | `{r['params']}` | {r['setup']} | {r['expert_sr']:.2f} | " + " | ".join(f"{v:.2f}" for v in r["per_task"].values()) + " |"
+              for o, r in d["operators"].items()]
     lines += ["", "Mean gain over the frozen base (cells in brackets), per operator:", "", "| method | " + " | ".join(ops) + " |", "|---|" + "---|" * len(ops)]
     for m in methods:
         row = []
@@ -146,6 +159,16 @@ def table(d: dict) -> str:
             if both:
                 diffs = [a - b for a, b in both]
                 lines.append(f"| {o} | {m} | {len(both)} | {mean(diffs):+.2f} | {min(diffs):+.2f} / {max(diffs):+.2f} |")
+    perfect, others = "perfect", [o for o in ops if o != "perfect"]
+    lines += ["", f"How much each method's gain changes from the `{perfect}` operator to each other one, on the (task, seed) cells it ran "
+              "under both (paired: that operator's gain minus its gain under the reference; min / max over those cells):", "",
+              "| method | " + " | ".join(others) + " |", "|---|" + "---|" * len(others)]
+    for m in methods:
+        row = []
+        for o in others:
+            pairs = [c["gain"] - at[(m, t, perfect, s)]["gain"] for (mm, t, oo, s), c in at.items() if mm == m and oo == o and (m, t, perfect, s) in at]
+            row.append(f"{mean(pairs):+.2f} ({min(pairs):+.2f} / {max(pairs):+.2f}, {len(pairs)})" if pairs else "-")
+        lines.append(f"| {m} | " + " | ".join(row) + " |")
     lines += ["", "Operator burden, per method and operator (means over cells): the operator's steps in the session, the steps until the first "
               "evaluation at SR >= 0.8 (over the cells that reached it; `reached`: how many did), takeovers per episode:", "",
               "| operator | method | operator steps | steps to SR 0.8 | reached | takeovers / episode |", "|---|---|---|---|---|---|"]
@@ -166,9 +189,10 @@ def main(argv=None) -> None:
     p.add_argument("--methods", nargs="+", default=METHODS)
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--expert-episodes", type=int, default=20, help="episodes per task of the expert's own SR under each operator")
     p.add_argument("--shard", default="0/1", help="i/n: run every n-th session from the i-th (two processes: 0/2 and 1/2)")
     p.add_argument("--available", action="store_true", help="the table from the finished cells, running none")
-    args = harness.parse(p, smoke={"tasks": TASKS[:1], "operators": ["perfect", "lag"], "methods": ["frozen", "flowdagger"], "seeds": [0], "episodes": 1}, argv=argv)
+    args = harness.parse(p, smoke={"tasks": TASKS[:1], "operators": ["perfect", "lag"], "methods": ["frozen", "flowdagger"], "seeds": [0], "episodes": 1, "expert_episodes": 1}, argv=argv)
     shard, of = map(int, args.shard.split("/"))
     keys = [(s, t, o, m) for s in args.seeds for t in args.tasks for o in args.operators for m in args.methods]  # seed 0 everywhere first
     configs = {k: config(k[1], k[3], k[2], k[0], episodes=args.episodes, runs=args.runs) for k in keys}
@@ -180,8 +204,9 @@ def main(argv=None) -> None:
         m = harness.session(cfg, log_line=f"[{n + 1}/{len(order)}] {Path(run_dir).name}: ", finished_only=not mine)
         done[run_dir] = m and {**harness.kept(m), **burden(m, cfg.algorithm), "origin": f"finished {harness.finished_at(m)}"}
     cells = [{"method": m, "task": t, "operator": o, "seed": s, **done[configs[(s, t, o, m)].run_dir]} for (s, t, o, m) in keys if done[configs[(s, t, o, m)].run_dir]]
-    payload = {"tasks": args.tasks, "operators": args.operators, "methods": args.methods, "seeds": args.seeds, "episodes": args.episodes,
-                                          "operator_params": {o: params(o) for o in args.operators}, "sessions": len(order), "cells": cells}
+    operators = {o: expert_sr(o, args.tasks, episodes=args.expert_episodes, runs=args.runs) for o in args.operators}
+    payload = {"tasks": args.tasks, "operators": operators, "methods": args.methods, "seeds": args.seeds, "episodes": args.episodes,
+               "sessions": len(order), "cells": cells}
     harness.OUT.mkdir(parents=True, exist_ok=True)
     plot(payload, harness.OUT / "operator_robustness_curves.png")
     harness.write("operator_robustness", payload, threads=1)
