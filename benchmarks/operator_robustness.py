@@ -15,6 +15,10 @@ rate in method_comparison_generalist.md (the most room). Cells resume; ``--shard
 Operator burden, per cell: the operator's steps (policy-side takeovers; SFT: its demos' steps), the cumulative operator
 steps at each evaluation, the steps at the first evaluation at SR >= 0.8 (``steps_to_0.8``, ``None``: not reached),
 and the takeovers per episode.
+
+A session this checkout has not run, but the committed ``results/operator_robustness.json`` holds (by its session
+name), is taken from there and not run again, its ``origin`` naming the commit that table was written at: the cells
+of a benchmark that takes longer than one machine's stay add up over fresh checkouts.
 """
 from __future__ import annotations
 
@@ -66,6 +70,16 @@ def config(task: str, method: str, operator: str, seed: int, *, episodes: int, r
     tag = "-".join(f"{k}{v}" for k, v in sorted(model.items())).replace(" ", "") or "perfect"
     return ExperimentConfig(task=task, algorithm=method, seed=seed, episodes=episodes, eval_every=10, eval_episodes=25, base=PretrainConfig(tasks=BASE),
                             operator_model=model, progress=False, run_dir=str(Path(runs) / f"{BASE}-{task}-{method}-{tag}-e{episodes}-s{seed}"))
+
+
+def committed_cells() -> tuple[dict[str, dict], str]:
+    """The cells of the committed table by session name, and the commit it was written at."""
+    path = harness.RESULTS / "operator_robustness.json"
+    if harness.SMOKE or not path.is_file():
+        return {}, ""
+    d = json.loads(path.read_text())
+    drop = ("method", "task", "operator", "seed")
+    return {c["session"]: {k: v for k, v in c.items() if k not in drop} for c in d["cells"] if "session" in c}, d["machine"]["commit"]
 
 
 def burden(m: dict, method: str) -> dict:
@@ -197,12 +211,19 @@ def main(argv=None) -> None:
     keys = [(s, t, o, m) for s in args.seeds for t in args.tasks for o in args.operators for m in args.methods]  # seed 0 everywhere first
     configs = {k: config(k[1], k[3], k[2], k[0], episodes=args.episodes, runs=args.runs) for k in keys}
     order = list(dict.fromkeys(c.run_dir for c in configs.values()))  # each session once
+    previous, at = committed_cells()
     done: dict[str, dict | None] = {}
     for n, run_dir in enumerate(order):
-        cfg = next(c for c in configs.values() if c.run_dir == run_dir)
-        mine = not args.available and n % of == shard
-        m = harness.session(cfg, log_line=f"[{n + 1}/{len(order)}] {Path(run_dir).name}: ", finished_only=not mine)
-        done[run_dir] = m and {**harness.kept(m), **burden(m, cfg.algorithm), "origin": f"finished {harness.finished_at(m)}"}
+        cfg, name = next(c for c in configs.values() if c.run_dir == run_dir), Path(run_dir).name
+        mine = not args.available and n % of == shard and name not in previous
+        m = harness.session(cfg, log_line=f"[{n + 1}/{len(order)}] {name}: ", finished_only=not mine)
+        if m:
+            done[run_dir] = {**harness.kept(m), **burden(m, cfg.algorithm), "session": name, "origin": f"finished {harness.finished_at(m)}"}
+        elif name in previous:
+            kept_from = previous[name]["origin"] if previous[name]["origin"].startswith("kept from") else f"kept from the table of commit {at}"
+            done[run_dir] = {**previous[name], "origin": kept_from}
+        else:
+            done[run_dir] = None
     cells = [{"method": m, "task": t, "operator": o, "seed": s, **done[configs[(s, t, o, m)].run_dir]} for (s, t, o, m) in keys if done[configs[(s, t, o, m)].run_dir]]
     operators = {o: expert_sr(o, args.tasks, episodes=args.expert_episodes, runs=args.runs) for o in args.operators}
     payload = {"tasks": args.tasks, "operators": operators, "methods": args.methods, "seeds": args.seeds, "episodes": args.episodes,

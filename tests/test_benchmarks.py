@@ -109,3 +109,33 @@ def test_operator_burden_counts_a_takeover_where_an_episodes_intervened_flag_tur
     episode = torch.tensor([1, 1, 1, 1, 1, 2, 2, 2, 2])  # a takeover running on into the next episode counts again there
     assert takeover_starts(on, episode) == 4
     assert takeover_starts(torch.zeros(5, dtype=torch.bool), torch.ones(5)) == 0
+
+
+def test_operator_robustness_takes_a_session_the_committed_table_holds_instead_of_running_it(tmp_path, monkeypatch):
+    import operator_robustness as orb
+
+    results, runs = tmp_path / "results", tmp_path / "runs"
+    results.mkdir()
+    monkeypatch.setattr(harness, "RESULTS", results)
+    monkeypatch.setattr(harness, "OUT", results)
+    name = Path(orb.config("assembly-v3", "flowdagger", "perfect", 0, episodes=50, runs=str(runs)).run_dir).name
+    row = {"session": name, "base_sr": 0.4, "adapted_sr": 0.9, "gain": 0.5, "operator_steps": 10, "curve": [[0, 0, 0.4], [50, 10, 0.9]],
+           "steps_to_0.8": 10, "takeovers_per_episode": 1.0, "origin": "finished 2026-12-24 09:00 UTC"}
+    cell = {"method": "flowdagger", "task": "assembly-v3", "operator": "perfect", "seed": 0, **row}
+    (results / "operator_robustness.json").write_text(json.dumps({"machine": {"commit": "abc1234"}, "cells": [cell]}))
+    (runs / "expert").mkdir(parents=True)
+    (runs / "expert" / "perfect-assembly-v3-e20.json").write_text('{"sr": 1.0}')  # the expert's SR cell, so nothing runs
+    asked = []
+
+    def session(cfg, *, finished_only=False, **kw):
+        asked.append((Path(cfg.run_dir).name, finished_only))
+        return None  # nothing finished in this checkout
+
+    monkeypatch.setattr(harness, "session", session)
+    grid = ["--tasks", "assembly-v3", "--operators", "perfect", "--seeds", "0", "--runs", str(runs)]
+    orb.main([*grid, "--methods", "flowdagger", "frozen"])
+    assert sorted(asked) == sorted([(name, True), (name.replace("flowdagger", "frozen"), False)])  # the kept one is only read back, the other runs
+    out = json.loads((results / "operator_robustness.json").read_text())
+    assert [{k: c[k] for k in cell if k != "origin"} for c in out["cells"]] == [{k: v for k, v in cell.items() if k != "origin"}]
+    assert out["cells"][0]["origin"] == "kept from the table of commit abc1234" and out["operators"]["perfect"]["expert_sr"] == 1.0
+    assert "1 of 2 cells" in (results / "operator_robustness.md").read_text()
