@@ -357,7 +357,7 @@ PIXEL_BASES: dict[str, dict] = {
 # gym-hil's pick-cube task and its state base (hil.py), checked by hil_bases.py on 25 held-out initial states (seed 20000)
 # to leave room (SR 0.15-0.85): 10 demos at action noise 0.3 read 0.68 (the one setting measured).
 HIL_TASK = "gym_hil/PandaPickCubeBase-v0"
-HIL_BASE = {"task": HIL_TASK, "max_episode_steps": 100, "num_demos": 10, "action_noise": 0.3}
+HIL_BASE = {"task": HIL_TASK, "max_episode_steps": 100, "num_demos": 100, "action_noise": 0.7}  # hil.py's BASE_CANDIDATES: how it was chosen
 
 
 def task_base(task: str):

@@ -6,7 +6,7 @@
 
 Each cell is one session on ``gym_hil/PandaPickCubeBase-v0`` (:mod:`fdtorchrl.envs.hil`, state observation):
 the shared state base (:data:`_common.HIL_BASE`: flow matching from noisy scripted demos, chosen on held-out
-initial states by ``benchmarks/hil_bases.py`` so that it leaves room; cached, the same base for every cell),
+initial states by ``benchmarks/hil_bases.py`` so that it leaves room and its own demos lie on its support; cached, the same base for every cell),
 50 adaptation episodes, 25 fixed evaluation episodes (seed 10000) before and after. The operator is
 ``--operator`` (default ``env_scripted``: the scripted expert inside the training env, gated by the session's
 gate, reporting ``info["is_intervention"]`` / ``info["teleop_action"]`` as gym-hil's HIL wrappers do, read
@@ -22,6 +22,8 @@ import json
 import statistics
 from pathlib import Path
 
+import harness
+import hil_bases
 from _common import HIL_TASK, RESULTS, cell_threads, finished_run, quiet, run_cell, task_base, write
 
 ALGORITHMS = ("flowdagger", "dsrl", "sft")
@@ -30,6 +32,9 @@ VARIANTS = {"project3": {"project_noise_sq_norm": 3.0, "max_recon_error": None},
 #: the fields of ``hil.json``'s ``cells`` (``cells_detail`` holds each cell's session time, inversion counts and origin too)
 CELL_FIELDS = ("algorithm", "seed", "base_sr", "adapted_sr", "gain", "operator_steps")
 BAR = 0.25  # FlowDAgger's mean gain over the seeds, with the base in room (SR 0.15-0.85)
+#: the bases the shared one was chosen from (settings over HIL_BASE's, measured by hil_bases.py on held-out states): the
+#: first is the table's earlier base, the last the one chosen
+BASE_CANDIDATES = ({"num_demos": 10, "action_noise": 0.3}, {"num_demos": 50, "action_noise": 0.5}, {"num_demos": 100, "action_noise": 0.5}, {"num_demos": 100, "action_noise": 0.7})
 
 
 def cell_config(algorithm: str, seed: int, args, variant: str | None = None):
@@ -59,6 +64,8 @@ def main() -> None:
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
     args = p.parse_args()
     quiet()
+    bases = [harness.cell(Path(args.runs) / "bases" / ("-".join(f"{k}{v}" for k, v in b.items()) + ".json"), lambda b=b: hil_bases.measure(b)) for b in BASE_CANDIDATES]
+    args.bases = bases
     cells, runs = [], []
     total = (len(ALGORITHMS) + len(args.variants)) * len(args.seeds)
     for seed in args.seeds:
@@ -82,19 +89,27 @@ def cell_row(m: dict, **ids) -> dict:
     """A cell of the table from a finished session's metrics: ``off_support``, the kept targets outside N(0, I)'s typical set."""
     t = m["totals"]
     return {**ids, "base_sr": m["base_sr"], "adapted_sr": m["adapted_sr"], "gain": m["gain"], "operator_steps": t.get("intervened_steps", 0),
-            "session_s": m["wall_time_s"], "kept": t.get("kept", 0), "dropped": t.get("dropped", 0), "off_support": t.get("off_support", 0)}
+            "session_s": m["wall_time_s"], "kept": t.get("kept", 0), "dropped": t.get("dropped", 0), "off_support": t.get("off_support", 0),
+            **{k: m[k] for k in ("start_sr", "gain_over_start") if k in m}}  # DSRL: its untrained actor's SR, and its gain over that
 
 
 def report(cells: list[dict], runs: list[dict], args, total: int) -> None:
     """``hil.{json,md}`` from the finished cells, with FlowDAgger's cells at the main job's gap and with the policy-side operator where they ran."""
     base_cfg = task_base(HIL_TASK)
     committed = json.loads((RESULTS / "hil.json").read_text()) if (RESULTS / "hil.json").is_file() else {}
+    base = vars(base_cfg) | {"family": base_cfg.family}
+    earlier = committed.get("earlier_bases", [])
+    if committed and committed.get("base") != base:  # cells of another base are not this table's: kept apart, with where they ran
+        old = [{k: v for k, v in c.items() if k not in ("origin", "kept_from")} for c in committed.get("cells_detail", committed["cells"])]  # a record, not this table's cells
+        earlier = [*earlier, {"base": committed["base"], "cells": old, "date": committed["machine"]["date"], "commit": committed["machine"].get("commit")}]
+        committed = {}
     ran = {(c["algorithm"], c["seed"]) for c in cells}
     stamp = f"kept from {committed['machine']['date']}" if committed else ""
     kept = [{**c, "origin": c.get("origin", stamp)} for c in committed.get("cells_detail", committed.get("cells", [])) if (c["algorithm"], c["seed"]) not in ran]
     cells = sorted(cells + kept, key=lambda c: (c["seed"], c["algorithm"]))
-    payload = {"cells": [{k: c[k] for k in CELL_FIELDS} for c in cells], "cells_detail": cells, "task": HIL_TASK, "operator": args.operator, "base": vars(base_cfg) | {"family": base_cfg.family},
-               "args": {k: v for k, v in vars(args).items() if k != "runs"}, "total": total}  # where the runs lie is this machine's business
+    payload = {"cells": [{k: c[k] for k in CELL_FIELDS} for c in cells], "cells_detail": cells, "task": HIL_TASK, "operator": args.operator, "base": base,
+               "args": {k: v for k, v in vars(args).items() if k not in ("runs", "bases")}, "total": total,  # where the runs lie is this machine's business
+               "bases": args.bases, "earlier_bases": earlier}
     if args.disagreement_threshold != 0.5:  # FlowDAgger at the main job's gap, where it ran: the setting this one replaced
         other = argparse.Namespace(**{**vars(args), "disagreement_threshold": 0.5})
         found = [(seed, m) for seed in args.seeds if (m := finished_run(cell_config("flowdagger", seed, other))) is not None]
@@ -145,6 +160,10 @@ def table(d: dict) -> str:
             gains = [c["gain"] for c in mine]
             sd = statistics.stdev(gains) if len(gains) > 1 else 0.0
             lines.append(f"| {alg} | {len(mine)} | {statistics.mean(c['base_sr'] for c in mine):.2f} | {statistics.mean(c['adapted_sr'] for c in mine):.2f} | **{signed(statistics.mean(gains))}** | {sd:.2f} |")
+    started = [c for c in cells if "start_sr" in c]
+    if started:
+        lines += ["", "DSRL's untrained actor (tanh-bounded noise, not the base's N(0, I)) is its own starting point, evaluated on the same episodes before "
+                  "it learns: " + ", ".join(f"seed {c['seed']} {c['start_sr']:.2f} (gain over it {c['gain_over_start']:+.2f})" for c in started) + "."]
     fd = [c for c in cells if c["algorithm"] == "flowdagger"]
     if fd:
         gain, base_sr = statistics.mean(c["gain"] for c in fd), statistics.mean(c["base_sr"] for c in fd)
@@ -152,15 +171,30 @@ def table(d: dict) -> str:
         lines += ["", f"Bar: FlowDAgger's mean gain ≥ +{BAR:.2f} with the base in room (0.15-0.85): gain {gain:+.2f}, base {base_sr:.2f}: **{'met' if met else 'not met'}**"
                   + (f" ({len(fd)} of {len(a['seeds'])} seeds)." if len(fd) < len(a["seeds"]) else ".")]
     counted = [c for c in fd if "off_support" in c]
+    if counted:
+        lines += ["", f"Of the {sum(c['kept'] for c in counted)} corrections FlowDAgger kept, {sum(c['off_support'] for c in counted)} invert to noise outside "
+                  "N(0, I)'s typical set (||w*||²/d > 3)."]
     variants = {v: [c["gain"] for c in cells if c["algorithm"] == f"flowdagger_{v}"] for v in VARIANTS}
-    if counted and all(variants.values()):
-        kept, off = sum(c["kept"] for c in counted), sum(c["off_support"] for c in counted)
-        lines += ["", f"Why: {off} of the {kept} corrections FlowDAgger kept invert to noise outside N(0, I)'s typical set (||w*||²/d > 3). The scripted "
-                  "expert's grasp command is ±1 at every step and its lift often saturates: at those states this base, trained on noisy demos, makes such "
-                  "chunks only from noise it never saw, and the noise policy learns to deploy that noise. Keeping the targets typical limits the harm "
-                  f"and gains nothing: projected onto ||w*||²/d = 3 (`flowdagger_project3`) {signed(statistics.mean(variants['project3']))}; dropped above it "
-                  f"(`flowdagger_drop3`: every correction is dropped, and the noise policy trains on its autonomous chunks alone) {signed(statistics.mean(variants['drop3']))}. "
-                  "SFT, which changes the base's weights, gains. Both variants were chosen on adaptation seeds 5 and 6, which are not in this table."]
+    if any(variants.values()):
+        lines += ["", "FlowDAgger with its targets kept typical: " + "; ".join(f"`flowdagger_{v}` {signed(statistics.mean(g))} ({len(g)} seeds)" for v, g in variants.items() if g) + "."]
+    if d.get("bases"):
+        lines += ["", "How the base was chosen (`python benchmarks/hil_bases.py SETTINGS`, on held-out initial states, seed 20000, never the evaluation "
+                  "episodes): the frozen base's SR on 25 episodes, and where 8 fresh noisy demos of the same expert and noise, cut into chunks, invert through it "
+                  "(median ||w*||²/d, and the share above 3; the base's own samples, for reference, invert near 1). A base that modelled its demos' spread puts "
+                  "them near 1; one that memorised them needs noise far outside N(0, I) for any other chunk, a person's corrections included, so FlowDAgger "
+                  "cannot steer to them. The base is the one with room (0.15-0.85) whose demos lie on its support:", "",
+                  "| demos | action noise | held-out SR | demo chunks, median ‖w*‖²/d | share > 3 | own samples, median | used |", "|---|---|---|---|---|---|---|"]
+        for b in d["bases"]:
+            st = b["settings"]
+            used = all(base.get(k) == v for k, v in st.items())
+            lines.append(f"| {st['num_demos']} | {st['action_noise']} | {b['held_out_sr']:.2f} | {b['demo_sq_median']:.2f} | {b['demo_off_support']:.2f} | "
+                         f"{b['sample_sq_median']:.2f} | {'**this table**' if used else ''} |")
+    for e in d.get("earlier_bases", []):
+        by = {alg: [c["gain"] for c in e["cells"] if c["algorithm"] == alg] for alg in dict.fromkeys(c["algorithm"] for c in e["cells"])}
+        kept, off = sum(c.get("kept", 0) for c in e["cells"] if c["algorithm"] == "flowdagger"), sum(c.get("off_support", 0) for c in e["cells"] if c["algorithm"] == "flowdagger")
+        lines += ["", f"An earlier base ({e['base']['num_demos']} demos, action noise {e['base']['action_noise']}; cells of {e['date']}, commit {e['commit']}), "
+                  "mean gain per algorithm: " + ", ".join(f"{alg} {signed(statistics.mean(g))} ({len(g)})" for alg, g in by.items())
+                  + f". {off} of the {kept} corrections FlowDAgger kept there lay off support: see that base's row above."]
     if d.get("flowdagger_gap_0.5"):
         lines += ["", "FlowDAgger with the main job's gate (L2 gap 0.5), same base and episodes, run first: the gate fired in the adaptation episodes counted "
                   "below and the operator drove most of their steps (takeovers of 16 steps; an expert episode is 11-20 steps), leaving FlowDAgger few "

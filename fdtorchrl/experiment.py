@@ -648,7 +648,8 @@ def off_support_note(totals: dict[str, Any]) -> list[tuple[str, str]]:
         (
             "note",
             f"{off} of {kept} corrections invert to noise outside N(0, I)'s typical set (||w*||^2/d > {TYPICAL_SQ_NORM:g}): the base makes those "
-            "actions at those states only from noise it never saw, and steering toward them leaves its support. An operator who acts "
+            "actions at those states only from noise it never saw, and steering toward them leaves its support. If fresh demos of its own "
+            "expert invert there too, the base memorised too few demos: pretrain it from more (docs/concepts.md). Else an operator who acts "
             f"like the base's demonstrations helps; --algo.project_noise_sq_norm {TYPICAL_SQ_NORM:g} keeps the targets typical; sft changes the base itself.",
         )
     ]

@@ -139,3 +139,26 @@ def test_operator_robustness_takes_a_session_the_committed_table_holds_instead_o
     assert [{k: c[k] for k in cell if k != "origin"} for c in out["cells"]] == [{k: v for k, v in cell.items() if k != "origin"}]
     assert out["cells"][0]["origin"] == "kept from the table of commit abc1234" and out["operators"]["perfect"]["expert_sr"] == 1.0
     assert "1 of 2 cells" in (results / "operator_robustness.md").read_text()
+
+
+def test_hil_keeps_the_cells_of_an_earlier_base_apart_from_its_table(tmp_path, monkeypatch):
+    import argparse
+
+    import hil
+
+    monkeypatch.setattr(hil, "RESULTS", tmp_path)
+    monkeypatch.setattr(harness, "OUT", tmp_path)
+    old = {"algorithm": "flowdagger", "seed": 0, "base_sr": 0.56, "adapted_sr": 0.44, "gain": -0.12, "operator_steps": 697, "session_s": 81.0, "kept": 546, "off_support": 546}
+    old_kept = {**old, "origin": "kept from 2026-12-24 00:16 UTC"}  # where it came from to that table: not a source of this one
+    earlier_base = {**dataclasses.asdict(harness.task_base(harness.HIL_TASK)), "num_demos": 10}
+    (tmp_path / "hil.json").write_text(json.dumps({"machine": {"date": "2026-12-24 03:05 UTC", "commit": "b36cf4b"}, "base": earlier_base, "cells": [old], "cells_detail": [old_kept]}))
+    new = {**old, "base_sr": 0.44, "adapted_sr": 1.0, "gain": 0.56, "kept": 441, "off_support": 0}
+    args = argparse.Namespace(algorithms=["flowdagger"], seeds=[0], episodes=50, eval_episodes=25, operator="env_scripted", disagreement_threshold=1.0, variants=[],
+                              runs=str(tmp_path / "runs"), finished_only=False, bases=[])
+    hil.report([new], [{"torch_threads": 1}], args, total=1)
+    out = json.loads((tmp_path / "hil.json").read_text())
+    assert out["cells"] == [{k: new[k] for k in hil.CELL_FIELDS}] and out["earlier_bases"][0]["cells"] == [old] and out["earlier_bases"][0]["commit"] == "b36cf4b"
+    md = (tmp_path / "hil.md").read_text()
+    assert "Cells from" not in md.splitlines()[0] and "Coverage: 1 of 1 cells" in md and "An earlier base (10 demos" in md and "546 of the 546 corrections" in md
+    hil.report([new], [{"torch_threads": 1}], args, total=1)  # a rerun on the same base keeps the earlier one once
+    assert len(json.loads((tmp_path / "hil.json").read_text())["earlier_bases"]) == 1
