@@ -164,15 +164,20 @@ def table(d: dict) -> str:
         if "flowdagger" in gains:
             ranks.append(f"{o} {1 + sum(v > gains['flowdagger'] for v in gains.values())} of {len(gains)}")
     lines += ["", "FlowDAgger's rank by mean gain (1: highest): " + (", ".join(ranks) or "-") + "."]
+    imperfect = [c["gain"] for c in cells if c["method"] == "flowdagger" and c["operator"] != "perfect"]
+    if imperfect:
+        lines += ["", f"FlowDAgger's mean gain under the imperfect operators, over their {len(imperfect)} cells: {mean(imperfect):+.2f} (bar +0.20"
+                  + ("" if len(cells) == total else "; not final until every cell ran") + ")."]
     lines += ["", "FlowDAgger against each method per operator, on the (task, seed) cells both ran: mean gain difference (flowdagger minus method) "
-              "and its spread over those cells (min / max):", "",
-              "| operator | method | cells | difference | min / max |", "|---|---|---|---|---|"]
+              "and its spread over those cells (min / max), and the mean difference per seed (over that seed's tasks):", "",
+              "| operator | method | cells | difference | min / max | per seed |", "|---|---|---|---|---|---|"]
     for o in ops:
         for m in [x for x in methods if x != "flowdagger"]:
-            both = [(at[("flowdagger", t, o, s)]["gain"], c["gain"]) for (mm, t, oo, s), c in at.items() if mm == m and oo == o and ("flowdagger", t, o, s) in at]
+            both = [(s, at[("flowdagger", t, o, s)]["gain"] - c["gain"]) for (mm, t, oo, s), c in at.items() if mm == m and oo == o and ("flowdagger", t, o, s) in at]
             if both:
-                diffs = [a - b for a, b in both]
-                lines.append(f"| {o} | {m} | {len(both)} | {mean(diffs):+.2f} | {min(diffs):+.2f} / {max(diffs):+.2f} |")
+                diffs = [x for _, x in both]
+                per_seed = ", ".join(f"s{s} {mean(x for ss, x in both if ss == s):+.2f}" for s in sorted({s for s, _ in both}))
+                lines.append(f"| {o} | {m} | {len(both)} | {mean(diffs):+.2f} | {min(diffs):+.2f} / {max(diffs):+.2f} | {per_seed} |")
     perfect, others = "perfect", [o for o in ops if o != "perfect"]
     lines += ["", f"How much each method's gain changes from the `{perfect}` operator to each other one, on the (task, seed) cells it ran "
               "under both (paired: that operator's gain minus its gain under the reference; min / max over those cells):", "",
