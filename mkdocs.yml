@@ -107,6 +107,7 @@ nav:
           - Method comparison (quick): benchmarks/results/method_comparison_quick.md
           - Noise targets: benchmarks/results/noise_targets.md
           - Operator models: benchmarks/results/operator_models.md
+          - Operator robustness: benchmarks/results/operator_robustness.md
           - Pixel bases: benchmarks/results/pixels.md
           - Pixel bases (what their features see): benchmarks/results/pixels_probe.md
           - Pretraining threads: benchmarks/results/pretrain_threads.md
