@@ -50,6 +50,19 @@ def cell_config(algorithm: str, seed: int, args, variant: str | None = None):
                             eval_in_background=False, run_dir=str(run_dir), progress=False, logger="", torch_threads=1)
 
 
+def candidate_bases(args) -> list[dict]:
+    """``hil_bases.measure`` of each of :data:`BASE_CANDIDATES`, kept as a cell; with ``--finished-only`` the committed
+    table's measurement where this checkout has none, so that writing the table pretrains nothing."""
+    path = RESULTS / "hil.json"
+    committed = {json.dumps(b["settings"], sort_keys=True): b for b in json.loads(path.read_text()).get("bases", [])} if path.is_file() else {}
+    out = []
+    for b in BASE_CANDIDATES:
+        cell = Path(args.runs) / "bases" / ("-".join(f"{k}{v}" for k, v in b.items()) + ".json")
+        key = json.dumps(b, sort_keys=True)
+        out.append(committed[key] if args.finished_only and key in committed and not cell.is_file() else harness.cell(cell, lambda b=b: hil_bases.measure(b)))
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--algorithms", nargs="+", default=list(ALGORITHMS), choices=ALGORITHMS)
@@ -64,8 +77,7 @@ def main() -> None:
     p.add_argument("--finished-only", action="store_true", help="write the table of the cells that have finished; run none")
     args = p.parse_args()
     quiet()
-    bases = [harness.cell(Path(args.runs) / "bases" / ("-".join(f"{k}{v}" for k, v in b.items()) + ".json"), lambda b=b: hil_bases.measure(b)) for b in BASE_CANDIDATES]
-    args.bases = bases
+    args.bases = candidate_bases(args)
     cells, runs = [], []
     total = (len(ALGORITHMS) + len(args.variants)) * len(args.seeds)
     for seed in args.seeds:

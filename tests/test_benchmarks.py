@@ -162,3 +162,17 @@ def test_hil_keeps_the_cells_of_an_earlier_base_apart_from_its_table(tmp_path, m
     assert "Cells from" not in md.splitlines()[0] and "Coverage: 1 of 1 cells" in md and "An earlier base (10 demos" in md and "546 of the 546 corrections" in md
     hil.report([new], [{"torch_threads": 1}], args, total=1)  # a rerun on the same base keeps the earlier one once
     assert len(json.loads((tmp_path / "hil.json").read_text())["earlier_bases"]) == 1
+
+
+def test_hil_finished_only_takes_the_candidate_bases_from_the_committed_table_and_pretrains_nothing(tmp_path, monkeypatch):
+    import argparse
+
+    import hil
+
+    monkeypatch.setattr(hil, "RESULTS", tmp_path)
+    rows = [{"settings": b, "held_out_sr": 0.5} for b in hil.BASE_CANDIDATES]
+    (tmp_path / "hil.json").write_text(json.dumps({"bases": rows}))
+    monkeypatch.setattr(hil.hil_bases, "measure", lambda b: pytest.fail(f"measured {b}"))
+    assert hil.candidate_bases(argparse.Namespace(finished_only=True, runs=str(tmp_path / "runs"))) == rows
+    monkeypatch.setattr(hil.hil_bases, "measure", lambda b: {"settings": b, "held_out_sr": 0.9})  # a run measures (and keeps) each
+    assert [r["held_out_sr"] for r in hil.candidate_bases(argparse.Namespace(finished_only=False, runs=str(tmp_path / "runs")))] == [0.9] * len(rows)
