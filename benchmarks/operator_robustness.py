@@ -43,12 +43,14 @@ def params(operator: str) -> dict:
     return {} if operator == "perfect" else MODELS[operator][0]
 
 
-def expert_sr(operator: str, tasks: list[str], *, episodes: int, runs: str) -> dict:
+def expert_sr(operator: str, tasks: list[str], *, episodes: int, runs: str, known: dict | None = None) -> dict:
     """The scripted expert's own SR under ``operator`` on each task, measured as operator_models.py does (its setup for the
-    model: the expert driving alone, or taking over a random policy), a resumable cell per (operator, task)."""
+    model: the expert driving alone, or taking over a random policy), a resumable cell per (operator, task). ``known``: the
+    committed table's entry for ``operator``, whose per-task SR stands where this checkout has no cell (same episodes)."""
     spec, setup = MODELS["expert" if operator == "perfect" else operator]
-    per_task = {t: harness.cell(Path(runs) / "expert" / f"{operator}-{t}-e{episodes}.json", lambda t=t: {"sr": measure(t, spec, setup, episodes)})["sr"]
-                for t in tasks}
+    kept = known["per_task"] if known and known.get("episodes") == episodes and known.get("params") == spec else {}
+    cell = lambda t: Path(runs) / "expert" / f"{operator}-{t}-e{episodes}.json"  # noqa: E731
+    per_task = {t: kept[t] if t in kept and not cell(t).is_file() else harness.cell(cell(t), lambda t=t: {"sr": measure(t, spec, setup, episodes)})["sr"] for t in tasks}
     return {"params": spec, "setup": setup, "episodes": episodes, "expert_sr": mean(per_task.values()), "per_task": per_task}
 
 
@@ -72,14 +74,14 @@ def config(task: str, method: str, operator: str, seed: int, *, episodes: int, r
                             operator_model=model, progress=False, run_dir=str(Path(runs) / f"{BASE}-{task}-{method}-{tag}-e{episodes}-s{seed}"))
 
 
-def committed_cells() -> tuple[dict[str, dict], str]:
-    """The cells of the committed table by session name, and the commit it was written at."""
+def committed_cells() -> tuple[dict[str, dict], str, dict]:
+    """The cells of the committed table by session name, the commit it was written at, and its operators."""
     path = harness.RESULTS / "operator_robustness.json"
     if harness.SMOKE or not path.is_file():
-        return {}, ""
+        return {}, "", {}
     d = json.loads(path.read_text())
     drop = ("method", "task", "operator", "seed")
-    return {c["session"]: {k: v for k, v in c.items() if k not in drop} for c in d["cells"] if "session" in c}, d["machine"]["commit"]
+    return {c["session"]: {k: v for k, v in c.items() if k not in drop} for c in d["cells"] if "session" in c}, d["machine"]["commit"], d.get("operators", {})
 
 
 def burden(m: dict, method: str) -> dict:
@@ -216,7 +218,7 @@ def main(argv=None) -> None:
     keys = [(s, t, o, m) for s in args.seeds for t in args.tasks for o in args.operators for m in args.methods]  # seed 0 everywhere first
     configs = {k: config(k[1], k[3], k[2], k[0], episodes=args.episodes, runs=args.runs) for k in keys}
     order = list(dict.fromkeys(c.run_dir for c in configs.values()))  # each session once
-    previous, at = committed_cells()
+    previous, at, known = committed_cells()
     done: dict[str, dict | None] = {}
     for n, run_dir in enumerate(order):
         cfg, name = next(c for c in configs.values() if c.run_dir == run_dir), Path(run_dir).name
@@ -230,7 +232,7 @@ def main(argv=None) -> None:
         else:
             done[run_dir] = None
     cells = [{"method": m, "task": t, "operator": o, "seed": s, **done[configs[(s, t, o, m)].run_dir]} for (s, t, o, m) in keys if done[configs[(s, t, o, m)].run_dir]]
-    operators = {o: expert_sr(o, args.tasks, episodes=args.expert_episodes, runs=args.runs) for o in args.operators}
+    operators = {o: expert_sr(o, args.tasks, episodes=args.expert_episodes, runs=args.runs, known=known.get(o)) for o in args.operators}
     payload = {"tasks": args.tasks, "operators": operators, "methods": args.methods, "seeds": args.seeds, "episodes": args.episodes,
                "sessions": len(order), "cells": cells}
     harness.OUT.mkdir(parents=True, exist_ok=True)

@@ -176,3 +176,13 @@ def test_hil_finished_only_takes_the_candidate_bases_from_the_committed_table_an
     assert hil.candidate_bases(argparse.Namespace(finished_only=True, runs=str(tmp_path / "runs"))) == rows
     monkeypatch.setattr(hil.hil_bases, "measure", lambda b: {"settings": b, "held_out_sr": 0.9})  # a run measures (and keeps) each
     assert [r["held_out_sr"] for r in hil.candidate_bases(argparse.Namespace(finished_only=False, runs=str(tmp_path / "runs")))] == [0.9] * len(rows)
+
+
+def test_operator_robustness_takes_the_experts_committed_sr_where_this_checkout_has_no_cell(tmp_path, monkeypatch):
+    import operator_robustness as orb
+
+    known = {"params": orb.MODELS["lag"][0], "episodes": 20, "per_task": {"assembly-v3": 0.15}}
+    monkeypatch.setattr(orb, "measure", lambda *a: pytest.fail(f"measured {a}"))
+    assert orb.expert_sr("lag", ["assembly-v3"], episodes=20, runs=str(tmp_path), known=known)["per_task"] == {"assembly-v3": 0.15}
+    monkeypatch.setattr(orb, "measure", lambda *a: 0.5)  # another episode count is another measurement
+    assert orb.expert_sr("lag", ["assembly-v3"], episodes=10, runs=str(tmp_path), known=known)["expert_sr"] == 0.5
